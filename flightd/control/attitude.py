@@ -1,0 +1,104 @@
+"""Bounded quaternion attitude control (eq. 16). The simulator's autopilot inner loop.
+
+``τ = Ω × JΩ - J K_r σ_c(K_c Ω + K_d σ_d(Ω + K_r K_c ϑ_e))`` with ``ϑ_e = 2 ln(q_e)`` and
+``q_e = q_d* ⊗ q = q_z* ⊗ q_t* ⊗ q`` (the proof's form; eq. 16 as printed drops a conjugate).
+The paper's ``2 q* ⊗ q'`` is the body rate Ω, so its ``2 K_c q*⊗q'`` is ``K_c Ω`` here; the
+factor 2 of ``2 K_r K_c ln(q_e)`` is kept inside ϑ_e. Unsaturated this is the second-order loop
+``s² + k_r(k_c + k_d) s + k_r² k_c k_d`` per axis.
+
+Body frame FLU; Ω in rad/s; τ in N m; J in kg m² (diagonal).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flightd.control.bounded import sigma_cyl
+from flightd.control.position import _vec3
+from flightd.errors import GainConditionError
+from flightd.geometry import quaternion as quat
+
+
+@dataclass(frozen=True)
+class AttitudeGains:
+    """Gains and bounds of eq. (16): K_r, K_c, K_d diagonals [1/s]; σ_c bounds (c_xy, c_z) in
+    rad/s² / k_r; σ_d bounds (d_xy, d_z) in rad/s."""
+
+    k_r: np.ndarray = field(default_factory=lambda: np.array([10.0, 10.0, 10.0]))
+    k_c: np.ndarray = field(default_factory=lambda: np.array([2.0, 2.0, 2.0]))
+    k_d: np.ndarray = field(default_factory=lambda: np.array([1.0, 1.0, 1.0]))
+    c_xy: float = 3.0
+    c_z: float = 3.0
+    d_xy: float = 1.0
+    d_z: float = 1.0
+
+    def __post_init__(self):
+        for name in ("k_r", "k_c", "k_d"):
+            object.__setattr__(self, name, _vec3(getattr(self, name)))
+
+
+def attitude_gain_violations(gains: AttitudeGains) -> list[str]:
+    """Every violated condition of eq. (16): positivity and c > 2 k_d d per axis."""
+    g = gains
+    out: list[str] = []
+    for name in ("k_r", "k_c", "k_d"):
+        v = getattr(g, name)
+        if not np.all(np.isfinite(v)) or np.any(v <= 0):
+            out.append(f"{name} must be positive and finite in x, y, z (got {v.tolist()})")
+    for name in ("c_xy", "c_z", "d_xy", "d_z"):
+        v = getattr(g, name)
+        if not math.isfinite(v) or v <= 0:
+            out.append(f"{name} must be positive and finite (got {v})")
+    if out:
+        return out
+    for i, axis in ((0, "x"), (1, "y")):
+        if not g.c_xy > 2 * g.k_d[i] * g.d_xy:
+            out.append(
+                f"Lyapunov condition c_xy > 2 k_d{axis} d_xy violated: "
+                f"{g.c_xy:g} <= 2*{g.k_d[i]:g}*{g.d_xy:g} = {2 * g.k_d[i] * g.d_xy:g}"
+            )
+    if not g.c_z > 2 * g.k_d[2] * g.d_z:
+        out.append(
+            f"Lyapunov condition c_z > 2 k_dz d_z violated: "
+            f"{g.c_z:g} <= 2*{g.k_d[2]:g}*{g.d_z:g} = {2 * g.k_d[2] * g.d_z:g}"
+        )
+    return out
+
+
+class AttitudeController:
+    """Eq. (16). ``inertia_kg_m2``: diagonal of J, shape (3,)."""
+
+    def __init__(self, gains: AttitudeGains, inertia_kg_m2):
+        bad = attitude_gain_violations(gains)
+        j = _vec3(inertia_kg_m2)
+        if not np.all(np.isfinite(j)) or np.any(j <= 0):
+            bad.append(f"inertia must be positive (got {j.tolist()})")
+        if bad:
+            raise GainConditionError("attitude controller gains", bad)
+        self.gains = gains
+        self.inertia_kg_m2 = j
+        self._krkc = gains.k_r * gains.k_c
+
+    @staticmethod
+    def attitude_error(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
+        """ϑ_e = 2 ln(q_d* ⊗ q) [rad], body frame, taken the short way round."""
+        q_e = quat.positive(quat.multiply(quat.conjugate(q_d), q))
+        return 2.0 * quat.log(q_e)
+
+    def torque(self, q: np.ndarray, omega_rad_s: np.ndarray, q_d: np.ndarray) -> np.ndarray:
+        """Control torque τ [N m], body FLU, shape (3,)."""
+        g = self.gains
+        j = self.inertia_kg_m2
+        w = np.asarray(omega_rad_s, dtype=float)
+        theta_e = self.attitude_error(q, q_d)
+        inner = sigma_cyl(w + self._krkc * theta_e, g.d_xy, g.d_z)
+        outer = sigma_cyl(g.k_c * w + g.k_d * inner, g.c_xy, g.c_z)
+        return np.cross(w, j * w) - j * g.k_r * outer
+
+    def torque_bound_nm(self) -> np.ndarray:
+        """Largest |J K_r σ_c| per axis [N m] (the gyroscopic term aside)."""
+        g = self.gains
+        return self.inertia_kg_m2 * g.k_r * np.array([g.c_xy, g.c_xy, g.c_z])

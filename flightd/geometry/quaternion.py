@@ -1,0 +1,194 @@
+"""Unit quaternions, one convention everywhere: ``q = [w, x, y, z]`` (scalar first, as MAVLink).
+
+A quaternion ``q`` describes the rotation of a body frame B relative to a world frame W
+(active convention): a vector given in B is expressed in W as ``v_W = q ⊗ v_B ⊗ q*``.
+Inside flightd, W is ENU and B is FLU; :mod:`flightd.geometry.frames` converts to the
+autopilot's NED/FRD at the MAVLink boundary.
+
+All functions take and return ``numpy.ndarray`` of float64: quaternions shape (4,),
+vectors shape (3,). They are pure and allocation-light (the control loop calls them).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+_EPS = 1e-12
+
+
+def multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a ⊗ b`` (apply ``b`` first, then ``a``)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
+def conjugate(q: np.ndarray) -> np.ndarray:
+    """``q*``: the inverse rotation of a unit quaternion."""
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def normalize(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion in the direction of ``q``; raises ValueError on a zero or non-finite q."""
+    n = math.sqrt(float(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]))
+    if not math.isfinite(n) or n < _EPS:
+        raise ValueError(f"cannot normalise quaternion {q!r}")
+    return np.asarray(q, dtype=float) / n
+
+
+def positive(q: np.ndarray) -> np.ndarray:
+    """The same rotation with a non-negative scalar part (the short way round)."""
+    return -q if q[0] < 0.0 else q
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``q ⊗ v ⊗ q*`` for a 3-vector ``v`` (body → world for a body attitude ``q``)."""
+    w = q[0]
+    u = q[1:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``q* ⊗ v ⊗ q`` (world → body)."""
+    return rotate(conjugate(q), v)
+
+
+def to_rotation_matrix(q: np.ndarray) -> np.ndarray:
+    """3×3 matrix R with ``R @ v == rotate(q, v)``."""
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def log(q: np.ndarray) -> np.ndarray:
+    """Vector part of the logarithm of a unit quaternion: ``(θ/2) u`` for ``q = exp((θ/2) u)``.
+
+    The rotation angle is θ = 2 |log q|. Returns shape (3,).
+    """
+    w = min(1.0, max(-1.0, float(q[0])))
+    v = q[1:4]
+    s = math.sqrt(float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
+    if s < 1e-12:
+        # atan2(s, w)/s -> 1/w near the identity; for q ≈ -1 (also the identity rotation) the
+        # axis is undefined, so callers take :func:`positive` first and this returns ~0.
+        return v / w if w > 0.5 else np.zeros(3)
+    half_angle = math.atan2(s, w)
+    return v * (half_angle / s)
+
+
+def exp(v: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``exp(v) = [cos|v|, sin|v| v/|v|]`` for a 3-vector ``v`` (half-angle axis)."""
+    a = math.sqrt(float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
+    if a < 1e-12:
+        return np.array([1.0, v[0], v[1], v[2]])
+    s = math.sin(a) / a
+    return np.array([math.cos(a), v[0] * s, v[1] * s, v[2] * s])
+
+
+def from_axis_angle(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """Rotation by ``angle_rad`` about unit ``axis`` (right hand)."""
+    axis = np.asarray(axis, dtype=float)
+    n = float(np.linalg.norm(axis))
+    if n < _EPS:
+        return IDENTITY.copy()
+    h = 0.5 * angle_rad
+    return np.concatenate(([math.cos(h)], axis / n * math.sin(h)))
+
+
+def from_yaw(yaw_rad: float) -> np.ndarray:
+    """Rotation about +z by ``yaw_rad``: ``q_z = [cos(ψ/2), 0, 0, sin(ψ/2)]``."""
+    h = 0.5 * yaw_rad
+    return np.array([math.cos(h), 0.0, 0.0, math.sin(h)])
+
+
+def from_euler_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Intrinsic Z-Y-X (yaw, then pitch, then roll): ``q = q_z(yaw) ⊗ q_y(pitch) ⊗ q_x(roll)``.
+
+    This is the aerospace convention used by MAVLink and both autopilots; applied in a given
+    frame pair (ENU/FLU or NED/FRD) it gives that pair's Euler angles.
+    """
+    cr, sr = math.cos(0.5 * roll_rad), math.sin(0.5 * roll_rad)
+    cp, sp = math.cos(0.5 * pitch_rad), math.sin(0.5 * pitch_rad)
+    cy, sy = math.cos(0.5 * yaw_rad), math.sin(0.5 * yaw_rad)
+    return np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
+
+
+def to_euler_zyx(q: np.ndarray) -> tuple[float, float, float]:
+    """Inverse of :func:`from_euler_zyx`: ``(roll_rad, pitch_rad, yaw_rad)``.
+
+    Pitch is in [-π/2, π/2]; at gimbal lock the roll is folded into the yaw.
+    """
+    w, x, y, z = q
+    sinp = 2.0 * (w * y - z * x)
+    sinp = max(-1.0, min(1.0, sinp))
+    pitch = math.asin(sinp)
+    if abs(sinp) > 1.0 - 1e-10:
+        roll = 0.0
+        yaw = 2.0 * math.atan2(z, w) if sinp > 0 else -2.0 * math.atan2(z, w)
+        yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        return roll, pitch, yaw
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Shortest rotation taking unit vector ``a`` onto unit vector ``b`` (``rotate(q, a) == b``).
+
+    ``q = [sqrt((1+c)/2), axis sqrt((1-c)/2)]`` with ``c = a·b`` and ``axis = a×b/|a×b|``: the
+    paper's eq. (15) with its printing errors fixed (PAPER-NOTES). For ``a == b`` the identity;
+    for ``a == -b`` a half turn about an axis perpendicular to ``a``.
+    """
+    c = float(np.dot(a, b))
+    c = max(-1.0, min(1.0, c))
+    axis = np.cross(a, b)
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        if c > 0.0:
+            return IDENTITY.copy()
+        perp = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(a, [0.0, 1.0, 0.0])
+        perp = perp / np.linalg.norm(perp)
+        return np.array([0.0, perp[0], perp[1], perp[2]])
+    return np.concatenate(([math.sqrt(0.5 * (1.0 + c))], axis / s * math.sqrt(0.5 * (1.0 - c))))
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Rotation angle (rad, in [0, π]) of ``a* ⊗ b``."""
+    d = abs(float(np.dot(a, b)))
+    return 2.0 * math.acos(min(1.0, d))
+
+
+def is_finite_unit(q, tol: float = 1e-3) -> bool:
+    """True when ``q`` has 4 finite components and unit norm within ``tol``."""
+    try:
+        arr = np.asarray(q, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    if arr.shape != (4,) or not np.all(np.isfinite(arr)):
+        return False
+    return abs(float(np.dot(arr, arr)) - 1.0) < 2 * tol
