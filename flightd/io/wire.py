@@ -1,0 +1,381 @@
+"""flightd's own messages on Zenoh: compact UTF-8 JSON with a schema version ``"v": 1``.
+
+Two messages:
+
+- :class:`VehicleState`, published by each daemon (>= 20 Hz) on ``flightd/<vehicle_id>/state``.
+- :class:`Command`, sent by a ground station on ``flightd/<vehicle_id>/cmd`` or ``flightd/all/cmd``.
+
+Decoding is strict, because these payloads come from the network: the payload must be at most
+:data:`MAX_PAYLOAD_BYTES`, valid UTF-8, one JSON object without duplicate keys, with exactly the
+fields of the schema (missing or unknown fields are errors), each of the right type (``true`` is
+not an integer, ``1`` is accepted where a float is expected), every number finite (``NaN`` and
+``Infinity`` are rejected). Every failure raises :class:`~flightd.errors.DecodeError` whose message
+names the field.
+
+Key expressions (see :func:`mocap_key`, :func:`state_key`, :func:`command_key`,
+:func:`alive_key`). Mocap body names: ``uav<sysid>`` for a vehicle (``sysid`` = MAVLink system id,
+1-based), ``target`` for the ground target.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flightd.errors import DecodeError
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 64 * 1024
+
+#: Commands a ground station may send. ``start``: take off and run the mission; ``land``: land
+#: where you are; ``hold``: stop following and hover; ``abort``: leave offboard, autopilot lands.
+COMMANDS = frozenset({"start", "land", "hold", "abort"})
+
+DEFAULT_PREFIX = "flightd"
+DEFAULT_MOCAP_PREFIX = "mocap"
+TARGET_BODY = "target"
+ALL_VEHICLES = "all"
+
+# ---------------------------------------------------------------------------------------------
+# Key expressions
+
+
+def _check_chunk(what: str, chunk: str) -> str:
+    if not isinstance(chunk, str) or not chunk:
+        raise ValueError(f"{what} must be a non-empty string, got {chunk!r}")
+    bad = set(chunk) & set("/*$?#\x00 ")
+    if bad:
+        raise ValueError(f"{what} {chunk!r} contains characters not allowed in a key chunk: {sorted(bad)}")
+    return chunk
+
+
+def _check_prefix(prefix: str) -> str:
+    for part in str(prefix).split("/"):
+        _check_chunk("key prefix chunk", part)
+    return prefix
+
+
+def _check_vid(vehicle_id: int) -> int:
+    if isinstance(vehicle_id, bool) or not isinstance(vehicle_id, int) or not 1 <= vehicle_id <= 255:
+        raise ValueError(f"vehicle_id must be an int in 1..255 (MAVLink system id), got {vehicle_id!r}")
+    return vehicle_id
+
+
+def vehicle_body(sysid: int) -> str:
+    """Mocap body name of the vehicle with MAVLink system id ``sysid`` (1-based): ``uav<sysid>``."""
+    return f"uav{_check_vid(sysid)}"
+
+
+def mocap_key(body: str, prefix: str = DEFAULT_MOCAP_PREFIX) -> str:
+    """``<prefix>/<body>/pose``: where the mocap bridge publishes a body's CDR PoseStamped."""
+    return f"{_check_prefix(prefix)}/{_check_chunk('body', body)}/pose"
+
+
+def state_key(vehicle_id: int, prefix: str = DEFAULT_PREFIX) -> str:
+    """``flightd/<vehicle_id>/state``: a daemon's :class:`VehicleState` stream."""
+    return f"{_check_prefix(prefix)}/{_check_vid(vehicle_id)}/state"
+
+
+def command_key(vehicle_id: int | str, prefix: str = DEFAULT_PREFIX) -> str:
+    """``flightd/<vehicle_id>/cmd`` or, with ``"all"``, ``flightd/all/cmd``: :class:`Command` inbox."""
+    if vehicle_id == ALL_VEHICLES:
+        return f"{_check_prefix(prefix)}/{ALL_VEHICLES}/cmd"
+    return f"{_check_prefix(prefix)}/{_check_vid(vehicle_id)}/cmd"  # type: ignore[arg-type]
+
+
+def alive_key(vehicle_id: int, prefix: str = DEFAULT_PREFIX) -> str:
+    """``flightd/<vehicle_id>/alive``: a daemon's liveliness token."""
+    return f"{_check_prefix(prefix)}/{_check_vid(vehicle_id)}/alive"
+
+
+def state_key_expr(prefix: str = DEFAULT_PREFIX) -> str:
+    """Key expression matching every vehicle's state stream: ``flightd/*/state``."""
+    return f"{_check_prefix(prefix)}/*/state"
+
+
+def alive_key_expr(prefix: str = DEFAULT_PREFIX) -> str:
+    """Key expression matching every vehicle's liveliness token: ``flightd/*/alive``."""
+    return f"{_check_prefix(prefix)}/*/alive"
+
+
+def vehicle_id_from_key(key: str, prefix: str = DEFAULT_PREFIX) -> int:
+    """The vehicle id in ``<prefix>/<vid>/<leaf>``; raises DecodeError for any other key."""
+    head = prefix + "/"
+    if not key.startswith(head):
+        raise DecodeError(f"key {key!r} does not start with {head!r}")
+    parts = key[len(head) :].split("/")
+    if len(parts) != 2 or not parts[0].isdigit() or not parts[0].isascii():
+        raise DecodeError(f"key {key!r} is not {prefix}/<vehicle_id>/<leaf>")
+    vid = int(parts[0])
+    if not 1 <= vid <= 255:
+        raise DecodeError(f"key {key!r}: vehicle id {vid} out of range 1..255")
+    return vid
+
+
+# ---------------------------------------------------------------------------------------------
+# Messages
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleState:
+    """One vehicle's published state.
+
+    Frames: ENU world, FLU body. ``stamp_s``: wall clock (``time.time()``), seconds.
+    ``position_m``, ``velocity_m_s``: shape (3,), ENU. ``q``: shape (4,) ``[w, x, y, z]`` body→world.
+    ``reference_m``: shape (3,) ENU position setpoint, or None. ``yaw_ref_rad``: ENU yaw setpoint
+    (0 = east, CCW positive), or None. ``drops``: count of bad payloads per key/source.
+    ``formation_slot``: the slot index on the formation circle, or None when unassigned.
+    """
+
+    vehicle_id: int
+    stamp_s: float
+    mission_state: str
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    q: np.ndarray
+    reference_m: np.ndarray | None = None
+    yaw_ref_rad: float | None = None
+    flight_mode: str = ""
+    armed: bool = False
+    in_air: bool = False
+    healthy: bool = False
+    last_error: str = ""
+    drops: Mapping[str, int] = field(default_factory=dict)
+    formation_slot: int | None = None
+
+    def __post_init__(self) -> None:
+        for name, n in (("position_m", 3), ("velocity_m_s", 3), ("q", 4)):
+            object.__setattr__(self, name, _ro_array(getattr(self, name), n))
+        if self.reference_m is not None:
+            object.__setattr__(self, "reference_m", _ro_array(self.reference_m, 3))
+        object.__setattr__(self, "drops", dict(self.drops))
+
+
+@dataclass(frozen=True)
+class Command:
+    """A ground-station command. ``command`` in :data:`COMMANDS`; ``seq``: sender's counter (>= 0),
+    used to drop duplicates; ``stamp_s``: sender wall clock, seconds; ``sender``: free-form name."""
+
+    command: str
+    seq: int
+    stamp_s: float
+    sender: str
+
+
+def _ro_array(v: Any, n: int) -> np.ndarray:
+    a = np.array(v, dtype=float).reshape(n)
+    a.setflags(write=False)
+    return a
+
+
+def _dumps(obj: dict) -> bytes:
+    try:
+        text = json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    except ValueError as e:
+        raise ValueError(f"cannot encode {obj.get('type', 'message')}: non-finite number ({e})") from None
+    data = text.encode("utf-8")
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise ValueError(f"encoded message is {len(data)} bytes, more than {MAX_PAYLOAD_BYTES}")
+    return data
+
+
+def _vec(a: np.ndarray | None) -> list[float] | None:
+    return None if a is None else [float(x) for x in a]
+
+
+def encode_state(s: VehicleState) -> bytes:
+    """Compact JSON bytes of ``s``; raises ValueError on non-finite numbers or oversize."""
+    return _dumps(
+        {
+            "v": SCHEMA_VERSION,
+            "vehicle_id": int(s.vehicle_id),
+            "stamp_s": float(s.stamp_s),
+            "mission_state": s.mission_state,
+            "position_m": _vec(s.position_m),
+            "velocity_m_s": _vec(s.velocity_m_s),
+            "q": _vec(s.q),
+            "reference_m": _vec(s.reference_m),
+            "yaw_ref_rad": None if s.yaw_ref_rad is None else float(s.yaw_ref_rad),
+            "flight_mode": s.flight_mode,
+            "armed": bool(s.armed),
+            "in_air": bool(s.in_air),
+            "healthy": bool(s.healthy),
+            "last_error": s.last_error,
+            "drops": {str(k): int(v) for k, v in s.drops.items()},
+            "formation_slot": None if s.formation_slot is None else int(s.formation_slot),
+        }
+    )
+
+
+def encode_command(c: Command) -> bytes:
+    """Compact JSON bytes of ``c``; raises ValueError for an unknown command or bad values."""
+    if c.command not in COMMANDS:
+        raise ValueError(f"unknown command {c.command!r}; known: {sorted(COMMANDS)}")
+    if isinstance(c.seq, bool) or not isinstance(c.seq, int) or c.seq < 0:
+        raise ValueError(f"seq must be an int >= 0, got {c.seq!r}")
+    return _dumps(
+        {
+            "v": SCHEMA_VERSION,
+            "command": c.command,
+            "seq": c.seq,
+            "stamp_s": float(c.stamp_s),
+            "sender": c.sender,
+        }
+    )
+
+
+# --- strict decoding ---------------------------------------------------------------------------
+
+
+def _reject_constant(name: str) -> Any:
+    raise DecodeError(f"non-finite number {name} is not allowed")
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict:
+    d: dict = {}
+    for k, v in pairs:
+        if k in d:
+            raise DecodeError(f"duplicate field {k!r}")
+        d[k] = v
+    return d
+
+
+def _load(what: str, payload: bytes | bytearray | memoryview, fields: frozenset[str]) -> dict:
+    n = len(payload)
+    if n > MAX_PAYLOAD_BYTES:
+        raise DecodeError(f"{what}: payload is {n} bytes, more than {MAX_PAYLOAD_BYTES}")
+    try:
+        text = bytes(payload).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise DecodeError(f"{what}: payload is not UTF-8 ({e.reason} at byte {e.start})") from None
+    try:
+        obj = json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_no_duplicates)
+    except DecodeError as e:
+        raise DecodeError(f"{what}: {e}") from None
+    except (ValueError, RecursionError) as e:
+        # ValueError also covers integers longer than Python's int-string digit limit
+        raise DecodeError(f"{what}: payload is not valid JSON ({e})") from None
+    if not isinstance(obj, dict):
+        raise DecodeError(f"{what}: payload must be a JSON object, got {type(obj).__name__}")
+    v = obj.get("v", None)
+    if "v" not in obj:
+        raise DecodeError(f"{what}: missing field 'v' (schema version)")
+    if isinstance(v, bool) or v != SCHEMA_VERSION:
+        raise DecodeError(f"{what}: field 'v': unsupported schema version {v!r} (expected {SCHEMA_VERSION})")
+    missing = sorted(fields - obj.keys())
+    if missing:
+        raise DecodeError(f"{what}: missing field(s) {missing}")
+    unknown = sorted(obj.keys() - fields - {"v"})
+    if unknown:
+        raise DecodeError(f"{what}: unknown field(s) {unknown}")
+    return obj
+
+
+def _int(what: str, name: str, v: Any, lo: int | None = None, hi: int | None = None) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise DecodeError(f"{what}: field {name!r} must be an integer, got {_tname(v)}")
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise DecodeError(f"{what}: field {name!r} = {v} out of range {lo}..{hi}")
+    return v
+
+
+def _float(what: str, name: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise DecodeError(f"{what}: field {name!r} must be a number, got {_tname(v)}")
+    f = float(v)  # huge ints overflow to inf here, so check after the conversion
+    if not math.isfinite(f):
+        raise DecodeError(f"{what}: field {name!r} is not finite")
+    return f
+
+
+def _str(what: str, name: str, v: Any) -> str:
+    if not isinstance(v, str):
+        raise DecodeError(f"{what}: field {name!r} must be a string, got {_tname(v)}")
+    return v
+
+
+def _bool(what: str, name: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise DecodeError(f"{what}: field {name!r} must be true/false, got {_tname(v)}")
+    return v
+
+
+def _vector(what: str, name: str, v: Any, n: int) -> np.ndarray:
+    if not isinstance(v, list) or len(v) != n:
+        raise DecodeError(f"{what}: field {name!r} must be a list of {n} numbers, got {_tname(v)}")
+    return np.array([_float(what, f"{name}[{i}]", x) for i, x in enumerate(v)])
+
+
+def _tname(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, list):
+        return f"list of {len(v)}"
+    return type(v).__name__
+
+
+_STATE_FIELDS = frozenset(
+    {
+        "vehicle_id", "stamp_s", "mission_state", "position_m", "velocity_m_s", "q", "reference_m",
+        "yaw_ref_rad", "flight_mode", "armed", "in_air", "healthy", "last_error", "drops",
+        "formation_slot",
+    }
+)
+_COMMAND_FIELDS = frozenset({"command", "seq", "stamp_s", "sender"})
+
+
+def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
+    """Parse a :class:`VehicleState`; raises DecodeError naming the bad field.
+
+    Beyond types, it checks: ``vehicle_id`` in 1..255, ``q`` within 1e-2 of unit norm (returned
+    renormalised), ``drops`` values integers >= 0, ``formation_slot`` >= 0.
+    """
+    w = "VehicleState"
+    o = _load(w, payload, _STATE_FIELDS)
+    q = _vector(w, "q", o["q"], 4)
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > 1e-2:
+        raise DecodeError(f"{w}: field 'q' norm {norm:.6g} is not 1")
+    drops_raw = o["drops"]
+    if not isinstance(drops_raw, dict):
+        raise DecodeError(f"{w}: field 'drops' must be an object of counters, got {_tname(drops_raw)}")
+    drops = {k: _int(w, f"drops[{k!r}]", v, 0) for k, v in drops_raw.items()}
+    return VehicleState(
+        vehicle_id=_int(w, "vehicle_id", o["vehicle_id"], 1, 255),
+        stamp_s=_float(w, "stamp_s", o["stamp_s"]),
+        mission_state=_str(w, "mission_state", o["mission_state"]),
+        position_m=_vector(w, "position_m", o["position_m"], 3),
+        velocity_m_s=_vector(w, "velocity_m_s", o["velocity_m_s"], 3),
+        q=q / norm,
+        reference_m=None if o["reference_m"] is None else _vector(w, "reference_m", o["reference_m"], 3),
+        yaw_ref_rad=None if o["yaw_ref_rad"] is None else _float(w, "yaw_ref_rad", o["yaw_ref_rad"]),
+        flight_mode=_str(w, "flight_mode", o["flight_mode"]),
+        armed=_bool(w, "armed", o["armed"]),
+        in_air=_bool(w, "in_air", o["in_air"]),
+        healthy=_bool(w, "healthy", o["healthy"]),
+        last_error=_str(w, "last_error", o["last_error"]),
+        drops=drops,
+        formation_slot=None
+        if o["formation_slot"] is None
+        else _int(w, "formation_slot", o["formation_slot"], 0),
+    )
+
+
+def decode_command(payload: bytes | bytearray | memoryview) -> Command:
+    """Parse a :class:`Command`; raises DecodeError naming the bad field (e.g. an unknown command)."""
+    w = "Command"
+    o = _load(w, payload, _COMMAND_FIELDS)
+    cmd = _str(w, "command", o["command"])
+    if cmd not in COMMANDS:
+        raise DecodeError(f"{w}: field 'command': unknown command {cmd!r}; known: {sorted(COMMANDS)}")
+    return Command(
+        command=cmd,
+        seq=_int(w, "seq", o["seq"], 0),
+        stamp_s=_float(w, "stamp_s", o["stamp_s"]),
+        sender=_str(w, "sender", o["sender"]),
+    )

@@ -1,0 +1,246 @@
+"""flightd JSON wire formats: round trips, exact field set, strict rejection, key helpers."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flightd.errors import DecodeError
+from flightd.io import wire
+from flightd.io.wire import (
+    MAX_PAYLOAD_BYTES,
+    Command,
+    VehicleState,
+    decode_command,
+    decode_state,
+    encode_command,
+    encode_state,
+)
+
+
+def make_state(**kw) -> VehicleState:
+    base = dict(
+        vehicle_id=2,
+        stamp_s=1765670400.125,
+        mission_state="FOLLOW",
+        position_m=[1.0, -2.0, 3.5],
+        velocity_m_s=[0.1, 0.0, -0.2],
+        q=[math.cos(0.2), 0.0, 0.0, math.sin(0.2)],
+        reference_m=[1.5, -2.0, 3.0],
+        yaw_ref_rad=0.4,
+        flight_mode="OFFBOARD",
+        armed=True,
+        in_air=True,
+        healthy=True,
+        last_error="",
+        drops={"mocap/uav2/pose": 3},
+        formation_slot=1,
+    )
+    base.update(kw)
+    return VehicleState(**base)
+
+
+def state_dict(**kw) -> dict:
+    d = json.loads(encode_state(make_state()))
+    d.update(kw)
+    return d
+
+
+def test_state_round_trip():
+    s = make_state()
+    b = encode_state(s)
+    assert b"\n" not in b and b", " not in b  # compact
+    d = decode_state(b)
+    assert d.vehicle_id == 2 and d.mission_state == "FOLLOW" and d.flight_mode == "OFFBOARD"
+    np.testing.assert_array_equal(d.position_m, s.position_m)
+    np.testing.assert_array_equal(d.velocity_m_s, s.velocity_m_s)
+    np.testing.assert_allclose(d.q, s.q, atol=1e-15)
+    np.testing.assert_array_equal(d.reference_m, s.reference_m)
+    assert d.yaw_ref_rad == 0.4 and d.stamp_s == s.stamp_s
+    assert (d.armed, d.in_air, d.healthy) == (True, True, True)
+    assert d.drops == {"mocap/uav2/pose": 3} and d.formation_slot == 1
+
+
+def test_state_nullable_fields():
+    s = make_state(reference_m=None, yaw_ref_rad=None, formation_slot=None, drops={})
+    d = decode_state(encode_state(s))
+    assert d.reference_m is None and d.yaw_ref_rad is None and d.formation_slot is None and d.drops == {}
+
+
+def test_state_wire_fields_are_exactly_the_schema():
+    d = json.loads(encode_state(make_state()))
+    assert d["v"] == 1
+    assert set(d) == {
+        "v", "vehicle_id", "stamp_s", "mission_state", "position_m", "velocity_m_s", "q",
+        "reference_m", "yaw_ref_rad", "flight_mode", "armed", "in_air", "healthy", "last_error",
+        "drops", "formation_slot",
+    }
+
+
+def test_state_accepts_integer_for_float():
+    d = decode_state(json.dumps(state_dict(position_m=[1, 2, 3], stamp_s=5)).encode())
+    np.testing.assert_array_equal(d.position_m, [1.0, 2.0, 3.0])
+
+
+def _state_err(d: dict | bytes) -> str:
+    payload = d if isinstance(d, bytes) else json.dumps(d).encode()
+    with pytest.raises(DecodeError) as ei:
+        decode_state(payload)
+    return str(ei.value)
+
+
+@pytest.mark.parametrize(
+    "field, value, needle",
+    [
+        ("vehicle_id", "2", "'vehicle_id' must be an integer"),
+        ("vehicle_id", True, "'vehicle_id' must be an integer"),
+        ("vehicle_id", 0, "'vehicle_id' = 0 out of range"),
+        ("vehicle_id", 2.0, "'vehicle_id' must be an integer"),
+        ("stamp_s", "now", "'stamp_s' must be a number"),
+        ("stamp_s", None, "'stamp_s' must be a number, got null"),
+        ("position_m", [1, 2], "'position_m' must be a list of 3"),
+        ("position_m", [1, 2, "x"], "'position_m[2]' must be a number"),
+        ("velocity_m_s", [1, True, 3], "'velocity_m_s[1]' must be a number"),
+        ("q", [1, 0, 0], "'q' must be a list of 4"),
+        ("q", [2, 0, 0, 0], "'q' norm"),
+        ("reference_m", [0, 0], "'reference_m' must be a list of 3"),
+        ("yaw_ref_rad", "0", "'yaw_ref_rad' must be a number"),
+        ("armed", 1, "'armed' must be true/false"),
+        ("in_air", "yes", "'in_air' must be true/false"),
+        ("healthy", None, "'healthy' must be true/false"),
+        ("mission_state", 3, "'mission_state' must be a string"),
+        ("flight_mode", None, "'flight_mode' must be a string"),
+        ("last_error", [], "'last_error' must be a string"),
+        ("drops", [], "'drops' must be an object"),
+        ("drops", {"k": -1}, "drops['k']"),
+        ("drops", {"k": 1.5}, "drops['k']"),
+        ("formation_slot", -1, "'formation_slot' = -1 out of range"),
+        ("formation_slot", "1", "'formation_slot' must be an integer"),
+        ("v", 2, "unsupported schema version 2"),
+        ("v", True, "unsupported schema version"),
+    ],
+)
+def test_state_rejects_bad_field(field, value, needle):
+    assert needle in _state_err(state_dict(**{field: value}))
+
+
+def test_state_rejects_missing_and_unknown_fields():
+    d = state_dict()
+    del d["armed"]
+    assert "missing field(s) ['armed']" in _state_err(d)
+    d = state_dict()
+    del d["v"]
+    assert "missing field 'v'" in _state_err(d)
+    assert "unknown field(s) ['extra']" in _state_err(state_dict(extra=1))
+
+
+@pytest.mark.parametrize("token", ["NaN", "Infinity", "-Infinity"])
+def test_state_rejects_non_finite(token):
+    text = json.dumps(state_dict()).replace('"yaw_ref_rad": 0.4', f'"yaw_ref_rad": {token}')
+    assert token in text
+    assert "non-finite" in _state_err(text.encode())
+
+
+def test_state_rejects_overflowing_number():
+    text = json.dumps(state_dict()).replace('"yaw_ref_rad": 0.4', '"yaw_ref_rad": 1e999')
+    assert "'yaw_ref_rad' is not finite" in _state_err(text.encode())
+
+
+def test_rejects_oversized_garbage_and_structure():
+    assert "more than" in _state_err(b" " * (MAX_PAYLOAD_BYTES + 1))
+    assert "not UTF-8" in _state_err(b"\xff\xfe{}")
+    assert "not valid JSON" in _state_err(b"{\"v\": 1,")
+    assert "must be a JSON object, got list" in _state_err(b"[1, 2]")
+    assert "duplicate field 'v'" in _state_err(b'{"v": 1, "v": 1}')
+    assert "not valid JSON" in _state_err(b"[" * 60000)  # deep nesting: RecursionError handled
+    assert "not valid JSON" in _state_err(b'{"v": ' + b"9" * 5000 + b"}")
+
+
+def test_encode_state_rejects_non_finite():
+    with pytest.raises(ValueError, match="non-finite"):
+        encode_state(make_state(position_m=[0, math.nan, 0]))
+
+
+def test_command_round_trip_and_schema():
+    for name in sorted(wire.COMMANDS):
+        c = Command(name, 7, 12.5, "gcs")
+        b = encode_command(c)
+        assert json.loads(b) == {"v": 1, "command": name, "seq": 7, "stamp_s": 12.5, "sender": "gcs"}
+        assert decode_command(b) == c
+
+
+def _cmd_err(d: dict | bytes) -> str:
+    payload = d if isinstance(d, bytes) else json.dumps(d).encode()
+    with pytest.raises(DecodeError) as ei:
+        decode_command(payload)
+    return str(ei.value)
+
+
+def test_command_rejections():
+    ok = {"v": 1, "command": "land", "seq": 1, "stamp_s": 1.0, "sender": "gcs"}
+    assert "unknown command 'takeoff'" in _cmd_err({**ok, "command": "takeoff"})
+    assert "'command' must be a string" in _cmd_err({**ok, "command": 1})
+    assert "'seq' must be an integer" in _cmd_err({**ok, "seq": 1.0})
+    assert "'seq' = -1 out of range" in _cmd_err({**ok, "seq": -1})
+    assert "'sender' must be a string" in _cmd_err({**ok, "sender": None})
+    assert "missing field(s) ['stamp_s']" in _cmd_err({k: v for k, v in ok.items() if k != "stamp_s"})
+    assert "unknown field(s) ['vehicle']" in _cmd_err({**ok, "vehicle": 1})
+    with pytest.raises(ValueError, match="unknown command"):
+        encode_command(Command("fly", 0, 0.0, "x"))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_never_crash(data):
+    for dec in (decode_state, decode_command):
+        try:
+            dec(data)
+        except DecodeError:
+            pass
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False, allow_infinity=False) | st.text(),
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=5), kids, max_size=4),
+    max_leaves=10,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(sorted(json.loads(encode_state(make_state())))), json_values)
+def test_any_field_replaced_by_any_json_is_decoded_validly_or_rejected(field, value):
+    try:
+        s = decode_state(json.dumps(state_dict(**{field: value})).encode())
+    except DecodeError as e:
+        assert field in str(e) or "v" == field
+        return
+    assert np.all(np.isfinite(s.position_m)) and abs(np.linalg.norm(s.q) - 1) < 1e-9
+
+
+def test_keys():
+    assert wire.mocap_key("uav3") == "mocap/uav3/pose"
+    assert wire.mocap_key("target", prefix="lab/vicon") == "lab/vicon/target/pose"
+    assert wire.vehicle_body(3) == "uav3"
+    assert wire.state_key(3) == "flightd/3/state"
+    assert wire.command_key(3) == "flightd/3/cmd"
+    assert wire.command_key("all") == "flightd/all/cmd"
+    assert wire.alive_key(4) == "flightd/4/alive"
+    assert wire.state_key_expr() == "flightd/*/state"
+    assert wire.alive_key_expr() == "flightd/*/alive"
+    assert wire.vehicle_id_from_key("flightd/12/alive") == 12
+    for bad in ("flightd/x/alive", "flightd/0/state", "other/1/state", "flightd/1/a/b", "flightd/٣/state"):
+        with pytest.raises(DecodeError):
+            wire.vehicle_id_from_key(bad)
+    for bad_body in ("", "a/b", "uav*", "$x"):
+        with pytest.raises(ValueError):
+            wire.mocap_key(bad_body)
+    for bad_vid in (0, 256, True, "1", 1.0):
+        with pytest.raises(ValueError):
+            wire.state_key(bad_vid)
+    with pytest.raises(ValueError):
+        wire.command_key("everyone")
