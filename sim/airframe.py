@@ -27,6 +27,9 @@ class Airframe:
     def __post_init__(self):
         object.__setattr__(self, "inertia_kg_m2", np.asarray(self.inertia_kg_m2, dtype=float))
         object.__setattr__(self, "max_torque_nm", np.asarray(self.max_torque_nm, dtype=float))
+        # plain-float copy of J for the integrator's scalar hot path
+        object.__setattr__(self, "_j", tuple(float(v) for v in self.inertia_kg_m2))
+        object.__setattr__(self, "_tau_max", tuple(float(v) for v in self.max_torque_nm))
 
     @property
     def hover_thrust_norm(self) -> float:

@@ -44,26 +44,35 @@ class StepInfo:
     touchdown: bool = False
 
 
-def _derivative(x: np.ndarray, thrust_n: float, torque_nm: np.ndarray, af: Airframe) -> np.ndarray:
-    q = x[6:10]
-    w = x[10:13]
-    acc = quat.rotate(q, np.array([0.0, 0.0, thrust_n / af.mass_kg]))
-    acc[2] -= af.gravity_m_s2
-    qdot = 0.5 * quat.multiply(q, np.array([0.0, w[0], w[1], w[2]]))
-    j = af.inertia_kg_m2
-    wdot = (torque_nm - np.cross(w, j * w)) / j
-    out = np.empty(13)
-    out[0:3] = x[3:6]
-    out[3:6] = acc
-    out[6:10] = qdot
-    out[10:13] = wdot
-    return out
+def _derivative(x, thrust_n: float, tau, af: Airframe) -> tuple:
+    """d/dt of the 13-state tuple (p, v, q, Ω); plain floats because numpy's per-call overhead
+    on 3-vectors dominates at 1 kHz."""
+    _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = x
+    a = thrust_n / af.mass_kg
+    # third column of R(q) times the specific thrust
+    ax = a * 2.0 * (qx * qz + qw * qy)
+    ay = a * 2.0 * (qy * qz - qw * qx)
+    az = a * (1.0 - 2.0 * (qx * qx + qy * qy)) - af.gravity_m_s2
+    jx, jy, jz = af._j
+    # Ω' = J⁻¹(τ − Ω × JΩ)
+    hx, hy, hz = jx * wx, jy * wy, jz * wz
+    return (
+        vx, vy, vz, ax, ay, az,
+        0.5 * (-qx * wx - qy * wy - qz * wz),
+        0.5 * (qw * wx + qy * wz - qz * wy),
+        0.5 * (qw * wy - qx * wz + qz * wx),
+        0.5 * (qw * wz + qx * wy - qy * wx),
+        (tau[0] - (wy * hz - wz * hy)) / jx,
+        (tau[1] - (wz * hx - wx * hz)) / jy,
+        (tau[2] - (wx * hy - wy * hx)) / jz,
+    )
 
 
-def saturate(thrust_n: float, torque_nm, af: Airframe) -> tuple[float, np.ndarray]:
-    """Clip the actuator commands to what the airframe can produce."""
+def saturate(thrust_n: float, torque_nm, af: Airframe) -> tuple[float, tuple[float, float, float]]:
+    """Clip the actuator commands to what the airframe can produce (N, N m body FLU)."""
     t = min(max(float(thrust_n), 0.0), af.max_thrust_n)
-    tau = np.clip(np.asarray(torque_nm, dtype=float), -af.max_torque_nm, af.max_torque_nm)
+    lim = af._tau_max
+    tau = tuple(min(max(float(torque_nm[i]), -lim[i]), lim[i]) for i in range(3))
     return t, tau
 
 
@@ -81,28 +90,31 @@ def step(
     velocity and body rates and levels nothing (a crash detector reads ``touchdown_speed_m_s``).
     While resting on the ground with less thrust than weight, it stays put.
     """
-    thrust_n, torque_nm = saturate(thrust_n, torque_nm, af)
-    x = state.as_vector()
+    thrust_n, tau = saturate(thrust_n, torque_nm, af)
+    x = (*state.p_m.tolist(), *state.v_m_s.tolist(), *state.q.tolist(), *state.omega_rad_s.tolist())
     on_ground_before = x[2] <= ground_z_m + 1e-9
-    k1 = _derivative(x, thrust_n, torque_nm, af)
-    k2 = _derivative(x + 0.5 * dt_s * k1, thrust_n, torque_nm, af)
-    k3 = _derivative(x + 0.5 * dt_s * k2, thrust_n, torque_nm, af)
-    k4 = _derivative(x + dt_s * k3, thrust_n, torque_nm, af)
-    x = x + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    n = math.sqrt(float(x[6] ** 2 + x[7] ** 2 + x[8] ** 2 + x[9] ** 2))
-    x[6:10] /= n
+    h = dt_s
+    k1 = _derivative(x, thrust_n, tau, af)
+    k2 = _derivative(tuple(a + 0.5 * h * b for a, b in zip(x, k1, strict=True)), thrust_n, tau, af)
+    k3 = _derivative(tuple(a + 0.5 * h * b for a, b in zip(x, k2, strict=True)), thrust_n, tau, af)
+    k4 = _derivative(tuple(a + h * b for a, b in zip(x, k3, strict=True)), thrust_n, tau, af)
+    h6 = h / 6.0
+    y = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+    n = math.sqrt(y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9])
+    for i in range(6, 10):
+        y[i] /= n
     info = StepInfo()
-    if x[2] <= ground_z_m:
+    if y[2] <= ground_z_m:
         info.on_ground = True
         if not on_ground_before:
             info.touchdown = True
-            info.touchdown_speed_m_s = max(0.0, -float(x[5]))
-        x[2] = ground_z_m
+            info.touchdown_speed_m_s = max(0.0, -y[5])
+        y[2] = ground_z_m
         # friction: resting contact holds the vehicle; only lift can move it off the floor
-        x[3:6] = 0.0
-        x[10:13] = 0.0
-    state.p_m[:] = x[0:3]
-    state.v_m_s[:] = x[3:6]
-    state.q[:] = x[6:10]
-    state.omega_rad_s[:] = x[10:13]
+        y[3] = y[4] = y[5] = 0.0
+        y[10] = y[11] = y[12] = 0.0
+    state.p_m[:] = y[0:3]
+    state.v_m_s[:] = y[3:6]
+    state.q[:] = y[6:10]
+    state.omega_rad_s[:] = y[10:13]
     return info

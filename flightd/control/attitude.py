@@ -96,7 +96,7 @@ class AttitudeController:
         theta_e = self.attitude_error(q, q_d)
         inner = sigma_cyl(w + self._krkc * theta_e, g.d_xy, g.d_z)
         outer = sigma_cyl(g.k_c * w + g.k_d * inner, g.c_xy, g.c_z)
-        return np.cross(w, j * w) - j * g.k_r * outer
+        return quat.cross3(w, j * w) - j * g.k_r * outer
 
     def torque_bound_nm(self) -> np.ndarray:
         """Largest |J K_r σ_c| per axis [N m] (the gyroscopic term aside)."""

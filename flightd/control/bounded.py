@@ -14,7 +14,7 @@ def sigma_cyl(a: np.ndarray, b_xy: float, b_z: float) -> np.ndarray:
     ``b_xy`` (eq. 3); the vertical part is clipped to ``±b_z`` (eq. 4). Identity inside the
     cylinder, continuous everywhere. Units are those of ``a``. Returns a new array, shape (3,).
     """
-    x, y, z = float(a[0]), float(a[1]), float(a[2])
+    x, y, z = a.tolist() if isinstance(a, np.ndarray) else (float(a[0]), float(a[1]), float(a[2]))
     n = math.hypot(x, y)
     if n > b_xy:
         s = b_xy / n

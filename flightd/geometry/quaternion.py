@@ -21,8 +21,9 @@ _EPS = 1e-12
 
 def multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a ⊗ b`` (apply ``b`` first, then ``a``)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
+    # tolist(): unpacking numpy scalars one by one costs more than the arithmetic
+    aw, ax, ay, az = a.tolist() if isinstance(a, np.ndarray) else a
+    bw, bx, by, bz = b.tolist() if isinstance(b, np.ndarray) else b
     return np.array(
         [
             aw * bw - ax * bx - ay * by - az * bz,
@@ -51,12 +52,28 @@ def positive(q: np.ndarray) -> np.ndarray:
     return -q if q[0] < 0.0 else q
 
 
+def cross3(a, b) -> np.ndarray:
+    """Cross product of two 3-vectors (numpy 2's ``np.cross`` costs ~50 µs a call; this ~2 µs)."""
+    a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else a
+    b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else b
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``q ⊗ v ⊗ q*`` for a 3-vector ``v`` (body → world for a body attitude ``q``)."""
-    w = q[0]
-    u = q[1:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
+    v0, v1, v2 = v.tolist() if isinstance(v, np.ndarray) else v
+    # t = 2 u × v ; v' = v + w t + u × t
+    t0 = 2.0 * (y * v2 - z * v1)
+    t1 = 2.0 * (z * v0 - x * v2)
+    t2 = 2.0 * (x * v1 - y * v0)
+    return np.array(
+        [
+            v0 + w * t0 + (y * t2 - z * t1),
+            v1 + w * t1 + (z * t0 - x * t2),
+            v2 + w * t2 + (x * t1 - y * t0),
+        ]
+    )
 
 
 def rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -81,9 +98,10 @@ def log(q: np.ndarray) -> np.ndarray:
 
     The rotation angle is θ = 2 |log q|. Returns shape (3,).
     """
-    w = min(1.0, max(-1.0, float(q[0])))
-    v = q[1:4]
-    s = math.sqrt(float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
+    qw, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
+    w = min(1.0, max(-1.0, qw))
+    v = np.array([x, y, z])
+    s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-12:
         # atan2(s, w)/s -> 1/w near the identity; for q ≈ -1 (also the identity rotation) the
         # axis is undefined, so callers take :func:`positive` first and this returns ~0.
@@ -164,14 +182,14 @@ def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     c = float(np.dot(a, b))
     c = max(-1.0, min(1.0, c))
-    axis = np.cross(a, b)
+    axis = cross3(a, b)
     s = float(np.linalg.norm(axis))
     if s < 1e-12:
         if c > 0.0:
             return IDENTITY.copy()
-        perp = np.cross(a, [1.0, 0.0, 0.0])
+        perp = cross3(a, [1.0, 0.0, 0.0])
         if np.linalg.norm(perp) < 1e-6:
-            perp = np.cross(a, [0.0, 1.0, 0.0])
+            perp = cross3(a, [0.0, 1.0, 0.0])
         perp = perp / np.linalg.norm(perp)
         return np.array([0.0, perp[0], perp[1], perp[2]])
     return np.concatenate(([math.sqrt(0.5 * (1.0 + c))], axis / s * math.sqrt(0.5 * (1.0 - c))))
@@ -179,8 +197,9 @@ def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     """Rotation angle (rad, in [0, π]) of ``a* ⊗ b``."""
-    d = abs(float(np.dot(a, b)))
-    return 2.0 * math.acos(min(1.0, d))
+    # atan2 form: acos loses half the digits near the identity
+    e = multiply(conjugate(a), b)
+    return 2.0 * math.atan2(math.sqrt(float(e[1] ** 2 + e[2] ** 2 + e[3] ** 2)), abs(float(e[0])))
 
 
 def is_finite_unit(q, tol: float = 1e-3) -> bool:

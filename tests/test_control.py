@@ -1,0 +1,247 @@
+"""σ, the bounded position controller (eq. 5), attitude reference (eq. 15), attitude control (eq. 16)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from flightd.control.attitude import AttitudeController, AttitudeGains, attitude_gain_violations
+from flightd.control.bounded import sigma_cyl
+from flightd.control.position import (
+    STANDARD_GRAVITY_M_S2,
+    PositionController,
+    PositionGains,
+    attitude_reference,
+    position_gain_violations,
+    position_gain_warnings,
+    target_yaw_rad,
+    thrust_attitude_reference,
+    thrust_norm,
+)
+from flightd.errors import GainConditionError
+from flightd.geometry import quaternion as quat
+from sim.airframe import DEFAULT_AIRFRAME as AF
+from sim.dynamics import RigidBodyState, step
+
+big = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
+vec = st.tuples(big, big, big).map(np.array)
+bound = st.floats(1e-3, 1e3)
+G = STANDARD_GRAVITY_M_S2
+
+
+@given(vec, bound, bound)
+def test_sigma_inside_cylinder(a, bxy, bz):
+    s = sigma_cyl(a, bxy, bz)
+    assert math.hypot(s[0], s[1]) <= bxy * (1 + 1e-12)
+    assert abs(s[2]) <= bz
+
+
+@given(vec, bound, bound)
+def test_sigma_identity_inside_and_direction_kept(a, bxy, bz):
+    s = sigma_cyl(a, bxy, bz)
+    if math.hypot(a[0], a[1]) < bxy:
+        assert s[0] == a[0] and s[1] == a[1]
+    elif math.hypot(a[0], a[1]) > 0:
+        # the horizontal direction is preserved (parallel, same sense)
+        cross = a[0] * s[1] - a[1] * s[0]
+        assert abs(cross) <= 1e-9 * math.hypot(a[0], a[1]) * bxy
+        assert a[0] * s[0] + a[1] * s[1] > 0
+    if abs(a[2]) < bz:
+        assert s[2] == a[2]
+    else:
+        assert s[2] == math.copysign(bz, a[2])
+
+
+def test_sigma_continuous_at_the_boundary():
+    for eps in (1e-6, 1e-9):
+        inside = sigma_cyl(np.array([1 - eps, 0, 2 - eps]), 1.0, 2.0)
+        outside = sigma_cyl(np.array([1 + eps, 0, 2 + eps]), 1.0, 2.0)
+        assert np.max(np.abs(inside - outside)) < 3 * eps
+
+
+# ---- position control --------------------------------------------------------------------
+
+CTRL = PositionController(PositionGains(), AF.mass_kg, max_thrust_n=AF.max_thrust_n, max_tilt_deg=35.0)
+
+
+@given(vec, vec, vec, vec)
+def test_force_stays_in_its_cylinder_for_any_state(p, v, pd, vd):
+    f = CTRL.force(p, v, pd, vd)
+    fxy_max, fz_max = CTRL.force_bounds_n()
+    assert np.all(np.isfinite(f))
+    assert math.hypot(f[0], f[1]) <= fxy_max * (1 + 1e-12)
+    assert abs(f[2] - AF.mass_kg * G) <= fz_max * (1 + 1e-12)
+    assert f[2] > 0  # thrust never reverses
+
+
+def test_force_absurd_references_are_bounded():
+    f = CTRL.force([1000.0, 0, 0], [100.0, 0, 0], [0, 0, 1.0], [0, 0, 0])
+    assert f[0] == pytest.approx(-AF.mass_kg * 3.0)
+    f = CTRL.force([0, 0, 1000.0], [0, 0, 100.0], [0, 0, 1.0], [0, 0, 0])
+    assert f[2] == pytest.approx(AF.mass_kg * (G - 4.0))
+
+
+def test_force_at_reference_is_hover():
+    f = CTRL.force([1, 2, 3], [0.5, 0, 0], [1, 2, 3], [0.5, 0, 0])
+    np.testing.assert_allclose(f, [0, 0, AF.mass_kg * G])
+
+
+@given(st.tuples(big, big, st.floats(1e-3, 1e6)).map(np.array), st.floats(-math.pi, math.pi))
+def test_qt_rotates_nz_onto_nu_and_qd_keeps_thrust_direction(f, yaw):
+    nu = f / np.linalg.norm(f)
+    qt = thrust_attitude_reference(f)
+    np.testing.assert_allclose(quat.rotate(qt, [0, 0, 1.0]), nu, atol=1e-9)
+    qd = attitude_reference(f, yaw)
+    # q_z only spins about body z: the thrust axis of q_d is still n_u
+    np.testing.assert_allclose(quat.rotate(qd, [0, 0, 1.0]), nu, atol=1e-9)
+
+
+@given(st.floats(-50, 50), st.floats(-50, 50))
+def test_yaw_quaternion_points_body_x_at_target(dx, dy):
+    if math.hypot(dx, dy) < 0.02:
+        return
+    yaw = target_yaw_rad([0.0, 0.0], [dx, dy])
+    front = quat.rotate(quat.from_yaw(yaw), [1.0, 0, 0])
+    chi = np.array([dx, dy, 0.0]) / math.hypot(dx, dy)
+    np.testing.assert_allclose(front, chi, atol=1e-9)
+
+
+def test_yaw_target_straight_behind():
+    # the paper's eq. (27) is singular here; atan2 is not
+    yaw = target_yaw_rad([0.0, 0.0], [-3.0, 0.0])
+    np.testing.assert_allclose(quat.rotate(quat.from_yaw(yaw), [1.0, 0, 0]), [-1, 0, 0], atol=1e-12)
+    assert target_yaw_rad([1.0, 1.0], [1.0, 1.0], fallback_rad=0.7) == 0.7
+
+
+def test_thrust_norm_hover_and_clip():
+    hover = np.array([0.0, 0.0, AF.mass_kg * G])
+    assert thrust_norm(hover, AF.mass_kg, 0.49) == pytest.approx(0.49)
+    assert thrust_norm(hover * 10, AF.mass_kg, 0.49) == 1.0
+    assert thrust_norm(np.zeros(3), AF.mass_kg, 0.49) == 0.0
+
+
+# ---- validation ---------------------------------------------------------------------------
+
+
+def test_known_good_gains_pass():
+    assert position_gain_violations(PositionGains(), mass_kg=1.0, max_thrust_n=20.0, max_tilt_deg=35) == []
+    assert attitude_gain_violations(AttitudeGains()) == []
+
+
+@pytest.mark.parametrize(
+    ("gains", "kwargs", "needle"),
+    [
+        (PositionGains(a_xy=1.9), {}, "a_xy > 2 k_bx b_xy"),
+        (PositionGains(k_b=[1.0, 2.0, 1.0], a_xy=3.0), {}, "a_xy > 2 k_by b_xy"),
+        (PositionGains(a_z=1.5), {}, "a_z > 2 k_bz b_z"),
+        (PositionGains(k_t=[1, 1, 3.0]), {}, "thrust could reverse"),
+        (PositionGains(a_xy=9.0), {"max_tilt_deg": 35.0}, "worst-case tilt"),
+        (PositionGains(), {"mass_kg": 1.0, "max_thrust_n": 12.0}, "worst-case thrust"),
+        (PositionGains(k_a=[2, -1, 2]), {}, "k_a must be positive"),
+        (PositionGains(b_z=float("nan")), {}, "b_z must be positive"),
+    ],
+)
+def test_each_violated_position_condition_is_named(gains, kwargs, needle):
+    bad = position_gain_violations(gains, **kwargs)
+    assert any(needle in b for b in bad), bad
+    with pytest.raises(GainConditionError) as exc:
+        PositionController(gains, kwargs.get("mass_kg", 1.0), max_thrust_n=kwargs.get("max_thrust_n"),
+                           max_tilt_deg=kwargs.get("max_tilt_deg"))
+    assert needle in str(exc.value)
+
+
+def test_violation_message_carries_the_numbers():
+    msgs = position_gain_violations(PositionGains(a_xy=1.5))
+    assert len(msgs) == 2  # x and y
+    assert all("1.5 <= 2*1*1 = 2" in m for m in msgs)
+
+
+def test_unequal_horizontal_kt_warns():
+    assert position_gain_warnings(PositionGains(k_t=[1.0, 1.2, 1.0]))
+    assert position_gain_warnings(PositionGains()) == []
+
+
+@pytest.mark.parametrize(
+    ("gains", "needle"),
+    [
+        (AttitudeGains(c_xy=1.5), "c_xy > 2 k_dx d_xy"),
+        (AttitudeGains(k_d=[1, 2, 1], c_xy=3.0), "c_xy > 2 k_dy d_xy"),
+        (AttitudeGains(c_z=2.0), "c_z > 2 k_dz d_z"),
+        (AttitudeGains(k_r=[0, 10, 10]), "k_r must be positive"),
+    ],
+)
+def test_each_violated_attitude_condition_is_named(gains, needle):
+    with pytest.raises(GainConditionError) as exc:
+        AttitudeController(gains, AF.inertia_kg_m2)
+    assert needle in str(exc.value)
+
+
+# ---- attitude control ---------------------------------------------------------------------
+
+ATT = AttitudeController(AttitudeGains(), AF.inertia_kg_m2)
+
+
+@given(st.tuples(*[st.floats(-1, 1)] * 4), st.tuples(*[st.floats(-1, 1)] * 4), st.tuples(*[st.floats(-100, 100)] * 3))
+def test_attitude_torque_bounded(qa, qb, w):
+    qa, qb = np.array(qa), np.array(qb)
+    if np.linalg.norm(qa) < 1e-3 or np.linalg.norm(qb) < 1e-3:
+        return
+    w = np.array(w)
+    tau = ATT.torque(qa / np.linalg.norm(qa), w, qb / np.linalg.norm(qb))
+    j = AF.inertia_kg_m2
+    control = tau - np.cross(w, j * w)
+    bound = ATT.torque_bound_nm()
+    scaled = control / (j * ATT.gains.k_r)
+    assert math.hypot(scaled[0], scaled[1]) <= ATT.gains.c_xy * (1 + 1e-9)
+    assert abs(control[2]) <= bound[2] * (1 + 1e-9)
+
+
+def test_attitude_error_takes_the_short_way():
+    q = quat.from_yaw(math.radians(170))
+    qd = quat.from_yaw(math.radians(-170))
+    err = AttitudeController.attitude_error(q, qd)
+    assert err[2] == pytest.approx(math.radians(-20), abs=1e-9) or err[2] == pytest.approx(math.radians(20), abs=1e-9)
+    assert abs(np.linalg.norm(err) - math.radians(20)) < 1e-9
+
+
+def test_attitude_controller_tracks_reference_with_the_plant():
+    s = RigidBodyState(p_m=np.array([0.0, 0, 10.0]))
+    qd = quat.multiply(quat.from_axis_angle([1, 1, 0], math.radians(20)), quat.from_yaw(2.5))
+    for _ in range(8000):  # 8 s at 1 kHz: yaw slews at ~k_d d_z / k_c = 0.5 rad/s
+        step(s, AF.mass_kg * G, ATT.torque(s.q, s.omega_rad_s, qd), 1e-3, AF)
+    assert quat.angle_between(s.q, qd) < math.radians(0.5)
+
+
+# ---- closed loop, one vehicle -------------------------------------------------------------
+
+
+def test_single_vehicle_reaches_reference_from_5_m_and_stays():
+    """Eq. 5 at 100 Hz + eq. 16 at 1 kHz + RK4 at 1 kHz from 5 m away."""
+    s = RigidBodyState(p_m=np.array([5.0, -1.0, 1.0]))
+    pd = np.array([0.0, 0.0, 1.5])
+    yaw = 0.8
+    max_fxy = 0.0
+    max_att_err_settled = 0.0
+    errs = []
+    f = None
+    qd = None
+    for k in range(25000):
+        if k % 10 == 0:
+            f = CTRL.force(s.p_m, s.v_m_s, pd, np.zeros(3))
+            qd = attitude_reference(f, yaw)
+            max_fxy = max(max_fxy, math.hypot(f[0], f[1]))
+        step(s, float(np.linalg.norm(f)), ATT.torque(s.q, s.omega_rad_s, qd), 1e-3, AF)
+        if k >= 18000:
+            errs.append(np.linalg.norm(s.p_m - pd))
+            max_att_err_settled = max(max_att_err_settled, quat.angle_between(s.q, qd))
+    fxy_max, _ = CTRL.force_bounds_n()
+    assert max_fxy <= fxy_max * (1 + 1e-12)
+    assert max(errs) < 0.05
+    assert max_att_err_settled < math.radians(1.0)
+    # faces the commanded heading
+    front = quat.rotate(s.q, [1.0, 0, 0])
+    assert abs(math.atan2(front[1], front[0]) - yaw) < math.radians(2)
