@@ -57,7 +57,12 @@ def _derivative(x, thrust_n: float, tau, af: Airframe) -> tuple:
     # Ω' = J⁻¹(τ − Ω × JΩ)
     hx, hy, hz = jx * wx, jy * wy, jz * wz
     return (
-        vx, vy, vz, ax, ay, az,
+        vx,
+        vy,
+        vz,
+        ax,
+        ay,
+        az,
         0.5 * (-qx * wx - qy * wy - qz * wz),
         0.5 * (qw * wx + qy * wz - qz * wy),
         0.5 * (qw * wy - qx * wz + qz * wx),
@@ -99,7 +104,9 @@ def step(
     k3 = _derivative(tuple(a + 0.5 * h * b for a, b in zip(x, k2, strict=True)), thrust_n, tau, af)
     k4 = _derivative(tuple(a + h * b for a, b in zip(x, k3, strict=True)), thrust_n, tau, af)
     h6 = h / 6.0
-    y = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+    y = [
+        a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)
+    ]
     n = math.sqrt(y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9])
     for i in range(6, 10):
         y[i] /= n

@@ -149,8 +149,12 @@ def test_each_violated_position_condition_is_named(gains, kwargs, needle):
     bad = position_gain_violations(gains, **kwargs)
     assert any(needle in b for b in bad), bad
     with pytest.raises(GainConditionError) as exc:
-        PositionController(gains, kwargs.get("mass_kg", 1.0), max_thrust_n=kwargs.get("max_thrust_n"),
-                           max_tilt_deg=kwargs.get("max_tilt_deg"))
+        PositionController(
+            gains,
+            kwargs.get("mass_kg", 1.0),
+            max_thrust_n=kwargs.get("max_thrust_n"),
+            max_tilt_deg=kwargs.get("max_tilt_deg"),
+        )
     assert needle in str(exc.value)
 
 
@@ -185,7 +189,11 @@ def test_each_violated_attitude_condition_is_named(gains, needle):
 ATT = AttitudeController(AttitudeGains(), AF.inertia_kg_m2)
 
 
-@given(st.tuples(*[st.floats(-1, 1)] * 4), st.tuples(*[st.floats(-1, 1)] * 4), st.tuples(*[st.floats(-100, 100)] * 3))
+@given(
+    st.tuples(*[st.floats(-1, 1)] * 4),
+    st.tuples(*[st.floats(-1, 1)] * 4),
+    st.tuples(*[st.floats(-100, 100)] * 3),
+)
 def test_attitude_torque_bounded(qa, qb, w):
     qa, qb = np.array(qa), np.array(qb)
     if np.linalg.norm(qa) < 1e-3 or np.linalg.norm(qb) < 1e-3:
@@ -204,7 +212,9 @@ def test_attitude_error_takes_the_short_way():
     q = quat.from_yaw(math.radians(170))
     qd = quat.from_yaw(math.radians(-170))
     err = AttitudeController.attitude_error(q, qd)
-    assert err[2] == pytest.approx(math.radians(-20), abs=1e-9) or err[2] == pytest.approx(math.radians(20), abs=1e-9)
+    assert err[2] == pytest.approx(math.radians(-20), abs=1e-9) or err[2] == pytest.approx(
+        math.radians(20), abs=1e-9
+    )
     assert abs(np.linalg.norm(err) - math.radians(20)) < 1e-9
 
 

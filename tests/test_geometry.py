@@ -34,8 +34,12 @@ def test_product_composes_rotations(a, b, v):
 
 @given(unit_quats(), vec3)
 def test_rotation_matrix_matches_rotate_and_inverse(q, v):
-    np.testing.assert_allclose(quat.to_rotation_matrix(q) @ v, quat.rotate(q, v), atol=1e-9 * (1 + np.linalg.norm(v)))
-    np.testing.assert_allclose(quat.rotate_inverse(q, quat.rotate(q, v)), v, atol=1e-9 * (1 + np.linalg.norm(v)))
+    np.testing.assert_allclose(
+        quat.to_rotation_matrix(q) @ v, quat.rotate(q, v), atol=1e-9 * (1 + np.linalg.norm(v))
+    )
+    np.testing.assert_allclose(
+        quat.rotate_inverse(q, quat.rotate(q, v)), v, atol=1e-9 * (1 + np.linalg.norm(v))
+    )
 
 
 @given(unit_quats())
@@ -55,9 +59,13 @@ def test_euler_zyx_round_trip(r, p, y):
 
 def test_euler_hand_checked():
     # yaw 90 deg about z takes x onto y
-    np.testing.assert_allclose(quat.rotate(quat.from_euler_zyx(0, 0, math.pi / 2), [1, 0, 0]), [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(
+        quat.rotate(quat.from_euler_zyx(0, 0, math.pi / 2), [1, 0, 0]), [0, 1, 0], atol=1e-12
+    )
     # positive pitch about y takes x towards -z (nose down in a z-up frame)
-    np.testing.assert_allclose(quat.rotate(quat.from_euler_zyx(0, math.pi / 2, 0), [1, 0, 0]), [0, 0, -1], atol=1e-12)
+    np.testing.assert_allclose(
+        quat.rotate(quat.from_euler_zyx(0, math.pi / 2, 0), [1, 0, 0]), [0, 0, -1], atol=1e-12
+    )
 
 
 @given(st.tuples(finite, finite, finite).map(np.array).filter(lambda v: np.linalg.norm(v) > 1e-3))
