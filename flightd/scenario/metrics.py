@@ -261,7 +261,7 @@ def compute_metrics(
 def _failures(m: dict, c: Criteria, spec: FormationSpec) -> list[str]:
     f: list[str] = []
     if m["settle_time_s"] is None:
-        return ["formation never settled within tolerance"] + _safety_failures(m, spec)
+        return ["formation never settled within tolerance", *_safety_failures(m, spec)]
     if c.max_settle_time_s is not None and m["settle_time_s"] > c.max_settle_time_s:
         f.append(f"settle time {m['settle_time_s']:.1f} s > {c.max_settle_time_s:g} s")
     if m["target_distance_rms_m"] > c.target_distance_rms_max_m:
