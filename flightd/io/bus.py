@@ -1,0 +1,322 @@
+"""Thin wrapper over Eclipse Zenoh 1.x (``eclipse-zenoh``) for flightd's pub/sub and liveliness.
+
+Threads: Zenoh runs every subscriber callback on one of its own threads, never on the asyncio
+event loop. This module hands samples to the loop with ``loop.call_soon_threadsafe``, so the
+callbacks *you* pass to :meth:`Bus.subscribe_latest` and :meth:`Bus.subscribe_liveliness` run on
+the event loop thread (the loop that was running when you subscribed, or the one you pass). With
+``loop=None`` outside a running loop, nothing is scheduled and you poll
+:meth:`LatestSubscription.latest` / :meth:`LatestSubscription.take` from any thread.
+
+QoS: every publisher uses congestion control DROP (a slow link loses samples instead of stalling
+the sender: BLOCK can stall for seconds and close the transport). Realtime streams (mocap
+relays, states, setpoints) are ``express`` (no batching) at priority REAL_TIME; others at
+INTERACTIVE_HIGH.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+#: ``on_sample(key, payload, recv_monotonic_s)``; ``recv_monotonic_s`` is ``time.monotonic()``
+#: taken on the Zenoh thread the moment the sample arrived.
+SampleCallback = Callable[[str, bytes, float], None]
+#: ``on_change(key, alive)``.
+LivelinessCallback = Callable[[str, bool], None]
+
+
+def zenoh_config(
+    mode: str = "peer",
+    listen: Iterable[str] = (),
+    connect: Iterable[str] = (),
+    multicast: bool = False,
+    config_file: str | None = None,
+    extra_json5: Mapping[str, str] | None = None,
+) -> zenoh.Config:
+    """Build a Zenoh config.
+
+    ``mode``: ``"peer"``, ``"client"`` or ``"router"``. ``listen`` / ``connect``: endpoint strings
+    such as ``"tcp/127.0.0.1:7447"``. The listen endpoints are ALWAYS set explicitly, because
+    Zenoh's default listens on all interfaces: the default ``listen=()`` means the session
+    listens nowhere, so it can only reach others through its own ``connect`` endpoints (nobody
+    can connect to it). ``multicast``: multicast scouting (off unless asked for: it would find
+    peers on every interface). ``config_file``: a JSON5 file loaded first; the arguments above
+    override it. ``extra_json5``: further ``{key_path: json5_value_text}`` insertions applied
+    last, e.g. ``{"transport/link/tx/lease": "2000"}`` (milliseconds, how fast a dead peer's
+    liveliness token disappears).
+    """
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("listen/endpoints", json.dumps([str(e) for e in listen]))
+    cfg.insert_json5("connect/endpoints", json.dumps([str(e) for e in connect]))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    for key, value in (extra_json5 or {}).items():
+        cfg.insert_json5(key, value)
+    return cfg
+
+
+def _running_loop() -> asyncio.AbstractEventLoop | None:
+    try:
+        return asyncio.get_running_loop()
+    except RuntimeError:
+        return None
+
+
+class Publisher:
+    """A declared publisher. :meth:`put` never blocks on congestion and never raises."""
+
+    def __init__(self, pub: zenoh.Publisher, key: str):
+        self._pub = pub
+        self.key = key
+        self.sent = 0
+        self.errors = 0
+
+    def put(self, payload: bytes) -> bool:
+        """Publish ``payload``; False (and a counted, logged-once error) if Zenoh refused it."""
+        try:
+            self._pub.put(payload)
+        except Exception as e:  # a closed session or transport error must not kill the caller
+            self.errors += 1
+            if self.errors == 1:
+                log.warning("zenoh put on %s failed: %s", self.key, e)
+            return False
+        self.sent += 1
+        return True
+
+    def close(self) -> None:
+        try:
+            self._pub.undeclare()
+        except Exception:  # already undeclared / session closed
+            pass
+
+
+class LatestSubscription:
+    """Keeps the latest sample per key; optionally pushes it to an asyncio loop.
+
+    When a loop is attached, at most one hand-off per key is pending at a time: if the loop falls
+    behind, older samples of that key are overwritten (counted in :attr:`overwritten`) and the
+    loop receives only the newest one. Samples of different keys (wildcard subscriptions such as
+    ``flightd/*/state``) never overwrite each other.
+    """
+
+    def __init__(
+        self, key_expr: str, on_sample: SampleCallback | None, loop: asyncio.AbstractEventLoop | None
+    ):
+        self.key_expr = key_expr
+        self._on_sample = on_sample
+        self._loop = loop
+        self._lock = threading.Lock()
+        self._latest: dict[str, tuple[bytes, float]] = {}
+        self._pending: dict[str, tuple[bytes, float]] = {}
+        self._scheduled = False
+        self._sub: Any = None
+        self.received = 0
+        self.overwritten = 0
+
+    # --- Zenoh thread ---
+    def _on_zenoh(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        t = time.monotonic()
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        schedule = False
+        with self._lock:
+            self.received += 1
+            self._latest[key] = (payload, t)
+            if self._loop is not None and self._on_sample is not None:
+                if key in self._pending:
+                    self.overwritten += 1
+                self._pending[key] = (payload, t)
+                if not self._scheduled:
+                    self._scheduled = schedule = True
+        if schedule:
+            try:
+                self._loop.call_soon_threadsafe(self._drain)  # type: ignore[union-attr]
+            except RuntimeError:  # loop closed during shutdown
+                with self._lock:
+                    self._scheduled = False
+
+    # --- event loop thread ---
+    def _drain(self) -> None:
+        with self._lock:
+            batch, self._pending = self._pending, {}
+            self._scheduled = False
+        for key, (payload, t) in batch.items():
+            try:
+                self._on_sample(key, payload, t)  # type: ignore[misc]
+            except Exception:
+                log.exception("subscriber callback for %s raised", key)
+
+    # --- any thread ---
+    def latest(self, key: str | None = None) -> tuple[str, bytes, float] | None:
+        """The newest ``(key, payload, recv_monotonic_s)`` (of ``key``, or of any key), or None."""
+        with self._lock:
+            if key is not None:
+                v = self._latest.get(key)
+                return None if v is None else (key, v[0], v[1])
+            if not self._latest:
+                return None
+            k, v = max(self._latest.items(), key=lambda kv: kv[1][1])
+            return (k, v[0], v[1])
+
+    def take(self, key: str | None = None) -> tuple[str, bytes, float] | None:
+        """Like :meth:`latest` but removes what it returns, so each sample is seen once."""
+        with self._lock:
+            if key is None:
+                if not self._latest:
+                    return None
+                key = max(self._latest.items(), key=lambda kv: kv[1][1])[0]
+            v = self._latest.pop(key, None)
+            return None if v is None else (key, v[0], v[1])
+
+    def close(self) -> None:
+        if self._sub is not None:
+            try:
+                self._sub.undeclare()
+            except Exception:
+                pass
+            self._sub = None
+
+
+class LivelinessSubscription:
+    """Reports liveliness tokens appearing (alive=True) and disappearing (alive=False)."""
+
+    def __init__(self, on_change: LivelinessCallback, loop: asyncio.AbstractEventLoop | None):
+        self._on_change = on_change
+        self._loop = loop
+        self._sub: Any = None
+
+    def _on_zenoh(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if self._loop is None:
+            self._call(key, alive)
+            return
+        try:
+            self._loop.call_soon_threadsafe(self._call, key, alive)
+        except RuntimeError:
+            pass
+
+    def _call(self, key: str, alive: bool) -> None:
+        try:
+            self._on_change(key, alive)
+        except Exception:
+            log.exception("liveliness callback for %s raised", key)
+
+    def close(self) -> None:
+        if self._sub is not None:
+            try:
+                self._sub.undeclare()
+            except Exception:
+                pass
+            self._sub = None
+
+
+class Bus:
+    """One Zenoh session plus everything declared on it; :meth:`close` undeclares all of it."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self._owned: list[Any] = []
+        self._closed = False
+
+    @classmethod
+    def open(cls, config: zenoh.Config) -> Bus:
+        """Open a session (blocks for a few ms; from asyncio, call it in an executor if you care)."""
+        return cls(zenoh.open(config))
+
+    def close(self) -> None:
+        """Undeclare publishers, subscribers and tokens, then close the session. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for obj in reversed(self._owned):
+            try:
+                obj.close() if hasattr(obj, "close") else obj.undeclare()
+            except Exception:
+                pass
+        self._owned.clear()
+        try:
+            self.session.close()
+        except Exception as e:
+            log.warning("closing zenoh session: %s", e)
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def publisher(self, key: str, *, realtime: bool = True) -> Publisher:
+        """Declare a publisher on ``key`` (congestion DROP; see module docstring for priorities)."""
+        pub = self.session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME if realtime else zenoh.Priority.INTERACTIVE_HIGH,
+            express=realtime,
+        )
+        p = Publisher(pub, key)
+        self._owned.append(p)
+        return p
+
+    def subscribe_latest(
+        self,
+        key_expr: str,
+        on_sample: SampleCallback | None = None,
+        *,
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> LatestSubscription:
+        """Subscribe to ``key_expr`` (wildcards allowed) keeping the latest sample per key.
+
+        ``on_sample(key, payload, recv_monotonic_s)`` runs on ``loop`` (default: the running
+        loop, if called from a coroutine). Without a loop, poll the returned object.
+        """
+        if loop is None and on_sample is not None:
+            loop = _running_loop()
+            if loop is None:
+                raise RuntimeError(
+                    "subscribe_latest with a callback needs a loop: pass loop= or call it from async code"
+                )
+        sub = LatestSubscription(key_expr, on_sample, loop)
+        sub._sub = self.session.declare_subscriber(key_expr, sub._on_zenoh)
+        self._owned.append(sub)
+        return sub
+
+    def declare_liveliness(self, key: str) -> zenoh.LivelinessToken:
+        """Declare a liveliness token; it disappears for others when undeclared or the session dies."""
+        token = self.session.liveliness().declare_token(key)
+        self._owned.append(token)
+        return token
+
+    def subscribe_liveliness(
+        self,
+        key_expr: str,
+        on_change: LivelinessCallback,
+        *,
+        history: bool = True,
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> LivelinessSubscription:
+        """Call ``on_change(key, alive)`` for tokens matching ``key_expr`` appearing / vanishing.
+
+        With ``history=True`` tokens that already exist are reported (alive=True) at once.
+        ``on_change`` runs on ``loop`` (default: the running loop); with no loop at all it runs
+        directly on the Zenoh thread, so it must then be thread-safe and quick.
+        """
+        if loop is None:
+            loop = _running_loop()
+        sub = LivelinessSubscription(on_change, loop)
+        sub._sub = self.session.liveliness().declare_subscriber(key_expr, sub._on_zenoh, history=history)
+        self._owned.append(sub)
+        return sub

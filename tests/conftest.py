@@ -1,0 +1,46 @@
+"""Shared fixtures. Plain helpers live in ``tests/helpers.py`` (importable as ``tests.helpers``)."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.helpers import free_tcp_port, free_udp_port, zenoh_peer_config
+
+
+@pytest.fixture
+def tcp_port() -> int:
+    """A free TCP port on 127.0.0.1."""
+    return free_tcp_port()
+
+
+@pytest.fixture
+def udp_port() -> int:
+    """A free UDP port on 127.0.0.1."""
+    return free_udp_port()
+
+
+@pytest.fixture
+def zenoh_buses():
+    """Factory ``open_buses(n, **extra_json5) -> list[Bus]``: n peer sessions on loopback.
+
+    Bus i listens on its own free port and connects to all earlier ones (a full mesh), multicast
+    scouting off. Every bus opened through the factory is closed at teardown.
+    """
+    from flightd.io.bus import Bus
+
+    opened: list[Bus] = []
+
+    def open_buses(n: int = 2, **extra_json5: str) -> list[Bus]:
+        ports: list[int] = []
+        buses: list[Bus] = []
+        for _ in range(n):
+            port = free_tcp_port()
+            bus = Bus.open(zenoh_peer_config(port, connect_ports=list(ports), **extra_json5))
+            opened.append(bus)
+            buses.append(bus)
+            ports.append(port)
+        return buses
+
+    yield open_buses
+    for bus in reversed(opened):
+        bus.close()

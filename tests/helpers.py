@@ -1,0 +1,112 @@
+"""Reusable test helpers: free loopback ports, Zenoh peer configs, polling with deadlines.
+
+Import from tests as ``from tests.helpers import free_tcp_port, wait_until, ...`` (the repo root
+is on ``sys.path`` when pytest runs from it; ``tests/`` is a package).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import socket
+import time
+from collections.abc import Awaitable, Callable, Iterable
+from typing import Any
+
+LOOPBACK = "127.0.0.1"
+
+
+def _free_port(kind: int) -> int:
+    # The kernel picks an unused ephemeral port; a tiny race remains until the test binds it,
+    # which is why callers should bind soon after asking.
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind((LOOPBACK, 0))
+        return s.getsockname()[1]
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    return _free_port(socket.SOCK_STREAM)
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago."""
+    return _free_port(socket.SOCK_DGRAM)
+
+
+def zenoh_endpoint(port: int) -> str:
+    """``tcp/127.0.0.1:<port>``."""
+    return f"tcp/{LOOPBACK}:{int(port)}"
+
+
+def zenoh_peer_config(listen_port: int | None, connect_ports: Iterable[int] = (), **extra_json5: str):
+    """A peer-mode ``zenoh.Config`` for tests: multicast scouting off, loopback TCP only.
+
+    ``listen_port`` None means: listen nowhere. ``extra_json5`` keys use ``__`` for ``/``, e.g.
+    ``transport__link__tx__lease="1000"`` (ms; shortens how long a killed peer looks alive).
+    """
+    from flightd.io.bus import zenoh_config
+
+    return zenoh_config(
+        mode="peer",
+        listen=[] if listen_port is None else [zenoh_endpoint(listen_port)],
+        connect=[zenoh_endpoint(p) for p in connect_ports],
+        multicast=False,
+        extra_json5={k.replace("__", "/"): v for k, v in extra_json5.items()},
+    )
+
+
+def _describe(predicate: Callable[..., Any], message: str | None) -> str:
+    if message:
+        return message
+    return getattr(predicate, "__name__", repr(predicate))
+
+
+def wait_until(
+    predicate: Callable[[], Any],
+    timeout_s: float,
+    interval_s: float = 0.01,
+    message: str | None = None,
+) -> Any:
+    """Poll ``predicate()`` until it returns a truthy value (returned) or ``timeout_s`` passes.
+
+    Raises AssertionError naming ``message`` (or the predicate) and the last value on timeout.
+    """
+    deadline = time.monotonic() + timeout_s
+    last: Any = None
+    while True:
+        last = predicate()
+        if last:
+            return last
+        if time.monotonic() >= deadline:
+            raise AssertionError(
+                f"timed out after {timeout_s:.3g} s waiting for {_describe(predicate, message)} "
+                f"(last value {last!r})"
+            )
+        time.sleep(interval_s)
+
+
+async def async_wait_until(
+    predicate: Callable[[], Any] | Callable[[], Awaitable[Any]],
+    timeout_s: float,
+    interval_s: float = 0.01,
+    message: str | None = None,
+) -> Any:
+    """Async :func:`wait_until`: ``predicate`` may be a plain function or a coroutine function.
+
+    Sleeps with ``asyncio.sleep`` between polls so the event loop keeps running.
+    """
+    deadline = time.monotonic() + timeout_s
+    last: Any = None
+    while True:
+        last = predicate()
+        if inspect.isawaitable(last):
+            last = await last
+        if last:
+            return last
+        if time.monotonic() >= deadline:
+            raise AssertionError(
+                f"timed out after {timeout_s:.3g} s waiting for {_describe(predicate, message)} "
+                f"(last value {last!r})"
+            )
+        await asyncio.sleep(interval_s)
