@@ -162,7 +162,7 @@ def decode_pose_stamped(payload: bytes | bytearray | memoryview) -> Pose:
     Checks, in order: length, encapsulation id, nanosec range, frame_id length / NUL / UTF-8,
     total length and trailing bytes, finite numbers, quaternion norm within
     :data:`QUAT_NORM_TOL` of 1. The returned quaternion is renormalised and given as
-    ``[w, x, y, z]``. About 3 µs per call (two ``struct.unpack_from``).
+    ``[w, x, y, z]``. About 5-10 µs per call (two ``struct.unpack_from`` and two small arrays).
     """
     n = len(payload)
     if n < _HEAD_LEN + _MIN_BODY:
@@ -222,9 +222,21 @@ def decode_pose_stamped(payload: bytes | bytearray | memoryview) -> Pose:
             f"PoseStamped: pose.orientation norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL}); "
             f"x,y,z,w = {(qx, qy, qz, qw)!r}"
         )
-    return Pose(
-        stamp_s=sec + nanosec * 1e-9,
-        frame_id=frame_id,
-        position_m=(px, py, pz),
-        q=(qw / norm, qx / norm, qy / norm, qz / norm),
+    return _fast_pose(
+        sec + nanosec * 1e-9,
+        frame_id,
+        np.array((px, py, pz)),
+        np.array((qw / norm, qx / norm, qy / norm, qz / norm)),
     )
+
+
+def _fast_pose(stamp_s: float, frame_id: str, position_m: np.ndarray, q: np.ndarray) -> Pose:
+    # Skips __post_init__'s copies: the arrays are fresh float64 of the right shape already.
+    position_m.setflags(write=False)
+    q.setflags(write=False)
+    pose = object.__new__(Pose)
+    object.__setattr__(pose, "stamp_s", stamp_s)
+    object.__setattr__(pose, "frame_id", frame_id)
+    object.__setattr__(pose, "position_m", position_m)
+    object.__setattr__(pose, "q", q)
+    return pose
