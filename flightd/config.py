@@ -141,6 +141,7 @@ SCHEMA: dict[str, Any] = {
         "mocap_timeout_s": _pos(0.3, hi=5.0),
         "target_timeout_s": _pos(0.5, hi=10.0),
         "peer_timeout_s": _pos(1.0, hi=30.0),
+        "peer_forget_s": _pos(10.0, hi=600.0),
         "max_tilt_deg": Field("float", 35.0, lo=1.0, hi=80.0),
         "failsafe": Field("str", "land", choices=("land", "hold")),
         "loop_budget_s": _pos(0.1, hi=5.0),
@@ -248,6 +249,7 @@ class SafetyConfig:
     mocap_timeout_s: float = 0.3
     target_timeout_s: float = 0.5
     peer_timeout_s: float = 1.0
+    peer_forget_s: float = 10.0
     max_tilt_deg: float = 35.0
     failsafe: str = "land"
     loop_budget_s: float = 0.1
@@ -736,6 +738,7 @@ def _build(path: str, v: dict, raw: dict) -> VehicleConfig:
             mocap_timeout_s=saf["mocap_timeout_s"],
             target_timeout_s=saf["target_timeout_s"],
             peer_timeout_s=saf["peer_timeout_s"],
+            peer_forget_s=saf["peer_forget_s"],
             max_tilt_deg=saf["max_tilt_deg"],
             failsafe=saf["failsafe"],
             loop_budget_s=saf["loop_budget_s"],

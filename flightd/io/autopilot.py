@@ -1,0 +1,287 @@
+"""The MAVSDK 4 link to one autopilot (PX4 or ArduPilot). The only module that imports mavsdk.
+
+Three kinds of call, kept apart on purpose (PLATFORM-NOTES):
+
+- **Setpoint path** (:meth:`AutopilotLink.send_attitude`, :meth:`forward_mocap`): the plugin's
+  synchronous call, straight into libmavsdk (microseconds), from whichever thread runs the
+  control loop. Never through an executor: MAVSDK's asyncio wrappers send every call through
+  the shared default thread pool, which slow commands can hold for seconds.
+- **Commands** (arm, offboard start/stop, land, hold, disarm, mode): ``await``-able through the
+  ``mavsdk.asyncio`` plugins, for the mission supervisor.
+- **Failsafe commands** (:meth:`failsafe_sync`): the same commands as blocking synchronous calls,
+  for the safety thread, which must work while the event loop or the pool is busy.
+
+Telemetry (armed, in air, landed state, health, flight mode) arrives by callbacks on MAVSDK's
+threads and is kept as latest values only (no queues: a slow reader must never read stale data).
+The flight mode is taken from the autopilot's HEARTBEAT ``custom_mode`` so that PX4 and
+ArduPilot (whose GUIDED_NOGPS MAVSDK does not name) are handled the same way.
+
+Frames: everything given to this module is ENU/FLU (see :mod:`flightd.geometry.frames`); the
+conversion to NED/FRD happens here, with that module.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightd.geometry import frames
+
+log = logging.getLogger("flightd.autopilot")
+
+# PX4 custom_mode = main << 16 | sub << 24
+PX4_MAIN_OFFBOARD = 6
+PX4_MAIN_AUTO = 4
+PX4_SUB_LOITER = 3
+PX4_SUB_LAND = 6
+# ArduCopter modes
+APM_GUIDED = 4
+APM_LAND = 9
+APM_BRAKE = 17
+APM_GUIDED_NOGPS = 20
+APM_MODE_NAMES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND",
+                  16: "POSHOLD", 17: "BRAKE", 20: "GUIDED_NOGPS"}
+PX4_MAIN_NAMES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
+PX4_AUTO_SUB_NAMES = {1: "READY", 2: "TAKEOFF", 3: "HOLD", 4: "MISSION", 5: "RTL", 6: "LAND"}
+
+
+def mode_name(autopilot: str, custom_mode: int) -> str:
+    """Human name of a HEARTBEAT custom_mode: ``OFFBOARD``, ``HOLD``, ``GUIDED_NOGPS``, ..."""
+    if autopilot == "ardupilot":
+        return APM_MODE_NAMES.get(custom_mode, f"MODE{custom_mode}")
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    if main == PX4_MAIN_AUTO:
+        return PX4_AUTO_SUB_NAMES.get(sub, f"AUTO{sub}")
+    return PX4_MAIN_NAMES.get(main, f"MAIN{main}")
+
+
+def is_offboard_mode(autopilot: str, custom_mode: int, guided_mode: str = "guided") -> bool:
+    """Whether a HEARTBEAT custom_mode is the mode the daemon flies in."""
+    if autopilot == "ardupilot":
+        return custom_mode in (APM_GUIDED, APM_GUIDED_NOGPS)
+    return ((custom_mode >> 16) & 0xFF) == PX4_MAIN_OFFBOARD
+
+
+@dataclass
+class Telemetry:
+    """Latest autopilot telemetry. ``*_s`` are monotonic receive times (None = never)."""
+
+    armed: bool = False
+    in_air: bool = False
+    landed_state: str = "UNKNOWN"
+    armable: bool = False
+    custom_mode: int | None = None
+    flight_mode: str = ""
+    heartbeat_s: float | None = None
+    mode_changed_s: float | None = None
+
+    def offboard(self, autopilot: str) -> bool:
+        return self.custom_mode is not None and is_offboard_mode(autopilot, self.custom_mode)
+
+
+class AutopilotError(RuntimeError):
+    """A command the autopilot refused or did not answer; the message says which and why."""
+
+
+class AutopilotLink:
+    """One vehicle's MAVSDK connection. ``url``: e.g. ``udpin://127.0.0.1:14541``; ``sysid``: the
+    vehicle's MAVLink system id (our own MAVSDK instance uses it too, as a companion computer)."""
+
+    def __init__(self, url: str, sysid: int, autopilot: str = "px4", guided_mode: str = "guided"):
+        self.url = url
+        self.sysid = int(sysid)
+        self.autopilot = autopilot
+        self.guided_mode = guided_mode
+        self.telemetry = Telemetry()
+        self._mavsdk = None
+        self._system = None
+        self._offboard = None  # OffboardAsync; ._plugin is the synchronous plugin (same instance)
+        self._action = None
+        self._telemetry_plugin = None
+        self._mocap = None
+        self._direct = None
+        self._lock = threading.Lock()
+        self.setpoints_sent = 0
+        self.setpoint_errors = 0
+        self.mocap_forwarded = 0
+        self._closed = False
+
+    # -- connection -----------------------------------------------------------------------------
+
+    async def connect(self, timeout_s: float) -> bool:
+        """Add the connection and wait for the autopilot; True once connected and plugins built."""
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.plugins.mavlink_direct import MavlinkDirect
+        from mavsdk.plugins.mocap import Mocap
+        from mavsdk.plugins.telemetry import Telemetry as SyncTelemetry
+
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        cfg.system_id = self.sysid
+        self._mavsdk = Mavsdk(cfg)
+        await self._mavsdk.add_any_connection(self.url)
+        system = await self._mavsdk.first_autopilot(timeout_s=timeout_s)
+        if system is None:
+            return False
+        self._system = system
+        raw = system._system
+        self._offboard = OffboardAsync(system)
+        self._action = ActionAsync(system)
+        self._telemetry_plugin = SyncTelemetry(raw)
+        self._mocap = Mocap(raw)
+        self._direct = MavlinkDirect(raw)
+        t = self._telemetry_plugin
+        t.subscribe_armed(self._on_armed)
+        t.subscribe_in_air(self._on_in_air)
+        t.subscribe_landed_state(self._on_landed)
+        t.subscribe_health(self._on_health)
+        self._direct.subscribe_message("HEARTBEAT", self._on_heartbeat)
+        return True
+
+    def _on_armed(self, v, _ud=None):
+        self.telemetry.armed = bool(v)
+
+    def _on_in_air(self, v, _ud=None):
+        self.telemetry.in_air = bool(v)
+
+    def _on_landed(self, v, _ud=None):
+        self.telemetry.landed_state = getattr(v, "name", str(v))
+
+    def _on_health(self, h, _ud=None):
+        self.telemetry.armable = bool(getattr(h, "is_armable", False))
+
+    def _on_heartbeat(self, msg, _ud=None):
+        if msg.system_id != self.sysid or msg.component_id != 1:
+            return
+        try:
+            fields = json.loads(msg.fields_json)
+            mode = int(fields["custom_mode"])
+        except (ValueError, KeyError, TypeError):
+            return
+        tel = self.telemetry
+        if mode != tel.custom_mode:
+            tel.mode_changed_s = time.monotonic()
+        tel.custom_mode = mode
+        tel.flight_mode = mode_name(self.autopilot, mode)
+        tel.heartbeat_s = time.monotonic()
+
+    # -- setpoint path (synchronous, no executor) ------------------------------------------------
+
+    def send_attitude(self, roll_deg: float, pitch_deg: float, yaw_deg: float, thrust_norm: float) -> None:
+        """One attitude + thrust setpoint (NED Euler deg, thrust 0..1). Raises ValueError on a
+        non-finite or out-of-range value: nothing is sent then."""
+        from mavsdk.plugins.offboard import Attitude
+
+        vals = (roll_deg, pitch_deg, yaw_deg, thrust_norm)
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError(f"non-finite setpoint {vals}")
+        if not 0.0 <= thrust_norm <= 1.0:
+            raise ValueError(f"thrust {thrust_norm} outside 0..1")
+        self._offboard._plugin.set_attitude(Attitude(float(roll_deg), float(pitch_deg), float(yaw_deg),
+                                                     float(thrust_norm)))
+        self.setpoints_sent += 1
+
+    def forward_mocap(self, stamp_s: float, position_enu_m: np.ndarray, q_enu_flu: np.ndarray) -> None:
+        """Self pose to the autopilot as VISION_POSITION_ESTIMATE (NED, FRD Euler rad)."""
+        from mavsdk.plugins.mocap import AngleBody, Covariance, PositionBody, VisionPositionEstimate
+
+        ned = frames.enu_to_ned(position_enu_m)
+        roll_deg, pitch_deg, yaw_deg = frames.attitude_to_euler_ned_deg(q_enu_flu)
+        vals = (*ned.tolist(), roll_deg, pitch_deg, yaw_deg)
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError("non-finite mocap pose")
+        est = VisionPositionEstimate(
+            time_usec=int(stamp_s * 1e6),
+            position_body=PositionBody(float(ned[0]), float(ned[1]), float(ned[2])),
+            angle_body=AngleBody(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg)),
+            pose_covariance=Covariance([math.nan]),
+        )
+        self._mocap.set_vision_position_estimate(est)
+        self.mocap_forwarded += 1
+
+    # -- commands (asyncio) ----------------------------------------------------------------------
+
+    async def arm(self) -> None:
+        await self._call("arm", self._action.arm)
+
+    async def disarm(self) -> None:
+        await self._call("disarm", self._action.disarm)
+
+    async def land(self) -> None:
+        await self._call("land", self._action.land)
+
+    async def hold(self) -> None:
+        await self._call("hold", self._action.hold)
+
+    async def start_offboard(self) -> None:
+        """Switch to offboard (PX4) or GUIDED/GUIDED_NOGPS (ArduPilot). A setpoint must be set first."""
+        await self._call("offboard start", self._offboard.start)
+        if self.autopilot == "ardupilot" and self.guided_mode == "guided_nogps":
+            await asyncio.get_running_loop().run_in_executor(None, self._set_mode_sync, APM_GUIDED_NOGPS)
+
+    async def stop_offboard(self) -> None:
+        await self._call("offboard stop", self._offboard.stop)
+
+    async def _call(self, what: str, fn) -> None:
+        try:
+            await fn()
+        except Exception as exc:  # MAVSDK raises its plugin errors; callers get one type
+            raise AutopilotError(f"{what} failed: {exc}") from exc
+
+    def _set_mode_sync(self, custom_mode: int) -> None:
+        """DO_SET_MODE through MavlinkDirect (MAVSDK never asks for GUIDED_NOGPS itself)."""
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        fields = {"target_system": self.sysid, "target_component": 1, "command": 176, "confirmation": 0,
+                  "param1": 1.0, "param2": float(custom_mode), "param3": 0.0, "param4": 0.0, "param5": 0.0,
+                  "param6": 0.0, "param7": 0.0}
+        msg = MavlinkMessage("COMMAND_LONG", self.sysid, 191, self.sysid, 1, json.dumps(fields))
+        ack = self._direct.send_command(msg)
+        result = json.loads(ack.fields_json or "{}").get("result", -1)
+        if result != 0:
+            raise AutopilotError(f"set mode {custom_mode} refused (MAV_RESULT {result})")
+
+    # -- failsafe (blocking, for the safety thread) ---------------------------------------------
+
+    def failsafe_sync(self, action: str) -> str:
+        """Stop offboard and command ``action`` ("land" or "hold"), blocking. Returns what was done.
+
+        Each step is tried even when the one before fails (the vehicle must get the command)."""
+        done = []
+        with self._lock:
+            try:
+                self._offboard._plugin.stop()
+                done.append("offboard stopped")
+            except Exception as exc:
+                done.append(f"offboard stop failed: {exc}")
+            try:
+                if action == "land":
+                    self._action._plugin.land()
+                    done.append("land commanded")
+                elif self.autopilot == "px4":
+                    self._action._plugin.hold()
+                    done.append("hold commanded")
+                else:
+                    done.append("BRAKE (ArduPilot hold) commanded by offboard stop")
+            except Exception as exc:
+                done.append(f"{action} failed: {exc}")
+        return "; ".join(done)
+
+    def offboard_active(self) -> bool:
+        return bool(self._offboard is not None and self._offboard._plugin.is_active())
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._mavsdk is not None:
+            self._mavsdk.destroy()

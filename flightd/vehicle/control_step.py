@@ -1,0 +1,208 @@
+"""One control tick, pure: given the fused state, the phase and the plan, the attitude setpoint.
+
+No I/O, no clock of its own. The daemon's control thread calls :meth:`ControlStep.step` at the
+control rate and sends what comes out. The math is the core's: eq. (5)
+(:class:`~flightd.control.position.PositionController`), the attitude reference (eqs. 13–15) and
+the thrust map; frames only through :mod:`flightd.geometry.frames`.
+
+Phases (what the reference is):
+
+- ``idle``: on the ground before take-off / after touchdown: level, idle thrust, current yaw.
+- ``takeoff``: xy held where the take-off began, z ramped from the ground up to z_d at
+  ``takeoff_rate_m_s`` (reference velocity = the ramp's rate), thrust from the controller.
+- ``track``: the planner's ``p_d``, ``v_d`` and yaw (target locking); a stale plan or a lost
+  target becomes a hold at the position where it happened, facing the target's last position.
+- ``hold``: a fixed point, zero reference velocity, facing the target's last position.
+- ``land``: xy held, z ramped down at ``landing_rate_m_s`` to below the ground; once within
+  ``ground_altitude_m`` of the ground, idle thrust (touchdown).
+
+Every reference is clipped into the geofence. Thrust mapping (``thrust_norm``):
+
+- PX4, and ArduPilot with GUID_OPTIONS bit 3: ``|F_u| T_hover / (m g)`` (thrust is thrust).
+- ArduPilot without bit 3: the thrust field is a climb rate, 0.5 = hold altitude, 1 / 0 = climb /
+  sink at ``climb_rate_max_m_s``. The vertical channel then sends the climb rate eq. (5)'s
+  inner loop asks for, ``v_z = v_dz - sat_bz(k_tz k_az e_z)``, as ``0.5 + 0.5 v_z / v_max``; the
+  tilt still comes from F_u.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightd.config import VehicleConfig
+from flightd.control.position import (
+    STANDARD_GRAVITY_M_S2,
+    PositionController,
+    attitude_reference,
+    target_yaw_rad,
+    thrust_norm,
+)
+from flightd.geometry import frames
+from flightd.geometry import quaternion as quat
+from flightd.vehicle.safety import Geofence
+
+IDLE, TAKEOFF, TRACK, HOLD, LAND = "idle", "takeoff", "track", "hold", "land"
+
+#: how far below the ground the landing reference goes, m (it must press the vehicle down)
+LAND_BELOW_GROUND_M = 0.3
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """What goes to the autopilot plus what it was computed from (for the state and the log).
+
+    ``roll_deg``, ``pitch_deg``, ``yaw_deg``: NED/FRD Euler (the autopilot's convention).
+    ``thrust_norm``: 0..1. ``reference_m`` (3,) ENU; ``yaw_ref_rad``: ENU yaw; ``force_n`` (3,) ENU.
+    """
+
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+    thrust_norm: float
+    reference_m: np.ndarray
+    velocity_ref_m_s: np.ndarray
+    yaw_ref_rad: float
+    force_n: np.ndarray
+    note: str = ""
+
+    def finite(self) -> bool:
+        return all(math.isfinite(x) for x in (self.roll_deg, self.pitch_deg, self.yaw_deg, self.thrust_norm))
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Planner output handed to the control thread. ``t_s``: monotonic time it was made."""
+
+    p_d_m: np.ndarray
+    v_d_m_s: np.ndarray
+    yaw_rad: float
+    t_s: float
+
+
+def yaw_of(q) -> float:
+    """ENU yaw of a FLU→ENU attitude (rad)."""
+    return quat.to_euler_zyx(np.asarray(q, dtype=float))[2]
+
+
+class ControlStep:
+    """The per-tick control law of one vehicle (see module docstring)."""
+
+    def __init__(self, cfg: VehicleConfig):
+        self.cfg = cfg
+        self.ctrl = PositionController(cfg.control.gains, cfg.mass_kg, max_thrust_n=cfg.max_thrust_n,
+                                       max_tilt_deg=cfg.safety.max_tilt_deg)
+        self.fence = Geofence(cfg.safety.geofence_min_m, cfg.safety.geofence_max_m)
+        self.climb_rate_mode = cfg.autopilot == "ardupilot" and not cfg.ardupilot.guid_options_thrust
+        self.plan_timeout_s = 3.0 / cfg.planner.rate_hz + 0.1
+        self.phase = IDLE
+        self.phase_t0_s = 0.0
+        self.anchor_m = np.zeros(3)  # takeoff/land/hold point
+        self.ground_z_m = 0.0
+        self.yaw_hold_rad = 0.0
+        self.touchdown = False
+        self._holding_in_track = False
+
+    # -- phase changes (called from the supervisor through the daemon) -------------------------
+
+    def begin(self, phase: str, now_s: float, p_m, yaw_rad: float, ground_z_m: float | None = None):
+        """Enter ``phase`` at ``now_s`` from position ``p_m`` (3,) ENU with heading ``yaw_rad``."""
+        self.phase = phase
+        self.phase_t0_s = now_s
+        self.anchor_m = np.array(p_m, dtype=float)
+        self.yaw_hold_rad = float(yaw_rad)
+        self.touchdown = False
+        self._holding_in_track = False
+        if ground_z_m is not None:
+            self.ground_z_m = float(ground_z_m)
+
+    # -- the tick -------------------------------------------------------------------------------
+
+    def step(self, now_s: float, p_m, v_m_s, q, target_p_m=None, target_fresh: bool = False,
+             plan: Plan | None = None) -> Setpoint:
+        """One setpoint. ``p_m``, ``v_m_s`` (3,) ENU, ``q`` (4,) FLU→ENU attitude of self;
+        ``target_p_m`` (3,) ENU last known target position (None = never seen)."""
+        p = np.asarray(p_m, dtype=float)
+        v = np.asarray(v_m_s, dtype=float)
+        yaw_now = yaw_of(q)
+        face = yaw_now if target_p_m is None else target_yaw_rad(p[:2], target_p_m[:2], fallback_rad=yaw_now)
+        zero = np.zeros(3)
+        c = self.cfg
+        dt = max(0.0, now_s - self.phase_t0_s)
+        note = ""
+
+        if self.phase == IDLE:
+            return self._idle(p, yaw_now)
+        if self.phase == TAKEOFF:
+            z0, z1 = self.anchor_m[2], c.formation.altitude_m
+            rate = c.control.takeoff_rate_m_s
+            z = min(z1, z0 + rate * dt)
+            vz = rate if z < z1 else 0.0
+            p_d = np.array([self.anchor_m[0], self.anchor_m[1], z])
+            v_d = np.array([0.0, 0.0, vz])
+            yaw = face
+        elif self.phase == TRACK:
+            fresh_plan = plan is not None and now_s - plan.t_s <= self.plan_timeout_s
+            if fresh_plan and target_fresh:
+                p_d, v_d, yaw = plan.p_d_m, plan.v_d_m_s, plan.yaw_rad
+            else:
+                # Hold where this started, facing where the target was last seen.
+                if not self._holding_in_track:
+                    self._holding_in_track = True
+                    self.anchor_m = p.copy()
+                    self.anchor_m[2] = c.formation.altitude_m
+                p_d, v_d, yaw = self.anchor_m, zero, face
+                note = "target lost: holding" if not target_fresh else "plan stale: holding"
+            if fresh_plan and target_fresh:
+                self._holding_in_track = False
+        elif self.phase == HOLD:
+            p_d, v_d, yaw = self.anchor_m, zero, face
+        elif self.phase == LAND:
+            z_floor = self.ground_z_m - LAND_BELOW_GROUND_M
+            z = max(z_floor, self.anchor_m[2] - c.control.landing_rate_m_s * dt)
+            vz = -c.control.landing_rate_m_s if z > z_floor else 0.0
+            if p[2] - self.ground_z_m < c.mission.ground_altitude_m:
+                self.touchdown = True
+            if self.touchdown:
+                return self._idle(p, self.yaw_hold_rad, note="touchdown")
+            p_d = np.array([self.anchor_m[0], self.anchor_m[1], z])
+            v_d = np.array([0.0, 0.0, vz])
+            yaw = self.yaw_hold_rad
+        else:
+            raise ValueError(f"unknown phase {self.phase!r}")
+        return self._track(p, v, p_d, v_d, yaw, note)
+
+    # -- pieces ---------------------------------------------------------------------------------
+
+    def _idle(self, p, yaw_enu_rad: float, note: str = "") -> Setpoint:
+        q_d = quat.from_yaw(yaw_enu_rad)
+        roll, pitch, yaw_ned = frames.attitude_to_euler_ned_deg(q_d)
+        thrust = 0.0 if self.climb_rate_mode else self.cfg.control.idle_thrust_norm
+        return Setpoint(roll, pitch, yaw_ned, thrust, np.array(p, dtype=float), np.zeros(3), yaw_enu_rad,
+                        np.zeros(3), note or "idle")
+
+    def _track(self, p, v, p_d, v_d, yaw_enu_rad: float, note: str) -> Setpoint:
+        p_dc = self.fence.clip(p_d)
+        clipped = not np.array_equal(p_dc, p_d)
+        v_d = np.asarray(v_d, dtype=float).copy()
+        if clipped:
+            v_d[p_dc != p_d] = 0.0  # do not keep pushing through the fence
+            note = (note + "; " if note else "") + "reference clipped to geofence"
+        f = self.ctrl.force(p, v, p_dc, v_d)
+        q_d = attitude_reference(f, yaw_enu_rad)
+        roll, pitch, yaw_ned = frames.attitude_to_euler_ned_deg(q_d)
+        if self.climb_rate_mode:
+            g = self.ctrl.gains
+            e_z = p[2] - p_dc[2]
+            vz_cmd = v_d[2] - max(-g.b_z, min(g.b_z, g.k_t[2] * g.k_a[2] * e_z))
+            thrust = min(1.0, max(0.0, 0.5 + 0.5 * vz_cmd / self.cfg.ardupilot.climb_rate_max_m_s))
+        else:
+            thrust = thrust_norm(f, self.cfg.mass_kg, self.cfg.hover_thrust_norm, STANDARD_GRAVITY_M_S2)
+        return Setpoint(roll, pitch, yaw_ned, thrust, p_dc, v_d, yaw_enu_rad, f, note)
+
+    def takeoff_done(self, p_m) -> bool:
+        """The ramp has reached z_d and the vehicle is within the take-off tolerance of it."""
+        z1 = self.cfg.formation.altitude_m
+        return abs(float(p_m[2]) - z1) <= self.cfg.mission.takeoff_tolerance_m

@@ -1,0 +1,111 @@
+"""Safety rules of the daemon, pure (no I/O, no clocks of their own: times are passed in).
+
+- :class:`Geofence`: a box in ENU; references are clipped into it, the vehicle outside it is a
+  failsafe.
+- :class:`LoopWatchdog`: the control loop's heartbeat; a gap beyond the budget is a stall.
+- :func:`evaluate`: one verdict per control tick from the freshness of the inputs.
+- :func:`setpoint_is_sane`: the last gate before a setpoint goes to the autopilot.
+
+The daemon, not the autopilot, owns these rules, because MAVSDK re-sends the last offboard
+setpoint by itself: a stalled daemon would otherwise keep the vehicle on an old command forever.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Geofence:
+    """Axis-aligned box, ENU metres: ``min_m`` (3,) and ``max_m`` (3,)."""
+
+    min_m: np.ndarray
+    max_m: np.ndarray
+
+    def clip(self, p_m) -> np.ndarray:
+        """The point of the box nearest to ``p_m`` (identity inside)."""
+        return np.minimum(np.maximum(np.asarray(p_m, dtype=float), self.min_m), self.max_m)
+
+    def contains(self, p_m) -> bool:
+        p = np.asarray(p_m, dtype=float)
+        return bool(np.all(np.isfinite(p)) and np.all(p >= self.min_m) and np.all(p <= self.max_m))
+
+    def violation(self, p_m) -> str:
+        """Which side is crossed, as a sentence ('' inside)."""
+        p = np.asarray(p_m, dtype=float)
+        out = []
+        for i, axis in enumerate("xyz"):
+            if p[i] < self.min_m[i]:
+                out.append(f"{axis}={p[i]:.2f} < {self.min_m[i]:g}")
+            elif p[i] > self.max_m[i]:
+                out.append(f"{axis}={p[i]:.2f} > {self.max_m[i]:g}")
+        return ", ".join(out)
+
+
+class LoopWatchdog:
+    """Heartbeat of a periodic loop. ``budget_s``: the largest gap between beats that is still
+    healthy. Read from another thread than the one that beats (float assignment is atomic)."""
+
+    def __init__(self, budget_s: float):
+        self.budget_s = float(budget_s)
+        self.last_beat_s: float | None = None
+        self.max_gap_s = 0.0
+
+    def beat(self, now_s: float) -> None:
+        if self.last_beat_s is not None:
+            self.max_gap_s = max(self.max_gap_s, now_s - self.last_beat_s)
+        self.last_beat_s = now_s
+
+    def stalled(self, now_s: float) -> bool:
+        """True once the loop has beaten at least once and then missed the budget."""
+        return self.last_beat_s is not None and now_s - self.last_beat_s > self.budget_s
+
+    def gap_s(self, now_s: float) -> float:
+        return 0.0 if self.last_beat_s is None else now_s - self.last_beat_s
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """``failsafe``: reason to stop commanding and hand over to the autopilot ('' = none).
+    ``target_lost``: hold position and face the target's last position."""
+
+    failsafe: str = ""
+    target_lost: bool = False
+
+
+def evaluate(
+    *,
+    self_age_s: float,
+    target_age_s: float,
+    position_m,
+    mocap_timeout_s: float,
+    target_timeout_s: float,
+    fence: Geofence,
+) -> Verdict:
+    """Verdict for one tick of a flying vehicle.
+
+    Stale or missing own mocap beyond its timeout, or the vehicle outside the geofence, is a
+    failsafe; a stale target only means 'hold and keep facing where it was'.
+    """
+    if not self_age_s <= mocap_timeout_s:  # also catches NaN and inf
+        return Verdict(failsafe=f"mocap of self stale ({self_age_s:.2f} s > {mocap_timeout_s:g} s)")
+    if position_m is None or not fence.contains(position_m):
+        where = "unknown" if position_m is None else fence.violation(position_m)
+        return Verdict(failsafe=f"vehicle outside the geofence ({where})")
+    return Verdict(target_lost=not target_age_s <= target_timeout_s)
+
+
+def setpoint_is_sane(roll_deg: float, pitch_deg: float, yaw_deg: float, thrust_norm: float,
+                     max_tilt_deg: float) -> str:
+    """'' when the setpoint may go out, else why not (non-finite, thrust outside 0..1, tilt)."""
+    vals = (roll_deg, pitch_deg, yaw_deg, thrust_norm)
+    if not all(math.isfinite(v) for v in vals):
+        return f"non-finite setpoint {vals}"
+    if not 0.0 <= thrust_norm <= 1.0:
+        return f"thrust {thrust_norm:g} outside 0..1"
+    if abs(roll_deg) > max_tilt_deg + 1e-6 or abs(pitch_deg) > max_tilt_deg + 1e-6:
+        return f"tilt roll {roll_deg:.1f} / pitch {pitch_deg:.1f} deg beyond {max_tilt_deg:g} deg"
+    return ""

@@ -1,0 +1,190 @@
+"""Fused state the daemon flies on: mocap tracks (self, target) and the peer table. Pure, no I/O.
+
+Times are the daemon's monotonic clock in seconds (``time.monotonic()``), passed in by the
+caller so that every rule here is testable without sleeping. Positions ENU metres.
+
+Velocity of a mocap body is a first-order low-pass over finite differences of the positions,
+with the differences taken over the *publisher's* stamps (the mocap clock, which does not jitter
+with our scheduling): ``v += a (Δp/Δt - v)``, ``a = Δt / (τ + Δt)``. After a gap longer than
+``MAX_GAP_S`` the filter restarts from the next difference, so a dropout does not produce a
+spike. A sample whose stamp does not advance (a frozen mocap stream repeating the same pose) is
+counted but does not refresh the track: frozen data is stale data.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: a gap in the mocap stream beyond which the velocity filter restarts, s
+MAX_GAP_S = 0.2
+
+
+@dataclass
+class MocapTrack:
+    """Latest pose of one mocap body with freshness and a filtered velocity.
+
+    ``position_m`` (3,) ENU, ``q`` (4,) [w,x,y,z] FLU→ENU, ``velocity_m_s`` (3,) ENU.
+    ``received_s``: our monotonic time of the last sample that brought new data.
+    """
+
+    velocity_tau_s: float = 0.04
+    position_m: np.ndarray | None = None
+    q: np.ndarray | None = None
+    velocity_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    stamp_s: float | None = None
+    received_s: float | None = None
+    samples: int = 0
+    repeats: int = 0
+    _have_velocity: bool = False
+
+    def update(self, stamp_s: float, position_m, q, now_s: float) -> bool:
+        """Take one sample. Returns False (and keeps the old data) when it is not new or not finite."""
+        p = np.asarray(position_m, dtype=float)
+        qa = np.asarray(q, dtype=float)
+        if p.shape != (3,) or qa.shape != (4,) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(qa))):
+            return False
+        if not math.isfinite(stamp_s):
+            return False
+        if self.stamp_s is not None and stamp_s <= self.stamp_s:
+            self.repeats += 1
+            return False
+        if self.position_m is not None and self.stamp_s is not None:
+            dt = stamp_s - self.stamp_s
+            raw = (p - self.position_m) / dt
+            if dt > MAX_GAP_S or not self._have_velocity:
+                # Restart: one raw difference after a gap is better than a filter full of stale data.
+                self.velocity_m_s = raw if dt <= MAX_GAP_S else np.zeros(3)
+                self._have_velocity = dt <= MAX_GAP_S
+            else:
+                a = dt / (self.velocity_tau_s + dt)
+                self.velocity_m_s = self.velocity_m_s + a * (raw - self.velocity_m_s)
+        self.position_m = p.copy()
+        self.q = qa.copy()
+        self.stamp_s = float(stamp_s)
+        self.received_s = float(now_s)
+        self.samples += 1
+        return True
+
+    def age_s(self, now_s: float) -> float:
+        """Seconds since the last new sample (inf when none yet)."""
+        return math.inf if self.received_s is None else now_s - self.received_s
+
+    def fresh(self, now_s: float, timeout_s: float) -> bool:
+        return self.age_s(now_s) <= timeout_s
+
+
+@dataclass
+class PeerInfo:
+    """What we know of one peer. ``position_m`` (3,) ENU is its last published position."""
+
+    vehicle_id: int
+    position_m: np.ndarray | None = None
+    in_air: bool = False
+    mission_state: str = ""
+    state_received_s: float | None = None
+    alive: bool | None = None  # None: no liveliness information yet
+    alive_changed_s: float | None = None
+    lost_since_s: float | None = None
+    lost_reason: str = ""
+
+
+class PeerTable:
+    """The peers of the fleet and the lost-peer rules.
+
+    - A peer is **active** (in the planner) when its liveliness token is present (or not yet
+      reported), its state is fresher than ``timeout_s`` and it says it is in the air.
+    - A peer that was active and is lost (token gone, or state stale) is dropped from the
+      planner at once, so the formation re-forms for the rest, but its **last known position
+      is still avoided** (an obstacle at safety distance) until it is seen on the ground
+      (fresh state with ``in_air`` false) or ``forget_s`` has passed since it was lost.
+    """
+
+    def __init__(self, peer_ids, timeout_s: float, forget_s: float):
+        self.timeout_s = float(timeout_s)
+        self.forget_s = float(forget_s)
+        self.peers: dict[int, PeerInfo] = {int(v): PeerInfo(int(v)) for v in peer_ids}
+
+    def update_state(
+        self, vehicle_id: int, position_m, in_air: bool, mission_state: str, now_s: float
+    ) -> bool:
+        """A decoded VehicleState from a peer. Returns False for an id that is not our peer."""
+        info = self.peers.get(int(vehicle_id))
+        if info is None:
+            return False
+        p = np.asarray(position_m, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            return False
+        info.position_m = p.copy()
+        info.in_air = bool(in_air)
+        info.mission_state = mission_state
+        info.state_received_s = now_s
+        return True
+
+    def set_alive(self, vehicle_id: int, alive: bool, now_s: float) -> bool:
+        info = self.peers.get(int(vehicle_id))
+        if info is None:
+            return False
+        info.alive = bool(alive)
+        info.alive_changed_s = now_s
+        return True
+
+    def _state_fresh(self, info: PeerInfo, now_s: float) -> bool:
+        return info.state_received_s is not None and now_s - info.state_received_s <= self.timeout_s
+
+    def _is_active(self, info: PeerInfo, now_s: float) -> bool:
+        return info.alive is not False and self._state_fresh(info, now_s) and info.in_air
+
+    def refresh(self, now_s: float) -> list[str]:
+        """Apply the rules at ``now_s``; returns one event sentence per change (for the log)."""
+        events = []
+        for info in self.peers.values():
+            active = self._is_active(info, now_s)
+            if active:
+                if info.lost_since_s is not None:
+                    events.append(f"peer {info.vehicle_id} back in the formation")
+                info.lost_since_s = None
+                info.lost_reason = ""
+                continue
+            if (
+                info.lost_since_s is None
+                and info.position_m is not None
+                and info.state_received_s is not None
+            ):
+                # Only a peer we have seen flying can be "lost"; one on the ground is simply absent.
+                if info.in_air and (info.alive is False or not self._state_fresh(info, now_s)):
+                    info.lost_since_s = now_s
+                    info.lost_reason = "liveliness gone" if info.alive is False else "state stale"
+                    events.append(
+                        f"peer {info.vehicle_id} lost ({info.lost_reason}): dropped from the planner, "
+                        "avoiding its last known position"
+                    )
+        return events
+
+    def active(self, now_s: float) -> dict[int, np.ndarray]:
+        """Peers for the planner: id → last position (3,) ENU."""
+        return {v: i.position_m for v, i in self.peers.items() if self._is_active(i, now_s)}
+
+    def avoided(self, now_s: float) -> dict[int, np.ndarray]:
+        """Lost peers whose last known position is still an obstacle: id → position (3,) ENU."""
+        out = {}
+        for v, i in self.peers.items():
+            if i.lost_since_s is None or i.position_m is None:
+                continue
+            seen_on_ground = self._state_fresh(i, now_s) and not i.in_air
+            if seen_on_ground or now_s - i.lost_since_s > self.forget_s:
+                continue
+            out[v] = i.position_m
+        return out
+
+    def summary(self, now_s: float) -> str:
+        """``active=[2,3] avoided=[4]`` for the published state and the log."""
+        return f"active={sorted(self.active(now_s))} avoided={sorted(self.avoided(now_s))}"
+
+
+def formation_slot(own_id: int, active_peer_ids) -> int:
+    """Own slot in the re-formed formation: rank of our id among the vehicles still flying."""
+    ids = sorted({int(own_id), *(int(v) for v in active_peer_ids)})
+    return ids.index(int(own_id))
