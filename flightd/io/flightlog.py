@@ -1,0 +1,391 @@
+"""One MCAP file per flight, JSON-encoded messages, written by a background thread.
+
+Topics (JSON schema per topic, see :data:`TOPIC_SCHEMAS` and ``docs/wire-formats.md``):
+``/mocap/self``, ``/mocap/target``, ``/peers``, ``/planner``, ``/setpoint``, ``/state``,
+``/timing``, ``/events``. Other topics starting with ``/`` are accepted with a generic object
+schema.
+
+Crash safety: the open MCAP chunk lives in memory until it is closed, and the index is written
+only by :meth:`FlightLog.close`. So the writer thread closes the chunk (``Writer.flush``) and
+fsyncs the file every ``flush_period_s`` (default 0.5 s) and whenever a chunk fills
+(``chunk_size`` bytes, default 64 KiB). A process killed with SIGKILL loses at most the last
+flush period; the cut file has no summary or footer, which the standard seeking reader needs,
+so read it with :func:`read_messages`, which scans records in order and stops cleanly at the cut.
+
+Clock: ``t_ns`` is the MCAP log time in integer nanoseconds; flightd uses wall-clock
+``time.time_ns()`` so that Foxglove / PlotJuggler show real dates. Message payloads are encoded
+in the caller's thread (so later mutation of arrays cannot corrupt the log); numpy arrays and
+scalars become JSON lists / numbers, non-finite floats become ``null`` (JSON has no NaN).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import math
+import os
+import queue
+import struct
+import threading
+import time
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Message
+from mcap.stream_reader import breakup_chunk
+from mcap.writer import CompressionType, Writer
+
+log = logging.getLogger(__name__)
+
+_NUM = {"type": "number"}
+_VEC3 = {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}
+_QUAT = {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4, "description": "[w, x, y, z]"}
+
+
+def _obj(title: str, description: str, properties: Mapping[str, Any] | None = None) -> dict:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": dict(properties or {}),
+        "additionalProperties": True,
+    }
+
+
+_POSE_PROPS = {"stamp_s": _NUM, "position_m": _VEC3, "q": _QUAT, "age_s": _NUM}
+
+#: JSON schema per known topic. Properties list what producers are expected to send; extra
+#: fields are allowed, so adding a field never breaks a reader.
+TOPIC_SCHEMAS: dict[str, dict] = {
+    "/mocap/self": _obj("flightd.MocapSelf", "Own mocap pose, ENU/FLU.", _POSE_PROPS),
+    "/mocap/target": _obj("flightd.MocapTarget", "Ground target mocap pose, ENU.", _POSE_PROPS),
+    "/peers": _obj(
+        "flightd.Peers",
+        "Latest known state of other vehicles, keyed by vehicle id.",
+        {"peers": {"type": "object"}},
+    ),
+    "/planner": _obj(
+        "flightd.Planner",
+        "Distributed PSO planner output (horizontal displacement h_m, cost, iterations).",
+        {"h_m": {"type": "array", "items": _NUM}, "cost": _NUM, "iterations": {"type": "integer"}},
+    ),
+    "/setpoint": _obj(
+        "flightd.Setpoint",
+        "Attitude setpoint sent to the autopilot (NED Euler degrees, thrust 0..1) and its source.",
+        {"roll_deg": _NUM, "pitch_deg": _NUM, "yaw_deg": _NUM, "thrust_norm": _NUM, "reference_m": _VEC3},
+    ),
+    "/state": _obj("flightd.VehicleState", "This vehicle's published VehicleState (flightd.io.wire)."),
+    "/timing": _obj(
+        "flightd.Timing", "Control-loop timing, seconds.", {"loop_dt_s": _NUM, "compute_s": _NUM}
+    ),
+    "/events": _obj(
+        "flightd.Event",
+        "Discrete events: mission state changes, errors, commands.",
+        {"event": {"type": "string"}, "detail": {"type": "string"}},
+    ),
+}
+TOPICS = tuple(TOPIC_SCHEMAS)
+_GENERIC_SCHEMA = _obj("flightd.Generic", "Unlisted topic.")
+
+_STOP = object()
+
+
+def _default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, set | frozenset | tuple):
+        return list(o)
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def _finite(o: Any) -> Any:
+    """``o`` with every non-finite float replaced by None (slow path; only when needed)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, Mapping):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_finite(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _finite(o.tolist())
+    if isinstance(o, np.generic):
+        return _finite(o.item())
+    return o
+
+
+def encode_json(msg: Mapping[str, Any]) -> bytes:
+    """Compact JSON bytes of ``msg``: numpy → lists/numbers, NaN/inf → null. Raises TypeError."""
+    try:
+        text = json.dumps(msg, separators=(",", ":"), default=_default, allow_nan=False)
+    except ValueError:  # a non-finite float somewhere
+        text = json.dumps(_finite(msg), separators=(",", ":"), default=_default, allow_nan=False)
+    return text.encode("utf-8")
+
+
+class FlightLog:
+    """Non-blocking MCAP flight log.
+
+    ``log(topic, t_ns, msg)`` encodes ``msg`` and enqueues it (never waits for I/O; returns False
+    and counts a drop when the queue of ``queue_size`` messages is full or ``msg`` cannot be
+    encoded). A daemon thread writes, closing a chunk and fsyncing at least every
+    ``flush_period_s``. :meth:`close` drains the queue, writes the index and a ``flightlog``
+    metadata record with the counters, and fsyncs.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        queue_size: int = 20_000,
+        flush_period_s: float = 0.5,
+        chunk_size: int = 64 * 1024,
+        compression: CompressionType = CompressionType.ZSTD,
+        metadata: Mapping[str, str] | None = None,
+    ):
+        self.path = Path(path)
+        self.flush_period_s = float(flush_period_s)
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self._lock = threading.Lock()
+        self.dropped = 0
+        self.dropped_by_topic: dict[str, int] = {}
+        self.encode_errors = 0
+        self.written = 0
+        self.flushes = 0
+        self.write_error: BaseException | None = None
+        self._closed = False
+        self._file: BinaryIO = open(self.path, "xb")  # closed by the writer thread; never overwrite a flight
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
+        self._writer.start(profile="", library="flightd")
+        if metadata:
+            self._writer.add_metadata("flight", {str(k): str(v) for k, v in metadata.items()})
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        for topic in TOPICS:
+            self._channel(topic)
+        self._writer.flush()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._thread = threading.Thread(target=self._run, name=f"flightlog:{self.path.name}", daemon=True)
+        self._thread.start()
+
+    # --- caller's thread -------------------------------------------------------------------
+
+    def log(self, topic: str, t_ns: int, msg: Mapping[str, Any]) -> bool:
+        """Queue ``msg`` for ``topic`` at log time ``t_ns`` (int ns). Never blocks, never raises."""
+        if self._closed:
+            return False
+        try:
+            data = encode_json(msg)
+            if not isinstance(topic, str) or not topic.startswith("/"):
+                raise TypeError(f"topic must be a string starting with '/', got {topic!r}")
+            t = int(t_ns)
+            if not 0 <= t < 2**64:
+                raise ValueError(f"t_ns {t_ns!r} outside the MCAP uint64 range")
+            item = (topic, t, data)
+        except (TypeError, ValueError, OverflowError) as e:
+            with self._lock:
+                self.encode_errors += 1
+                first = self.encode_errors == 1
+            if first:
+                log.warning(
+                    "flight log: cannot encode a %s message (further errors not logged): %s", topic, e
+                )
+            return False
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            with self._lock:
+                self.dropped += 1
+                self.dropped_by_topic[topic] = self.dropped_by_topic.get(topic, 0) + 1
+            return False
+        return True
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Write what is queued, finish the file (summary + index), fsync and close. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        deadline = time.monotonic() + timeout_s
+        while True:  # the queue may be full: wait for room for the stop marker
+            try:
+                self._queue.put(_STOP, timeout=0.1)
+                break
+            except queue.Full:
+                if time.monotonic() > deadline or not self._thread.is_alive():
+                    break
+        self._thread.join(max(0.0, deadline - time.monotonic()))
+        if self._thread.is_alive():
+            log.error("flight log writer did not finish within %.1f s; %s has no index", timeout_s, self.path)
+
+    def __enter__(self) -> FlightLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- writer thread ---------------------------------------------------------------------
+
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            schema = TOPIC_SCHEMAS.get(topic, _GENERIC_SCHEMA)
+            sid = self._writer.register_schema(
+                name=schema["title"] if topic in TOPIC_SCHEMAS else f"flightd.Generic{topic}",
+                encoding="jsonschema",
+                data=json.dumps(schema).encode(),
+            )
+            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._channels[topic] = cid
+            self._seq[topic] = 0
+        return cid
+
+    def _sync(self) -> None:
+        self._writer.flush()  # closes the open chunk and writes it out
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self.flushes += 1
+
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self.flush_period_s
+        dirty = False
+        try:
+            while True:
+                timeout = max(0.0, next_flush - time.monotonic())
+                try:
+                    item = self._queue.get(timeout=timeout)
+                except queue.Empty:
+                    item = None
+                if item is _STOP:
+                    break
+                if item is not None:
+                    topic, t_ns, data = item
+                    cid = self._channel(topic)
+                    seq = self._seq[topic]
+                    self._seq[topic] = seq + 1
+                    self._writer.add_message(
+                        channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq
+                    )
+                    self.written += 1
+                    dirty = True
+                if time.monotonic() >= next_flush:
+                    if dirty:
+                        self._sync()
+                        dirty = False
+                    next_flush = time.monotonic() + self.flush_period_s
+            # drain anything queued after the stop marker raced in (log() after close is refused)
+            while True:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not _STOP:
+                    topic, t_ns, data = item
+                    self._writer.add_message(
+                        channel_id=self._channel(topic), log_time=t_ns, data=data, publish_time=t_ns,
+                        sequence=self._seq[topic],
+                    )
+                    self._seq[topic] += 1
+                    self.written += 1
+            with self._lock:
+                counters = {
+                    "written": str(self.written),
+                    "dropped": str(self.dropped),
+                    "encode_errors": str(self.encode_errors),
+                }
+            self._writer.add_metadata("flightlog", counters)
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except BaseException as e:  # disk full, I/O error: keep the daemon flying, say why
+            self.write_error = e
+            self._closed = True
+            log.error("flight log %s: writer stopped: %s", self.path, e)
+        finally:
+            try:
+                self._file.close()
+            except OSError:
+                pass
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_MAX_RECORD_BYTES = 256 * 2**20
+
+
+def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict]]:
+    """Yield ``(topic, log_time_ns, message_dict)`` in file order, from finished or cut files.
+
+    Reads the records sequentially (no summary or index needed). Each record's length is checked
+    against the file size before it is parsed, so a record cut by a crash (or anything
+    unparseable after it) ends the iteration quietly: what is yielded is always a clean prefix of
+    what was written. An empty file (or a partial magic) yields nothing. Raises
+    :class:`mcap.exceptions.McapError` if the file does not start with the MCAP magic.
+    """
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        magic = f.read(len(MCAP_MAGIC))
+        if magic != MCAP_MAGIC:
+            if MCAP_MAGIC.startswith(magic):
+                return  # cut before the header was complete
+            raise McapError(f"{path}: not an MCAP file (starts with {magic!r})")
+        channels: dict[int, Channel] = {}
+        offset = len(MCAP_MAGIC)
+        while offset + 9 <= size:
+            head = f.read(9)
+            if len(head) < 9:
+                return
+            opcode, length = _RECORD_HEAD.unpack(head)
+            if length > _MAX_RECORD_BYTES or offset + 9 + length > size:
+                return  # cut mid-record (or a corrupt length): stop at the last whole record
+            body = f.read(length)
+            if len(body) < length:
+                return
+            offset += 9 + length
+            try:
+                records = _parse_record(opcode, body)
+            except Exception as e:  # corrupt record: everything before it is still good
+                log.warning("%s: unreadable record (opcode %d) at offset %d: %s; stopping",
+                            path, opcode, offset - 9 - length, e)
+                return
+            for rec in records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        continue
+                    try:
+                        msg = json.loads(rec.data)
+                    except ValueError:
+                        log.warning(
+                            "%s: message on %s at %d is not JSON; skipped", path, ch.topic, rec.log_time
+                        )
+                        continue
+                    yield ch.topic, rec.log_time, msg
+            if opcode == Opcode.FOOTER:
+                return
+
+
+_RECORD_HEAD = struct.Struct("<BQ")
+
+
+def _parse_record(opcode: int, body: bytes) -> list[Any]:
+    stream = ReadDataStream(io.BytesIO(body))
+    if opcode == Opcode.CHANNEL:
+        return [Channel.read(stream)]
+    if opcode == Opcode.MESSAGE:
+        return [Message.read(stream, len(body))]
+    if opcode == Opcode.CHUNK:
+        out: list[Any] = []
+        for rec in breakup_chunk(Chunk.read(stream), validate_crc=True):
+            out.append(rec)
+        return out
+    return []  # header, schema, indexes, statistics, metadata: not needed for the messages
