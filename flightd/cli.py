@@ -1,0 +1,152 @@
+"""``flightd``: the command line.
+
+- ``flightd run --config VEHICLE.yaml``: fly one vehicle (the systemd service's command).
+- ``flightd check FILE...``: validate configs without flying; exit 2 listing every problem as
+  ``FILE: KEY.PATH: reason``, exit 0 when all are valid.
+- ``flightd ctl COMMAND (--vehicle ID | --all) --connect ENDPOINT``: send start / land / hold /
+  abort to one vehicle or the whole fleet over Zenoh.
+- ``flightd sim ...``: scenarios (implemented in :mod:`flightd.scenario.runner`).
+
+Exit status: 0 success, 1 runtime failure (e.g. nobody received a command), 2 invalid input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from flightd import __version__
+
+EXIT_OK = 0
+EXIT_FAIL = 1
+EXIT_INVALID = 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="flightd", description="Onboard flight-control daemon for target surrounding."
+    )
+    p.add_argument("--version", action="version", version=f"flightd {__version__}")
+    sub = p.add_subparsers(dest="cmd", metavar="COMMAND")
+
+    run = sub.add_parser("run", help="fly one vehicle with a vehicle config")
+    run.add_argument("--config", required=True, metavar="VEHICLE.yaml")
+
+    chk = sub.add_parser("check", help="validate config files without flying (exit 2 on any problem)")
+    chk.add_argument("files", nargs="+", metavar="FILE")
+
+    ctl = sub.add_parser("ctl", help="send a command to one vehicle or all over Zenoh")
+    ctl.add_argument("command", choices=["start", "land", "hold", "abort"])
+    who = ctl.add_mutually_exclusive_group(required=True)
+    who.add_argument("--vehicle", type=int, metavar="ID", help="vehicle id (MAVLink system id)")
+    who.add_argument("--all", action="store_true", help="every vehicle of the fleet")
+    ctl.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    ctl.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    ctl.add_argument("--mode", default="peer", choices=["peer", "client"])
+    ctl.add_argument("--zenoh-config", metavar="FILE.json5", help="Zenoh JSON5 config file")
+    ctl.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a receiver (default 5)")
+    ctl.add_argument("--sender", default="flightd-ctl")
+
+    sim = sub.add_parser("sim", help="run a simulated scenario (see flightd sim --help)", add_help=False)
+    sim.add_argument("rest", nargs=argparse.REMAINDER)
+    return p
+
+
+def cmd_check(files: list[str]) -> int:
+    from flightd.config import check_files, format_problem
+
+    configs, problems = check_files(files)
+    for prob in problems:
+        print(format_problem(prob), file=sys.stderr)
+    if problems:
+        print(f"{len(problems)} problem(s) in {len(files)} file(s)", file=sys.stderr)
+        return EXIT_INVALID
+    for cfg in configs:
+        print(f"{cfg.path}: OK (vehicle {cfg.vehicle_id}, slot {cfg.formation.slot}/{cfg.formation.slots})")
+    return EXIT_OK
+
+
+def cmd_run(path: str) -> int:
+    from flightd.config import format_problem, validate
+
+    cfg, problems = validate(path)
+    if problems:
+        for prob in problems:
+            print(format_problem(prob), file=sys.stderr)
+        print(f"refusing to start: {len(problems)} problem(s) in {path}", file=sys.stderr)
+        return EXIT_INVALID
+    from flightd.vehicle.daemon import run_daemon
+
+    return run_daemon(cfg)
+
+
+def cmd_ctl(args) -> int:
+    from flightd.io import wire
+    from flightd.io.bus import Bus, zenoh_config
+
+    if args.vehicle is not None and not 1 <= args.vehicle <= 255:
+        print(f"--vehicle must be 1..255 (got {args.vehicle})", file=sys.stderr)
+        return EXIT_INVALID
+    if not (args.connect or args.listen or args.zenoh_config):
+        print("give --connect ENDPOINT (or --listen / --zenoh-config) to reach the fleet", file=sys.stderr)
+        return EXIT_INVALID
+    try:
+        cfg = zenoh_config(args.mode, args.listen, args.connect, False, args.zenoh_config)
+    except Exception as exc:
+        print(f"bad Zenoh settings: {exc}", file=sys.stderr)
+        return EXIT_INVALID
+    key = wire.command_key(wire.ALL_VEHICLES if args.all else args.vehicle)
+    # Time-based so that a later ctl invocation never reuses a seq the daemon has seen.
+    seq = time.time_ns() // 1000
+    payload = wire.encode_command(wire.Command(args.command, seq, time.time(), args.sender))
+    try:
+        bus = Bus.open(cfg)
+    except Exception as exc:
+        print(f"cannot open a Zenoh session: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    try:
+        pub = bus.session.declare_publisher(key)
+        deadline = time.monotonic() + args.timeout
+        while time.monotonic() < deadline and not pub.matching_status.matching:
+            time.sleep(0.02)
+        if not pub.matching_status.matching:
+            print(f"no receiver on {key} within {args.timeout:g} s", file=sys.stderr)
+            return EXIT_FAIL
+        # Matching is seen before every route is up; repeat the same seq (the daemon drops repeats).
+        for _ in range(3):
+            pub.put(payload)
+            time.sleep(0.05)
+        print(f"sent {args.command} to {key} (seq {seq})")
+        pub.undeclare()
+        return EXIT_OK
+    finally:
+        bus.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "sim":
+        from flightd.scenario.runner import main as sim_main
+
+        return sim_main(argv[1:])
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.cmd == "run":
+        return cmd_run(args.config)
+    if args.cmd == "check":
+        return cmd_check(args.files)
+    if args.cmd == "ctl":
+        return cmd_ctl(args)
+    parser.print_help()
+    return EXIT_INVALID
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,990 @@
+"""``flightd run``: one vehicle's daemon. Zenoh in, planner and bounded control, MAVSDK out.
+
+Three threads, each with one job:
+
+- **event loop** (main thread, asyncio): the mission supervisor, Zenoh callbacks (target mocap,
+  peer states and liveliness, commands), the planner (at ``planner.rate_hz``), the state
+  publisher (``state.publish_rate_hz``), systemd notifications and slow MAVSDK commands.
+- **control thread** (``flightd-control``): a fixed-rate loop on absolute deadlines. Each tick it
+  takes the newest mocap sample of self straight from the Zenoh subscription (no hop through
+  the event loop), updates the track and its velocity filter, forwards the pose to the
+  autopilot at ``mocap.forward_rate_hz``, checks the safety rules and, while the mission
+  commands, computes and sends one attitude + thrust setpoint through the *synchronous* MAVSDK
+  call. It beats the loop watchdog and sends systemd's WATCHDOG=1.
+- **safety thread** (``flightd-safety``): watches the control loop's heartbeat and carries out
+  failsafes with blocking MAVSDK calls, so a failsafe still happens when the control thread or
+  the event loop is stuck.
+
+Stopping commanding is always done by clearing :attr:`Daemon.commanding` under
+:attr:`Daemon.send_lock` first; every setpoint is sent under the same lock after checking it,
+so once a failsafe or a pilot takeover has cleared it no setpoint of ours leaves again.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from flightd.config import VehicleConfig, make_planner_params
+from flightd.errors import DecodeError
+from flightd.io import wire
+from flightd.io.autopilot import AutopilotError, AutopilotLink
+from flightd.io.cdr import decode_pose_stamped
+from flightd.vehicle import control_step as cs
+from flightd.vehicle import mission as ms
+from flightd.vehicle.control_step import ControlStep, Plan, yaw_of
+from flightd.vehicle.safety import LoopWatchdog, evaluate, setpoint_is_sane
+from flightd.vehicle.state import MocapTrack, PeerTable, formation_slot
+
+log = logging.getLogger("flightd.daemon")
+
+DEBUG_KEY_FMT = "flightd/{vid}/debug"
+
+
+def debug_key(vehicle_id: int) -> str:
+    """Test hook key: JSON ``{"command": "debug_stall", "seconds": S}``, honoured only with
+    ``debug.allow_stall: true``."""
+    return DEBUG_KEY_FMT.format(vid=int(vehicle_id))
+
+
+class Timing:
+    """Rolling control-loop timing: tick period and mocap-arrival-to-setpoint latency (s)."""
+
+    def __init__(self, n: int = 6000):
+        self.periods_s: deque[float] = deque(maxlen=n)
+        self.latencies_s: deque[float] = deque(maxlen=n)
+        self.compute_s: deque[float] = deque(maxlen=n)
+        self.overruns = 0
+
+    @staticmethod
+    def _pct(vals, q) -> float:
+        if not vals:
+            return math.nan
+        return float(np.percentile(np.fromiter(vals, float), q))
+
+    def summary(self, period_s: float) -> dict:
+        jit = [abs(p - period_s) for p in self.periods_s]
+        return {
+            "ticks": len(self.periods_s),
+            "period_mean_ms": 1e3 * (float(np.mean(self.periods_s)) if self.periods_s else math.nan),
+            "jitter_p50_ms": 1e3 * self._pct(jit, 50),
+            "jitter_p99_ms": 1e3 * self._pct(jit, 99),
+            "jitter_max_ms": 1e3 * (max(jit) if jit else math.nan),
+            "latency_p50_ms": 1e3 * self._pct(self.latencies_s, 50),
+            "latency_p99_ms": 1e3 * self._pct(self.latencies_s, 99),
+            "compute_p99_ms": 1e3 * self._pct(self.compute_s, 99),
+            "overruns": self.overruns,
+        }
+
+
+class Daemon:
+    """One vehicle. ``run()`` returns the process exit status."""
+
+    def __init__(self, cfg: VehicleConfig, notifier=None, flight_log_factory=None):
+        self.cfg = cfg
+        self.vid = cfg.vehicle_id
+        self.notifier = notifier
+        self._flight_log_factory = flight_log_factory
+        self.flight_log = None
+        self.mission = ms.Mission(self.vid)
+        self.mission.hooks.append(self._on_transition)
+        self.link = AutopilotLink(cfg.mavlink_url, self.vid, cfg.autopilot, cfg.ardupilot.guided_mode)
+        self.control = ControlStep(cfg)
+        self.self_track = MocapTrack(cfg.control.velocity_filter_tau_s)
+        self.target_track = MocapTrack(cfg.control.velocity_filter_tau_s)
+        self.peers = PeerTable(cfg.peers, cfg.safety.peer_timeout_s, cfg.safety.peer_forget_s)
+        self.watchdog = LoopWatchdog(cfg.safety.loop_budget_s)
+        self.timing = Timing()
+        self.drops: dict[str, int] = {}
+        self.last_error = ""
+        self.plan: Plan | None = None
+        self.last_setpoint: cs.Setpoint | None = None
+        self.commanding = False
+        self.send_lock = threading.Lock()
+        self.stop_event = threading.Event()
+        self.failsafe_queue: queue.Queue = queue.Queue()
+        self.failsafe_reason = ""
+        self.failsafe_tripped = False
+        self.target_lost = False
+        self.start_requested = False
+        self.autostart_pending = cfg.mission.autostart
+        self.pending_command: str | None = None
+        self.shutdown_requested = False
+        self.stall_request_s = 0.0
+        self.exit_code = 0
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.bus = None
+        self._self_sub = None
+        self._connected = False
+        self._phase_request: tuple | None = None
+        self._last_forward_s = -math.inf
+        self._seen_cmds: deque = deque(maxlen=256)
+        self._planner = None
+        self._ground_z_m = 0.0
+        self._shutdown_s = math.inf
+
+    # ------------------------------------------------------------------------------------------
+    # bookkeeping
+
+    def drop(self, source: str, why: str) -> None:
+        """Count one bad payload from ``source`` (a key or a name); log the first few."""
+        n = self.drops.get(source, 0) + 1
+        self.drops[source] = n
+        if n <= 3 or n % 100 == 0:
+            log.warning("vehicle %d dropped payload #%d from %s: %s", self.vid, n, source, why)
+
+    def error(self, text: str) -> None:
+        self.last_error = text
+        log.warning("vehicle %d: %s", self.vid, text)
+        self._flog("/events", {"event": "error", "text": text})
+
+    def _flog(self, topic: str, rec: dict) -> None:
+        fl = self.flight_log
+        if fl is not None:
+            try:
+                fl.log(topic, time.time_ns(), rec)
+            except Exception as exc:  # the flight log must never take the vehicle down
+                self.flight_log = None
+                log.error("flight log disabled after an error: %s", exc)
+
+    def _on_transition(self, tr: ms.Transition) -> None:
+        self._flog("/events", {"event": "transition", "from": tr.old, "to": tr.new, "reason": tr.reason})
+        if self.notifier is not None:
+            self.notifier.status(f"vehicle {self.vid}: {tr.new}" + (f" ({tr.reason})" if tr.reason else ""))
+
+    def _to(self, state: str, reason: str = "") -> bool:
+        if self.mission.state == state:
+            return True
+        if not self.mission.can(state):
+            log.debug("ignored %s -> %s (%s)", self.mission.state, state, reason)
+            return False
+        self.mission.to(state, reason)
+        return True
+
+    # ------------------------------------------------------------------------------------------
+    # commanding on/off, failsafe (any thread)
+
+    def set_phase(self, phase: str, ground_z_m: float | None = None) -> None:
+        """Ask the control thread to enter ``phase`` at its next tick (from its own fresh state)."""
+        self._phase_request = (phase, ground_z_m)
+
+    def start_commanding(self) -> None:
+        with self.send_lock:
+            if not self.failsafe_tripped:
+                self.commanding = True
+
+    def stop_commanding(self) -> None:
+        with self.send_lock:
+            self.commanding = False
+
+    def trip_failsafe(self, reason: str, action: str | None = None) -> None:
+        """Stop sending at once and have the safety thread hand the vehicle to the autopilot."""
+        with self.send_lock:
+            if self.failsafe_tripped:
+                return
+            self.failsafe_tripped = True
+            self.commanding = False
+        action = action or self.cfg.safety.failsafe
+        self.failsafe_reason = reason
+        self.last_error = f"failsafe: {reason}"
+        log.error("vehicle %d FAILSAFE (%s): %s", self.vid, action, reason)
+        self.failsafe_queue.put((reason, action, time.monotonic()))
+        if self.loop is not None:
+            try:
+                self.loop.call_soon_threadsafe(self._enter_failsafe_state, reason)
+            except RuntimeError:
+                pass
+
+    def _enter_failsafe_state(self, reason: str) -> None:
+        self._to(ms.FAILSAFE, reason)
+        self._flog("/events", {"event": "failsafe", "reason": reason})
+
+    def go_passive(self, reason: str) -> None:
+        """Someone else flies: stop sending, send no mode command (do not fight for control)."""
+        self.stop_commanding()
+        self.error(f"passive: {reason}")
+        self._to(ms.PASSIVE, reason)
+
+    # ------------------------------------------------------------------------------------------
+    # control thread
+
+    def _control_thread(self) -> None:
+        period = 1.0 / self.cfg.control.rate_hz
+        next_t = time.monotonic()
+        last_tick = None
+        notify_every = None
+        if self.notifier is not None and self.notifier.watchdog_period_s:
+            notify_every = self.notifier.watchdog_period_s
+        last_notify = 0.0
+        while not self.stop_event.is_set():
+            next_t += period
+            now = time.monotonic()
+            if now > next_t:
+                # Missed whole periods (a stall): restart the schedule instead of bursting.
+                self.timing.overruns += 1
+                next_t = now + period
+            else:
+                time.sleep(next_t - now)
+            t0 = time.monotonic()
+            if last_tick is not None:
+                self.timing.periods_s.append(t0 - last_tick)
+            last_tick = t0
+            self.watchdog.beat(t0)
+            if notify_every is not None and t0 - last_notify >= notify_every:
+                self.notifier.watchdog()
+                last_notify = t0
+            try:
+                self._tick(t0)
+            except Exception as exc:  # a bug in one tick must become a failsafe, never a silent death
+                log.exception("control tick failed")
+                if self.commanding:
+                    self.trip_failsafe(f"control tick raised {type(exc).__name__}: {exc}")
+            self.timing.compute_s.append(time.monotonic() - t0)
+            if self.stall_request_s > 0:
+                s, self.stall_request_s = self.stall_request_s, 0.0
+                log.warning("vehicle %d: debug_stall: control loop sleeping %.2f s on purpose", self.vid, s)
+                time.sleep(s)
+
+    def _poll_self_mocap(self, now: float) -> float | None:
+        """Take the newest self sample; returns its arrival time when it was new."""
+        sub = self._self_sub
+        if sub is None:
+            return None
+        item = sub.take(self.cfg.mocap_self_key)
+        if item is None:
+            return None
+        key, payload, recv_s = item
+        try:
+            pose = decode_pose_stamped(payload)
+        except DecodeError as exc:
+            self.drop(key, str(exc))
+            return None
+        except Exception as exc:  # anything else a hostile payload provokes
+            self.drop(key, f"{type(exc).__name__}: {exc}")
+            return None
+        if not self.self_track.update(pose.stamp_s, pose.position_m, pose.q, recv_s):
+            return None
+        return recv_s
+
+    def _tick(self, now: float) -> None:
+        c = self.cfg
+        recv = self._poll_self_mocap(now)
+        tr = self.self_track
+        if recv is not None and self._connected and c.mocap_forward:
+            if now - self._last_forward_s >= 1.0 / c.mocap_forward_rate_hz - 0.002:
+                try:
+                    self.link.forward_mocap(tr.stamp_s, tr.position_m, tr.q)
+                    self._last_forward_s = now
+                except Exception as exc:
+                    self.drop("mocap_forward", str(exc))
+        req = self._phase_request
+        if req is not None and tr.position_m is not None:
+            self._phase_request = None
+            phase, ground_z = req
+            self.control.begin(phase, now, tr.position_m, yaw_of(tr.q), ground_z)
+        if not self.commanding:
+            return
+        if tr.position_m is None:
+            self.trip_failsafe("no mocap of self while commanding")
+            return
+        tgt = self.target_track
+        target_age = tgt.age_s(now)
+        verdict = evaluate(
+            self_age_s=tr.age_s(now),
+            target_age_s=target_age,
+            position_m=tr.position_m,
+            mocap_timeout_s=c.safety.mocap_timeout_s,
+            target_timeout_s=c.safety.target_timeout_s,
+            fence=self.control.fence,
+        )
+        if verdict.failsafe:
+            self.trip_failsafe(verdict.failsafe)
+            return
+        self.target_lost = verdict.target_lost
+        sp = self.control.step(
+            now, tr.position_m, tr.velocity_m_s, tr.q, tgt.position_m, not verdict.target_lost, self.plan
+        )
+        bad = setpoint_is_sane(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm, c.safety.max_tilt_deg)
+        if bad:
+            self.trip_failsafe(f"refused to send setpoint: {bad}")
+            return
+        with self.send_lock:
+            if not self.commanding:
+                return
+            try:
+                self.link.send_attitude(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm)
+            except Exception as exc:
+                self.link.setpoint_errors += 1
+                if self.link.setpoint_errors <= 3:
+                    log.warning("setpoint not sent: %s", exc)
+                return
+        t_sent = time.monotonic()
+        if recv is not None:
+            self.timing.latencies_s.append(t_sent - recv)
+        self.last_setpoint = sp
+        self._flog(
+            "/setpoint",
+            {
+                "roll_deg": sp.roll_deg,
+                "pitch_deg": sp.pitch_deg,
+                "yaw_deg": sp.yaw_deg,
+                "thrust_norm": sp.thrust_norm,
+                "reference_m": sp.reference_m.tolist(),
+                "velocity_ref_m_s": sp.velocity_ref_m_s.tolist(),
+                "yaw_ref_rad": sp.yaw_ref_rad,
+                "force_n": sp.force_n.tolist(),
+                "phase": self.control.phase,
+                "note": sp.note,
+            },
+        )
+
+    # ------------------------------------------------------------------------------------------
+    # safety thread
+
+    def _safety_thread(self) -> None:
+        while not self.stop_event.is_set():
+            now = time.monotonic()
+            if self.commanding and self.watchdog.stalled(now):
+                gap = self.watchdog.gap_s(now)
+                self.trip_failsafe(
+                    f"control loop stalled: no tick for {gap:.3f} s "
+                    f"(budget {self.cfg.safety.loop_budget_s:g} s)"
+                )
+            try:
+                reason, action, t_trip = self.failsafe_queue.get(timeout=0.005)
+            except queue.Empty:
+                continue
+            done = self.link.failsafe_sync(action) if self._connected else "not connected"
+            dt = time.monotonic() - t_trip
+            log.error("vehicle %d failsafe carried out in %.3f s: %s", self.vid, dt, done)
+            self._flog(
+                "/events",
+                {"event": "failsafe_done", "reason": reason, "action": action, "done": done, "latency_s": dt},
+            )
+
+    # ------------------------------------------------------------------------------------------
+    # Zenoh inputs (event loop)
+
+    def _on_target(self, key: str, payload: bytes, recv_s: float) -> None:
+        try:
+            pose = decode_pose_stamped(payload)
+        except Exception as exc:
+            self.drop(key, str(exc))
+            return
+        if self.target_track.update(pose.stamp_s, pose.position_m, pose.q, recv_s):
+            self._flog("/mocap/target", {"stamp_s": pose.stamp_s, "position_m": pose.position_m.tolist()})
+
+    def _on_peer_state(self, key: str, payload: bytes, recv_s: float) -> None:
+        try:
+            vid = wire.vehicle_id_from_key(key)
+            st = wire.decode_state(payload)
+        except Exception as exc:
+            self.drop(key, str(exc))
+            return
+        if vid == self.vid:
+            return
+        if st.vehicle_id != vid:
+            self.drop(key, f"state of vehicle {st.vehicle_id} published on the key of vehicle {vid}")
+            return
+        if self.peers.update_state(vid, st.position_m, st.in_air, st.mission_state, recv_s):
+            self._flog(
+                "/peers",
+                {
+                    "vehicle_id": vid,
+                    "position_m": st.position_m.tolist(),
+                    "in_air": st.in_air,
+                    "mission_state": st.mission_state,
+                },
+            )
+
+    def _on_peer_alive(self, key: str, alive: bool) -> None:
+        try:
+            vid = wire.vehicle_id_from_key(key)
+        except DecodeError as exc:
+            self.drop(key, str(exc))
+            return
+        if vid != self.vid and self.peers.set_alive(vid, alive, time.monotonic()):
+            log.info("vehicle %d: peer %d liveliness %s", self.vid, vid, "up" if alive else "gone")
+            self._flog("/peers", {"vehicle_id": vid, "alive": alive})
+
+    def _on_command(self, key: str, payload: bytes, recv_s: float) -> None:
+        try:
+            cmd = wire.decode_command(payload)
+        except Exception as exc:
+            self.drop(key, str(exc))
+            return
+        ident = (cmd.sender, cmd.seq, cmd.command)
+        if ident in self._seen_cmds:
+            return  # a repeat of one we have (ctl sends each command a few times)
+        self._seen_cmds.append(ident)
+        log.info("vehicle %d: command %s from %s (seq %d)", self.vid, cmd.command, cmd.sender, cmd.seq)
+        self._flog(
+            "/events", {"event": "command", "command": cmd.command, "sender": cmd.sender, "seq": cmd.seq}
+        )
+        self.handle_command(cmd.command)
+
+    def _on_debug(self, key: str, payload: bytes, recv_s: float) -> None:
+        try:
+            obj = json.loads(bytes(payload).decode("utf-8"))
+            if not isinstance(obj, dict) or obj.get("command") != "debug_stall":
+                raise ValueError('expected {"command": "debug_stall", "seconds": S}')
+            secs = obj.get("seconds")
+            if isinstance(secs, bool) or not isinstance(secs, int | float) or not 0 < secs <= 10:
+                raise ValueError(f"seconds must be a number in (0, 10], got {secs!r}")
+        except Exception as exc:
+            self.drop(key, str(exc))
+            return
+        if not self.cfg.allow_stall:
+            self.drop(key, "debug_stall refused: debug.allow_stall is false")
+            return
+        self.stall_request_s = float(secs)
+
+    def handle_command(self, command: str) -> None:
+        st = self.mission.state
+        if command == "start":
+            if st in (ms.READY, ms.PREFLIGHT, ms.LANDED):
+                self.start_requested = True
+            elif st == ms.HOLD:
+                self.set_phase(cs.TRACK)
+                self._to(ms.TRACK, "start command")
+            else:
+                self.error(f"start ignored in state {st}")
+        elif command == "hold":
+            if st in (ms.TRACK, ms.TAKEOFF):
+                self.set_phase(cs.HOLD)
+                self._to(ms.HOLD, "hold command")
+            else:
+                self.error(f"hold ignored in state {st}")
+        elif command == "land":
+            self.start_requested = False
+            if st in (ms.TAKEOFF, ms.TRACK, ms.HOLD):
+                self.set_phase(cs.LAND)
+                self._to(ms.LAND, "land command")
+            elif st in (ms.WARMUP, ms.OFFBOARD, ms.ARM):
+                self.pending_command = "land"
+        elif command == "abort":
+            self.start_requested = False
+            if self.mission.state in ms.COMMANDING or st == ms.ARM:
+                self.trip_failsafe("abort command", action="land")
+            else:
+                self.error(f"abort in state {st}: nothing to abort")
+
+    # ------------------------------------------------------------------------------------------
+    # planner and state publisher (event loop)
+
+    async def _planner_task(self) -> None:
+        period = 1.0 / self.cfg.planner.rate_hz
+        loop = asyncio.get_running_loop()
+        from concurrent.futures import ThreadPoolExecutor
+
+        ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flightd-planner")
+        try:
+            while not self.stop_event.is_set():
+                t0 = time.monotonic()
+                for ev in self.peers.refresh(t0):
+                    self.error(ev)
+                if self.mission.state in (ms.TRACK, ms.TAKEOFF, ms.HOLD):
+                    try:
+                        await loop.run_in_executor(ex, self._plan_once, t0)
+                    except Exception as exc:
+                        self.error(f"planner failed: {type(exc).__name__}: {exc}")
+                await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))
+        finally:
+            ex.shutdown(wait=False)
+
+    def _plan_once(self, now: float) -> None:
+        tr, tgt = self.self_track, self.target_track
+        if tr.position_m is None or tgt.position_m is None:
+            return
+        if not tgt.fresh(now, self.cfg.safety.target_timeout_s):
+            return
+        active = self.peers.active(now)
+        avoided = self.peers.avoided(now)
+        peers_xyz = {v: p for v, p in active.items()}
+        obstacles = [p[:2] for p in avoided.values()]
+        t0 = time.perf_counter()
+        out = self._planner.plan(
+            tr.position_m, tgt.position_m, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt.velocity_m_s
+        )
+        dt = time.perf_counter() - t0
+        p_d = np.asarray(out.p_d_m, dtype=float)
+        v_d = np.asarray(out.v_d_m_s, dtype=float)
+        if not (np.all(np.isfinite(p_d)) and np.all(np.isfinite(v_d)) and math.isfinite(out.yaw_rad)):
+            self.error("planner produced a non-finite reference: ignored")
+            return
+        self.plan = Plan(p_d, v_d, float(out.yaw_rad), time.monotonic())
+        self._flog(
+            "/planner",
+            {
+                "p_d_m": p_d.tolist(),
+                "v_d_m_s": v_d.tolist(),
+                "yaw_rad": float(out.yaw_rad),
+                "cost": float(getattr(out, "cost", math.nan)),
+                "n": 1 + len(active),
+                "peers": sorted(active),
+                "avoided": sorted(avoided),
+                "plan_s": dt,
+            },
+        )
+
+    def state_message(self, now: float) -> wire.VehicleState:
+        tr = self.self_track
+        tel = self.link.telemetry
+        sp = self.last_setpoint if self.commanding else None
+        active = self.peers.active(now)
+        healthy = (
+            tr.fresh(now, self.cfg.safety.mocap_timeout_s) and self._connected and not self.failsafe_tripped
+        )
+        return wire.VehicleState(
+            vehicle_id=self.vid,
+            stamp_s=time.time(),
+            mission_state=self.mission.state,
+            position_m=tr.position_m if tr.position_m is not None else np.zeros(3),
+            velocity_m_s=tr.velocity_m_s,
+            q=tr.q if tr.q is not None else np.array([1.0, 0.0, 0.0, 0.0]),
+            reference_m=None if sp is None else sp.reference_m,
+            yaw_ref_rad=None if sp is None else sp.yaw_ref_rad,
+            flight_mode=tel.flight_mode,
+            armed=tel.armed,
+            in_air=tel.in_air,
+            healthy=bool(healthy),
+            last_error=self.last_error,
+            drops=dict(self.drops),
+            formation_slot=formation_slot(self.vid, active) if self.mission.state in ms.FLYING else None,
+        )
+
+    async def _publisher_task(self) -> None:
+        period = 1.0 / self.cfg.state_publish_rate_hz
+        pub = self.bus.publisher(wire.state_key(self.vid), realtime=True)
+        n = 0
+        while not self.stop_event.is_set():
+            t0 = time.monotonic()
+            try:
+                msg = self.state_message(t0)
+                pub.put(wire.encode_state(msg))
+                n += 1
+                if n % 5 == 0:
+                    self._flog(
+                        "/state",
+                        {
+                            "mission_state": msg.mission_state,
+                            "position_m": msg.position_m.tolist(),
+                            "velocity_m_s": msg.velocity_m_s.tolist(),
+                            "flight_mode": msg.flight_mode,
+                            "armed": msg.armed,
+                            "in_air": msg.in_air,
+                            "drops": msg.drops,
+                            "target_lost": self.target_lost,
+                            "peers": self.peers.summary(t0),
+                            "last_error": msg.last_error,
+                        },
+                    )
+                if n % int(self.cfg.state_publish_rate_hz) == 0:
+                    self._flog("/timing", self.timing.summary(1.0 / self.cfg.control.rate_hz))
+            except Exception as exc:
+                log.exception("state publish failed: %s", exc)
+            await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))
+
+    # ------------------------------------------------------------------------------------------
+    # supervisor (event loop)
+
+    async def _wait(self, pred, timeout_s: float, step_s: float = 0.02) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if pred():
+                return True
+            if self.stop_event.is_set():
+                return False
+            await asyncio.sleep(step_s)
+        return bool(pred())
+
+    async def _connect(self) -> bool:
+        while not self.shutdown_requested:
+            log.info("vehicle %d: connecting to %s", self.vid, self.cfg.mavlink_url)
+            try:
+                ok = await self.link.connect(self.cfg.connect_timeout_s)
+            except Exception as exc:
+                self.error(f"MAVSDK connection {self.cfg.mavlink_url} failed: {exc}")
+                return False
+            if ok:
+                break
+            self.error(
+                f"no autopilot on {self.cfg.mavlink_url} within {self.cfg.connect_timeout_s:g} s, retrying"
+            )
+            await self.link.close()
+            self.link = AutopilotLink(
+                self.cfg.mavlink_url, self.vid, self.cfg.autopilot, self.cfg.ardupilot.guided_mode
+            )
+        if self.shutdown_requested:
+            return False
+        # Let the first telemetry arrive before judging armed / in air.
+        tel = self.link.telemetry
+        await self._wait(lambda: tel.heartbeat_s is not None and tel.landed_state != "UNKNOWN", 5.0)
+        self._connected = True
+        if self.notifier is not None:
+            self.notifier.ready(f"vehicle {self.vid}: connected")
+        return True
+
+    async def _supervise(self) -> None:
+        c = self.cfg
+        tel = self.link.telemetry
+        if not await self._connect():
+            return
+        tel = self.link.telemetry
+        if tel.armed or tel.in_air:
+            self.autostart_pending = False
+            self._to(ms.PASSIVE, "vehicle already armed or in the air at start-up: not taking control")
+        else:
+            self._to(ms.WAIT_MOCAP, "autopilot connected")
+        offboard_seen_s = None
+        touchdown_s = None
+        last_disarm_s = -math.inf
+        while True:
+            await asyncio.sleep(0.02)
+            now = time.monotonic()
+            st = self.mission.state
+            self_fresh = self.self_track.fresh(now, c.safety.mocap_timeout_s)
+            target_fresh = self.target_track.fresh(now, c.safety.target_timeout_s)
+            if self.shutdown_requested:
+                if now - self._shutdown_s > c.mission.shutdown_timeout_s and not self.failsafe_tripped:
+                    self.trip_failsafe("shutdown: landing did not finish in time", action="land")
+                    await asyncio.sleep(0.5)
+                    self._to(ms.SHUTDOWN, "shutdown timeout")
+                    return
+                if st in (ms.TAKEOFF, ms.TRACK, ms.HOLD):
+                    self.set_phase(cs.LAND)
+                    self._to(ms.LAND, "shutdown requested")
+                    continue
+                if st in (ms.WARMUP, ms.OFFBOARD, ms.ARM):
+                    self.stop_commanding()
+                    await self._try(self.link.disarm(), "disarm")
+                    self._to(ms.SHUTDOWN, "shutdown on the ground")
+                    return
+                if st not in (ms.LAND, ms.DISARM):
+                    self._to(ms.SHUTDOWN, "shutdown")
+                    return
+            if st == ms.WAIT_MOCAP:
+                if self_fresh and target_fresh:
+                    self._to(ms.FORWARD_MOCAP, "fresh mocap of self and target")
+            elif st == ms.FORWARD_MOCAP:
+                if not self_fresh:
+                    self._to(ms.WAIT_MOCAP, "mocap of self lost")
+                elif self.link.mocap_forwarded >= 15 or not c.mocap_forward:
+                    self._to(ms.PREFLIGHT, f"{self.link.mocap_forwarded} poses forwarded to the autopilot")
+            elif st in (ms.PREFLIGHT, ms.LANDED):
+                problems = self._preflight_problems(now)
+                if not problems:
+                    self._to(ms.READY, "pre-flight checks passed") if st == ms.PREFLIGHT else self._to(
+                        ms.PREFLIGHT, "landed, checking again"
+                    )
+                elif self.mission.time_in_state_s() > 2.0 and self.last_error != "pre-flight: " + problems:
+                    self.error("pre-flight: " + problems)
+            elif st == ms.READY:
+                if not (self_fresh and target_fresh):
+                    self._to(ms.WAIT_MOCAP, "mocap lost while ready")
+                elif self.start_requested or self.autostart_pending:
+                    why = "start command" if self.start_requested else "autostart"
+                    self.start_requested = self.autostart_pending = False
+                    await self._arm_and_warm_up(why)
+            elif st == ms.WARMUP:
+                if self.pending_command == "land":
+                    self.pending_command = None
+                    await self._abort_on_ground("land command during warm-up")
+                elif (
+                    self.mission.time_in_state_s() >= c.mission.setpoint_warmup_s
+                    and self.link.setpoints_sent > 0
+                ):
+                    self._to(ms.OFFBOARD, f"{self.link.setpoints_sent} setpoints streamed")
+                    try:
+                        await self.link.start_offboard()
+                    except AutopilotError as exc:
+                        self.error(str(exc))
+                        await self._abort_on_ground("offboard refused")
+                        continue
+                    offboard_seen_s = None
+                elif not tel.armed and self.mission.time_in_state_s() > 1.0:
+                    self.stop_commanding()
+                    self._to(ms.DISARM, "disarmed during warm-up")
+            elif st == ms.OFFBOARD:
+                if tel.offboard(c.autopilot):
+                    offboard_seen_s = offboard_seen_s or now
+                    self.set_phase(cs.TAKEOFF, ground_z_m=self.ground_z_m)
+                    self._to(ms.TAKEOFF, f"autopilot in {tel.flight_mode}")
+                elif self.mission.time_in_state_s() > 5.0:
+                    self.error(f"autopilot did not enter offboard (mode {tel.flight_mode})")
+                    await self._abort_on_ground("offboard not confirmed")
+            elif st in ms.FLYING:
+                if not tel.offboard(c.autopilot):
+                    if not self.failsafe_tripped:
+                        self.go_passive(
+                            f"autopilot left offboard (now {tel.flight_mode}): not fighting for control"
+                        )
+                    continue
+                if not tel.armed and self.mission.time_in_state_s() > 1.0 and st != ms.LAND:
+                    self.go_passive("vehicle disarmed by someone else")
+                    continue
+                if st == ms.TAKEOFF:
+                    if self.mission.time_in_state_s() > (
+                        c.formation.altitude_m / c.control.takeoff_rate_m_s
+                    ) and self.control.takeoff_done(self.self_track.position_m):
+                        self.set_phase(cs.TRACK)
+                        self._to(ms.TRACK, f"reached z_d = {c.formation.altitude_m:g} m")
+                    elif (
+                        self.mission.time_in_state_s()
+                        > c.formation.altitude_m / c.control.takeoff_rate_m_s + 30
+                    ):
+                        self.error("take-off did not reach z_d in time: holding")
+                        self.set_phase(cs.HOLD)
+                        self._to(ms.HOLD, "take-off timeout")
+                elif st == ms.LAND:
+                    if self.control.touchdown:
+                        touchdown_s = touchdown_s or now
+                        if not tel.in_air or now - touchdown_s > 2.0:
+                            self._to(ms.DISARM, "touchdown")
+                            touchdown_s = None
+                            last_disarm_s = now
+                            await self._try(self.link.disarm(), "disarm")
+                    elif self.mission.time_in_state_s() > c.mission.land_timeout_s:
+                        self.trip_failsafe("landing did not finish in time", action="land")
+            elif st == ms.DISARM:
+                if not tel.armed:
+                    self.stop_commanding()
+                    self.set_phase(cs.IDLE)
+                    self._to(ms.LANDED, "disarmed")
+                    if self.shutdown_requested:
+                        self._to(ms.SHUTDOWN, "landed after shutdown request")
+                        return
+                elif now - last_disarm_s > 1.0:
+                    if self.mission.time_in_state_s() > c.mission.disarm_timeout_s:
+                        self.error("disarm not confirmed in time; still trying")
+                    last_disarm_s = now
+                    await self._try(self.link.disarm(), "disarm")
+            elif st in (ms.FAILSAFE, ms.PASSIVE):
+                if self.shutdown_requested:
+                    self._to(ms.SHUTDOWN, "shutdown")
+                    return
+                if not tel.armed and not tel.in_air and self.mission.time_in_state_s() > 2.0:
+                    with self.send_lock:
+                        self.failsafe_tripped = False
+                    self._to(ms.LANDED, "vehicle on the ground and disarmed")
+
+    @property
+    def ground_z_m(self) -> float:
+        return self._ground_z_m
+
+    def _preflight_problems(self, now: float) -> str:
+        c, tel = self.cfg, self.link.telemetry
+        out = []
+        if not self.self_track.fresh(now, c.safety.mocap_timeout_s):
+            out.append("mocap of self stale")
+        elif not self.control.fence.contains(self.self_track.position_m):
+            out.append(
+                "vehicle outside the geofence: " + self.control.fence.violation(self.self_track.position_m)
+            )
+        if not self.target_track.fresh(now, c.safety.target_timeout_s):
+            out.append("mocap of target stale")
+        if tel.heartbeat_s is None or now - tel.heartbeat_s > 3.5:
+            out.append("no autopilot heartbeat")
+        if tel.armed:
+            out.append("vehicle already armed")
+        if tel.in_air:
+            out.append("vehicle reports in air")
+        if not tel.armable:
+            out.append("autopilot not armable (pre-arm checks)")
+        return "; ".join(out)
+
+    async def _try(self, coro, what: str) -> bool:
+        try:
+            await coro
+            return True
+        except AutopilotError as exc:
+            self.error(f"{what}: {exc}")
+            return False
+
+    async def _arm_and_warm_up(self, why: str) -> None:
+        self._to(ms.ARM, why)
+        self._ground_z_m = float(self.self_track.position_m[2])
+        self.failsafe_tripped = False
+        self.set_phase(cs.IDLE, ground_z_m=self._ground_z_m)
+        for attempt in range(self.cfg.mission.arm_retries):
+            if await self._try(self.link.arm(), f"arm (attempt {attempt + 1})"):
+                break
+            await asyncio.sleep(0.5)
+        else:
+            self._to(ms.READY, "arming failed")
+            return
+        if not await self._wait(lambda: self.link.telemetry.armed, 3.0):
+            self.error("arm acknowledged but telemetry does not show armed")
+            self._to(ms.READY, "arming not confirmed")
+            return
+        self.start_commanding()
+        self._to(ms.WARMUP, "armed; streaming setpoints before offboard")
+
+    async def _abort_on_ground(self, why: str) -> None:
+        self.stop_commanding()
+        if self.link.offboard_active():
+            await self._try(self.link.stop_offboard(), "offboard stop")
+        self._to(ms.DISARM, why)
+        await self._try(self.link.disarm(), "disarm")
+
+    # ------------------------------------------------------------------------------------------
+    # main
+
+    def request_shutdown(self, signame: str) -> None:
+        if self.shutdown_requested:
+            log.warning("vehicle %d: second %s: exiting now", self.vid, signame)
+            self.stop_event.set()
+            return
+        airborne = self.mission.commanding or self.mission.state == ms.ARM
+        log.info(
+            "vehicle %d: %s received: shutting down (%s)",
+            self.vid,
+            signame,
+            "landing first" if airborne else "not commanding: exiting at once",
+        )
+        self.shutdown_requested = True
+        self._shutdown_s = time.monotonic()
+        if not airborne:
+            self.stop_event.set()
+        if self.notifier is not None:
+            self.notifier.stopping(f"vehicle {self.vid}: {signame}, state {self.mission.state}")
+
+    async def run(self) -> int:
+        from flightd.io.bus import Bus, zenoh_config
+
+        c = self.cfg
+        self.loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self.loop.add_signal_handler(sig, self.request_shutdown, signal.Signals(sig).name)
+        try:
+            sys.setswitchinterval(0.0005)  # the control thread must get the GIL within its slack
+        except Exception:
+            pass
+        zcfg = zenoh_config(
+            c.zenoh.mode,
+            c.zenoh.listen,
+            c.zenoh.connect,
+            c.zenoh.multicast,
+            c.zenoh.config_file,
+            extra_json5={"transport/link/tx/lease": "3000"},
+        )
+        self.bus = await self.loop.run_in_executor(None, Bus.open, zcfg)
+        self._open_flight_log()
+        try:
+            from flightd.planning.surround import SurroundPlanner
+
+            self._planner = SurroundPlanner(make_planner_params(c), self.vid)
+        except Exception as exc:
+            log.error("planner unavailable (%s): the vehicle can take off, hold and land but not track", exc)
+            self._planner = None
+        self._ground_z_m = 0.0
+        self._shutdown_s = math.inf
+        self.bus.declare_liveliness(wire.alive_key(self.vid))
+        self._self_sub = self.bus.subscribe_latest(c.mocap_self_key)  # polled by the control thread
+        self.bus.subscribe_latest(c.mocap_target_key, self._on_target)
+        for p in c.peers:
+            self.bus.subscribe_latest(wire.state_key(p), self._on_peer_state)
+        self.bus.subscribe_liveliness(wire.alive_key_expr(), self._on_peer_alive, history=True)
+        self.bus.subscribe_latest(wire.command_key(self.vid), self._on_command)
+        self.bus.subscribe_latest(wire.command_key(wire.ALL_VEHICLES), self._on_command)
+        self.bus.subscribe_latest(debug_key(self.vid), self._on_debug)
+        threads = [
+            threading.Thread(target=self._control_thread, name="flightd-control", daemon=True),
+            threading.Thread(target=self._safety_thread, name="flightd-safety", daemon=True),
+        ]
+        for t in threads:
+            t.start()
+        tasks = [asyncio.create_task(self._publisher_task(), name="publisher")]
+        if self._planner is not None:
+            tasks.append(asyncio.create_task(self._planner_task(), name="planner"))
+        sup = asyncio.create_task(self._supervise(), name="supervisor")
+        stopper = asyncio.create_task(self._wait_stop(), name="stop")
+        try:
+            await asyncio.wait([sup, stopper], return_when=asyncio.FIRST_COMPLETED)
+            if sup.done() and sup.exception() is not None:
+                log.error("supervisor failed: %r", sup.exception())
+                self.exit_code = 1
+                if self.mission.commanding:
+                    self.trip_failsafe(f"supervisor crashed: {sup.exception()}")
+                    await asyncio.sleep(0.5)
+        finally:
+            summary = self.timing.summary(1.0 / c.control.rate_hz)
+            log.info(
+                "vehicle %d timing: %s",
+                self.vid,
+                json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in summary.items()}),
+            )
+            self.stop_event.set()
+            for t in [*tasks, sup, stopper]:
+                t.cancel()
+            await asyncio.gather(*tasks, sup, stopper, return_exceptions=True)
+            for t in threads:
+                t.join(timeout=2.0)
+            self.stop_commanding()
+            if self.flight_log is not None:
+                self._flog("/timing", summary)
+                try:
+                    self.flight_log.close()
+                except Exception as exc:
+                    log.error("closing the flight log: %s", exc)
+            await self.link.close()
+            self.bus.close()
+            if self.notifier is not None:
+                self.notifier.stopping(f"vehicle {self.vid}: exited")
+        log.info("vehicle %d: exit %d in state %s", self.vid, self.exit_code, self.mission.state)
+        return self.exit_code
+
+    async def _wait_stop(self) -> None:
+        while not self.stop_event.is_set():
+            await asyncio.sleep(0.05)
+        # the second signal: leave now, whatever the state
+        self.exit_code = 0
+
+    def _open_flight_log(self) -> None:
+        c = self.cfg
+        if not c.flight_log:
+            return
+        try:
+            factory = self._flight_log_factory
+            if factory is None:
+                from flightd.io.flightlog import FlightLog as factory
+            os.makedirs(c.log_dir, exist_ok=True)
+            name = time.strftime(f"flight-uav{self.vid}-%Y%m%dT%H%M%S.mcap", time.gmtime())
+            self.flight_log = factory(os.path.join(c.log_dir, name))
+            log.info("vehicle %d: flight log %s", self.vid, os.path.join(c.log_dir, name))
+        except Exception as exc:
+            log.error("flight log not available (%s): flying without one", exc)
+            self.flight_log = None
+
+
+def setup_logging(level: str) -> None:
+    """One line per event, no timestamps when journald adds its own."""
+    fmt = (
+        "%(levelname)s %(name)s: %(message)s"
+        if os.environ.get("JOURNAL_STREAM")
+        else "%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    logging.basicConfig(
+        level=getattr(logging, level, logging.INFO), format=fmt, stream=sys.stderr, force=True
+    )
+
+
+def run_daemon(cfg: VehicleConfig) -> int:
+    """Entry point of ``flightd run`` after the config has been validated."""
+    from flightd.io.notify import Notifier
+
+    setup_logging(cfg.log_level)
+    notifier = Notifier.from_env()
+    daemon = Daemon(cfg, notifier)
+    return asyncio.run(daemon.run())
