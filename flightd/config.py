@@ -110,6 +110,9 @@ SCHEMA: dict[str, Any] = {
         "cognitive": Field("float", 1.5, lo=0.0, hi=5.0),
         "social": Field("float", 1.5, lo=0.0, hi=5.0),
         "seed": Field("int", 0, lo=0, hi=2**31 - 1),
+        "collision_margin_m": Field("float", 0.1, lo=0.0, hi=5.0),
+        "collision_weight": _pos(10.0),
+        "target_feedforward": Field("bool", True),
     },
     "control": {
         "rate_hz": Field("float", 100.0, lo=20.0, hi=500.0),
@@ -218,6 +221,9 @@ class PlannerConfig:
     cognitive: float = 1.5
     social: float = 1.5
     seed: int = 0
+    collision_margin_m: float = 0.1
+    collision_weight: float = 10.0
+    target_feedforward: bool = True
 
 
 @dataclass(frozen=True)
@@ -479,8 +485,11 @@ def _check_mavlink_url(url: str, probs: _Problems, file: str):
     key = "vehicle.mavlink_url"
     m = _URL_RE.match(url)
     if not m:
-        probs.add(key, f"not a MAVSDK URL (udpin://HOST:PORT, udpout://, tcpin://, tcpout://, serial://): "
-                  f"{url!r}", file)
+        probs.add(
+            key,
+            f"not a MAVSDK URL (udpin://HOST:PORT, udpout://, tcpin://, tcpout://, serial://): {url!r}",
+            file,
+        )
         return
     if m.group(1) == "serial":
         if not m.group(2):
@@ -527,8 +536,12 @@ def _semantic_checks(v: dict, probs: _Problems, origin: dict, base_dir: str):
             v["zenoh"]["config_file"] = full
     elif v["zenoh"]["mode"] == "peer" and v["zenoh"]["listen"] == [] and v["zenoh"]["connect"] == []:
         if not v["zenoh"]["multicast"]:
-            probs.add("zenoh", "peer mode with no listen/connect endpoints, no multicast and no config_file "
-                      "cannot reach anyone", at("zenoh"))
+            probs.add(
+                "zenoh",
+                "peer mode with no listen/connect endpoints, no multicast and no config_file "
+                "cannot reach anyone",
+                at("zenoh"),
+            )
     # A port used twice inside one vehicle's own endpoints.
     seen: dict[int, str] = {}
     ports = []
@@ -557,59 +570,86 @@ def _semantic_checks(v: dict, probs: _Problems, origin: dict, base_dir: str):
             probs.add("peers", f"duplicate peer ids {sorted(dup)}", at("peers"))
     if _ok(form["slots"], form["slot"]):
         if form["slot"] >= form["slots"]:
-            probs.add("formation.slot", f"slot {form['slot']} outside 0..{form['slots'] - 1} "
-                      f"(formation.slots = {form['slots']})", at("formation.slot"))
+            probs.add(
+                "formation.slot",
+                f"slot {form['slot']} outside 0..{form['slots'] - 1} (formation.slots = {form['slots']})",
+                at("formation.slot"),
+            )
         if isinstance(peers, list) and form["slots"] != 1 + len(peers):
-            probs.add("formation.slots", f"{form['slots']} slots but 1 + {len(peers)} peers = "
-                      f"{1 + len(peers)} vehicles", at("formation.slots"))
+            probs.add(
+                "formation.slots",
+                f"{form['slots']} slots but 1 + {len(peers)} peers = {1 + len(peers)} vehicles",
+                at("formation.slots"),
+            )
 
     # Controller gain conditions (eq. 5 and the vehicle's needs).
     gkeys = ("k_t", "k_a", "k_b", "a_xy", "a_z", "b_xy", "b_z")
     if _ok(*(ctl[k] for k in gkeys), veh["mass_kg"], veh["max_thrust_n"], saf["max_tilt_deg"]):
         gains = PositionGains(**{k: ctl[k] for k in gkeys})
-        for msg in position_gain_violations(gains, mass_kg=veh["mass_kg"], max_thrust_n=veh["max_thrust_n"],
-                                            max_tilt_deg=saf["max_tilt_deg"]):
+        for msg in position_gain_violations(
+            gains, mass_kg=veh["mass_kg"], max_thrust_n=veh["max_thrust_n"], max_tilt_deg=saf["max_tilt_deg"]
+        ):
             probs.add("control", f"gain condition violated: {msg}", at("control"))
         ctl["_gains"] = gains
         if _ok(pl["max_speed_m_s"]) and gains.cruise_speed_xy_m_s < pl["max_speed_m_s"]:
-            probs.add("planner.max_speed_m_s",
-                      f"planner max speed {pl['max_speed_m_s']:g} m/s exceeds the controller's cruise speed "
-                      f"k_b b_xy / k_a = {gains.cruise_speed_xy_m_s:g} m/s: the reference would run away",
-                      at("planner.max_speed_m_s"))
+            probs.add(
+                "planner.max_speed_m_s",
+                f"planner max speed {pl['max_speed_m_s']:g} m/s exceeds the controller's cruise speed "
+                f"k_b b_xy / k_a = {gains.cruise_speed_xy_m_s:g} m/s: the reference would run away",
+                at("planner.max_speed_m_s"),
+            )
     if _ok(veh["hover_thrust_norm"], veh["mass_kg"], veh["max_thrust_n"]):
         implied = veh["mass_kg"] * 9.80665 / veh["max_thrust_n"]
         if implied >= 1.0:
-            probs.add("vehicle.max_thrust_n", f"max thrust {veh['max_thrust_n']:g} N cannot lift "
-                      f"{veh['mass_kg']:g} kg", at("vehicle.max_thrust_n"))
+            probs.add(
+                "vehicle.max_thrust_n",
+                f"max thrust {veh['max_thrust_n']:g} N cannot lift {veh['mass_kg']:g} kg",
+                at("vehicle.max_thrust_n"),
+            )
 
     # Rates: the planner cannot run faster than the control loop.
     if _ok(ctl["rate_hz"], pl["rate_hz"]) and pl["rate_hz"] > ctl["rate_hz"]:
-        probs.add("planner.rate_hz", f"planner rate {pl['rate_hz']:g} Hz above control rate "
-                  f"{ctl['rate_hz']:g} Hz", at("planner.rate_hz"))
+        probs.add(
+            "planner.rate_hz",
+            f"planner rate {pl['rate_hz']:g} Hz above control rate {ctl['rate_hz']:g} Hz",
+            at("planner.rate_hz"),
+        )
     if _ok(ctl["rate_hz"], saf["loop_budget_s"]) and saf["loop_budget_s"] < 2.0 / ctl["rate_hz"]:
-        probs.add("safety.loop_budget_s", f"budget {saf['loop_budget_s']:g} s is below two control periods "
-                  f"({2.0 / ctl['rate_hz']:g} s)", at("safety.loop_budget_s"))
+        probs.add(
+            "safety.loop_budget_s",
+            f"budget {saf['loop_budget_s']:g} s is below two control periods ({2.0 / ctl['rate_hz']:g} s)",
+            at("safety.loop_budget_s"),
+        )
 
     # Geofence box and what must fit in it.
     lo, hi = saf["geofence_min_m"], saf["geofence_max_m"]
     if _ok(lo, hi):
         for i, axis in enumerate("xyz"):
             if not lo[i] < hi[i]:
-                probs.add("safety.geofence_max_m", f"{axis}: max {hi[i]:g} must be above min {lo[i]:g}",
-                          at("safety.geofence_max_m"))
+                probs.add(
+                    "safety.geofence_max_m",
+                    f"{axis}: max {hi[i]:g} must be above min {lo[i]:g}",
+                    at("safety.geofence_max_m"),
+                )
         if _ok(form["altitude_m"]) and not lo[2] < form["altitude_m"] < hi[2]:
-            probs.add("formation.altitude_m", f"altitude {form['altitude_m']:g} m outside the geofence z "
-                      f"range {lo[2]:g}..{hi[2]:g} m", at("formation.altitude_m"))
+            probs.add(
+                "formation.altitude_m",
+                f"altitude {form['altitude_m']:g} m outside the geofence z range {lo[2]:g}..{hi[2]:g} m",
+                at("formation.altitude_m"),
+            )
     if _ok(form["target_distance_m"], pl["safety_distance_m"], form["slots"]) and form["slots"] >= 2:
         spacing = 2 * form["target_distance_m"] * math.sin(math.pi / form["slots"])
         if spacing <= pl["safety_distance_m"]:
-            probs.add("planner.safety_distance_m",
-                      f"neighbour spacing 2 r sin(pi/n) = {spacing:.3f} m on the formation circle is not "
-                      f"above the safety distance {pl['safety_distance_m']:g} m",
-                      at("planner.safety_distance_m"))
+            probs.add(
+                "planner.safety_distance_m",
+                f"neighbour spacing 2 r sin(pi/n) = {spacing:.3f} m on the formation circle is not "
+                f"above the safety distance {pl['safety_distance_m']:g} m",
+                at("planner.safety_distance_m"),
+            )
     if _ok(saf["mocap_timeout_s"], ctl["rate_hz"]) and saf["mocap_timeout_s"] < 2.0 / ctl["rate_hz"]:
-        probs.add("safety.mocap_timeout_s", "timeout shorter than two control periods",
-                  at("safety.mocap_timeout_s"))
+        probs.add(
+            "safety.mocap_timeout_s", "timeout shorter than two control periods", at("safety.mocap_timeout_s")
+        )
 
     # Planner's own parameter conditions, when the planner module provides them.
     try:
@@ -636,7 +676,8 @@ def make_planner_params_from(pl: dict, form: dict):
     kwargs = dict(
         target_distance_m=form["target_distance_m"],
         altitude_m=form["altitude_m"],
-        circling_rate_rad_s=form["circling_rate_rad_s"] if form["direction"] == "ccw"
+        circling_rate_rad_s=form["circling_rate_rad_s"]
+        if form["direction"] == "ccw"
         else -form["circling_rate_rad_s"],
         safety_distance_m=pl["safety_distance_m"],
         rho=pl["rho"],
@@ -650,6 +691,9 @@ def make_planner_params_from(pl: dict, form: dict):
         cognitive=pl["cognitive"],
         social=pl["social"],
         seed=pl["seed"],
+        collision_margin_m=pl["collision_margin_m"],
+        collision_weight=pl["collision_weight"],
+        target_feedforward=pl["target_feedforward"],
     )
     import dataclasses
 
@@ -714,8 +758,9 @@ def _build(path: str, v: dict, raw: dict) -> VehicleConfig:
         max_thrust_n=veh["max_thrust_n"],
         hover_thrust_norm=veh["hover_thrust_norm"],
         ardupilot=ArduPilotConfig(**veh["ardupilot"]),
-        zenoh=ZenohSettings(z["mode"], tuple(z["listen"]), tuple(z["connect"]), z["multicast"],
-                            z["config_file"]),
+        zenoh=ZenohSettings(
+            z["mode"], tuple(z["listen"]), tuple(z["connect"]), z["multicast"], z["config_file"]
+        ),
         mocap_self_key=mc["self_key"] or f"mocap/uav{vid}/pose",
         mocap_target_key=mc["target_key"],
         mocap_forward=mc["forward"],
@@ -779,13 +824,23 @@ def check_files(paths: list[str]) -> tuple[list[VehicleConfig], list[tuple[str, 
     ports: dict[int, tuple[str, str]] = {}
     for cfg in configs:
         if cfg.vehicle_id in ids:
-            problems.append((cfg.path, "vehicle.id", f"duplicate vehicle id {cfg.vehicle_id} (also in "
-                             f"{ids[cfg.vehicle_id]})"))
+            problems.append(
+                (
+                    cfg.path,
+                    "vehicle.id",
+                    f"duplicate vehicle id {cfg.vehicle_id} (also in {ids[cfg.vehicle_id]})",
+                )
+            )
         else:
             ids[cfg.vehicle_id] = cfg.path
         if cfg.formation.slot in slots:
-            problems.append((cfg.path, "formation.slot", f"duplicate slot {cfg.formation.slot} (also in "
-                             f"{slots[cfg.formation.slot]})"))
+            problems.append(
+                (
+                    cfg.path,
+                    "formation.slot",
+                    f"duplicate slot {cfg.formation.slot} (also in {slots[cfg.formation.slot]})",
+                )
+            )
         else:
             slots[cfg.formation.slot] = cfg.path
         own = [("vehicle.mavlink_url", cfg.mavlink_port)]
@@ -803,8 +858,13 @@ def check_files(paths: list[str]) -> tuple[list[VehicleConfig], list[tuple[str, 
             others = {c.vehicle_id for c in configs if c is not cfg}
             missing = others - set(cfg.peers)
             if missing:
-                problems.append((cfg.path, "peers", f"vehicles {sorted(missing)} checked together with this "
-                                 "one are not listed as peers"))
+                problems.append(
+                    (
+                        cfg.path,
+                        "peers",
+                        f"vehicles {sorted(missing)} checked together with this one are not listed as peers",
+                    )
+                )
     return configs, problems
 
 
