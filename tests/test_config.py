@@ -91,8 +91,11 @@ def test_example_configs_are_valid_together():
         ({"zenoh": {"listen": ["127.0.0.1:7447"]}}, "zenoh.listen[0]", "not a Zenoh endpoint"),
         ({"zenoh": {"listen": ["tcp/127.0.0.1:14541"]}}, "zenoh.listen[0]", "port clash"),
         ({"zenoh": {"config_file": "nope.json5"}}, "zenoh.config_file", "file not found"),
-        ({"safety": {"geofence_min_m": [0, 0, 0], "geofence_max_m": [1, -1, 3]}}, "safety.geofence_max_m",
-         "y: max -1 must be above min 0"),
+        (
+            {"safety": {"geofence_min_m": [0, 0, 0], "geofence_max_m": [1, -1, 3]}},
+            "safety.geofence_max_m",
+            "y: max -1 must be above min 0",
+        ),
         ({"formation": {"altitude_m": 8.0}}, "formation.altitude_m", "outside the geofence"),
         ({"planner": {"rate_hz": 50}, "control": {"rate_hz": 40}}, "planner.rate_hz", "above control rate"),
         ({"safety": {"loop_budget_s": 0.005}}, "safety.loop_budget_s", "two control periods"),
@@ -131,7 +134,9 @@ def test_not_yaml_and_not_a_mapping(tmp_path):
 
 
 def test_include_merges_and_blames_the_right_file(tmp_path):
-    fleet = write(tmp_path, "fleet.yaml", {"formation": {"altitude_m": 2.0, "slots": 2}, "control": {"a_xy": 1.0}})
+    fleet = write(
+        tmp_path, "fleet.yaml", {"formation": {"altitude_m": 2.0, "slots": 2}, "control": {"a_xy": 1.0}}
+    )
     veh = merged(include="fleet.yaml", peers=[2], formation={"slot": 1})
     path = write(tmp_path, "v.yaml", veh)
     _, problems = validate(path)
@@ -172,8 +177,9 @@ def test_load_raises_config_error_with_problems(tmp_path):
 
 
 def test_planner_params_follow_formation(tmp_path):
-    cfg = load_vehicle_config(write(tmp_path, "v.yaml", merged(formation={"direction": "cw"},
-                                                                planner={"rate_hz": 10})))
+    cfg = load_vehicle_config(
+        write(tmp_path, "v.yaml", merged(formation={"direction": "cw"}, planner={"rate_hz": 10}))
+    )
     p = make_planner_params(cfg)
     assert p.circling_rate_rad_s == pytest.approx(-0.3)
     assert p.period_s == pytest.approx(0.1)
@@ -181,14 +187,25 @@ def test_planner_params_follow_formation(tmp_path):
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(rate=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**6, 10**6),
-                      st.text(max_size=5), st.booleans(), st.none()))
+@given(
+    rate=st.one_of(
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.integers(-(10**6), 10**6),
+        st.text(max_size=5),
+        st.booleans(),
+        st.none(),
+    )
+)
 def test_control_rate_is_accepted_only_in_range(tmp_path, rate):
     """Property: any value of control.rate_hz is either accepted (a finite number in 20..500) or
     reported against exactly that key; nothing crashes."""
     cfg, problems = validate(write(tmp_path, "v.yaml", merged(control={"rate_hz": rate})))
-    ok = (isinstance(rate, int | float) and not isinstance(rate, bool) and np.isfinite(rate)
-          and 20 <= rate <= 500)
+    ok = (
+        isinstance(rate, int | float)
+        and not isinstance(rate, bool)
+        and np.isfinite(rate)
+        and 20 <= rate <= 500
+    )
     if ok:
         # the budget rule ties loop_budget_s (0.1 s) to two periods, fine for every rate >= 20 Hz
         assert cfg is not None and cfg.control.rate_hz == float(rate)
