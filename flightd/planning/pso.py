@@ -1,0 +1,233 @@
+"""Particle swarm optimisation of a 2-D displacement under a sum of distance-residual terms.
+
+The surround planner's cost (eq. 21 with the additions documented in docs/planner.md) is, for a
+horizontal displacement ``h`` (complex number ``h = h_east + 1j h_north``, metres)::
+
+    Λ(h) = Σ_k wb_k | |c_k - h| - d_k |   (k < mb: "residual" rows)
+         + Σ_k wa_k   |c_k - h|           (every row k < m: "distance" rows)
+         + const
+
+Every term of the planner has this shape: the target and spacing terms of eq. (21) with
+``f = |.|`` (residual rows), the tie-break ``λ|h - η|`` (a distance row with d = 0) and the
+collision hinge ``κ max(0, s - |c - h|) = κ/2 (| |c-h| - s | - (|c-h| - s))`` (a residual row
+and a distance row on the same centre). :class:`DistanceCost` holds those rows; :class:`SwarmSolver`
+minimises one over the box ``|Re h|, |Im h| <= h_max``.
+
+The solver is the standard global-best PSO (Kennedy 2010) with per-dimension random factors:
+``v ← w v + c1 r1 ∘ (pbest - x) + c2 r2 ∘ (gbest - x)``, ``x ← clip(x + v)``. It is written for
+a small swarm called 20 times a second, where NumPy's per-call overhead, not arithmetic,
+dominates: all buffers are preallocated, every ufunc writes in place, random factors for all
+iterations are drawn in one call, distances are complex ``abs``, and the velocity update is one
+stacked multiply over ``[v, x, pbest, gbest]``. Pure numpy, seeded ``numpy.random.Generator``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy._core import umath as _um  # the clip ufunc without np.clip's Python wrapper
+
+
+@dataclass
+class DistanceCost:
+    """Rows of the structured cost (see module docstring).
+
+    centres: (m,) complex, metres in h-space (ENU east + 1j north). d_m: (mb,) target distances
+    of the first ``mb`` rows. wb: (mb,) weights of the residual terms. wa: (m,) weights of the
+    plain distance terms (0 where unused). const: added to every value.
+    """
+
+    centres: np.ndarray
+    d_m: np.ndarray
+    wb: np.ndarray
+    wa: np.ndarray
+    const: float = 0.0
+
+    def __post_init__(self):
+        self.centres = np.asarray(self.centres, dtype=np.complex128).reshape(-1)
+        self.d_m = np.asarray(self.d_m, dtype=float).reshape(-1)
+        self.wb = np.asarray(self.wb, dtype=float).reshape(-1)
+        self.wa = np.asarray(self.wa, dtype=float).reshape(-1)
+        m, mb = self.centres.size, self.d_m.size
+        if self.wb.size != mb or self.wa.size != m or mb > m or m == 0:
+            raise ValueError(
+                f"DistanceCost shapes disagree: {m} centres, {mb} distances, "
+                f"{self.wb.size} residual weights, {self.wa.size} distance weights"
+            )
+
+    @property
+    def rows(self) -> int:
+        return int(self.centres.size)
+
+    def values(self, h) -> np.ndarray:
+        """Λ at displacements ``h``: complex array of any shape, or real (..., 2). Returns Λ per h."""
+        h = np.asarray(h)
+        if not np.iscomplexobj(h):
+            h = h[..., 0] + 1j * h[..., 1]
+        dist = np.abs(self.centres.reshape((-1,) + (1,) * h.ndim) - h)
+        mb = self.d_m.size
+        res = np.abs(dist[:mb] - self.d_m.reshape((-1,) + (1,) * h.ndim))
+        return (
+            np.tensordot(self.wb, res, axes=(0, 0))
+            + np.tensordot(self.wa, dist, axes=(0, 0))
+            + self.const
+        )
+
+    def __call__(self, h_xy) -> np.ndarray:
+        """Λ for particles ``h_xy`` of shape (P, 2) [m]; shape (P,). (The signature pyswarms expects.)"""
+        return self.values(np.asarray(h_xy, dtype=float))
+
+
+@dataclass(frozen=True)
+class SwarmSettings:
+    """particles, iterations (fixed budget), inertia w, cognitive c1, social c2."""
+
+    particles: int = 40
+    iterations: int = 30
+    inertia: float = 0.7
+    cognitive: float = 1.5
+    social: float = 1.5
+
+
+class _RowBuffers:
+    """Cost buffers for a given number of rows (cached per (m, mb))."""
+
+    def __init__(self, m: int, mb: int, x_row: np.ndarray, p: int):
+        # real (not complex) subtraction: NumPy vectorises it, complex subtraction it does not
+        self.ct = np.empty((m, 2 * p))
+        self.ctc = self.ct.view(np.complex128)
+        self.xb = np.broadcast_to(x_row, (m, 2 * p))  # stride-0 view: follows the swarm's x in place
+        self.diff = np.empty((m, 2 * p))
+        self.diffc = self.diff.view(np.complex128)
+        self.ab = np.empty((m + mb, p))
+        self.dist = self.ab[:m]
+        self.dist_b = self.ab[:mb]
+        self.res = self.ab[m:]
+        self.dt = np.empty((mb, p))
+        self.w = np.empty(m + mb)
+
+
+class SwarmSolver:
+    """Reusable PSO for :class:`DistanceCost` over a square box. Not thread-safe (owns buffers).
+
+    ``rng`` is a ``numpy.random.Generator``; the sequence of results is a function of its seed and
+    the inputs only.
+    """
+
+    def __init__(self, settings: SwarmSettings, rng: np.random.Generator):
+        s = settings
+        if s.particles < 2 or s.iterations < 1:
+            raise ValueError(f"swarm needs >= 2 particles and >= 1 iteration (got {s.particles}, {s.iterations})")
+        self.settings = s
+        self.rng = rng
+        p, it = s.particles, s.iterations
+        self._p = p
+        two_p = 2 * p
+        self._s = np.zeros((4, two_p))  # rows: v, x, pbest, gbest (gbest repeated per particle)
+        self._v, self._x, self._pb, self._gb = self._s
+        self._xc = self._x.view(np.complex128)
+        self._pbc = self._pb.view(np.complex128)
+        self._gbc = self._gb.view(np.complex128)
+        self._t = np.empty((4, two_p))
+        self._pair = np.empty((2, two_p))
+        self._k = np.empty((it, 4, two_p))
+        self._k[:, 0] = s.inertia
+        self._kviews = [self._k[i] for i in range(it)]
+        self._rand = np.empty((2 * it + 2) * two_p)
+        self._r1 = self._rand[: it * two_p].reshape(it, two_p)
+        self._r2 = self._rand[it * two_p : 2 * it * two_p].reshape(it, two_p)
+        self._u_x = self._rand[2 * it * two_p : (2 * it + 1) * two_p]
+        self._u_v = self._rand[(2 * it + 1) * two_p :]
+        self._lo = np.empty(two_p)
+        self._hi = np.empty(two_p)
+        self._f = np.empty(p)
+        self._pbcost = np.empty(p)
+        self._mask = np.empty(p, dtype=bool)
+        self._rows: dict[tuple[int, int], _RowBuffers] = {}
+
+    def _buffers(self, cost: DistanceCost) -> _RowBuffers:
+        key = (cost.rows, cost.d_m.size)
+        b = self._rows.get(key)
+        if b is None:
+            b = _RowBuffers(key[0], key[1], self._x, self._p)
+            self._rows[key] = b
+        return b
+
+    def minimize(self, cost: DistanceCost, h_max_m: float, seeds=()) -> tuple[complex, float]:
+        """Minimise ``cost`` over ``|Re h|, |Im h| <= h_max_m``; returns ``(h*, Λ(h*) )``.
+
+        ``seeds``: complex candidates (warm start) placed as the first particles (clipped into the
+        box). All other particles start uniformly in the box with random velocities.
+        """
+        s = self.settings
+        b = self._buffers(cost)
+        m, mb = cost.rows, cost.d_m.size
+        b.ctc[:] = cost.centres[:, None]
+        b.dt[:] = cost.d_m[:, None]
+        b.w[:m] = cost.wa
+        b.w[m:] = cost.wb
+        lo, hi = self._lo, self._hi
+        lo.fill(-h_max_m)
+        hi.fill(h_max_m)
+
+        self.rng.random(out=self._rand)
+        k = self._k
+        np.multiply(self._r1, s.cognitive, out=k[:, 2])
+        np.multiply(self._r2, s.social, out=k[:, 3])
+        np.add(k[:, 2], k[:, 3], out=k[:, 1])
+        np.negative(k[:, 1], out=k[:, 1])
+
+        x, v = self._x, self._v
+        np.multiply(self._u_x, 2.0 * h_max_m, out=x)
+        x -= h_max_m
+        np.subtract(self._u_v, 0.5, out=v)
+        v *= h_max_m
+        for i, c in enumerate(seeds):
+            if i >= self._p:
+                break
+            self._xc[i] = complex(min(max(c.real, -h_max_m), h_max_m), min(max(c.imag, -h_max_m), h_max_m))
+            v[2 * i : 2 * i + 2] = 0.0
+
+        f, pbcost, mask = self._f, self._pbcost, self._mask
+        ct, xb, diff, diffc, ab, dist, dist_b, res, dt, w = (
+            b.ct, b.xb, b.diff, b.diffc, b.ab, b.dist, b.dist_b, b.res, b.dt, b.w,
+        )
+        sub, absolute, dot, add, mul, less, copyto = (
+            np.subtract, np.absolute, np.dot, np.add, np.multiply, np.less, np.copyto,
+        )
+        clip = _um.clip
+        # cost of the initial swarm
+        sub(ct, xb, diff)
+        absolute(diffc, dist)
+        sub(dist_b, dt, res)
+        absolute(res, res)
+        dot(w, ab, pbcost)
+        self._pb[:] = x
+        gi = int(pbcost.argmin())
+        gcost = float(pbcost[gi])
+        self._gbc.fill(self._pbc[gi])
+
+        sv, t, xc, pbc, gbc = self._s, self._t, self._xc, self._pbc, self._gbc
+        t_lo, t_hi = t[:2], t[2:]
+        pair = self._pair
+        for kk in self._kviews:
+            # v ← w v - (c1 r1 + c2 r2) x + c1 r1 pbest + c2 r2 gbest ; x ← clip(x + v)
+            mul(kk, sv, t)
+            add(t_lo, t_hi, pair)  # two sums in one call: [t0 + t2, t1 + t3]
+            add(pair[0], pair[1], v)
+            add(x, v, x)
+            clip(x, lo, hi, x)
+            sub(ct, xb, diff)
+            absolute(diffc, dist)
+            sub(dist_b, dt, res)
+            absolute(res, res)
+            dot(w, ab, f)
+            less(f, pbcost, mask)
+            copyto(pbcost, f, where=mask)
+            copyto(pbc, xc, where=mask)
+            gi = pbcost.argmin()
+            if pbcost[gi] < gcost:
+                gcost = float(pbcost[gi])
+                gbc.fill(pbc[gi])
+        return complex(self._gbc[0]), gcost + cost.const

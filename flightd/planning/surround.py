@@ -1,0 +1,359 @@
+"""Distributed PSO surround planner (paper eqs. 21–25, with the fixes of PAPER-NOTES).
+
+Each vehicle runs one :class:`SurroundPlanner` and plans alone from the same information every
+vehicle has (its own position, the live peers' positions, the target). Per planning step it
+minimises, over a horizontal displacement ``h`` in the box ``|h_east|, |h_north| <= v_max T``::
+
+    Λ_i(h) = ρ |‖p_T - x‖ - d_iT|                              (target distance, eq. 21)
+           + Σ_{j ∈ ring neighbours} a_ij |‖p_j - x‖ - d_ij|     (polygon spacing, eq. 21)
+           + λ ‖h - η_i‖                                         (tie-break, not in the paper)
+           + Σ_{j ∈ every other vehicle and obstacle} κ a_ij max(0, s - ‖p_j - (p_i + h)‖)
+                                                                 (collision hinge, not in the paper)
+
+with ``x = p_i - η_i + h``, ``a_ij = 1 + exp((c - ‖p_j - p_i‖)/γ)``, ``d_ij = 2 d_iT sin(π/n)``
+(ring neighbours are one slot apart), ``s = c + collision_margin_m`` and ``κ = collision_weight``.
+``f = |.|`` throughout. Ring neighbours are the previous and next vehicle in the angular order
+around the target (ties broken by vehicle id), so every vehicle derives the same slot order
+from the same positions. ``η_i = ω_i t̂_i``, ``t̂_i`` the counter-clockwise unit tangent at p_i,
+``ω_i = ω_step exp(-Σ_j |‖p_j - p_i‖ - d_ij| - |‖p_T - p_i‖ - d_iT|)`` (eq. 23, sum over ring
+neighbours), ``ω_step = circling_rate_rad_s · d_iT · period_s`` (metres per planning step).
+
+Output (eq. 25): ``p_d = [p_i + h*, z_d]``, ``v_d = [h*/T, 0]``, yaw facing the target from p_d.
+All positions ENU metres, velocities m/s, angles rad. Pure numpy; see docs/planner.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from flightd.control.position import target_yaw_rad
+from flightd.planning.pso import DistanceCost, SwarmSettings, SwarmSolver
+
+
+@dataclass(frozen=True)
+class PlannerParams:
+    """Planner configuration. Units in the names; see the module docstring for the cost."""
+
+    target_distance_m: float = 1.5  # d_iT (Fig. 13: 3 m between two drones)
+    altitude_m: float = 1.5  # z_d, world ENU z of the reference
+    circling_rate_rad_s: float = 0.3  # angular speed around the target; > 0 counter-clockwise (ENU)
+    safety_distance_m: float = 1.0  # c
+    rho: float = 1.0
+    gamma: float = 0.2
+    tie_break: float = 0.1  # λ of PAPER-NOTES (deviation from the paper, documented)
+    period_s: float = 0.05  # planning period (20 Hz)
+    max_speed_m_s: float = 1.0  # box bound of h: |h_k| <= max_speed_m_s * period_s
+    particles: int = 40
+    iterations: int = 30
+    inertia: float = 0.7
+    cognitive: float = 1.5
+    social: float = 1.5
+    seed: int = 0
+    collision_margin_m: float = 0.1  # hinge distance s = c + margin (keeps a buffer above c)
+    collision_weight: float = 10.0  # κ: hinge slope per unit a_ij; must beat every other slope
+    target_feedforward: bool = True  # use target_v_m_s (when given) to predict the next step
+    spacing_mode: str = "slot"  # "slot" (default, see docs/planner.md) or "chord" (eq. 21 as printed)
+    spacing_weight: float = 0.5  # weight of the slot attraction ("slot" mode); below rho
+
+    @property
+    def h_max_m(self) -> float:
+        """Half-width of the box of h [m]: the largest displacement per step in each axis."""
+        return self.max_speed_m_s * self.period_s
+
+    @property
+    def omega_step_m(self) -> float:
+        """ω_d of eq. 23 as a signed tangential displacement per planning step [m]."""
+        return self.circling_rate_rad_s * self.target_distance_m * self.period_s
+
+    def spacing_m(self, n: int) -> float:
+        """Desired distance between ring neighbours for n vehicles: 2 d_iT sin(π/n) [m]."""
+        return 2.0 * self.target_distance_m * math.sin(math.pi / n)
+
+
+_FLOAT_FIELDS = {f.name for f in fields(PlannerParams) if f.type in ("float", float)}
+_INT_FIELDS = ("particles", "iterations", "seed")
+
+
+def planner_param_violations(p: PlannerParams) -> list[str]:
+    """Every bad value of ``p``, one sentence each naming the field and the number (empty if fine)."""
+    out: list[str] = []
+    for name in sorted(_FLOAT_FIELDS):
+        val = getattr(p, name)
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+            out.append(f"{name} must be a finite number (got {val!r})")
+    for name in _INT_FIELDS:
+        val = getattr(p, name)
+        if isinstance(val, bool) or not isinstance(val, (int, np.integer)):
+            out.append(f"{name} must be an integer (got {val!r})")
+    if p.spacing_mode not in ("slot", "chord"):
+        out.append(f"spacing_mode must be 'slot' or 'chord' (got {p.spacing_mode!r})")
+    if not isinstance(p.target_feedforward, bool):
+        out.append(f"target_feedforward must be true or false (got {p.target_feedforward!r})")
+    if out:
+        return out
+    positive = (
+        "target_distance_m", "altitude_m", "safety_distance_m", "rho", "gamma", "period_s",
+        "max_speed_m_s", "collision_weight",
+    )
+    for name in positive:
+        if not getattr(p, name) > 0:
+            out.append(f"{name} must be positive (got {getattr(p, name)})")
+    for name in ("tie_break", "collision_margin_m", "cognitive", "social", "spacing_weight"):
+        if getattr(p, name) < 0:
+            out.append(f"{name} must not be negative (got {getattr(p, name)})")
+    if not 0 <= p.inertia < 1:
+        out.append(f"inertia must be in [0, 1) for the swarm to converge (got {p.inertia})")
+    if p.particles < 2:
+        out.append(f"particles must be at least 2 (got {p.particles})")
+    if p.iterations < 1:
+        out.append(f"iterations must be at least 1 (got {p.iterations})")
+    if p.seed < 0:
+        out.append(f"seed must not be negative (got {p.seed})")
+    if out:
+        return out
+    circ = abs(p.circling_rate_rad_s) * p.target_distance_m
+    if not circ < p.max_speed_m_s:
+        out.append(
+            f"circling speed |circling_rate_rad_s| * target_distance_m = {circ:g} m/s must be below "
+            f"max_speed_m_s = {p.max_speed_m_s:g} m/s (the step η would not fit the box of h)"
+        )
+    if not 2 * p.target_distance_m > p.safety_distance_m + p.collision_margin_m:
+        out.append(
+            f"two vehicles on opposite sides are 2*target_distance_m = {2 * p.target_distance_m:g} m "
+            f"apart, not more than safety_distance_m + collision_margin_m = "
+            f"{p.safety_distance_m + p.collision_margin_m:g} m"
+        )
+    return out
+
+
+def max_formation_size(p: PlannerParams) -> int:
+    """Largest n whose ring spacing 2 d_iT sin(π/n) exceeds the hinge distance c + margin."""
+    guard = p.safety_distance_m + p.collision_margin_m
+    n = 2
+    while n < 10_000 and p.spacing_m(n + 1) > guard:
+        n += 1
+    return n if p.spacing_m(n) > guard else 1
+
+
+@dataclass
+class PlanOutput:
+    """One planning step. ENU metres, m/s, rad."""
+
+    p_d_m: np.ndarray  # (3,) reference position (eq. 25), z = altitude_m
+    v_d_m_s: np.ndarray  # (3,) reference velocity h*/period_s, z = 0
+    yaw_rad: float  # ENU yaw facing the target from p_d (atan2, eqs. 26-27 fixed)
+    omega_step_m: float  # ω_i of eq. 23 this step: signed tangential displacement per step [m]
+    cost: float  # Λ_i(h*) including tie-break and collision terms
+    slot_angle_rad: float = 0.0  # own bearing from the target, ENU (atan2 of p_i - p_T)
+    h_m: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) chosen displacement h*
+    eta_m: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) η_i this step
+    n_vehicles: int = 1  # formation size used (1 + live peers)
+    ring_neighbours: tuple[int, ...] = ()  # ids of the previous and next vehicle in angular order
+    spacing_m: float = 0.0  # desired ring-neighbour distance 2 d_iT sin(π/n) (0 when alone)
+
+
+def _xy(value, what: str) -> complex:
+    """Finite ENU (x, y[, z]) as complex x + 1j y; ValueError naming ``what`` otherwise."""
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} is not a numeric position: {value!r}") from exc
+    if arr.size not in (2, 3):
+        raise ValueError(f"{what} must have 2 or 3 components (x, y[, z]), got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what} is not finite: {arr.tolist()}")
+    return complex(arr[0], arr[1])
+
+
+class SurroundPlanner:
+    """Eqs. 21–25 for vehicle ``vehicle_id``. Keeps a warm start and a seeded RNG between calls."""
+
+    def __init__(self, params: PlannerParams, vehicle_id: int):
+        bad = planner_param_violations(params)
+        if bad:
+            raise ValueError("planner parameters: " + "; ".join(bad))
+        if isinstance(vehicle_id, bool) or not isinstance(vehicle_id, (int, np.integer)):
+            raise ValueError(f"vehicle_id must be an integer (got {vehicle_id!r})")
+        self.params = params
+        self.vehicle_id = int(vehicle_id)
+        self._settings = SwarmSettings(
+            params.particles, params.iterations, params.inertia, params.cognitive, params.social
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the warm start and the last yaw, and restart the RNG from the seed."""
+        self._rng = np.random.default_rng([self.params.seed, self.vehicle_id])
+        self._solver = SwarmSolver(self._settings, self._rng)
+        self._last_h: complex | None = None
+        self._last_yaw = 0.0
+
+    def build_cost(
+        self,
+        own_p_m: ArrayLike,
+        target_p_m: ArrayLike,
+        peers: Mapping[int, ArrayLike],
+        obstacles_xy: Sequence[ArrayLike] = (),
+        target_v_m_s: ArrayLike | None = None,
+    ) -> tuple[DistanceCost, dict]:
+        """The cost Λ_i of this step as a :class:`DistanceCost` over h, and its ingredients.
+
+        Validates every input (ValueError naming the bad one). The dict holds ``eta`` (complex),
+        ``omega_step_m``, ``slot_angle_rad``, ``ring`` (neighbour ids), ``spacing_m``, ``n``,
+        ``target`` (complex, after feed-forward) and ``ff`` (complex target step).
+        """
+        prm = self.params
+        pi = _xy(own_p_m, "own position")
+        pt = _xy(target_p_m, "target position")
+        if not isinstance(peers, Mapping):
+            raise ValueError(f"peers must map vehicle id to position (got {type(peers).__name__})")
+        peer_xy: dict[int, complex] = {}
+        for pid, pos in peers.items():
+            if isinstance(pid, bool) or not isinstance(pid, (int, np.integer)):
+                raise ValueError(f"peer id {pid!r} is not an integer")
+            if int(pid) == self.vehicle_id:
+                raise ValueError(f"peer id {pid} is this vehicle's own id")
+            peer_xy[int(pid)] = _xy(pos, f"position of peer {pid}")
+        obs = [_xy(o, f"obstacle {k}") for k, o in enumerate(obstacles_xy)]
+        ff = 0j
+        if target_v_m_s is not None:
+            vt = _xy(target_v_m_s, "target velocity")
+            if prm.target_feedforward:
+                ff = vt * prm.period_s
+
+        n = 1 + len(peer_xy)
+        r = prm.target_distance_m
+        c, gamma = prm.safety_distance_m, prm.gamma
+        rel = pi - pt
+        d_it_now = abs(rel)
+        slot_angle = math.atan2(rel.imag, rel.real)
+
+        # ring neighbours from the angular order around the target; ids break ties, so every
+        # vehicle that sees the same positions derives the same order
+        ring: tuple[int, ...] = ()
+        spacing = 0.0
+        if n >= 2:
+            bearing = {pid: math.atan2((q - pt).imag, (q - pt).real) for pid, q in peer_xy.items()}
+            order = sorted([(slot_angle, self.vehicle_id)] + [(b, pid) for pid, b in bearing.items()])
+            ids = [pid for _, pid in order]
+            k = ids.index(self.vehicle_id)
+            prev_id, next_id = ids[k - 1], ids[(k + 1) % n]
+            ring = (prev_id,) if prev_id == next_id else (prev_id, next_id)
+            spacing = prm.spacing_m(n)
+
+        err = abs(d_it_now - r)
+        for pid in ring:
+            err += abs(abs(peer_xy[pid] - pi) - spacing)
+        omega_i = prm.omega_step_m * math.exp(-err)
+        tangent = 1j * rel / d_it_now if d_it_now > 1e-6 else 0j  # counter-clockwise unit tangent
+        eta = omega_i * tangent
+
+        # Rows: residual rows first (target, chord spacing in "chord" mode, hinges), then plain
+        # distance rows (slot attraction in "slot" mode, tie-break).
+        centres: list[complex] = []
+        d_list: list[float] = []
+        wb: list[float] = []
+        wa_b: list[float] = []  # plain-distance weights of the residual rows (hinges only)
+        const = 0.0
+        base = eta - pi  # x = p_i - η + h, so ‖q - x‖ = ‖(q - p_i + η) - h‖
+        pt_next = pt + ff
+        centres.append(pt_next + base)
+        d_list.append(r)
+        wb.append(prm.rho)
+        wa_b.append(0.0)
+        slot = None
+        if ring and prm.spacing_mode == "chord":
+            for pid in ring:
+                q = peer_xy[pid]
+                centres.append(q + ff + base)
+                d_list.append(spacing)
+                wb.append(1.0 + math.exp((c - abs(q - pi)) / gamma))
+                wa_b.append(0.0)
+        elif ring:
+            # slot point: on the target circle, at the angular midpoint between the ring
+            # neighbours (through this vehicle's side); for n = 2 it is opposite the peer
+            two_pi = 2.0 * math.pi
+            th_prev = bearing[ring[0]]
+            th_next = bearing[ring[-1]]
+            gap_prev = (slot_angle - th_prev) % two_pi
+            gap_next = (th_next - slot_angle) % two_pi
+            if n == 2:
+                gap_prev, gap_next = math.pi, math.pi
+            th_slot = th_prev + 0.5 * (gap_prev + gap_next)
+            slot = pt_next + r * complex(math.cos(th_slot), math.sin(th_slot))
+        # Hinge on the reference p_i + h against every other vehicle and obstacle that the box
+        # can bring within reach. hinge(s - δ) = (|δ - s| - (δ - s)) / 2.
+        guard = c + prm.collision_margin_m
+        reach = guard + math.sqrt(2.0) * prm.h_max_m + 1e-9
+        for q in list(peer_xy.values()) + obs:
+            d_now = abs(q - pi)
+            if d_now - reach > 0:
+                continue
+            kappa = prm.collision_weight * (1.0 + math.exp((c - d_now) / gamma))
+            centres.append(q - pi)
+            d_list.append(guard)
+            wb.append(0.5 * kappa)
+            wa_b.append(-0.5 * kappa)
+            const += 0.5 * kappa * guard
+        wa = list(wa_b)
+        if slot is not None:
+            centres.append(slot + base)
+            wa.append(prm.spacing_weight)
+        centres.append(eta)  # tie-break λ‖h - η‖
+        wa.append(prm.tie_break)
+        cost = DistanceCost(np.array(centres), np.array(d_list), np.array(wb), np.array(wa), const)
+        info = {
+            "eta": eta,
+            "omega_step_m": omega_i,
+            "slot_angle_rad": slot_angle,
+            "ring": ring,
+            "spacing_m": spacing,
+            "n": n,
+            "target": pt_next,
+            "ff": ff,
+            "own": pi,
+        }
+        return cost, info
+
+    def plan(
+        self,
+        own_p_m: ArrayLike,
+        target_p_m: ArrayLike,
+        peers: Mapping[int, ArrayLike],
+        obstacles_xy: Sequence[ArrayLike] = (),
+        target_v_m_s: ArrayLike | None = None,
+    ) -> PlanOutput:
+        """One planning step (eq. 25). Positions ENU metres (xy or xyz), ``target_v_m_s`` ENU m/s.
+
+        Raises ValueError on any non-finite or malformed input (nothing is planned then).
+        """
+        prm = self.params
+        cost, info = self.build_cost(own_p_m, target_p_m, peers, obstacles_xy, target_v_m_s)
+        eta, ff = info["eta"], info["ff"]
+        seeds = [eta + ff, 0j]
+        if self._last_h is not None:
+            seeds.insert(0, self._last_h)
+        h, value = self._solver.minimize(cost, prm.h_max_m, seeds)
+        self._last_h = h
+        pi = info["own"]
+        pd = pi + h
+        yaw = target_yaw_rad((pd.real, pd.imag), (info["target"].real, info["target"].imag), self._last_yaw)
+        self._last_yaw = yaw
+        return PlanOutput(
+            p_d_m=np.array([pd.real, pd.imag, prm.altitude_m]),
+            v_d_m_s=np.array([h.real / prm.period_s, h.imag / prm.period_s, 0.0]),
+            yaw_rad=yaw,
+            omega_step_m=float(info["omega_step_m"]),
+            cost=float(value),
+            slot_angle_rad=float(info["slot_angle_rad"]),
+            h_m=np.array([h.real, h.imag]),
+            eta_m=np.array([eta.real, eta.imag]),
+            n_vehicles=int(info["n"]),
+            ring_neighbours=tuple(info["ring"]),
+            spacing_m=float(info["spacing_m"]),
+        )
