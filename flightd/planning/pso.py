@@ -118,7 +118,9 @@ class SwarmSolver:
     def __init__(self, settings: SwarmSettings, rng: np.random.Generator):
         s = settings
         if s.particles < 2 or s.iterations < 1:
-            raise ValueError(f"swarm needs >= 2 particles and >= 1 iteration (got {s.particles}, {s.iterations})")
+            raise ValueError(
+                f"swarm needs >= 2 particles and >= 1 iteration (got {s.particles}, {s.iterations})"
+            )
         self.settings = s
         self.rng = rng
         p, it = s.particles, s.iterations
@@ -162,7 +164,7 @@ class SwarmSolver:
         """
         s = self.settings
         b = self._buffers(cost)
-        m, mb = cost.rows, cost.d_m.size
+        m = cost.rows
         b.ctc[:] = cost.centres[:, None]
         b.dt[:] = cost.d_m[:, None]
         b.w[:m] = cost.wa
