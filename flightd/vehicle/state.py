@@ -148,6 +148,11 @@ class PeerTable:
                 info.lost_since_s = None
                 info.lost_reason = ""
                 continue
+            if info.lost_since_s is not None and self._state_fresh(info, now_s) and not info.in_air:
+                events.append(f"peer {info.vehicle_id} seen on the ground: no longer avoided")
+                info.lost_since_s = None
+                info.lost_reason = ""
+                continue
             if (
                 info.lost_since_s is None
                 and info.position_m is not None

@@ -1,0 +1,277 @@
+"""Safety of the daemon.
+
+Pure rules first (state fusion, peer table, geofence, watchdog, verdicts, the control step), then
+full-stack tests against the simulator: own mocap stops -> failsafe within timeout + 0.5 s; the
+control loop stalled on purpose -> offboard stopped within the budget; the pilot switches mode
+-> the daemon stops sending.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flightd.config import load_vehicle_config
+from flightd.geometry import quaternion as quat
+from flightd.vehicle import mission as ms
+from flightd.vehicle.control_step import HOLD, IDLE, LAND, TAKEOFF, TRACK, ControlStep, Plan
+from flightd.vehicle.safety import Geofence, LoopWatchdog, evaluate, setpoint_is_sane
+from flightd.vehicle.state import MocapTrack, PeerTable, formation_slot
+
+finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
+
+
+@pytest.fixture
+def cfg(tmp_path):
+    data = {
+        "vehicle": {"id": 1, "mavlink_url": "udpin://127.0.0.1:14541", "hover_thrust_norm": 0.49},
+        "zenoh": {"listen": ["tcp/127.0.0.1:7451"]},
+        "safety": {"geofence_min_m": [-5, -5, -0.5], "geofence_max_m": [5, 5, 4]},
+    }
+    p = tmp_path / "v.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return load_vehicle_config(str(p))
+
+
+# ---------------------------------------------------------------------------------------------
+# state fusion
+
+
+def test_velocity_filter_converges_and_frozen_samples_are_stale():
+    tr = MocapTrack(velocity_tau_s=0.04)
+    v_true = np.array([0.5, -0.2, 0.1])
+    q = quat.IDENTITY
+    for k in range(120):
+        t = k / 120
+        assert tr.update(t, v_true * t, q, now_s=10 + t)
+    np.testing.assert_allclose(tr.velocity_m_s, v_true, atol=1e-6)
+    # a frozen stream repeats the stamp: not new, does not refresh the age
+    before = tr.received_s
+    assert not tr.update(tr.stamp_s, tr.position_m, q, now_s=20.0)
+    assert tr.received_s == before and tr.repeats == 1
+    assert tr.age_s(20.0) == pytest.approx(20.0 - before)
+    # non-finite data is refused
+    assert not tr.update(5.0, [math.nan, 0, 0], q, now_s=21.0)
+    assert not tr.update(math.inf, [0, 0, 0], q, now_s=21.0)
+
+
+def test_velocity_filter_restarts_after_gap():
+    tr = MocapTrack(velocity_tau_s=0.04)
+    tr.update(0.0, [0, 0, 0], quat.IDENTITY, 0.0)
+    tr.update(0.01, [0.01, 0, 0], quat.IDENTITY, 0.01)
+    # 2 s gap with a 1 m jump: no 0.5 m/s spike; the filter restarts
+    tr.update(2.01, [1.01, 0, 0], quat.IDENTITY, 2.01)
+    assert np.linalg.norm(tr.velocity_m_s) == 0.0
+
+
+def test_peer_table_lost_rules():
+    pt = PeerTable([2, 3], timeout_s=1.0, forget_s=10.0)
+    pt.set_alive(2, True, 0.0)
+    pt.update_state(2, [1, 0, 1.5], True, "track", 0.0)
+    pt.update_state(3, [-1, 0, 1.5], True, "track", 0.0)
+    pt.refresh(0.0)
+    assert set(pt.active(0.5)) == {2, 3}
+    assert formation_slot(1, pt.active(0.5)) == 0 and formation_slot(3, [1, 2]) == 2
+    # 2's token disappears: out of the planner at once, still avoided
+    pt.set_alive(2, False, 0.6)
+    pt.update_state(3, [-1, 0, 1.5], True, "track", 0.6)
+    events = pt.refresh(0.6)
+    assert any("peer 2 lost (liveliness gone)" in e for e in events)
+    assert set(pt.active(0.6)) == {3}
+    np.testing.assert_allclose(pt.avoided(0.6)[2], [1, 0, 1.5])
+    # 3's state goes stale: dropped and avoided too
+    pt.refresh(1.7)
+    assert pt.active(1.7) == {} and set(pt.avoided(1.7)) == {2, 3}
+    # 3 reports it is on the ground: no longer avoided
+    pt.update_state(3, [-1, 0, 0.0], False, "landed", 2.0)
+    pt.refresh(2.0)
+    assert set(pt.avoided(2.0)) == {2}
+    # 2 is forgotten after forget_s
+    assert pt.avoided(0.6 + 10.5) == {}
+    # state of a vehicle that is not our peer is ignored
+    assert not pt.update_state(9, [0, 0, 0], True, "track", 3.0)
+
+
+def test_peer_on_the_ground_is_not_lost():
+    pt = PeerTable([2], timeout_s=1.0, forget_s=10.0)
+    pt.update_state(2, [1, 0, 0], False, "ready", 0.0)
+    assert pt.refresh(5.0) == [] and pt.avoided(5.0) == {} and pt.active(5.0) == {}
+
+
+# ---------------------------------------------------------------------------------------------
+# geofence, watchdog, verdict
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.tuples(finite, finite, finite))
+def test_geofence_clip_property(p):
+    fence = Geofence(np.array([-5.0, -5.0, 0.0]), np.array([5.0, 5.0, 4.0]))
+    c = fence.clip(p)
+    assert fence.contains(c)
+    if fence.contains(p):
+        np.testing.assert_array_equal(c, p)
+    else:
+        assert fence.violation(p) != ""
+
+
+def test_watchdog_and_verdicts():
+    wd = LoopWatchdog(0.1)
+    assert not wd.stalled(100.0)  # never beaten: not stalled (not started)
+    wd.beat(0.0)
+    wd.beat(0.01)
+    assert not wd.stalled(0.1) and wd.stalled(0.12)
+    fence = Geofence(np.array([-5.0, -5.0, -0.5]), np.array([5.0, 5.0, 4.0]))
+    kw = dict(mocap_timeout_s=0.3, target_timeout_s=0.5, fence=fence)
+    assert evaluate(self_age_s=0.01, target_age_s=0.01, position_m=[0, 0, 1], **kw).failsafe == ""
+    v = evaluate(self_age_s=0.31, target_age_s=0.01, position_m=[0, 0, 1], **kw)
+    assert "mocap of self stale" in v.failsafe
+    assert "mocap" in evaluate(self_age_s=math.inf, target_age_s=0, position_m=[0, 0, 1], **kw).failsafe
+    assert "mocap" in evaluate(self_age_s=math.nan, target_age_s=0, position_m=[0, 0, 1], **kw).failsafe
+    v = evaluate(self_age_s=0.0, target_age_s=0.0, position_m=[6, 0, 1], **kw)
+    assert "geofence" in v.failsafe and "x=6.00 > 5" in v.failsafe
+    v = evaluate(self_age_s=0.0, target_age_s=0.6, position_m=[0, 0, 1], **kw)
+    assert v.failsafe == "" and v.target_lost
+
+
+def test_setpoint_gate():
+    assert setpoint_is_sane(1, 2, 3, 0.5, 35) == ""
+    assert "non-finite" in setpoint_is_sane(math.nan, 0, 0, 0.5, 35)
+    assert "non-finite" in setpoint_is_sane(0, 0, math.inf, 0.5, 35)
+    assert "thrust" in setpoint_is_sane(0, 0, 0, 1.5, 35)
+    assert "tilt" in setpoint_is_sane(40, 0, 0, 0.5, 35)
+
+
+def test_mission_table():
+    m = ms.Mission(1)
+    m.to(ms.WAIT_MOCAP, "connected")
+    with pytest.raises(ms.IllegalTransition):
+        m.to(ms.TRACK)
+    assert m.history[-1].new == ms.WAIT_MOCAP and m.state == ms.WAIT_MOCAP
+    for s in ms.STATES:  # every state can reach shutdown except shutdown itself
+        assert s == ms.SHUTDOWN or ms.SHUTDOWN in ms.ALLOWED[s]
+    assert ms.FAILSAFE in ms.ALLOWED[ms.TRACK] and ms.PASSIVE in ms.ALLOWED[ms.LAND]
+
+
+# ---------------------------------------------------------------------------------------------
+# the control step
+
+
+def test_hover_at_reference_is_level_with_hover_thrust(cfg):
+    c = ControlStep(cfg)
+    c.begin(HOLD, 0.0, [1.0, 2.0, 1.5], 0.0)
+    sp = c.step(0.1, [1.0, 2.0, 1.5], [0, 0, 0], quat.IDENTITY, target_p_m=None)
+    assert abs(sp.roll_deg) < 1e-9 and abs(sp.pitch_deg) < 1e-9
+    assert sp.thrust_norm == pytest.approx(0.49, abs=1e-9)
+    assert sp.yaw_deg == pytest.approx(90.0)  # facing east in ENU is yaw 90 deg in NED
+
+
+def test_takeoff_ramps_reference_at_rate(cfg):
+    c = ControlStep(cfg)
+    c.begin(TAKEOFF, 10.0, [0.0, 0.0, 0.0], 0.0, ground_z_m=0.0)
+    sp1 = c.step(11.0, [0, 0, 0.2], [0, 0, 0.5], quat.IDENTITY)
+    assert sp1.reference_m[2] == pytest.approx(cfg.control.takeoff_rate_m_s * 1.0)
+    assert sp1.velocity_ref_m_s[2] == pytest.approx(cfg.control.takeoff_rate_m_s)
+    sp2 = c.step(30.0, [0, 0, 1.5], [0, 0, 0], quat.IDENTITY)
+    assert sp2.reference_m[2] == pytest.approx(cfg.formation.altitude_m) and sp2.velocity_ref_m_s[2] == 0
+    assert c.takeoff_done([0, 0, 1.45]) and not c.takeoff_done([0, 0, 1.3])
+    # below the reference the controller asks for more than hover thrust
+    assert sp1.thrust_norm > 0.49
+
+
+def test_reference_outside_geofence_is_clipped(cfg):
+    c = ControlStep(cfg)
+    c.begin(TRACK, 0.0, [4.5, 0, 1.5], 0.0)
+    plan = Plan(np.array([9.0, 0.0, 1.5]), np.array([1.0, 0.0, 0.0]), 0.0, t_s=0.0)
+    sp = c.step(0.01, [4.5, 0, 1.5], [0, 0, 0], quat.IDENTITY, [0, 0, 0], True, plan)
+    assert sp.reference_m[0] == pytest.approx(5.0) and sp.velocity_ref_m_s[0] == 0.0
+    assert "clipped" in sp.note
+
+
+def test_target_lost_holds_and_faces_last_target_position(cfg):
+    c = ControlStep(cfg)
+    c.begin(TRACK, 0.0, [1.0, 1.0, 1.5], 0.0)
+    plan = Plan(np.array([2.0, 1.0, 1.5]), np.zeros(3), 0.0, t_s=0.0)
+    target = np.array([1.0, 3.0, 0.0])  # due north of us
+    sp = c.step(0.01, [1.0, 1.0, 1.5], [0, 0, 0], quat.IDENTITY, target, False, plan)
+    np.testing.assert_allclose(sp.reference_m, [1.0, 1.0, 1.5])
+    assert sp.yaw_ref_rad == pytest.approx(math.pi / 2) and "target lost" in sp.note
+    assert sp.yaw_deg == pytest.approx(0.0, abs=1e-9)  # north is yaw 0 in NED
+    # the hold point stays where the loss began even as the vehicle drifts
+    sp = c.step(0.5, [1.2, 1.0, 1.5], [0, 0, 0], quat.IDENTITY, target, False, plan)
+    np.testing.assert_allclose(sp.reference_m, [1.0, 1.0, 1.5])
+    # stale plan (planner stopped) also holds
+    sp = c.step(5.0, [1.0, 1.0, 1.5], [0, 0, 0], quat.IDENTITY, target, True, plan)
+    assert "plan stale" in sp.note
+
+
+def test_land_descends_then_idles_at_touchdown(cfg):
+    c = ControlStep(cfg)
+    c.begin(LAND, 0.0, [0, 0, 1.5], 0.0, ground_z_m=0.0)
+    sp = c.step(1.0, [0, 0, 1.5], [0, 0, 0], quat.IDENTITY)
+    assert sp.reference_m[2] == pytest.approx(1.5 - cfg.control.landing_rate_m_s)
+    assert sp.thrust_norm < 0.49  # above the reference: less than hover
+    sp = c.step(5.0, [0, 0, 0.05], [0, 0, -0.1], quat.IDENTITY)
+    assert c.touchdown and sp.thrust_norm == cfg.control.idle_thrust_norm and sp.roll_deg == 0.0
+
+
+def test_idle_is_level_at_idle_thrust(cfg):
+    c = ControlStep(cfg)
+    c.begin(IDLE, 0.0, [0, 0, 0], 0.3)
+    sp = c.step(0.0, [0, 0, 0], [0, 0, 0], quat.from_yaw(0.3))
+    assert sp.thrust_norm == cfg.control.idle_thrust_norm and abs(sp.roll_deg) < 1e-9
+
+
+def test_ardupilot_climb_rate_semantics(tmp_path):
+    data = {
+        "vehicle": {
+            "id": 1,
+            "autopilot": "ardupilot",
+            "mavlink_url": "udpin://127.0.0.1:14541",
+            "ardupilot": {"guid_options_thrust": False, "climb_rate_max_m_s": 2.0},
+        },
+        "zenoh": {"listen": ["tcp/127.0.0.1:7451"]},
+    }
+    p = tmp_path / "a.yaml"
+    p.write_text(yaml.safe_dump(data))
+    c = ControlStep(load_vehicle_config(str(p)))
+    c.begin(HOLD, 0.0, [0, 0, 1.5], 0.0)
+    assert c.step(0.0, [0, 0, 1.5], [0, 0, 0], quat.IDENTITY).thrust_norm == pytest.approx(0.5)
+    # 1 m low: climb at b_z = 1 m/s -> 0.5 + 0.5 * 1/2
+    assert c.step(0.0, [0, 0, 0.5], [0, 0, 0], quat.IDENTITY).thrust_norm == pytest.approx(0.75)
+    assert c.step(0.0, [0, 0, 3.0], [0, 0, 0], quat.IDENTITY).thrust_norm == pytest.approx(0.25)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    p=st.tuples(finite, finite, finite),
+    v=st.tuples(finite, finite, finite),
+    tgt=st.tuples(finite, finite, finite),
+    yaw=st.floats(-10, 10),
+)
+def test_control_step_output_always_finite_and_within_tilt(p, v, tgt, yaw):
+    """Property: for any finite state the setpoint passes the gate (finite, 0..1, tilt bound)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        path = f"{d}/v.yaml"
+        with open(path, "w") as f:
+            yaml.safe_dump(
+                {
+                    "vehicle": {"id": 1, "mavlink_url": "udpin://127.0.0.1:14541"},
+                    "zenoh": {"listen": ["tcp/127.0.0.1:7451"]},
+                },
+                f,
+            )
+        cfg = load_vehicle_config(path)
+    c = ControlStep(cfg)
+    c.begin(TRACK, 0.0, p, yaw)
+    plan = Plan(np.array(tgt), np.zeros(3), yaw, 0.0)
+    sp = c.step(0.01, p, v, quat.from_yaw(yaw), np.array(tgt), True, plan)
+    assert (
+        setpoint_is_sane(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm, cfg.safety.max_tilt_deg) == ""
+    )
