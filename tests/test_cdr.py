@@ -255,3 +255,30 @@ def test_decode_is_fast_enough_for_120hz_per_body():
     per_call_s = (time.perf_counter() - t0) / n
     # generous for a loaded 2-core machine; 120 Hz x 10 bodies needs < 800 us per call
     assert per_call_s < 200e-6, per_call_s
+
+
+# Reference payloads produced by an independent ROS 2 CDR implementation (rosbags 0.11.9,
+# typestore ROS2_HUMBLE, serialize_cdr of geometry_msgs/msg/PoseStamped), pasted as hex.
+ROSBAGS_VECTORS = [
+    (
+        (1765671000, 250_000_000, "", (0.1, 0.2, 0.3), (0.1, 0.2, 0.3, math.sqrt(0.86))),
+        "0001000058003e6980b2e60e01000000000000009a9999999999b93f9a9999999999c93f333333333333d33f"
+        "9a9999999999b93f9a9999999999c93f333333333333d33f86f3ebc1f2aced3f",
+    ),
+    (
+        (7, 9, "xxxxxxx", (1.5, -2.5, 3.5), (0.0, 0.0, math.sin(0.3), math.cos(0.3))),
+        "00010000070000000900000008000000787878787878780000000000000000000000f83f00000000000004c0"
+        "0000000000000c400000000000000000000000000000000033baba95cde9d23fba092fd41d92ee3f",
+    ),
+]
+
+
+@pytest.mark.parametrize("fields, hexdump", ROSBAGS_VECTORS)
+def test_matches_independent_ros2_serializer(fields, hexdump):
+    ref = bytes.fromhex(hexdump)
+    assert encode_raw(*fields) == ref
+    sec, nsec, fid, pos, (qx, qy, qz, qw) = fields
+    d = decode_pose_stamped(ref)
+    assert d.frame_id == fid and d.stamp_s == sec + nsec * 1e-9
+    np.testing.assert_array_equal(d.position_m, pos)
+    np.testing.assert_allclose(d.q, [qw, qx, qy, qz], atol=1e-15)
