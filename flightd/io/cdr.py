@@ -93,7 +93,10 @@ class Pose:
 
 
 def split_stamp(stamp_s: float) -> tuple[int, int]:
-    """``stamp_s`` (seconds) → ROS ``(sec, nanosec)`` with ``0 <= nanosec < 1e9``; raises ValueError."""
+    """``stamp_s`` (seconds) → ROS ``(sec, nanosec)`` with ``0 <= nanosec < 1e9``; raises ValueError.
+
+    Raises for stamps outside int32 seconds, including floats that round to ``2**31`` (2038).
+    """
     if not math.isfinite(stamp_s):
         raise ValueError(f"stamp_s must be finite, got {stamp_s!r}")
     sec = math.floor(stamp_s)
