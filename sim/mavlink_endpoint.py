@@ -1,0 +1,178 @@
+"""One vehicle's MAVLink link: a UDP socket on 127.0.0.1, pymavlink for framing.
+
+Like PX4 SITL, the endpoint binds a local port (default 14580+i) and sends to a remote port
+(default 14540+i, where MAVSDK listens with ``udpin://127.0.0.1:14540+i``). Any other client
+that sends to the local port (a second pymavlink program, a ground station) is added to the
+destinations while it keeps talking, so it gets telemetry, ACKs and can command the vehicle
+too (e.g. a pilot takeover with DO_SET_MODE).
+
+Every datagram is parsed with a parser of its own per sender address, with pymavlink's robust
+parsing: garbage, bad CRCs, truncated frames and unknown message ids are counted and dropped,
+never raised. Nothing here blocks: :meth:`poll` drains what is queued in the socket.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+from collections.abc import Callable
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+log = logging.getLogger(__name__)
+
+#: a client that stayed silent this long stops receiving telemetry [s]
+PEER_TIMEOUT_S = 10.0
+_MAX_PEERS = 16
+_MAX_DATAGRAMS_PER_POLL = 256
+
+
+class MavlinkEndpoint:
+    """UDP MAVLink endpoint of one simulated autopilot (system ``sysid``, component 1).
+
+    ``on_message(msg, addr)`` is called for every well-formed message (pymavlink object).
+    ``counters`` counts datagrams, messages, bad frames (CRC, length, garbage), unknown ids and
+    send errors.
+    """
+
+    def __init__(
+        self,
+        sysid: int,
+        remote_port: int,
+        local_port: int = 0,
+        *,
+        host: str = "127.0.0.1",
+        compid: int = 1,
+        on_message: Callable[[object, tuple], None] | None = None,
+    ):
+        self.sysid = sysid
+        self.compid = compid
+        self.host = host
+        self.remote = (host, int(remote_port))
+        self.on_message = on_message
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((host, int(local_port)))
+        except OSError:
+            self.sock.close()
+            raise
+        self.sock.setblocking(False)
+        self.local_port = self.sock.getsockname()[1]
+        # one encoder for everything we send: it owns the sequence number
+        self._enc = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._parsers: dict[tuple, mavlink2.MAVLink] = {}
+        self._peers: dict[tuple, float] = {}
+        self.counters = {
+            "datagrams_in": 0,
+            "messages_in": 0,
+            "bad_frames": 0,
+            "unknown_messages": 0,
+            "handler_errors": 0,
+            "messages_out": 0,
+            "send_errors": 0,
+        }
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    @property
+    def destinations(self) -> list[tuple]:
+        """The configured remote plus every peer heard from within PEER_TIMEOUT_S."""
+        now = time.monotonic()
+        out = [self.remote]
+        for addr, seen in list(self._peers.items()):
+            if now - seen > PEER_TIMEOUT_S:
+                del self._peers[addr]
+                self._parsers.pop(addr, None)
+            elif addr != self.remote:
+                out.append(addr)
+        return out
+
+    def _parser(self, addr: tuple) -> mavlink2.MAVLink:
+        p = self._parsers.get(addr)
+        if p is None:
+            if len(self._parsers) >= _MAX_PEERS:
+                # a flood of fake senders must not grow memory without bound
+                oldest = min(self._peers, key=self._peers.get) if self._peers else next(iter(self._parsers))
+                self._parsers.pop(oldest, None)
+                self._peers.pop(oldest, None)
+            p = mavlink2.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+            p.robust_parsing = True
+            self._parsers[addr] = p
+        return p
+
+    def poll(self) -> int:
+        """Read and dispatch every queued datagram (bounded per call); returns messages handled."""
+        handled = 0
+        for _ in range(_MAX_DATAGRAMS_PER_POLL):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as e:
+                # e.g. ECONNREFUSED from an ICMP port-unreachable of an earlier send
+                log.debug("recv on %s: %s", self.local_port, e)
+                continue
+            self.counters["datagrams_in"] += 1
+            handled += self._handle_datagram(data, addr)
+        return handled
+
+    def _handle_datagram(self, data: bytes, addr: tuple) -> int:
+        parser = self._parser(addr)
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception as e:  # pymavlink raises a zoo of errors on hostile input
+            self.counters["bad_frames"] += 1
+            log.debug("unparseable datagram from %s: %s", addr, e)
+            parser.buf = bytearray()
+            parser.buf_index = 0
+            return 0
+        n = 0
+        good = False
+        for msg in msgs:
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                self.counters["bad_frames"] += 1
+                continue
+            if mtype.startswith("UNKNOWN"):
+                self.counters["unknown_messages"] += 1
+                good = True
+                continue
+            good = True
+            self.counters["messages_in"] += 1
+            n += 1
+            if self.on_message is not None:
+                try:
+                    self.on_message(msg, addr)
+                except Exception:
+                    self.counters["handler_errors"] += 1
+                    log.exception("handler failed on %s from %s", mtype, addr)
+        if good:
+            # only a sender of valid MAVLink becomes a telemetry destination
+            if addr in self._peers or len(self._peers) < _MAX_PEERS:
+                self._peers[addr] = time.monotonic()
+        return n
+
+    def send(self, msg) -> None:
+        """Pack ``msg`` once (our sysid/compid, next sequence number) and send it to every destination."""
+        try:
+            buf = msg.pack(self._enc)
+        except Exception:
+            self.counters["send_errors"] += 1
+            log.exception("cannot pack %s", msg.get_type())
+            return
+        self._enc.seq = (self._enc.seq + 1) % 256
+        for addr in self.destinations:
+            try:
+                self.sock.sendto(buf, addr)
+            except OSError:
+                # nobody listening yet (ECONNREFUSED) or a full buffer: UDP drops, so do we
+                self.counters["send_errors"] += 1
+        self.counters["messages_out"] += 1
+
+    def close(self) -> None:
+        try:
+            self.sock.close()
+        except OSError:
+            pass

@@ -1,0 +1,115 @@
+"""Simulated motion capture: every body's pose as a ROS 2 ``geometry_msgs/msg/PoseStamped``
+(CDR, :mod:`flightd.io.cdr`), ENU world / FLU body, one Zenoh key per body.
+
+Frames are taken at ``rate_hz`` on the simulation clock. Each frame of each body may be
+dropped (``drop_fraction``, seeded RNG) or suppressed by a scripted freeze window (the tracker
+loses the body: nothing is published for it); position noise is Gaussian per axis
+(``position_noise_std_m``), attitude noise a Gaussian rotation vector (``attitude_noise_std_rad``
+per axis) applied in the body frame. The header stamp is the capture time (``epoch_s + t_s``,
+so in real time it is Unix time, as a ROS driver stamps it); the sample is published
+``latency_s`` later.
+
+No Zenoh here: the world passes a ``publish(key, payload)`` callable.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from flightd.geometry import quaternion as quat
+from flightd.io.cdr import Pose, encode_pose_stamped
+from sim.config import MocapConfig
+
+
+class MocapSystem:
+    """Samples body poses and publishes them with noise, dropouts, freezes and latency.
+
+    ``counters``: frames taken, samples published, dropped (random), frozen (scripted), errors.
+    """
+
+    def __init__(
+        self,
+        cfg: MocapConfig,
+        publish: Callable[[str, bytes], object],
+        *,
+        seed: int = 0,
+        epoch_s: float = 0.0,
+    ):
+        self.cfg = cfg
+        self.publish = publish
+        self.epoch_s = float(epoch_s)
+        self.period_s = 1.0 / cfg.rate_hz
+        self._rng = np.random.default_rng(seed)
+        self._frame = 0
+        self._queue: list[tuple[float, int, str, bytes]] = []
+        self._seq = itertools.count()
+        self._keys: dict[str, str] = {}
+        self.counters = {"frames": 0, "published": 0, "dropped": 0, "frozen": 0, "errors": 0}
+
+    def key(self, body: str) -> str:
+        k = self._keys.get(body)
+        if k is None:
+            k = self._keys[body] = self.cfg.key_for(body)
+        return k
+
+    def frozen(self, body: str, t_s: float) -> bool:
+        for f in self.cfg.freezes:
+            if (f.body is None or f.body == body) and f.t_s <= t_s < f.t_s + f.duration_s:
+                return True
+        return False
+
+    def due(self, t_s: float) -> bool:
+        """True when a frame is due at sim time ``t_s`` (frame n is due at n / rate_hz)."""
+        return t_s + 1e-9 >= self._frame * self.period_s
+
+    def tick(self, t_s: float, poses: Callable[[], dict[str, tuple[np.ndarray, np.ndarray]]]) -> None:
+        """Take a frame if one is due (``poses()`` → ``{body: (p_m (3,), q (4,))}``, ENU/FLU),
+        then publish every queued sample whose latency has elapsed."""
+        if self.due(t_s):
+            # frames are counted on the clock, so a late tick takes one frame, not a burst
+            self._frame = math.floor(t_s / self.period_s + 1e-9) + 1
+            self.counters["frames"] += 1
+            self._take(t_s, poses())
+        self._release(t_s)
+
+    def _take(self, t_s: float, poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        c = self.cfg
+        for body, (p, q) in poses.items():
+            if self.frozen(body, t_s):
+                self.counters["frozen"] += 1
+                continue
+            if c.drop_fraction > 0 and self._rng.random() < c.drop_fraction:
+                self.counters["dropped"] += 1
+                continue
+            if c.position_noise_std_m > 0:
+                p = p + self._rng.normal(0.0, c.position_noise_std_m, 3)
+            if c.attitude_noise_std_rad > 0:
+                rv = self._rng.normal(0.0, c.attitude_noise_std_rad, 3)
+                q = quat.normalize(quat.multiply(q, quat.exp(0.5 * rv)))
+            try:
+                payload = encode_pose_stamped(Pose(self.epoch_s + t_s, c.frame_id, p, quat.positive(q)))
+            except ValueError:
+                self.counters["errors"] += 1
+                continue
+            if c.latency_s <= 0:
+                self._out(self.key(body), payload)
+            else:
+                heapq.heappush(self._queue, (t_s + c.latency_s, next(self._seq), self.key(body), payload))
+
+    def _release(self, t_s: float) -> None:
+        q = self._queue
+        while q and q[0][0] <= t_s + 1e-9:
+            _, _, key, payload = heapq.heappop(q)
+            self._out(key, payload)
+
+    def _out(self, key: str, payload: bytes) -> None:
+        ok = self.publish(key, payload)
+        if ok is False:
+            self.counters["errors"] += 1
+        else:
+            self.counters["published"] += 1

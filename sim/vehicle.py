@@ -1,0 +1,163 @@
+"""One simulated quadrotor: rigid body (eq. 1), the bounded attitude controller (eq. 16) as the
+inner loop at physics rate, and the vehicle's own state estimate (truth or fused vision).
+
+The autopilot model (:mod:`sim.autopilot`) decides *what* to fly each tick — a desired
+attitude ``q_d`` (ENU/FLU, ``[w, x, y, z]``) and a collective thrust in newtons, or motors off;
+this module flies it. World ENU, body FLU, SI units throughout. No I/O.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flightd.control.attitude import AttitudeController, AttitudeGains
+from flightd.control.position import PositionController, PositionGains
+from flightd.geometry import quaternion as quat
+from sim.airframe import Airframe
+from sim.dynamics import RigidBodyState, StepInfo, step
+
+#: vision older than this makes the position estimate invalid [s]
+VISION_TIMEOUT_S = 0.5
+#: low-pass weight of a new differenced vision velocity (0..1)
+_VISION_VEL_ALPHA = 0.35
+
+
+def tilt_rad(q: np.ndarray) -> float:
+    """Angle between body z and world z [rad] for attitude ``q`` (0 level, π upside down)."""
+    _w, x, y, _ = q
+    c = 1.0 - 2.0 * (x * x + y * y)
+    return math.acos(max(-1.0, min(1.0, c)))
+
+
+def yaw_enu_rad(q: np.ndarray) -> float:
+    """ENU heading of body x [rad] (Z-Y-X yaw of the ENU/FLU attitude)."""
+    return quat.to_euler_zyx(q)[2]
+
+
+class Estimator:
+    """The autopilot's position/velocity estimate, ENU.
+
+    ``source='truth'``: the simulated truth (a perfect GPS/INS). ``source='vision'``: positions
+    from VISION_POSITION_ESTIMATE / ODOMETRY, velocity by differencing them through a low-pass
+    filter, extrapolated between samples; invalid when no vision arrived for VISION_TIMEOUT_S.
+    Attitude always comes from the simulated AHRS (truth).
+    """
+
+    def __init__(self, source: str):
+        if source not in ("truth", "vision"):
+            raise ValueError(f"estimate source must be 'truth' or 'vision', got {source!r}")
+        self.source = source
+        self.p_m = np.zeros(3)
+        self.v_m_s = np.zeros(3)
+        self.valid = source == "truth"
+        self._vis_t_s: float | None = None
+        self._vis_p_m = np.zeros(3)
+        self._vis_v_m_s = np.zeros(3)
+        self.vision_samples = 0
+
+    def on_vision(self, t_s: float, p_enu_m: np.ndarray) -> None:
+        """A vision position [m, ENU] received at sim time ``t_s``."""
+        self.vision_samples += 1
+        if self._vis_t_s is not None:
+            dt = t_s - self._vis_t_s
+            if dt > 1e-3:
+                v_raw = (p_enu_m - self._vis_p_m) / dt
+                if dt > VISION_TIMEOUT_S:
+                    self._vis_v_m_s = np.zeros(3)
+                else:
+                    self._vis_v_m_s = self._vis_v_m_s + _VISION_VEL_ALPHA * (v_raw - self._vis_v_m_s)
+            elif dt < 0:
+                return
+        self._vis_t_s = t_s
+        self._vis_p_m = np.array(p_enu_m, dtype=float)
+
+    def vision_age_s(self, t_s: float) -> float:
+        return math.inf if self._vis_t_s is None else t_s - self._vis_t_s
+
+    def update(self, t_s: float, truth: RigidBodyState) -> None:
+        if self.source == "truth":
+            self.p_m = truth.p_m.copy()
+            self.v_m_s = truth.v_m_s.copy()
+            self.valid = True
+            return
+        age = self.vision_age_s(t_s)
+        self.valid = age <= VISION_TIMEOUT_S
+        if self.valid:
+            self.p_m = self._vis_p_m + self._vis_v_m_s * age
+            self.v_m_s = self._vis_v_m_s.copy()
+
+
+class SimVehicle:
+    """Physics, inner loop and estimate of one vehicle.
+
+    ``start_p_m`` (3,) ENU; ``yaw_enu_rad`` heading; ``roll_rad`` an initial roll (to start a
+    vehicle tilted on the ground). The position controller (eq. 5, default gains) is available to
+    the autopilot for its own position modes as :attr:`pos_ctrl`.
+    """
+
+    def __init__(
+        self,
+        airframe: Airframe,
+        start_p_m,
+        yaw_enu_rad: float = math.pi / 2,
+        roll_rad: float = 0.0,
+        estimate: str = "truth",
+        attitude_gains: AttitudeGains | None = None,
+        position_gains: PositionGains | None = None,
+    ):
+        self.af = airframe
+        q0 = quat.multiply(quat.from_yaw(yaw_enu_rad), quat.from_axis_angle(np.array([1.0, 0, 0]), roll_rad))
+        self.state = RigidBodyState(p_m=np.array(start_p_m, dtype=float), q=quat.normalize(q0))
+        self.att_ctrl = AttitudeController(attitude_gains or AttitudeGains(), airframe.inertia_kg_m2)
+        self.pos_ctrl = PositionController(
+            position_gains or PositionGains(),
+            airframe.mass_kg,
+            gravity_m_s2=airframe.gravity_m_s2,
+            max_thrust_n=airframe.max_thrust_n,
+        )
+        self.estimator = Estimator(estimate)
+        self.ext_force_n = np.zeros(3)
+        self.on_ground = self.state.p_m[2] <= 1e-9
+        self.last_info = StepInfo(on_ground=self.on_ground)
+        self.thrust_n = 0.0
+        self.torque_nm = np.zeros(3)
+
+    @property
+    def tilt_deg(self) -> float:
+        return math.degrees(tilt_rad(self.state.q))
+
+    def step(self, dt_s: float, q_d: np.ndarray | None, thrust_n: float) -> StepInfo:
+        """Advance the physics by ``dt_s``: eq. 16 tracks ``q_d`` with ``thrust_n``; ``q_d=None``
+        means motors off. External force :attr:`ext_force_n` [N, ENU] acts while airborne."""
+        s = self.state
+        if q_d is None:
+            thrust_n = 0.0
+            torque = np.zeros(3)
+        else:
+            torque = self.att_ctrl.torque(s.q, s.omega_rad_s, q_d)
+        self.thrust_n = thrust_n
+        self.torque_nm = torque
+        info = step(s, thrust_n, torque, dt_s, self.af)
+        f = self.ext_force_n
+        if not info.on_ground and (f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0):
+            # operator splitting: the rigid-body step knows only thrust and torque
+            s.v_m_s += f * (dt_s / self.af.mass_kg)
+        self.on_ground = info.on_ground
+        self.last_info = info
+        return info
+
+    def push(self, displacement_m=None, impulse_n_s=None) -> None:
+        """A scripted or commanded push: move by ``displacement_m`` (3,) ENU and/or add
+        ``impulse_n_s / m`` to the velocity. The vehicle never goes below the ground."""
+        s = self.state
+        if displacement_m is not None:
+            d = np.asarray(displacement_m, dtype=float)
+            if d.shape == (3,) and np.all(np.isfinite(d)):
+                s.p_m += d
+                s.p_m[2] = max(0.0, s.p_m[2])
+        if impulse_n_s is not None:
+            j = np.asarray(impulse_n_s, dtype=float)
+            if j.shape == (3,) and np.all(np.isfinite(j)):
+                s.v_m_s += j / self.af.mass_kg
