@@ -125,6 +125,10 @@ class DisturbanceSchedule:
                         out[k] += g.force_n
         return out
 
+    def force_at(self, t_s: float, vehicle_id: int) -> np.ndarray:
+        """Summed gust force on one vehicle at ``t_s``, ENU newtons, shape (3,)."""
+        return self.gust_force_n(t_s, [vehicle_id])[0]
+
     def gust_changes_s(self) -> list[float]:
         """Times at which the total gust force can change (starts and ends), sorted."""
         return sorted({g.t_start_s for g in self.gusts} | {g.t_start_s + g.duration_s for g in self.gusts})
