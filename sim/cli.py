@@ -114,5 +114,77 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+class SimProcess:
+    """``python -m sim.cli`` as a child process, for tests and tools that need a simulator.
+
+    ``config`` is the SIM.yaml content (a dict), written to ``workdir/<name>.yaml``; stdout and
+    stderr go to ``workdir/<name>.log``. :meth:`start` returns once the child printed ``READY``
+    (raises RuntimeError with the log if it exits or times out first); :meth:`stop` sends
+    SIGTERM (SIGKILL after ``timeout_s``) and returns the exit code. Only this child is signalled.
+    """
+
+    def __init__(self, config: dict, workdir, name: str = "sim"):
+        import pathlib
+
+        self.config = config
+        self.workdir = pathlib.Path(workdir)
+        self.name = name
+        self.config_path = self.workdir / f"{name}.yaml"
+        self.log_path = self.workdir / f"{name}.log"
+        self.proc = None
+
+    def start(self, timeout_s: float = 60.0) -> SimProcess:
+        import os
+        import subprocess
+        import time
+
+        import yaml
+
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.config_path.write_text(yaml.safe_dump(self.config, sort_keys=False))
+        log = open(self.log_path, "w")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sim.cli", "--config", str(self.config_path)],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+        )
+        log.close()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(line.startswith("READY") for line in self.output().splitlines()):
+                return self
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"simulator exited with {self.proc.returncode}:\n{self.output()}")
+            time.sleep(0.05)
+        self.stop()
+        raise RuntimeError(f"simulator not READY after {timeout_s:.0f} s:\n{self.output()}")
+
+    def output(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 10.0) -> int | None:
+        import subprocess
+
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout_s)
+        return self.proc.returncode
+
+
 if __name__ == "__main__":
     sys.exit(main())
