@@ -113,6 +113,13 @@ SCHEMA: dict[str, Any] = {
         "collision_margin_m": Field("float", 0.1, lo=0.0, hi=5.0),
         "collision_weight": _pos(10.0),
         "target_feedforward": Field("bool", True),
+        "own_position": Field(
+            "str",
+            "reference",
+            choices=("reference", "measured"),
+            doc="p_i given to the planner: the last reference (smooth) or the mocap",
+        ),
+        "reanchor_distance_m": _pos(0.3, hi=10.0, doc="reference mode: re-anchor on the mocap beyond this"),
     },
     "control": {
         "rate_hz": Field("float", 100.0, lo=20.0, hi=500.0),
@@ -224,6 +231,8 @@ class PlannerConfig:
     collision_margin_m: float = 0.1
     collision_weight: float = 10.0
     target_feedforward: bool = True
+    own_position: str = "reference"
+    reanchor_distance_m: float = 0.3
 
 
 @dataclass(frozen=True)

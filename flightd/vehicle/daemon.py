@@ -74,16 +74,18 @@ class Timing:
         return float(np.percentile(np.fromiter(vals, float), q))
 
     def summary(self, period_s: float) -> dict:
-        jit = [abs(p - period_s) for p in self.periods_s]
+        # Snapshots first (one C call each): the control thread appends while we read.
+        periods, lats, comp = tuple(self.periods_s), tuple(self.latencies_s), tuple(self.compute_s)
+        jit = [abs(p - period_s) for p in periods]
         return {
-            "ticks": len(self.periods_s),
-            "period_mean_ms": 1e3 * (float(np.mean(self.periods_s)) if self.periods_s else math.nan),
+            "ticks": len(periods),
+            "period_mean_ms": 1e3 * (float(np.mean(periods)) if periods else math.nan),
             "jitter_p50_ms": 1e3 * self._pct(jit, 50),
             "jitter_p99_ms": 1e3 * self._pct(jit, 99),
             "jitter_max_ms": 1e3 * (max(jit) if jit else math.nan),
-            "latency_p50_ms": 1e3 * self._pct(self.latencies_s, 50),
-            "latency_p99_ms": 1e3 * self._pct(self.latencies_s, 99),
-            "compute_p99_ms": 1e3 * self._pct(self.compute_s, 99),
+            "latency_p50_ms": 1e3 * self._pct(lats, 50),
+            "latency_p99_ms": 1e3 * self._pct(lats, 99),
+            "compute_p99_ms": 1e3 * self._pct(comp, 99),
             "overruns": self.overruns,
         }
 
@@ -513,9 +515,22 @@ class Daemon:
         avoided = self.peers.avoided(now)
         peers_xyz = {v: p for v, p in active.items()}
         obstacles = [p[:2] for p in avoided.values()]
+        own = tr.position_m
+        prev = self.plan
+        pc = self.cfg.planner
+        if (
+            pc.own_position == "reference"
+            and prev is not None
+            and self.mission.state == ms.TRACK
+            and now - prev.t_s <= 3.0 / pc.rate_hz
+            and float(np.linalg.norm(prev.p_d_m[:2] - own[:2])) <= pc.reanchor_distance_m
+        ):
+            # Plan from the last reference, not from the lagging vehicle: with f = |.| the PSO
+            # steps are bang-bang, and the vehicle's lag inside that loop makes a radial limit cycle.
+            own = np.array([prev.p_d_m[0], prev.p_d_m[1], own[2]])
         t0 = time.perf_counter()
         out = self._planner.plan(
-            tr.position_m, tgt.position_m, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt.velocity_m_s
+            own, tgt.position_m, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt.velocity_m_s
         )
         dt = time.perf_counter() - t0
         p_d = np.asarray(out.p_d_m, dtype=float)
@@ -762,6 +777,10 @@ class Daemon:
                     self.stop_commanding()
                     self.set_phase(cs.IDLE)
                     self._to(ms.LANDED, "disarmed")
+                    if tel.offboard(c.autopilot):
+                        # Leave offboard on the ground: MAVSDK would keep re-sending our last
+                        # setpoint, and an autopilot left in offboard refuses the next arming.
+                        await self._try(self.link.stop_offboard(), "offboard stop after landing")
                     if self.shutdown_requested:
                         self._to(ms.SHUTDOWN, "landed after shutdown request")
                         return

@@ -1,0 +1,357 @@
+"""Full-stack harness for tests and benchmarks: the simulator and N daemons as real processes.
+
+Everything runs on loopback with free ports: the simulator listens on its own Zenoh endpoint,
+each daemon listens on its own and connects to the simulator and to the daemons before it, and
+a watcher session (this process) connects to all of them. MAVLink: vehicle i of the simulator
+sends to a free UDP port that its daemon's MAVSDK binds (``udpin://127.0.0.1:P``).
+
+Only processes started here are signalled, by their own PID, and :meth:`Stack.close` always
+stops them (SIGTERM, then SIGKILL after a timeout).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import yaml
+
+LOOPBACK = "127.0.0.1"
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind((LOOPBACK, 0))
+        return s.getsockname()[1]
+
+
+def ep(port: int) -> str:
+    return f"tcp/{LOOPBACK}:{port}"
+
+
+def deep_update(base: dict, over: dict) -> dict:
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            deep_update(base[k], v)
+        else:
+            base[k] = v
+    return base
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log_path: str
+    lines: list[str] = field(default_factory=list)
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def text(self) -> str:
+        try:
+            with open(self.log_path, encoding="utf-8", errors="replace") as f:
+                return f.read()
+        except OSError:
+            return ""
+
+
+def _spawn(name: str, argv: list[str], out_dir: str, capture_stdout: bool = False) -> Proc:
+    log_path = os.path.join(out_dir, f"{name}.log")
+    logf = open(log_path, "w", encoding="utf-8")  # closed when the process ends
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop("NOTIFY_SOCKET", None)
+    env.pop("WATCHDOG_USEC", None)
+    p = subprocess.Popen(
+        argv,
+        stdout=subprocess.PIPE if capture_stdout else logf,
+        stderr=logf,
+        stdin=subprocess.DEVNULL,
+        env=env,
+        text=True,
+        start_new_session=True,
+    )
+    proc = Proc(name, p, log_path)
+    if capture_stdout:
+
+        def pump():
+            for line in p.stdout:
+                proc.lines.append(line.rstrip("\n"))
+                logf.write(line)
+                logf.flush()
+
+        threading.Thread(target=pump, name=f"{name}-stdout", daemon=True).start()
+    return proc
+
+
+def stop_proc(proc: Proc, timeout_s: float, sig: int = signal.SIGTERM) -> int | None:
+    p = proc.popen
+    if p.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            p.send_signal(sig)
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                p.kill()
+            p.wait(5.0)
+    return p.returncode
+
+
+class Stack:
+    """Simulator + daemons + a watcher Zenoh session.
+
+    ``vehicles``: list of dicts for the simulator's ``vehicles`` entries (ports are filled in).
+    ``vehicle_cfg``: overrides merged into every daemon config; ``per_vehicle``: list of
+    overrides per vehicle. ``sim_cfg``: overrides merged into the simulator config.
+    """
+
+    def __init__(
+        self,
+        out_dir: str,
+        vehicles: list[dict],
+        *,
+        sim_cfg: dict | None = None,
+        vehicle_cfg: dict | None = None,
+        per_vehicle: list[dict] | None = None,
+        target: dict | None = None,
+    ):
+        self.out_dir = out_dir
+        os.makedirs(out_dir, exist_ok=True)
+        n = len(vehicles)
+        self.n = n
+        self.sysids = [v.get("sysid", i + 1) for i, v in enumerate(vehicles)]
+        self.zenoh_sim = free_port()
+        self.zenoh_watch = free_port()
+        self.zenoh_veh = [free_port() for _ in range(n)]
+        udp = set()
+        while len(udp) < 2 * n:
+            udp.add(free_port(socket.SOCK_DGRAM))
+        udp = sorted(udp)
+        self.mav_ports, self.mav_local = udp[:n], udp[n:]
+        sim = {
+            "vehicles": [
+                dict(
+                    v,
+                    sysid=self.sysids[i],
+                    mavlink_port=self.mav_ports[i],
+                    mavlink_local_port=self.mav_local[i],
+                )
+                for i, v in enumerate(vehicles)
+            ],
+            "zenoh": {"mode": "peer", "listen": [ep(self.zenoh_sim)], "connect": [], "multicast": False},
+            "target": target or {"kind": "static", "position_m": [0.0, 0.0, 0.0]},
+            "status": {"rate_hz": 10.0, "print_period_s": 5.0},
+        }
+        deep_update(sim, sim_cfg or {})
+        self.sim_yaml = os.path.join(out_dir, "sim.yaml")
+        with open(self.sim_yaml, "w") as f:
+            yaml.safe_dump(sim, f, sort_keys=False)
+        self.vehicle_yamls = []
+        for i, sid in enumerate(self.sysids):
+            peers = [s for s in self.sysids if s != sid]
+            connect = [ep(self.zenoh_sim)] + [ep(p) for p in self.zenoh_veh[:i]]
+            v = {
+                "vehicle": {
+                    "id": sid,
+                    "mavlink_url": f"udpin://{LOOPBACK}:{self.mav_ports[i]}",
+                    "hover_thrust_norm": 0.49,
+                    "connect_timeout_s": 30.0,
+                },
+                "zenoh": {"mode": "peer", "listen": [ep(self.zenoh_veh[i])], "connect": connect},
+                "peers": peers,
+                "formation": {"slots": n, "slot": i},
+                "log": {"dir": os.path.join(out_dir, f"uav{sid}")},
+            }
+            if vehicles[i].get("flavour") == "ardupilot":
+                v["vehicle"]["autopilot"] = "ardupilot"
+            deep_update(v, json.loads(json.dumps(vehicle_cfg or {})))
+            if per_vehicle:
+                deep_update(v, json.loads(json.dumps(per_vehicle[i])))
+            path = os.path.join(out_dir, f"uav{sid}.yaml")
+            with open(path, "w") as f:
+                yaml.safe_dump(v, f, sort_keys=False)
+            self.vehicle_yamls.append(path)
+        self.sim: Proc | None = None
+        self.daemons: dict[int, Proc] = {}
+        self.bus = None
+        self._states = None
+        self._status = None
+        self._seq = 0
+
+    # -- processes -----------------------------------------------------------------------------
+
+    def start_sim(self, timeout_s: float = 30.0) -> None:
+        self.sim = _spawn(
+            "sim",
+            [sys.executable, "-m", "sim.cli", "--config", self.sim_yaml],
+            self.out_dir,
+            capture_stdout=True,
+        )
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(line.startswith("READY") for line in self.sim.lines):
+                return
+            if not self.sim.alive():
+                raise RuntimeError(f"simulator exited {self.sim.popen.returncode}: {self.sim.text()[-2000:]}")
+            time.sleep(0.05)
+        raise RuntimeError("simulator did not print READY in time")
+
+    def start_daemon(self, sysid: int) -> Proc:
+        i = self.sysids.index(sysid)
+        proc = _spawn(
+            f"daemon{sysid}",
+            [sys.executable, "-m", "flightd.cli", "run", "--config", self.vehicle_yamls[i]],
+            self.out_dir,
+        )
+        self.daemons[sysid] = proc
+        return proc
+
+    def open_watch(self) -> None:
+        from flightd.io import wire
+        from flightd.io.bus import Bus, zenoh_config
+
+        self.bus = Bus.open(
+            zenoh_config(
+                "peer",
+                listen=[ep(self.zenoh_watch)],
+                connect=[ep(self.zenoh_sim)] + [ep(p) for p in self.zenoh_veh],
+            )
+        )
+        self._states = self.bus.subscribe_latest(wire.state_key_expr())
+        self._status = self.bus.subscribe_latest("sim/status")
+
+    def start(self, daemons: bool = True) -> Stack:
+        self.start_sim()
+        self.open_watch()
+        if daemons:
+            for s in self.sysids:
+                self.start_daemon(s)
+        return self
+
+    # -- observation -----------------------------------------------------------------------------
+
+    def state(self, sysid: int):
+        from flightd.io import wire
+
+        got = self._states.latest(wire.state_key(sysid))
+        if got is None:
+            return None
+        return wire.decode_state(got[1])
+
+    def state_age_s(self, sysid: int) -> float:
+        from flightd.io import wire
+
+        got = self._states.latest(wire.state_key(sysid))
+        return float("inf") if got is None else time.monotonic() - got[2]
+
+    def sim_status(self) -> dict | None:
+        got = self._status.latest("sim/status")
+        return None if got is None else json.loads(got[1])
+
+    def sim_vehicle(self, sysid: int) -> dict | None:
+        st = self.sim_status()
+        if st is None:
+            return None
+        for v in st["vehicles"]:
+            if v["sysid"] == sysid:
+                return v
+        return None
+
+    def wait(self, pred, timeout_s: float, what: str, step_s: float = 0.05):
+        deadline = time.monotonic() + timeout_s
+        last = None
+        while time.monotonic() < deadline:
+            try:
+                last = pred()
+            except Exception as exc:  # a state not there yet
+                last = exc
+            if last and not isinstance(last, Exception):
+                return last
+            for sid, d in self.daemons.items():
+                if not d.alive() and not getattr(d, "_expected_exit", False):
+                    raise AssertionError(
+                        f"daemon {sid} exited {d.popen.returncode} while waiting for {what}:\n"
+                        f"{d.text()[-3000:]}"
+                    )
+            time.sleep(step_s)
+        raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what} (last {last!r})")
+
+    def wait_mission(self, sysid: int, states, timeout_s: float):
+        states = {states} if isinstance(states, str) else set(states)
+        return self.wait(
+            lambda: (s := self.state(sysid)) is not None and s.mission_state in states and s,
+            timeout_s,
+            f"vehicle {sysid} in {sorted(states)}",
+        )
+
+    # -- inputs ------------------------------------------------------------------------------------
+
+    def command(self, command: str, sysid: int | str) -> None:
+        from flightd.io import wire
+
+        self._seq += 1
+        payload = wire.encode_command(wire.Command(command, self._seq, time.time(), "harness"))
+        pub = self.bus.publisher(wire.command_key(sysid), realtime=False)
+        for _ in range(3):
+            pub.put(payload)
+            time.sleep(0.03)
+
+    def ctl(self, command: str, sysid: int) -> subprocess.CompletedProcess:
+        """The real ``flightd ctl`` process, connecting to the daemon's own endpoint."""
+        i = self.sysids.index(sysid)
+        return subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "flightd.cli",
+                "ctl",
+                command,
+                "--vehicle",
+                str(sysid),
+                "--connect",
+                ep(self.zenoh_veh[i]),
+                "--timeout",
+                "10",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+
+    def sim_command(self, sysid: int, obj: dict) -> None:
+        pub = self.bus.publisher(f"sim/{sysid}/cmd", realtime=False)
+        pub.put(json.dumps(obj).encode())
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.bus.publisher(key, realtime=True).put(payload)
+
+    # -- teardown --------------------------------------------------------------------------------
+
+    def stop_daemon(self, sysid: int, timeout_s: float = 60.0, sig: int = signal.SIGTERM) -> int | None:
+        d = self.daemons[sysid]
+        d._expected_exit = True
+        return stop_proc(d, timeout_s, sig)
+
+    def close(self) -> None:
+        for sid in list(self.daemons):
+            self.stop_daemon(sid, timeout_s=30.0)
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
+        if self.sim is not None:
+            stop_proc(self.sim, 10.0)
+
+    def __enter__(self) -> Stack:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

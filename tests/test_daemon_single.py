@@ -1,0 +1,154 @@
+"""One daemon process against the simulator (real MAVSDK, real Zenoh, real processes).
+
+One simulator for the module and a sequence of flights:
+
+A. start -> takes off to z_d -> tracks with |z - z_d| <= 0.1 m; state at >= 20 Hz; liveliness
+   token up; ``hold`` -> holds within 0.1 m of the hold point.
+B. ``flightd ctl land`` (the real CLI process) -> lands and disarms.
+C. start again -> SIGTERM in flight -> lands, disarms, exits 0; the MCAP flight log is readable.
+D. a daemon killed in flight (SIGKILL) and restarted with autostart comes up passive and never
+   arms or takes offboard by itself; SIGTERM then exits at once with 0.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from flightd.vehicle.harness import Stack
+
+pytestmark = pytest.mark.fullstack
+
+Z_D = 1.5
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("single"))
+    s = Stack(
+        out,
+        [{"flavour": "px4", "start_enu_m": [1.5, 0.0, 0.0]}],
+        vehicle_cfg={"formation": {"altitude_m": Z_D}, "mission": {"autostart": False}},
+    )
+    try:
+        s.start()
+        yield s
+    finally:
+        s.close()
+
+
+def _z_samples(stack, sysid, duration_s):
+    zs, xs = [], []
+    t_end = time.monotonic() + duration_s
+    while time.monotonic() < t_end:
+        st = stack.state(sysid)
+        zs.append(st.position_m[2])
+        xs.append(np.array(st.position_m))
+        time.sleep(0.05)
+    return np.array(zs), np.array(xs)
+
+
+def test_a_takeoff_track_hold(stack):
+    st = stack.wait_mission(1, "ready", 60)
+    assert not st.armed and st.healthy
+    # liveliness token of the vehicle is visible
+    alive = []
+    stack.bus.subscribe_liveliness(
+        "flightd/*/alive", lambda k, a: alive.append((k, a)), history=True, loop=None
+    )
+    stack.wait(lambda: ("flightd/1/alive", True) in alive, 10, "liveliness token of vehicle 1")
+    # state rate >= 20 Hz
+    n0, t0 = stack._states.received, time.monotonic()
+    time.sleep(2.0)
+    rate = (stack._states.received - n0) / (time.monotonic() - t0)
+    assert rate >= 20.0, rate
+
+    stack.command("start", 1)
+    stack.wait_mission(1, "takeoff", 30)
+    st = stack.wait_mission(1, "track", 60)
+    assert st.armed and st.in_air and st.flight_mode == "OFFBOARD"
+    time.sleep(2.0)  # let the take-off transient settle
+    zs, _ = _z_samples(stack, 1, 5.0)
+    assert np.all(np.abs(zs - Z_D) <= 0.1), (zs.min(), zs.max())
+    st = stack.state(1)
+    assert st.reference_m is not None and abs(st.reference_m[2] - Z_D) < 1e-6 and st.yaw_ref_rad is not None
+
+    stack.command("hold", 1)
+    st = stack.wait_mission(1, "hold", 10)
+    time.sleep(3.0)
+    ref = np.array(stack.state(1).reference_m)
+    _, xs = _z_samples(stack, 1, 4.0)
+    err = np.linalg.norm(xs - ref, axis=1)
+    assert err.max() <= 0.1, err.max()
+
+
+def test_b_ctl_land(stack):
+    res = stack.ctl("land", 1)
+    assert res.returncode == 0, res.stderr
+    assert "sent land" in res.stdout
+    stack.wait_mission(1, "land", 10)
+    stack.wait_mission(1, ("landed", "preflight", "ready"), 60)
+    stack.wait(
+        lambda: (v := stack.sim_vehicle(1)) and not v["armed"] and v["landed"], 20, "sim: disarmed, landed"
+    )
+    assert stack.daemons[1].alive()
+
+
+def test_c_sigterm_in_flight_lands_and_exits_0(stack):
+    stack.wait_mission(1, "ready", 60)
+    stack.command("start", 1)
+    stack.wait_mission(1, "track", 90)
+    t0 = time.monotonic()
+    stack.daemons[1].popen.send_signal(signal.SIGTERM)
+    stack.wait_mission(1, "land", 10)
+    rc = stack.daemons[1].popen.wait(90)
+    stack.daemons[1]._expected_exit = True
+    assert rc == 0, stack.daemons[1].text()[-3000:]
+    assert time.monotonic() - t0 < 60
+    stack.wait(
+        lambda: (v := stack.sim_vehicle(1)) and not v["armed"] and v["landed"], 20, "sim: disarmed, landed"
+    )
+    text = stack.daemons[1].text()
+    assert "SIGTERM received: shutting down (landing first)" in text
+    assert "mission disarm -> landed" in text
+    # the flight log is finished and readable, with the documented topics
+    from flightd.io.flightlog import read_messages
+
+    logs = sorted(glob.glob(os.path.join(stack.out_dir, "uav1", "*.mcap")))
+    assert logs
+    topics = {t for t, _, _ in read_messages(logs[-1])}
+    assert {"/setpoint", "/state", "/events", "/mocap/target", "/timing", "/planner"} <= topics, topics
+
+
+def test_d_restart_in_air_comes_up_passive(stack):
+    # autostart on from now: the restarted daemon must still not take control by itself
+    path = stack.vehicle_yamls[0]
+    with open(path) as f:
+        cfg = yaml.safe_load(f)
+    cfg["mission"]["autostart"] = True
+    with open(path, "w") as f:
+        yaml.safe_dump(cfg, f)
+    stack.start_daemon(1)
+    stack.wait_mission(1, "track", 120)
+    stack.stop_daemon(1, timeout_s=5, sig=signal.SIGKILL)
+    sp_before = stack.sim_vehicle(1)["counters"]["setpoints"]
+    stack.start_daemon(1)
+    st = stack.wait_mission(1, "passive", 60)
+    assert st.in_air or st.armed
+    assert "not taking control" in stack.daemons[1].text() or "passive" in st.mission_state
+    # for a while: still passive, and no setpoint of ours reaches the vehicle
+    time.sleep(1.0)
+    sp0 = stack.sim_vehicle(1)["counters"]["setpoints"]
+    time.sleep(4.0)
+    assert stack.state(1).mission_state in ("passive", "landed", "preflight", "ready")
+    assert stack.sim_vehicle(1)["counters"]["setpoints"] == sp0
+    assert sp0 >= sp_before
+    t0 = time.monotonic()
+    rc = stack.stop_daemon(1, timeout_s=20)
+    assert rc == 0 and time.monotonic() - t0 < 5.0
