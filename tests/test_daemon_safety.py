@@ -8,7 +8,10 @@ control loop stalled on purpose -> offboard stopped within the budget; the pilot
 
 from __future__ import annotations
 
+import json
 import math
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -20,6 +23,7 @@ from flightd.config import load_vehicle_config
 from flightd.geometry import quaternion as quat
 from flightd.vehicle import mission as ms
 from flightd.vehicle.control_step import HOLD, IDLE, LAND, TAKEOFF, TRACK, ControlStep, Plan
+from flightd.vehicle.harness import Stack
 from flightd.vehicle.safety import Geofence, LoopWatchdog, evaluate, setpoint_is_sane
 from flightd.vehicle.state import MocapTrack, PeerTable, formation_slot
 
@@ -275,3 +279,148 @@ def test_control_step_output_always_finite_and_within_tilt(p, v, tgt, yaw):
     assert (
         setpoint_is_sane(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm, cfg.safety.max_tilt_deg) == ""
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# full stack: one simulator, one daemon, one flight per safety case
+
+
+RELAY_KEY = "relay/uav1/pose"
+MOCAP_TIMEOUT_S = 0.3
+LOOP_BUDGET_S = 0.1
+
+
+class Relay:
+    """Forwards the simulator's mocap of uav1 to the key the daemon listens on, until stopped."""
+
+    def __init__(self, stack):
+        self.on = True
+        self.last_s = 0.0
+        self.lock = threading.Lock()
+        self.pub = stack.bus.publisher(RELAY_KEY, realtime=True)
+        self.sub = stack.bus.session.declare_subscriber("mocap/uav1/pose", self._fwd)
+
+    def _fwd(self, sample):
+        with self.lock:
+            if self.on:
+                self.pub.put(sample.payload.to_bytes())
+                self.last_s = time.monotonic()
+
+    def stop(self) -> float:
+        with self.lock:
+            self.on = False
+            return self.last_s
+
+    def start(self):
+        with self.lock:
+            self.on = True
+
+
+@pytest.fixture(scope="module")
+def fstack(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("safety"))
+    s = Stack(
+        out,
+        [{"flavour": "px4", "start_enu_m": [1.5, 0.0, 0.0]}],
+        vehicle_cfg={
+            "mocap": {"self_key": RELAY_KEY},
+            "safety": {
+                "mocap_timeout_s": MOCAP_TIMEOUT_S,
+                "loop_budget_s": LOOP_BUDGET_S,
+                "failsafe": "land",
+                "geofence_min_m": [-3.0, -3.0, -0.5],
+                "geofence_max_m": [3.0, 3.0, 3.0],
+            },
+            "debug": {"allow_stall": True},
+        },
+    )
+    try:
+        s.start(daemons=False)
+        s.relay = Relay(s)
+        s.start_daemon(1)
+        yield s
+    finally:
+        s.close()
+
+
+def _fly(s):
+    s.wait_mission(1, "ready", 120)
+    s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "sim: on the ground")
+    s.command("start", 1)
+    s.wait_mission(1, "track", 90)
+    s.wait(lambda: s.sim_vehicle(1)["mode"] == "OFFBOARD", 10, "sim in OFFBOARD")
+
+
+def _time_until_mode_leaves_offboard(s, t0, timeout_s=10.0):
+    """Monotonic seconds from t0 until the simulator reports a mode other than OFFBOARD."""
+    s.wait(lambda: s.sim_vehicle(1)["mode"] != "OFFBOARD", timeout_s, "sim leaves OFFBOARD", step_s=0.01)
+    return time.monotonic() - t0
+
+
+@pytest.mark.fullstack
+def test_fs1_mocap_of_self_stops_failsafe_within_timeout(fstack):
+    s = fstack
+    _fly(s)
+    t_last = s.relay.stop()
+    st = s.wait_mission(1, "failsafe", MOCAP_TIMEOUT_S + 3.0)
+    dt_state = time.monotonic() - t_last
+    dt_mode = _time_until_mode_leaves_offboard(s, t_last)
+    # the simulator's status comes at 10 Hz, the state at 25 Hz: both bounds include that sampling
+    assert dt_mode <= MOCAP_TIMEOUT_S + 0.5 + 0.1, dt_mode
+    assert dt_state <= MOCAP_TIMEOUT_S + 0.5 + 0.04, dt_state
+    assert "mocap of self stale" in st.last_error
+    s.wait(lambda: s.sim_vehicle(1)["mode"] == "LAND", 5, "autopilot commanded to land")
+    s.relay.start()
+    s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
+
+
+@pytest.mark.fullstack
+def test_fs2_stalled_control_loop_stops_offboard_within_budget(fstack):
+    s = fstack
+    _fly(s)
+    t0 = time.monotonic()
+    s.put("flightd/1/debug", json.dumps({"command": "debug_stall", "seconds": 2.0}).encode())
+    st = s.wait_mission(1, "failsafe", 5)
+    dt_mode = _time_until_mode_leaves_offboard(s, t0)
+    # budget + one control period of tick phase + Zenoh delivery + the 10 Hz status sampling
+    assert dt_mode <= LOOP_BUDGET_S + 0.01 + 0.1 + 0.15, dt_mode
+    assert "control loop stalled" in st.last_error
+    text = s.daemons[1].text()
+    assert "debug_stall: control loop sleeping" in text
+    # after the stall ends the daemon sends nothing more (and MAVSDK stopped re-sending)
+    time.sleep(2.5)
+    n0 = s.sim_vehicle(1)["counters"]["setpoints"]
+    time.sleep(1.5)
+    assert s.sim_vehicle(1)["counters"]["setpoints"] == n0
+    s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
+
+
+@pytest.mark.fullstack
+def test_fs3_pilot_takeover_daemon_stops_sending(fstack):
+    s = fstack
+    _fly(s)
+    s.sim_command(1, {"set_mode": "POSCTL"})
+    st = s.wait_mission(1, "passive", 5)
+    assert "left offboard" in st.last_error
+    time.sleep(1.0)
+    n0 = s.sim_vehicle(1)["counters"]["setpoints"]
+    time.sleep(3.0)
+    v = s.sim_vehicle(1)
+    assert v["counters"]["setpoints"] == n0, "setpoints still arriving after the pilot took over"
+    assert v["mode"] == "POSCTL"  # the daemon did not switch it back or away
+    s.sim_command(1, {"set_mode": "LAND"})
+    s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
+    s.wait_mission(1, ("landed", "preflight", "ready"), 20)
+
+
+@pytest.mark.fullstack
+def test_fs4_vehicle_outside_geofence_failsafe(fstack):
+    s = fstack
+    _fly(s)
+    s.sim_command(1, {"push": {"displacement_m": [3.0, 0.0, 0.0]}})
+    st = s.wait_mission(1, "failsafe", 3)
+    assert "outside the geofence" in st.last_error
+    s.wait(lambda: s.sim_vehicle(1)["mode"] == "LAND", 5, "autopilot commanded to land")
+    s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
+    rc = s.stop_daemon(1, timeout_s=20)
+    assert rc == 0
