@@ -64,6 +64,22 @@ def test_velocity_filter_converges_and_frozen_samples_are_stale():
     assert not tr.update(math.inf, [0, 0, 0], q, now_s=21.0)
 
 
+def test_track_refuses_future_stamps_and_jumps_and_resyncs():
+    tr = MocapTrack()
+    q = quat.IDENTITY
+    for k in range(10):
+        assert tr.update(100 + k * 0.01, [0, 0, 1], q, now_s=k * 0.01)
+    # a stamp 1000 s ahead would lock out every later sample: refused
+    assert not tr.update(1100.0, [0, 0, 1], q, now_s=0.1) and "ahead" in tr.last_reject
+    # a 5 m jump in 10 ms is not a real motion
+    assert not tr.update(100.1, [5, 0, 1], q, now_s=0.1) and "jump" in tr.last_reject
+    assert tr.update(100.1, [0.01, 0, 1], q, now_s=0.1)
+    # a stream that restarts with older stamps is refused at first, then taken after RESYNC_AFTER
+    results = [tr.update(50 + k * 0.01, [0, 0, 1], q, now_s=0.2 + k * 0.01) for k in range(40)]
+    assert not any(results[:29]) and all(results[30:])
+    assert tr.stamp_s == pytest.approx(50.39)
+
+
 def test_velocity_filter_restarts_after_gap():
     tr = MocapTrack(velocity_tau_s=0.04)
     tr.update(0.0, [0, 0, 0], quat.IDENTITY, 0.0)

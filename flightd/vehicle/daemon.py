@@ -276,6 +276,8 @@ class Daemon:
             self.drop(key, f"{type(exc).__name__}: {exc}")
             return None
         if not self.self_track.update(pose.stamp_s, pose.position_m, pose.q, recv_s):
+            if self.self_track.last_reject != "repeat":
+                self.drop(key, self.self_track.last_reject)
             return None
         return recv_s
 
@@ -384,7 +386,10 @@ class Daemon:
         except Exception as exc:
             self.drop(key, str(exc))
             return
-        if self.target_track.update(pose.stamp_s, pose.position_m, pose.q, recv_s):
+        if not self.target_track.update(pose.stamp_s, pose.position_m, pose.q, recv_s):
+            if self.target_track.last_reject != "repeat":
+                self.drop(key, self.target_track.last_reject)
+        else:
             self._flog("/mocap/target", {"stamp_s": pose.stamp_s, "position_m": pose.position_m.tolist()})
 
     def _on_peer_state(self, key: str, payload: bytes, recv_s: float) -> None:

@@ -20,6 +20,12 @@ import numpy as np
 
 #: a gap in the mocap stream beyond which the velocity filter restarts, s
 MAX_GAP_S = 0.2
+#: how far a sample's stamp may run ahead of the time that passed on our clock, s
+MAX_STAMP_LEAD_S = 0.5
+#: the fastest a tracked body can plausibly move between two samples, m/s
+MAX_SPEED_M_S = 20.0
+#: consecutive samples with older stamps after which the track restarts from them
+RESYNC_AFTER = 30
 
 
 @dataclass
@@ -39,21 +45,50 @@ class MocapTrack:
     samples: int = 0
     repeats: int = 0
     _have_velocity: bool = False
+    _older: int = 0
+    last_reject: str = ""
 
     def update(self, stamp_s: float, position_m, q, now_s: float) -> bool:
-        """Take one sample. Returns False (and keeps the old data) when it is not new or not finite."""
+        """Take one sample. Returns False (and keeps the old data) when it is refused; then
+        :attr:`last_reject` says why ("repeat" for a frozen stream, else a sentence).
+
+        Refused: non-finite values; a stamp that does not advance (frozen stream); a stamp that
+        jumps ahead of our own clock by more than ``MAX_STAMP_LEAD_S`` (it would lock out every
+        later real sample); a jump implying more than ``MAX_SPEED_M_S``. After
+        ``RESYNC_AFTER`` consecutive samples with older stamps the track restarts from them, so
+        one bad sample that did get in cannot freeze the track for good.
+        """
+        self.last_reject = ""
         p = np.asarray(position_m, dtype=float)
         qa = np.asarray(q, dtype=float)
         if p.shape != (3,) or qa.shape != (4,) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(qa))):
+            self.last_reject = "non-finite or malformed pose"
             return False
         if not math.isfinite(stamp_s):
+            self.last_reject = "non-finite stamp"
             return False
-        if self.stamp_s is not None and stamp_s <= self.stamp_s:
-            self.repeats += 1
-            return False
+        if self.stamp_s is not None and self.received_s is not None:
+            if stamp_s == self.stamp_s:
+                self.repeats += 1
+                self.last_reject = "repeat"
+                return False
+            if stamp_s < self.stamp_s:
+                self._older += 1
+                if self._older < RESYNC_AFTER:
+                    self.last_reject = f"stamp {stamp_s:.3f} older than {self.stamp_s:.3f}"
+                    return False
+                self._restart()
+            else:
+                lead = (stamp_s - self.stamp_s) - (now_s - self.received_s)
+                if lead > MAX_STAMP_LEAD_S:
+                    self.last_reject = f"stamp {lead:.2f} s ahead of the stream"
+                    return False
         if self.position_m is not None and self.stamp_s is not None:
             dt = stamp_s - self.stamp_s
             raw = (p - self.position_m) / dt
+            if dt <= MAX_GAP_S and float(np.linalg.norm(raw)) > MAX_SPEED_M_S:
+                self.last_reject = f"jump of {float(np.linalg.norm(p - self.position_m)):.2f} m in {dt:.3f} s"
+                return False
             if dt > MAX_GAP_S or not self._have_velocity:
                 # Restart: one raw difference after a gap is better than a filter full of stale data.
                 self.velocity_m_s = raw if dt <= MAX_GAP_S else np.zeros(3)
@@ -61,12 +96,21 @@ class MocapTrack:
             else:
                 a = dt / (self.velocity_tau_s + dt)
                 self.velocity_m_s = self.velocity_m_s + a * (raw - self.velocity_m_s)
+        self._older = 0
         self.position_m = p.copy()
         self.q = qa.copy()
         self.stamp_s = float(stamp_s)
         self.received_s = float(now_s)
         self.samples += 1
         return True
+
+    def _restart(self) -> None:
+        self.position_m = None
+        self.q = None
+        self.stamp_s = None
+        self.velocity_m_s = np.zeros(3)
+        self._have_velocity = False
+        self._older = 0
 
     def age_s(self, now_s: float) -> float:
         """Seconds since the last new sample (inf when none yet)."""
