@@ -47,7 +47,7 @@ class PlannerParams:
     gamma: float = 0.2
     tie_break: float = 0.1  # λ of PAPER-NOTES (deviation from the paper, documented)
     period_s: float = 0.05  # planning period (20 Hz)
-    max_speed_m_s: float = 1.0  # box bound of h: |h_k| <= max_speed_m_s * period_s
+    max_speed_m_s: float = 0.5  # box bound of h: |h_k| <= max_speed_m_s * period_s; <= cruise speed of eq. 5
     particles: int = 40
     iterations: int = 30
     inertia: float = 0.7
@@ -59,6 +59,8 @@ class PlannerParams:
     target_feedforward: bool = True  # use target_v_m_s (when given) to predict the next step
     spacing_mode: str = "slot"  # "slot" (default, see docs/planner.md) or "chord" (eq. 21 as printed)
     spacing_weight: float = 0.5  # weight of the slot attraction ("slot" mode); below rho
+    reference_leash_m: float = 0.3  # plan from the last reference within this of the vehicle; 0 = eq. 25
+    slot_gain: float = 0.03  # fraction of the measured slot error corrected per step ("slot" mode)
 
     @property
     def h_max_m(self) -> float:
@@ -103,9 +105,13 @@ def planner_param_violations(p: PlannerParams) -> list[str]:
     for name in positive:
         if not getattr(p, name) > 0:
             out.append(f"{name} must be positive (got {getattr(p, name)})")
-    for name in ("tie_break", "collision_margin_m", "cognitive", "social", "spacing_weight"):
+    for name in (
+        "tie_break", "collision_margin_m", "cognitive", "social", "spacing_weight", "reference_leash_m",
+    ):
         if getattr(p, name) < 0:
             out.append(f"{name} must not be negative (got {getattr(p, name)})")
+    if not 0 < p.slot_gain <= 1:
+        out.append(f"slot_gain must be in (0, 1] (got {p.slot_gain})")
     if not 0 <= p.inertia < 1:
         out.append(f"inertia must be in [0, 1) for the swarm to converge (got {p.inertia})")
     if p.particles < 2:
@@ -187,10 +193,11 @@ class SurroundPlanner:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the warm start and the last yaw, and restart the RNG from the seed."""
+        """Forget the warm start, the reference and the last yaw; restart the RNG from the seed."""
         self._rng = np.random.default_rng([self.params.seed, self.vehicle_id])
         self._solver = SwarmSolver(self._settings, self._rng)
         self._last_h: complex | None = None
+        self._ref: complex | None = None
         self._last_yaw = 0.0
 
     def build_cost(
@@ -200,15 +207,20 @@ class SurroundPlanner:
         peers: Mapping[int, ArrayLike],
         obstacles_xy: Sequence[ArrayLike] = (),
         target_v_m_s: ArrayLike | None = None,
+        base_p_m: ArrayLike | None = None,
     ) -> tuple[DistanceCost, dict]:
         """The cost Λ_i of this step as a :class:`DistanceCost` over h, and its ingredients.
 
-        Validates every input (ValueError naming the bad one). The dict holds ``eta`` (complex),
-        ``omega_step_m``, ``slot_angle_rad``, ``ring`` (neighbour ids), ``spacing_m``, ``n``,
-        ``target`` (complex, after feed-forward) and ``ff`` (complex target step).
+        ``base_p_m``: the point the displacement h starts from (default: own position; see
+        ``reference_leash_m``). Ring order and ω_i use the measured positions, the cost geometry
+        uses the base. Validates every input (ValueError naming the bad one). The dict holds
+        ``eta`` (complex), ``omega_step_m``, ``slot_angle_rad``, ``ring`` (neighbour ids),
+        ``spacing_m``, ``n``, ``target`` (complex, after feed-forward), ``ff`` (complex target
+        step), ``own`` and ``base`` (complex).
         """
         prm = self.params
         pi = _xy(own_p_m, "own position")
+        pb = pi if base_p_m is None else _xy(base_p_m, "base position")
         pt = _xy(target_p_m, "target position")
         if not isinstance(peers, Mapping):
             raise ValueError(f"peers must map vehicle id to position (got {type(peers).__name__})")
@@ -246,11 +258,34 @@ class SurroundPlanner:
             ring = (prev_id,) if prev_id == next_id else (prev_id, next_id)
             spacing = prm.spacing_m(n)
 
-        err = abs(d_it_now - r)
-        for pid in ring:
-            err += abs(abs(peer_xy[pid] - pi) - spacing)
+        rel_b = pb - pt
+        d_b = abs(rel_b)
+        two_pi = 2.0 * math.pi
+        slot_err = 0.0
+        gap_prev = gap_next = 0.0
+        if ring:
+            # measured angular gaps to the ring neighbours (through this vehicle's side)
+            gap_prev = (slot_angle - bearing[ring[0]]) % two_pi
+            gap_next = (bearing[ring[-1]] - slot_angle) % two_pi
+            if n == 2:
+                gap_next = two_pi - gap_prev
+            # error to the midpoint between the neighbours (n = 2: to the point opposite the peer)
+            slot_err = 0.5 * (gap_next - gap_prev)
+        if prm.spacing_mode == "chord":
+            # eq. 23 as printed, on measured distances
+            err = abs(d_it_now - r)
+            for pid in ring:
+                err += abs(abs(peer_xy[pid] - pi) - spacing)
+        else:
+            # eq. 23 with the formation error taken where the cost acts: the reference's distance
+            # to the target and the measured angular gaps (as arc lengths); a uniform tracking
+            # lag of all vehicles then does not slow the circling (docs/planner.md)
+            err = abs(d_b - r)
+            if ring:
+                gap_d = two_pi / n
+                err += r * (abs(gap_prev - gap_d) + abs(gap_next - gap_d))
         omega_i = prm.omega_step_m * math.exp(-err)
-        tangent = 1j * rel / d_it_now if d_it_now > 1e-6 else 0j  # counter-clockwise unit tangent
+        tangent = 1j * rel_b / d_b if d_b > 1e-6 else 0j  # counter-clockwise unit tangent at the base
         eta = omega_i * tangent
 
         # Rows: residual rows first (target, chord spacing in "chord" mode, hinges), then plain
@@ -260,9 +295,9 @@ class SurroundPlanner:
         wb: list[float] = []
         wa_b: list[float] = []  # plain-distance weights of the residual rows (hinges only)
         const = 0.0
-        base = eta - pi  # x = p_i - η + h, so ‖q - x‖ = ‖(q - p_i + η) - h‖
+        shift = eta - pb  # x = p_b - η + h, so ‖q - x‖ = ‖(q - p_b + η) - h‖
         pt_next = pt + ff
-        centres.append(pt_next + base)
+        centres.append(pt_next + shift)
         d_list.append(r)
         wb.append(prm.rho)
         wa_b.append(0.0)
@@ -270,39 +305,35 @@ class SurroundPlanner:
         if ring and prm.spacing_mode == "chord":
             for pid in ring:
                 q = peer_xy[pid]
-                centres.append(q + ff + base)
+                centres.append(q + ff + shift)
                 d_list.append(spacing)
                 wb.append(1.0 + math.exp((c - abs(q - pi)) / gamma))
                 wa_b.append(0.0)
         elif ring:
-            # slot point: on the target circle, at the angular midpoint between the ring
-            # neighbours (through this vehicle's side); for n = 2 it is opposite the peer
-            two_pi = 2.0 * math.pi
-            th_prev = bearing[ring[0]]
-            th_next = bearing[ring[-1]]
-            gap_prev = (slot_angle - th_prev) % two_pi
-            gap_next = (th_next - slot_angle) % two_pi
-            if n == 2:
-                gap_prev, gap_next = math.pi, math.pi
-            th_slot = th_prev + 0.5 * (gap_prev + gap_next)
+            # Slot: on the target circle at the base's bearing, turned by a fraction slot_gain of
+            # the measured angular error to the midpoint between the ring neighbours. The error
+            # is measured vehicle-to-vehicle (all lag their references alike) and applied to the
+            # reference, see docs/planner.md.
+            th_base = math.atan2(rel_b.imag, rel_b.real) if d_b > 1e-6 else slot_angle
+            th_slot = th_base + prm.slot_gain * slot_err
             slot = pt_next + r * complex(math.cos(th_slot), math.sin(th_slot))
         # Hinge on the reference p_i + h against every other vehicle and obstacle that the box
         # can bring within reach. hinge(s - δ) = (|δ - s| - (δ - s)) / 2.
         guard = c + prm.collision_margin_m
         reach = guard + math.sqrt(2.0) * prm.h_max_m + 1e-9
         for q in list(peer_xy.values()) + obs:
-            d_now = abs(q - pi)
-            if d_now - reach > 0:
+            if abs(q - pb) - reach > 0:
                 continue
+            d_now = min(abs(q - pi), abs(q - pb))
             kappa = prm.collision_weight * (1.0 + math.exp((c - d_now) / gamma))
-            centres.append(q - pi)
+            centres.append(q - pb)
             d_list.append(guard)
             wb.append(0.5 * kappa)
             wa_b.append(-0.5 * kappa)
             const += 0.5 * kappa * guard
         wa = list(wa_b)
         if slot is not None:
-            centres.append(slot + base)
+            centres.append(slot + shift)
             wa.append(prm.spacing_weight)
         centres.append(eta)  # tie-break λ‖h - η‖
         wa.append(prm.tie_break)
@@ -317,6 +348,7 @@ class SurroundPlanner:
             "target": pt_next,
             "ff": ff,
             "own": pi,
+            "base": pb,
         }
         return cost, info
 
@@ -333,15 +365,24 @@ class SurroundPlanner:
         Raises ValueError on any non-finite or malformed input (nothing is planned then).
         """
         prm = self.params
-        cost, info = self.build_cost(own_p_m, target_p_m, peers, obstacles_xy, target_v_m_s)
+        own = _xy(own_p_m, "own position")
+        base = own
+        if prm.reference_leash_m > 0 and self._ref is not None:
+            # plan from the last reference (a trajectory), kept on a leash to the vehicle
+            d = self._ref - own
+            dist = abs(d)
+            base = self._ref if dist <= prm.reference_leash_m else own + d * (prm.reference_leash_m / dist)
+        cost, info = self.build_cost(
+            own_p_m, target_p_m, peers, obstacles_xy, target_v_m_s, base_p_m=(base.real, base.imag)
+        )
         eta, ff = info["eta"], info["ff"]
         seeds = [eta + ff, 0j]
         if self._last_h is not None:
             seeds.insert(0, self._last_h)
         h, value = self._solver.minimize(cost, prm.h_max_m, seeds)
         self._last_h = h
-        pi = info["own"]
-        pd = pi + h
+        pd = info["base"] + h
+        self._ref = pd
         yaw = target_yaw_rad((pd.real, pd.imag), (info["target"].real, info["target"].imag), self._last_yaw)
         self._last_yaw = yaw
         return PlanOutput(

@@ -1,0 +1,283 @@
+"""Lockstep closed-loop simulation of n vehicles surrounding a ground target. No I/O, no clock.
+
+Per vehicle, at the rates of the real system: the surround planner (eqs. 21-25, 20 Hz by
+default, from ``PlannerParams.period_s``), the bounded position controller (eq. 5, 100 Hz) with
+the attitude reference q_d = q_t ⊗ q_z (eqs. 13-15, 26-27), the bounded attitude controller
+(eq. 16, 1 kHz) and the rigid-body dynamics (eq. 1, RK4 at 1 kHz). The position controller's
+|F_u| [N] goes straight to the dynamics as collective thrust. The 1 kHz part runs vectorised
+across vehicles (:mod:`sim.batch`); planner and position control use the reference
+single-vehicle code. Every vehicle plans alone, from exact current positions of all vehicles
+(no network delay in lockstep) and the target's pose.
+
+World ENU, body FLU, metres, seconds, newtons, radians.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flightd.control.attitude import AttitudeGains
+from flightd.control.position import PositionController, PositionGains, attitude_reference
+from flightd.geometry import quaternion as quat
+from flightd.planning.surround import PlannerParams, SurroundPlanner
+from sim.airframe import DEFAULT_AIRFRAME, Airframe
+from sim.batch import BatchAttitudeController, BatchDynamics
+from sim.disturbances import DisturbanceSchedule
+from sim.target import StaticTarget
+
+
+@dataclass
+class LockstepConfig:
+    """What to simulate.
+
+    start_p_m: (n, 2|3) ENU start positions [m]; with 2 columns the vehicles start in the air
+    at ``planner.altitude_m``; z = 0 starts them on the ground. start_yaw_rad: one value or n.
+    vehicle_ids: ids passed to the planners (default 1..n). physics_hz / control_hz: rates of
+    eqs. 1+16 and eq. 5 (planning rate = 1 / planner.period_s). record_hz: sampling of the
+    result (must divide physics_hz).
+    """
+
+    start_p_m: np.ndarray
+    duration_s: float
+    planner: PlannerParams = field(default_factory=PlannerParams)
+    target: object = field(default_factory=lambda: StaticTarget((0.0, 0.0, 0.0)))
+    disturbances: DisturbanceSchedule = field(default_factory=DisturbanceSchedule)
+    position_gains: PositionGains = field(default_factory=PositionGains)
+    attitude_gains: AttitudeGains = field(default_factory=AttitudeGains)
+    airframe: Airframe = DEFAULT_AIRFRAME
+    start_yaw_rad: float | Sequence[float] = 0.0
+    vehicle_ids: Sequence[int] | None = None
+    physics_hz: float = 1000.0
+    control_hz: float = 100.0
+    record_hz: float = 100.0
+    ground_z_m: float = 0.0
+    feed_target_velocity: bool = True  # give the planners the target's velocity (feed-forward)
+
+
+@dataclass
+class LockstepResult:
+    """Recorded run, sampled at ``record_hz`` (T samples, n vehicles). All ENU / FLU.
+
+    t_s (T,); p_m, v_m_s (T, n, 3); q (T, n, 4) FLU→ENU; omega_rad_s (T, n, 3) body;
+    p_d_m, v_d_m_s (T, n, 3) planner references; yaw_d_rad (T, n); force_n (T, n, 3) F_u of eq. 5;
+    thrust_n (T, n) = |F_u|; torque_nm (T, n, 3) eq. 16 before saturation; omega_step_m (T, n)
+    ω_i of eq. 23 in m/step; cost (T, n) Λ_i(h*); target_p_m, target_v_m_s (T, 3); vehicle_ids (n,).
+    Planner and controller outputs are held between their updates.
+    """
+
+    t_s: np.ndarray
+    p_m: np.ndarray
+    v_m_s: np.ndarray
+    q: np.ndarray
+    omega_rad_s: np.ndarray
+    p_d_m: np.ndarray
+    v_d_m_s: np.ndarray
+    yaw_d_rad: np.ndarray
+    force_n: np.ndarray
+    thrust_n: np.ndarray
+    torque_nm: np.ndarray
+    omega_step_m: np.ndarray
+    cost: np.ndarray
+    target_p_m: np.ndarray
+    target_v_m_s: np.ndarray
+    vehicle_ids: np.ndarray
+    planner: PlannerParams
+
+    # ---- derived quantities used by tests and benchmarks -------------------------------
+    def rel_xy_m(self) -> np.ndarray:
+        """(T, n, 2) horizontal position relative to the target."""
+        return self.p_m[:, :, :2] - self.target_p_m[:, None, :2]
+
+    def target_distance_m(self) -> np.ndarray:
+        """(T, n) horizontal distance to the target [m]."""
+        r = self.rel_xy_m()
+        return np.hypot(r[..., 0], r[..., 1])
+
+    def bearing_rad(self) -> np.ndarray:
+        """(T, n) bearing of each vehicle seen from the target, unwrapped in time [rad]."""
+        r = self.rel_xy_m()
+        return np.unwrap(np.arctan2(r[..., 1], r[..., 0]), axis=0)
+
+    def yaw_rad(self) -> np.ndarray:
+        """(T, n) ENU heading of body x [rad]."""
+        w, x, y, z = (self.q[..., k] for k in range(4))
+        return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+    def facing_error_rad(self) -> np.ndarray:
+        """(T, n) angle between body x (horizontal) and the direction to the target [rad]."""
+        r = self.rel_xy_m()
+        to_target = np.arctan2(-r[..., 1], -r[..., 0])
+        return np.abs((self.yaw_rad() - to_target + np.pi) % (2 * np.pi) - np.pi)
+
+    def pair_distances_m(self, horizontal: bool = True) -> np.ndarray:
+        """(T, n, n) distances between vehicles [m] (diagonal = inf)."""
+        p = self.p_m[:, :, :2] if horizontal else self.p_m
+        d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)
+        n = d.shape[1]
+        d[:, np.arange(n), np.arange(n)] = np.inf
+        return d
+
+    def min_separation_m(self, horizontal: bool = True) -> np.ndarray:
+        """(T,) smallest distance between any two vehicles [m]."""
+        return self.pair_distances_m(horizontal).min(axis=(1, 2))
+
+    def angular_gaps_rad(self) -> np.ndarray:
+        """(T, n) gaps between consecutive vehicles in angular order around the target [rad]."""
+        r = self.rel_xy_m()
+        a = np.sort(np.mod(np.arctan2(r[..., 1], r[..., 0]), 2 * np.pi), axis=1)
+        return np.diff(np.concatenate([a, a[:, :1] + 2 * np.pi], axis=1), axis=1)
+
+    def circling_rate_rad_s(self, t0_s: float, t1_s: float) -> np.ndarray:
+        """(n,) mean angular speed around the target over [t0_s, t1_s] [rad/s]."""
+        i0 = int(np.searchsorted(self.t_s, t0_s))
+        i1 = int(np.searchsorted(self.t_s, t1_s)) - 1
+        b = self.bearing_rad()
+        return (b[i1] - b[i0]) / (self.t_s[i1] - self.t_s[i0])
+
+    def window(self, t0_s: float, t1_s: float = math.inf) -> slice:
+        """Index slice of samples with t0_s <= t < t1_s."""
+        return slice(int(np.searchsorted(self.t_s, t0_s)), int(np.searchsorted(self.t_s, t1_s)))
+
+
+def _ratio(a_hz: float, b_hz: float, what: str) -> int:
+    r = a_hz / b_hz
+    k = round(r)
+    if k < 1 or abs(r - k) > 1e-9:
+        raise ValueError(f"{what}: {a_hz:g} Hz is not a whole multiple of {b_hz:g} Hz")
+    return k
+
+
+def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
+    """Simulate ``cfg`` and return the recorded arrays."""
+    prm = cfg.planner
+    af = cfg.airframe
+    start = np.asarray(cfg.start_p_m, dtype=float)
+    if start.ndim != 2 or start.shape[1] not in (2, 3) or start.shape[0] < 1:
+        raise ValueError(f"start_p_m must have shape (n, 2) or (n, 3), got {start.shape}")
+    if not np.all(np.isfinite(start)):
+        raise ValueError("start_p_m is not finite")
+    if not (math.isfinite(cfg.duration_s) and cfg.duration_s > 0):
+        raise ValueError(f"duration_s must be positive (got {cfg.duration_s})")
+    n = start.shape[0]
+    if start.shape[1] == 2:
+        start = np.column_stack([start, np.full(n, prm.altitude_m)])
+    ids = list(range(1, n + 1)) if cfg.vehicle_ids is None else [int(v) for v in cfg.vehicle_ids]
+    if len(ids) != n or len(set(ids)) != n:
+        raise ValueError(f"vehicle_ids must be {n} distinct integers (got {cfg.vehicle_ids!r})")
+    yaw0 = np.broadcast_to(np.asarray(cfg.start_yaw_rad, dtype=float), (n,))
+
+    dt = 1.0 / cfg.physics_hz
+    ctrl_every = _ratio(cfg.physics_hz, cfg.control_hz, "control_hz")
+    plan_every = _ratio(cfg.physics_hz, 1.0 / prm.period_s, "planner period_s")
+    rec_every = _ratio(cfg.physics_hz, cfg.record_hz, "record_hz")
+    steps = round(cfg.duration_s * cfg.physics_hz)
+
+    planners = [SurroundPlanner(prm, vid) for vid in ids]
+    pos_ctrl = PositionController(cfg.position_gains, af.mass_kg, gravity_m_s2=af.gravity_m_s2)
+    att = BatchAttitudeController(cfg.attitude_gains, af.inertia_kg_m2, n)
+    dyn = BatchDynamics(af, n, cfg.ground_z_m)
+
+    x = np.zeros((13, n))
+    x[0:3] = start.T
+    for i in range(n):
+        x[6:10, i] = quat.from_yaw(float(yaw0[i]))
+
+    p_d = start.copy()
+    p_d[:, 2] = prm.altitude_m
+    v_d = np.zeros((n, 3))
+    yaw_d = yaw0.copy()
+    omega_step = np.zeros(n)
+    cost = np.zeros(n)
+    force = np.zeros((n, 3))
+    force[:, 2] = af.mass_kg * af.gravity_m_s2
+    thrust = np.linalg.norm(force, axis=1)
+    q_d = np.zeros((4, n))
+
+    n_rec = steps // rec_every + 1
+    rec = {
+        "t_s": np.zeros(n_rec),
+        "p_m": np.zeros((n_rec, n, 3)),
+        "v_m_s": np.zeros((n_rec, n, 3)),
+        "q": np.zeros((n_rec, n, 4)),
+        "omega_rad_s": np.zeros((n_rec, n, 3)),
+        "p_d_m": np.zeros((n_rec, n, 3)),
+        "v_d_m_s": np.zeros((n_rec, n, 3)),
+        "yaw_d_rad": np.zeros((n_rec, n)),
+        "force_n": np.zeros((n_rec, n, 3)),
+        "thrust_n": np.zeros((n_rec, n)),
+        "torque_nm": np.zeros((n_rec, n, 3)),
+        "omega_step_m": np.zeros((n_rec, n)),
+        "cost": np.zeros((n_rec, n)),
+        "target_p_m": np.zeros((n_rec, 3)),
+        "target_v_m_s": np.zeros((n_rec, 3)),
+    }
+    dist = cfg.disturbances
+    gust_times = dist.gust_changes_s() if dist else []
+    ext = None
+    next_gust = 0
+    target = cfg.target
+    tp, tv, _ = target.pose_at(0.0)
+    r_i = 0
+    tau = np.zeros((3, n))
+
+    for k in range(steps + 1):
+        t = k * dt
+        if k % plan_every == 0 or k % ctrl_every == 0:
+            tp, tv, _ = target.pose_at(t)
+        if k % plan_every == 0 and k < steps:
+            pos_xy = x[0:2].T.copy()
+            tv_in = tv if cfg.feed_target_velocity else None
+            for i in range(n):
+                peers = {ids[j]: pos_xy[j] for j in range(n) if j != i}
+                out = planners[i].plan(pos_xy[i], tp, peers, target_v_m_s=tv_in)
+                p_d[i] = out.p_d_m
+                v_d[i] = out.v_d_m_s
+                yaw_d[i] = out.yaw_rad
+                omega_step[i] = out.omega_step_m
+                cost[i] = out.cost
+        if k % ctrl_every == 0 and k < steps:
+            for i in range(n):
+                f = pos_ctrl.force(x[0:3, i], x[3:6, i], p_d[i], v_d[i])
+                force[i] = f
+                thrust[i] = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+                q_d[:, i] = attitude_reference(f, yaw_d[i])
+            att.set_reference(q_d)
+        if k % rec_every == 0:
+            rec["t_s"][r_i] = t
+            rec["p_m"][r_i] = x[0:3].T
+            rec["v_m_s"][r_i] = x[3:6].T
+            rec["q"][r_i] = x[6:10].T
+            rec["omega_rad_s"][r_i] = x[10:13].T
+            rec["p_d_m"][r_i] = p_d
+            rec["v_d_m_s"][r_i] = v_d
+            rec["yaw_d_rad"][r_i] = yaw_d
+            rec["force_n"][r_i] = force
+            rec["thrust_n"][r_i] = thrust
+            rec["torque_nm"][r_i] = tau.T
+            rec["omega_step_m"][r_i] = omega_step
+            rec["cost"][r_i] = cost
+            rec["target_p_m"][r_i] = tp
+            rec["target_v_m_s"][r_i] = tv
+            r_i += 1
+        if k == steps:
+            break
+        if dist:
+            for push in dist.pushes_between(t, t + dt):
+                if push.vehicle_id in ids:
+                    i = ids.index(push.vehicle_id)
+                    if push.displacement_m is not None:
+                        x[0:3, i] += push.displacement_m
+                    if push.impulse_n_s is not None:
+                        x[3:6, i] += push.impulse_n_s / af.mass_kg
+            while next_gust < len(gust_times) and gust_times[next_gust] <= t:
+                next_gust += 1
+                g = dist.gust_force_n(t, ids)
+                ext = g.T.copy() if np.any(g) else None
+        tau = att.torque(x[6:10], x[10:13])
+        dyn.step(x, thrust, tau, dt, ext)
+
+    return LockstepResult(vehicle_ids=np.array(ids), planner=prm, **rec)
