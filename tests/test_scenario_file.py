@@ -16,7 +16,7 @@ def test_default_scenario_is_two_drones_3m_apart_moving_target():
     sc = load_scenario(None)
     assert len(sc.vehicles) == 2
     assert sc.fleet["formation"]["target_distance_m"] == 1.5  # 3 m between the two drones
-    assert sc.target["type"] != "static"
+    assert sc.target["kind"] == "waypoints"
 
 
 @pytest.mark.parametrize(

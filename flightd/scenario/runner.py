@@ -29,6 +29,7 @@ import yaml
 from flightd.errors import ConfigError
 from flightd.scenario import metrics as mx
 from flightd.scenario.scenario import Scenario, load_scenario
+from sim.airframe import DEFAULT_AIRFRAME
 
 #: daemon mission states in which a vehicle is flying the formation
 TRACKING = {"track"}
@@ -112,13 +113,21 @@ def write_configs(sc: Scenario, out_dir: str, ports: Ports) -> RunFiles:
     for k, v in enumerate(sc.vehicles):
         others = [u.sysid for u in sc.vehicles if u.sysid != v.sysid]
         connect = [_ep(ports.zenoh_sim), _ep(ports.zenoh_runner)] + [_ep(p) for p in ports.zenoh_vehicles[:k]]
+        vehicle = {
+            "id": v.sysid,
+            "autopilot": v.autopilot,
+            "mavlink_url": f"udpin://127.0.0.1:{ports.mavlink[k]}",
+            # the simulated airframe, as an integrator would calibrate it on a real one
+            "mass_kg": DEFAULT_AIRFRAME.mass_kg,
+            "max_thrust_n": DEFAULT_AIRFRAME.max_thrust_n,
+            "hover_thrust_norm": round(DEFAULT_AIRFRAME.hover_thrust_norm, 4),
+        }
+        if v.autopilot == "ardupilot":
+            # the daemon must read thrust the way the autopilot's GUID_OPTIONS says it is read
+            vehicle["ardupilot"] = {"guid_options_thrust": bool(int(v.params.get("GUID_OPTIONS", 0)) & 8)}
         vcfg = {
             "include": "fleet.yaml",
-            "vehicle": {
-                "id": v.sysid,
-                "autopilot": v.autopilot,
-                "mavlink_url": f"udpin://127.0.0.1:{ports.mavlink[k]}",
-            },
+            "vehicle": vehicle,
             "zenoh": {"mode": "peer", "listen": [_ep(ports.zenoh_vehicles[k])], "connect": connect},
             "peers": others,
             "formation": {"slot": k},
@@ -458,7 +467,8 @@ def read_flight_logs(out_dir: str, ids: list[int]) -> tuple[dict, dict]:
                     if topic == "/planner" and "p_d_m" in msg:
                         t_ref.append(t_ns * 1e-9)
                         p_ref.append(msg["p_d_m"])
-                    elif topic == "/setpoint" and "force_n" in msg:
+                    elif topic == "/setpoint" and "force_n" in msg and not msg.get("note"):
+                        # noted setpoints (idle, touchdown) are fixed idle thrust, not eq. 5 output
                         f_sp.append(msg["force_n"])
         if t_ref:
             refs[vid] = (np.array(t_ref), np.array(p_ref, dtype=float))

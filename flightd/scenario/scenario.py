@@ -46,10 +46,10 @@ DEFAULT_SCENARIO: dict[str, Any] = {
         },
     },
     "target": {
-        "type": "waypoints",
+        "kind": "waypoints",
         "waypoints_m": [[0.0, 0.0, 0.0], [1.5, 0.0, 0.0], [1.5, 1.5, 0.0], [0.0, 1.5, 0.0], [0.0, 0.0, 0.0]],
-        "speeds_m_s": 0.3,
-        "start_s": 35.0,
+        "speed_m_s": 0.3,
+        "start_time_s": 35.0,
     },
     "criteria": {"target_distance_rms_max_m": 0.4},
 }
@@ -163,7 +163,7 @@ def parse_scenario(raw: Any, source: str) -> Scenario:
     sections = {}
     for key, kind, default in (
         ("fleet", dict, {}),
-        ("target", dict, {"type": "static"}),
+        ("target", dict, {"kind": "static", "position_m": [0.0, 0.0, 0.0]}),
         ("disturbances", list, []),
         ("sim", dict, {}),
         ("criteria", dict, {}),
