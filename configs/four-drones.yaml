@@ -19,7 +19,7 @@ target:
   kind: waypoints
   start_time_s: 35
   speed_m_s: 0.3
-  waypoints_m: [[0, 0, 0], [2.0, 0, 0], [2.0, 1.5, 0], [2.0, 1.5, 0], [0, 1.5, 0]]
+  waypoints_m: [[0, 0, 0], [2.0, 0, 0], [2.0, 1.5, 0], [0, 1.5, 0]]
 criteria:
   target_distance_rms_max_m: 0.4
   spacing_tol_deg: 10

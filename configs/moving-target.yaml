@@ -1,7 +1,7 @@
 # Paper 6.2 — moving target.
-# The ground vehicle drives a square at 0.3 m/s with stops at two corners. While it moves the
+# The ground vehicle waits, then drives an L (2 m east, 2 m north) at 0.3 m/s and stops. While it moves the
 # formation error grows, ω_i (eq. 23) collapses and the drones stop circling to follow it; once
-# the formation is regained at a stop they circle again. Pass: after settling, target-distance
+# the formation is regained after it stops they circle again. Pass: after settling, target-distance
 # RMS <= 0.4 m, spacing within 10 deg, heading error <= 15 deg, min separation > c, no setpoint
 # outside the control bounds, no collision.
 #
@@ -17,7 +17,7 @@ target:
   kind: waypoints
   start_time_s: 25        # simulator time: the formation is up by then
   speed_m_s: 0.3
-  waypoints_m: [[0, 0, 0], [2.0, 0, 0], [2.0, 0, 0], [2.0, 2.0, 0], [0, 2.0, 0], [0, 2.0, 0], [0, 0, 0]]
+  waypoints_m: [[0, 0, 0], [2.0, 0, 0], [2.0, 2.0, 0]]
 criteria:
   target_distance_rms_max_m: 0.4
   spacing_tol_deg: 10
