@@ -110,6 +110,7 @@ class BatchDynamics:
         self._qv = [e[_Q : _Q + 4] for e in self._ext]
         self._sqv = [e[_SQ : _SQ + 4] for e in self._ext]
         self._xv = [e[:13] for e in self._ext]
+        self.x = self._xv[0]  # (13, n) state; pass it to step() to skip a copy in and out
         self._gather = np.empty((2, npair, n))
         self._gather2 = self._gather.reshape(2 * npair, n)
         self._prod = np.empty((npair, n))
@@ -138,7 +139,10 @@ class BatchDynamics:
         self._dt = dt_s
         self._half = np.array(0.5 * dt_s)
         self._full = np.array(dt_s)
-        self._wrk = np.array([1.0, 2.0, 2.0, 1.0]) * (dt_s / 6.0)
+        # stage derivatives come out pre-scaled (h/2 k1, h/2 k2, h k3, k4), so the stage points
+        # are one add each; the RK4 weights dt/6 (1, 2, 2, 1) are rescaled to match
+        self._ms = (0.5 * dt_s * self._m, 0.5 * dt_s * self._m, dt_s * self._m, self._m)
+        self._wrk = np.array([1.0 / 3.0, 2.0 / 3.0, 1.0 / 3.0, dt_s / 6.0])
 
     def step(
         self,
@@ -176,23 +180,24 @@ class BatchDynamics:
         np.sqrt(sq, sq)
         np.multiply(tau, self._inv_j, e0[_TJ : _TJ + 3])
         ext[1:, _C:] = e0[_C:]
-        e0[:13] = x
+        own = x is self.x
+        if not own:
+            e0[:13] = x
+            x_in = x
+            x = self.x
         ground = self.ground_z_m
         np.copyto(self._z_before, x[2])
-        m, k, sel, gather, gather2, prod = (
-            self._m, self._k, self._sel, self._gather, self._gather2, self._prod,
+        k, sel, gather, gather2, prod, ms = (
+            self._k, self._sel, self._gather, self._gather2, self._prod, self._ms,
         )
-        mul, dot = np.multiply, np.dot
-        scales = (self._half, self._half, self._full)
+        mul, dot, add = np.multiply, np.dot, np.add
         for i in range(4):
             mul(self._qv[i], sq, self._sqv[i])
             dot(sel, self._z[i], gather2)
             mul(gather[0], gather[1], prod)
-            dot(m, prod, k[i])
+            dot(ms[i], prod, k[i])
             if i < 3:
-                s = self._xv[i + 1]
-                mul(k[i], scales[i], s)
-                s += x
+                add(x, k[i], self._xv[i + 1])
         np.dot(self._wrk, self._k2, self._inc)
         x += self._inc2
         q = x[6:10]
@@ -201,6 +206,8 @@ class BatchDynamics:
         np.sqrt(self._qn, self._qn)
         q /= self._qn
         if x[2].min() > ground:
+            if not own:
+                x_in[...] = x
             return np.zeros(self.n, dtype=bool), np.zeros(self.n, dtype=bool), np.zeros(self.n)
         on_ground = x[2] <= ground
         before = self._z_before <= ground + 1e-9
@@ -209,6 +216,8 @@ class BatchDynamics:
         x[2, on_ground] = ground
         x[3:6, on_ground] = 0.0
         x[10:13, on_ground] = 0.0
+        if not own:
+            x_in[...] = x
         return on_ground, touchdown, speed
 
 
@@ -259,9 +268,7 @@ class BatchAttitudeController:
         self._qe = np.empty((4, n))
         self._neg = np.empty(n, dtype=bool)
         self._w = np.empty(n)
-        self._vv = np.empty((3, n))
         self._s = np.empty(n)
-        self._ones3 = np.ones(3)
         jx, jy, jz = self.j
         gm = np.zeros((3, 3, 3))  # Ω × JΩ as a quadratic form in Ω
         gm[0, 1, 2], gm[1, 2, 0], gm[2, 0, 1] = jz - jy, jx - jz, jy - jx
@@ -298,16 +305,13 @@ class BatchAttitudeController:
         np.negative(qe, out=qe, where=self._neg)
         w = _um.clip(qe[0], -1.0, 1.0, self._w)
         v = qe[1:4]
-        np.multiply(v, v, self._vv)
-        s = np.dot(self._ones3, self._vv, self._s)
-        np.sqrt(s, s)
-        if s.min() < 1e-12:
-            small = s < 1e-12
-            ratio = np.where(w > 0.5, 1.0 / np.where(w > 0.5, w, 1.0), 0.0)
-            np.divide(np.arctan2(s, w), s, out=ratio, where=~small)
-        else:
-            ratio = np.arctan2(s, w)
-            ratio /= s
+        s = np.hypot(v[0], v[1], self._s)
+        np.hypot(s, v[2], s)
+        # near the identity atan2(s, w)/s -> 1/w, the reference's v/w: a floor on s keeps the
+        # same value without a branch (w ~ 1 there once q_e has w >= 0)
+        np.maximum(s, 1e-300, s)
+        ratio = np.arctan2(s, w)
+        ratio /= s
         return v * ratio
 
     def attitude_error(self, q: np.ndarray) -> np.ndarray:

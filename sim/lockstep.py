@@ -56,6 +56,11 @@ class LockstepConfig:
     record_hz: float = 100.0
     ground_z_m: float = 0.0
     feed_target_velocity: bool = True  # give the planners the target's velocity (feed-forward)
+    # Yaw priority: the heading sent to eq. 16 stays within this of the current heading (None:
+    # off). Eq. 16 tracks the full quaternion error; with a large yaw error the tilt is carried
+    # round with the yaw and the thrust points the wrong way (measured: a 170° initial yaw error
+    # flew a vehicle 20 m off at 8 m/s). PX4 and ArduPilot prioritise tilt over yaw themselves.
+    max_yaw_error_rad: float | None = 0.5
 
 
 @dataclass
@@ -223,6 +228,7 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
     tp, tv, _ = target.pose_at(0.0)
     r_i = 0
     tau = np.zeros((3, n))
+    max_yaw_err = cfg.max_yaw_error_rad
 
     for k in range(steps + 1):
         t = k * dt
@@ -244,7 +250,13 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
                 f = pos_ctrl.force(x[0:3, i], x[3:6, i], p_d[i], v_d[i])
                 force[i] = f
                 thrust[i] = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
-                q_d[:, i] = attitude_reference(f, yaw_d[i])
+                yaw_cmd = yaw_d[i]
+                if max_yaw_err is not None:
+                    w, qx, qy, qz = x[6:10, i]
+                    yaw_now = math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+                    err = (yaw_cmd - yaw_now + math.pi) % (2.0 * math.pi) - math.pi
+                    yaw_cmd = yaw_now + max(-max_yaw_err, min(max_yaw_err, err))
+                q_d[:, i] = attitude_reference(f, yaw_cmd)
             att.set_reference(q_d)
         if k % rec_every == 0:
             rec["t_s"][r_i] = t
