@@ -93,6 +93,7 @@ class World:
         self.by_sysid = {wv.cfg.sysid: wv for wv in self.vehicles}
         self.bus = None
         self._pubs: dict[str, object] = {}
+        self._subs: list = []
         self.mocap = None
         self._cmds: deque[tuple[int, bytes]] = deque(maxlen=256)
         self.counters = {"zenoh_cmds": 0, "zenoh_cmd_errors": 0, "truth_rows": 0}
@@ -148,7 +149,10 @@ class World:
         for wv in self.vehicles:
             sysid = wv.cfg.sysid
             key = st.cmd_key.format(sysid=sysid)
-            self.bus.session.declare_subscriber(key, lambda s, sid=sysid: self._on_cmd(sid, s))
+            # keep the subscriber object: dropping it undeclares the subscription
+            self._subs.append(
+                self.bus.session.declare_subscriber(key, lambda s, sid=sysid: self._on_cmd(sid, s))
+            )
 
     def _put(self, key: str, payload: bytes) -> bool:
         pub = self._pubs.get(key)
@@ -171,6 +175,12 @@ class World:
             if wv.endpoint is not None:
                 wv.endpoint.close()
                 wv.endpoint = None
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:  # session already closed
+                pass
+        self._subs.clear()
         if self.bus is not None:
             self.bus.close()
             self.bus = None
@@ -231,6 +241,9 @@ class World:
         for wv in self.vehicles:
             if wv.endpoint is not None:
                 wv.endpoint.poll()
+        self._apply_queued_commands()
+
+    def _apply_queued_commands(self) -> None:
         while self._cmds:
             sysid, payload = self._cmds.popleft()
             self.counters["zenoh_cmds"] += 1
@@ -258,6 +271,9 @@ class World:
         dt = self.dt_s
         t0 = self.t_s
         t1 = (self.steps + 1) * dt
+        if self._cmds:
+            # Zenoh commands arrive without waking the loop's select: apply them here
+            self._apply_queued_commands()
         self._apply_disturbances(t0, t1)
         for wv in self.vehicles:
             q_d, thrust_n = wv.autopilot.control(t0, dt)

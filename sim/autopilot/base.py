@@ -71,6 +71,9 @@ _SENSORS = (
     | mav.MAV_SYS_STATUS_AHRS
     | mav.MAV_SYS_STATUS_SENSOR_BATTERY
 )
+#: MAV_FRAME ids of NED-aligned local frames (LOCAL_NED 1, MOCAP_NED 14, VISION_NED 16,
+#: ESTIM_NED 18, LOCAL_FRD 20); several are deprecated and missing from newer dialects
+_ODOMETRY_NED_FRAMES = frozenset({1, 14, 16, 18, 20})
 _POSITION_SENSORS = mav.MAV_SYS_STATUS_SENSOR_GPS | mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
 
 
@@ -739,13 +742,7 @@ class Autopilot:
         self._vision(m.x, m.y, m.z)
 
     def on_odometry(self, m) -> None:
-        if m.frame_id not in (
-            mav.MAV_FRAME_LOCAL_NED,
-            mav.MAV_FRAME_LOCAL_FRD,
-            mav.MAV_FRAME_MOCAP_NED,
-            mav.MAV_FRAME_VISION_NED,
-            mav.MAV_FRAME_ESTIM_NED,
-        ):
+        if m.frame_id not in _ODOMETRY_NED_FRAMES:
             self.counters["vision_rejected"] += 1
             self.warn_once("odom-frame", SEV_WARNING, f"ODOMETRY frame {m.frame_id} unsupported, want NED")
             return
