@@ -12,8 +12,6 @@ import struct
 import time
 
 import pytest
-
-os.environ["MAVLINK20"] = "1"  # pymavlink reads it when a connection picks its dialect
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
@@ -31,7 +29,19 @@ class MavClient:
     """A pymavlink connection that keeps every STATUSTEXT and the latest message of each type."""
 
     def __init__(self, url: str, sysid: int = 246, target: int = 1):
-        self.m = mavutil.mavlink_connection(url, source_system=sysid, source_component=190, dialect="common")
+        # pymavlink picks MAVLink 2 from the environment when the connection is made; restore it
+        # afterwards so other tests in this process keep their own choice
+        saved = os.environ.get("MAVLINK20")
+        os.environ["MAVLINK20"] = "1"
+        try:
+            self.m = mavutil.mavlink_connection(
+                url, source_system=sysid, source_component=190, dialect="common"
+            )
+        finally:
+            if saved is None:
+                del os.environ["MAVLINK20"]
+            else:
+                os.environ["MAVLINK20"] = saved
         self.target = target
         self.texts: list[tuple[int, str]] = []
         self.latest: dict[str, object] = {}
