@@ -285,6 +285,13 @@ class SurroundPlanner:
                 gap_d = two_pi / n
                 err += r * (abs(gap_prev - gap_d) + abs(gap_next - gap_d))
         omega_i = prm.omega_step_m * math.exp(-err)
+        if ff:
+            # Circling yields to following a moving target: the step η is capped so that target
+            # motion plus circling (plus a margin of half the target step for corrections) fits
+            # the box; without this the vehicle whose circling adds to the target's motion
+            # falls behind and the spacing oscillates (docs/planner.md).
+            cap = max(0.0, prm.h_max_m - 1.5 * abs(ff))
+            omega_i = math.copysign(min(abs(omega_i), cap), omega_i)
         tangent = 1j * rel_b / d_b if d_b > 1e-6 else 0j  # counter-clockwise unit tangent at the base
         eta = omega_i * tangent
 
