@@ -131,6 +131,8 @@ class World:
                 self._truth_f = open(self.cfg.truth_csv.path, "w", encoding="utf-8", buffering=1 << 16)
                 self._truth_f.write(f"# wall_epoch_s={self.epoch_s:.6f} frame=ENU quaternion=wxyz\n")
                 self._truth_f.write("t_s,body,x_m,y_m,z_m,qw,qx,qy,qz\n")
+                self._write_truth(self.t_s)
+                self._truth_next_s = self.t_s + 1.0 / self.cfg.truth_csv.rate_hz
         except Exception:
             self.close()
             raise
