@@ -15,6 +15,7 @@ from __future__ import annotations
 import glob
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -152,3 +153,69 @@ def test_d_restart_in_air_comes_up_passive(stack):
     t0 = time.monotonic()
     rc = stack.stop_daemon(1, timeout_s=20)
     assert rc == 0 and time.monotonic() - t0 < 5.0
+
+
+def test_e_systemd_notify_ready_status_watchdog(stack, tmp_path):
+    """READY=1 once connected, STATUS= with the mission state, WATCHDOG=1 from the control loop."""
+    import socket
+
+    path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.settimeout(0.2)
+    msgs: list[tuple[float, str]] = []
+    stop = threading.Event()
+
+    def drain():
+        # read at once, as systemd does: the kernel queues only a few datagrams
+        while not stop.is_set():
+            try:
+                msgs.append((time.monotonic(), sock.recv(4096).decode()))
+            except TimeoutError:
+                pass
+
+    th = threading.Thread(target=drain, daemon=True)
+    th.start()
+    stack.start_daemon(1, env={"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"})
+    try:
+        stack.wait(lambda: any("READY=1" in m for _, m in msgs), 60, "READY=1")
+        time.sleep(3.0)
+    finally:
+        stop.set()
+        th.join(2)
+        sock.close()
+    texts = [m for _, m in msgs]
+    ready = [i for i, m in enumerate(texts) if "READY=1" in m]
+    assert ready, texts[:10]
+    st = stack.state(1).mission_state
+    assert any(m.startswith(f"STATUS=vehicle 1: {st}") for m in texts[ready[0] :]), (st, texts[:8])
+    t_ready = next(t for t, m in msgs if "READY=1" in m)
+    dog = [t for t, m in msgs if m == "WATCHDOG=1" and t > t_ready + 0.5]
+    # sent every WATCHDOG_USEC / 2 = 0.5 s; never a gap as long as the watchdog timeout (1 s),
+    # measured on the receiving side (its own scheduling adds some spread)
+    assert len(dog) >= 3 and max(np.diff(dog)) < 1.0, (len(dog), np.diff(dog).max() if len(dog) > 1 else None)
+    assert stack.stop_daemon(1, timeout_s=20) == 0
+
+
+@pytest.mark.parametrize(
+    "variant, params, ap_cfg, mode",
+    [
+        ("climb-rate", {}, {"guided_mode": "guided_nogps", "guid_options_thrust": False}, "GUIDED_NOGPS"),
+        ("thrust", {"GUID_OPTIONS": 8}, {"guided_mode": "guided", "guid_options_thrust": True}, "GUIDED"),
+    ],
+)
+def test_f_ardupilot_guided_thrust_semantics(tmp_path, variant, params, ap_cfg, mode):
+    """ArduPilot flown in GUIDED / GUIDED_NOGPS with the thrust meaning GUID_OPTIONS implies."""
+    veh = {"flavour": "ardupilot", "start_enu_m": [1.5, 0.0, 0.0], **({"params": params} if params else {})}
+    vc = {"mission": {"autostart": True}, "formation": {"altitude_m": Z_D}, "vehicle": {"ardupilot": ap_cfg}}
+    with Stack(str(tmp_path / variant), [veh], vehicle_cfg=vc) as s:
+        s.start()
+        st = s.wait_mission(1, "track", 90)
+        assert st.flight_mode == mode and s.sim_vehicle(1)["mode"] == mode
+        time.sleep(2.0)
+        zs, _ = _z_samples(s, 1, 3.0)
+        assert np.all(np.abs(zs - Z_D) <= 0.1), (zs.min(), zs.max())
+        s.command("land", 1)
+        s.wait_mission(1, ("landed", "preflight", "ready"), 60)
+        assert not s.sim_vehicle(1)["armed"]
+        assert s.stop_daemon(1, timeout_s=20) == 0

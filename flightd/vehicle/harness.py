@@ -64,12 +64,15 @@ class Proc:
             return ""
 
 
-def _spawn(name: str, argv: list[str], out_dir: str, capture_stdout: bool = False) -> Proc:
+def _spawn(
+    name: str, argv: list[str], out_dir: str, capture_stdout: bool = False, extra_env: dict | None = None
+) -> Proc:
     log_path = os.path.join(out_dir, f"{name}.log")
     logf = open(log_path, "w", encoding="utf-8")  # closed when the process ends
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.pop("NOTIFY_SOCKET", None)
     env.pop("WATCHDOG_USEC", None)
+    env.update(extra_env or {})
     p = subprocess.Popen(
         argv,
         stdout=subprocess.PIPE if capture_stdout else logf,
@@ -205,12 +208,14 @@ class Stack:
             time.sleep(0.05)
         raise RuntimeError("simulator did not print READY in time")
 
-    def start_daemon(self, sysid: int) -> Proc:
+    def start_daemon(self, sysid: int, env: dict | None = None) -> Proc:
+        """Start vehicle ``sysid``'s daemon; ``env``: extra environment (e.g. NOTIFY_SOCKET)."""
         i = self.sysids.index(sysid)
         proc = _spawn(
             f"daemon{sysid}",
             [sys.executable, "-m", "flightd.cli", "run", "--config", self.vehicle_yamls[i]],
             self.out_dir,
+            extra_env=env,
         )
         self.daemons[sysid] = proc
         return proc
