@@ -28,6 +28,14 @@ _MAX_PEERS = 16
 _MAX_DATAGRAMS_PER_POLL = 256
 
 
+def _reset(parser: mavlink2.MAVLink) -> None:
+    """Drop whatever partial frame the parser holds."""
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
+
+
 class MavlinkEndpoint:
     """UDP MAVLink endpoint of one simulated autopilot (system ``sysid``, component 1).
 
@@ -125,9 +133,13 @@ class MavlinkEndpoint:
         except Exception as e:  # pymavlink raises a zoo of errors on hostile input
             self.counters["bad_frames"] += 1
             log.debug("unparseable datagram from %s: %s", addr, e)
-            parser.buf = bytearray()
-            parser.buf_index = 0
+            _reset(parser)
             return 0
+        if parser.buf_len() > 0:
+            # UDP carries whole frames: a partial frame left at the end of a datagram is garbage
+            # and must not swallow the start of the next datagram
+            self.counters["bad_frames"] += 1
+            _reset(parser)
         n = 0
         good = False
         for msg in msgs:
