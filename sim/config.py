@@ -225,7 +225,7 @@ class _Checker:
         return v
 
     def string(self, d: dict, key: str, path: str, default: str | None) -> str | None:
-        if key not in d:
+        if key not in d or d[key] is None:
             return default
         v = d[key]
         if not isinstance(v, str) or not v:
