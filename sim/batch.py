@@ -309,7 +309,7 @@ class BatchAttitudeController:
         np.hypot(s, v[2], s)
         # near the identity atan2(s, w)/s -> 1/w, the reference's v/w: a floor on s keeps the
         # same value without a branch (w ~ 1 there once q_e has w >= 0)
-        np.maximum(s, 1e-300, s)
+        np.maximum(s, 1e-300, out=s)
         ratio = np.arctan2(s, w)
         ratio /= s
         return v * ratio

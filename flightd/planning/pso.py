@@ -13,12 +13,16 @@ collision hinge ``κ max(0, s - |c - h|) = κ/2 (| |c-h| - s | - (|c-h| - s))`` 
 and a distance row on the same centre). :class:`DistanceCost` holds those rows; :class:`SwarmSolver`
 minimises one over the box ``|Re h|, |Im h| <= h_max``.
 
-The solver is the standard global-best PSO (Kennedy 2010) with per-dimension random factors:
-``v ← w v + c1 r1 ∘ (pbest - x) + c2 r2 ∘ (gbest - x)``, ``x ← clip(x + v)``. It is written for
-a small swarm called 20 times a second, where NumPy's per-call overhead, not arithmetic,
-dominates: all buffers are preallocated, every ufunc writes in place, random factors for all
-iterations are drawn in one call, distances are complex ``abs``, and the velocity update is one
-stacked multiply over ``[v, x, pbest, gbest]``. Pure numpy, seeded ``numpy.random.Generator``.
+The solver is the global-best PSO (Kennedy 2010) with per-dimension random factors,
+``v ← w v + c1 r1 ∘ (pbest - x) + c2 r2 ∘ (gbest - x)``, ``x ← clip(x + v)``, written without a
+velocity array: with ``v_k = x_k - x_{k-1}`` the update is the second-order recurrence
+``x_{k+1} = (1 + w - c1 r1 - c2 r2) x_k - w x_{k-1} + c1 r1 pbest + c2 r2 gbest`` followed by the
+clip, so a particle stopped by the box wall loses its outward velocity (absorbing wall). The
+code is written for a small swarm called 20 times a second, where NumPy's per-call overhead,
+not arithmetic, dominates: buffers are preallocated, every ufunc writes in place (positional
+``out``), the random factors of all iterations are drawn in one call, distances are complex
+``abs`` of a real (vectorised) subtraction, the update is one stacked multiply over
+``[x_a, x_b, pbest, gbest]`` and two adds. Pure numpy, seeded ``numpy.random.Generator``.
 """
 
 from __future__ import annotations
@@ -91,13 +95,14 @@ class SwarmSettings:
 
 
 class _RowBuffers:
-    """Cost buffers for a given number of rows (cached per (m, mb))."""
+    """Cost buffers for a given number of rows (cached per (m, mb)), one set per x row."""
 
-    def __init__(self, m: int, mb: int, x_row: np.ndarray, p: int):
+    def __init__(self, m: int, mb: int, x_rows: tuple[np.ndarray, np.ndarray], p: int):
         # real (not complex) subtraction: NumPy vectorises it, complex subtraction it does not
         self.ct = np.empty((m, 2 * p))
         self.ctc = self.ct.view(np.complex128)
-        self.xb = np.broadcast_to(x_row, (m, 2 * p))  # stride-0 view: follows the swarm's x in place
+        # stride-0 views: they follow the swarm's x rows in place
+        self.xb = tuple(np.broadcast_to(x, (m, 2 * p)) for x in x_rows)
         self.diff = np.empty((m, 2 * p))
         self.diffc = self.diff.view(np.complex128)
         self.ab = np.empty((m + mb, p))
@@ -126,15 +131,17 @@ class SwarmSolver:
         p, it = s.particles, s.iterations
         self._p = p
         two_p = 2 * p
-        self._s = np.zeros((4, two_p))  # rows: v, x, pbest, gbest (gbest repeated per particle)
-        self._v, self._x, self._pb, self._gb = self._s
-        self._xc = self._x.view(np.complex128)
+        # rows: x_a, x_b (current and previous positions, roles alternate), pbest, gbest (repeated)
+        self._s = np.zeros((4, two_p))
+        self._xa, self._xb, self._pb, self._gb = self._s
+        self._xac = self._xa.view(np.complex128)
+        self._xbc = self._xb.view(np.complex128)
         self._pbc = self._pb.view(np.complex128)
         self._gbc = self._gb.view(np.complex128)
         self._t = np.empty((4, two_p))
         self._pair = np.empty((2, two_p))
+        # per-iteration coefficients of [x_a, x_b, pbest, gbest]
         self._k = np.empty((it, 4, two_p))
-        self._k[:, 0] = s.inertia
         self._kviews = [self._k[i] for i in range(it)]
         self._rand = np.empty((2 * it + 2) * two_p)
         self._r1 = self._rand[: it * two_p].reshape(it, two_p)
@@ -152,15 +159,15 @@ class SwarmSolver:
         key = (cost.rows, cost.d_m.size)
         b = self._rows.get(key)
         if b is None:
-            b = _RowBuffers(key[0], key[1], self._x, self._p)
+            b = _RowBuffers(key[0], key[1], (self._xa, self._xb), self._p)
             self._rows[key] = b
         return b
 
     def minimize(self, cost: DistanceCost, h_max_m: float, seeds=()) -> tuple[complex, float]:
-        """Minimise ``cost`` over ``|Re h|, |Im h| <= h_max_m``; returns ``(h*, Λ(h*) )``.
+        """Minimise ``cost`` over ``|Re h|, |Im h| <= h_max_m``; returns ``(h*, Λ(h*))``.
 
         ``seeds``: complex candidates (warm start) placed as the first particles (clipped into the
-        box). All other particles start uniformly in the box with random velocities.
+        box, at rest). All other particles start uniformly in the box with random velocities.
         """
         s = self.settings
         b = self._buffers(cost)
@@ -175,61 +182,70 @@ class SwarmSolver:
 
         self.rng.random(out=self._rand)
         k = self._k
+        w = s.inertia
+        # even iterations: x_a is current, x_b previous -> new x into x_b; odd: the other way
         np.multiply(self._r1, s.cognitive, out=k[:, 2])
         np.multiply(self._r2, s.social, out=k[:, 3])
-        np.add(k[:, 2], k[:, 3], out=k[:, 1])
-        np.negative(k[:, 1], out=k[:, 1])
+        cur = k[:, 0]
+        np.add(k[:, 2], k[:, 3], out=cur)
+        np.subtract(1.0 + w, cur, out=cur)
+        k[:, 1] = -w
+        k[1::2, [0, 1]] = k[1::2, [1, 0]]
 
-        x, v = self._x, self._v
-        np.multiply(self._u_x, 2.0 * h_max_m, out=x)
-        x -= h_max_m
-        np.subtract(self._u_v, 0.5, out=v)
-        v *= h_max_m
+        xa, xb = self._xa, self._xb
+        np.multiply(self._u_x, 2.0 * h_max_m, out=xa)
+        xa -= h_max_m
+        # previous position = x - v0, v0 uniform in ±h_max/2
+        np.subtract(self._u_v, 0.5, out=xb)
+        xb *= -h_max_m
+        xb += xa
         for i, c in enumerate(seeds):
             if i >= self._p:
                 break
-            self._xc[i] = complex(min(max(c.real, -h_max_m), h_max_m), min(max(c.imag, -h_max_m), h_max_m))
-            v[2 * i : 2 * i + 2] = 0.0
+            z = complex(min(max(c.real, -h_max_m), h_max_m), min(max(c.imag, -h_max_m), h_max_m))
+            self._xac[i] = z
+            self._xbc[i] = z
 
         f, pbcost, mask = self._f, self._pbcost, self._mask
-        ct, xb, diff, diffc, ab, dist, dist_b, res, dt, w = (
-            b.ct, b.xb, b.diff, b.diffc, b.ab, b.dist, b.dist_b, b.res, b.dt, b.w,
+        ct, diff, diffc, ab, dist, dist_b, res, dt, wv = (
+            b.ct, b.diff, b.diffc, b.ab, b.dist, b.dist_b, b.res, b.dt, b.w,
         )
         sub, absolute, dot, add, mul, less, copyto = (
             np.subtract, np.absolute, np.dot, np.add, np.multiply, np.less, np.copyto,
         )
         clip = _um.clip
         # cost of the initial swarm
-        sub(ct, xb, diff)
+        sub(ct, b.xb[0], diff)
         absolute(diffc, dist)
         sub(dist_b, dt, res)
         absolute(res, res)
-        dot(w, ab, pbcost)
-        self._pb[:] = x
+        dot(wv, ab, pbcost)
+        self._pb[:] = xa
         gi = int(pbcost.argmin())
         gcost = float(pbcost[gi])
         self._gbc.fill(self._pbc[gi])
 
-        sv, t, xc, pbc, gbc = self._s, self._t, self._xc, self._pbc, self._gbc
+        sv, t, pbc, gbc, pair = self._s, self._t, self._pbc, self._gbc, self._pair
         t_lo, t_hi = t[:2], t[2:]
-        pair = self._pair
-        for kk in self._kviews:
-            # v ← w v - (c1 r1 + c2 r2) x + c1 r1 pbest + c2 r2 gbest ; x ← clip(x + v)
+        p0, p1 = pair
+        # per parity: (row receiving the new x, its complex view, its broadcast view)
+        roles = ((xb, self._xbc, b.xb[1]), (xa, self._xac, b.xb[0]))
+        for i, kk in enumerate(self._kviews):
+            x_new, x_newc, x_bc = roles[i & 1]
             mul(kk, sv, t)
-            add(t_lo, t_hi, pair)  # two sums in one call: [t0 + t2, t1 + t3]
-            add(pair[0], pair[1], v)
-            add(x, v, x)
-            clip(x, lo, hi, x)
-            sub(ct, xb, diff)
+            add(t_lo, t_hi, pair)  # two sums in one call
+            add(p0, p1, x_new)
+            clip(x_new, lo, hi, x_new)
+            sub(ct, x_bc, diff)
             absolute(diffc, dist)
             sub(dist_b, dt, res)
             absolute(res, res)
-            dot(w, ab, f)
+            dot(wv, ab, f)
             less(f, pbcost, mask)
             copyto(pbcost, f, where=mask)
-            copyto(pbc, xc, where=mask)
+            copyto(pbc, x_newc, where=mask)
             gi = pbcost.argmin()
             if pbcost[gi] < gcost:
                 gcost = float(pbcost[gi])
                 gbc.fill(pbc[gi])
-        return complex(self._gbc[0]), gcost + cost.const
+        return complex(gbc[0]), gcost + cost.const

@@ -61,6 +61,7 @@ class PlannerParams:
     spacing_weight: float = 0.5  # weight of the slot attraction ("slot" mode); below rho
     reference_leash_m: float = 0.3  # plan from the last reference within this of the vehicle; 0 = eq. 25
     slot_gain: float = 0.03  # fraction of the measured slot error corrected per step ("slot" mode)
+    collision_lookahead_s: float = 0.5  # hinge distance grows by this times the closing speed
 
     @property
     def h_max_m(self) -> float:
@@ -107,6 +108,7 @@ def planner_param_violations(p: PlannerParams) -> list[str]:
             out.append(f"{name} must be positive (got {getattr(p, name)})")
     for name in (
         "tie_break", "collision_margin_m", "cognitive", "social", "spacing_weight", "reference_leash_m",
+        "collision_lookahead_s",
     ):
         if getattr(p, name) < 0:
             out.append(f"{name} must not be negative (got {getattr(p, name)})")
@@ -199,6 +201,25 @@ class SurroundPlanner:
         self._last_h: complex | None = None
         self._ref: complex | None = None
         self._last_yaw = 0.0
+        self._peer_dist: dict[int, float] = {}
+
+    def _closing(self, own: complex, peers: Mapping) -> dict[int, float]:
+        """Closing speed per peer from the distance change since the last call [m/s]."""
+        out: dict[int, float] = {}
+        now: dict[int, float] = {}
+        vmax = 4.0 * self.params.max_speed_m_s  # a push or a jump in the data is not a speed
+        for pid, pos in peers.items():
+            try:
+                d = abs(_xy(pos, "peer") - own)
+            except ValueError:
+                continue  # build_cost reports it with the peer's id
+            key = int(pid) if isinstance(pid, (int, np.integer)) else pid
+            now[key] = d
+            prev = self._peer_dist.get(key)
+            if prev is not None:
+                out[key] = min(vmax, max(0.0, (prev - d) / self.params.period_s))
+        self._peer_dist = now
+        return out
 
     def build_cost(
         self,
@@ -208,12 +229,15 @@ class SurroundPlanner:
         obstacles_xy: Sequence[ArrayLike] = (),
         target_v_m_s: ArrayLike | None = None,
         base_p_m: ArrayLike | None = None,
+        closing_m_s: Mapping[int, float] | None = None,
     ) -> tuple[DistanceCost, dict]:
         """The cost Λ_i of this step as a :class:`DistanceCost` over h, and its ingredients.
 
         ``base_p_m``: the point the displacement h starts from (default: own position; see
         ``reference_leash_m``). Ring order and ω_i use the measured positions, the cost geometry
-        uses the base. Validates every input (ValueError naming the bad one). The dict holds
+        uses the base. ``closing_m_s``: measured closing speed per peer id (m/s, > 0 when
+        approaching) for the collision lookahead. Validates every input (ValueError naming the
+        bad one). The dict holds
         ``eta`` (complex), ``omega_step_m``, ``slot_angle_rad``, ``ring`` (neighbour ids),
         ``spacing_m``, ``n``, ``target`` (complex, after feed-forward), ``ff`` (complex target
         step), ``own`` and ``base`` (complex).
@@ -326,9 +350,14 @@ class SurroundPlanner:
             slot = pt_next + r * complex(math.cos(th_slot), math.sin(th_slot))
         # Hinge on the reference p_i + h against every other vehicle and obstacle that the box
         # can bring within reach. hinge(s - δ) = (|δ - s| - (δ - s)) / 2.
-        guard = c + prm.collision_margin_m
-        reach = guard + math.sqrt(2.0) * prm.h_max_m + 1e-9
-        for q in list(peer_xy.values()) + obs:
+        # The hinge distance grows with the measured closing speed of the pair (lookahead), so
+        # that two vehicles flying at each other start to part before their momentum carries
+        # them inside c (docs/planner.md).
+        closing = closing_m_s or {}
+        others = [(q, closing.get(pid, 0.0)) for pid, q in peer_xy.items()] + [(q, 0.0) for q in obs]
+        for q, v_close in others:
+            guard = c + prm.collision_margin_m + prm.collision_lookahead_s * max(0.0, v_close)
+            reach = guard + math.sqrt(2.0) * prm.h_max_m + 1e-9
             if abs(q - pb) - reach > 0:
                 continue
             d_now = min(abs(q - pi), abs(q - pb))
@@ -380,7 +409,13 @@ class SurroundPlanner:
             dist = abs(d)
             base = self._ref if dist <= prm.reference_leash_m else own + d * (prm.reference_leash_m / dist)
         cost, info = self.build_cost(
-            own_p_m, target_p_m, peers, obstacles_xy, target_v_m_s, base_p_m=(base.real, base.imag)
+            own_p_m,
+            target_p_m,
+            peers,
+            obstacles_xy,
+            target_v_m_s,
+            base_p_m=(base.real, base.imag),
+            closing_m_s=self._closing(own, peers),
         )
         eta, ff = info["eta"], info["ff"]
         seeds = [eta + ff, 0j]

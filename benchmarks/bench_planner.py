@@ -1,0 +1,137 @@
+"""Benchmark: one planning step (40 particles, 30 iterations, 3 peers), side by side with pyswarms.
+
+Run: ``python benchmarks/bench_planner.py [--reps N]``. Prints the machine, then medians of
+- the PSO kernel alone (flightd.planning.pso.SwarmSolver.minimize) on one step's cost,
+- a whole SurroundPlanner.plan() call (validation + cost construction + PSO),
+- a plain vectorised numpy PSO (allocating, per-iteration random draws) on the same cost,
+- pyswarms.single.GlobalBestPSO on the same cost, particle count and iteration budget,
+interleaved in one run so that machine load hits all of them alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from flightd.planning.pso import DistanceCost, SwarmSettings, SwarmSolver
+from flightd.planning.surround import PlannerParams, SurroundPlanner
+
+
+def machine() -> str:
+    cpu = "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return (
+        f"nproc {os.cpu_count()}, CPU {cpu}, Python {platform.python_version()}, numpy {np.__version__}, "
+        f"load average {os.getloadavg()[0]:.2f}"
+    )
+
+
+def scenario(params: PlannerParams):
+    """Vehicle 1 of 4 (3 peers) slightly off its slot around a static target."""
+    own = (1.45, 0.08)
+    peers = {2: (0.05, 1.52), 3: (-1.5, -0.02), 4: (0.02, -1.49)}
+    return own, (0.0, 0.0), peers
+
+
+def plain_numpy_pso(cost: DistanceCost, h_max: float, s: SwarmSettings, rng: np.random.Generator):
+    """Textbook vectorised PSO: fresh arrays and random draws every iteration."""
+    x = rng.uniform(-h_max, h_max, (s.particles, 2))
+    v = rng.uniform(-h_max, h_max, (s.particles, 2)) * 0.5
+    f = cost(x)
+    pb, pbf = x.copy(), f.copy()
+    g = pb[np.argmin(pbf)].copy()
+    for _ in range(s.iterations):
+        r1 = rng.random((s.particles, 2))
+        r2 = rng.random((s.particles, 2))
+        v = s.inertia * v + s.cognitive * r1 * (pb - x) + s.social * r2 * (g - x)
+        x = np.clip(x + v, -h_max, h_max)
+        f = cost(x)
+        better = f < pbf
+        pb[better] = x[better]
+        pbf[better] = f[better]
+        g = pb[np.argmin(pbf)].copy()
+    return g, float(pbf.min())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--reps", type=int, default=300)
+    args = ap.parse_args()
+    logging.getLogger("pyswarms").setLevel(logging.ERROR)
+    try:
+        import pyswarms
+        from pyswarms.single import GlobalBestPSO
+    except ImportError:  # pragma: no cover
+        print("pyswarms is not installed (pip install -e '.[bench]')", file=sys.stderr)
+        return 2
+
+    prm = PlannerParams()
+    own, tgt, peers = scenario(prm)
+    planner = SurroundPlanner(prm, 1)
+    cost, info = planner.build_cost(own, tgt, peers)
+    h_max = prm.h_max_m
+    settings = SwarmSettings(prm.particles, prm.iterations, prm.inertia, prm.cognitive, prm.social)
+    solver = SwarmSolver(settings, np.random.default_rng(0))
+    seeds = [info["eta"]]
+    rng_plain = np.random.default_rng(1)
+    bounds = (np.array([-h_max, -h_max]), np.array([h_max, h_max]))
+    options = {"c1": prm.cognitive, "c2": prm.social, "w": prm.inertia}
+
+    def run_pyswarms():
+        opt = GlobalBestPSO(n_particles=prm.particles, dimensions=2, options=options, bounds=bounds)
+        return opt.optimize(cost, iters=prm.iterations, verbose=False)
+
+    cases = {
+        "kernel (SwarmSolver.minimize)": lambda: solver.minimize(cost, h_max, seeds),
+        "whole step (SurroundPlanner.plan)": lambda: planner.plan(own, tgt, peers),
+        "plain vectorised numpy PSO": lambda: plain_numpy_pso(cost, h_max, settings, rng_plain),
+        f"pyswarms {pyswarms.__version__} GlobalBestPSO": run_pyswarms,
+    }
+    for fn in cases.values():  # warm up
+        for _ in range(5):
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in cases}
+    for _ in range(args.reps):
+        for name, fn in cases.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+
+    print(machine())
+    print(
+        f"one planning step: {prm.particles} particles x {prm.iterations} iterations, "
+        f"3 peers, {cost.rows} cost rows, {args.reps} repetitions interleaved"
+    )
+    ref = statistics.median(times[next(iter(cases))])
+    print(f"{'case':40s} {'median ms':>10s} {'p90 ms':>8s} {'vs kernel':>9s}")
+    for name, ts in times.items():
+        med = statistics.median(ts)
+        p90 = sorted(ts)[int(0.9 * len(ts))]
+        print(f"{name:40s} {med * 1e3:10.3f} {p90 * 1e3:8.3f} {med / ref:8.1f}x")
+    # solution quality on the same cost: best values found (lower is better)
+    vals = {
+        "kernel": solver.minimize(cost, h_max, seeds)[1],
+        "pyswarms": float(run_pyswarms()[0]),
+    }
+    g = np.linspace(-h_max, h_max, 801)
+    grid = float(cost.values(g[:, None] + 1j * g[None, :]).min())
+    print(f"cost found: kernel {vals['kernel']:.6f}, pyswarms {vals['pyswarms']:.6f}, grid {grid:.6f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

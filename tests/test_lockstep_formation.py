@@ -1,0 +1,298 @@
+"""Closed loop in lockstep: planner (20 Hz) + eq. 5 (100 Hz) + eq. 16 and RK4 dynamics (1 kHz).
+
+Also checks that the vectorised inner loop (sim/batch.py) agrees with the single-vehicle
+reference modules. Each simulated run is a module-scoped fixture shared by several tests.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from flightd.control.attitude import AttitudeController, AttitudeGains
+from flightd.geometry import quaternion as quat
+from flightd.planning.surround import PlannerParams
+from sim.airframe import DEFAULT_AIRFRAME
+from sim.batch import BatchAttitudeController, BatchDynamics, pack_states, unpack_state
+from sim.disturbances import DisturbanceSchedule, Push
+from sim.dynamics import RigidBodyState, step
+from sim.lockstep import LockstepConfig, run_lockstep
+from sim.target import WaypointTarget
+
+P = PlannerParams()
+C_M = P.safety_distance_m
+RATE = P.circling_rate_rad_s
+
+# ---- batch inner loop == reference ---------------------------------------------------------------
+
+
+def _random_states(rng, n, ground_frac=0.0):
+    states = []
+    for _ in range(n):
+        p = rng.normal(size=3) + [0.0, 0.0, 2.0]
+        if rng.random() < ground_frac:
+            p[2] = rng.uniform(0.0, 0.002)  # at or just above the ground
+        states.append(
+            RigidBodyState(
+                p, rng.normal(size=3) * 2, quat.normalize(rng.normal(size=4)), rng.normal(size=3) * 4
+            )
+        )
+    return states
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_batch_dynamics_matches_reference(seed):
+    rng = np.random.default_rng(seed)
+    af = DEFAULT_AIRFRAME
+    n = 7
+    states = _random_states(rng, n, ground_frac=0.4)
+    thrust = rng.uniform(-5.0, 30.0, n)  # includes values the saturation clips
+    torque = rng.normal(size=(3, n)) * 0.6
+    x = pack_states(states)
+    dyn = BatchDynamics(af, n)
+    on_ground, touchdown, speed = dyn.step(x, thrust, torque, 0.001)
+    for i in range(n):
+        ref = states[i].copy()
+        info = step(ref, float(thrust[i]), torque[:, i], 0.001, af)
+        assert np.abs(ref.as_vector() - x[:, i]).max() < 1e-9
+        assert bool(on_ground[i]) == info.on_ground
+        assert bool(touchdown[i]) == info.touchdown
+        assert speed[i] == pytest.approx(info.touchdown_speed_m_s, abs=1e-12)
+    # many steps in a row stay together too (the lockstep's own state array)
+    x2 = pack_states(states)
+    dyn.x[...] = x2
+    refs = [s.copy() for s in states]
+    for _ in range(200):
+        dyn.step(dyn.x, thrust, torque, 0.001)
+        for i in range(n):
+            step(refs[i], float(thrust[i]), torque[:, i], 0.001, af)
+    for i in range(n):
+        assert np.abs(refs[i].as_vector() - unpack_state(dyn.x, i).as_vector()).max() < 1e-9
+
+
+def test_batch_dynamics_external_force():
+    af = DEFAULT_AIRFRAME
+    x = pack_states([RigidBodyState(np.array([0.0, 0.0, 5.0]))] * 2)
+    dyn = BatchDynamics(af, 2)
+    hover = af.mass_kg * af.gravity_m_s2
+    f = np.array([[2.0, 0.0], [0.0, 0.0], [0.0, 0.0]])  # 2 N east on vehicle 0 only
+    for _ in range(1000):
+        dyn.step(x, np.full(2, hover), np.zeros((3, 2)), 0.001, f)
+    assert x[3, 0] == pytest.approx(2.0 / af.mass_kg, rel=1e-6)  # Δv = F t / m
+    assert x[3, 1] == pytest.approx(0.0, abs=1e-12)
+    assert x[2] == pytest.approx([5.0, 5.0], abs=1e-9)  # hover thrust holds altitude
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_batch_attitude_matches_reference(seed):
+    rng = np.random.default_rng(100 + seed)
+    n = 9
+    gains = AttitudeGains()
+    ref = AttitudeController(gains, DEFAULT_AIRFRAME.inertia_kg_m2)
+    batch = BatchAttitudeController(gains, DEFAULT_AIRFRAME.inertia_kg_m2, n)
+    q = np.array([quat.normalize(rng.normal(size=4)) for _ in range(n)]).T
+    q_d = np.array([quat.normalize(rng.normal(size=4)) for _ in range(n)]).T
+    q_d[:, 0] = q[:, 0]  # zero error: the log's limit case
+    q_d[:, 1] = -q[:, 1]  # the same rotation with the other sign: the short way round
+    q_d[:, 2] = quat.multiply(q[:, 2], quat.from_axis_angle(np.array([0, 0, 1.0]), 1e-13))
+    w = rng.normal(size=(3, n)) * rng.choice([0.01, 1.0, 10.0], size=n)
+    batch.set_reference(q_d)
+    tau = batch.torque(q, w)
+    err = batch.attitude_error(q)
+    for i in range(n):
+        assert np.abs(ref.torque(q[:, i], w[:, i], q_d[:, i]) - tau[:, i]).max() < 1e-9
+        assert np.abs(ref.attitude_error(q[:, i], q_d[:, i]) - err[:, i]).max() < 1e-9
+
+
+# ---- helpers -------------------------------------------------------------------------------------
+
+
+def _spread_starts(seed, n, lim=4.0, min_sep=1.4):
+    rng = np.random.default_rng(seed)
+    pts = []
+    while len(pts) < n:
+        p = rng.uniform(-lim, lim, 2)
+        if np.hypot(*p) > 0.5 and all(np.hypot(*(p - q)) >= min_sep for q in pts):
+            pts.append(p)
+    return np.array(pts)
+
+
+def _gap_error_deg(res, sl):
+    n = res.p_m.shape[1]
+    return np.degrees(np.abs(res.angular_gaps_rad()[sl] - 2 * np.pi / n)).max()
+
+
+def _assert_never_closer_than_c_again(res):
+    """For every pair: after their first sample farther apart than c, never closer than c."""
+    d = res.pair_distances_m(horizontal=True)
+    n = d.shape[1]
+    for i in range(n):
+        for j in range(i):
+            sep = d[:, i, j]
+            above = np.nonzero(sep > C_M)[0]
+            assert above.size, f"vehicles {i}, {j} never apart"
+            after = sep[above[0] :]
+            assert after.min() >= C_M, f"vehicles {i}, {j} came within {after.min():.3f} m"
+
+
+def _assert_settled_formation(res, t0_s, rate=RATE):
+    sl = res.window(t0_s)
+    assert np.abs(res.target_distance_m()[sl] - P.target_distance_m).max() <= 0.1
+    assert _gap_error_deg(res, sl) <= 10.0
+    measured = res.circling_rate_rad_s(t0_s, res.t_s[-1])
+    assert measured == pytest.approx(np.full(len(measured), rate), rel=0.1)
+    assert np.degrees(res.facing_error_rad()[sl]).max() <= 10.0
+
+
+# ---- static target -------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def two_static():
+    # start off the circle, not facing the target (yaw 0): the yaw priority handles it
+    return run_lockstep(LockstepConfig(start_p_m=np.array([[2.5, 0.5], [-1.0, -2.0]]), duration_s=30.0))
+
+
+def test_two_vehicles_settle_opposite_and_circle_ccw(two_static):
+    _assert_settled_formation(two_static, 20.0)
+    assert np.all(two_static.circling_rate_rad_s(20.0, 30.0) > 0)  # counter-clockwise
+    # the altitude is held
+    sl = two_static.window(20.0)
+    assert np.abs(two_static.p_m[sl][:, :, 2] - P.altitude_m).max() < 0.05
+    # separation is the paper's 3 m (Fig. 13)
+    assert np.abs(two_static.min_separation_m()[sl] - 2 * P.target_distance_m).max() < 0.2
+
+
+def test_two_vehicles_controller_bounds_hold(two_static):
+    # eq. 5's cylinder: |F_xy| <= m k_t a_xy, |F_z - m g| <= m k_tz a_z
+    f = two_static.force_n
+    m, g = DEFAULT_AIRFRAME.mass_kg, DEFAULT_AIRFRAME.gravity_m_s2
+    assert np.hypot(f[..., 0], f[..., 1]).max() <= m * 3.0 + 1e-9
+    assert np.abs(f[..., 2] - m * g).max() <= m * 4.0 + 1e-9
+    assert np.allclose(two_static.thrust_n, np.linalg.norm(f, axis=-1))
+
+
+def test_two_vehicles_never_collide(two_static):
+    _assert_never_closer_than_c_again(two_static)
+
+
+@pytest.fixture(scope="module")
+def two_static_cw():
+    prm = dataclasses.replace(P, circling_rate_rad_s=-RATE)
+    st = np.array([[0.0, 2.0], [0.5, -2.5]])
+    return run_lockstep(
+        LockstepConfig(
+            start_p_m=st, duration_s=25.0, planner=prm, start_yaw_rad=np.arctan2(-st[:, 1], -st[:, 0])
+        )
+    )
+
+
+def test_two_vehicles_circle_clockwise_when_configured(two_static_cw):
+    _assert_settled_formation(two_static_cw, 15.0, rate=-RATE)
+    assert np.all(two_static_cw.circling_rate_rad_s(15.0, 25.0) < 0)
+
+
+@pytest.fixture(
+    scope="module", params=[(3, 21), (3, 22), (4, 23), (4, 24)], ids=lambda p: f"n{p[0]}-seed{p[1]}"
+)
+def random_start_run(request):
+    n, seed = request.param
+    st = _spread_starts(seed, n)
+    yaw = np.random.default_rng(seed).uniform(-np.pi, np.pi, n)
+    return run_lockstep(LockstepConfig(start_p_m=st, duration_s=40.0, start_yaw_rad=yaw))
+
+
+def test_symmetric_spacing_from_random_starts(random_start_run):
+    _assert_settled_formation(random_start_run, 30.0)
+
+
+def test_no_pair_collides_from_random_starts(random_start_run):
+    _assert_never_closer_than_c_again(random_start_run)
+
+
+# ---- moving target ---------------------------------------------------------------------------------
+
+T_MOVE, T_STOP = 15.0, 30.0  # the target waits, drives 4.5 m at 0.3 m/s, then stops
+
+
+@pytest.fixture(scope="module", params=[2, 3])
+def moving_run(request):
+    n = request.param
+    angles = np.linspace(0.0, 2 * np.pi, n, endpoint=False) + 0.4
+    st = np.column_stack([1.5 * np.cos(angles), 1.5 * np.sin(angles)])
+    target = WaypointTarget([[0.0, 0.0], [0.3 * (T_STOP - T_MOVE), 0.0]], 0.3, start_time_s=T_MOVE)
+    return run_lockstep(
+        LockstepConfig(
+            start_p_m=st,
+            duration_s=45.0,
+            target=target,
+            start_yaw_rad=np.arctan2(-st[:, 1], -st[:, 0]),
+        )
+    )
+
+
+def test_formation_follows_moving_target(moving_run):
+    res = moving_run
+    moving = res.window(T_MOVE + 2.0, T_STOP)
+    err = res.target_distance_m()[moving] - P.target_distance_m
+    assert math.sqrt(float(np.mean(err**2))) <= 0.15
+    assert _gap_error_deg(res, res.window(10.0)) <= 10.0
+    # the target did move 4.5 m and the vehicles came along
+    assert res.target_p_m[-1, 0] == pytest.approx(4.5)
+    assert np.abs(res.p_m[-1, :, 0].mean() - 4.5) < 0.5
+
+
+def test_circling_pauses_while_moving_and_resumes(moving_run):
+    res = moving_run
+    during = res.circling_rate_rad_s(T_MOVE + 2.0, T_STOP)
+    after = res.circling_rate_rad_s(T_STOP + 5.0, res.t_s[-1])
+    assert np.all(np.abs(during) < 0.5 * RATE)
+    assert after == pytest.approx(np.full(len(after), RATE), rel=0.1)
+    _assert_settled_formation(res, T_STOP + 5.0)
+
+
+# ---- collisions -------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def head_on_run():
+    # same bearing: one inside the circle near the target, one outside; both head for the same
+    # point on the circle (their straight paths meet head-on) and must then part to opposite sides
+    st = np.array([[0.3, 0.0], [3.6, 0.05]])
+    return run_lockstep(LockstepConfig(start_p_m=st, duration_s=30.0, start_yaw_rad=[0.0, np.pi]))
+
+
+def test_head_on_paths_do_not_collide(head_on_run):
+    _assert_never_closer_than_c_again(head_on_run)
+    # and the formation still forms
+    _assert_settled_formation(head_on_run, 20.0)
+
+
+T_PUSH = 12.0
+
+
+@pytest.fixture(scope="module")
+def push_run():
+    """Paper 6.3: one vehicle of a circling pair is pushed 1.5 m towards its neighbour."""
+    st = np.array([[1.5, 0.0], [-1.5, 0.0]])
+    theta = RATE * T_PUSH  # bearing of vehicle 1 at the push, circling from t = 0
+    towards_peer = -np.array([math.cos(theta), math.sin(theta), 0.0])
+    sched = DisturbanceSchedule([Push(T_PUSH, 1, displacement_m=1.5 * towards_peer)])
+    return run_lockstep(
+        LockstepConfig(start_p_m=st, duration_s=35.0, disturbances=sched, start_yaw_rad=[np.pi, 0.0])
+    )
+
+
+def test_push_towards_neighbour(push_run):
+    res = push_run
+    sep = res.min_separation_m()
+    k = int(np.searchsorted(res.t_s, T_PUSH))
+    assert sep[k - 1] == pytest.approx(3.0, abs=0.2)  # settled before the push
+    assert sep[k + 1] < 2.0  # the push did bring them closer
+    _assert_never_closer_than_c_again(res)
+    # recovers the 3 m separation and the formation
+    assert np.abs(sep[res.window(T_PUSH + 15.0)] - 3.0).max() < 0.2
+    _assert_settled_formation(res, T_PUSH + 15.0)
