@@ -32,7 +32,7 @@ RATE = P.circling_rate_rad_s
 def _random_states(rng, n, ground_frac=0.0):
     states = []
     for _ in range(n):
-        p = rng.normal(size=3) + [0.0, 0.0, 2.0]
+        p = rng.normal(size=3) + np.array([0.0, 0.0, 2.0])
         if rng.random() < ground_frac:
             p[2] = rng.uniform(0.0, 0.002)  # at or just above the ground
         states.append(
