@@ -22,7 +22,7 @@ from collections.abc import Callable
 import numpy as np
 
 from flightd.geometry import quaternion as quat
-from flightd.io.cdr import Pose, encode_pose_stamped
+from flightd.io.cdr import encode_raw, split_stamp
 from sim.config import MocapConfig
 
 
@@ -91,8 +91,17 @@ class MocapSystem:
             if c.attitude_noise_std_rad > 0:
                 rv = self._rng.normal(0.0, c.attitude_noise_std_rad, 3)
                 q = quat.normalize(quat.multiply(q, quat.exp(0.5 * rv)))
+            w, x, y, z = (float(v) for v in q)
+            if w < 0.0:
+                w, x, y, z = -w, -x, -y, -z
+            px, py, pz = (float(v) for v in p)
+            if not all(math.isfinite(v) for v in (w, x, y, z, px, py, pz)):
+                self.counters["errors"] += 1
+                continue
             try:
-                payload = encode_pose_stamped(Pose(self.epoch_s + t_s, c.frame_id, p, quat.positive(q)))
+                # encode_raw: the PoseStamped layout without building a Pose (this runs ~500/s)
+                sec, nanosec = split_stamp(self.epoch_s + t_s)
+                payload = encode_raw(sec, nanosec, c.frame_id, (px, py, pz), (x, y, z, w))
             except ValueError:
                 self.counters["errors"] += 1
                 continue

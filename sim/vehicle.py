@@ -118,6 +118,7 @@ class SimVehicle:
             max_thrust_n=airframe.max_thrust_n,
         )
         self.estimator = Estimator(estimate)
+        self.estimator.update(0.0, self.state)
         self.ext_force_n = np.zeros(3)
         self.on_ground = self.state.p_m[2] <= 1e-9
         self.last_info = StepInfo(on_ground=self.on_ground)
@@ -161,3 +162,76 @@ class SimVehicle:
             j = np.asarray(impulse_n_s, dtype=float)
             if j.shape == (3,) and np.all(np.isfinite(j)):
                 s.v_m_s += j / self.af.mass_kg
+
+
+def _airframe_key(af: Airframe) -> tuple:
+    return (af.mass_kg, tuple(af.inertia_kg_m2), af.max_thrust_n, tuple(af.max_torque_nm), af.gravity_m_s2)
+
+
+def _gains_key(g: AttitudeGains) -> tuple:
+    return (tuple(g.k_r), tuple(g.k_c), tuple(g.k_d), g.c_xy, g.c_z, g.d_xy, g.d_z)
+
+
+class BatchPhysics:
+    """Steps several :class:`SimVehicle` of one airframe together with :mod:`sim.batch`
+    (vectorised eq. 1 RK4 and eq. 16, checked against the scalar reference by their tests).
+
+    The vehicles' :class:`RigidBodyState` arrays become views into the batch state, so
+    everything that reads or pushes ``vehicle.state`` keeps working unchanged.
+    """
+
+    def __init__(self, vehicles: list[SimVehicle]):
+        from sim.batch import BatchAttitudeController, BatchDynamics
+
+        if not vehicles:
+            raise ValueError("BatchPhysics needs at least one vehicle")
+        af = vehicles[0].af
+        key = _airframe_key(af)
+        gains = vehicles[0].att_ctrl.gains
+        for v in vehicles:
+            if _airframe_key(v.af) != key or _gains_key(v.att_ctrl.gains) != _gains_key(gains):
+                raise ValueError("BatchPhysics needs one airframe and one set of attitude gains")
+        n = len(vehicles)
+        self.vehicles = vehicles
+        self.dyn = BatchDynamics(af, n)
+        self.att = BatchAttitudeController(gains, af.inertia_kg_m2, n)
+        x = self.dyn.x
+        for k, v in enumerate(vehicles):
+            x[:, k] = v.state.as_vector()
+            v.state = RigidBodyState(p_m=x[0:3, k], v_m_s=x[3:6, k], q=x[6:10, k], omega_rad_s=x[10:13, k])
+        self._q_d = np.zeros((4, n))
+        self._q_d[0] = 1.0
+        self._thrust = np.zeros(n)
+        self._on = np.zeros(n, dtype=bool)
+        self._ext = np.zeros((3, n))
+
+    def step(self, dt_s: float, commands: list[tuple[np.ndarray | None, float]]) -> None:
+        """One step of every vehicle; ``commands[k] = (q_d or None for motors off, thrust_n)``."""
+        q_d, thrust, on = self._q_d, self._thrust, self._on
+        for k, (q, t) in enumerate(commands):
+            if q is None:
+                on[k] = False
+                thrust[k] = 0.0
+            else:
+                on[k] = True
+                q_d[:, k] = q
+                thrust[k] = t
+        x = self.dyn.x
+        self.att.set_reference(q_d)
+        tau = self.att.torque(x[6:10], x[10:13])
+        if not on.all():
+            tau[:, ~on] = 0.0
+        ext = None
+        for k, v in enumerate(self.vehicles):
+            f = v.ext_force_n
+            if f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0:
+                if ext is None:
+                    ext = self._ext
+                    ext[:] = 0.0
+                ext[:, k] = f
+        on_ground, touchdown, speed = self.dyn.step(x, thrust, tau, dt_s, ext)
+        for k, v in enumerate(self.vehicles):
+            info = StepInfo(bool(on_ground[k]), float(speed[k]), bool(touchdown[k]))
+            v.last_info = info
+            v.on_ground = info.on_ground
+            v.thrust_n = float(thrust[k])

@@ -29,7 +29,7 @@ from flightd.geometry import quaternion as quat
 from sim.autopilot import Autopilot, make_autopilot
 from sim.config import SimConfig, VehicleConfig
 from sim.mavlink_endpoint import MavlinkEndpoint
-from sim.vehicle import SimVehicle
+from sim.vehicle import BatchPhysics, SimVehicle, _airframe_key
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +61,9 @@ class World:
     """Everything simulated. ``network=False`` builds it without sockets or Zenoh (for tests of
     the physics/autopilot and for benchmarks)."""
 
-    def __init__(self, cfg: SimConfig, *, network: bool = True, epoch_s: float | None = None):
+    def __init__(
+        self, cfg: SimConfig, *, network: bool = True, epoch_s: float | None = None, batch: bool = True
+    ):
         self.cfg = cfg
         self.dt_s = 1.0 / cfg.physics_hz
         self.t_s = 0.0
@@ -91,6 +93,20 @@ class World:
             )
             self.vehicles.append(wv)
         self.by_sysid = {wv.cfg.sysid: wv for wv in self.vehicles}
+        # vehicles of one airframe share a vectorised physics step (sim.batch); batch=False keeps
+        # the scalar reference path (sim.dynamics.step + AttitudeController) per vehicle
+        self.groups: list[tuple[list[WorldVehicle], BatchPhysics]] = []
+        if batch:
+            by_af: dict[tuple, list[WorldVehicle]] = {}
+            for wv in self.vehicles:
+                by_af.setdefault(_airframe_key(wv.vehicle.af), []).append(wv)
+            for members in by_af.values():
+                # measured: numpy's per-call overhead makes a batch of one slower than the scalar path
+                if len(members) >= 2:
+                    self.groups.append((members, BatchPhysics([wv.vehicle for wv in members])))
+        grouped = {id(wv) for members, _ in self.groups for wv in members}
+        self._singles = [wv for wv in self.vehicles if id(wv) not in grouped]
+        self._zero_force = np.zeros(3)
         self.bus = None
         self._pubs: dict[str, object] = {}
         self._subs: list = []
@@ -256,8 +272,6 @@ class World:
                 log.warning("sim/%s/cmd: %s", sysid, err)
 
     def _apply_disturbances(self, t0_s: float, t1_s: float) -> None:
-        for wv in self.vehicles:
-            wv.vehicle.ext_force_n = np.zeros(3)
         d = self.disturbances
         if d is None:
             return
@@ -277,7 +291,9 @@ class World:
             # Zenoh commands arrive without waking the loop's select: apply them here
             self._apply_queued_commands()
         self._apply_disturbances(t0, t1)
-        for wv in self.vehicles:
+        for members, phys in self.groups:
+            phys.step(dt, [wv.autopilot.control(t0, dt) for wv in members])
+        for wv in self._singles:
             q_d, thrust_n = wv.autopilot.control(t0, dt)
             wv.vehicle.step(dt, q_d, thrust_n)
         self.steps += 1
@@ -305,7 +321,8 @@ class World:
 
     def body_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """``{body: (p_m, q)}`` ENU/FLU truth of every vehicle and (if configured) the target."""
-        out = {wv.cfg.body: (wv.vehicle.state.p_m.copy(), wv.vehicle.state.q.copy()) for wv in self.vehicles}
+        # no copies: the mocap encodes (or perturbs into new arrays) at once, within this tick
+        out = {wv.cfg.body: (wv.vehicle.state.p_m, wv.vehicle.state.q) for wv in self.vehicles}
         if self.cfg.mocap.include_target:
             out["target"] = self.target_pose(self.t_s)
         return out

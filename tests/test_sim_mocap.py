@@ -201,3 +201,43 @@ def test_truth_csv_and_disturbances(tmp_path):
     assert float(last_target["x_m"]) == pytest.approx(float(last_target["t_s"]) * 1.0, abs=1e-3)
     t = np.array([float(r["t_s"]) for r in by_body["uav2"]])
     assert np.diff(t) == pytest.approx(np.full(len(t) - 1, 0.02), abs=1e-6)
+
+
+def test_batched_and_scalar_physics_fly_the_same():
+    def world(batch: bool) -> World:
+        cfg = parse_config(
+            {
+                "vehicles": [{"start_enu_m": [2.0 * i, 0.0, 0.0]} for i in range(3)]
+                + [{"flavour": "ardupilot", "airframe": {"mass_kg": 1.2}}],
+                "zenoh": {"enabled": False},
+                "disturbances": [
+                    {"kind": "gust", "t_start_s": 2.0, "duration_s": 1.0, "force_n": [0.5, 0, 0]}
+                ],
+            }
+        )
+        w = World(cfg, network=False, batch=batch)
+        w.step()
+        for wv in w.vehicles[:3]:
+            assert wv.autopilot.arm()[0]
+            wv.autopilot.on_takeoff_command(math.nan)
+        return w
+
+    a, b = world(True), world(False)
+    assert [len(m) for m, _ in a.groups] == [3] and len(a._singles) == 1  # the heavier one alone
+
+    def compare(tol_m: float) -> None:
+        for va, vb in zip(a.vehicles, b.vehicles, strict=True):
+            sa, sb = va.vehicle.state, vb.vehicle.state
+            assert sa.p_m == pytest.approx(sb.p_m, abs=tol_m)
+            assert sa.q == pytest.approx(sb.q, abs=tol_m)
+
+    for _ in range(990):  # to t = 1.98 s, before the gust
+        a.step()
+        b.step()
+    compare(1e-9)
+    for _ in range(1010):
+        a.step()
+        b.step()
+    # the batch integrates the gust inside RK4, the scalar path adds F/m dt after each step
+    compare(1e-3)
+    assert a.vehicles[0].vehicle.state.p_m[2] > 2.0 and a.vehicles[0].autopilot.mode == "HOLD"

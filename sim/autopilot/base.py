@@ -175,6 +175,8 @@ class Autopilot:
         self._guid_cache: tuple[np.ndarray | None, float] = (None, 0.0)
         self._guid_next_s = 0.0
         self._warned: set[str] = set()
+        self._att_cache_t_s = -1.0
+        self._att_cache: tuple[list[float], list[float]] = ([1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
         self.counters = {
             "setpoints": 0,
             "nan_setpoints": 0,
@@ -596,18 +598,27 @@ class Autopilot:
         vel = frames.enu_to_ned(est.v_m_s)
         return mav.MAVLink_local_position_ned_message(self.time_boot_ms(), *map(float, p), *map(float, vel))
 
+    def _attitude_ned(self) -> tuple[list[float], list[float]]:
+        """(q NED/FRD, body rates FRD) of this tick, computed once for every message that needs them."""
+        if self._att_cache_t_s != self.t_s:
+            self._att_cache_t_s = self.t_s
+            self._att_cache = (
+                frames.attitude_enu_flu_to_ned_frd(self.v.state.q).tolist(),
+                frames.flu_to_frd(self.v.state.omega_rad_s).tolist(),
+            )
+        return self._att_cache
+
     def _q_ned_frd(self) -> np.ndarray:
-        return frames.attitude_enu_flu_to_ned_frd(self.v.state.q)
+        return np.array(self._attitude_ned()[0])
 
     def msg_attitude_quaternion(self):
-        q = self._q_ned_frd()
-        w = frames.flu_to_frd(self.v.state.omega_rad_s)
-        return mav.MAVLink_attitude_quaternion_message(self.time_boot_ms(), *map(float, q), *map(float, w))
+        q, w = self._attitude_ned()
+        return mav.MAVLink_attitude_quaternion_message(self.time_boot_ms(), *q, *w)
 
     def msg_attitude(self):
-        roll, pitch, yaw = quat.to_euler_zyx(self._q_ned_frd())
-        w = frames.flu_to_frd(self.v.state.omega_rad_s)
-        return mav.MAVLink_attitude_message(self.time_boot_ms(), roll, pitch, yaw, *map(float, w))
+        q, w = self._attitude_ned()
+        roll, pitch, yaw = quat.to_euler_zyx(q)
+        return mav.MAVLink_attitude_message(self.time_boot_ms(), roll, pitch, yaw, *w)
 
     def _lla(self, p_enu_m: np.ndarray) -> tuple[int, int, int]:
         lat0, lon0, alt0 = self.home_lla
