@@ -13,6 +13,8 @@ one small matrix product per RK4 stage give the whole derivative for all vehicle
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy._core import umath as _um
 
@@ -338,3 +340,158 @@ class BatchAttitudeController:
         outer *= self._jkr
         tau -= outer
         return tau
+
+
+class ScalarInnerLoop:
+    """The same 1 kHz inner step (eq. 16 then eq. 1 RK4) in plain Python floats, per vehicle.
+
+    For a handful of vehicles NumPy's per-call overhead (about 60 calls per step for the
+    vectorised path, ~1 µs each on the reference machine) costs more than the arithmetic, and
+    scalar ``math`` code is faster; from about five vehicles up the vectorised classes win (see
+    benchmarks/README.md). Same layout as the batch classes: state (13, n), q_d (4, n).
+    """
+
+    def __init__(self, gains: AttitudeGains, af: Airframe, n: int, ground_z_m: float = 0.0):
+        from flightd.control.attitude import AttitudeController
+
+        AttitudeController(gains, af.inertia_kg_m2)  # validates gains and inertia
+        self.n = int(n)
+        self.af = af
+        self.ground_z_m = float(ground_z_m)
+        g = gains
+        self._krkc = tuple(float(v) for v in g.k_r * g.k_c)
+        self._kc = tuple(float(v) for v in g.k_c)
+        self._kd = tuple(float(v) for v in g.k_d)
+        self._kr = tuple(float(v) for v in g.k_r)
+        self._bd = (float(g.d_xy), float(g.d_z))
+        self._bc = (float(g.c_xy), float(g.c_z))
+        self._j = tuple(float(v) for v in af.inertia_kg_m2)
+        self._taumax = tuple(float(v) for v in af.max_torque_nm)
+        self._qd = [(1.0, 0.0, 0.0, 0.0)] * self.n
+
+    def set_reference(self, q_d: np.ndarray) -> None:
+        """q_d (4, n) desired attitudes (FLU→ENU)."""
+        a = np.asarray(q_d, dtype=float).reshape(4, self.n)
+        self._qd = [tuple(float(v) for v in a[:, i]) for i in range(self.n)]
+
+    @staticmethod
+    def _sigma(x: float, y: float, z: float, b_xy: float, b_z: float) -> tuple[float, float, float]:
+        nxy = math.hypot(x, y)
+        if nxy > b_xy:
+            s = b_xy / nxy
+            x *= s
+            y *= s
+        if z > b_z:
+            z = b_z
+        elif z < -b_z:
+            z = -b_z
+        return x, y, z
+
+    def torque(self, i: int, q, w) -> tuple[float, float, float]:
+        """Eq. (16) for vehicle ``i``: q (4 floats), Ω (3 floats) → τ [N m] body FLU."""
+        a0, a1, a2, a3 = self._qd[i]
+        q0, q1, q2, q3 = q
+        e0 = a0 * q0 + a1 * q1 + a2 * q2 + a3 * q3
+        e1 = a0 * q1 - a1 * q0 - a2 * q3 + a3 * q2
+        e2 = a0 * q2 + a1 * q3 - a2 * q0 - a3 * q1
+        e3 = a0 * q3 - a1 * q2 + a2 * q1 - a3 * q0
+        if e0 < 0.0:
+            e0, e1, e2, e3 = -e0, -e1, -e2, -e3
+        ww = min(1.0, max(-1.0, e0))
+        s = math.sqrt(e1 * e1 + e2 * e2 + e3 * e3)
+        if s < 1e-12:
+            ratio = 1.0 / ww if ww > 0.5 else 0.0
+        else:
+            ratio = math.atan2(s, ww) / s
+        ratio *= 2.0
+        wx, wy, wz = w
+        k0, k1, k2 = self._krkc
+        ix, iy, iz = self._sigma(wx + k0 * e1 * ratio, wy + k1 * e2 * ratio, wz + k2 * e3 * ratio, *self._bd)
+        c0, c1, c2 = self._kc
+        d0, d1, d2 = self._kd
+        ox, oy, oz = self._sigma(c0 * wx + d0 * ix, c1 * wy + d1 * iy, c2 * wz + d2 * iz, *self._bc)
+        jx, jy, jz = self._j
+        r0, r1, r2 = self._kr
+        return (
+            wy * jz * wz - wz * jy * wy - jx * r0 * ox,
+            wz * jx * wx - wx * jz * wz - jy * r1 * oy,
+            wx * jy * wy - wy * jx * wx - jz * r2 * oz,
+        )
+
+    def rk4(self, s: list, thrust_n: float, tau, dt_s: float, ext=(0.0, 0.0, 0.0)) -> tuple[bool, bool, float]:  # noqa: E501
+        """Eq. (1) RK4 step of one state ``s`` (list of 13 floats, in place), saturation and ground
+        as :func:`sim.dynamics.step`. Returns (on_ground, touchdown, touchdown_speed_m_s)."""
+        af = self.af
+        t = min(max(thrust_n, 0.0), af.max_thrust_n)
+        mx, my, mz = self._taumax
+        tx = min(max(tau[0], -mx), mx)
+        ty = min(max(tau[1], -my), my)
+        tz = min(max(tau[2], -mz), mz)
+        m = af.mass_kg
+        a = t / m
+        fx, fy, fz = ext[0] / m, ext[1] / m, ext[2] / m - af.gravity_m_s2
+        jx, jy, jz = self._j
+
+        def f(v0, v1, v2, qw, qx, qy, qz, wx, wy, wz):
+            return (
+                a * (2.0 * qw * qy + 2.0 * qx * qz) + fx,
+                a * (2.0 * qy * qz - 2.0 * qw * qx) + fy,
+                a * (1.0 - 2.0 * (qx * qx + qy * qy)) + fz,
+                0.5 * (-qx * wx - qy * wy - qz * wz),
+                0.5 * (qw * wx + qy * wz - qz * wy),
+                0.5 * (qw * wy - qx * wz + qz * wx),
+                0.5 * (qw * wz + qx * wy - qy * wx),
+                (tx - (wy * jz * wz - wz * jy * wy)) / jx,
+                (ty - (wz * jx * wx - wx * jz * wz)) / jy,
+                (tz - (wx * jy * wy - wy * jx * wx)) / jz,
+            )
+
+        ground = self.ground_z_m
+        p0, p1, p2, v0, v1, v2, q0, q1, q2, q3, w0, w1, w2 = s
+        before = p2 <= ground + 1e-9
+        h = 0.5 * dt_s
+        # k = (dv, dq, dw); dp = v of the stage point
+        a1 = f(v0, v1, v2, q0, q1, q2, q3, w0, w1, w2)
+        b0, b1, b2 = v0 + h * a1[0], v1 + h * a1[1], v2 + h * a1[2]
+        a2 = f(b0, b1, b2, q0 + h * a1[3], q1 + h * a1[4], q2 + h * a1[5], q3 + h * a1[6],
+               w0 + h * a1[7], w1 + h * a1[8], w2 + h * a1[9])  # fmt: skip
+        c0, c1, c2 = v0 + h * a2[0], v1 + h * a2[1], v2 + h * a2[2]
+        a3 = f(c0, c1, c2, q0 + h * a2[3], q1 + h * a2[4], q2 + h * a2[5], q3 + h * a2[6],
+               w0 + h * a2[7], w1 + h * a2[8], w2 + h * a2[9])  # fmt: skip
+        e0, e1, e2 = v0 + dt_s * a3[0], v1 + dt_s * a3[1], v2 + dt_s * a3[2]
+        a4 = f(e0, e1, e2, q0 + dt_s * a3[3], q1 + dt_s * a3[4], q2 + dt_s * a3[5], q3 + dt_s * a3[6],
+               w0 + dt_s * a3[7], w1 + dt_s * a3[8], w2 + dt_s * a3[9])  # fmt: skip
+        c = dt_s / 6.0
+        p0 += c * (v0 + 2.0 * b0 + 2.0 * c0 + e0)
+        p1 += c * (v1 + 2.0 * b1 + 2.0 * c1 + e1)
+        p2 += c * (v2 + 2.0 * b2 + 2.0 * c2 + e2)
+        st = [p0, p1, p2, v0, v1, v2, q0, q1, q2, q3, w0, w1, w2]
+        for k in range(10):
+            st[3 + k] += c * (a1[k] + 2.0 * a2[k] + 2.0 * a3[k] + a4[k])
+        qn = math.sqrt(st[6] * st[6] + st[7] * st[7] + st[8] * st[8] + st[9] * st[9])
+        st[6] /= qn
+        st[7] /= qn
+        st[8] /= qn
+        st[9] /= qn
+        s[:] = st
+        if s[2] > ground:
+            return False, False, 0.0
+        speed = 0.0
+        if not before:
+            speed = max(0.0, -s[5])
+        s[2] = ground
+        s[3] = s[4] = s[5] = 0.0
+        s[10] = s[11] = s[12] = 0.0
+        return True, not before, speed
+
+    def step(self, x: np.ndarray, thrust_n, dt_s: float, external_force_n=None) -> np.ndarray:
+        """Torque (eq. 16) then RK4 (eq. 1) for every vehicle; x (13, n) in place. Returns τ (3, n)."""
+        tau_all = np.empty((3, self.n))
+        cols = x.T.tolist()
+        ext = None if external_force_n is None else np.asarray(external_force_n, dtype=float).T.tolist()
+        for i, s in enumerate(cols):
+            tau = self.torque(i, s[6:10], s[10:13])
+            tau_all[:, i] = tau
+            self.rk4(s, float(thrust_n[i]), tau, dt_s, ext[i] if ext is not None else (0.0, 0.0, 0.0))
+        x[...] = np.array(cols).T
+        return tau_all

@@ -25,7 +25,7 @@ from flightd.control.position import PositionController, PositionGains, attitude
 from flightd.geometry import quaternion as quat
 from flightd.planning.surround import PlannerParams, SurroundPlanner
 from sim.airframe import DEFAULT_AIRFRAME, Airframe
-from sim.batch import BatchAttitudeController, BatchDynamics
+from sim.batch import BatchAttitudeController, BatchDynamics, ScalarInnerLoop
 from sim.disturbances import DisturbanceSchedule
 from sim.target import StaticTarget
 
@@ -61,6 +61,9 @@ class LockstepConfig:
     # round with the yaw and the thrust points the wrong way (measured: a 170° initial yaw error
     # flew a vehicle 20 m off at 8 m/s). PX4 and ArduPilot prioritise tilt over yaw themselves.
     max_yaw_error_rad: float | None = 0.5
+    # 1 kHz inner loop: "vector" (sim.batch NumPy classes, arrays (13, n)), "scalar" (plain
+    # Python floats per vehicle, faster for a few vehicles), "auto": scalar up to 4 vehicles
+    inner_loop: str = "auto"
 
 
 @dataclass
@@ -181,12 +184,19 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
     rec_every = _ratio(cfg.physics_hz, cfg.record_hz, "record_hz")
     steps = round(cfg.duration_s * cfg.physics_hz)
 
+    if cfg.inner_loop not in ("auto", "vector", "scalar"):
+        raise ValueError(f"inner_loop must be 'auto', 'vector' or 'scalar' (got {cfg.inner_loop!r})")
+    scalar = cfg.inner_loop == "scalar" or (cfg.inner_loop == "auto" and n <= 4)
     planners = [SurroundPlanner(prm, vid) for vid in ids]
     pos_ctrl = PositionController(cfg.position_gains, af.mass_kg, gravity_m_s2=af.gravity_m_s2)
-    att = BatchAttitudeController(cfg.attitude_gains, af.inertia_kg_m2, n)
-    dyn = BatchDynamics(af, n, cfg.ground_z_m)
+    if scalar:
+        inner = ScalarInnerLoop(cfg.attitude_gains, af, n, cfg.ground_z_m)
+        att = inner
+    else:
+        att = BatchAttitudeController(cfg.attitude_gains, af.inertia_kg_m2, n)
+        dyn = BatchDynamics(af, n, cfg.ground_z_m)
 
-    x = np.zeros((13, n))
+    x = dyn.x if not scalar else np.zeros((13, n))
     x[0:3] = start.T
     for i in range(n):
         x[6:10, i] = quat.from_yaw(float(yaw0[i]))
@@ -230,8 +240,16 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
     tau = np.zeros((3, n))
     max_yaw_err = cfg.max_yaw_error_rad
 
+    cols: list[list[float]] = x.T.tolist()  # the scalar inner loop's state (per vehicle)
+    thrust_l = thrust.tolist()
+    tau_l = [(0.0, 0.0, 0.0)] * n
+    ext_l = None
     for k in range(steps + 1):
         t = k * dt
+        due = k % plan_every == 0 or k % ctrl_every == 0 or k % rec_every == 0
+        if scalar and due:
+            x[...] = np.array(cols).T
+            tau = np.array(tau_l).T
         if k % plan_every == 0 or k % ctrl_every == 0:
             tp, tv, _ = target.pose_at(t)
         if k % plan_every == 0 and k < steps:
@@ -258,6 +276,7 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
                     yaw_cmd = yaw_now + max(-max_yaw_err, min(max_yaw_err, err))
                 q_d[:, i] = attitude_reference(f, yaw_cmd)
             att.set_reference(q_d)
+            thrust_l = thrust.tolist()
         if k % rec_every == 0:
             rec["t_s"][r_i] = t
             rec["p_m"][r_i] = x[0:3].T
@@ -283,13 +302,25 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
                     i = ids.index(push.vehicle_id)
                     if push.displacement_m is not None:
                         x[0:3, i] += push.displacement_m
+                        for c3 in range(3):
+                            cols[i][c3] += float(push.displacement_m[c3])
                     if push.impulse_n_s is not None:
                         x[3:6, i] += push.impulse_n_s / af.mass_kg
+                        for c3 in range(3):
+                            cols[i][3 + c3] += float(push.impulse_n_s[c3]) / af.mass_kg
             while next_gust < len(gust_times) and gust_times[next_gust] <= t:
                 next_gust += 1
                 g = dist.gust_force_n(t, ids)
                 ext = g.T.copy() if np.any(g) else None
-        tau = att.torque(x[6:10], x[10:13])
-        dyn.step(x, thrust, tau, dt, ext)
+                ext_l = g.tolist() if np.any(g) else None
+        if scalar:
+            torque, rk4 = inner.torque, inner.rk4
+            for i, s in enumerate(cols):
+                tq = torque(i, s[6:10], s[10:13])
+                tau_l[i] = tq
+                rk4(s, thrust_l[i], tq, dt, ext_l[i] if ext_l is not None else (0.0, 0.0, 0.0))
+        else:
+            tau = att.torque(x[6:10], x[10:13])
+            dyn.step(x, thrust, tau, dt, ext)
 
     return LockstepResult(vehicle_ids=np.array(ids), planner=prm, **rec)

@@ -16,8 +16,8 @@ from flightd.control.attitude import AttitudeController, AttitudeGains
 from flightd.geometry import quaternion as quat
 from flightd.planning.surround import PlannerParams
 from sim.airframe import DEFAULT_AIRFRAME
-from sim.batch import BatchAttitudeController, BatchDynamics, pack_states, unpack_state
-from sim.disturbances import DisturbanceSchedule, Push
+from sim.batch import BatchAttitudeController, BatchDynamics, ScalarInnerLoop, pack_states, unpack_state
+from sim.disturbances import DisturbanceSchedule, Gust, Push
 from sim.dynamics import RigidBodyState, step
 from sim.lockstep import LockstepConfig, run_lockstep
 from sim.target import WaypointTarget
@@ -105,6 +105,55 @@ def test_batch_attitude_matches_reference(seed):
     for i in range(n):
         assert np.abs(ref.torque(q[:, i], w[:, i], q_d[:, i]) - tau[:, i]).max() < 1e-9
         assert np.abs(ref.attitude_error(q[:, i], q_d[:, i]) - err[:, i]).max() < 1e-9
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_scalar_inner_loop_matches_reference(seed):
+    rng = np.random.default_rng(200 + seed)
+    af = DEFAULT_AIRFRAME
+    n = 6
+    gains = AttitudeGains()
+    ref_att = AttitudeController(gains, af.inertia_kg_m2)
+    inner = ScalarInnerLoop(gains, af, n)
+    states = _random_states(rng, n, ground_frac=0.4)
+    q_d = np.array([quat.normalize(rng.normal(size=4)) for _ in range(n)]).T
+    q_d[:, 0] = states[0].q  # zero attitude error
+    inner.set_reference(q_d)
+    thrust = rng.uniform(-5.0, 30.0, n)
+    x = pack_states(states)
+    tau = inner.step(x, thrust, 0.001)
+    for i in range(n):
+        t_ref = ref_att.torque(states[i].q, states[i].omega_rad_s, q_d[:, i])
+        assert np.abs(t_ref - tau[:, i]).max() < 1e-9
+        ref = states[i].copy()
+        step(ref, float(thrust[i]), t_ref, 0.001, af)
+        assert np.abs(ref.as_vector() - x[:, i]).max() < 1e-9
+
+
+def test_scalar_and_vector_lockstep_agree():
+    # the two inner loops give the same closed-loop run, pushes and gusts included
+    sched = DisturbanceSchedule(
+        [
+            Push(1.0, 1, displacement_m=(0.4, 0.0, 0.0)),
+            Push(1.5, 2, impulse_n_s=(0.0, 0.5, 0.0)),
+            Gust(2.0, 0.5, (0.5, 0, 0)),
+        ]
+    )
+    runs = [
+        run_lockstep(
+            LockstepConfig(
+                start_p_m=np.array([[2.0, 0.5], [-1.0, -1.5]]),
+                duration_s=3.0,
+                disturbances=sched,
+                inner_loop=m,
+            )
+        )
+        for m in ("vector", "scalar")
+    ]
+    for name in ("p_m", "v_m_s", "q", "p_d_m", "force_n", "torque_nm"):
+        assert np.abs(getattr(runs[0], name) - getattr(runs[1], name)).max() < 1e-9, name
+    with pytest.raises(ValueError, match="inner_loop"):
+        run_lockstep(LockstepConfig(start_p_m=np.zeros((1, 2)), duration_s=1.0, inner_loop="gpu"))
 
 
 # ---- helpers -------------------------------------------------------------------------------------
