@@ -432,48 +432,82 @@ class ScalarInnerLoop:
         fx, fy, fz = ext[0] / m, ext[1] / m, ext[2] / m - af.gravity_m_s2
         jx, jy, jz = self._j
 
-        def f(v0, v1, v2, qw, qx, qy, qz, wx, wy, wz):
-            return (
-                a * (2.0 * qw * qy + 2.0 * qx * qz) + fx,
-                a * (2.0 * qy * qz - 2.0 * qw * qx) + fy,
-                a * (1.0 - 2.0 * (qx * qx + qy * qy)) + fz,
-                0.5 * (-qx * wx - qy * wy - qz * wz),
-                0.5 * (qw * wx + qy * wz - qz * wy),
-                0.5 * (qw * wy - qx * wz + qz * wx),
-                0.5 * (qw * wz + qx * wy - qy * wx),
-                (tx - (wy * jz * wz - wz * jy * wy)) / jx,
-                (ty - (wz * jx * wx - wx * jz * wz)) / jy,
-                (tz - (wx * jy * wy - wy * jx * wx)) / jz,
-            )
-
         ground = self.ground_z_m
         p0, p1, p2, v0, v1, v2, q0, q1, q2, q3, w0, w1, w2 = s
         before = p2 <= ground + 1e-9
         h = 0.5 * dt_s
-        # k = (dv, dq, dw); dp = v of the stage point
-        a1 = f(v0, v1, v2, q0, q1, q2, q3, w0, w1, w2)
-        b0, b1, b2 = v0 + h * a1[0], v1 + h * a1[1], v2 + h * a1[2]
-        a2 = f(b0, b1, b2, q0 + h * a1[3], q1 + h * a1[4], q2 + h * a1[5], q3 + h * a1[6],
-               w0 + h * a1[7], w1 + h * a1[8], w2 + h * a1[9])  # fmt: skip
-        c0, c1, c2 = v0 + h * a2[0], v1 + h * a2[1], v2 + h * a2[2]
-        a3 = f(c0, c1, c2, q0 + h * a2[3], q1 + h * a2[4], q2 + h * a2[5], q3 + h * a2[6],
-               w0 + h * a2[7], w1 + h * a2[8], w2 + h * a2[9])  # fmt: skip
-        e0, e1, e2 = v0 + dt_s * a3[0], v1 + dt_s * a3[1], v2 + dt_s * a3[2]
-        a4 = f(e0, e1, e2, q0 + dt_s * a3[3], q1 + dt_s * a3[4], q2 + dt_s * a3[5], q3 + dt_s * a3[6],
-               w0 + dt_s * a3[7], w1 + dt_s * a3[8], w2 + dt_s * a3[9])  # fmt: skip
+        # Stages written out (no helper calls): this is the hot loop of small-n lockstep runs.
+        # Stage derivatives: dv = a R(q) e3 + f, dq = 1/2 q ⊗ [0, Ω], dΩ = J⁻¹(τ - Ω × JΩ).
+        jzy, jxz, jyx = jz - jy, jx - jz, jy - jx
+        # k1 at (v, q, Ω)
+        a1 = a * (2.0 * q0 * q2 + 2.0 * q1 * q3) + fx
+        a2 = a * (2.0 * q2 * q3 - 2.0 * q0 * q1) + fy
+        a3 = a * (1.0 - 2.0 * (q1 * q1 + q2 * q2)) + fz
+        g0 = 0.5 * (-q1 * w0 - q2 * w1 - q3 * w2)
+        g1 = 0.5 * (q0 * w0 + q2 * w2 - q3 * w1)
+        g2 = 0.5 * (q0 * w1 - q1 * w2 + q3 * w0)
+        g3 = 0.5 * (q0 * w2 + q1 * w1 - q2 * w0)
+        o0 = (tx - jzy * w1 * w2) / jx
+        o1 = (ty - jxz * w2 * w0) / jy
+        o2 = (tz - jyx * w0 * w1) / jz
+        # k2 at x + h k1
+        b0, b1, b2 = v0 + h * a1, v1 + h * a2, v2 + h * a3
+        r0, r1, r2, r3 = q0 + h * g0, q1 + h * g1, q2 + h * g2, q3 + h * g3
+        u0, u1, u2 = w0 + h * o0, w1 + h * o1, w2 + h * o2
+        c1 = a * (2.0 * r0 * r2 + 2.0 * r1 * r3) + fx
+        c2 = a * (2.0 * r2 * r3 - 2.0 * r0 * r1) + fy
+        c3 = a * (1.0 - 2.0 * (r1 * r1 + r2 * r2)) + fz
+        h0 = 0.5 * (-r1 * u0 - r2 * u1 - r3 * u2)
+        h1 = 0.5 * (r0 * u0 + r2 * u2 - r3 * u1)
+        h2 = 0.5 * (r0 * u1 - r1 * u2 + r3 * u0)
+        h3 = 0.5 * (r0 * u2 + r1 * u1 - r2 * u0)
+        m0 = (tx - jzy * u1 * u2) / jx
+        m1 = (ty - jxz * u2 * u0) / jy
+        m2 = (tz - jyx * u0 * u1) / jz
+        # k3 at x + h k2
+        d0, d1, d2 = v0 + h * c1, v1 + h * c2, v2 + h * c3
+        r0, r1, r2, r3 = q0 + h * h0, q1 + h * h1, q2 + h * h2, q3 + h * h3
+        u0, u1, u2 = w0 + h * m0, w1 + h * m1, w2 + h * m2
+        e1 = a * (2.0 * r0 * r2 + 2.0 * r1 * r3) + fx
+        e2 = a * (2.0 * r2 * r3 - 2.0 * r0 * r1) + fy
+        e3 = a * (1.0 - 2.0 * (r1 * r1 + r2 * r2)) + fz
+        i0 = 0.5 * (-r1 * u0 - r2 * u1 - r3 * u2)
+        i1 = 0.5 * (r0 * u0 + r2 * u2 - r3 * u1)
+        i2 = 0.5 * (r0 * u1 - r1 * u2 + r3 * u0)
+        i3 = 0.5 * (r0 * u2 + r1 * u1 - r2 * u0)
+        n0 = (tx - jzy * u1 * u2) / jx
+        n1 = (ty - jxz * u2 * u0) / jy
+        n2 = (tz - jyx * u0 * u1) / jz
+        # k4 at x + dt k3
+        f0, f1, f2 = v0 + dt_s * e1, v1 + dt_s * e2, v2 + dt_s * e3
+        r0, r1, r2, r3 = q0 + dt_s * i0, q1 + dt_s * i1, q2 + dt_s * i2, q3 + dt_s * i3
+        u0, u1, u2 = w0 + dt_s * n0, w1 + dt_s * n1, w2 + dt_s * n2
+        k1x = a * (2.0 * r0 * r2 + 2.0 * r1 * r3) + fx
+        k1y = a * (2.0 * r2 * r3 - 2.0 * r0 * r1) + fy
+        k1z = a * (1.0 - 2.0 * (r1 * r1 + r2 * r2)) + fz
+        l0 = 0.5 * (-r1 * u0 - r2 * u1 - r3 * u2)
+        l1 = 0.5 * (r0 * u0 + r2 * u2 - r3 * u1)
+        l2 = 0.5 * (r0 * u1 - r1 * u2 + r3 * u0)
+        l3 = 0.5 * (r0 * u2 + r1 * u1 - r2 * u0)
+        z0 = (tx - jzy * u1 * u2) / jx
+        z1 = (ty - jxz * u2 * u0) / jy
+        z2 = (tz - jyx * u0 * u1) / jz
         c = dt_s / 6.0
-        p0 += c * (v0 + 2.0 * b0 + 2.0 * c0 + e0)
-        p1 += c * (v1 + 2.0 * b1 + 2.0 * c1 + e1)
-        p2 += c * (v2 + 2.0 * b2 + 2.0 * c2 + e2)
-        st = [p0, p1, p2, v0, v1, v2, q0, q1, q2, q3, w0, w1, w2]
-        for k in range(10):
-            st[3 + k] += c * (a1[k] + 2.0 * a2[k] + 2.0 * a3[k] + a4[k])
-        qn = math.sqrt(st[6] * st[6] + st[7] * st[7] + st[8] * st[8] + st[9] * st[9])
-        st[6] /= qn
-        st[7] /= qn
-        st[8] /= qn
-        st[9] /= qn
-        s[:] = st
+        p0 += c * (v0 + 2.0 * b0 + 2.0 * d0 + f0)
+        p1 += c * (v1 + 2.0 * b1 + 2.0 * d1 + f1)
+        p2 += c * (v2 + 2.0 * b2 + 2.0 * d2 + f2)
+        v0 += c * (a1 + 2.0 * c1 + 2.0 * e1 + k1x)
+        v1 += c * (a2 + 2.0 * c2 + 2.0 * e2 + k1y)
+        v2 += c * (a3 + 2.0 * c3 + 2.0 * e3 + k1z)
+        q0 += c * (g0 + 2.0 * h0 + 2.0 * i0 + l0)
+        q1 += c * (g1 + 2.0 * h1 + 2.0 * i1 + l1)
+        q2 += c * (g2 + 2.0 * h2 + 2.0 * i2 + l2)
+        q3 += c * (g3 + 2.0 * h3 + 2.0 * i3 + l3)
+        w0 += c * (o0 + 2.0 * m0 + 2.0 * n0 + z0)
+        w1 += c * (o1 + 2.0 * m1 + 2.0 * n1 + z1)
+        w2 += c * (o2 + 2.0 * m2 + 2.0 * n2 + z2)
+        qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+        s[:] = (p0, p1, p2, v0, v1, v2, q0 / qn, q1 / qn, q2 / qn, q3 / qn, w0, w1, w2)
         if s[2] > ground:
             return False, False, 0.0
         speed = 0.0
