@@ -78,8 +78,9 @@ class Estimator:
 
     def update(self, t_s: float, truth: RigidBodyState) -> None:
         if self.source == "truth":
-            self.p_m = truth.p_m.copy()
-            self.v_m_s = truth.v_m_s.copy()
+            # the truth arrays themselves (read-only use): no copies at physics rate
+            self.p_m = truth.p_m
+            self.v_m_s = truth.v_m_s
             self.valid = True
             return
         age = self.vision_age_s(t_s)

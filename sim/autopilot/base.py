@@ -199,6 +199,7 @@ class Autopilot:
             self._default_interval_s[name] = iv
             self._interval_s[name] = iv
         self._next_due_s = {name: 0.0 for name in STREAM_IDS}
+        self._next_any_due_s = 0.0
 
     # ----- flavour hooks ----------------------------------------------------------------
     def _init_params(self, vehicle: SimVehicle) -> None:
@@ -541,6 +542,8 @@ class Autopilot:
 
     # ----- telemetry --------------------------------------------------------------------
     def emit_telemetry(self, t_s: float) -> None:
+        if t_s + 1e-9 < self._next_any_due_s:
+            return  # the common case at 500 Hz: nothing due this tick
         for name, iv in self._interval_s.items():
             if iv is None:
                 continue
@@ -549,6 +552,11 @@ class Autopilot:
                 # keep the long-run rate exact; after a stall restart instead of bursting
                 self._next_due_s[name] = due + iv if t_s - due < iv else t_s + iv
                 self.send_stream(name)
+        self._update_next_any_due()
+
+    def _update_next_any_due(self) -> None:
+        dues = [self._next_due_s[n] for n, iv in self._interval_s.items() if iv is not None]
+        self._next_any_due_s = min(dues) if dues else math.inf
 
     def send_stream(self, name: str) -> None:
         builder = getattr(self, "msg_" + name.lower())
@@ -889,6 +897,7 @@ class Autopilot:
         else:
             self._interval_s[name] = interval_us * 1e-6
         self._next_due_s[name] = self.t_s
+        self._update_next_any_due()
         return mav.MAV_RESULT_ACCEPTED
 
     # ----- parameters ------------------------------------------------------------------
