@@ -134,6 +134,18 @@ class SimVehicle:
         """Advance the physics by ``dt_s``: eq. 16 tracks ``q_d`` with ``thrust_n``; ``q_d=None``
         means motors off. External force :attr:`ext_force_n` [N, ENU] acts while airborne."""
         s = self.state
+        f = self.ext_force_n
+        if (
+            q_d is None
+            and self.on_ground
+            and s.p_m[2] <= 0.0
+            and not (f[0] or f[1] or f[2])
+            and not (s.v_m_s.any() or s.omega_rad_s.any())
+        ):
+            # motors off, resting on the ground, nothing pushing: the state cannot change
+            self.thrust_n = 0.0
+            self.last_info = StepInfo(on_ground=True)
+            return self.last_info
         if q_d is None:
             thrust_n = 0.0
             torque = np.zeros(3)
@@ -142,7 +154,6 @@ class SimVehicle:
         self.thrust_n = thrust_n
         self.torque_nm = torque
         info = step(s, thrust_n, torque, dt_s, self.af)
-        f = self.ext_force_n
         if not info.on_ground and (f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0):
             # operator splitting: the rigid-body step knows only thrust and torque
             s.v_m_s += f * (dt_s / self.af.mass_kg)
