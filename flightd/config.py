@@ -134,6 +134,8 @@ SCHEMA: dict[str, Any] = {
         "takeoff_rate_m_s": _pos(0.5, hi=5.0),
         "landing_rate_m_s": _pos(0.4, hi=5.0),
         "idle_thrust_norm": Field("float", 0.05, lo=0.0, hi=0.3),
+        "realtime_priority": Field("int", 0, lo=0, hi=99, doc="SCHED_FIFO priority of the control thread"),
+        "trigger": Field("str", "timer", choices=("timer", "mocap"), doc="tick on the timer or on own mocap"),
     },
     "mission": {
         "autostart": Field("bool", False),
@@ -169,6 +171,88 @@ SCHEMA: dict[str, Any] = {
     },
 }
 
+_DOCS = {
+    "vehicle.autopilot": "autopilot flavour (mode numbers, thrust semantics)",
+    "vehicle.connect_timeout_s": "wait for the autopilot per attempt, then retry",
+    "vehicle.mass_kg": "vehicle mass for eq. (5)",
+    "vehicle.max_thrust_n": "collective thrust at thrust 1.0 (worst-case thrust check)",
+    "vehicle.hover_thrust_norm": "thrust (0..1) that holds hover (PX4 MPC_THR_HOVER); simulator: 0.49",
+    "vehicle.ardupilot.guided_mode": "GUIDED or GUIDED_NOGPS (set after MAVSDK's offboard start)",
+    "zenoh.mode": "Zenoh session mode",
+    "zenoh.listen": "own endpoints, e.g. tcp/127.0.0.1:7451 (always explicit)",
+    "zenoh.connect": "endpoints to connect to (mocap bridge, peers, ground station)",
+    "zenoh.multicast": "multicast scouting (off: it would scout every interface)",
+    "mocap.target_key": "key of the target's CDR PoseStamped",
+    "mocap.forward_rate_hz": "rate of VISION_POSITION_ESTIMATE to the autopilot",
+    "peers": "vehicle ids of the other vehicles of the fleet",
+    "formation.slots": "vehicles in the formation (= 1 + number of peers)",
+    "formation.slot": "own slot (unique in the fleet)",
+    "formation.target_distance_m": "d_iT: circle radius around the target",
+    "formation.circling_rate_rad_s": "angular speed around the target (>= 0)",
+    "formation.direction": "ccw (seen from above, ENU) or cw",
+    "formation.altitude_m": "z_d: ENU altitude of the formation",
+    "planner.rate_hz": "PSO planning rate",
+    "planner.safety_distance_m": "c: minimum distance to any other vehicle",
+    "planner.rho": "weight of the target-distance term",
+    "planner.gamma": "gamma of a_ij = 1 + exp((c - d)/gamma)",
+    "planner.tie_break": "lambda |h - eta| (deviation from the paper)",
+    "planner.max_speed_m_s": "PSO box: |h| <= max_speed * period per axis",
+    "planner.particles": "PSO particles",
+    "planner.iterations": "PSO iterations per step (bounded time)",
+    "planner.inertia": "PSO inertia weight",
+    "planner.cognitive": "PSO cognitive weight",
+    "planner.social": "PSO social weight",
+    "planner.seed": "PSO random seed (reproducible runs)",
+    "planner.collision_margin_m": "collision hinge starts at c + margin",
+    "planner.collision_weight": "kappa: slope of the collision hinge",
+    "planner.target_feedforward": "use the target's velocity to predict the next step",
+    "control.rate_hz": "attitude + thrust setpoints per second",
+    "control.k_t": "K_t diagonal (scalar or [x, y, z]), eq. (5)",
+    "control.k_a": "K_a diagonal, eq. (5)",
+    "control.k_b": "K_b diagonal, eq. (5)",
+    "control.a_xy": "sigma_a horizontal bound",
+    "control.a_z": "sigma_a vertical bound",
+    "control.b_xy": "sigma_b horizontal bound (m/s)",
+    "control.b_z": "sigma_b vertical bound (m/s)",
+    "control.velocity_filter_tau_s": "low-pass time constant of the mocap velocity estimate",
+    "control.takeoff_rate_m_s": "rate of the take-off reference ramp",
+    "control.landing_rate_m_s": "rate of the landing reference ramp",
+    "control.idle_thrust_norm": "thrust on the ground (warm-up, touchdown)",
+    "mission.autostart": "start by itself once ready (never after coming up passive)",
+    "mission.setpoint_warmup_s": "setpoints streamed before switching to offboard",
+    "mission.takeoff_tolerance_m": "|z - z_d| that ends the take-off",
+    "mission.ground_altitude_m": "height above the take-off ground that counts as touchdown",
+    "mission.land_timeout_s": "landing longer than this: failsafe land",
+    "mission.disarm_timeout_s": "disarm not confirmed after this: logged, retried",
+    "mission.shutdown_timeout_s": "SIGTERM in flight: land within this, else failsafe and exit",
+    "mission.arm_retries": "arming attempts",
+    "safety.geofence_min_m": "geofence box corner (ENU)",
+    "safety.geofence_max_m": "geofence box corner (ENU)",
+    "safety.mocap_timeout_s": "own mocap older than this: failsafe",
+    "safety.target_timeout_s": "target older than this: hold, face its last position",
+    "safety.peer_timeout_s": "peer state older than this: dropped from the planner",
+    "safety.peer_forget_s": "how long a lost peer's last position stays an obstacle",
+    "safety.max_tilt_deg": "tilt bound (gain check, and the last gate before sending)",
+    "safety.failsafe": "what the autopilot is told after offboard is stopped",
+    "safety.loop_budget_s": "largest control-loop gap before the failsafe",
+    "state.publish_rate_hz": "VehicleState rate on flightd/<id>/state",
+    "log.dir": "directory of the MCAP flight logs",
+    "log.level": "logging level",
+    "log.flight_log": "write an MCAP flight log per run",
+}
+
+
+def _apply_docs(schema: dict, prefix: str = "") -> None:
+    import dataclasses
+
+    for k, v in schema.items():
+        if isinstance(v, dict):
+            _apply_docs(v, prefix + k + ".")
+        elif not v.doc and prefix + k in _DOCS:
+            schema[k] = dataclasses.replace(v, doc=_DOCS[prefix + k])
+
+
+_apply_docs(SCHEMA)
 _KNOWN_TOP = set(SCHEMA)
 
 
@@ -243,6 +327,8 @@ class ControlConfig:
     takeoff_rate_m_s: float = 0.5
     landing_rate_m_s: float = 0.4
     idle_thrust_norm: float = 0.05
+    realtime_priority: int = 0
+    trigger: str = "timer"
 
 
 @dataclass(frozen=True)
@@ -784,6 +870,8 @@ def _build(path: str, v: dict, raw: dict) -> VehicleConfig:
             takeoff_rate_m_s=ctl["takeoff_rate_m_s"],
             landing_rate_m_s=ctl["landing_rate_m_s"],
             idle_thrust_norm=ctl["idle_thrust_norm"],
+            realtime_priority=ctl["realtime_priority"],
+            trigger=ctl["trigger"],
         ),
         mission=MissionConfig(**v["mission"]),
         safety=SafetyConfig(

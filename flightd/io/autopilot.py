@@ -46,8 +46,18 @@ APM_GUIDED = 4
 APM_LAND = 9
 APM_BRAKE = 17
 APM_GUIDED_NOGPS = 20
-APM_MODE_NAMES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND",
-                  16: "POSHOLD", 17: "BRAKE", 20: "GUIDED_NOGPS"}
+APM_MODE_NAMES = {
+    0: "STABILIZE",
+    2: "ALT_HOLD",
+    3: "AUTO",
+    4: "GUIDED",
+    5: "LOITER",
+    6: "RTL",
+    9: "LAND",
+    16: "POSHOLD",
+    17: "BRAKE",
+    20: "GUIDED_NOGPS",
+}
 PX4_MAIN_NAMES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
 PX4_AUTO_SUB_NAMES = {1: "READY", 2: "TAKEOFF", 3: "HOLD", 4: "MISSION", 5: "RTL", 6: "LAND"}
 
@@ -186,8 +196,9 @@ class AutopilotLink:
             raise ValueError(f"non-finite setpoint {vals}")
         if not 0.0 <= thrust_norm <= 1.0:
             raise ValueError(f"thrust {thrust_norm} outside 0..1")
-        self._offboard._plugin.set_attitude(Attitude(float(roll_deg), float(pitch_deg), float(yaw_deg),
-                                                     float(thrust_norm)))
+        self._offboard._plugin.set_attitude(
+            Attitude(float(roll_deg), float(pitch_deg), float(yaw_deg), float(thrust_norm))
+        )
         self.setpoints_sent += 1
 
     def forward_mocap(self, stamp_s: float, position_enu_m: np.ndarray, q_enu_flu: np.ndarray) -> None:
@@ -241,9 +252,19 @@ class AutopilotLink:
         """DO_SET_MODE through MavlinkDirect (MAVSDK never asks for GUIDED_NOGPS itself)."""
         from mavsdk.plugins.mavlink_direct import MavlinkMessage
 
-        fields = {"target_system": self.sysid, "target_component": 1, "command": 176, "confirmation": 0,
-                  "param1": 1.0, "param2": float(custom_mode), "param3": 0.0, "param4": 0.0, "param5": 0.0,
-                  "param6": 0.0, "param7": 0.0}
+        fields = {
+            "target_system": self.sysid,
+            "target_component": 1,
+            "command": 176,
+            "confirmation": 0,
+            "param1": 1.0,
+            "param2": float(custom_mode),
+            "param3": 0.0,
+            "param4": 0.0,
+            "param5": 0.0,
+            "param6": 0.0,
+            "param7": 0.0,
+        }
         msg = MavlinkMessage("COMMAND_LONG", self.sysid, 191, self.sysid, 1, json.dumps(fields))
         ack = self._direct.send_command(msg)
         result = json.loads(ack.fields_json or "{}").get("result", -1)
@@ -275,6 +296,22 @@ class AutopilotLink:
             except Exception as exc:
                 done.append(f"{action} failed: {exc}")
         return "; ".join(done)
+
+    def release_offboard(self) -> None:
+        """Stop every setpoint of ours without a mode command (someone else flies now).
+
+        MAVSDK re-sends the last setpoint at 20 Hz on its own, even after the pilot switched
+        mode; ``offboard.stop()`` would end that but also command HOLD, fighting the pilot. So the
+        offboard plugin is destroyed (which ends its re-send timer) and a fresh one, holding no
+        setpoint, takes its place for a later flight."""
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+
+        with self._lock:
+            old = self._offboard
+            if old is None or self._system is None:
+                return
+            old._plugin.destroy()
+            self._offboard = OffboardAsync(self._system)
 
     def offboard_active(self) -> bool:
         return bool(self._offboard is not None and self._offboard._plugin.is_active())

@@ -1,0 +1,143 @@
+"""Benchmark: N daemons and the simulator sharing this machine (default 4 daemons).
+
+Flies a fleet around a static target with real processes (simulator, ``flightd run`` per
+vehicle, real MAVSDK and Zenoh on loopback), then reports per daemon:
+
+- control-loop period jitter |period - 1/rate| (p50, p99, max) in ms,
+- latency from a mocap sample of self arriving (time taken on the Zenoh thread) to the
+  setpoint computed from it leaving through MAVSDK (p50, p99) in ms,
+- compute time of one control tick (p99) in ms,
+- resident memory (max VmRSS over the run) in MB and CPU use in % of one core.
+
+Timing covers the flight from the end of take-off to the exit (tracking and landing); each
+daemon prints it at exit as one JSON log line, which this script parses.
+
+    python benchmarks/bench_daemon.py [--vehicles 4] [--track-s 40] [--mocap-hz 120] [--out DIR]
+
+Targets (issue #4): jitter p99 <= 2 ms at 100 Hz, latency p99 <= 5 ms, RSS <= 100 MB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+from flightd.vehicle.harness import Stack  # noqa: E402
+
+
+def rss_mb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return math.nan
+
+
+def cpu_s(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--vehicles", type=int, default=4)
+    ap.add_argument("--track-s", type=float, default=40.0, help="seconds of tracking measured")
+    ap.add_argument("--mocap-hz", type=float, default=120.0)
+    ap.add_argument("--out", default=os.path.join(REPO, "runs", "bench-daemon"))
+    ap.add_argument("--trigger", default="timer", choices=["timer", "mocap"], help="control.trigger")
+    ap.add_argument("--rt-priority", type=int, default=0, help="control.realtime_priority (0 = off)")
+    args = ap.parse_args(argv)
+    n = args.vehicles
+    starts = [
+        [2.0 * math.cos(a), 2.0 * math.sin(a), 0.0] for a in (0.3 + 2 * math.pi * k / n for k in range(n))
+    ]
+    out = os.path.join(args.out, time.strftime("%Y%m%dT%H%M%S", time.gmtime()))
+    stack = Stack(
+        out,
+        [{"flavour": "px4", "start_enu_m": p} for p in starts],
+        sim_cfg={"mocap": {"rate_hz": args.mocap_hz}},
+        vehicle_cfg={
+            "mission": {"autostart": True},
+            "formation": {"target_distance_m": 1.5},
+            "control": {"realtime_priority": args.rt_priority, "trigger": args.trigger},
+        },
+    )
+    results = {}
+    try:
+        stack.start()
+        for sid in stack.sysids:
+            stack.wait_mission(sid, "track", 180)
+        pids = {sid: d.popen.pid for sid, d in stack.daemons.items()}
+        cpu0 = {sid: cpu_s(pid) for sid, pid in pids.items()}
+        t0 = time.monotonic()
+        rss = {sid: 0.0 for sid in pids}
+        while time.monotonic() - t0 < args.track_s:
+            for sid, pid in pids.items():
+                rss[sid] = max(rss[sid], rss_mb(pid))
+            time.sleep(0.5)
+        elapsed = time.monotonic() - t0
+        cpu = {sid: 100.0 * (cpu_s(pid) - cpu0[sid]) / elapsed for sid, pid in pids.items()}
+        sim_cpu = None
+        for sid in stack.sysids:
+            stack.stop_daemon(sid, timeout_s=90)
+        for sid, d in stack.daemons.items():
+            m = re.findall(r"vehicle \d+ timing: (\{.*\})", d.text())
+            timing = json.loads(m[-1].replace("NaN", "null")) if m else {}
+            results[sid] = {
+                "rss_max_mb": round(rss[sid], 1),
+                "cpu_pct": round(cpu[sid], 1),
+                **timing,
+                "exit": d.popen.returncode,
+            }
+        del sim_cpu
+    finally:
+        stack.close()
+    summary = {
+        "vehicles": n,
+        "mocap_hz": args.mocap_hz,
+        "rt_priority": args.rt_priority,
+        "trigger": args.trigger,
+        "track_s": args.track_s,
+        "cores": os.cpu_count(),
+        "per_daemon": results,
+        "worst": {
+            "jitter_p99_ms": max((r.get("jitter_p99_ms") or math.nan) for r in results.values()),
+            "latency_p99_ms": max((r.get("latency_p99_ms") or math.nan) for r in results.values()),
+            "rss_max_mb": max(r["rss_max_mb"] for r in results.values()),
+        },
+        "out_dir": out,
+    }
+    print(json.dumps(summary, indent=2))
+    w = summary["worst"]
+    print("\n| daemons | mocap Hz | jitter p99 ms (<= 2) | latency p99 ms (<= 5) | RSS MB (<= 100) |")
+    print("|---|---|---|---|---|")
+    row = [
+        str(n),
+        f"{args.mocap_hz:g}",
+        f"{w['jitter_p99_ms']:.2f}",
+        f"{w['latency_p99_ms']:.2f}",
+        f"{w['rss_max_mb']:.1f}",
+    ]
+    print("| " + " | ".join(row) + " |")
+    with open(os.path.join(out, "bench.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
