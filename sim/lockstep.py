@@ -56,6 +56,7 @@ class LockstepConfig:
     record_hz: float = 100.0
     ground_z_m: float = 0.0
     feed_target_velocity: bool = True  # give the planners the target's velocity (feed-forward)
+    feed_own_velocity: bool = True  # give each planner its vehicle's velocity (collision lookahead)
     # Yaw priority: the heading sent to eq. 16 stays within this of the current heading (None:
     # off). Eq. 16 tracks the full quaternion error; with a large yaw error the tilt is carried
     # round with the yaw and the thrust points the wrong way (measured: a 170° initial yaw error
@@ -255,9 +256,11 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
         if k % plan_every == 0 and k < steps:
             pos_xy = x[0:2].T.copy()
             tv_in = tv if cfg.feed_target_velocity else None
+            vel_xy = x[3:5].T.copy() if cfg.feed_own_velocity else None
             for i in range(n):
                 peers = {ids[j]: pos_xy[j] for j in range(n) if j != i}
-                out = planners[i].plan(pos_xy[i], tp, peers, target_v_m_s=tv_in)
+                own_v = vel_xy[i] if vel_xy is not None else None
+                out = planners[i].plan(pos_xy[i], tp, peers, target_v_m_s=tv_in, own_v_m_s=own_v)
                 p_d[i] = out.p_d_m
                 v_d[i] = out.v_d_m_s
                 yaw_d[i] = out.yaw_rad

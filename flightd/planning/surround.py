@@ -61,7 +61,7 @@ class PlannerParams:
     spacing_weight: float = 0.5  # weight of the slot attraction ("slot" mode); below rho
     reference_leash_m: float = 0.3  # plan from the last reference within this of the vehicle; 0 = eq. 25
     slot_gain: float = 0.03  # fraction of the measured slot error corrected per step ("slot" mode)
-    collision_lookahead_s: float = 0.5  # hinge distance grows by this times the closing speed
+    collision_lookahead_s: float = 1.0  # hinge grows by this times the own speed towards a vehicle
 
     @property
     def h_max_m(self) -> float:
@@ -167,15 +167,21 @@ class PlanOutput:
 
 def _xy(value, what: str) -> complex:
     """Finite ENU (x, y[, z]) as complex x + 1j y; ValueError naming ``what`` otherwise."""
+    if isinstance(value, np.ndarray) and value.ndim != 1:
+        value = value.reshape(-1)
     try:
-        arr = np.asarray(value, dtype=float).reshape(-1)
+        n = len(value)
+        if n not in (2, 3):
+            raise ValueError(f"{what} must have 2 or 3 components (x, y[, z]), got {n}")
+        x, y = float(value[0]), float(value[1])
+        z = float(value[2]) if n == 3 else 0.0
     except (TypeError, ValueError) as exc:
+        if isinstance(exc, ValueError) and "components" in str(exc):
+            raise
         raise ValueError(f"{what} is not a numeric position: {value!r}") from exc
-    if arr.size not in (2, 3):
-        raise ValueError(f"{what} must have 2 or 3 components (x, y[, z]), got {arr.size}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{what} is not finite: {arr.tolist()}")
-    return complex(arr[0], arr[1])
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise ValueError(f"{what} is not finite: {[x, y, z][:n]}")
+    return complex(x, y)
 
 
 class SurroundPlanner:
@@ -201,25 +207,6 @@ class SurroundPlanner:
         self._last_h: complex | None = None
         self._ref: complex | None = None
         self._last_yaw = 0.0
-        self._peer_dist: dict[int, float] = {}
-
-    def _closing(self, own: complex, peers: Mapping) -> dict[int, float]:
-        """Closing speed per peer from the distance change since the last call [m/s]."""
-        out: dict[int, float] = {}
-        now: dict[int, float] = {}
-        vmax = 4.0 * self.params.max_speed_m_s  # a push or a jump in the data is not a speed
-        for pid, pos in peers.items():
-            try:
-                d = abs(_xy(pos, "peer") - own)
-            except ValueError:
-                continue  # build_cost reports it with the peer's id
-            key = int(pid) if isinstance(pid, (int, np.integer)) else pid
-            now[key] = d
-            prev = self._peer_dist.get(key)
-            if prev is not None:
-                out[key] = min(vmax, max(0.0, (prev - d) / self.params.period_s))
-        self._peer_dist = now
-        return out
 
     def build_cost(
         self,
@@ -229,14 +216,14 @@ class SurroundPlanner:
         obstacles_xy: Sequence[ArrayLike] = (),
         target_v_m_s: ArrayLike | None = None,
         base_p_m: ArrayLike | None = None,
-        closing_m_s: Mapping[int, float] | None = None,
+        own_v_m_s: ArrayLike | None = None,
     ) -> tuple[DistanceCost, dict]:
         """The cost Λ_i of this step as a :class:`DistanceCost` over h, and its ingredients.
 
         ``base_p_m``: the point the displacement h starts from (default: own position; see
         ``reference_leash_m``). Ring order and ω_i use the measured positions, the cost geometry
-        uses the base. ``closing_m_s``: measured closing speed per peer id (m/s, > 0 when
-        approaching) for the collision lookahead. Validates every input (ValueError naming the
+        uses the base. ``own_v_m_s``: the vehicle's measured velocity (ENU m/s, optional) for the
+        collision lookahead. Validates every input (ValueError naming the
         bad one). The dict holds
         ``eta`` (complex), ``omega_step_m``, ``slot_angle_rad``, ``ring`` (neighbour ids),
         ``spacing_m``, ``n``, ``target`` (complex, after feed-forward), ``ff`` (complex target
@@ -256,6 +243,7 @@ class SurroundPlanner:
                 raise ValueError(f"peer id {pid} is this vehicle's own id")
             peer_xy[int(pid)] = _xy(pos, f"position of peer {pid}")
         obs = [_xy(o, f"obstacle {k}") for k, o in enumerate(obstacles_xy)]
+        own_v = None if own_v_m_s is None else _xy(own_v_m_s, "own velocity")
         ff = 0j
         if target_v_m_s is not None:
             vt = _xy(target_v_m_s, "target velocity")
@@ -350,13 +338,18 @@ class SurroundPlanner:
             slot = pt_next + r * complex(math.cos(th_slot), math.sin(th_slot))
         # Hinge on the reference p_i + h against every other vehicle and obstacle that the box
         # can bring within reach. hinge(s - δ) = (|δ - s| - (δ - s)) / 2.
-        # The hinge distance grows with the measured closing speed of the pair (lookahead), so
-        # that two vehicles flying at each other start to part before their momentum carries
-        # them inside c (docs/planner.md).
-        closing = closing_m_s or {}
-        others = [(q, closing.get(pid, 0.0)) for pid, q in peer_xy.items()] + [(q, 0.0) for q in obs]
-        for q, v_close in others:
-            guard = c + prm.collision_margin_m + prm.collision_lookahead_s * max(0.0, v_close)
+        # Hinge against every other vehicle and obstacle. With the own velocity known, the hinge
+        # distance grows by collision_lookahead_s times the speed towards that vehicle, so that
+        # a vehicle flying at another starts to part before its momentum carries it inside c
+        # (docs/planner.md); the vehicle's measured momentum, not the reference's, sets it.
+        for q in list(peer_xy.values()) + obs:
+            guard = c + prm.collision_margin_m
+            if own_v is not None:
+                to_q = q - pi
+                dq = abs(to_q)
+                if dq > 1e-9:
+                    towards = (own_v.real * to_q.real + own_v.imag * to_q.imag) / dq
+                    guard += prm.collision_lookahead_s * max(0.0, towards)
             reach = guard + math.sqrt(2.0) * prm.h_max_m + 1e-9
             if abs(q - pb) - reach > 0:
                 continue
@@ -395,8 +388,12 @@ class SurroundPlanner:
         peers: Mapping[int, ArrayLike],
         obstacles_xy: Sequence[ArrayLike] = (),
         target_v_m_s: ArrayLike | None = None,
+        own_v_m_s: ArrayLike | None = None,
     ) -> PlanOutput:
         """One planning step (eq. 25). Positions ENU metres (xy or xyz), ``target_v_m_s`` ENU m/s.
+
+        ``own_v_m_s`` (optional, ENU m/s): the vehicle's measured velocity; when given, the
+        collision hinge looks ahead along it (recommended on a real vehicle).
 
         Raises ValueError on any non-finite or malformed input (nothing is planned then).
         """
@@ -415,7 +412,7 @@ class SurroundPlanner:
             obstacles_xy,
             target_v_m_s,
             base_p_m=(base.real, base.imag),
-            closing_m_s=self._closing(own, peers),
+            own_v_m_s=own_v_m_s,
         )
         eta, ff = info["eta"], info["ff"]
         seeds = [eta + ff, 0j]
