@@ -302,19 +302,20 @@ def test_control_step_output_always_finite_and_within_tilt(p, v, tgt, yaw):
 
 
 RELAY_KEY = "relay/uav1/pose"
+TARGET_RELAY_KEY = "relay/target/pose"
 MOCAP_TIMEOUT_S = 0.3
 LOOP_BUDGET_S = 0.1
 
 
 class Relay:
-    """Forwards the simulator's mocap of uav1 to the key the daemon listens on, until stopped."""
+    """Forwards the simulator's mocap of ``body`` to the key the daemon listens on, until stopped."""
 
-    def __init__(self, stack):
+    def __init__(self, stack, body="uav1", key=RELAY_KEY):
         self.on = True
         self.last_s = 0.0
         self.lock = threading.Lock()
-        self.pub = stack.bus.publisher(RELAY_KEY, realtime=True)
-        self.sub = stack.bus.session.declare_subscriber("mocap/uav1/pose", self._fwd)
+        self.pub = stack.bus.publisher(key, realtime=True)
+        self.sub = stack.bus.session.declare_subscriber(f"mocap/{body}/pose", self._fwd)
 
     def _fwd(self, sample):
         with self.lock:
@@ -339,7 +340,7 @@ def fstack(tmp_path_factory):
         out,
         [{"flavour": "px4", "start_enu_m": [1.5, 0.0, 0.0]}],
         vehicle_cfg={
-            "mocap": {"self_key": RELAY_KEY},
+            "mocap": {"self_key": RELAY_KEY, "target_key": TARGET_RELAY_KEY},
             "safety": {
                 "mocap_timeout_s": MOCAP_TIMEOUT_S,
                 "loop_budget_s": LOOP_BUDGET_S,
@@ -353,6 +354,7 @@ def fstack(tmp_path_factory):
     try:
         s.start(daemons=False)
         s.relay = Relay(s)
+        s.target_relay = Relay(s, "target", TARGET_RELAY_KEY)
         s.start_daemon(1)
         yield s
     finally:
@@ -427,6 +429,32 @@ def test_fs3_pilot_takeover_daemon_stops_sending(fstack):
     s.sim_command(1, {"set_mode": "LAND"})
     s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
     s.wait_mission(1, ("landed", "preflight", "ready"), 20)
+
+
+@pytest.mark.fullstack
+def test_fs4a_target_lost_holds_facing_its_last_position(fstack):
+    s = fstack
+    _fly(s)
+    time.sleep(1.0)
+    s.target_relay.stop()
+    time.sleep(1.5)  # beyond target_timeout_s (0.5 s)
+    refs, yaws = [], []
+    for _ in range(20):
+        st = s.state(1)
+        assert st.mission_state == "track" and s.sim_vehicle(1)["mode"] == "OFFBOARD", st.last_error
+        refs.append(np.array(st.reference_m))
+        yaws.append(st.yaw_ref_rad)
+        time.sleep(0.1)
+    # holding: the reference stands still (the planner would move it ~0.45 m/s around the target)
+    assert max(np.linalg.norm(r - refs[0]) for r in refs) < 1e-6
+    # facing the target's last position (the origin) from where it holds
+    p = np.array(s.state(1).position_m)
+    want = math.atan2(-p[1], -p[0])
+    assert abs(math.remainder(yaws[-1] - want, 2 * math.pi)) < math.radians(10)
+    s.target_relay.start()
+    s.wait(lambda: np.linalg.norm(np.array(s.state(1).reference_m) - refs[0]) > 0.1, 10, "tracking again")
+    s.command("land", 1)
+    s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
 
 
 @pytest.mark.fullstack

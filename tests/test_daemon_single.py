@@ -121,8 +121,9 @@ def test_c_sigterm_in_flight_lands_and_exits_0(stack):
     # the flight log is finished and readable, with the documented topics
     from flightd.io.flightlog import read_messages
 
-    logs = sorted(glob.glob(os.path.join(stack.out_dir, "uav1", "*.mcap")))
-    assert logs
+    logs = sorted(glob.glob(os.path.join(stack.out_dir, "uav1", "flight-uav1-*.mcap")))
+    # one file per flight: start-up (00) plus flights A and C of this process
+    assert [os.path.basename(p)[-8:] for p in logs] == ["-00.mcap", "-01.mcap", "-02.mcap"], logs
     topics = {t for t, _, _ in read_messages(logs[-1])}
     assert {"/setpoint", "/state", "/events", "/mocap/target", "/timing", "/planner"} <= topics, topics
 

@@ -167,6 +167,7 @@ class Daemon:
         self._seen_cmds: deque = deque(maxlen=256)
         self._planner = None
         self._sp_log: deque = deque(maxlen=2000)
+        self._flight_no = 0
         self._log_decimate: dict[str, int] = {}
         self._ground_z_m = 0.0
         self._shutdown_s = math.inf
@@ -929,7 +930,18 @@ class Daemon:
             self.error(f"{what}: {exc}")
             return False
 
+    async def _rotate_flight_log(self) -> None:
+        if not self.cfg.flight_log:
+            return
+        self._drain_setpoint_log()
+        old = self.flight_log
+        self._flight_no += 1
+        self._open_flight_log()
+        if old is not None:
+            await asyncio.get_running_loop().run_in_executor(None, old.close)
+
     async def _arm_and_warm_up(self, why: str) -> None:
+        await self._rotate_flight_log()
         self._to(ms.ARM, why)
         self._ground_z_m = float(self.self_track.position_m[2])
         self.failsafe_tripped = False
@@ -1006,6 +1018,7 @@ class Daemon:
             log.error("planner unavailable (%s): the vehicle can take off, hold and land but not track", exc)
             self._planner = None
         self._sp_log: deque = deque(maxlen=2000)
+        self._flight_no = 0
         self._log_decimate: dict[str, int] = {}
         self._ground_z_m = 0.0
         self._shutdown_s = math.inf
@@ -1081,7 +1094,9 @@ class Daemon:
             if factory is None:
                 from flightd.io.flightlog import FlightLog as factory
             os.makedirs(c.log_dir, exist_ok=True)
-            name = time.strftime(f"flight-uav{self.vid}-%Y%m%dT%H%M%S.mcap", time.gmtime())
+            # One file per flight (a new one at each arming); 00 covers start-up on the ground.
+            name = time.strftime(f"flight-uav{self.vid}-%Y%m%dT%H%M%S", time.gmtime())
+            name += f"-{self._flight_no:02d}.mcap"
             self.flight_log = factory(os.path.join(c.log_dir, name))
             log.info("vehicle %d: flight log %s", self.vid, os.path.join(c.log_dir, name))
         except Exception as exc:
