@@ -142,6 +142,10 @@ class SwarmSolver:
         self._pair = np.empty((2, two_p))
         # per-iteration coefficients of [x_a, x_b, pbest, gbest]
         self._k = np.empty((it, 4, two_p))
+        self._k[0::2, 1] = -s.inertia  # the x_{k-1} coefficient; x_k's is written per call
+        self._k[1::2, 0] = -s.inertia
+        self._phi = np.empty((it, two_p))
+        self._one_w = np.array(1.0 + s.inertia)
         self._kviews = [self._k[i] for i in range(it)]
         self._rand = np.empty((2 * it + 2) * two_p)
         self._r1 = self._rand[: it * two_p].reshape(it, two_p)
@@ -182,15 +186,14 @@ class SwarmSolver:
 
         self.rng.random(out=self._rand)
         k = self._k
-        w = s.inertia
         # even iterations: x_a is current, x_b previous -> new x into x_b; odd: the other way
         np.multiply(self._r1, s.cognitive, out=k[:, 2])
         np.multiply(self._r2, s.social, out=k[:, 3])
-        cur = k[:, 0]
-        np.add(k[:, 2], k[:, 3], out=cur)
-        np.subtract(1.0 + w, cur, out=cur)
-        k[:, 1] = -w
-        k[1::2, [0, 1]] = k[1::2, [1, 0]]
+        phi = self._phi
+        np.add(k[:, 2], k[:, 3], out=phi)
+        np.subtract(self._one_w, phi, out=phi)
+        k[0::2, 0] = phi[0::2]
+        k[1::2, 1] = phi[1::2]
 
         xa, xb = self._xa, self._xb
         np.multiply(self._u_x, 2.0 * h_max_m, out=xa)
@@ -210,8 +213,8 @@ class SwarmSolver:
         ct, diff, diffc, ab, dist, dist_b, res, dt, wv = (
             b.ct, b.diff, b.diffc, b.ab, b.dist, b.dist_b, b.res, b.dt, b.w,
         )
-        sub, absolute, dot, add, mul, less, copyto = (
-            np.subtract, np.absolute, np.dot, np.add, np.multiply, np.less, np.copyto,
+        sub, absolute, dot, add, mul, less, minimum, putmask = (
+            np.subtract, np.absolute, np.dot, np.add, np.multiply, np.less, np.minimum, np.putmask,
         )
         clip = _um.clip
         # cost of the initial swarm
@@ -242,8 +245,8 @@ class SwarmSolver:
             absolute(res, res)
             dot(wv, ab, f)
             less(f, pbcost, mask)
-            copyto(pbcost, f, where=mask)
-            copyto(pbc, x_newc, where=mask)
+            minimum(pbcost, f, out=pbcost)
+            putmask(pbc, mask, x_newc)
             gi = pbcost.argmin()
             if pbcost[gi] < gcost:
                 gcost = float(pbcost[gi])
