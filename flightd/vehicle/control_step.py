@@ -92,8 +92,12 @@ class ControlStep:
 
     def __init__(self, cfg: VehicleConfig):
         self.cfg = cfg
-        self.ctrl = PositionController(cfg.control.gains, cfg.mass_kg, max_thrust_n=cfg.max_thrust_n,
-                                       max_tilt_deg=cfg.safety.max_tilt_deg)
+        self.ctrl = PositionController(
+            cfg.control.gains,
+            cfg.mass_kg,
+            max_thrust_n=cfg.max_thrust_n,
+            max_tilt_deg=cfg.safety.max_tilt_deg,
+        )
         self.fence = Geofence(cfg.safety.geofence_min_m, cfg.safety.geofence_max_m)
         self.climb_rate_mode = cfg.autopilot == "ardupilot" and not cfg.ardupilot.guid_options_thrust
         self.plan_timeout_s = 3.0 / cfg.planner.rate_hz + 0.1
@@ -120,8 +124,16 @@ class ControlStep:
 
     # -- the tick -------------------------------------------------------------------------------
 
-    def step(self, now_s: float, p_m, v_m_s, q, target_p_m=None, target_fresh: bool = False,
-             plan: Plan | None = None) -> Setpoint:
+    def step(
+        self,
+        now_s: float,
+        p_m,
+        v_m_s,
+        q,
+        target_p_m=None,
+        target_fresh: bool = False,
+        plan: Plan | None = None,
+    ) -> Setpoint:
         """One setpoint. ``p_m``, ``v_m_s`` (3,) ENU, ``q`` (4,) FLU→ENU attitude of self;
         ``target_p_m`` (3,) ENU last known target position (None = never seen)."""
         p = np.asarray(p_m, dtype=float)
@@ -180,8 +192,17 @@ class ControlStep:
         q_d = quat.from_yaw(yaw_enu_rad)
         roll, pitch, yaw_ned = frames.attitude_to_euler_ned_deg(q_d)
         thrust = 0.0 if self.climb_rate_mode else self.cfg.control.idle_thrust_norm
-        return Setpoint(roll, pitch, yaw_ned, thrust, np.array(p, dtype=float), np.zeros(3), yaw_enu_rad,
-                        np.zeros(3), note or "idle")
+        return Setpoint(
+            roll,
+            pitch,
+            yaw_ned,
+            thrust,
+            np.array(p, dtype=float),
+            np.zeros(3),
+            yaw_enu_rad,
+            np.zeros(3),
+            note or "idle",
+        )
 
     def _track(self, p, v, p_d, v_d, yaw_enu_rad: float, note: str) -> Setpoint:
         p_dc = self.fence.clip(p_d)

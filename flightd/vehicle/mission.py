@@ -40,8 +40,25 @@ FAILSAFE = "failsafe"
 PASSIVE = "passive"
 SHUTDOWN = "shutdown"
 
-STATES = (CONNECT, WAIT_MOCAP, FORWARD_MOCAP, PREFLIGHT, READY, ARM, WARMUP, OFFBOARD, TAKEOFF, TRACK,
-          HOLD, LAND, DISARM, LANDED, FAILSAFE, PASSIVE, SHUTDOWN)
+STATES = (
+    CONNECT,
+    WAIT_MOCAP,
+    FORWARD_MOCAP,
+    PREFLIGHT,
+    READY,
+    ARM,
+    WARMUP,
+    OFFBOARD,
+    TAKEOFF,
+    TRACK,
+    HOLD,
+    LAND,
+    DISARM,
+    LANDED,
+    FAILSAFE,
+    PASSIVE,
+    SHUTDOWN,
+)
 
 #: States in which the daemon sends setpoints (the control loop is "on").
 COMMANDING = frozenset({WARMUP, OFFBOARD, TAKEOFF, TRACK, HOLD, LAND, DISARM})
@@ -106,8 +123,9 @@ class Mission:
         self.state = new
         self.entered_s = tr.t_mono_s
         self.history.append(tr)
-        log.info("vehicle %d mission %s -> %s%s", self.vehicle_id, tr.old, tr.new,
-                 f" ({reason})" if reason else "")
+        log.info(
+            "vehicle %d mission %s -> %s%s", self.vehicle_id, tr.old, tr.new, f" ({reason})" if reason else ""
+        )
         for hook in self.hooks:
             try:
                 hook(tr)

@@ -98,8 +98,9 @@ def evaluate(
     return Verdict(target_lost=not target_age_s <= target_timeout_s)
 
 
-def setpoint_is_sane(roll_deg: float, pitch_deg: float, yaw_deg: float, thrust_norm: float,
-                     max_tilt_deg: float) -> str:
+def setpoint_is_sane(
+    roll_deg: float, pitch_deg: float, yaw_deg: float, thrust_norm: float, max_tilt_deg: float
+) -> str:
     """'' when the setpoint may go out, else why not (non-finite, thrust outside 0..1, tilt)."""
     vals = (roll_deg, pitch_deg, yaw_deg, thrust_norm)
     if not all(math.isfinite(v) for v in vals):
