@@ -1,4 +1,5 @@
-# Vehicle 1 of the simulated fleet (simulator vehicle index 0, MAVLink system id 1).
+# Vehicle 1 of the simulated fleet (simulator vehicle index 0, MAVLink system id 1), PX4.
+# Pairs with configs/sim-default.yaml:  flightd-sim --config configs/sim-default.yaml
 # Check with:  flightd check configs/vehicle-sim-1.yaml configs/vehicle-sim-2.yaml
 # Fly with:    flightd run --config configs/vehicle-sim-1.yaml
 include: fleet-sim.yaml
