@@ -3,6 +3,7 @@
 
 physics_hz: 500          # fixed physics / inner-loop rate, 500..5000
 max_lag_s: 0.25          # behind wall time by more than this: log and skip ahead
+steps_per_wake: 2        # ticks run back to back per wake-up (MAVLink input is still handled on arrival)
 seed: 0                  # mocap noise / dropouts
 
 vehicles:                # vehicle i gets sysid i+1, sends to 127.0.0.1:14540+i, binds 14580+i

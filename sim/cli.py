@@ -93,7 +93,14 @@ def main(argv: list[str] | None = None) -> int:
             file=out,
         )
     world.print_fn = lambda line: print(line, file=out, flush=True)
-    loop = RealtimeLoop(world.step, world.dt_s, max_lag_s=cfg.max_lag_s, fds=world.fds(), on_io=world.poll_io)
+    loop = RealtimeLoop(
+        world.step,
+        world.dt_s,
+        max_lag_s=cfg.max_lag_s,
+        fds=world.fds(),
+        on_io=world.poll_io,
+        steps_per_wake=cfg.steps_per_wake,
+    )
     orig_step = world.step
 
     def step_with_stats():

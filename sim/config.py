@@ -132,6 +132,7 @@ class SimConfig:
     vehicles: list[VehicleConfig]
     physics_hz: float = 500.0
     max_lag_s: float = 0.25
+    steps_per_wake: int = 2
     seed: int = 0
     mocap: MocapConfig = field(default_factory=MocapConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
@@ -262,6 +263,7 @@ class _Checker:
 
 _TOP_KEYS = {
     "vehicles",
+    "steps_per_wake",
     "physics_hz",
     "max_lag_s",
     "seed",
@@ -387,6 +389,7 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
     cfg.physics_hz = c.number(top, "physics_hz", "physics_hz", 500.0, 500.0, 5000.0)
     cfg.max_lag_s = c.number(top, "max_lag_s", "max_lag_s", 0.25, 0.01, 10.0)
     cfg.seed = c.integer(top, "seed", "seed", 0, 0, 2**31 - 1)
+    cfg.steps_per_wake = c.integer(top, "steps_per_wake", "steps_per_wake", 2, 1, 8)
 
     m = c.mapping(
         top.get("mocap"),

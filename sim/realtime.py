@@ -40,9 +40,14 @@ class RealtimeLoop:
         fds: Sequence = (),
         on_io: Callable[[], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        steps_per_wake: int = 1,
     ):
         if not dt_s > 0:
             raise ValueError(f"dt_s must be positive, got {dt_s}")
+        if not 1 <= int(steps_per_wake) <= 16:
+            raise ValueError(f"steps_per_wake must be in 1..16, got {steps_per_wake}")
+        #: ticks run back to back per wake-up: a warm second tick costs about half a cold one
+        self.steps_per_wake = int(steps_per_wake)
         self.step = step
         self.dt_s = float(dt_s)
         self.max_lag_s = float(max_lag_s)
@@ -99,8 +104,11 @@ class RealtimeLoop:
             due = self.start_s + self.k * dt
             if now < due:
                 burst = 0
-                self._wait(due - now)
-                continue
+                # sleep until the last tick of the next group is due, then run the group
+                self._wait(due + (self.steps_per_wake - 1) * dt - now)
+                if self.clock() < due:
+                    continue
+                now = self.clock()
             lag = now - due
             self.lag_s = lag
             if lag > self.max_lag_seen_s:
@@ -114,7 +122,7 @@ class RealtimeLoop:
                     "real-time loop %.0f ms behind: skipping %d ticks (%.3f s)", lag * 1e3, skip, skip * dt
                 )
                 continue
-            if lag > dt:
+            if lag > self.steps_per_wake * dt:
                 self.late_ticks += 1
                 burst += 1
                 if burst % _IO_EVERY_STEPS == 0 and self.on_io is not None:

@@ -166,10 +166,11 @@ def test_hostile_input_is_counted_and_never_stalls(sim):
         client.close()
 
 
-def test_realtime_loop_keeps_wall_time():
+@pytest.mark.parametrize("steps_per_wake", [1, 2])
+def test_realtime_loop_keeps_wall_time(steps_per_wake):
     cfg = parse_config({"zenoh": {"enabled": False}, "physics_hz": 500})
     world = World(cfg, network=False)
-    loop = RealtimeLoop(world.step, world.dt_s, max_lag_s=0.25)
+    loop = RealtimeLoop(world.step, world.dt_s, max_lag_s=0.25, steps_per_wake=steps_per_wake)
     stop = threading.Event()
     t = threading.Thread(target=loop.run, args=(stop,), daemon=True)
     t.start()
@@ -179,7 +180,7 @@ def test_realtime_loop_keeps_wall_time():
     t.join(2.0)
     assert not t.is_alive()
     # the loop's own accounting: wall time elapsed vs the ticks it ran (or deliberately skipped)
-    assert abs(s["drift_ms"]) < 5.0, s
+    assert abs(s["drift_ms"]) < 5.0 + steps_per_wake * 2.0, s
     assert s["wall_elapsed_s"] > 5.9
     behind_s = s["wall_elapsed_s"] - s["sim_time_s"]
     assert behind_s == pytest.approx(s["skipped_steps"] * world.dt_s, abs=0.005), s
