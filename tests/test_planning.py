@@ -369,3 +369,40 @@ def test_moving_target_followed_with_feedforward():
     assert np.degrees(np.abs(gaps - 2 * np.pi / 3)).max() < 1.0
     # circling yields to following: η capped at h_max - 1.5 |v_T T|
     assert abs(outs[0].omega_step_m) <= 0.025 - 1.5 * 0.015 + 1e-12
+
+
+def test_collision_lookahead_along_own_velocity():
+    planner = SurroundPlanner(P, 1)
+    obstacle = [(2.9, 0.0)]  # 1.4 m east of the vehicle: outside the plain hinge's reach
+    still, _ = planner.build_cost((1.5, 0.0), (0.0, 0.0), {2: (-1.5, 0.0)}, obstacles_xy=obstacle)
+    away, _ = planner.build_cost(
+        (1.5, 0.0), (0.0, 0.0), {2: (-1.5, 0.0)}, obstacles_xy=obstacle, own_v_m_s=(-0.5, 0.0)
+    )
+    towards, _ = planner.build_cost(
+        (1.5, 0.0), (0.0, 0.0), {2: (-1.5, 0.0)}, obstacles_xy=obstacle, own_v_m_s=(0.5, 0.0)
+    )
+    assert still.rows == away.rows == towards.rows - 1
+    # flying at it at 0.5 m/s widens the hinge to c + margin + 1 s * 0.5 m/s = 1.6 m
+    hinge = towards.rows - 3  # rows: target, hinge, slot, tie-break
+    assert towards.d_m[hinge] == pytest.approx(1.6)
+    with pytest.raises(ValueError, match="own velocity"):
+        planner.build_cost((1.5, 0.0), (0.0, 0.0), {}, own_v_m_s=(float("nan"), 0.0))
+
+
+def test_reference_chain_on_a_leash():
+    planner = SurroundPlanner(P, 1)
+    first = planner.plan((1.5, 0.0), (0.0, 0.0), {2: (-1.5, 0.0)})
+    # the vehicle lags its reference by 2 cm: the next step starts from the reference
+    lagging = first.p_d_m[:2] - np.array([0.0, 0.02])
+    second = planner.plan(lagging, (0.0, 0.0), {2: (-1.5, 0.0)})
+    assert second.p_d_m[:2] == pytest.approx(first.p_d_m[:2] + second.h_m)
+    # pushed 1 m away: the base is pulled onto the 0.3 m leash towards the vehicle
+    pushed = np.array([0.5, 0.0])
+    third = planner.plan(pushed, (0.0, 0.0), {2: (-1.5, 0.0)})
+    base = third.p_d_m[:2] - third.h_m
+    assert np.linalg.norm(base - pushed) == pytest.approx(0.3)
+    # leash 0 is eq. 25 as printed: p_d = p_i + h
+    plain = SurroundPlanner(dataclasses.replace(P, reference_leash_m=0.0), 1)
+    plain.plan((1.5, 0.0), (0.0, 0.0), {2: (-1.5, 0.0)})
+    out = plain.plan(lagging, (0.0, 0.0), {2: (-1.5, 0.0)})
+    assert out.p_d_m[:2] == pytest.approx(lagging + out.h_m)
