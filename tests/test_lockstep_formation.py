@@ -207,6 +207,9 @@ def two_static():
 
 def test_two_vehicles_settle_opposite_and_circle_ccw(two_static):
     _assert_settled_formation(two_static, 20.0)
+    # the radial trim removes eq. 5's outward lag on the circle (about 6 cm without it)
+    sl = two_static.window(25.0)
+    assert np.abs(two_static.target_distance_m()[sl] - P.target_distance_m).max() < 0.02
     assert np.all(two_static.circling_rate_rad_s(20.0, 30.0) > 0)  # counter-clockwise
     # the altitude is held
     sl = two_static.window(20.0)

@@ -406,3 +406,26 @@ def test_reference_chain_on_a_leash():
     plain.plan((1.5, 0.0), (0.0, 0.0), {2: (-1.5, 0.0)})
     out = plain.plan(lagging, (0.0, 0.0), {2: (-1.5, 0.0)})
     assert out.p_d_m[:2] == pytest.approx(lagging + out.h_m)
+
+
+def test_radial_trim_cancels_a_steady_outward_lag():
+    # a vehicle that always flies 6 cm outside its reference (eq. 5 on a circle): the reference
+    # circle is trimmed in until the vehicle itself is on d_iT, and the angular rate stays ω_d
+    planner = SurroundPlanner(P, 1)
+    own = np.array([1.56, 0.0])
+    angles = []
+    for _ in range(1500):
+        out = planner.plan(own, (0.0, 0.0), {})
+        ref = out.p_d_m[:2]
+        own = ref * (np.linalg.norm(ref) + 0.06) / np.linalg.norm(ref)
+        angles.append(math.atan2(own[1], own[0]))
+    assert np.linalg.norm(own) == pytest.approx(1.5, abs=0.005)
+    assert np.linalg.norm(ref) == pytest.approx(1.44, abs=0.005)
+    rate = np.diff(np.unwrap(angles[-200:])).mean() / P.period_s
+    assert rate == pytest.approx(0.3, rel=0.02)
+    off = SurroundPlanner(dataclasses.replace(P, radial_trim_gain=0.0), 1)
+    own = np.array([1.56, 0.0])
+    for _ in range(300):
+        ref = off.plan(own, (0.0, 0.0), {}).p_d_m[:2]
+        own = ref * (np.linalg.norm(ref) + 0.06) / np.linalg.norm(ref)
+    assert np.linalg.norm(own) == pytest.approx(1.56, abs=0.005)

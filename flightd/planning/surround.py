@@ -62,6 +62,7 @@ class PlannerParams:
     reference_leash_m: float = 0.3  # plan from the last reference within this of the vehicle; 0 = eq. 25
     slot_gain: float = 0.03  # fraction of the measured slot error corrected per step ("slot" mode)
     collision_lookahead_s: float = 1.0  # hinge grows by this times the own speed towards a vehicle
+    radial_trim_gain: float = 0.01  # per step; integral trim of the reference radius (0 = off)
 
     @property
     def h_max_m(self) -> float:
@@ -108,7 +109,7 @@ def planner_param_violations(p: PlannerParams) -> list[str]:
             out.append(f"{name} must be positive (got {getattr(p, name)})")
     for name in (
         "tie_break", "collision_margin_m", "cognitive", "social", "spacing_weight", "reference_leash_m",
-        "collision_lookahead_s",
+        "collision_lookahead_s", "radial_trim_gain",
     ):
         if getattr(p, name) < 0:
             out.append(f"{name} must not be negative (got {getattr(p, name)})")
@@ -207,6 +208,7 @@ class SurroundPlanner:
         self._last_h: complex | None = None
         self._ref: complex | None = None
         self._last_yaw = 0.0
+        self._radial_trim = 0.0
 
     def build_cost(
         self,
@@ -272,6 +274,7 @@ class SurroundPlanner:
 
         rel_b = pb - pt
         d_b = abs(rel_b)
+        r_ref = r - self._radial_trim  # radius of the reference circle (see plan())
         two_pi = 2.0 * math.pi
         slot_err = 0.0
         gap_prev = gap_next = 0.0
@@ -292,11 +295,12 @@ class SurroundPlanner:
             # eq. 23 with the formation error taken where the cost acts: the reference's distance
             # to the target and the measured angular gaps (as arc lengths); a uniform tracking
             # lag of all vehicles then does not slow the circling (docs/planner.md)
-            err = abs(d_b - r)
+            err = abs(d_b - r_ref)
             if ring:
                 gap_d = two_pi / n
                 err += r * (abs(gap_prev - gap_d) + abs(gap_next - gap_d))
-        omega_i = prm.omega_step_m * math.exp(-err)
+        # the angular rate is ω_d on the (trimmed) reference circle
+        omega_i = prm.omega_step_m * (r_ref / r) * math.exp(-err)
         if ff:
             # Circling yields to following a moving target: the step η is capped so that target
             # motion plus circling (plus a margin of half the target step for corrections) fits
@@ -317,7 +321,7 @@ class SurroundPlanner:
         shift = eta - pb  # x = p_b - η + h, so ‖q - x‖ = ‖(q - p_b + η) - h‖
         pt_next = pt + ff
         centres.append(pt_next + shift)
-        d_list.append(r)
+        d_list.append(r_ref)
         wb.append(prm.rho)
         wa_b.append(0.0)
         slot = None
@@ -335,7 +339,7 @@ class SurroundPlanner:
             # reference, see docs/planner.md.
             th_base = math.atan2(rel_b.imag, rel_b.real) if d_b > 1e-6 else slot_angle
             th_slot = th_base + prm.slot_gain * slot_err
-            slot = pt_next + r * complex(math.cos(th_slot), math.sin(th_slot))
+            slot = pt_next + r_ref * complex(math.cos(th_slot), math.sin(th_slot))
         # Hinge on the reference p_i + h against every other vehicle and obstacle that the box
         # can bring within reach. hinge(s - δ) = (|δ - s| - (δ - s)) / 2.
         # Hinge against every other vehicle and obstacle. With the own velocity known, the hinge
@@ -399,6 +403,15 @@ class SurroundPlanner:
         """
         prm = self.params
         own = _xy(own_p_m, "own position")
+        if prm.reference_leash_m > 0 and prm.radial_trim_gain > 0:
+            # Integral trim of the reference radius on the measured distance error near the
+            # circle: eq. 5 lags a circular reference outwards (no acceleration feed-forward;
+            # measured 6 cm at 1.5 m, 0.3 rad/s), the trim moves the reference in by as much.
+            tgt = _xy(target_p_m, "target position")
+            e = abs(own - tgt) - prm.target_distance_m
+            if abs(e) < 0.2:
+                trim = self._radial_trim + prm.radial_trim_gain * e
+                self._radial_trim = min(0.2, max(-0.2, trim))
         base = own
         if prm.reference_leash_m > 0 and self._ref is not None:
             # plan from the last reference (a trajectory), kept on a leash to the vehicle
