@@ -458,6 +458,18 @@ def test_fs4a_target_lost_holds_facing_its_last_position(fstack):
 
 
 @pytest.mark.fullstack
+def test_fs4b_ctl_abort_lands_now_through_the_autopilot(fstack):
+    s = fstack
+    _fly(s)
+    res = s.ctl("abort", 1)
+    assert res.returncode == 0, res.stderr
+    st = s.wait_mission(1, "failsafe", 5)
+    assert "abort command" in st.last_error
+    s.wait(lambda: s.sim_vehicle(1)["mode"] == "LAND", 5, "autopilot commanded to land")
+    s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
+
+
+@pytest.mark.fullstack
 def test_fs4_vehicle_outside_geofence_failsafe(fstack):
     s = fstack
     _fly(s)
