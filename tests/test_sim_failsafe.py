@@ -194,3 +194,40 @@ def test_ardupilot_guid_timeout_levels_and_holds_altitude(client):
     assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
     c.wait(lambda m: m.mode() == 9, 2.0, "LAND")
     c.wait(lambda m: not m.armed(), 20.0, "disarm after LAND")
+
+
+def test_body_rate_setpoints_turn_the_vehicle():
+    """type_mask 128 (attitude ignored): body rates in rad/s (FRD), here a yaw rate in offboard."""
+    from sim.config import parse_config
+    from sim.world import World
+
+    w = World(parse_config({"zenoh": {"enabled": False}}), network=False)
+    ap = w.vehicles[0].autopilot
+    enc = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+    parser = mav.MAVLink(None)
+
+    def send(msg) -> None:
+        for m in parser.parse_buffer(msg.pack(enc)):  # through the real wire encoding
+            ap.handle(m)
+
+    def run(seconds: float, msg) -> None:
+        for k in range(int(seconds * 500)):
+            if k % 10 == 0:
+                send(msg)  # 50 Hz
+            w.step()
+
+    level = mav.MAVLink_set_attitude_target_message(0, 1, 1, 7, LEVEL_NORTH, 0, 0, 0, 0.6)
+    run(0.5, level)
+    assert ap.set_mode("OFFBOARD")[0] and ap.arm()[0]
+    run(2.0, level)
+    hover = 0.49
+    yaw_rate = mav.MAVLink_set_attitude_target_message(0, 1, 1, 128, [1, 0, 0, 0], 0.0, 0.0, 0.5, hover)
+    run(1.0, yaw_rate)
+    yaw0 = ap.msg_attitude().yaw
+    run(2.0, yaw_rate)
+    att = ap.msg_attitude()
+    turned = (att.yaw - yaw0 + math.pi) % (2 * math.pi) - math.pi
+    assert att.yawspeed == pytest.approx(0.5, abs=0.1)  # FRD yaw rate: clockwise seen from above
+    assert turned == pytest.approx(1.0, abs=0.15)
+    assert abs(att.roll) < 0.05 and abs(att.pitch) < 0.05
+    assert ap.counters["setpoints"] > 100 and ap.mode == "OFFBOARD"
