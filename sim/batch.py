@@ -16,11 +16,24 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy._core import umath as _um
 
 from flightd.control.attitude import AttitudeGains
 from sim.airframe import Airframe
 from sim.dynamics import RigidBodyState
+
+
+def _ufunc_clip():
+    """The clip ufunc (positional ``out``, no Python wrapper); np.clip where it is not exposed."""
+    for mod in ("numpy._core.umath", "numpy.core.umath"):
+        try:
+            return __import__(mod, fromlist=["clip"]).clip
+        except (ImportError, AttributeError):
+            continue
+    return lambda a, lo, hi, out: np.clip(a, lo, hi, out=out)
+
+
+_clip = _ufunc_clip()
+
 
 # extended-state column layout (13 state columns, then the per-step constants)
 _P, _V, _Q, _W, _SQ, _ONE, _C, _TJ = 0, 3, 6, 10, 13, 17, 18, 21
@@ -162,8 +175,8 @@ class BatchDynamics:
         if dt_s != self._dt:
             self._set_dt(dt_s)
         thrust, tau = self._thrust, self._tau
-        _um.clip(thrust_n, self._tmin, self._tmax, thrust)
-        _um.clip(torque_nm, self._taumin, self._taumax, tau)
+        _clip(thrust_n, self._tmin, self._tmax, thrust)
+        _clip(torque_nm, self._taumin, self._taumax, tau)
         ext = self._ext
         e0 = ext[0]
         sq = self._sqrt_tm
@@ -296,7 +309,7 @@ class BatchAttitudeController:
             s = np.ones_like(nxy)
             np.divide(b_xy, nxy, out=s, where=big)
             a[:2] *= s
-        _um.clip(a[2], -b_z, b_z, a[2])
+        _clip(a[2], -b_z, b_z, a[2])
 
     def _half_log(self, q: np.ndarray) -> np.ndarray:
         """ln(q_e) (3, n) with q_e = q_d* ⊗ q taken with a non-negative scalar part."""
@@ -305,7 +318,7 @@ class BatchAttitudeController:
         np.dot(self._qmap, self._prod2, qe)
         np.less(qe[0], 0.0, self._neg)
         np.negative(qe, out=qe, where=self._neg)
-        w = _um.clip(qe[0], -1.0, 1.0, self._w)
+        w = _clip(qe[0], -1.0, 1.0, self._w)
         v = qe[1:4]
         s = np.hypot(v[0], v[1], self._s)
         np.hypot(s, v[2], s)

@@ -30,7 +30,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy._core import umath as _um  # the clip ufunc without np.clip's Python wrapper
+
+
+def _ufunc_clip():
+    """The clip ufunc (positional ``out``, no Python wrapper); np.clip where it is not exposed."""
+    for mod in ("numpy._core.umath", "numpy.core.umath"):
+        try:
+            return __import__(mod, fromlist=["clip"]).clip
+        except (ImportError, AttributeError):
+            continue
+    return lambda a, lo, hi, out: np.clip(a, lo, hi, out=out)
+
+
+_clip = _ufunc_clip()
 
 
 @dataclass
@@ -216,7 +228,7 @@ class SwarmSolver:
         sub, absolute, dot, add, mul, less, minimum, putmask = (
             np.subtract, np.absolute, np.dot, np.add, np.multiply, np.less, np.minimum, np.putmask,
         )
-        clip = _um.clip
+        clip = _clip
         # cost of the initial swarm
         sub(ct, b.xb[0], diff)
         absolute(diffc, dist)
