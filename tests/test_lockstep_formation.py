@@ -348,3 +348,24 @@ def test_push_towards_neighbour(push_run):
     # recovers the 3 m separation and the formation
     assert np.abs(sep[res.window(T_PUSH + 15.0)] - 3.0).max() < 0.2
     _assert_settled_formation(res, T_PUSH + 15.0)
+
+
+@pytest.fixture(scope="module")
+def gust_run():
+    """A 1.1 N gust on one vehicle of a circling pair for 3 s."""
+    st = np.array([[1.5, 0.0], [-1.5, 0.0]])
+    sched = DisturbanceSchedule([Gust(10.0, 3.0, (1.0, 0.5, 0.0), vehicle_id=1)])
+    return run_lockstep(
+        LockstepConfig(start_p_m=st, duration_s=25.0, disturbances=sched, start_yaw_rad=[np.pi, 0.0])
+    )
+
+
+def test_gust_is_felt_and_rejected(gust_run):
+    res = gust_run
+    err = np.abs(res.target_distance_m() - P.target_distance_m)
+    during = res.window(10.0, 13.0)
+    assert err[during][:, 0].max() > 0.1  # the gust does move vehicle 1
+    assert err[during][:, 0].max() < 0.5  # bounded: eq. 5 holds against 1.1 N
+    assert err[during][:, 1].max() < 0.05  # the other vehicle is not disturbed
+    _assert_never_closer_than_c_again(res)
+    _assert_settled_formation(res, 18.0)
