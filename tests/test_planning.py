@@ -429,3 +429,16 @@ def test_radial_trim_cancels_a_steady_outward_lag():
         ref = off.plan(own, (0.0, 0.0), {}).p_d_m[:2]
         own = ref * (np.linalg.norm(ref) + 0.06) / np.linalg.norm(ref)
     assert np.linalg.norm(own) == pytest.approx(1.56, abs=0.005)
+
+
+def test_rejected_call_leaves_no_trace():
+    a, b = SurroundPlanner(P, 1), SurroundPlanner(P, 1)
+    seq = [((1.56, 0.0), {2: (-1.5, 0.0)}), ((1.55, 0.02), {2: (-1.5, -0.01)})]
+    for own, peers in seq:
+        a.plan(own, (0, 0), peers)
+        with pytest.raises(ValueError):
+            b.plan(own, (0, 0), {2: (float("nan"), 0.0)})
+        b.plan(own, (0, 0), peers)
+    oa = a.plan((1.54, 0.03), (0, 0), {2: (-1.5, -0.02)})
+    ob = b.plan((1.54, 0.03), (0, 0), {2: (-1.5, -0.02)})
+    assert oa.p_d_m.tolist() == ob.p_d_m.tolist() and oa.cost == ob.cost and oa.yaw_rad == ob.yaw_rad

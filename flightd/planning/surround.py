@@ -403,6 +403,7 @@ class SurroundPlanner:
         """
         prm = self.params
         own = _xy(own_p_m, "own position")
+        trim_before = self._radial_trim
         if prm.reference_leash_m > 0 and prm.radial_trim_gain > 0:
             # Integral trim of the reference radius on the measured distance error near the
             # circle: eq. 5 lags a circular reference outwards (no acceleration feed-forward;
@@ -418,15 +419,19 @@ class SurroundPlanner:
             d = self._ref - own
             dist = abs(d)
             base = self._ref if dist <= prm.reference_leash_m else own + d * (prm.reference_leash_m / dist)
-        cost, info = self.build_cost(
-            own_p_m,
-            target_p_m,
-            peers,
-            obstacles_xy,
-            target_v_m_s,
-            base_p_m=(base.real, base.imag),
-            own_v_m_s=own_v_m_s,
-        )
+        try:
+            cost, info = self.build_cost(
+                own_p_m,
+                target_p_m,
+                peers,
+                obstacles_xy,
+                target_v_m_s,
+                base_p_m=(base.real, base.imag),
+                own_v_m_s=own_v_m_s,
+            )
+        except ValueError:
+            self._radial_trim = trim_before  # a rejected call leaves no trace
+            raise
         eta, ff = info["eta"], info["ff"]
         seeds = [eta + ff, 0j]
         if self._last_h is not None:
