@@ -789,6 +789,8 @@ def make_planner_params_from(pl: dict, form: dict):
         collision_margin_m=pl["collision_margin_m"],
         collision_weight=pl["collision_weight"],
         target_feedforward=pl["target_feedforward"],
+        # The planner plans from its last reference on this leash (0 = the paper's eq. 25).
+        reference_leash_m=pl["reanchor_distance_m"] if pl["own_position"] == "reference" else 0.0,
     )
     import dataclasses
 

@@ -168,6 +168,7 @@ class Daemon:
         self._planner = None
         self._sp_log: deque = deque(maxlen=2000)
         self._flight_no = 0
+        self._planner_leash = False
         self._log_decimate: dict[str, int] = {}
         self._ground_z_m = 0.0
         self._shutdown_s = math.inf
@@ -587,6 +588,7 @@ class Daemon:
         pc = self.cfg.planner
         if (
             pc.own_position == "reference"
+            and not self._planner_leash
             and prev is not None
             and self.mission.state == ms.TRACK
             and now - prev.t_s <= 3.0 / pc.rate_hz
@@ -596,8 +598,9 @@ class Daemon:
             # steps are bang-bang, and the vehicle's lag inside that loop makes a radial limit cycle.
             own = np.array([prev.p_d_m[0], prev.p_d_m[1], own[2]])
         t0 = time.perf_counter()
+        kw = {"own_v_m_s": tr.velocity_m_s} if self._planner_leash else {}
         out = self._planner.plan(
-            own, tgt.position_m, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt.velocity_m_s
+            own, tgt.position_m, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt.velocity_m_s, **kw
         )
         dt = time.perf_counter() - t0
         p_d = np.asarray(out.p_d_m, dtype=float)
@@ -1013,12 +1016,17 @@ class Daemon:
         try:
             from flightd.planning.surround import SurroundPlanner
 
-            self._planner = SurroundPlanner(make_planner_params(c), self.vid)
+            params = make_planner_params(c)
+            self._planner = SurroundPlanner(params, self.vid)
+            # A planner with its own reference leash (and own-velocity lookahead) does the
+            # plan-from-the-reference itself; otherwise the daemon substitutes p_i (below).
+            self._planner_leash = hasattr(params, "reference_leash_m")
         except Exception as exc:
             log.error("planner unavailable (%s): the vehicle can take off, hold and land but not track", exc)
             self._planner = None
         self._sp_log: deque = deque(maxlen=2000)
         self._flight_no = 0
+        self._planner_leash = False
         self._log_decimate: dict[str, int] = {}
         self._ground_z_m = 0.0
         self._shutdown_s = math.inf
