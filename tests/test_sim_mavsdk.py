@@ -17,15 +17,15 @@ from tests.helpers import free_tcp_port, free_udp_port
 pytestmark = pytest.mark.fullstack
 
 # vehicle index -> purpose
-HOVER, AP, TILTED, NO_ESTIMATE, TAKEOFF = range(5)
+HOVER, AP, TILTED, NO_ESTIMATE, TAKEOFF, POSITION = range(6)
 
 
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
-    remote = [free_udp_port() for _ in range(5)]
-    local = [free_udp_port() for _ in range(5)]
+    remote = [free_udp_port() for _ in range(6)]
+    local = [free_udp_port() for _ in range(6)]
     vehicles = []
-    for i in range(5):
+    for i in range(6):
         v = {
             "flavour": "ardupilot" if i == AP else "px4",
             "start_enu_m": [3.0 * i, 0.0, 0.0],
@@ -306,3 +306,36 @@ async def _takeoff_land(port: int) -> None:
 
 def test_px4_takeoff_and_land_commands(sim):
     asyncio.run(_takeoff_land(sim.remote_ports[TAKEOFF]))
+
+
+async def _position_offboard(port: int, start_east_m: float) -> None:
+    from mavsdk.asyncio.plugins.offboard import PositionNedYaw
+
+    link = await Link().open(port)
+    try:
+        await wait_for(lambda: link.tel.health().is_armable, 10.0, "is_armable")
+        await link.action.arm()
+        await link.offboard.set_position_ned(PositionNedYaw(0.0, start_east_m, -2.0, 0.0))
+        await link.offboard.start()
+        await wait_for(lambda: link.mode() == "OFFBOARD", 5.0, "OFFBOARD")
+        await wait_for(lambda: abs(link.up_m() - 2.0) < 0.1, 20.0, "climb to the 2 m position target")
+        # 2 m north, 1 m east, facing east (NED yaw 90)
+        await link.offboard.set_position_ned(PositionNedYaw(2.0, start_east_m + 1.0, -2.0, 90.0))
+
+        def there():
+            p = link.tel.position_velocity_ned().position
+            return (
+                math.hypot(p.north_m - 2.0, p.east_m - start_east_m - 1.0) < 0.1 and abs(p.down_m + 2.0) < 0.1
+            )
+
+        await wait_for(there, 20.0, "the position target")
+        assert link.tel.attitude_euler().yaw_deg == pytest.approx(90.0, abs=3.0)
+        await link.offboard.stop()
+        await link.action.land()
+        await wait_for(lambda: not link.tel.armed(), 40.0, "disarm after landing")
+    finally:
+        link.close()
+
+
+def test_px4_position_offboard_setpoints(sim):
+    asyncio.run(_position_offboard(sim.remote_ports[POSITION], 3.0 * POSITION))

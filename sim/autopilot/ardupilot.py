@@ -93,7 +93,12 @@ class ArduPilotAutopilot(Autopilot):
 
     def on_setpoint(self) -> None:
         if self.MODES[self.mode].kind == "guided" and self._guided_sub != "takeoff":
-            self._guided_sub = "angle"
+            if self.sp_kind == "position":
+                # position targets need a position estimate: GUIDED only, as ArduPilot
+                if self.mode == "GUIDED":
+                    self._guided_sub = "target"
+            else:
+                self._guided_sub = "angle"
 
     def _target_fresh(self) -> bool:
         sp = self.sp
@@ -129,6 +134,8 @@ class ArduPilotAutopilot(Autopilot):
             if not self.position_ok():
                 return self.no_position_descent()
             return self.takeoff_command()
+        if self._guided_sub == "target" and self.pos_sp is not None:
+            return self.offboard_position_command()
         if self.landed:
             return None, 0.0
         if self._guided_sub == "pos":

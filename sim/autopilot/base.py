@@ -104,6 +104,16 @@ class AttitudeSetpoint:
     thrust: float
 
 
+@dataclass
+class PositionSetpoint:
+    """The last valid SET_POSITION_TARGET_LOCAL_NED, in ENU: position and/or velocity, optional yaw."""
+
+    t_s: float
+    p_d_m: np.ndarray | None
+    v_d_m_s: np.ndarray | None
+    yaw_enu_rad: float | None
+
+
 def _text(s: object) -> str:
     if isinstance(s, bytes | bytearray):
         s = s.decode("ascii", "replace")
@@ -165,6 +175,9 @@ class Autopilot:
         self._air_s = 0.0
         self._landed_since_s = 0.0
         self.sp: AttitudeSetpoint | None = None
+        self.pos_sp: PositionSetpoint | None = None
+        #: which kind of offboard setpoint came last: "attitude", "position" or None
+        self.sp_kind: str | None = None
         self._sp_times: deque[float] = deque(maxlen=16)
         self._hold_p_m = vehicle.state.p_m.copy()
         self._hold_yaw_rad = yaw_enu_rad(vehicle.state.q)
@@ -268,8 +281,13 @@ class Autopilot:
     def position_ok(self) -> bool:
         return self.v.estimator.valid
 
-    def stream_recent(self, window_s: float = 1.0, min_count: int = 2, max_age_s: float = 0.5) -> bool:
-        """A setpoint stream is live: ``min_count`` setpoints in ``window_s``, the last < ``max_age_s``."""
+    def stream_recent(self, window_s: float = 1.0, min_count: int = 1, max_age_s: float = 0.5) -> bool:
+        """A setpoint stream is live: ``min_count`` setpoints in ``window_s``, the last < ``max_age_s``.
+
+        The default (one setpoint younger than 0.5 s, which a > 2 Hz stream always satisfies) is
+        what PX4 checks in effect: MAVSDK sets one setpoint and calls ``offboard.start()`` at once
+        (it re-sends at 20 Hz from then on), and PX4 accepts that.
+        """
         if not self._sp_times or self.t_s - self._sp_times[-1] > max_age_s:
             return False
         return sum(1 for t in self._sp_times if self.t_s - t <= window_s) >= min_count
@@ -414,6 +432,8 @@ class Autopilot:
             return self.land_command()
         if kind == "rtl":
             return self.rtl_command()
+        if kind == "offboard" and self.sp_kind == "position" and self.pos_sp is not None:
+            return self.offboard_position_command()
         return None, 0.0
 
     def takeoff_speed_m_s(self) -> float:
@@ -743,7 +763,51 @@ class Autopilot:
         self.counters["setpoints"] += 1
         self._sp_times.append(self.t_s)
         self.sp = AttitudeSetpoint(self.t_s, q_d, omega, min(1.0, max(0.0, thrust)))
+        self.sp_kind = "attitude"
         self.on_setpoint()
+
+    def on_set_position_target_local_ned(self, m) -> None:
+        """Position and/or velocity targets (LOCAL_NED, all three axes of a group or none);
+        accelerations are ignored; yaw used unless masked."""
+        if not self._for_us(m):
+            return
+        mask = int(m.type_mask)
+        pos_bits, vel_bits = mask & 0x7, (mask >> 3) & 0x7
+        use_pos, use_vel, use_yaw = pos_bits == 0, vel_bits == 0, not mask & 1024
+        if (
+            m.coordinate_frame != mav.MAV_FRAME_LOCAL_NED
+            or pos_bits not in (0, 7)
+            or vel_bits not in (0, 7)
+            or not (use_pos or use_vel)
+        ):
+            self.counters["invalid_setpoints"] += 1
+            self.warn_once("bad-pos-sp", SEV_WARNING, "Ignoring unsupported position setpoint(s)")
+            return
+        used = ([m.x, m.y, m.z] if use_pos else []) + ([m.vx, m.vy, m.vz] if use_vel else [])
+        used += [m.yaw] if use_yaw else []
+        if not all(math.isfinite(x) for x in used):
+            self.counters["nan_setpoints"] += 1
+            self.warn_once("nan-sp", SEV_WARNING, "Ignoring non-finite setpoint(s)")
+            return
+        p_d = frames.ned_to_enu(np.array([m.x, m.y, m.z])) if use_pos else None
+        v_d = frames.ned_to_enu(np.array([m.vx, m.vy, m.vz])) if use_vel else None
+        yaw = frames.yaw_ned_to_enu(float(m.yaw)) if use_yaw else None
+        self.counters["setpoints"] += 1
+        self._sp_times.append(self.t_s)
+        self.pos_sp = PositionSetpoint(self.t_s, p_d, v_d, yaw)
+        self.sp_kind = "position"
+        self.on_setpoint()
+
+    def offboard_position_command(self) -> tuple[np.ndarray | None, float]:
+        """Eq. 5 on the estimate towards the last position/velocity target."""
+        if not self.position_ok():
+            return (None, 0.0) if self.landed else self.no_position_descent()
+        sp = self.pos_sp
+        est = self.v.estimator
+        p_d = sp.p_d_m if sp.p_d_m is not None else est.p_m
+        v_d = sp.v_d_m_s if sp.v_d_m_s is not None else np.zeros(3)
+        f = self.v.pos_ctrl.force(est.p_m, est.v_m_s, p_d, v_d)
+        return self._force_to_command(f, self._hold_yaw_rad if sp.yaw_enu_rad is None else sp.yaw_enu_rad)
 
     def on_setpoint(self) -> None:
         """Flavour hook on every valid attitude setpoint."""

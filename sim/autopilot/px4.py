@@ -2,8 +2,8 @@
 
 Rules modelled after PX4 (v1.14/1.15 behaviour):
 
-- OFFBOARD can only be entered (or armed in) while attitude setpoints stream: at least two in
-  the last second and the last one younger than 0.5 s (PX4 wants > 2 Hz).
+- OFFBOARD can only be entered (or armed in) while setpoints stream: the last one younger than
+  0.5 s (PX4 wants > 2 Hz; MAVSDK sets one and starts at once, which PX4 accepts).
 - Attitude-offboard thrust is the raw 0..1 body thrust (thrust 1 = the airframe's max thrust);
   MPC_THR_HOVER is reported, not applied.
 - Offboard loss: no valid setpoint for COM_OF_LOSS_T seconds while armed in OFFBOARD runs
@@ -103,7 +103,7 @@ class Px4Autopilot(Autopilot):
         return None
 
     def fast_command(self, dt_s):
-        if self.mode == "OFFBOARD" and self.sp is not None:
+        if self.mode == "OFFBOARD" and self.sp_kind == "attitude" and self.sp is not None:
             return self.attitude_command(dt_s)
         return None
 
