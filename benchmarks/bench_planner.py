@@ -11,6 +11,7 @@ interleaved in one run so that machine load hits all of them alike.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import platform
@@ -86,6 +87,8 @@ def main() -> int:
     h_max = prm.h_max_m
     settings = SwarmSettings(prm.particles, prm.iterations, prm.inertia, prm.cognitive, prm.social)
     solver = SwarmSolver(settings, np.random.default_rng(0))
+    solver_np = SwarmSolver(settings, np.random.default_rng(0), kernel="numpy")
+    planner_np = SurroundPlanner(dataclasses.replace(prm, pso_kernel="numpy"), 1)
     seeds = [info["eta"]]
     rng_plain = np.random.default_rng(1)
     bounds = (np.array([-h_max, -h_max]), np.array([h_max, h_max]))
@@ -96,8 +99,10 @@ def main() -> int:
         return opt.optimize(cost, iters=prm.iterations, verbose=False)
 
     cases = {
-        "kernel (SwarmSolver.minimize)": lambda: solver.minimize(cost, h_max, seeds),
-        "whole step (SurroundPlanner.plan)": lambda: planner.plan(own, tgt, peers),
+        f"kernel ({solver.kernel}, SwarmSolver.minimize)": lambda: solver.minimize(cost, h_max, seeds),
+        f"whole step ({solver.kernel}, SurroundPlanner.plan)": lambda: planner.plan(own, tgt, peers),
+        "kernel (numpy, SwarmSolver.minimize)": lambda: solver_np.minimize(cost, h_max, seeds),
+        "whole step (numpy, SurroundPlanner.plan)": lambda: planner_np.plan(own, tgt, peers),
         "plain vectorised numpy PSO": lambda: plain_numpy_pso(cost, h_max, settings, rng_plain),
         f"pyswarms {pyswarms.__version__} GlobalBestPSO": run_pyswarms,
     }
@@ -116,12 +121,12 @@ def main() -> int:
         f"one planning step: {prm.particles} particles x {prm.iterations} iterations, "
         f"3 peers, {cost.rows} cost rows, {args.reps} repetitions interleaved"
     )
-    ref = statistics.median(times[next(iter(cases))])
-    print(f"{'case':40s} {'median ms':>10s} {'p90 ms':>8s} {'vs kernel':>9s}")
+    ref = statistics.median(times[list(cases)[1]])
+    print(f"{'case':44s} {'median ms':>10s} {'p90 ms':>8s} {'vs whole step':>13s}")
     for name, ts in times.items():
         med = statistics.median(ts)
         p90 = sorted(ts)[int(0.9 * len(ts))]
-        print(f"{name:40s} {med * 1e3:10.3f} {p90 * 1e3:8.3f} {med / ref:8.1f}x")
+        print(f"{name:44s} {med * 1e3:10.3f} {p90 * 1e3:8.3f} {med / ref:12.1f}x")
     # solution quality on the same cost: best values found (lower is better)
     vals = {
         "kernel": solver.minimize(cost, h_max, seeds)[1],

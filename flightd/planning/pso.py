@@ -18,11 +18,16 @@ The solver is the global-best PSO (Kennedy 2010) with per-dimension random facto
 velocity array: with ``v_k = x_k - x_{k-1}`` the update is the second-order recurrence
 ``x_{k+1} = (1 + w - c1 r1 - c2 r2) x_k - w x_{k-1} + c1 r1 pbest + c2 r2 gbest`` followed by the
 clip, so a particle stopped by the box wall loses its outward velocity (absorbing wall). The
-code is written for a small swarm called 20 times a second, where NumPy's per-call overhead,
+NumPy code is written for a small swarm called 20 times a second, where NumPy's per-call overhead,
 not arithmetic, dominates: buffers are preallocated, every ufunc writes in place (positional
 ``out``), the random factors of all iterations are drawn in one call, distances are complex
 ``abs`` of a real (vectorised) subtraction, the update is one stacked multiply over
-``[x_a, x_b, pbest, gbest]`` and two adds. Pure numpy, seeded ``numpy.random.Generator``.
+``[x_a, x_b, pbest, gbest]`` and two adds. Seeded ``numpy.random.Generator``.
+
+Even so a step costs ~12 NumPy calls per iteration (0.5 µs-1.5 µs each), so an optional C
+kernel (``_pso_c.c``, built by setup.py when a compiler is present) runs the same loops; it takes
+the random factors drawn here, so both kernels consume the RNG identically and agree to rounding.
+``SwarmSolver(kernel="numpy")`` forces the reference.
 """
 
 from __future__ import annotations
@@ -43,6 +48,14 @@ def _ufunc_clip():
 
 
 _clip = _ufunc_clip()
+
+try:  # the optional compiled kernel (setup.py); the NumPy kernel below is the reference
+    from flightd.planning import _pso_c
+except ImportError:  # pragma: no cover - depends on the install having had a C compiler
+    _pso_c = None
+
+#: which kernels this install has
+KERNELS = ("c", "numpy") if _pso_c is not None else ("numpy",)
 
 
 @dataclass
@@ -84,11 +97,7 @@ class DistanceCost:
         dist = np.abs(self.centres.reshape((-1,) + (1,) * h.ndim) - h)
         mb = self.d_m.size
         res = np.abs(dist[:mb] - self.d_m.reshape((-1,) + (1,) * h.ndim))
-        return (
-            np.tensordot(self.wb, res, axes=(0, 0))
-            + np.tensordot(self.wa, dist, axes=(0, 0))
-            + self.const
-        )
+        return np.tensordot(self.wb, res, axes=(0, 0)) + np.tensordot(self.wa, dist, axes=(0, 0)) + self.const
 
     def __call__(self, h_xy) -> np.ndarray:
         """Λ for particles ``h_xy`` of shape (P, 2) [m]; shape (P,). (The signature pyswarms expects.)"""
@@ -132,8 +141,14 @@ class SwarmSolver:
     the inputs only.
     """
 
-    def __init__(self, settings: SwarmSettings, rng: np.random.Generator):
+    def __init__(self, settings: SwarmSettings, rng: np.random.Generator, kernel: str = "auto"):
         s = settings
+        if kernel not in ("auto", "c", "numpy"):
+            raise ValueError(f"kernel must be auto, c or numpy (got {kernel!r})")
+        if kernel == "c" and _pso_c is None:
+            raise ValueError("the compiled PSO kernel is not built in this install (kernel='c')")
+        #: "c" or "numpy": the same algorithm and RNG use; C avoids NumPy's per-call overhead
+        self.kernel = "c" if kernel in ("auto", "c") and _pso_c is not None else "numpy"
         if s.particles < 2 or s.iterations < 1:
             raise ValueError(
                 f"swarm needs >= 2 particles and >= 1 iteration (got {s.particles}, {s.iterations})"
@@ -186,6 +201,26 @@ class SwarmSolver:
         box, at rest). All other particles start uniformly in the box with random velocities.
         """
         s = self.settings
+        if self.kernel == "c":
+            self.rng.random(out=self._rand)
+            seed_xy = np.array([complex(z) for z in list(seeds)[: self._p]], dtype=np.complex128).view(
+                np.float64
+            )
+            hx, hy, best = _pso_c.minimize(
+                cost.centres.view(np.float64),
+                cost.d_m,
+                cost.wb,
+                cost.wa,
+                self._rand,
+                seed_xy,
+                float(h_max_m),
+                self._p,
+                s.iterations,
+                s.inertia,
+                s.cognitive,
+                s.social,
+            )
+            return complex(hx, hy), best + cost.const
         b = self._buffers(cost)
         m = cost.rows
         b.ctc[:] = cost.centres[:, None]
@@ -223,10 +258,25 @@ class SwarmSolver:
 
         f, pbcost, mask = self._f, self._pbcost, self._mask
         ct, diff, diffc, ab, dist, dist_b, res, dt, wv = (
-            b.ct, b.diff, b.diffc, b.ab, b.dist, b.dist_b, b.res, b.dt, b.w,
+            b.ct,
+            b.diff,
+            b.diffc,
+            b.ab,
+            b.dist,
+            b.dist_b,
+            b.res,
+            b.dt,
+            b.w,
         )
         sub, absolute, dot, add, mul, less, minimum, putmask = (
-            np.subtract, np.absolute, np.dot, np.add, np.multiply, np.less, np.minimum, np.putmask,
+            np.subtract,
+            np.absolute,
+            np.dot,
+            np.add,
+            np.multiply,
+            np.less,
+            np.minimum,
+            np.putmask,
         )
         clip = _clip
         # cost of the initial swarm

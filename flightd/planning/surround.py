@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from flightd.control.position import target_yaw_rad
-from flightd.planning.pso import DistanceCost, SwarmSettings, SwarmSolver
+from flightd.planning.pso import KERNELS, DistanceCost, SwarmSettings, SwarmSolver
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,7 @@ class PlannerParams:
     collision_weight: float = 10.0  # κ: hinge slope per unit a_ij; must beat every other slope
     target_feedforward: bool = True  # use target_v_m_s (when given) to predict the next step
     spacing_mode: str = "slot"  # "slot" (default, see docs/planner.md) or "chord" (eq. 21 as printed)
+    pso_kernel: str = "auto"  # "auto" (compiled when built), "c" or "numpy": same algorithm, see pso.py
     spacing_weight: float = 0.5  # weight of the slot attraction ("slot" mode); below rho
     reference_leash_m: float = 0.3  # plan from the last reference within this of the vehicle; 0 = eq. 25
     slot_gain: float = 0.03  # fraction of the measured slot error corrected per step ("slot" mode)
@@ -96,6 +97,9 @@ def planner_param_violations(p: PlannerParams) -> list[str]:
             out.append(f"{name} must be an integer (got {val!r})")
     if p.spacing_mode not in ("slot", "chord"):
         out.append(f"spacing_mode must be 'slot' or 'chord' (got {p.spacing_mode!r})")
+    if p.pso_kernel not in ("auto", *KERNELS):
+        choices = ", ".join(("auto", *KERNELS))
+        out.append(f"pso_kernel must be one of {choices} in this install (got {p.pso_kernel!r})")
     if not isinstance(p.target_feedforward, bool):
         out.append(f"target_feedforward must be true or false (got {p.target_feedforward!r})")
     if out:
@@ -204,7 +208,7 @@ class SurroundPlanner:
     def reset(self) -> None:
         """Forget the warm start, the reference and the last yaw; restart the RNG from the seed."""
         self._rng = np.random.default_rng([self.params.seed, self.vehicle_id])
-        self._solver = SwarmSolver(self._settings, self._rng)
+        self._solver = SwarmSolver(self._settings, self._rng, kernel=self.params.pso_kernel)
         self._last_h: complex | None = None
         self._ref: complex | None = None
         self._last_yaw = 0.0
