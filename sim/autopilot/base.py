@@ -204,6 +204,8 @@ class Autopilot:
             "not_for_us": 0,
         }
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=64)
+        #: command id -> count of commands answered UNSUPPORTED (what clients ask for that we lack)
+        self.unsupported_commands: dict[int, int] = {}
         self._interval_s: dict[str, float | None] = {}
         self._default_interval_s: dict[str, float | None] = {}
         for name in STREAM_IDS:
@@ -922,6 +924,7 @@ class Autopilot:
         if cmd == c.MAV_CMD_GET_HOME_POSITION:
             self.ack(cmd, c.MAV_RESULT_ACCEPTED, who)
             return self.send_home_position()
+        self.unsupported_commands[cmd] = self.unsupported_commands.get(cmd, 0) + 1
         return self.ack(cmd, c.MAV_RESULT_UNSUPPORTED, who)
 
     def _do_set_mode(self, cmd: int, base: float, main: float, sub: float, who, ack: bool = True) -> None:
@@ -1028,4 +1031,5 @@ class Autopilot:
             "p_enu_m": [round(float(x), 4) for x in s.p_m],
             "tilt_deg": round(self.v.tilt_deg, 2),
             "counters": dict(self.counters),
+            "unsupported_commands": {str(k): v for k, v in self.unsupported_commands.items()},
         }
