@@ -56,12 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         # target / disturbance constructors validate their own sections
         print(f"flightd-sim: invalid configuration:\n{cfg.source}: {e}", file=sys.stderr)
         return EXIT_CONFIG
-    try:
-        world.open()
-    except Exception as e:
-        print(f"flightd-sim: cannot open endpoints: {e}", file=sys.stderr)
-        return EXIT_RUNTIME
-
+    # installed before the (slow) Zenoh open, so a stop request during startup is honoured too
     stop = threading.Event()
 
     def on_signal(signum, frame):
@@ -69,6 +64,12 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+
+    try:
+        world.open()
+    except Exception as e:
+        print(f"flightd-sim: cannot open endpoints: {e}", file=sys.stderr)
+        return EXIT_RUNTIME
 
     out = sys.stdout
     for wv in world.vehicles:
