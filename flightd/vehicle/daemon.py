@@ -2,15 +2,16 @@
 
 Three threads, each with one job:
 
-- **event loop** (main thread, asyncio): the mission supervisor, Zenoh callbacks (target mocap,
-  peer states and liveliness, commands), the planner (at ``planner.rate_hz``), the state
+- **event loop** (main thread, asyncio): the mission supervisor, Zenoh callbacks (peer states
+  and liveliness, commands), the planner (at ``planner.rate_hz``), the state
   publisher (``state.publish_rate_hz``), systemd notifications and slow MAVSDK commands.
-- **control thread** (``flightd-control``): a fixed-rate loop on absolute deadlines. Each tick it
-  takes the newest mocap sample of self straight from the Zenoh subscription (no hop through
-  the event loop), updates the track and its velocity filter, forwards the pose to the
-  autopilot at ``mocap.forward_rate_hz``, checks the safety rules and, while the mission
-  commands, computes and sends one attitude + thrust setpoint through the *synchronous* MAVSDK
-  call. It beats the loop watchdog and sends systemd's WATCHDOG=1.
+- **control thread** (``flightd-control``): a fixed-rate loop on absolute deadlines. Each tick
+  it takes the newest mocap samples of self and of the target straight from their Zenoh
+  subscriptions (no hop through the event loop), updates the tracks and their velocity
+  filters, forwards the own pose to the autopilot at ``mocap.forward_rate_hz``, checks the
+  safety rules and, while the mission commands, computes and sends one attitude + thrust
+  setpoint through the *synchronous* MAVSDK call. It beats the loop watchdog and sends
+  systemd's WATCHDOG=1.
 - **safety thread** (``flightd-safety``): watches the control loop's heartbeat and carries out
   failsafes with blocking MAVSDK calls, so a failsafe still happens when the control thread or
   the event loop is stuck.
@@ -161,6 +162,7 @@ class Daemon:
         self.loop: asyncio.AbstractEventLoop | None = None
         self.bus = None
         self._self_slot = LatestSlot()
+        self._target_slot = LatestSlot()
         self._connected = False
         self._phase_request: tuple | None = None
         self._last_forward_s = -math.inf
@@ -356,6 +358,7 @@ class Daemon:
     def _tick(self, now: float) -> None:
         c = self.cfg
         recv = self._poll_self_mocap(now)
+        self._poll_target_mocap()
         tr = self.self_track
         if recv is not None and self._connected and c.mocap_forward:
             if now - self._last_forward_s >= 1.0 / c.mocap_forward_rate_hz - 0.002:
@@ -438,6 +441,11 @@ class Daemon:
 
     # ------------------------------------------------------------------------------------------
     # Zenoh inputs (event loop)
+
+    def _poll_target_mocap(self) -> None:
+        item = self._target_slot.take()
+        if item is not None:
+            self._on_target(self.cfg.mocap_target_key, *item)
 
     def _on_target(self, key: str, payload: bytes, recv_s: float) -> None:
         try:
@@ -1033,7 +1041,8 @@ class Daemon:
         self.bus.declare_liveliness(wire.alive_key(self.vid))
         # Own mocap goes straight from Zenoh's thread to the control thread (no event-loop hop).
         self.bus.session.declare_subscriber(c.mocap_self_key, self._self_slot.on_sample)
-        self.bus.subscribe_latest(c.mocap_target_key, self._on_target)
+        # The target too: taken by the control thread each tick (no 120 Hz wake-ups of the loop).
+        self.bus.session.declare_subscriber(c.mocap_target_key, self._target_slot.on_sample)
         for p in c.peers:
             self.bus.subscribe_latest(wire.state_key(p), self._on_peer_state)
         self.bus.subscribe_liveliness(wire.alive_key_expr(), self._on_peer_alive, history=True)
