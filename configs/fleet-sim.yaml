@@ -20,6 +20,7 @@ planner:                       # distributed PSO (eqs. 21-25), see docs/planner.
 
 control:                       # bounded translational control, eq. (5); conditions checked on load
   rate_hz: 100                 # attitude + thrust setpoints per second
+  realtime_priority: 20        # SCHED_FIFO for the control thread (needs CAP_SYS_NICE; else a warning)
   k_t: [1.0, 1.0, 1.0]
   k_a: [2.0, 2.0, 2.0]
   k_b: [1.0, 1.0, 1.0]
