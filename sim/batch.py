@@ -13,13 +13,11 @@ one small matrix product per RK4 stage give the whole derivative for all vehicle
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from flightd.control.attitude import AttitudeGains
 from sim.airframe import Airframe
-from sim.dynamics import RigidBodyState
+from sim.dynamics import RigidBodyState, rk4_inplace
 
 
 def _ufunc_clip():
@@ -367,19 +365,10 @@ class ScalarInnerLoop:
     def __init__(self, gains: AttitudeGains, af: Airframe, n: int, ground_z_m: float = 0.0):
         from flightd.control.attitude import AttitudeController
 
-        AttitudeController(gains, af.inertia_kg_m2)  # validates gains and inertia
+        self._ctrl = AttitudeController(gains, af.inertia_kg_m2)  # validates gains and inertia
         self.n = int(n)
         self.af = af
         self.ground_z_m = float(ground_z_m)
-        g = gains
-        self._krkc = tuple(float(v) for v in g.k_r * g.k_c)
-        self._kc = tuple(float(v) for v in g.k_c)
-        self._kd = tuple(float(v) for v in g.k_d)
-        self._kr = tuple(float(v) for v in g.k_r)
-        self._bd = (float(g.d_xy), float(g.d_z))
-        self._bc = (float(g.c_xy), float(g.c_z))
-        self._j = tuple(float(v) for v in af.inertia_kg_m2)
-        self._taumax = tuple(float(v) for v in af.max_torque_nm)
         self._qd = [(1.0, 0.0, 0.0, 0.0)] * self.n
 
     def set_reference(self, q_d: np.ndarray) -> None:
@@ -387,149 +376,14 @@ class ScalarInnerLoop:
         a = np.asarray(q_d, dtype=float).reshape(4, self.n)
         self._qd = [tuple(float(v) for v in a[:, i]) for i in range(self.n)]
 
-    @staticmethod
-    def _sigma(x: float, y: float, z: float, b_xy: float, b_z: float) -> tuple[float, float, float]:
-        nxy = math.hypot(x, y)
-        if nxy > b_xy:
-            s = b_xy / nxy
-            x *= s
-            y *= s
-        if z > b_z:
-            z = b_z
-        elif z < -b_z:
-            z = -b_z
-        return x, y, z
-
     def torque(self, i: int, q, w) -> tuple[float, float, float]:
         """Eq. (16) for vehicle ``i``: q (4 floats), Ω (3 floats) → τ [N m] body FLU."""
-        a0, a1, a2, a3 = self._qd[i]
-        q0, q1, q2, q3 = q
-        e0 = a0 * q0 + a1 * q1 + a2 * q2 + a3 * q3
-        e1 = a0 * q1 - a1 * q0 - a2 * q3 + a3 * q2
-        e2 = a0 * q2 + a1 * q3 - a2 * q0 - a3 * q1
-        e3 = a0 * q3 - a1 * q2 + a2 * q1 - a3 * q0
-        if e0 < 0.0:
-            e0, e1, e2, e3 = -e0, -e1, -e2, -e3
-        ww = min(1.0, max(-1.0, e0))
-        s = math.sqrt(e1 * e1 + e2 * e2 + e3 * e3)
-        if s < 1e-12:
-            ratio = 1.0 / ww if ww > 0.5 else 0.0
-        else:
-            ratio = math.atan2(s, ww) / s
-        ratio *= 2.0
-        wx, wy, wz = w
-        k0, k1, k2 = self._krkc
-        ix, iy, iz = self._sigma(wx + k0 * e1 * ratio, wy + k1 * e2 * ratio, wz + k2 * e3 * ratio, *self._bd)
-        c0, c1, c2 = self._kc
-        d0, d1, d2 = self._kd
-        ox, oy, oz = self._sigma(c0 * wx + d0 * ix, c1 * wy + d1 * iy, c2 * wz + d2 * iz, *self._bc)
-        jx, jy, jz = self._j
-        r0, r1, r2 = self._kr
-        return (
-            wy * jz * wz - wz * jy * wy - jx * r0 * ox,
-            wz * jx * wx - wx * jz * wz - jy * r1 * oy,
-            wx * jy * wy - wy * jx * wx - jz * r2 * oz,
-        )
+        return self._ctrl.torque_floats(q, w, self._qd[i])
 
     def rk4(self, s: list, thrust_n: float, tau, dt_s: float, ext=(0.0, 0.0, 0.0)) -> tuple[bool, bool, float]:  # noqa: E501
-        """Eq. (1) RK4 step of one state ``s`` (list of 13 floats, in place), saturation and ground
-        as :func:`sim.dynamics.step`. Returns (on_ground, touchdown, touchdown_speed_m_s)."""
-        af = self.af
-        t = min(max(thrust_n, 0.0), af.max_thrust_n)
-        mx, my, mz = self._taumax
-        tx = min(max(tau[0], -mx), mx)
-        ty = min(max(tau[1], -my), my)
-        tz = min(max(tau[2], -mz), mz)
-        m = af.mass_kg
-        a = t / m
-        fx, fy, fz = ext[0] / m, ext[1] / m, ext[2] / m - af.gravity_m_s2
-        jx, jy, jz = self._j
-
-        ground = self.ground_z_m
-        p0, p1, p2, v0, v1, v2, q0, q1, q2, q3, w0, w1, w2 = s
-        before = p2 <= ground + 1e-9
-        h = 0.5 * dt_s
-        # Stages written out (no helper calls): this is the hot loop of small-n lockstep runs.
-        # Stage derivatives: dv = a R(q) e3 + f, dq = 1/2 q ⊗ [0, Ω], dΩ = J⁻¹(τ - Ω × JΩ).
-        jzy, jxz, jyx = jz - jy, jx - jz, jy - jx
-        # k1 at (v, q, Ω)
-        a1 = a * (2.0 * q0 * q2 + 2.0 * q1 * q3) + fx
-        a2 = a * (2.0 * q2 * q3 - 2.0 * q0 * q1) + fy
-        a3 = a * (1.0 - 2.0 * (q1 * q1 + q2 * q2)) + fz
-        g0 = 0.5 * (-q1 * w0 - q2 * w1 - q3 * w2)
-        g1 = 0.5 * (q0 * w0 + q2 * w2 - q3 * w1)
-        g2 = 0.5 * (q0 * w1 - q1 * w2 + q3 * w0)
-        g3 = 0.5 * (q0 * w2 + q1 * w1 - q2 * w0)
-        o0 = (tx - jzy * w1 * w2) / jx
-        o1 = (ty - jxz * w2 * w0) / jy
-        o2 = (tz - jyx * w0 * w1) / jz
-        # k2 at x + h k1
-        b0, b1, b2 = v0 + h * a1, v1 + h * a2, v2 + h * a3
-        r0, r1, r2, r3 = q0 + h * g0, q1 + h * g1, q2 + h * g2, q3 + h * g3
-        u0, u1, u2 = w0 + h * o0, w1 + h * o1, w2 + h * o2
-        c1 = a * (2.0 * r0 * r2 + 2.0 * r1 * r3) + fx
-        c2 = a * (2.0 * r2 * r3 - 2.0 * r0 * r1) + fy
-        c3 = a * (1.0 - 2.0 * (r1 * r1 + r2 * r2)) + fz
-        h0 = 0.5 * (-r1 * u0 - r2 * u1 - r3 * u2)
-        h1 = 0.5 * (r0 * u0 + r2 * u2 - r3 * u1)
-        h2 = 0.5 * (r0 * u1 - r1 * u2 + r3 * u0)
-        h3 = 0.5 * (r0 * u2 + r1 * u1 - r2 * u0)
-        m0 = (tx - jzy * u1 * u2) / jx
-        m1 = (ty - jxz * u2 * u0) / jy
-        m2 = (tz - jyx * u0 * u1) / jz
-        # k3 at x + h k2
-        d0, d1, d2 = v0 + h * c1, v1 + h * c2, v2 + h * c3
-        r0, r1, r2, r3 = q0 + h * h0, q1 + h * h1, q2 + h * h2, q3 + h * h3
-        u0, u1, u2 = w0 + h * m0, w1 + h * m1, w2 + h * m2
-        e1 = a * (2.0 * r0 * r2 + 2.0 * r1 * r3) + fx
-        e2 = a * (2.0 * r2 * r3 - 2.0 * r0 * r1) + fy
-        e3 = a * (1.0 - 2.0 * (r1 * r1 + r2 * r2)) + fz
-        i0 = 0.5 * (-r1 * u0 - r2 * u1 - r3 * u2)
-        i1 = 0.5 * (r0 * u0 + r2 * u2 - r3 * u1)
-        i2 = 0.5 * (r0 * u1 - r1 * u2 + r3 * u0)
-        i3 = 0.5 * (r0 * u2 + r1 * u1 - r2 * u0)
-        n0 = (tx - jzy * u1 * u2) / jx
-        n1 = (ty - jxz * u2 * u0) / jy
-        n2 = (tz - jyx * u0 * u1) / jz
-        # k4 at x + dt k3
-        f0, f1, f2 = v0 + dt_s * e1, v1 + dt_s * e2, v2 + dt_s * e3
-        r0, r1, r2, r3 = q0 + dt_s * i0, q1 + dt_s * i1, q2 + dt_s * i2, q3 + dt_s * i3
-        u0, u1, u2 = w0 + dt_s * n0, w1 + dt_s * n1, w2 + dt_s * n2
-        k1x = a * (2.0 * r0 * r2 + 2.0 * r1 * r3) + fx
-        k1y = a * (2.0 * r2 * r3 - 2.0 * r0 * r1) + fy
-        k1z = a * (1.0 - 2.0 * (r1 * r1 + r2 * r2)) + fz
-        l0 = 0.5 * (-r1 * u0 - r2 * u1 - r3 * u2)
-        l1 = 0.5 * (r0 * u0 + r2 * u2 - r3 * u1)
-        l2 = 0.5 * (r0 * u1 - r1 * u2 + r3 * u0)
-        l3 = 0.5 * (r0 * u2 + r1 * u1 - r2 * u0)
-        z0 = (tx - jzy * u1 * u2) / jx
-        z1 = (ty - jxz * u2 * u0) / jy
-        z2 = (tz - jyx * u0 * u1) / jz
-        c = dt_s / 6.0
-        p0 += c * (v0 + 2.0 * b0 + 2.0 * d0 + f0)
-        p1 += c * (v1 + 2.0 * b1 + 2.0 * d1 + f1)
-        p2 += c * (v2 + 2.0 * b2 + 2.0 * d2 + f2)
-        v0 += c * (a1 + 2.0 * c1 + 2.0 * e1 + k1x)
-        v1 += c * (a2 + 2.0 * c2 + 2.0 * e2 + k1y)
-        v2 += c * (a3 + 2.0 * c3 + 2.0 * e3 + k1z)
-        q0 += c * (g0 + 2.0 * h0 + 2.0 * i0 + l0)
-        q1 += c * (g1 + 2.0 * h1 + 2.0 * i1 + l1)
-        q2 += c * (g2 + 2.0 * h2 + 2.0 * i2 + l2)
-        q3 += c * (g3 + 2.0 * h3 + 2.0 * i3 + l3)
-        w0 += c * (o0 + 2.0 * m0 + 2.0 * n0 + z0)
-        w1 += c * (o1 + 2.0 * m1 + 2.0 * n1 + z1)
-        w2 += c * (o2 + 2.0 * m2 + 2.0 * n2 + z2)
-        qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-        s[:] = (p0, p1, p2, v0, v1, v2, q0 / qn, q1 / qn, q2 / qn, q3 / qn, w0, w1, w2)
-        if s[2] > ground:
-            return False, False, 0.0
-        speed = 0.0
-        if not before:
-            speed = max(0.0, -s[5])
-        s[2] = ground
-        s[3] = s[4] = s[5] = 0.0
-        s[10] = s[11] = s[12] = 0.0
-        return True, not before, speed
+        """Eq. (1) RK4 step of one state ``s`` (list of 13 floats, in place): the reference
+        :func:`sim.dynamics.rk4_inplace`. Returns (on_ground, touchdown, touchdown_speed_m_s)."""
+        return rk4_inplace(s, thrust_n, tau, dt_s, self.af, self.ground_z_m, ext)
 
     def step(self, x: np.ndarray, thrust_n, dt_s: float, external_force_n=None) -> np.ndarray:
         """Torque (eq. 16) then RK4 (eq. 1) for every vehicle; x (13, n) in place. Returns τ (3, n)."""

@@ -44,33 +44,114 @@ class StepInfo:
     touchdown: bool = False
 
 
-def _derivative(x, thrust_n: float, tau, af: Airframe) -> tuple:
-    """d/dt of the 13-state tuple (p, v, q, Ω); plain floats because numpy's per-call overhead
-    on 3-vectors dominates at 1 kHz."""
-    _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz = x
-    a = thrust_n / af.mass_kg
-    # third column of R(q) times the specific thrust
-    ax = a * 2.0 * (qx * qz + qw * qy)
-    ay = a * 2.0 * (qy * qz - qw * qx)
-    az = a * (1.0 - 2.0 * (qx * qx + qy * qy)) - af.gravity_m_s2
+def rk4_inplace(
+    s: list, thrust_n: float, tau, dt_s: float, af: Airframe, ground_z_m: float = 0.0, ext=(0.0, 0.0, 0.0)
+) -> tuple[bool, bool, float]:
+    """One RK4 step of eq. (1) on ``s`` (13 floats: p, v, q, Ω; a list, changed in place).
+
+    Thrust [N] and torque [N m, body FLU] are saturated to the airframe first; ``ext`` is an
+    external force [N, ENU] (gusts) acting through the step. Ground contact as :func:`step`.
+    Returns ``(on_ground, touchdown, touchdown_speed_m_s)``. Plain floats, stages written out:
+    this is the simulators' 500 Hz-1 kHz hot loop, where numpy's per-call overhead on 3-vectors
+    would cost more than the arithmetic.
+    """
+    if isinstance(tau, np.ndarray):
+        tau = tau.tolist()
+    t = min(max(thrust_n, 0.0), af.max_thrust_n)
+    mx, my, mz = af._tau_max
+    tx = min(max(tau[0], -mx), mx)
+    ty = min(max(tau[1], -my), my)
+    tz = min(max(tau[2], -mz), mz)
+    m = af.mass_kg
+    a = t / m
+    fx, fy, fz = ext[0] / m, ext[1] / m, ext[2] / m - af.gravity_m_s2
     jx, jy, jz = af._j
-    # Ω' = J⁻¹(τ − Ω × JΩ)
-    hx, hy, hz = jx * wx, jy * wy, jz * wz
-    return (
-        vx,
-        vy,
-        vz,
-        ax,
-        ay,
-        az,
-        0.5 * (-qx * wx - qy * wy - qz * wz),
-        0.5 * (qw * wx + qy * wz - qz * wy),
-        0.5 * (qw * wy - qx * wz + qz * wx),
-        0.5 * (qw * wz + qx * wy - qy * wx),
-        (tau[0] - (wy * hz - wz * hy)) / jx,
-        (tau[1] - (wz * hx - wx * hz)) / jy,
-        (tau[2] - (wx * hy - wy * hx)) / jz,
-    )
+
+    ground = ground_z_m
+    p0, p1, p2, v0, v1, v2, q0, q1, q2, q3, w0, w1, w2 = s
+    before = p2 <= ground + 1e-9
+    h = 0.5 * dt_s
+    # Stages written out (no helper calls): this is the hot loop of small-n lockstep runs.
+    # Stage derivatives: dv = a R(q) e3 + f, dq = 1/2 q ⊗ [0, Ω], dΩ = J⁻¹(τ - Ω × JΩ).
+    jzy, jxz, jyx = jz - jy, jx - jz, jy - jx
+    # k1 at (v, q, Ω)
+    a1 = a * (2.0 * q0 * q2 + 2.0 * q1 * q3) + fx
+    a2 = a * (2.0 * q2 * q3 - 2.0 * q0 * q1) + fy
+    a3 = a * (1.0 - 2.0 * (q1 * q1 + q2 * q2)) + fz
+    g0 = 0.5 * (-q1 * w0 - q2 * w1 - q3 * w2)
+    g1 = 0.5 * (q0 * w0 + q2 * w2 - q3 * w1)
+    g2 = 0.5 * (q0 * w1 - q1 * w2 + q3 * w0)
+    g3 = 0.5 * (q0 * w2 + q1 * w1 - q2 * w0)
+    o0 = (tx - jzy * w1 * w2) / jx
+    o1 = (ty - jxz * w2 * w0) / jy
+    o2 = (tz - jyx * w0 * w1) / jz
+    # k2 at x + h k1
+    b0, b1, b2 = v0 + h * a1, v1 + h * a2, v2 + h * a3
+    r0, r1, r2, r3 = q0 + h * g0, q1 + h * g1, q2 + h * g2, q3 + h * g3
+    u0, u1, u2 = w0 + h * o0, w1 + h * o1, w2 + h * o2
+    c1 = a * (2.0 * r0 * r2 + 2.0 * r1 * r3) + fx
+    c2 = a * (2.0 * r2 * r3 - 2.0 * r0 * r1) + fy
+    c3 = a * (1.0 - 2.0 * (r1 * r1 + r2 * r2)) + fz
+    h0 = 0.5 * (-r1 * u0 - r2 * u1 - r3 * u2)
+    h1 = 0.5 * (r0 * u0 + r2 * u2 - r3 * u1)
+    h2 = 0.5 * (r0 * u1 - r1 * u2 + r3 * u0)
+    h3 = 0.5 * (r0 * u2 + r1 * u1 - r2 * u0)
+    m0 = (tx - jzy * u1 * u2) / jx
+    m1 = (ty - jxz * u2 * u0) / jy
+    m2 = (tz - jyx * u0 * u1) / jz
+    # k3 at x + h k2
+    d0, d1, d2 = v0 + h * c1, v1 + h * c2, v2 + h * c3
+    r0, r1, r2, r3 = q0 + h * h0, q1 + h * h1, q2 + h * h2, q3 + h * h3
+    u0, u1, u2 = w0 + h * m0, w1 + h * m1, w2 + h * m2
+    e1 = a * (2.0 * r0 * r2 + 2.0 * r1 * r3) + fx
+    e2 = a * (2.0 * r2 * r3 - 2.0 * r0 * r1) + fy
+    e3 = a * (1.0 - 2.0 * (r1 * r1 + r2 * r2)) + fz
+    i0 = 0.5 * (-r1 * u0 - r2 * u1 - r3 * u2)
+    i1 = 0.5 * (r0 * u0 + r2 * u2 - r3 * u1)
+    i2 = 0.5 * (r0 * u1 - r1 * u2 + r3 * u0)
+    i3 = 0.5 * (r0 * u2 + r1 * u1 - r2 * u0)
+    n0 = (tx - jzy * u1 * u2) / jx
+    n1 = (ty - jxz * u2 * u0) / jy
+    n2 = (tz - jyx * u0 * u1) / jz
+    # k4 at x + dt k3
+    f0, f1, f2 = v0 + dt_s * e1, v1 + dt_s * e2, v2 + dt_s * e3
+    r0, r1, r2, r3 = q0 + dt_s * i0, q1 + dt_s * i1, q2 + dt_s * i2, q3 + dt_s * i3
+    u0, u1, u2 = w0 + dt_s * n0, w1 + dt_s * n1, w2 + dt_s * n2
+    k1x = a * (2.0 * r0 * r2 + 2.0 * r1 * r3) + fx
+    k1y = a * (2.0 * r2 * r3 - 2.0 * r0 * r1) + fy
+    k1z = a * (1.0 - 2.0 * (r1 * r1 + r2 * r2)) + fz
+    l0 = 0.5 * (-r1 * u0 - r2 * u1 - r3 * u2)
+    l1 = 0.5 * (r0 * u0 + r2 * u2 - r3 * u1)
+    l2 = 0.5 * (r0 * u1 - r1 * u2 + r3 * u0)
+    l3 = 0.5 * (r0 * u2 + r1 * u1 - r2 * u0)
+    z0 = (tx - jzy * u1 * u2) / jx
+    z1 = (ty - jxz * u2 * u0) / jy
+    z2 = (tz - jyx * u0 * u1) / jz
+    c = dt_s / 6.0
+    p0 += c * (v0 + 2.0 * b0 + 2.0 * d0 + f0)
+    p1 += c * (v1 + 2.0 * b1 + 2.0 * d1 + f1)
+    p2 += c * (v2 + 2.0 * b2 + 2.0 * d2 + f2)
+    v0 += c * (a1 + 2.0 * c1 + 2.0 * e1 + k1x)
+    v1 += c * (a2 + 2.0 * c2 + 2.0 * e2 + k1y)
+    v2 += c * (a3 + 2.0 * c3 + 2.0 * e3 + k1z)
+    q0 += c * (g0 + 2.0 * h0 + 2.0 * i0 + l0)
+    q1 += c * (g1 + 2.0 * h1 + 2.0 * i1 + l1)
+    q2 += c * (g2 + 2.0 * h2 + 2.0 * i2 + l2)
+    q3 += c * (g3 + 2.0 * h3 + 2.0 * i3 + l3)
+    w0 += c * (o0 + 2.0 * m0 + 2.0 * n0 + z0)
+    w1 += c * (o1 + 2.0 * m1 + 2.0 * n1 + z1)
+    w2 += c * (o2 + 2.0 * m2 + 2.0 * n2 + z2)
+    qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    s[:] = (p0, p1, p2, v0, v1, v2, q0 / qn, q1 / qn, q2 / qn, q3 / qn, w0, w1, w2)
+    if s[2] > ground:
+        return False, False, 0.0
+    speed = 0.0
+    if not before:
+        speed = max(0.0, -s[5])
+    s[2] = ground
+    s[3] = s[4] = s[5] = 0.0
+    s[10] = s[11] = s[12] = 0.0
+    return True, not before, speed
 
 
 def saturate(thrust_n: float, torque_nm, af: Airframe) -> tuple[float, tuple[float, float, float]]:
@@ -95,31 +176,9 @@ def step(
     velocity and body rates and levels nothing (a crash detector reads ``touchdown_speed_m_s``).
     While resting on the ground with less thrust than weight, it stays put.
     """
-    thrust_n, tau = saturate(thrust_n, torque_nm, af)
-    x = (*state.p_m.tolist(), *state.v_m_s.tolist(), *state.q.tolist(), *state.omega_rad_s.tolist())
-    on_ground_before = x[2] <= ground_z_m + 1e-9
-    h = dt_s
-    k1 = _derivative(x, thrust_n, tau, af)
-    k2 = _derivative(tuple(a + 0.5 * h * b for a, b in zip(x, k1, strict=True)), thrust_n, tau, af)
-    k3 = _derivative(tuple(a + 0.5 * h * b for a, b in zip(x, k2, strict=True)), thrust_n, tau, af)
-    k4 = _derivative(tuple(a + h * b for a, b in zip(x, k3, strict=True)), thrust_n, tau, af)
-    h6 = h / 6.0
-    y = [
-        a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)
-    ]
-    n = math.sqrt(y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9])
-    for i in range(6, 10):
-        y[i] /= n
-    info = StepInfo()
-    if y[2] <= ground_z_m:
-        info.on_ground = True
-        if not on_ground_before:
-            info.touchdown = True
-            info.touchdown_speed_m_s = max(0.0, -y[5])
-        y[2] = ground_z_m
-        # friction: resting contact holds the vehicle; only lift can move it off the floor
-        y[3] = y[4] = y[5] = 0.0
-        y[10] = y[11] = y[12] = 0.0
+    y = [*state.p_m.tolist(), *state.v_m_s.tolist(), *state.q.tolist(), *state.omega_rad_s.tolist()]
+    on_ground, touchdown, speed = rk4_inplace(y, float(thrust_n), torque_nm, dt_s, af, ground_z_m)
+    info = StepInfo(on_ground=on_ground, touchdown_speed_m_s=speed, touchdown=touchdown)
     state.p_m[:] = y[0:3]
     state.v_m_s[:] = y[3:6]
     state.q[:] = y[6:10]

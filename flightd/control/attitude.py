@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightd.control.bounded import sigma_cyl
+from flightd.control.bounded import sigma_cyl_xyz
 from flightd.control.position import _vec3
 from flightd.errors import GainConditionError
 from flightd.geometry import quaternion as quat
@@ -80,7 +80,12 @@ class AttitudeController:
             raise GainConditionError("attitude controller gains", bad)
         self.gains = gains
         self.inertia_kg_m2 = j
-        self._krkc = gains.k_r * gains.k_c
+        # plain-float copies: torque_floats runs at the physics rate
+        self._krkc = tuple((gains.k_r * gains.k_c).tolist())
+        self._kc = tuple(gains.k_c.tolist())
+        self._kd = tuple(gains.k_d.tolist())
+        self._jkr = tuple((j * gains.k_r).tolist())
+        self._j = tuple(j.tolist())
 
     @staticmethod
     def attitude_error(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
@@ -90,13 +95,53 @@ class AttitudeController:
 
     def torque(self, q: np.ndarray, omega_rad_s: np.ndarray, q_d: np.ndarray) -> np.ndarray:
         """Control torque τ [N m], body FLU, shape (3,)."""
+        return np.array(
+            self.torque_floats(
+                np.asarray(q, dtype=float).tolist(),
+                np.asarray(omega_rad_s, dtype=float).tolist(),
+                np.asarray(q_d, dtype=float).tolist(),
+            )
+        )
+
+    def torque_floats(self, q, w, q_d) -> tuple[float, float, float]:
+        """:meth:`torque` on plain floats: q, q_d 4 values [w, x, y, z], Ω 3 values → τ (3 floats).
+
+        The same arithmetic as :meth:`attitude_error` and eq. 16 written out, because the
+        simulators call it 500-1000 times a second per vehicle.
+        """
+        a0, a1, a2, a3 = q_d
+        q0, q1, q2, q3 = q
+        # q_e = q_d* ⊗ q, short way round
+        e0 = a0 * q0 + a1 * q1 + a2 * q2 + a3 * q3
+        e1 = a0 * q1 - a1 * q0 - a2 * q3 + a3 * q2
+        e2 = a0 * q2 + a1 * q3 - a2 * q0 - a3 * q1
+        e3 = a0 * q3 - a1 * q2 + a2 * q1 - a3 * q0
+        if e0 < 0.0:
+            e0, e1, e2, e3 = -e0, -e1, -e2, -e3
+        ww = min(1.0, max(-1.0, e0))
+        s = math.sqrt(e1 * e1 + e2 * e2 + e3 * e3)
+        # ϑ_e = 2 ln(q_e) = ratio * vec(q_e)
+        if s < 1e-12:
+            ratio = 2.0 / ww if ww > 0.5 else 0.0
+        else:
+            ratio = 2.0 * math.atan2(s, ww) / s
+        wx, wy, wz = w
         g = self.gains
-        j = self.inertia_kg_m2
-        w = np.asarray(omega_rad_s, dtype=float)
-        theta_e = self.attitude_error(q, q_d)
-        inner = sigma_cyl(w + self._krkc * theta_e, g.d_xy, g.d_z)
-        outer = sigma_cyl(g.k_c * w + g.k_d * inner, g.c_xy, g.c_z)
-        return quat.cross3(w, j * w) - j * g.k_r * outer
+        k0, k1, k2 = self._krkc
+        ix, iy, iz = sigma_cyl_xyz(
+            wx + k0 * e1 * ratio, wy + k1 * e2 * ratio, wz + k2 * e3 * ratio, g.d_xy, g.d_z
+        )
+        c0, c1, c2 = self._kc
+        d0, d1, d2 = self._kd
+        ox, oy, oz = sigma_cyl_xyz(c0 * wx + d0 * ix, c1 * wy + d1 * iy, c2 * wz + d2 * iz, g.c_xy, g.c_z)
+        jx, jy, jz = self._j
+        r0, r1, r2 = self._jkr
+        # Ω × JΩ − J K_r σ_c(...)
+        return (
+            wy * jz * wz - wz * jy * wy - r0 * ox,
+            wz * jx * wx - wx * jz * wz - r1 * oy,
+            wx * jy * wy - wy * jx * wx - r2 * oz,
+        )
 
     def torque_bound_nm(self) -> np.ndarray:
         """Largest |J K_r σ_c| per axis [N m] (the gyroscopic term aside)."""

@@ -192,7 +192,11 @@ def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
             perp = cross3(a, [0.0, 1.0, 0.0])
         perp = perp / np.linalg.norm(perp)
         return np.array([0.0, perp[0], perp[1], perp[2]])
-    return np.concatenate(([math.sqrt(0.5 * (1.0 + c))], axis / s * math.sqrt(0.5 * (1.0 - c))))
+    # the same quaternion as [sqrt((1+c)/2), axis sqrt((1-c)/2)], computed as the normalised
+    # [1 + c, a × b]: sqrt(1 - c) loses half the digits for nearly parallel vectors
+    w = 1.0 + c
+    n = math.sqrt(w * w + s * s)
+    return np.array([w / n, axis[0] / n, axis[1] / n, axis[2] / n])
 
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> float:
