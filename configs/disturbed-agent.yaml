@@ -1,6 +1,6 @@
 # Paper 6.3 — disturbed agent.
 # Two drones surround a static target; drone 1 is displaced three times as if pulled by hand
-# (a: against its path, b: towards the middle, c: towards its neighbour). The planner's
+# (a: dragged 1 m aside, b and c: pulled 1.2 m and 1.5 m towards its neighbour). The planner's
 # collision weight a_ij keeps them apart; the separation dips but never below c = 1 m, and the
 # pair recovers the 3 m formation after each push. Pass: as static-target, evaluated after the
 # last recovery; min separation over the whole flight > c; no collision.
@@ -16,9 +16,12 @@ fleet:
   planner: {safety_distance_m: 1.0}
 target: {kind: static, position_m: [0.0, 0.0, 0.0]}
 disturbances:              # simulator time; the formation is up by ~20 s
-  - {kind: push, t_s: 30, vehicle_id: 1, displacement_m: [0.0, 1.0, 0.0]}
-  - {kind: push, t_s: 45, vehicle_id: 1, displacement_m: [1.0, 0.0, 0.0]}
-  - {kind: push, t_s: 60, vehicle_id: 1, displacement_m: [-1.0, -1.0, 0.0]}
+  # a: dragged 1 m against its direction of circling (radially out, roughly)
+  - {kind: push, t_s: 30, vehicle_id: 1, displacement_m: [0.0, -1.0, 0.0]}
+  # b: pulled 1.2 m towards its neighbour
+  - {kind: push, t_s: 45, vehicle_id: 1, towards_vehicle_id: 2, distance_m: 1.2}
+  # c: pushed 1.5 m towards its neighbour (separation 3 m -> 1.5 m)
+  - {kind: push, t_s: 60, vehicle_id: 1, towards_vehicle_id: 2, distance_m: 1.5}
 criteria:
   target_distance_rms_max_m: 0.15
   spacing_tol_deg: 10

@@ -46,22 +46,49 @@ def _vehicle(value, what: str, allow_none: bool) -> int | None:
 
 @dataclass(frozen=True)
 class Push:
-    """One-off push of ``vehicle_id`` at ``t_s``: displacement [m] and/or impulse [N s], ENU."""
+    """One-off push of ``vehicle_id`` at ``t_s``: displacement [m] and/or impulse [N s], ENU.
+
+    Or, as a hand pulls a drone towards its neighbour (paper 6.3), ``distance_m`` [m] along the
+    horizontal direction to vehicle ``towards_vehicle_id`` at that instant (see
+    :meth:`displacement_towards`).
+    """
 
     t_s: float
     vehicle_id: int
     displacement_m: np.ndarray | None = None
     impulse_n_s: np.ndarray | None = None
+    towards_vehicle_id: int | None = None
+    distance_m: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "t_s", _finite(self.t_s, "push t_s"))
         object.__setattr__(self, "vehicle_id", _vehicle(self.vehicle_id, "push vehicle_id", False))
-        if self.displacement_m is None and self.impulse_n_s is None:
-            raise ValueError("push needs displacement_m or impulse_n_s")
+        towards = self.towards_vehicle_id is not None or self.distance_m is not None
+        if self.displacement_m is None and self.impulse_n_s is None and not towards:
+            raise ValueError("push needs displacement_m, impulse_n_s, or towards_vehicle_id with distance_m")
+        if towards:
+            if self.towards_vehicle_id is None or self.distance_m is None:
+                raise ValueError("push towards a vehicle needs both towards_vehicle_id and distance_m")
+            tv = _vehicle(self.towards_vehicle_id, "push towards_vehicle_id", False)
+            if tv == self.vehicle_id:
+                raise ValueError(f"push towards_vehicle_id must name another vehicle (got {tv})")
+            object.__setattr__(self, "towards_vehicle_id", tv)
+            object.__setattr__(self, "distance_m", _finite(self.distance_m, "push distance_m"))
         if self.displacement_m is not None:
             object.__setattr__(self, "displacement_m", _vec3(self.displacement_m, "push displacement_m"))
         if self.impulse_n_s is not None:
             object.__setattr__(self, "impulse_n_s", _vec3(self.impulse_n_s, "push impulse_n_s"))
+
+    def displacement_towards(self, own_p_m, other_p_m) -> np.ndarray:
+        """(3,) ENU displacement of ``distance_m`` horizontally towards ``other_p_m`` (zero when
+        the two are within 1 mm horizontally, or for a push that is not of this kind)."""
+        if self.distance_m is None:
+            return np.zeros(3)
+        d = np.asarray(other_p_m, dtype=float)[:2] - np.asarray(own_p_m, dtype=float)[:2]
+        n = float(np.hypot(d[0], d[1]))
+        if n < 1e-3:
+            return np.zeros(3)
+        return np.array([d[0] / n * self.distance_m, d[1] / n * self.distance_m, 0.0])
 
 
 @dataclass(frozen=True)
@@ -134,7 +161,15 @@ class DisturbanceSchedule:
         return sorted({g.t_start_s for g in self.gusts} | {g.t_start_s + g.duration_s for g in self.gusts})
 
 
-_PUSH_KEYS = {"kind", "t_s", "vehicle_id", "displacement_m", "impulse_n_s"}
+_PUSH_KEYS = {
+    "kind",
+    "t_s",
+    "vehicle_id",
+    "displacement_m",
+    "impulse_n_s",
+    "towards_vehicle_id",
+    "distance_m",
+}
 _GUST_KEYS = {"kind", "t_start_s", "duration_s", "force_n", "vehicle_id"}
 
 
@@ -166,7 +201,16 @@ def disturbances_from_config(items: Sequence[Mapping]) -> DisturbanceSchedule:
             raise ValueError(f"{where} ({kind}): missing key(s) {', '.join(missing)}")
         try:
             if kind == "push":
-                out.append(Push(d["t_s"], d["vehicle_id"], d.get("displacement_m"), d.get("impulse_n_s")))
+                out.append(
+                    Push(
+                        d["t_s"],
+                        d["vehicle_id"],
+                        d.get("displacement_m"),
+                        d.get("impulse_n_s"),
+                        d.get("towards_vehicle_id"),
+                        d.get("distance_m"),
+                    )
+                )
             else:
                 out.append(Gust(d["t_start_s"], d["duration_s"], d["force_n"], d.get("vehicle_id")))
         except ValueError as exc:

@@ -303,10 +303,16 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
             for push in dist.pushes_between(t, t + dt):
                 if push.vehicle_id in ids:
                     i = ids.index(push.vehicle_id)
-                    if push.displacement_m is not None:
-                        x[0:3, i] += push.displacement_m
+                    disp = np.zeros(3) if push.displacement_m is None else push.displacement_m.copy()
+                    if push.towards_vehicle_id in ids:
+                        j = ids.index(push.towards_vehicle_id)
+                        # the scalar loop's cols are current; x is synced only on control ticks
+                        pi, pj = (cols[i][:3], cols[j][:3]) if scalar else (x[0:3, i], x[0:3, j])
+                        disp += push.displacement_towards(pi, pj)
+                    if disp.any():
+                        x[0:3, i] += disp
                         for c3 in range(3):
-                            cols[i][c3] += float(push.displacement_m[c3])
+                            cols[i][c3] += float(disp[c3])
                     if push.impulse_n_s is not None:
                         x[3:6, i] += push.impulse_n_s / af.mass_kg
                         for c3 in range(3):

@@ -279,6 +279,9 @@ class World:
             wv = self.by_sysid.get(push.vehicle_id)
             if wv is not None:
                 wv.vehicle.push(push.displacement_m, push.impulse_n_s)
+                other = self.by_sysid.get(push.towards_vehicle_id)
+                if other is not None:
+                    wv.vehicle.push(push.displacement_towards(wv.vehicle.state.p_m, other.vehicle.state.p_m))
         for wv in self.vehicles:
             wv.vehicle.ext_force_n = np.asarray(d.force_at(t1_s, wv.cfg.sysid), dtype=float)
 

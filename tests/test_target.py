@@ -148,7 +148,7 @@ def test_target_config_errors_name_the_key(cfg, msg):
 
 
 def test_push_and_gust_validation():
-    with pytest.raises(ValueError, match="displacement_m or impulse_n_s"):
+    with pytest.raises(ValueError, match="displacement_m, impulse_n_s, or towards_vehicle_id"):
         Push(1.0, 2)
     with pytest.raises(ValueError, match="vehicle_id"):
         Push(1.0, "a", displacement_m=(1, 0))
@@ -224,3 +224,21 @@ def test_disturbances_from_config():
 def test_disturbance_config_errors_name_entry_and_key(cfg, msg):
     with pytest.raises(ValueError, match=msg):
         disturbances_from_config(cfg)
+
+
+def test_push_towards_a_neighbour():
+    from sim.disturbances import Push, disturbances_from_config
+
+    p = Push(5.0, 1, towards_vehicle_id=2, distance_m=1.5)
+    np.testing.assert_allclose(p.displacement_towards([0.0, 0.0, 1.5], [3.0, 4.0, 1.5]), [0.9, 1.2, 0.0])
+    np.testing.assert_allclose(p.displacement_towards([1.0, 1.0, 1.0], [1.0, 1.0, 2.0]), [0.0, 0.0, 0.0])
+    (q,) = disturbances_from_config(
+        [{"kind": "push", "t_s": 1, "vehicle_id": 2, "towards_vehicle_id": 1, "distance_m": 1.0}]
+    ).pushes_between(0.0, 2.0)
+    assert q.towards_vehicle_id == 1 and q.distance_m == 1.0
+    with pytest.raises(ValueError, match="both towards_vehicle_id and distance_m"):
+        Push(1.0, 1, towards_vehicle_id=2)
+    with pytest.raises(ValueError, match="another vehicle"):
+        Push(1.0, 1, towards_vehicle_id=1, distance_m=1.0)
+    with pytest.raises(ValueError, match="needs displacement_m"):
+        Push(1.0, 1)
