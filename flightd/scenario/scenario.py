@@ -51,7 +51,8 @@ DEFAULT_SCENARIO: dict[str, Any] = {
         "speed_m_s": 0.3,
         "start_time_s": 35.0,
     },
-    "criteria": {"target_distance_rms_max_m": 0.4},
+    # the thresholds of configs/moving-target.yaml: the target moves at 0.3 m/s
+    "criteria": {"target_distance_rms_max_m": 0.4, "settle_distance_tol_m": 0.45},
 }
 
 _TOP = {
