@@ -255,3 +255,45 @@ def test_single_vehicle_reaches_reference_from_5_m_and_stays():
     # faces the commanded heading
     front = quat.rotate(s.q, [1.0, 0, 0])
     assert abs(math.atan2(front[1], front[0]) - yaw) < math.radians(2)
+
+
+def test_limit_yaw_error_keeps_the_tilt_and_bounds_the_heading():
+    from flightd.control.attitude import limit_yaw_error
+
+    f = np.array([2.0, -1.0, 9.0])
+    q = quat.from_yaw(0.2)
+    q_d = attitude_reference(f, 0.2 + 3.0)  # 172 degrees of heading error
+    out = limit_yaw_error(q_d, q, 0.5)
+    np.testing.assert_allclose(quat.rotate(out, [0, 0, 1.0]), f / np.linalg.norm(f), atol=1e-12)
+    np.testing.assert_allclose(out, attitude_reference(f, 0.7), atol=1e-12)
+    # within the bound: unchanged; the other way round: clamped the other way
+    small = attitude_reference(f, 0.5)
+    assert limit_yaw_error(small, q, 0.5) is small
+    np.testing.assert_allclose(
+        limit_yaw_error(attitude_reference(f, 0.2 - 2.0), q, 0.5), attitude_reference(f, -0.3), atol=1e-12
+    )
+
+
+def _fly_from_2m_with_heading_error(limit: bool) -> tuple[float, float]:
+    from flightd.control.attitude import limit_yaw_error
+
+    ctrl = PositionController(PositionGains(), AF.mass_kg)
+    s = RigidBodyState(p_m=np.array([2.0, 0.0, 1.5]), q=quat.from_yaw(math.radians(170)))
+    worst = 0.0
+    for k in range(10000):
+        if k % 10 == 0:
+            f = ctrl.force(s.p_m, s.v_m_s, [0, 0, 1.5], np.zeros(3))
+            q_d = attitude_reference(f, 0.0)
+        q_fly = limit_yaw_error(q_d, s.q, 0.5) if limit else q_d
+        step(s, float(np.linalg.norm(f)), ATT.torque(s.q, s.omega_rad_s, q_fly), 1e-3, AF)
+        worst = max(worst, float(np.linalg.norm(s.p_m - [0, 0, 1.5])))
+    return worst, float(np.linalg.norm(s.p_m - [0, 0, 1.5]))
+
+
+def test_tilt_first_stops_the_large_yaw_error_flyaway():
+    """2 m from the reference with a 170 deg heading error: eq. 16 alone carries the tilt round
+    with the yaw and the vehicle first flies away; with the heading limited it goes straight."""
+    worst_raw, _ = _fly_from_2m_with_heading_error(False)
+    worst, final = _fly_from_2m_with_heading_error(True)
+    assert worst_raw > 3.0  # the failure this guards against
+    assert worst <= 2.0 + 1e-6 and final < 0.01

@@ -147,3 +147,26 @@ class AttitudeController:
         """Largest |J K_r σ_c| per axis [N m] (the gyroscopic term aside)."""
         g = self.gains
         return self.inertia_kg_m2 * g.k_r * np.array([g.c_xy, g.c_xy, g.c_z])
+
+
+def _split_tilt_yaw(q: np.ndarray) -> tuple[np.ndarray, float]:
+    """``q = q_t ⊗ q_z(ψ)``: the tilt (shortest arc of body z) and the heading ψ [rad] about it."""
+    q_t = quat.shortest_arc(np.array([0.0, 0.0, 1.0]), quat.rotate(q, np.array([0.0, 0.0, 1.0])))
+    q_z = quat.multiply(quat.conjugate(q_t), q)
+    return q_t, 2.0 * math.atan2(float(q_z[3]), float(q_z[0]))
+
+
+def limit_yaw_error(q_d: np.ndarray, q: np.ndarray, max_yaw_error_rad: float) -> np.ndarray:
+    """Tilt before yaw: ``q_d`` with its heading brought within ``max_yaw_error_rad`` of ``q``'s.
+
+    Eq. 16 tracks the whole quaternion error; with a large yaw error the tilt is carried round
+    with the yaw and the thrust points the wrong way for a while. PX4 and ArduPilot prioritise
+    tilt over yaw; the simulator's autopilot does the same with this before eq. 16. The thrust
+    direction of ``q_d`` is unchanged. Both decompositions are ``q_t ⊗ q_z`` (eq. 15's form).
+    """
+    q_t, yaw_d = _split_tilt_yaw(q_d)
+    _, yaw = _split_tilt_yaw(q)
+    err = (yaw_d - yaw + math.pi) % (2.0 * math.pi) - math.pi
+    if abs(err) <= max_yaw_error_rad:
+        return q_d
+    return quat.multiply(q_t, quat.from_yaw(yaw + math.copysign(max_yaw_error_rad, err)))

@@ -20,6 +20,7 @@ from typing import ClassVar
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from flightd.control.attitude import limit_yaw_error
 from flightd.control.position import attitude_reference
 from flightd.geometry import frames
 from flightd.geometry import quaternion as quat
@@ -43,6 +44,8 @@ CRASH_TILT_DEG = 90.0
 NEAR_GROUND_M = 0.3
 #: guidance (eq. 5) rate in position-controlled modes [Hz]
 GUIDANCE_HZ = 100.0
+#: tilt before yaw: the heading flown is kept within this of the current one [rad]
+MAX_YAW_ERROR_RAD = 0.5
 
 STREAM_IDS = {
     "HEARTBEAT": mav.MAVLINK_MSG_ID_HEARTBEAT,
@@ -502,13 +505,17 @@ class Autopilot:
         if not self.armed or self.crashed:
             return None, 0.0
         # attitude targets are flown at physics rate; position guidance is decimated
-        fast = self.fast_command(dt_s)
-        if fast is not None:
-            return fast
-        if t_s >= self._guid_next_s:
-            self._guid_next_s = t_s + 1.0 / GUIDANCE_HZ
-            self._guid_cache = self.guidance()
-        return self._guid_cache
+        cmd = self.fast_command(dt_s)
+        if cmd is None:
+            if t_s >= self._guid_next_s:
+                self._guid_next_s = t_s + 1.0 / GUIDANCE_HZ
+                self._guid_cache = self.guidance()
+            cmd = self._guid_cache
+        q_d, thrust_n = cmd
+        if q_d is None:
+            return cmd
+        # tilt before yaw, as PX4 and ArduPilot do
+        return limit_yaw_error(q_d, self.v.state.q, MAX_YAW_ERROR_RAD), thrust_n
 
     def after_step(self, t_s: float, dt_s: float) -> None:
         """Landing and crash detection, auto-disarm and failsafes after a physics step."""
