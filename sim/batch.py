@@ -16,21 +16,11 @@ from __future__ import annotations
 import numpy as np
 
 from flightd.control.attitude import AttitudeGains
+from flightd.planning.pso import ufunc_clip
 from sim.airframe import Airframe
 from sim.dynamics import RigidBodyState, rk4_inplace
 
-
-def _ufunc_clip():
-    """The clip ufunc (positional ``out``, no Python wrapper); np.clip where it is not exposed."""
-    for mod in ("numpy._core.umath", "numpy.core.umath"):
-        try:
-            return __import__(mod, fromlist=["clip"]).clip
-        except (ImportError, AttributeError):
-            continue
-    return lambda a, lo, hi, out: np.clip(a, lo, hi, out=out)
-
-
-_clip = _ufunc_clip()
+_clip = ufunc_clip()
 
 
 # extended-state column layout (13 state columns, then the per-step constants)

@@ -14,17 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-def _vec3(value, what: str) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{what} is not a list of numbers: {value!r}") from exc
-    if arr.size not in (2, 3):
-        raise ValueError(f"{what} must have 2 or 3 components (x, y[, z]), got {arr.size}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{what} is not finite: {arr.tolist()}")
-    return np.array([arr[0], arr[1], arr[2] if arr.size == 3 else 0.0])
+from sim.target import _point as _vec3  # (x, y[, z]) finite -> (3,), ValueError naming it
 
 
 def _finite(value, what: str) -> float:

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def _ufunc_clip():
+def ufunc_clip():
     """The clip ufunc (positional ``out``, no Python wrapper); np.clip where it is not exposed."""
     for mod in ("numpy._core.umath", "numpy.core.umath"):
         try:
@@ -47,7 +47,7 @@ def _ufunc_clip():
     return lambda a, lo, hi, out: np.clip(a, lo, hi, out=out)
 
 
-_clip = _ufunc_clip()
+_clip = ufunc_clip()
 
 try:  # the optional compiled kernel (setup.py); the NumPy kernel below is the reference
     from flightd.planning import _pso_c
