@@ -17,11 +17,10 @@ import math
 import os
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import yaml
@@ -29,6 +28,7 @@ import yaml
 from flightd.errors import ConfigError
 from flightd.scenario import metrics as mx
 from flightd.scenario.scenario import Scenario, load_scenario
+from flightd.vehicle.harness import Proc, spawn_logged, stop_proc
 from sim.airframe import DEFAULT_AIRFRAME
 
 #: daemon mission states in which a vehicle is flying the formation
@@ -163,55 +163,6 @@ def validate_generated(files: RunFiles) -> list[tuple[str, str, str]]:
 # ---- processes ----------------------------------------------------------------------------
 
 
-@dataclass
-class Proc:
-    name: str
-    popen: subprocess.Popen
-    log_path: str
-    lines: list[str] = field(default_factory=list)
-
-
-def _spawn(name: str, argv: list[str], log_path: str, *, capture: bool = False) -> Proc:
-    logf = open(log_path, "w", encoding="utf-8")
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    p = subprocess.Popen(
-        argv,
-        stdout=subprocess.PIPE if capture else logf,
-        stderr=logf,
-        stdin=subprocess.DEVNULL,
-        env=env,
-        text=True,
-        start_new_session=True,  # Ctrl-C in the terminal goes to the runner, which stops them in order
-    )
-    proc = Proc(name, p, log_path)
-    if capture:
-
-        def pump() -> None:
-            assert p.stdout is not None
-            for line in p.stdout:
-                proc.lines.append(line.rstrip("\n"))
-                logf.write(line)
-                logf.flush()
-
-        threading.Thread(target=pump, name=f"{name}-stdout", daemon=True).start()
-    return proc
-
-
-def _stop(proc: Proc, timeout_s: float) -> int | None:
-    """SIGTERM, wait, then SIGKILL: only this process, by its id."""
-    p = proc.popen
-    if p.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                p.kill()
-            p.wait(5.0)
-    return p.returncode
-
-
 class MissionFailed(RuntimeError):
     """The mission could not be flown (a process died, a deadline passed)."""
 
@@ -294,7 +245,7 @@ def _wait(pred, timeout_s: float, what: str, procs: list[Proc], period_s: float 
 
 @dataclass
 class MissionTimes:
-    """Wall-clock (time.time()) marks; the truth file's clock is the simulator's (see _sim_epoch)."""
+    """Wall-clock (time.time()) marks; truth.csv states the wall time of its t_s = 0."""
 
     start_cmd: float = math.nan
     all_tracking: float = math.nan
@@ -311,11 +262,8 @@ def fly(
     times = MissionTimes()
     procs: list[Proc] = []
     info: dict = {"error": None, "exit_codes": {}}
-    sim = _spawn(
-        "simulator",
-        [py, "-m", "sim.cli", "--config", files.sim_yaml],
-        os.path.join(files.out_dir, "sim.log"),
-        capture=True,
+    sim = spawn_logged(
+        "sim", [py, "-m", "sim.cli", "--config", files.sim_yaml], files.out_dir, capture_stdout=True
     )
     procs.append(sim)
     watch = None
@@ -325,11 +273,7 @@ def fly(
         info["sim_ready_wall_s"] = time.time()
         for vid, path in zip(ids, files.vehicle_yamls, strict=True):
             procs.append(
-                _spawn(
-                    f"uav{vid}",
-                    [py, "-m", "flightd.cli", "run", "--config", path],
-                    os.path.join(files.out_dir, f"uav{vid}.log"),
-                )
+                spawn_logged(f"uav{vid}", [py, "-m", "flightd.cli", "run", "--config", path], files.out_dir)
             )
         watch = FleetWatch(ports, ids)
         radius = float(sc.fleet.get("formation", {}).get("target_distance_m", 1.5))
@@ -415,8 +359,8 @@ def fly(
             watch.close()
         # daemons first (they land if still flying), then the simulator
         for p in procs[1:]:
-            info["exit_codes"][p.name] = _stop(p, 60.0)
-        info["exit_codes"][sim.name] = _stop(sim, 15.0)
+            info["exit_codes"][p.name] = stop_proc(p, 60.0)
+        info["exit_codes"][sim.name] = stop_proc(sim, 15.0)
     return times, procs, info
 
 

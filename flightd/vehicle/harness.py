@@ -64,9 +64,13 @@ class Proc:
             return ""
 
 
-def _spawn(
+def spawn_logged(
     name: str, argv: list[str], out_dir: str, capture_stdout: bool = False, extra_env: dict | None = None
 ) -> Proc:
+    """Start ``argv`` in its own session (a terminal's Ctrl-C reaches only the parent, which stops
+    its children in order), stdout/stderr into ``out_dir/<name>.log``; with ``capture_stdout``
+    stdout is also kept line by line in ``Proc.lines``. systemd's notify variables are not
+    inherited: only the parent talks to systemd."""
     log_path = os.path.join(out_dir, f"{name}.log")
     logf = open(log_path, "w", encoding="utf-8")  # closed when the process ends
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -193,7 +197,7 @@ class Stack:
     # -- processes -----------------------------------------------------------------------------
 
     def start_sim(self, timeout_s: float = 30.0) -> None:
-        self.sim = _spawn(
+        self.sim = spawn_logged(
             "sim",
             [sys.executable, "-m", "sim.cli", "--config", self.sim_yaml],
             self.out_dir,
@@ -211,7 +215,7 @@ class Stack:
     def start_daemon(self, sysid: int, env: dict | None = None) -> Proc:
         """Start vehicle ``sysid``'s daemon; ``env``: extra environment (e.g. NOTIFY_SOCKET)."""
         i = self.sysids.index(sysid)
-        proc = _spawn(
+        proc = spawn_logged(
             f"daemon{sysid}",
             [sys.executable, "-m", "flightd.cli", "run", "--config", self.vehicle_yamls[i]],
             self.out_dir,
