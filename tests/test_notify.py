@@ -83,8 +83,11 @@ def test_watchdog_pid(fake_systemd):
     assert mine.watchdog_period_s == 0.25
     other = Notifier.from_env({**env, "WATCHDOG_PID": "1"})
     assert other.watchdog_period_s is None and other.watchdog() is False
-    for bad in ({"WATCHDOG_USEC": "soon"}, {"WATCHDOG_USEC": "100", "WATCHDOG_PID": "me"},
-                {"WATCHDOG_USEC": "0"}):
+    for bad in (
+        {"WATCHDOG_USEC": "soon"},
+        {"WATCHDOG_USEC": "100", "WATCHDOG_PID": "me"},
+        {"WATCHDOG_USEC": "0"},
+    ):
         assert Notifier.from_env({"NOTIFY_SOCKET": path, **bad}).watchdog_period_s is None
 
 
@@ -113,3 +116,23 @@ def test_from_a_child_process_via_environment(fake_systemd):
     subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=60)
     assert _recv(s) == "READY=1\nSTATUS=up"
     assert _recv(s) == "WATCHDOG=1"
+
+
+def test_a_systemd_that_stops_reading_never_blocks_the_sender(tmp_path):
+    """WATCHDOG=1 comes from the control thread: a full socket queue must fail fast, not block."""
+    import threading
+
+    path = str(tmp_path / "stuck.sock")
+    stuck = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    stuck.bind(path)  # bound, never read
+    try:
+        n = Notifier.from_env({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"})
+        results: list[bool] = []
+        t = threading.Thread(target=lambda: results.extend(n.watchdog() for _ in range(2000)), daemon=True)
+        t.start()
+        t.join(10.0)
+        assert not t.is_alive(), "notify blocked on a socket nobody reads"
+        assert results.count(True) >= 1 and results.count(False) >= 1
+        assert n.send_errors == results.count(False)
+    finally:
+        stuck.close()

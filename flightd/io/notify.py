@@ -90,7 +90,11 @@ class Notifier:
             return False
         try:
             if self._sock is None:
-                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # non-blocking: WATCHDOG=1 comes from the control thread, which must never wait
+                # on a systemd that stopped reading (a full queue is a failed send, counted)
+                self._sock = socket.socket(
+                    socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK
+                )
             self._sock.sendto(text.encode("utf-8", "replace"), self._address)
         except OSError as e:
             self.send_errors += 1
