@@ -154,14 +154,6 @@ def rk4_inplace(
     return True, not before, speed
 
 
-def saturate(thrust_n: float, torque_nm, af: Airframe) -> tuple[float, tuple[float, float, float]]:
-    """Clip the actuator commands to what the airframe can produce (N, N m body FLU)."""
-    t = min(max(float(thrust_n), 0.0), af.max_thrust_n)
-    lim = af._tau_max
-    tau = tuple(min(max(float(torque_nm[i]), -lim[i]), lim[i]) for i in range(3))
-    return t, tau
-
-
 def step(
     state: RigidBodyState,
     thrust_n: float,
@@ -170,7 +162,8 @@ def step(
     af: Airframe,
     ground_z_m: float = 0.0,
 ) -> StepInfo:
-    """Advance ``state`` in place by ``dt_s`` with RK4; commands are saturated first.
+    """Advance ``state`` in place by ``dt_s`` with RK4 (:func:`rk4_inplace`); commands are
+    saturated to the airframe first.
 
     Ground contact: the vehicle cannot go below ``ground_z_m``. Touching down zeroes the
     velocity and body rates and levels nothing (a crash detector reads ``touchdown_speed_m_s``).

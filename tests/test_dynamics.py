@@ -10,7 +10,7 @@ import pytest
 from flightd.geometry import quaternion as quat
 from sim.airframe import DEFAULT_AIRFRAME as AF
 from sim.airframe import Airframe
-from sim.dynamics import RigidBodyState, saturate, step
+from sim.dynamics import RigidBodyState, step
 
 G = AF.gravity_m_s2
 
@@ -51,10 +51,18 @@ def test_torque_free_asymmetric_body_conserves_angular_momentum():
 
 
 def test_saturation_limits_thrust_and_torque():
-    t, tau = saturate(1e3, [5.0, -5.0, 0.01], AF)
-    assert t == AF.max_thrust_n
-    assert tau == (AF.max_torque_nm[0], -AF.max_torque_nm[1], 0.01)
-    assert saturate(-3.0, [0, 0, 0], AF)[0] == 0.0
+    dt = 1e-6  # one tiny step: the change of state is the saturated derivative times dt
+    s = RigidBodyState(p_m=np.array([0.0, 0.0, 10.0]))
+    step(s, 1e3, np.array([5.0, -5.0, 0.01]), dt, AF)
+    assert s.v_m_s[2] / dt == pytest.approx(AF.max_thrust_n / AF.mass_kg - G, rel=1e-6)
+    np.testing.assert_allclose(
+        s.omega_rad_s / dt,
+        np.array([AF.max_torque_nm[0], -AF.max_torque_nm[1], 0.01]) / AF.inertia_kg_m2,
+        rtol=1e-6,
+    )
+    s = RigidBodyState(p_m=np.array([0.0, 0.0, 10.0]))
+    step(s, -3.0, np.zeros(3), dt, AF)  # negative thrust is no thrust: free fall
+    assert s.v_m_s[2] / dt == pytest.approx(-G, rel=1e-6)
 
 
 def test_ground_contact_stops_the_fall_and_reports_impact_speed():

@@ -101,6 +101,15 @@ class Publisher:
             pass
 
 
+def _undeclare(entity: Any) -> None:
+    """Undeclare a Zenoh subscriber/token if there is one; a closed session is not an error."""
+    if entity is not None:
+        try:
+            entity.undeclare()
+        except Exception:
+            pass
+
+
 class LatestSubscription:
     """Keeps the latest sample per key; optionally pushes it to an asyncio loop.
 
@@ -182,12 +191,8 @@ class LatestSubscription:
             return None if v is None else (key, v[0], v[1])
 
     def close(self) -> None:
-        if self._sub is not None:
-            try:
-                self._sub.undeclare()
-            except Exception:
-                pass
-            self._sub = None
+        _undeclare(self._sub)
+        self._sub = None
 
 
 class LivelinessSubscription:
@@ -216,12 +221,8 @@ class LivelinessSubscription:
             log.exception("liveliness callback for %s raised", key)
 
     def close(self) -> None:
-        if self._sub is not None:
-            try:
-                self._sub.undeclare()
-            except Exception:
-                pass
-            self._sub = None
+        _undeclare(self._sub)
+        self._sub = None
 
 
 class Bus:
