@@ -40,6 +40,7 @@ from flightd.control.position import (
     target_yaw_rad,
     thrust_norm,
 )
+from flightd.control.velocity import VelocityLagCompensator
 from flightd.geometry import frames
 from flightd.geometry import quaternion as quat
 from flightd.vehicle.safety import Geofence
@@ -101,6 +102,9 @@ class ControlStep:
         self.fence = Geofence(cfg.safety.geofence_min_m, cfg.safety.geofence_max_m)
         self.climb_rate_mode = cfg.autopilot == "ardupilot" and not cfg.ardupilot.guid_options_thrust
         self.plan_timeout_s = 3.0 / cfg.planner.rate_hz + 0.1
+        # The mocap velocity is low-passed (control.velocity_filter_tau_s); eq. 5 gets it without
+        # the filter's lag, from the acceleration the measured attitude implies (control/velocity.py).
+        self.velocity_comp = VelocityLagCompensator(cfg.control.velocity_filter_tau_s, STANDARD_GRAVITY_M_S2)
         self.phase = IDLE
         self.phase_t0_s = 0.0
         self.anchor_m = np.zeros(3)  # takeoff/land/hold point
@@ -135,9 +139,11 @@ class ControlStep:
         plan: Plan | None = None,
     ) -> Setpoint:
         """One setpoint. ``p_m``, ``v_m_s`` (3,) ENU, ``q`` (4,) FLU→ENU attitude of self;
-        ``target_p_m`` (3,) ENU last known target position (None = never seen)."""
+        ``target_p_m`` (3,) ENU last known target position (None = never seen). ``v_m_s`` is the
+        low-passed mocap velocity; eq. 5 flies on it with the filter's lag removed
+        (:class:`~flightd.control.velocity.VelocityLagCompensator`)."""
         p = np.asarray(p_m, dtype=float)
-        v = np.asarray(v_m_s, dtype=float)
+        v = self.velocity_comp.update(now_s, v_m_s, q)
         yaw_now = yaw_of(q)
         face = yaw_now if target_p_m is None else target_yaw_rad(p[:2], target_p_m[:2], fallback_rad=yaw_now)
         zero = np.zeros(3)

@@ -1,0 +1,75 @@
+"""Lag compensation of a low-passed velocity estimate with the acceleration the attitude implies.
+
+The daemon's velocity of self is a first-order low-pass (time constant τ) of mocap finite
+differences (:class:`flightd.vehicle.state.MocapTrack`). For a first-order low-pass the exact
+identity ``v = LP_τ(v) + τ LP_τ(v')`` holds, so the lag ``v - LP_τ(v)`` is ``τ`` times the
+low-passed acceleration. The acceleration of a multirotor is known without differentiating
+anything: the thrust axis ``n = q ẑ`` (measured attitude) holding altitude gives the horizontal
+acceleration ``g n_xy / n_z``. Hence
+
+    v_c = LP_τ(v) + τ LP_τ(g n_xy / n_z)        (horizontal; vertical left as measured)
+
+has no lag where that acceleration model holds, and adds no noise of its own (the attitude is
+smooth). A model error δa (drag, wind, climbing at a_z: δa ≈ a_z/g of the horizontal part)
+enters only as ``τ LP_τ(δa)``, at most ``τ |δa|`` (4 mm/s per 0.1 m/s² for τ = 0.04 s).
+
+Why (measured, docs/planner.md "Velocity lag"): eq. 5 flown through the simulator's attitude
+loop is lag-sensitive; replaying a full-stack flight's references through eq. 5 + eq. 16 + eq. 1
+matches the flown path to 2 cm RMS only with the 40 ms velocity lag included, and without it
+the flown path differs by up to 0.37 m. Pure numpy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: a gap between updates beyond which the low-pass restarts, s (as the mocap velocity filter)
+MAX_GAP_S = 0.2
+#: thrust axes flatter than this (|tilt| > ~60 deg) give no acceleration estimate
+MIN_AXIS_Z = 0.5
+
+
+def tilt_acceleration_xy(q, gravity_m_s2: float = 9.80665) -> np.ndarray:
+    """Horizontal acceleration (2,) ENU m/s² of a vehicle holding altitude at attitude ``q``
+    ([w, x, y, z], FLU→ENU): ``g n_xy / n_z`` with n the body z axis in the world."""
+    w, x, y, z = (float(c) for c in q)
+    nx = 2.0 * (x * z + w * y)
+    ny = 2.0 * (y * z - w * x)
+    nz = 1.0 - 2.0 * (x * x + y * y)
+    if nz < MIN_AXIS_Z:
+        return np.zeros(2)
+    return np.array([gravity_m_s2 * nx / nz, gravity_m_s2 * ny / nz])
+
+
+class VelocityLagCompensator:
+    """``v_c = v_lp + τ LP_τ(a_tilt)`` (module docstring). ``tau_s`` = the velocity filter's τ;
+    0 disables (the velocity passes through)."""
+
+    def __init__(self, tau_s: float, gravity_m_s2: float = 9.80665):
+        if not (math.isfinite(tau_s) and tau_s >= 0):
+            raise ValueError(f"tau_s must be a non-negative number (got {tau_s!r})")
+        self.tau_s = float(tau_s)
+        self.g = float(gravity_m_s2)
+        self.reset()
+
+    def reset(self) -> None:
+        self.acc_lp = np.zeros(2)
+        self._t_s: float | None = None
+
+    def update(self, t_s: float, v_lp_m_s, q) -> np.ndarray:
+        """Compensated velocity (3,) at time ``t_s`` from the low-passed velocity ``v_lp_m_s``
+        (3,) ENU and the measured attitude ``q``."""
+        v = np.array(v_lp_m_s, dtype=float)
+        if self.tau_s <= 0:
+            return v
+        a = tilt_acceleration_xy(q, self.g)
+        if self._t_s is None or not (0.0 <= t_s - self._t_s <= MAX_GAP_S):
+            self.acc_lp = a  # (re)start: the steady state of a constant acceleration
+        else:
+            dt = t_s - self._t_s
+            self.acc_lp = self.acc_lp + (dt / (self.tau_s + dt)) * (a - self.acc_lp)
+        self._t_s = float(t_s)
+        v[:2] += self.tau_s * self.acc_lp
+        return v
