@@ -383,8 +383,9 @@ def test_collision_lookahead_along_own_velocity():
     )
     assert still.rows == away.rows == towards.rows - 1
     # flying at it at 0.5 m/s widens the hinge to c + margin + 1 s * 0.5 m/s = 1.6 m
-    hinge = towards.rows - 3  # rows: target, hinge, slot, tie-break
-    assert towards.d_m[hinge] == pytest.approx(1.6)
+    # residual rows: target, hinge, speed disc (then the plain rows: slot, tie-break)
+    assert towards.d_m[1] == pytest.approx(1.6)
+    assert towards.d_m[2] == pytest.approx(P.h_max_m)
     with pytest.raises(ValueError, match="own velocity"):
         planner.build_cost((1.5, 0.0), (0.0, 0.0), {}, own_v_m_s=(float("nan"), 0.0))
 

@@ -64,6 +64,10 @@ class PlannerParams:
     slot_gain: float = 0.03  # fraction of the measured slot error corrected per step ("slot" mode)
     collision_lookahead_s: float = 1.0  # hinge grows by this times the own speed towards a vehicle
     radial_trim_gain: float = 0.01  # per step; integral trim of the reference radius (0 = off)
+    # Reference speed bound: "disc" keeps |h| <= h_max in every direction, so the reference never
+    # outruns max_speed_m_s (the cruise speed of eq. 5); "box" is the PSO's square only, which
+    # lets a diagonal reference move at sqrt(2) max_speed_m_s (see docs/planner.md).
+    speed_bound: str = "disc"
 
     @property
     def h_max_m(self) -> float:
@@ -95,6 +99,8 @@ def planner_param_violations(p: PlannerParams) -> list[str]:
         val = getattr(p, name)
         if isinstance(val, bool) or not isinstance(val, (int, np.integer)):
             out.append(f"{name} must be an integer (got {val!r})")
+    if p.speed_bound not in ("disc", "box"):
+        out.append(f"speed_bound must be 'disc' or 'box' (got {p.speed_bound!r})")
     if p.spacing_mode not in ("slot", "chord"):
         out.append(f"spacing_mode must be 'slot' or 'chord' (got {p.spacing_mode!r})")
     if p.pso_kernel not in ("auto", *KERNELS):
@@ -368,6 +374,15 @@ class SurroundPlanner:
             wb.append(0.5 * kappa)
             wa_b.append(-0.5 * kappa)
             const += 0.5 * kappa * guard
+        if prm.speed_bound == "disc":
+            # max(0, ‖h‖ - h_max) with a slope above every other term's: the PSO searches the disc
+            # inside its square box (plan() also projects the result onto it).
+            k_disc = 1e3
+            centres.append(0j)
+            d_list.append(prm.h_max_m)
+            wb.append(0.5 * k_disc)
+            wa_b.append(0.5 * k_disc)
+            const -= 0.5 * k_disc * prm.h_max_m
         wa = list(wa_b)
         if slot is not None:
             centres.append(slot + shift)
@@ -441,6 +456,9 @@ class SurroundPlanner:
         if self._last_h is not None:
             seeds.insert(0, self._last_h)
         h, value = self._solver.minimize(cost, prm.h_max_m, seeds)
+        if prm.speed_bound == "disc" and abs(h) > prm.h_max_m:
+            h *= prm.h_max_m / abs(h)
+            value = float(cost.values(np.array([h]))[0])
         self._last_h = h
         pd = info["base"] + h
         self._ref = pd
