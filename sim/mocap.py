@@ -67,6 +67,13 @@ class MocapSystem:
         """True when a frame is due at sim time ``t_s`` (frame n is due at n / rate_hz)."""
         return t_s + 1e-9 >= self._frame * self.period_s
 
+    def output_due(self, t_s: float) -> bool:
+        """True when a tick at sim time ``t_s`` would publish (a frame, or a delayed sample)."""
+        lat = self.cfg.latency_s
+        if lat <= 0:
+            return self.due(t_s)
+        return bool(self._queue and self._queue[0][0] <= t_s + 1e-9) or self.due(t_s - lat)
+
     def tick(self, t_s: float, poses: Callable[[], dict[str, tuple[np.ndarray, np.ndarray]]]) -> None:
         """Take a frame if one is due (``poses()`` → ``{body: (p_m (3,), q (4,))}``, ENU/FLU),
         then publish every queued sample whose latency has elapsed."""

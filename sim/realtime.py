@@ -6,6 +6,12 @@ never accumulate). A late loop catches up by stepping back-to-back; if it falls 
 wall clock by the skipped time, counted in ``skipped_steps``) and carries on instead of
 spiralling. While waiting for the next deadline it waits on the given file descriptors with
 ``select`` so MAVLink input is handled as soon as it arrives.
+
+Ticks run in groups of up to ``steps_per_wake`` after the last one's deadline, so a tick inside a
+group runs up to ``(steps_per_wake - 1) * dt`` late. ``on_time(i)`` (optional) says whether the
+i-th tick from now emits something that must leave at its own deadline (a mocap frame): a group
+ends at such a tick, so the mocap stream keeps the physics clock's phase instead of arriving on
+the wake-up grid (a 100 Hz stream on a 4 ms grid would jitter by ±2 ms).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import logging
 import select
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 
 log = logging.getLogger(__name__)
@@ -28,7 +35,8 @@ class RealtimeLoop:
     Counters (:meth:`stats`): steps run, skipped steps, lag events, late ticks (run after their
     deadline by more than one period), the worst lag seen, and the drift: wall time elapsed minus
     the time of the ticks accounted for (run + skipped), which stays within one period plus the
-    scheduler's wake-up latency.
+    scheduler's wake-up latency. With ``on_time``: p50 and p99 of how late the on-time ticks ran
+    (``on_time_lag_*_ms``), the simulator's share of a mocap sample's delay.
     """
 
     def __init__(
@@ -41,6 +49,7 @@ class RealtimeLoop:
         on_io: Callable[[], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
         steps_per_wake: int = 1,
+        on_time: Callable[[int], bool] | None = None,
     ):
         if not dt_s > 0:
             raise ValueError(f"dt_s must be positive, got {dt_s}")
@@ -48,6 +57,9 @@ class RealtimeLoop:
             raise ValueError(f"steps_per_wake must be in 1..16, got {steps_per_wake}")
         #: ticks run back to back per wake-up: a warm second tick costs about half a cold one
         self.steps_per_wake = int(steps_per_wake)
+        self.on_time = on_time
+        #: how late (s) the recent on-time ticks ran after their deadline
+        self.on_time_lags_s: deque[float] = deque(maxlen=5000)
         self.step = step
         self.dt_s = float(dt_s)
         self.max_lag_s = float(max_lag_s)
@@ -76,6 +88,16 @@ class RealtimeLoop:
             "drift_ms": round(drift * 1e3, 3),
             "sim_time_s": round(self.steps * self.dt_s, 6),
             "wall_elapsed_s": 0.0 if self.start_s is None else round(now - self.start_s, 6),
+            **self._on_time_stats(),
+        }
+
+    def _on_time_stats(self) -> dict:
+        lags = sorted(self.on_time_lags_s)
+        if not lags:
+            return {}
+        return {
+            "on_time_lag_p50_ms": round(1e3 * lags[len(lags) // 2], 3),
+            "on_time_lag_p99_ms": round(1e3 * lags[min(len(lags) - 1, int(0.99 * len(lags)))], 3),
         }
 
     def _wait(self, timeout_s: float) -> None:
@@ -91,6 +113,14 @@ class RealtimeLoop:
         else:
             time.sleep(timeout_s)
 
+    def _group_size(self) -> int:
+        n = self.steps_per_wake
+        if self.on_time is not None:
+            for i in range(n - 1):
+                if self.on_time(i):
+                    return i + 1
+        return n
+
     def run(self, stop: threading.Event, max_steps: int | None = None) -> None:
         """Run until ``stop`` is set (or ``max_steps`` steps ran)."""
         dt = self.dt_s
@@ -105,7 +135,7 @@ class RealtimeLoop:
             if now < due:
                 burst = 0
                 # sleep until the last tick of the next group is due, then run the group
-                self._wait(due + (self.steps_per_wake - 1) * dt - now)
+                self._wait(due + (self._group_size() - 1) * dt - now)
                 if self.clock() < due:
                     continue
                 now = self.clock()
@@ -127,6 +157,8 @@ class RealtimeLoop:
                 burst += 1
                 if burst % _IO_EVERY_STEPS == 0 and self.on_io is not None:
                     self.on_io()
+            if self.on_time is not None and self.on_time(0):
+                self.on_time_lags_s.append(lag)
             self.step()
             self.steps += 1
             self.k += 1

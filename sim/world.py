@@ -318,6 +318,13 @@ class World:
             self._print_next_s = t1 + st.print_period_s
             self.print_fn(self.status_line())
 
+    def output_due(self, ahead: int) -> bool:
+        """True when the ``ahead``-th step from now (0 = the next) publishes mocap: the real-time
+        loop runs that step at its own deadline (see :class:`sim.realtime.RealtimeLoop`)."""
+        if self.mocap is None:
+            return False
+        return self.mocap.output_due((self.steps + 1 + ahead) * self.dt_s)
+
     def target_pose(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         p, _v, yaw = self.target.pose_at(t_s)
         return np.asarray(p, dtype=float), quat.from_yaw(float(yaw))

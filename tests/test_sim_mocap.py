@@ -241,3 +241,22 @@ def test_batched_and_scalar_physics_fly_the_same():
     # the batch integrates the gust inside RK4, the scalar path adds F/m dt after each step
     compare(1e-3)
     assert a.vehicles[0].vehicle.state.p_m[2] > 2.0 and a.vehicles[0].autopilot.mode == "HOLD"
+
+
+@pytest.mark.parametrize("latency_s", [0.0, 0.013])
+def test_output_due_predicts_exactly_the_ticks_that_publish(latency_s):
+    """The real-time loop schedules on ``output_due``: it must be true at the ticks that publish
+    and (apart from ticks where a late frame is also taken) nowhere else."""
+    sink = _Collect()
+    m = MocapSystem(MocapConfig(rate_hz=120.0, latency_s=latency_s), sink, seed=1, epoch_s=0.0)
+    p, q = np.zeros(3), quat.from_yaw(0.0)
+    predicted, published = [], []
+    for k in range(1, 1001):
+        t = k * 0.002
+        predicted.append(m.output_due(t))
+        n0 = len(sink.out)
+        sink.t_s = t
+        m.tick(t, lambda: {"a": (p.copy(), q.copy())})
+        published.append(len(sink.out) > n0)
+    assert sum(published) > 200
+    assert [k for k, (a, b) in enumerate(zip(predicted, published)) if a != b] == []

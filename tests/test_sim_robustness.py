@@ -204,3 +204,37 @@ def test_realtime_loop_skips_ahead_instead_of_spiralling():
     assert s["lag_events"] == 1
     assert s["skipped_steps"] == pytest.approx(1.0 / 0.002, abs=2)
     assert abs(s["drift_ms"]) < 2.0
+
+
+def _frame_tick_lags(use_on_time: bool) -> tuple[list[float], RealtimeLoop]:
+    """400 ticks of 2 ms in groups of 2 on a fake clock, a mocap frame on every 5th tick (100 Hz
+    at 500 Hz physics); returns how late each frame tick ran after its deadline (s)."""
+    dt = 0.002
+    clock = [0.0]
+    late = {}
+    run = [0]
+
+    def step():
+        late[run[0]] = clock[0] - run[0] * dt
+        clock[0] += 0.0001
+        run[0] += 1
+
+    def frame_ahead(i):
+        # tick k ends at sim time (k + 1) * dt, where a frame is due when k % 5 == 4
+        return (run[0] + i) % 5 == 4
+
+    loop = RealtimeLoop(
+        step, dt, steps_per_wake=2, clock=lambda: clock[0], on_time=frame_ahead if use_on_time else None
+    )
+    loop._wait = lambda timeout_s: clock.__setitem__(0, clock[0] + timeout_s)
+    loop.run(threading.Event(), max_steps=400)
+    return [late[k] for k in range(4, 400, 5)], loop
+
+
+def test_realtime_loop_runs_on_time_ticks_at_their_own_deadline():
+    lags, loop = _frame_tick_lags(True)
+    assert max(lags) < 0.0005, max(lags)
+    assert loop.steps == 400 and abs(loop.stats()["drift_ms"]) < 4.0
+    # without on_time every other frame waits for its group partner: one period late
+    lags_grouped, _ = _frame_tick_lags(False)
+    assert max(lags_grouped) > 0.0015
