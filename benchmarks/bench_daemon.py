@@ -61,8 +61,18 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=os.path.join(REPO, "runs", "bench-daemon"))
     ap.add_argument("--trigger", default="timer", choices=["timer", "mocap"], help="control.trigger")
     ap.add_argument("--rt-priority", type=int, default=0, help="control.realtime_priority (0 = off)")
+    ap.add_argument(
+        "--sim-rt-priority",
+        type=int,
+        default=None,
+        help="the simulator's realtime_priority (default: --rt-priority + 10, 0 when that is 0)",
+    )
+    ap.add_argument("--window-ms", type=float, default=1.5, help="control.mocap_window_ms (trigger mocap)")
     args = ap.parse_args(argv)
     n = args.vehicles
+    sim_prio = args.sim_rt_priority
+    if sim_prio is None:
+        sim_prio = args.rt_priority + 10 if args.rt_priority > 0 else 0
     starts = [
         [2.0 * math.cos(a), 2.0 * math.sin(a), 0.0] for a in (0.3 + 2 * math.pi * k / n for k in range(n))
     ]
@@ -70,11 +80,15 @@ def main(argv=None) -> int:
     stack = Stack(
         out,
         [{"flavour": "px4", "start_enu_m": p} for p in starts],
-        sim_cfg={"mocap": {"rate_hz": args.mocap_hz}},
+        sim_cfg={"mocap": {"rate_hz": args.mocap_hz}, "realtime_priority": sim_prio},
         vehicle_cfg={
             "mission": {"autostart": True},
             "formation": {"target_distance_m": 1.5},
-            "control": {"realtime_priority": args.rt_priority, "trigger": args.trigger},
+            "control": {
+                "realtime_priority": args.rt_priority,
+                "trigger": args.trigger,
+                "mocap_window_ms": args.window_ms,
+            },
         },
     )
     results = {}
@@ -92,7 +106,7 @@ def main(argv=None) -> int:
             time.sleep(0.5)
         elapsed = time.monotonic() - t0
         cpu = {sid: 100.0 * (cpu_s(pid) - cpu0[sid]) / elapsed for sid, pid in pids.items()}
-        sim_cpu = None
+        sim_loop = (stack.sim_status() or {}).get("loop", {})
         for sid in stack.sysids:
             stack.stop_daemon(sid, timeout_s=90)
         for sid, d in stack.daemons.items():
@@ -104,13 +118,15 @@ def main(argv=None) -> int:
                 **timing,
                 "exit": d.popen.returncode,
             }
-        del sim_cpu
     finally:
         stack.close()
     summary = {
         "vehicles": n,
         "mocap_hz": args.mocap_hz,
         "rt_priority": args.rt_priority,
+        "sim_rt_priority": sim_prio,
+        "window_ms": args.window_ms,
+        "sim_loop": sim_loop,
         "trigger": args.trigger,
         "track_s": args.track_s,
         "cores": os.cpu_count(),
@@ -119,16 +135,25 @@ def main(argv=None) -> int:
             "jitter_p99_ms": max((r.get("jitter_p99_ms") or math.nan) for r in results.values()),
             "latency_p99_ms": max((r.get("latency_p99_ms") or math.nan) for r in results.values()),
             "rss_max_mb": max(r["rss_max_mb"] for r in results.values()),
+            "mocap_interval_dev_p99_ms": max(
+                (r.get("mocap_interval_dev_p99_ms") or math.nan) for r in results.values()
+            ),
         },
         "out_dir": out,
     }
     print(json.dumps(summary, indent=2))
     w = summary["worst"]
-    print("\n| daemons | mocap Hz | jitter p99 ms (<= 2) | latency p99 ms (<= 5) | RSS MB (<= 100) |")
-    print("|---|---|---|---|---|")
+    print(
+        "\n| daemons | trigger | RT prio (daemon/sim) | mocap Hz | mocap interval dev p99 ms "
+        "| jitter p99 ms (<= 2) | latency p99 ms (<= 5) | RSS MB (<= 100) |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     row = [
         str(n),
+        args.trigger,
+        f"{args.rt_priority}/{sim_prio}",
         f"{args.mocap_hz:g}",
+        f"{w['mocap_interval_dev_p99_ms']:.2f}",
         f"{w['jitter_p99_ms']:.2f}",
         f"{w['latency_p99_ms']:.2f}",
         f"{w['rss_max_mb']:.1f}",

@@ -135,7 +135,12 @@ SCHEMA: dict[str, Any] = {
         "landing_rate_m_s": _pos(0.4, hi=5.0),
         "idle_thrust_norm": Field("float", 0.05, lo=0.0, hi=0.3),
         "realtime_priority": Field("int", 0, lo=0, hi=99, doc="SCHED_FIFO priority of the control thread"),
-        "trigger": Field("str", "timer", choices=("timer", "mocap"), doc="tick on the timer or on own mocap"),
+        "trigger": Field(
+            "str", "timer", choices=("timer", "mocap"), doc="tick on a free timer, or phase-locked to own mocap"
+        ),
+        "mocap_window_ms": Field(
+            "float", 1.5, lo=0.2, hi=5.0, doc="trigger mocap: how long a tick waits past a sample's expected arrival"
+        ),
     },
     "mission": {
         "autostart": Field("bool", False),
@@ -329,6 +334,7 @@ class ControlConfig:
     idle_thrust_norm: float = 0.05
     realtime_priority: int = 0
     trigger: str = "timer"
+    mocap_window_s: float = 0.0015
 
 
 @dataclass(frozen=True)
@@ -709,6 +715,18 @@ def _semantic_checks(v: dict, probs: _Problems, origin: dict, base_dir: str):
             f"planner rate {pl['rate_hz']:g} Hz above control rate {ctl['rate_hz']:g} Hz",
             at("planner.rate_hz"),
         )
+    if (
+        ctl["trigger"] == "mocap"
+        and _ok(ctl["rate_hz"], ctl["mocap_window_ms"])
+        and ctl["mocap_window_ms"] > 250.0 / ctl["rate_hz"]
+    ):
+        # the schedule's windows of neighbouring ticks must stay well apart
+        probs.add(
+            "control.mocap_window_ms",
+            f"{ctl['mocap_window_ms']:g} ms exceeds a quarter of the control period "
+            f"({250.0 / ctl['rate_hz']:g} ms at {ctl['rate_hz']:g} Hz)",
+            at("control.mocap_window_ms"),
+        )
     if _ok(ctl["rate_hz"], saf["loop_budget_s"]) and saf["loop_budget_s"] < 2.0 / ctl["rate_hz"]:
         probs.add(
             "safety.loop_budget_s",
@@ -874,6 +892,7 @@ def _build(path: str, v: dict, raw: dict) -> VehicleConfig:
             idle_thrust_norm=ctl["idle_thrust_norm"],
             realtime_priority=ctl["realtime_priority"],
             trigger=ctl["trigger"],
+            mocap_window_s=ctl["mocap_window_ms"] / 1000.0,
         ),
         mission=MissionConfig(**v["mission"]),
         safety=SafetyConfig(

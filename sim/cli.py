@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{cfg.source}: OK ({len(cfg.vehicles)} vehicles)")
         return 0
 
+    from flightd.io import rtsched
     from sim.realtime import RealtimeLoop
     from sim.world import World
 
@@ -101,15 +102,38 @@ def main(argv: list[str] | None = None) -> int:
         fds=world.fds(),
         on_io=world.poll_io,
         steps_per_wake=cfg.steps_per_wake,
+        on_time=world.output_due,
     )
     orig_step = world.step
+    rt_tids: set[int] = set()
+    rt_prio = cfg.realtime_priority
+
+    def boost_zenoh():
+        # Zenoh starts a thread per link as daemons connect: pick new ones up about once a second
+        nonlocal rt_prio
+        try:
+            rtsched.boost_zenoh_threads(rt_prio, rt_tids)
+        except rtsched.RealtimeError as exc:
+            print(f"flightd-sim: Zenoh threads at normal priority: {exc}", file=out, flush=True)
+            rt_prio = 0
 
     def step_with_stats():
         orig_step()
         if world.steps % 50 == 0:
             world.loop_stats = loop.stats()
+            if rt_prio > 0 and world.steps % 500 == 0:
+                boost_zenoh()
 
     loop.step = step_with_stats
+    if rt_prio > 0:
+        # the mocap system and the autopilots this stands for run on their own hardware: keep
+        # their timing off the machine's load (the daemons under test share its cores)
+        try:
+            rtsched.set_fifo(rt_prio)
+            boost_zenoh()
+        except rtsched.RealtimeError as exc:
+            print(f"flightd-sim: physics loop at normal priority: {exc}", file=out, flush=True)
+            rt_prio = 0
     print(f"READY physics_hz={cfg.physics_hz:g} vehicles={len(world.vehicles)}", file=out, flush=True)
     try:
         loop.run(stop)

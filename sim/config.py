@@ -133,6 +133,8 @@ class SimConfig:
     physics_hz: float = 500.0
     max_lag_s: float = 0.25
     steps_per_wake: int = 2
+    #: SCHED_FIFO priority of the physics loop and the Zenoh threads (0 = normal priority)
+    realtime_priority: int = 0
     seed: int = 0
     mocap: MocapConfig = field(default_factory=MocapConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
@@ -264,6 +266,7 @@ class _Checker:
 _TOP_KEYS = {
     "vehicles",
     "steps_per_wake",
+    "realtime_priority",
     "physics_hz",
     "max_lag_s",
     "seed",
@@ -390,6 +393,7 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
     cfg.max_lag_s = c.number(top, "max_lag_s", "max_lag_s", 0.25, 0.01, 10.0)
     cfg.seed = c.integer(top, "seed", "seed", 0, 0, 2**31 - 1)
     cfg.steps_per_wake = c.integer(top, "steps_per_wake", "steps_per_wake", 2, 1, 8)
+    cfg.realtime_priority = c.integer(top, "realtime_priority", "realtime_priority", 0, 0, 99)
 
     m = c.mapping(
         top.get("mocap"),

@@ -480,3 +480,39 @@ def test_fs4_vehicle_outside_geofence_failsafe(fstack):
     s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
     rc = s.stop_daemon(1, timeout_s=20)
     assert rc == 0
+
+
+def test_control_thread_death_on_the_ground_stops_the_daemon_with_status_1(cfg):
+    """A bug outside the guarded tick (the loop's own bookkeeping) must not leave a daemon that
+    looks alive but can never fly: it exits with 1 (systemd restarts it, passive)."""
+    from flightd.vehicle.daemon import Daemon
+
+    d = Daemon(cfg)
+
+    def broken_loop():
+        raise ZeroDivisionError("schedule arithmetic")
+
+    d._control_loop = broken_loop
+    t = threading.Thread(target=d._control_thread)
+    t.start()
+    t.join(5)
+    assert not t.is_alive()
+    assert d.control_died and d.exit_code == 1 and d.stop_event.is_set()
+    assert "control thread died: ZeroDivisionError" in d.last_error
+    assert not d.failsafe_tripped  # nothing was commanded: nothing to hand over
+
+
+def test_control_thread_death_in_flight_trips_the_failsafe(cfg):
+    from flightd.vehicle.daemon import Daemon
+
+    d = Daemon(cfg)
+    d.commanding = True
+
+    def broken_loop():
+        raise RuntimeError("boom")
+
+    d._control_loop = broken_loop
+    d._control_thread()
+    assert d.failsafe_tripped and not d.commanding and d.exit_code == 1
+    reason, action, _ = d.failsafe_queue.get_nowait()
+    assert "control thread died" in reason and action == cfg.safety.failsafe

@@ -86,6 +86,19 @@ def test_required_settings_present():
     assert "PrivateDevices" not in s and "PrivateNetwork" not in s  # would break serial / network
 
 
+
+def test_unit_allows_the_real_time_priority_the_fleet_config_asks_for():
+    import yaml
+
+    s = _settings()
+    with open(UNIT.parent.parent / "configs" / "fleet-sim.yaml") as f:
+        prio = yaml.safe_load(f)["control"]["realtime_priority"]
+    assert prio > 0
+    assert s["RestrictRealtime"] == ["no"]
+    assert int(s["LimitRTPRIO"][0]) >= prio  # the control thread; Zenoh's threads run at prio - 1
+    assert 0 < int(s["LimitRTTIME"][0]) <= 1_000_000  # a runaway real-time thread is stopped
+
+
 def test_security_threshold_catches_an_unhardened_unit(tmp_path):
     bare = "[Service]\nType=notify\nExecStart=/usr/bin/env flightd run\n"
     r = _run("security", "--offline=true", f"--threshold={round(MAX_EXPOSURE * 10)}",

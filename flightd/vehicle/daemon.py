@@ -39,18 +39,23 @@ import numpy as np
 
 from flightd.config import VehicleConfig, make_planner_params
 from flightd.errors import DecodeError
-from flightd.io import wire
+from flightd.io import rtsched, wire
 from flightd.io.autopilot import AutopilotError, AutopilotLink
 from flightd.io.cdr import decode_pose_stamped
 from flightd.vehicle import control_step as cs
 from flightd.vehicle import mission as ms
 from flightd.vehicle.control_step import ControlStep, Plan, yaw_of
 from flightd.vehicle.safety import LoopWatchdog, evaluate, setpoint_is_sane
+from flightd.vehicle.schedule import MocapLockedSchedule
 from flightd.vehicle.state import MocapTrack, PeerTable, formation_slot
 
 log = logging.getLogger("flightd.daemon")
 
 DEBUG_KEY_FMT = "flightd/{vid}/debug"
+
+
+#: CPython GIL switch interval of a daemon process (s); see run_daemon
+GIL_SWITCH_INTERVAL_S = 0.0005
 
 
 def debug_key(vehicle_id: int) -> str:
@@ -104,6 +109,10 @@ class LatestSlot:
         self.event = threading.Event()
         self.received = 0
         self.overwritten = 0
+        #: arrival (monotonic s) of the newest sample received, taken or not; -inf before any
+        self.newest_arrival_s = -math.inf
+        #: recent arrival intervals (s): how regular the stream is where the daemon sees it
+        self.intervals_s: deque[float] = deque(maxlen=6000)
 
     def on_sample(self, sample) -> None:
         t = time.monotonic()
@@ -116,6 +125,9 @@ class LatestSlot:
                 self.overwritten += 1
             self._item = (payload, t)
             self.received += 1
+            if self.newest_arrival_s > -math.inf:
+                self.intervals_s.append(t - self.newest_arrival_s)
+            self.newest_arrival_s = t
         self.event.set()
 
     def take(self) -> tuple[bytes, float] | None:
@@ -142,6 +154,9 @@ class Daemon:
         self.peers = PeerTable(cfg.peers, cfg.safety.peer_timeout_s, cfg.safety.peer_forget_s)
         self.watchdog = LoopWatchdog(cfg.safety.loop_budget_s)
         self.timing = Timing()
+        #: the phase-locked tick schedule (``control.trigger: mocap``), once the loop runs
+        self.schedule: MocapLockedSchedule | None = None
+        self._tick_arrival_s: float | None = None
         self.drops: dict[str, int] = {}
         self.last_error = ""
         self.plan: Plan | None = None
@@ -159,6 +174,9 @@ class Daemon:
         self.shutdown_requested = False
         self.stall_request_s = 0.0
         self.exit_code = 0
+        self.control_died = False
+        self._zenoh_rt_tids: set[int] = set()
+        self._zenoh_rt_refused = False
         self.loop: asyncio.AbstractEventLoop | None = None
         self.bus = None
         self._self_slot = LatestSlot()
@@ -177,6 +195,19 @@ class Daemon:
 
     # ------------------------------------------------------------------------------------------
     # bookkeeping
+
+    def timing_summary(self) -> dict:
+        """Loop timing (see :class:`Timing`), plus the mocap lock when the loop is locked to it."""
+        out = self.timing.summary(1.0 / self.cfg.control.rate_hz)
+        iv = tuple(self._self_slot.intervals_s)
+        if iv:
+            med = float(np.median(iv))
+            out["mocap_interval_median_ms"] = 1e3 * med
+            out["mocap_interval_dev_p99_ms"] = 1e3 * float(np.percentile(np.abs(np.subtract(iv, med)), 99))
+        sched = self.schedule
+        if sched is not None:
+            out.update(mocap_locked=sched.locked, window_hits=sched.hits, window_misses=sched.misses)
+        return out
 
     def drop(self, source: str, why: str) -> None:
         """Count one bad payload from ``source`` (a key or a name); log the first few."""
@@ -271,19 +302,28 @@ class Daemon:
     # control thread
 
     def _control_thread(self) -> None:
+        try:
+            self._control_loop()
+        except BaseException as exc:  # noqa: BLE001: a dead control loop must never go unnoticed
+            log.critical("vehicle %d: control thread died", self.vid, exc_info=True)
+            self.control_died = True
+            self.exit_code = 1
+            self.last_error = f"control thread died: {type(exc).__name__}: {exc}"
+            if self.commanding:
+                self.trip_failsafe(self.last_error)
+            else:
+                # Nothing to land: with no control loop the daemon can only exit (systemd restarts
+                # it, and it comes up passive). stop_event is a threading.Event: safe from here.
+                self.stop_event.set()
+
+    def _control_loop(self) -> None:
         prio = self.cfg.control.realtime_priority
         if prio > 0:
             try:
-                # Linux: applies to this thread only. Needs CAP_SYS_NICE (or LimitRTPRIO).
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+                rtsched.set_fifo(prio)  # this thread only
                 log.info("vehicle %d: control thread SCHED_FIFO priority %d", self.vid, prio)
-            except (PermissionError, OSError, AttributeError) as exc:
-                log.warning(
-                    "vehicle %d: SCHED_FIFO %d refused (%s): control thread at normal priority",
-                    self.vid,
-                    prio,
-                    exc,
-                )
+            except (rtsched.RealtimeError, ValueError) as exc:
+                log.warning("vehicle %d: %s: control thread at normal priority", self.vid, exc)
         period = 1.0 / self.cfg.control.rate_hz
         next_t = time.monotonic()
         last_tick = None
@@ -291,20 +331,24 @@ class Daemon:
         if self.notifier is not None and self.notifier.watchdog_period_s:
             notify_every = self.notifier.watchdog_period_s
         last_notify = 0.0
-        on_mocap = self.cfg.control.trigger == "mocap"
+        sched = None
+        if self.cfg.control.trigger == "mocap":
+            sched = MocapLockedSchedule(period, self.cfg.control.mocap_window_s)
+            sched.start(next_t, self._self_slot.newest_arrival_s)
+            self.schedule = sched
         slot = self._self_slot
         while not self.stop_event.is_set():
-            if on_mocap and last_tick is not None:
-                # Tick on each new own-mocap sample (latency = compute time), at most at twice the
-                # configured rate, and on the timer after 1.5 periods without one.
+            if sched is not None:
+                open_s, close_s = sched.window()
                 now = time.monotonic()
-                if slot.event.wait(max(0.0, last_tick + 1.5 * period - now)):
-                    slot.event.clear()
-                else:
-                    self.timing.overruns += 1
-                now = time.monotonic()
-                if now < last_tick + 0.5 * period:
-                    time.sleep(last_tick + 0.5 * period - now)
+                if now < open_s:
+                    time.sleep(open_s - now)
+                # Clear first, then look: a sample landing in between is seen by one or the other.
+                slot.event.clear()
+                if not slot.newest_arrival_s >= open_s:
+                    wait_s = close_s - time.monotonic()
+                    if wait_s > 0:
+                        slot.event.wait(wait_s)
             else:
                 next_t += period
                 now = time.monotonic()
@@ -329,6 +373,11 @@ class Daemon:
                 if self.commanding:
                     self.trip_failsafe(f"control tick raised {type(exc).__name__}: {exc}")
             self.timing.compute_s.append(time.monotonic() - t0)
+            if sched is not None:
+                skipped = sched.skipped_periods
+                sched.after_tick(t0, self._tick_arrival_s)
+                if sched.skipped_periods != skipped:
+                    self.timing.overruns += 1
             if self.stall_request_s > 0:
                 s, self.stall_request_s = self.stall_request_s, 0.0
                 log.warning("vehicle %d: debug_stall: control loop sleeping %.2f s on purpose", self.vid, s)
@@ -336,6 +385,7 @@ class Daemon:
 
     def _poll_self_mocap(self, now: float) -> float | None:
         """Take the newest self sample; returns its arrival time when it was new."""
+        self._tick_arrival_s = None
         item = self._self_slot.take()
         if item is None:
             return None
@@ -353,6 +403,7 @@ class Daemon:
             if self.self_track.last_reject != "repeat":
                 self.drop(key, self.self_track.last_reject)
             return None
+        self._tick_arrival_s = recv_s
         return recv_s
 
     def _tick(self, now: float) -> None:
@@ -688,6 +739,21 @@ class Daemon:
         if n % every == 0:
             self._flog(topic, rec)
 
+    def _boost_zenoh_threads(self) -> None:
+        """With a real-time control thread, Zenoh's threads (own mocap comes through them) run
+        just below it; new ones (a link per peer) are picked up on the next call, about 1 Hz."""
+        prio = self.cfg.control.realtime_priority
+        if prio <= 0 or self._zenoh_rt_refused:
+            return
+        try:
+            names = rtsched.boost_zenoh_threads(max(1, prio - 1), self._zenoh_rt_tids)
+        except rtsched.RealtimeError as exc:
+            self._zenoh_rt_refused = True
+            log.warning("vehicle %d: Zenoh threads stay at normal priority: %s", self.vid, exc)
+            return
+        if names:
+            log.info("vehicle %d: SCHED_FIFO %d for Zenoh threads %s", self.vid, max(1, prio - 1), names)
+
     async def _publisher_task(self) -> None:
         period = 1.0 / self.cfg.state_publish_rate_hz
         pub = self.bus.publisher(wire.state_key(self.vid), realtime=True)
@@ -699,6 +765,8 @@ class Daemon:
                 msg = self.state_message(t0)
                 pub.put(wire.encode_state(msg))
                 n += 1
+                if n % int(self.cfg.state_publish_rate_hz) == 1:
+                    self._boost_zenoh_threads()
                 if n % 5 == 0:
                     self._flog(
                         "/state",
@@ -716,7 +784,7 @@ class Daemon:
                         },
                     )
                 if n % int(self.cfg.state_publish_rate_hz) == 0:
-                    self._flog("/timing", self.timing.summary(1.0 / self.cfg.control.rate_hz))
+                    self._flog("/timing", self.timing_summary())
             except Exception as exc:
                 log.exception("state publish failed: %s", exc)
             await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))
@@ -1069,7 +1137,7 @@ class Daemon:
                     self.trip_failsafe(f"supervisor crashed: {sup.exception()}")
                     await asyncio.sleep(0.5)
         finally:
-            summary = self.timing.summary(1.0 / c.control.rate_hz)
+            summary = self.timing_summary()
             log.info(
                 "vehicle %d timing: %s",
                 self.vid,
@@ -1099,8 +1167,9 @@ class Daemon:
     async def _wait_stop(self) -> None:
         while not self.stop_event.is_set():
             await asyncio.sleep(0.05)
-        # the second signal: leave now, whatever the state
-        self.exit_code = 0
+        # the second signal: leave now, whatever the state (a dead control thread stays an error)
+        if not self.control_died:
+            self.exit_code = 0
 
     def _open_flight_log(self) -> None:
         c = self.cfg
@@ -1138,6 +1207,10 @@ def run_daemon(cfg: VehicleConfig) -> int:
     from flightd.io.notify import Notifier
 
     setup_logging(cfg.log_level)
+    # A thread waiting for the GIL gets it after at most this long (CPython's default is 5 ms).
+    # The control thread and Zenoh's callback thread (own mocap) must not queue behind the event
+    # loop for 5 ms: that alone is the whole latency budget.
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     notifier = Notifier.from_env()
     daemon = Daemon(cfg, notifier)
     return asyncio.run(daemon.run())

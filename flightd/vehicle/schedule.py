@@ -1,0 +1,138 @@
+"""When the control loop ticks: on a fixed timer, or phase-locked to the own-mocap stream.
+
+Pure timing arithmetic on monotonic seconds, no threads and no clock of its own: the control
+thread asks for the next wake-up window, waits in it (for a sample, or until it closes) and
+reports what happened. Tests drive it with made-up arrival times.
+
+Why phase-lock: with a free-running 100 Hz timer the newest mocap sample is, on average, half a
+mocap period old when a tick takes it, and up to a whole period (10 ms at 100 Hz), which is
+pure added delay in the position loop. Ticking on every sample instead removes the delay but
+hands the stream's own jitter (network, the mocap host's load) to the loop period. The locked
+schedule does both within bounds: ticks are due at the *expected* arrival of a sample; a tick
+waits at most ``window_s`` past it and runs at once when the sample arrives, so the period
+deviates by at most about ``2 * window_s`` from nominal while a punctual stream is used with
+no added delay. The expected phase follows the arrivals through a bounded first-order
+correction, so it tracks the stream's mean phase and a slow drift between the two clocks, never
+a single late sample.
+
+It locks when the mocap rate is the control rate or an integer multiple of it (100 or 200 Hz
+mocap with a 100 Hz loop); at another ratio (120 Hz mocap, 100 Hz loop) the arrivals slide
+through the window and the loop behaves like the timer, with at most ``window_s`` of extra
+period deviation. :attr:`locked` says which case holds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+#: window ticks over which :attr:`MocapLockedSchedule.locked` is judged
+_LOCK_HISTORY = 50
+#: fraction of those ticks that must find their sample inside the window
+_LOCK_FRACTION = 0.8
+
+
+class MocapLockedSchedule:
+    """Control ticks due at the expected arrival of an own-mocap sample.
+
+    Parameters (seconds): ``period_s`` the control period; ``window_s`` how far before and
+    after the expected arrival a sample still counts as this tick's sample (0 < window_s <=
+    period_s / 4); ``gain`` the fraction of the phase error corrected per tick (0 < gain <= 1);
+    ``max_correction_s`` the bound on one correction, so one late sample moves the schedule by
+    little and the period by at most this much.
+
+    Use: ``open_s, close_s = s.window()``; sleep until ``open_s``; wait for a sample that
+    arrives at or after ``open_s`` until ``close_s``; tick; then ``s.after_tick(t_tick_s,
+    arrival_s)`` with the arrival time of the newest sample taken (or ``None``).
+    """
+
+    def __init__(
+        self,
+        period_s: float,
+        window_s: float = 0.0015,
+        *,
+        gain: float = 0.2,
+        max_correction_s: float = 0.0005,
+    ):
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"period_s must be positive and finite, got {period_s}")
+        if not 0 < window_s <= period_s / 4:
+            raise ValueError(f"window_s must be in (0, period_s/4 = {period_s / 4:g}], got {window_s}")
+        if not 0 < gain <= 1:
+            raise ValueError(f"gain must be in (0, 1], got {gain}")
+        if not 0 < max_correction_s <= window_s:
+            raise ValueError(f"max_correction_s must be in (0, window_s], got {max_correction_s}")
+        self.period_s = float(period_s)
+        self.window_s = float(window_s)
+        self.gain = float(gain)
+        self.max_correction_s = float(max_correction_s)
+        #: expected arrival of the sample of the next tick; None until :meth:`start`
+        self.due_s: float | None = None
+        #: ticks that found a sample in their window, and ticks that closed without one
+        self.hits = 0
+        self.misses = 0
+        #: whole periods skipped after a stall (the schedule keeps its phase across them)
+        self.skipped_periods = 0
+        self._history: deque[bool] = deque(maxlen=_LOCK_HISTORY)
+        self._last_error_s: float | None = None
+
+    def start(self, now_s: float, arrival_s: float | None = None) -> None:
+        """Begin the schedule: one period after ``now_s``, in phase with ``arrival_s`` if given."""
+        if arrival_s is None or not math.isfinite(arrival_s):
+            self.due_s = now_s + self.period_s
+        else:
+            self.due_s = arrival_s + self.period_s * max(1, math.ceil((now_s - arrival_s) / self.period_s))
+
+    def window(self) -> tuple[float, float]:
+        """``(open_s, close_s)`` of the next tick: a sample arriving in it is the tick's sample."""
+        if self.due_s is None:
+            raise RuntimeError("window() before start()")
+        return self.due_s - self.window_s, self.due_s + self.window_s
+
+    @property
+    def locked(self) -> bool:
+        """True when most recent ticks found their sample in the window."""
+        h = self._history
+        return len(h) == h.maxlen and sum(h) >= _LOCK_FRACTION * len(h)
+
+    def phase_error_s(self, arrival_s: float) -> float:
+        """Arrival minus the expected arrival, wrapped into [-period/2, period/2)."""
+        p = self.period_s
+        return (arrival_s - self.due_s + 0.5 * p) % p - 0.5 * p
+
+    def after_tick(self, t_tick_s: float, arrival_s: float | None) -> None:
+        """Advance to the next tick, correcting the phase towards ``arrival_s``.
+
+        ``arrival_s`` is the arrival time of the newest own sample the tick took (``None``: no
+        new sample). A sample from outside the window still pulls the phase (that is how the
+        schedule locks on at start) when its phase holds steady, by at most ``max_correction_s``.
+        """
+        if self.due_s is None:
+            raise RuntimeError("after_tick() before start()")
+        correction = 0.0
+        in_window = False
+        if arrival_s is not None and math.isfinite(arrival_s):
+            in_window = abs(arrival_s - self.due_s) <= self.window_s
+            err = self.phase_error_s(arrival_s)
+            # Outside the window, follow only a phase that holds still from tick to tick (a
+            # stream at this rate, not yet in phase). A stream at an unrelated rate slides by a
+            # fixed step per tick, and the newest sample always lies before the tick: following
+            # it would bias the loop's rate.
+            prev, self._last_error_s = self._last_error_s, err
+            steady = prev is not None and abs(err - prev) <= 0.5 * self.window_s
+            if in_window or steady:
+                correction = max(-self.max_correction_s, min(self.max_correction_s, self.gain * err))
+        else:
+            self._last_error_s = None
+        if in_window:
+            self.hits += 1
+        else:
+            self.misses += 1
+        self._history.append(in_window)
+        self.due_s += self.period_s + correction
+        # Stalled past whole periods: skip them, keeping the phase, instead of ticking in a burst.
+        late = t_tick_s - (self.due_s + self.window_s)
+        if late > 0:
+            n = math.ceil(late / self.period_s)
+            self.due_s += n * self.period_s
+            self.skipped_periods += n

@@ -1,0 +1,98 @@
+"""Real-time priority for the control path (Linux). These run whether or not this machine
+allows SCHED_FIFO: where it does, the priority must really be set; where it does not, the
+refusal must be a RealtimeError that says what is needed."""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import pytest
+
+from flightd.io import rtsched
+from tests.helpers import free_tcp_port, zenoh_peer_config
+
+
+def _rt_allowed() -> bool:
+    """Try on a throw-away thread (policies are per thread), so this process is left alone."""
+    ok = []
+
+    def probe():
+        try:
+            rtsched.set_fifo(1)
+            ok.append(True)
+        except rtsched.RealtimeError:
+            ok.append(False)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return ok[0]
+
+
+def test_set_fifo_on_a_thread_or_a_named_refusal():
+    got = {}
+
+    def worker():
+        try:
+            rtsched.set_fifo(7)
+            got["prio"] = rtsched.fifo_priority()
+        except rtsched.RealtimeError as exc:
+            got["error"] = exc.reason
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    if "error" in got:
+        assert "CAP_SYS_NICE" in got["error"] or "refused" in got["error"]
+    else:
+        assert got["prio"] == 7
+    # the calling thread (pytest's main thread) was not touched
+    assert rtsched.fifo_priority() == 0
+
+
+@pytest.mark.parametrize("prio", [0, 100, -3])
+def test_priority_out_of_range_is_refused(prio):
+    with pytest.raises(ValueError, match="1..99"):
+        rtsched.set_fifo(prio)
+
+
+def test_thread_names_lists_this_process():
+    names = rtsched.thread_names()
+    assert os.getpid() in names  # the main thread's tid is the pid
+    ev = threading.Event()
+    t = threading.Thread(target=ev.wait, name="probe-thread")
+    t.start()
+    try:
+        assert t.native_id in rtsched.thread_names()
+    finally:
+        ev.set()
+        t.join()
+
+
+def test_boost_zenoh_threads_of_a_real_session():
+    import zenoh
+
+    port = free_tcp_port()
+    session = zenoh.open(zenoh_peer_config(port))
+    try:
+        before = {n for n in rtsched.thread_names().values() if n.startswith(rtsched.ZENOH_THREAD_PREFIXES)}
+        assert before, "a Zenoh session runs named runtime threads"
+        done: set[int] = set()
+        if not _rt_allowed():
+            with pytest.raises(rtsched.RealtimeError):
+                rtsched.boost_zenoh_threads(5, done)
+            return
+        boosted = rtsched.boost_zenoh_threads(5, done)
+        assert set(boosted) >= before  # and any thread Zenoh started since
+        for tid in done:
+            assert os.sched_getscheduler(tid) == os.SCHED_FIFO
+            assert os.sched_getparam(tid).sched_priority == 5
+        # a second call finds nothing new to do
+        assert rtsched.boost_zenoh_threads(5, done) == []
+        # no thread other than Zenoh's was touched
+        for tid, name in rtsched.thread_names().items():
+            if tid not in done:
+                assert os.sched_getscheduler(tid) != os.SCHED_FIFO, name
+    finally:
+        session.close()

@@ -1,0 +1,115 @@
+"""The phase-locked control schedule, driven with made-up arrival times (no threads)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flightd.vehicle.schedule import MocapLockedSchedule
+
+P = 0.01  # 100 Hz control
+
+
+def fly(sched, arrivals, ticks, wake_s=5e-5):
+    """Play the control thread's part: tick at the first arrival inside the window, else at its
+    close. ``arrivals`` sorted (s). Returns tick times and each tick's latency (tick minus the
+    arrival of the newest sample taken, None if none was new)."""
+    arrivals = np.asarray(arrivals)
+    taken = -1
+    t_ticks, lat = [], []
+    for _ in range(ticks):
+        open_s, close_s = sched.window()
+        i = np.searchsorted(arrivals, open_s)  # first sample at/after open
+        if i < len(arrivals) and arrivals[i] <= close_s:
+            t = arrivals[i] + wake_s
+        else:
+            t = close_s
+        newest = np.searchsorted(arrivals, t, side="right") - 1
+        arrival = arrivals[newest] if newest > taken else None
+        taken = max(taken, newest)
+        t_ticks.append(t)
+        lat.append(None if arrival is None else t - arrival)
+        sched.after_tick(t, arrival)
+    return np.array(t_ticks), lat
+
+
+def jitter(t_ticks):
+    return np.abs(np.diff(t_ticks) - P)
+
+
+def test_locks_on_a_stream_at_the_control_rate_from_any_start_phase():
+    rng = np.random.default_rng(4)
+    for phase in np.linspace(0.0, P, 7, endpoint=False):
+        arrivals = phase + P * np.arange(1200) + rng.normal(0, 2e-4, 1200)
+        s = MocapLockedSchedule(P, 0.0015)
+        s.start(0.0)
+        t, lat = fly(s, np.sort(arrivals), 1000)
+        assert s.locked
+        settled = [x for x in lat[100:] if x is not None]
+        # after acquisition every tick takes the sample that just arrived
+        assert len(settled) == 900 and max(settled) < 1e-3
+        assert np.percentile(jitter(t[100:]), 99) < 1.5e-3
+
+
+def test_a_late_sample_moves_the_period_by_at_most_the_window():
+    arrivals = list(0.003 + P * np.arange(600))
+    arrivals[300] += 0.004  # 4 ms late: outside the window
+    del arrivals[400]  # and one lost
+    s = MocapLockedSchedule(P, 0.0015)
+    s.start(0.0, arrivals[0])
+    t, lat = fly(s, arrivals, 580)
+    j = jitter(t[50:])
+    assert j.max() <= 0.0015 + 0.0005 + 1e-9  # window plus one bounded correction
+    assert s.misses >= 2 and s.locked
+
+
+def test_stream_at_twice_the_control_rate_locks_too():
+    arrivals = 0.0042 + 0.5 * P * np.arange(2400)
+    s = MocapLockedSchedule(P, 0.0015)
+    s.start(0.0)
+    t, lat = fly(s, arrivals, 1000)
+    assert s.locked
+    assert max(x for x in lat[100:] if x is not None) < 1e-3
+
+
+def test_unrelated_rate_degrades_to_a_timer_within_the_window():
+    arrivals = 0.001 + np.arange(1500) / 120.0  # 120 Hz mocap, 100 Hz loop
+    s = MocapLockedSchedule(P, 0.0015)
+    s.start(0.0)
+    t, lat = fly(s, arrivals, 1000)
+    assert not s.locked
+    assert jitter(t).max() <= 2 * 0.0015 + 0.0005 + 1e-9
+    assert abs(np.mean(np.diff(t)) - P) < 1e-5  # no drift: still a 100 Hz loop
+
+
+def test_stall_skips_whole_periods_keeping_phase():
+    s = MocapLockedSchedule(P, 0.0015)
+    s.start(0.0, 0.0)
+    due = s.due_s
+    s.after_tick(due + 0.0555, due)  # a 55 ms stall inside the tick
+    assert s.skipped_periods == 5
+    assert (s.due_s - due) % P == pytest.approx(0.0, abs=1e-9) or (s.due_s - due) % P == pytest.approx(P)
+    assert s.window()[1] > due + 0.0555
+
+
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        ({"period_s": 0.0}, "period_s"),
+        ({"period_s": float("nan")}, "period_s"),
+        ({"window_s": 0.004}, "window_s"),
+        ({"window_s": 0.0}, "window_s"),
+        ({"gain": 0.0}, "gain"),
+        ({"max_correction_s": 0.002}, "max_correction_s"),
+    ],
+)
+def test_bad_parameters_are_named(kw, words):
+    args = {"period_s": P, "window_s": 0.0015, **kw}
+    period, window = args.pop("period_s"), args.pop("window_s")
+    with pytest.raises(ValueError, match=words):
+        MocapLockedSchedule(period, window, **args)
+
+
+def test_window_before_start_is_an_error():
+    with pytest.raises(RuntimeError):
+        MocapLockedSchedule(P).window()
