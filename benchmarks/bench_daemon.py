@@ -6,13 +6,21 @@ vehicle, real MAVSDK and Zenoh on loopback), then reports per daemon:
 - control-loop period jitter |period - 1/rate| (p50, p99, max) in ms,
 - latency from a mocap sample of self arriving (time taken on the Zenoh thread) to the
   setpoint computed from it leaving through MAVSDK (p50, p99) in ms,
+- data age: per setpoint sent, the age of the newest own sample it was computed from (a tick
+  that got no new sample reuses the previous one, which the latency above does not count),
 - compute time of one control tick (p99) in ms,
+- how regular the own-mocap stream was where each daemon received it (interval deviation p99),
+  and with ``--trigger mocap`` the lock (window hits and misses, phase error percentiles),
 - resident memory (max VmRSS over the run) in MB and CPU use in % of one core.
 
 Timing covers the flight from the end of take-off to the exit (tracking and landing); each
 daemon prints it at exit as one JSON log line, which this script parses.
 
-    python benchmarks/bench_daemon.py [--vehicles 4] [--track-s 40] [--mocap-hz 120] [--out DIR]
+    python benchmarks/bench_daemon.py [--vehicles 4] [--track-s 40] [--mocap-hz 120]
+        [--trigger timer|mocap] [--window-ms 1.0] [--rt-priority P] [--sim-rt-priority S] [--out DIR]
+
+``--rt-priority P`` runs each daemon at SCHED_FIFO (control.realtime_priority) and the
+simulator, which stands for a mocap system and autopilots on their own hardware, at P + 10.
 
 Targets (issue #4): jitter p99 <= 2 ms at 100 Hz, latency p99 <= 5 ms, RSS <= 100 MB.
 """
@@ -67,7 +75,7 @@ def main(argv=None) -> int:
         default=None,
         help="the simulator's realtime_priority (default: --rt-priority + 10, 0 when that is 0)",
     )
-    ap.add_argument("--window-ms", type=float, default=1.5, help="control.mocap_window_ms (trigger mocap)")
+    ap.add_argument("--window-ms", type=float, default=1.0, help="control.mocap_window_ms (trigger mocap)")
     args = ap.parse_args(argv)
     n = args.vehicles
     sim_prio = args.sim_rt_priority

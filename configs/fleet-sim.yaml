@@ -20,7 +20,9 @@ planner:                       # distributed PSO (eqs. 21-25), see docs/planner.
 
 control:                       # bounded translational control, eq. (5); conditions checked on load
   rate_hz: 100                 # attitude + thrust setpoints per second
-  realtime_priority: 20        # SCHED_FIFO for the control thread (needs CAP_SYS_NICE; else a warning)
+  realtime_priority: 20        # SCHED_FIFO: control + safety threads 20, Zenoh's 21, the rest 10
+                               # (needs CAP_SYS_NICE or LimitRTPRIO; else a warning, normal priority)
+  trigger: timer               # or mocap: ticks phase-locked to own mocap (mocap rate = k x rate_hz)
   k_t: [1.0, 1.0, 1.0]
   k_a: [2.0, 2.0, 2.0]
   k_b: [1.0, 1.0, 1.0]

@@ -134,12 +134,12 @@ SCHEMA: dict[str, Any] = {
         "takeoff_rate_m_s": _pos(0.5, hi=5.0),
         "landing_rate_m_s": _pos(0.4, hi=5.0),
         "idle_thrust_norm": Field("float", 0.05, lo=0.0, hi=0.3),
-        "realtime_priority": Field("int", 0, lo=0, hi=99, doc="SCHED_FIFO priority of the control thread"),
+        "realtime_priority": Field("int", 0, lo=0, hi=99, doc="SCHED_FIFO: control thread P, Zenoh P+1, the rest P-10"),
         "trigger": Field(
             "str", "timer", choices=("timer", "mocap"), doc="tick on a free timer, or phase-locked to own mocap"
         ),
         "mocap_window_ms": Field(
-            "float", 1.5, lo=0.2, hi=5.0, doc="trigger mocap: how long a tick waits past a sample's expected arrival"
+            "float", 1.0, lo=0.2, hi=5.0, doc="trigger mocap: how long a tick waits past a sample's expected arrival"
         ),
     },
     "mission": {
@@ -334,7 +334,7 @@ class ControlConfig:
     idle_thrust_norm: float = 0.05
     realtime_priority: int = 0
     trigger: str = "timer"
-    mocap_window_s: float = 0.0015
+    mocap_window_s: float = 0.001
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,15 @@ def main(argv: list[str] | None = None) -> int:
     from sim.realtime import RealtimeLoop
     from sim.world import World
 
+    if cfg.realtime_priority > 0:
+        # The mocap system and the autopilots this stands for run on their own hardware: keep
+        # their timing off the load of the machine the daemons under test share. Set before any
+        # thread starts, so all of them (Zenoh's included) inherit it: they share one GIL, and a
+        # normal-priority thread holding it would stall the physics loop (priority inversion).
+        try:
+            rtsched.fifo_process(cfg.realtime_priority)
+        except rtsched.RealtimeError as exc:
+            print(f"flightd-sim: running at normal priority: {exc}", file=sys.stderr, flush=True)
     try:
         world = World(cfg)
     except (ValueError, KeyError, TypeError) as e:
@@ -105,35 +114,13 @@ def main(argv: list[str] | None = None) -> int:
         on_time=world.output_due,
     )
     orig_step = world.step
-    rt_tids: set[int] = set()
-    rt_prio = cfg.realtime_priority
-
-    def boost_zenoh():
-        # Zenoh starts a thread per link as daemons connect: pick new ones up about once a second
-        nonlocal rt_prio
-        try:
-            rtsched.boost_zenoh_threads(rt_prio, rt_tids)
-        except rtsched.RealtimeError as exc:
-            print(f"flightd-sim: Zenoh threads at normal priority: {exc}", file=out, flush=True)
-            rt_prio = 0
 
     def step_with_stats():
         orig_step()
         if world.steps % 50 == 0:
             world.loop_stats = loop.stats()
-            if rt_prio > 0 and world.steps % 500 == 0:
-                boost_zenoh()
 
     loop.step = step_with_stats
-    if rt_prio > 0:
-        # the mocap system and the autopilots this stands for run on their own hardware: keep
-        # their timing off the machine's load (the daemons under test share its cores)
-        try:
-            rtsched.set_fifo(rt_prio)
-            boost_zenoh()
-        except rtsched.RealtimeError as exc:
-            print(f"flightd-sim: physics loop at normal priority: {exc}", file=out, flush=True)
-            rt_prio = 0
     print(f"READY physics_hz={cfg.physics_hz:g} vehicles={len(world.vehicles)}", file=out, flush=True)
     try:
         loop.run(stop)

@@ -1,7 +1,7 @@
 """The control loop phase-locked to own mocap (``control.trigger: mocap``), full stack.
 
-One daemon against the simulator with 100 Hz mocap: it flies the whole mission on the locked
-schedule (take-off, hold within 0.1 m of z_d, SIGTERM lands and exits 0), and its ticks take
+One daemon against the simulator with 100 Hz mocap, at real-time priority where the machine
+allows it: it flies the whole mission on the locked schedule (take-off, hold within 0.1 m of z_d, SIGTERM lands and exits 0), and its ticks take
 the sample that has just arrived: the median arrival-to-setpoint latency is a fraction of the
 10 ms period (a free 100 Hz timer gives about half a period). The schedule's own arithmetic is
 tested in test_schedule.py; the latency and jitter targets are measured by
@@ -32,7 +32,7 @@ def test_mocap_locked_loop_flies_and_takes_fresh_samples(tmp_path):
         vehicle_cfg={
             "formation": {"altitude_m": Z_D},
             "mission": {"autostart": True},
-            "control": {"trigger": "mocap", "mocap_window_ms": 1.5},
+            "control": {"trigger": "mocap", "mocap_window_ms": 1.5, "realtime_priority": 15},
         },
     ) as s:
         s.start()
@@ -53,6 +53,12 @@ def test_mocap_locked_loop_flies_and_takes_fresh_samples(tmp_path):
         assert s.stop_daemon(1, timeout_s=90) == 0
         text = s.daemons[1].text()
     assert "mission disarm -> landed" in text
+    # real-time priority: the whole process, or a warning naming the refusal (not a crash)
+    if "SCHED_FIFO 5 for the process's threads" in text:
+        assert "control thread SCHED_FIFO priority 15" in text
+        assert re.search(r"SCHED_FIFO 16 for Zenoh threads \[.*'rx-", text), text[-3000:]
+    else:
+        assert "refused" in text and "running at normal priority" in text, text[-3000:]
     m = re.findall(r"vehicle 1 timing: (\{.*\})", text)
     assert m, text[-2000:]
     timing = json.loads(m[-1].replace("NaN", "null"))

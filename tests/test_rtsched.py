@@ -96,3 +96,37 @@ def test_boost_zenoh_threads_of_a_real_session():
                 assert os.sched_getscheduler(tid) != os.SCHED_FIFO, name
     finally:
         session.close()
+
+
+def test_fifo_process_covers_earlier_and_later_threads():
+    """In a child process (this one stays at normal priority): a thread started before the call
+    is moved too, and one started after inherits the priority."""
+    import subprocess
+    import sys
+
+    code = r'''
+import os, threading, json
+from flightd.io import rtsched
+ev = threading.Event()
+early = threading.Thread(target=ev.wait); early.start()
+try:
+    rtsched.fifo_process(4)
+except rtsched.RealtimeError as exc:
+    ev.set(); early.join(); print(json.dumps({"refused": exc.reason})); raise SystemExit(0)
+late = threading.Thread(target=ev.wait); late.start()
+got = {n: rtsched.fifo_priority(t.native_id) for n, t in (("early", early), ("late", late))}
+got["main"] = rtsched.fifo_priority()
+ev.set(); early.join(); late.join()
+print(json.dumps(got))
+'''
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert r.returncode == 0, r.stderr
+    import json
+
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    if "refused" in got:
+        assert not _rt_allowed()
+        assert "SCHED_FIFO 4 refused" in got["refused"]
+    else:
+        assert got == {"early": 4, "late": 4, "main": 4}

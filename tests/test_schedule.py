@@ -59,7 +59,7 @@ def test_a_late_sample_moves_the_period_by_at_most_the_window():
     s.start(0.0, arrivals[0])
     t, lat = fly(s, arrivals, 580)
     j = jitter(t[50:])
-    assert j.max() <= 0.0015 + 0.0005 + 1e-9  # window plus one bounded correction
+    assert j.max() <= 0.0015 + s.max_correction_s + 1e-9  # window plus one bounded correction
     assert s.misses >= 2 and s.locked
 
 
@@ -78,7 +78,7 @@ def test_unrelated_rate_degrades_to_a_timer_within_the_window():
     s.start(0.0)
     t, lat = fly(s, arrivals, 1000)
     assert not s.locked
-    assert jitter(t).max() <= 2 * 0.0015 + 0.0005 + 1e-9
+    assert jitter(t).max() <= 2 * 0.0015 + s.max_correction_s + 1e-9
     assert abs(np.mean(np.diff(t)) - P) < 1e-5  # no drift: still a 100 Hz loop
 
 

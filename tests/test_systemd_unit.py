@@ -95,7 +95,7 @@ def test_unit_allows_the_real_time_priority_the_fleet_config_asks_for():
         prio = yaml.safe_load(f)["control"]["realtime_priority"]
     assert prio > 0
     assert s["RestrictRealtime"] == ["no"]
-    assert int(s["LimitRTPRIO"][0]) >= prio  # the control thread; Zenoh's threads run at prio - 1
+    assert int(s["LimitRTPRIO"][0]) >= prio + 1  # the control thread; Zenoh's threads run at prio + 1
     assert 0 < int(s["LimitRTTIME"][0]) <= 1_000_000  # a runaway real-time thread is stopped
 
 

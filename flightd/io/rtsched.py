@@ -4,9 +4,10 @@ The control thread alone at SCHED_FIFO keeps its own period, but a mocap sample 
 through Zenoh's threads (``rx-N`` reads the link, ``net-N``/``app-N`` run the runtime): at normal
 priority, on a loaded machine, those wake late by several milliseconds, and the sample then
 arrives late however punctual the control thread is. :func:`boost_zenoh_threads` gives them a
-real-time priority just below the control thread's. Zenoh starts its threads lazily (one ``rx``
-per link, as peers connect), so the daemon calls it again from time to time; a thread already
-boosted is skipped.
+real-time priority (the daemon: one above the control thread). Zenoh starts its threads lazily
+(one ``rx`` per link, as peers connect), so the daemon calls it again from time to time; a
+thread already boosted is skipped. :func:`fifo_process` puts a whole process at one priority:
+its threads share the GIL, so one left at normal priority can stall a real-time one.
 
 Setting SCHED_FIFO needs ``CAP_SYS_NICE`` or a ``RLIMIT_RTPRIO`` at least as high (systemd:
 ``LimitRTPRIO=``); ``LimitRTTIME=`` then bounds how long a real-time thread may run without
@@ -46,6 +47,24 @@ def set_fifo(priority: int, tid: int = 0) -> None:
         ) from exc
     except OSError as exc:
         raise RealtimeError(f"SCHED_FIFO {priority} refused: {exc.strerror or exc}") from exc
+
+
+def fifo_process(priority: int) -> list[str]:
+    """SCHED_FIFO ``priority`` for the calling thread and every thread of this process still
+    under the normal policy (one started at import time, e.g. a BLAS worker), so threads
+    started later inherit it. Returns the names of the others set; raises :class:`RealtimeError`
+    when the calling thread is refused."""
+    set_fifo(priority)
+    done = []
+    for tid, name in thread_names().items():
+        try:
+            if os.sched_getscheduler(tid) == os.SCHED_FIFO:
+                continue
+            set_fifo(priority, tid)
+            done.append(name)
+        except (OSError, RealtimeError):
+            continue  # exited meanwhile
+    return done
 
 
 def thread_names() -> dict[int, str]:

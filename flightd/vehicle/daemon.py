@@ -58,6 +58,11 @@ DEBUG_KEY_FMT = "flightd/{vid}/debug"
 GIL_SWITCH_INTERVAL_S = 0.0005
 
 
+def base_priority(control_priority: int) -> int:
+    """SCHED_FIFO priority of the daemon's other threads under ``control.realtime_priority``."""
+    return max(1, int(control_priority) - 10)
+
+
 def debug_key(vehicle_id: int) -> str:
     """Test hook key: JSON ``{"command": "debug_stall", "seconds": S}``, honoured only with
     ``debug.allow_stall: true``."""
@@ -70,6 +75,9 @@ class Timing:
     def __init__(self, n: int = 6000):
         self.periods_s: deque[float] = deque(maxlen=n)
         self.latencies_s: deque[float] = deque(maxlen=n)
+        #: per setpoint sent: age of the newest own sample it was computed from (a tick without
+        #: a new sample reuses the previous one, so this counts what the latency leaves out)
+        self.data_age_s: deque[float] = deque(maxlen=n)
         self.compute_s: deque[float] = deque(maxlen=n)
         self.overruns = 0
 
@@ -82,6 +90,7 @@ class Timing:
     def summary(self, period_s: float) -> dict:
         # Snapshots first (one C call each): the control thread appends while we read.
         periods, lats, comp = tuple(self.periods_s), tuple(self.latencies_s), tuple(self.compute_s)
+        ages = tuple(self.data_age_s)
         jit = [abs(p - period_s) for p in periods]
         return {
             "ticks": len(periods),
@@ -91,6 +100,8 @@ class Timing:
             "jitter_max_ms": 1e3 * (max(jit) if jit else math.nan),
             "latency_p50_ms": 1e3 * self._pct(lats, 50),
             "latency_p99_ms": 1e3 * self._pct(lats, 99),
+            "data_age_p50_ms": 1e3 * self._pct(ages, 50),
+            "data_age_p99_ms": 1e3 * self._pct(ages, 99),
             "compute_p99_ms": 1e3 * self._pct(comp, 99),
             "overruns": self.overruns,
         }
@@ -157,6 +168,7 @@ class Daemon:
         #: the phase-locked tick schedule (``control.trigger: mocap``), once the loop runs
         self.schedule: MocapLockedSchedule | None = None
         self._tick_arrival_s: float | None = None
+        self._used_arrival_s: float | None = None  # arrival of the newest own sample in the track
         self.drops: dict[str, int] = {}
         self.last_error = ""
         self.plan: Plan | None = None
@@ -207,6 +219,11 @@ class Daemon:
         sched = self.schedule
         if sched is not None:
             out.update(mocap_locked=sched.locked, window_hits=sched.hits, window_misses=sched.misses)
+            errs = tuple(sched.errors_s)
+            if errs:
+                # where the taken samples arrived relative to the expected arrival
+                p1, p50, p99 = np.percentile(errs, [1, 50, 99])
+                out.update(phase_error_p1_ms=1e3 * p1, phase_error_p50_ms=1e3 * p50, phase_error_p99_ms=1e3 * p99)
         return out
 
     def drop(self, source: str, why: str) -> None:
@@ -404,6 +421,7 @@ class Daemon:
                 self.drop(key, self.self_track.last_reject)
             return None
         self._tick_arrival_s = recv_s
+        self._used_arrival_s = recv_s
         return recv_s
 
     def _tick(self, now: float) -> None:
@@ -462,6 +480,8 @@ class Daemon:
         t_sent = time.monotonic()
         if recv is not None:
             self.timing.latencies_s.append(t_sent - recv)
+        if self._used_arrival_s is not None:
+            self.timing.data_age_s.append(t_sent - self._used_arrival_s)
         self.last_setpoint = sp
         # Encoding happens on the event loop (see _drain_setpoint_log): the tick only appends.
         self._sp_log.append((time.time_ns(), sp, self.control.phase))
@@ -470,6 +490,12 @@ class Daemon:
     # safety thread
 
     def _safety_thread(self) -> None:
+        prio = self.cfg.control.realtime_priority
+        if prio > 0:
+            try:
+                rtsched.set_fifo(prio)  # the watchdog must not wait behind what it watches
+            except (rtsched.RealtimeError, ValueError) as exc:
+                log.warning("vehicle %d: %s: safety thread at its inherited priority", self.vid, exc)
         while not self.stop_event.is_set():
             now = time.monotonic()
             if self.commanding and self.watchdog.stalled(now):
@@ -740,19 +766,21 @@ class Daemon:
             self._flog(topic, rec)
 
     def _boost_zenoh_threads(self) -> None:
-        """With a real-time control thread, Zenoh's threads (own mocap comes through them) run
-        just below it; new ones (a link per peer) are picked up on the next call, about 1 Hz."""
+        """With a real-time control thread, Zenoh's threads run one above it: own mocap comes
+        through them and their work per sample is tiny, so they preempt a tick rather than make
+        the next tick's sample late (measured: 25 % of samples missed their window at one below,
+        14 % at one above). New threads (a link per peer) are picked up on the next call, ~1 Hz."""
         prio = self.cfg.control.realtime_priority
         if prio <= 0 or self._zenoh_rt_refused:
             return
         try:
-            names = rtsched.boost_zenoh_threads(max(1, prio - 1), self._zenoh_rt_tids)
+            names = rtsched.boost_zenoh_threads(min(99, prio + 1), self._zenoh_rt_tids)
         except rtsched.RealtimeError as exc:
             self._zenoh_rt_refused = True
             log.warning("vehicle %d: Zenoh threads stay at normal priority: %s", self.vid, exc)
             return
         if names:
-            log.info("vehicle %d: SCHED_FIFO %d for Zenoh threads %s", self.vid, max(1, prio - 1), names)
+            log.info("vehicle %d: SCHED_FIFO %d for Zenoh threads %s", self.vid, min(99, prio + 1), names)
 
     async def _publisher_task(self) -> None:
         period = 1.0 / self.cfg.state_publish_rate_hz
@@ -1207,6 +1235,19 @@ def run_daemon(cfg: VehicleConfig) -> int:
     from flightd.io.notify import Notifier
 
     setup_logging(cfg.log_level)
+    prio = cfg.control.realtime_priority
+    if prio > 0:
+        # Every thread of the process real-time, not only the control thread: they all share one
+        # GIL, and a normal-priority thread holding it while preempted by other processes'
+        # real-time threads stalls the control thread behind it (priority inversion; measured
+        # with 4 daemons on 2 cores: own-mocap latency p99 9.4 ms -> 1.9 ms). Threads started
+        # from here on (Zenoh, MAVSDK, the executor) inherit this base priority; the control
+        # and safety threads raise themselves to control.realtime_priority, Zenoh's one above.
+        try:
+            rtsched.fifo_process(base_priority(prio))
+            log.info("vehicle %d: SCHED_FIFO %d for the process's threads", cfg.vehicle_id, base_priority(prio))
+        except rtsched.RealtimeError as exc:
+            log.warning("vehicle %d: %s: running at normal priority", cfg.vehicle_id, exc)
     # A thread waiting for the GIL gets it after at most this long (CPython's default is 5 ms).
     # The control thread and Zenoh's callback thread (own mocap) must not queue behind the event
     # loop for 5 ms: that alone is the whole latency budget.

@@ -49,10 +49,10 @@ class MocapLockedSchedule:
     def __init__(
         self,
         period_s: float,
-        window_s: float = 0.0015,
+        window_s: float = 0.001,
         *,
         gain: float = 0.2,
-        max_correction_s: float = 0.0005,
+        max_correction_s: float = 0.00025,
     ):
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError(f"period_s must be positive and finite, got {period_s}")
@@ -75,6 +75,8 @@ class MocapLockedSchedule:
         self.skipped_periods = 0
         self._history: deque[bool] = deque(maxlen=_LOCK_HISTORY)
         self._last_error_s: float | None = None
+        #: recent phase errors (s) of the samples the ticks took: where arrivals fall
+        self.errors_s: deque[float] = deque(maxlen=6000)
 
     def start(self, now_s: float, arrival_s: float | None = None) -> None:
         """Begin the schedule: one period after ``now_s``, in phase with ``arrival_s`` if given."""
@@ -114,6 +116,7 @@ class MocapLockedSchedule:
         if arrival_s is not None and math.isfinite(arrival_s):
             in_window = abs(arrival_s - self.due_s) <= self.window_s
             err = self.phase_error_s(arrival_s)
+            self.errors_s.append(err)
             # Outside the window, follow only a phase that holds still from tick to tick (a
             # stream at this rate, not yet in phase). A stream at an unrelated rate slides by a
             # fixed step per tick, and the newest sample always lies before the tick: following
