@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     loop.step = step_with_stats
     print(f"READY physics_hz={cfg.physics_hz:g} vehicles={len(world.vehicles)}", file=out, flush=True)
     try:
+        world.anchor_wall_clock()
         loop.run(stop)
     except Exception:
         logging.getLogger("sim").exception("simulator loop failed")

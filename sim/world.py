@@ -69,6 +69,7 @@ class World:
         self.t_s = 0.0
         self.steps = 0
         self.epoch_s = time.time() if epoch_s is None else float(epoch_s)
+        self._truth_header_done = False
         self.network = network
         self.target = make_target(cfg.target)
         self.disturbances = make_disturbances(cfg.disturbances)
@@ -145,10 +146,7 @@ class World:
                     self._open_zenoh()
             if self.cfg.truth_csv.path:
                 self._truth_f = open(self.cfg.truth_csv.path, "w", encoding="utf-8", buffering=1 << 16)
-                self._truth_f.write(f"# wall_epoch_s={self.epoch_s:.6f} frame=ENU quaternion=wxyz\n")
-                self._truth_f.write("t_s,body,x_m,y_m,z_m,qw,qx,qy,qz\n")
-                self._write_truth(self.t_s)
-                self._truth_next_s = self.t_s + 1.0 / self.cfg.truth_csv.rate_hz
+                # header and first row wait for anchor_wall_clock (or the first step)
         except Exception:
             self.close()
             raise
@@ -290,6 +288,8 @@ class World:
         dt = self.dt_s
         t0 = self.t_s
         t1 = (self.steps + 1) * dt
+        if self._truth_f is not None and not self._truth_header_done:
+            self._start_truth()
         if self._cmds:
             # Zenoh commands arrive without waking the loop's select: apply them here
             self._apply_queued_commands()
@@ -336,6 +336,25 @@ class World:
         if self.cfg.mocap.include_target:
             out["target"] = self.target_pose(self.t_s)
         return out
+
+    def anchor_wall_clock(self) -> None:
+        """Tie sim time to wall time now: call just before the real-time loop starts.
+
+        The epoch (wall time of sim t = 0) was taken at construction; opening MAVLink and Zenoh
+        takes ~0.1 s more, and mocap stamps (``epoch_s + t_s``) and truth.csv's ``wall_epoch_s``
+        would then lie that much in the past. A mocap system stamps capture time."""
+        self.epoch_s = time.time() - self.t_s
+        if self.mocap is not None:
+            self.mocap.epoch_s = self.epoch_s
+        if self._truth_f is not None and not self._truth_header_done:
+            self._start_truth()
+
+    def _start_truth(self) -> None:
+        self._truth_header_done = True
+        self._truth_f.write(f"# wall_epoch_s={self.epoch_s:.6f} frame=ENU quaternion=wxyz\n")
+        self._truth_f.write("t_s,body,x_m,y_m,z_m,qw,qx,qy,qz\n")
+        self._write_truth(self.t_s)
+        self._truth_next_s = self.t_s + 1.0 / self.cfg.truth_csv.rate_hz
 
     def _write_truth(self, t_s: float) -> None:
         f = self._truth_f

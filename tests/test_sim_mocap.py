@@ -60,7 +60,9 @@ def test_mocap_poses_on_zenoh_at_the_configured_rate(sim):
 
     def on_sample(s):
         with lock:
-            samples.setdefault(str(s.key_expr), []).append((time.monotonic(), bytes(s.payload.to_bytes())))
+            samples.setdefault(str(s.key_expr), []).append(
+                (time.monotonic(), bytes(s.payload.to_bytes()), time.time())
+            )
 
     keys = ["mocap/uav1/pose", "mocap/uav2/pose", "mocap/target/pose"]
     with Bus.open(zenoh_peer_config(free_tcp_port(), [sim.zenoh_port])) as bus:
@@ -79,6 +81,7 @@ def test_mocap_poses_on_zenoh_at_the_configured_rate(sim):
             t1 = time.monotonic()
             counts = {k: len(samples[k]) - n0[k] for k in keys}
             last = {k: samples[k][-1][1] for k in keys}
+            delays = [t_wall - decode_pose_stamped(b).stamp_s for _, b, t_wall in samples["mocap/uav1/pose"][-200:]]
         sub.undeclare()
     for k in keys:
         rate = counts[k] / (t1 - t0)
@@ -90,6 +93,9 @@ def test_mocap_poses_on_zenoh_at_the_configured_rate(sim):
         assert pose.position_m == pytest.approx(p, abs=1e-9)
         assert quat.angle_between(pose.q, quat.from_yaw(math.radians(yaw_deg))) < 1e-6
         assert abs(pose.stamp_s - now) < 0.5  # stamped with the wall clock, like a ROS driver
+    # stamped with the capture time: the epoch is taken when the real-time loop starts, not ~0.1 s
+    # earlier when the simulator began opening its sockets
+    assert -0.002 < float(np.median(delays)) < 0.03, np.median(delays)
     target = decode_pose_stamped(last["mocap/target/pose"])
     assert target.position_m == pytest.approx(TARGET["position_m"])
     assert quat.angle_between(target.q, quat.from_yaw(0.3)) < 1e-6
