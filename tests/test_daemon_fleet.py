@@ -97,6 +97,8 @@ def test_two_daemons_reach_the_formation(fleet):
 
 
 def test_lost_peer_is_dropped_and_the_rest_lands(fleet):
+    st = fleet.state(1)
+    assert st.peers_active == (2,) and st.peers_avoided == ()
     fleet.stop_daemon(2, timeout_s=5, sig=signal.SIGKILL)
     st = fleet.wait(
         lambda: (s := fleet.state(1)) and "peer 2 lost" in s.last_error and s,
@@ -105,6 +107,10 @@ def test_lost_peer_is_dropped_and_the_rest_lands(fleet):
     )
     assert st.mission_state in ("track", "hold")
     fleet.wait(lambda: fleet.state(1).formation_slot == 0, 5, "vehicle 1 alone in the formation")
+    # the state says so too: 2 no longer in the formation, its last position still avoided (it
+    # was killed in the air and has not been seen on the ground)
+    st = fleet.state(1)
+    assert st.peers_active == () and st.peers_avoided == (2,), (st.peers_active, st.peers_avoided)
     fleet.command("land", "all")
     fleet.wait_mission(1, ("landed", "preflight", "ready"), 60)
     rc = fleet.stop_daemon(1, timeout_s=20)

@@ -438,6 +438,7 @@ def test_fs4a_target_lost_holds_facing_its_last_position(fstack):
     time.sleep(1.0)
     s.target_relay.stop()
     time.sleep(1.5)  # beyond target_timeout_s (0.5 s)
+    assert s.state(1).target_lost
     refs, yaws = [], []
     for _ in range(20):
         st = s.state(1)
@@ -453,6 +454,7 @@ def test_fs4a_target_lost_holds_facing_its_last_position(fstack):
     assert abs(math.remainder(yaws[-1] - want, 2 * math.pi)) < math.radians(10)
     s.target_relay.start()
     s.wait(lambda: np.linalg.norm(np.array(s.state(1).reference_m) - refs[0]) > 0.1, 10, "tracking again")
+    assert not s.state(1).target_lost
     s.command("land", 1)
     s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
 

@@ -78,8 +78,21 @@ def test_state_wire_fields_are_exactly_the_schema():
     assert set(d) == {
         "v", "vehicle_id", "stamp_s", "mission_state", "position_m", "velocity_m_s", "q",
         "reference_m", "yaw_ref_rad", "flight_mode", "armed", "in_air", "healthy", "last_error",
-        "drops", "formation_slot",
+        "drops", "formation_slot", "target_lost", "peers_active", "peers_avoided",
     }
+
+
+def test_state_health_fields_round_trip_and_are_optional_on_the_wire():
+    s = make_state(target_lost=True, peers_active=[3, 1], peers_avoided=(4,))
+    assert s.peers_active == (1, 3)  # sorted, whatever the caller passed
+    d = decode_state(encode_state(s))
+    assert d.target_lost is True and d.peers_active == (1, 3) and d.peers_avoided == (4,)
+    # a payload from a sender that predates these fields still decodes, with the defaults
+    old = state_dict()
+    for k in ("target_lost", "peers_active", "peers_avoided"):
+        del old[k]
+    d = decode_state(json.dumps(old).encode())
+    assert d.target_lost is False and d.peers_active == () and d.peers_avoided == ()
 
 
 def test_state_accepts_integer_for_float():
@@ -121,6 +134,10 @@ def _state_err(d: dict | bytes) -> str:
         ("drops", {"k": 1.5}, "drops['k']"),
         ("formation_slot", -1, "'formation_slot' = -1 out of range"),
         ("formation_slot", "1", "'formation_slot' must be an integer"),
+        ("target_lost", "no", "'target_lost' must be true/false"),
+        ("peers_active", 3, "'peers_active' must be a list of vehicle ids"),
+        ("peers_active", [1, "2"], "'peers_active[1]' must be an integer"),
+        ("peers_avoided", [0], "'peers_avoided[0]' = 0 out of range"),
         ("v", 2, "unsupported schema version 2"),
         ("v", True, "unsupported schema version"),
     ],

@@ -130,6 +130,10 @@ class VehicleState:
     ``reference_m``: shape (3,) ENU position setpoint, or None. ``yaw_ref_rad``: ENU yaw setpoint
     (0 = east, CCW positive), or None. ``drops``: count of bad payloads per key/source.
     ``formation_slot``: the slot index on the formation circle, or None when unassigned.
+    ``target_lost``: the target's mocap is stale (the vehicle holds, facing its last position).
+    ``peers_active``: peer ids the planner forms the formation with; ``peers_avoided``: lost
+    peers whose last known position is still kept at the safety distance. Both sorted.
+    These three are optional on the wire (absent: false, empty), so older senders still decode.
     """
 
     vehicle_id: int
@@ -147,6 +151,9 @@ class VehicleState:
     last_error: str = ""
     drops: Mapping[str, int] = field(default_factory=dict)
     formation_slot: int | None = None
+    target_lost: bool = False
+    peers_active: tuple[int, ...] = ()
+    peers_avoided: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         for name, n in (("position_m", 3), ("velocity_m_s", 3), ("q", 4)):
@@ -154,6 +161,8 @@ class VehicleState:
         if self.reference_m is not None:
             object.__setattr__(self, "reference_m", _ro_array(self.reference_m, 3))
         object.__setattr__(self, "drops", dict(self.drops))
+        for name in ("peers_active", "peers_avoided"):
+            object.__setattr__(self, name, tuple(sorted(int(v) for v in getattr(self, name))))
 
 
 @dataclass(frozen=True)
@@ -208,6 +217,9 @@ def encode_state(s: VehicleState) -> bytes:
             "last_error": s.last_error,
             "drops": {str(k): int(v) for k, v in s.drops.items()},
             "formation_slot": None if s.formation_slot is None else int(s.formation_slot),
+            "target_lost": bool(s.target_lost),
+            "peers_active": list(s.peers_active),
+            "peers_avoided": list(s.peers_avoided),
         }
     )
 
@@ -245,7 +257,12 @@ def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict:
     return d
 
 
-def _load(what: str, payload: bytes | bytearray | memoryview, fields: frozenset[str]) -> dict:
+def _load(
+    what: str,
+    payload: bytes | bytearray | memoryview,
+    fields: frozenset[str],
+    optional: frozenset[str] = frozenset(),
+) -> dict:
     n = len(payload)
     if n > MAX_PAYLOAD_BYTES:
         raise DecodeError(f"{what}: payload is {n} bytes, more than {MAX_PAYLOAD_BYTES}")
@@ -270,7 +287,7 @@ def _load(what: str, payload: bytes | bytearray | memoryview, fields: frozenset[
     missing = sorted(fields - obj.keys())
     if missing:
         raise DecodeError(f"{what}: missing field(s) {missing}")
-    unknown = sorted(obj.keys() - fields - {"v"})
+    unknown = sorted(obj.keys() - fields - optional - {"v"})
     if unknown:
         raise DecodeError(f"{what}: unknown field(s) {unknown}")
     return obj
@@ -326,7 +343,15 @@ _STATE_FIELDS = frozenset(
         "formation_slot",
     }
 )
+#: added after v1 shipped: absent means false / empty
+_STATE_OPTIONAL = frozenset({"target_lost", "peers_active", "peers_avoided"})
 _COMMAND_FIELDS = frozenset({"command", "seq", "stamp_s", "sender"})
+
+
+def _ids(what: str, name: str, v: Any) -> tuple[int, ...]:
+    if not isinstance(v, list):
+        raise DecodeError(f"{what}: field {name!r} must be a list of vehicle ids, got {_tname(v)}")
+    return tuple(_int(what, f"{name}[{i}]", x, 1, 255) for i, x in enumerate(v))
 
 
 def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
@@ -336,7 +361,7 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
     renormalised), ``drops`` values integers >= 0, ``formation_slot`` >= 0.
     """
     w = "VehicleState"
-    o = _load(w, payload, _STATE_FIELDS)
+    o = _load(w, payload, _STATE_FIELDS, _STATE_OPTIONAL)
     q = _vector(w, "q", o["q"], 4)
     norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > 1e-2:
@@ -363,6 +388,9 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
         formation_slot=None
         if o["formation_slot"] is None
         else _int(w, "formation_slot", o["formation_slot"], 0),
+        target_lost=_bool(w, "target_lost", o.get("target_lost", False)),
+        peers_active=_ids(w, "peers_active", o.get("peers_active", [])),
+        peers_avoided=_ids(w, "peers_avoided", o.get("peers_avoided", [])),
     )
 
 

@@ -732,6 +732,9 @@ class Daemon:
             last_error=self.last_error,
             drops=dict(self.drops),
             formation_slot=formation_slot(self.vid, active) if self.mission.state in ms.FLYING else None,
+            target_lost=bool(self.target_lost),
+            peers_active=tuple(active),
+            peers_avoided=tuple(self.peers.avoided(now)),
         )
 
     def _drain_setpoint_log(self) -> None:
