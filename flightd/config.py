@@ -134,12 +134,21 @@ SCHEMA: dict[str, Any] = {
         "takeoff_rate_m_s": _pos(0.5, hi=5.0),
         "landing_rate_m_s": _pos(0.4, hi=5.0),
         "idle_thrust_norm": Field("float", 0.05, lo=0.0, hi=0.3),
-        "realtime_priority": Field("int", 0, lo=0, hi=99, doc="SCHED_FIFO: control thread P, Zenoh P+1, the rest P-10"),
+        "realtime_priority": Field(
+            "int", 0, lo=0, hi=99, doc="SCHED_FIFO: control thread P, Zenoh P+1, the rest P-10"
+        ),
         "trigger": Field(
-            "str", "timer", choices=("timer", "mocap"), doc="tick on a free timer, or phase-locked to own mocap"
+            "str",
+            "timer",
+            choices=("timer", "mocap"),
+            doc="tick on a free timer, or phase-locked to own mocap",
         ),
         "mocap_window_ms": Field(
-            "float", 1.0, lo=0.2, hi=5.0, doc="trigger mocap: how long a tick waits past a sample's expected arrival"
+            "float",
+            1.0,
+            lo=0.2,
+            hi=5.0,
+            doc="trigger mocap: how long a tick waits past a sample's expected arrival",
         ),
     },
     "mission": {

@@ -100,7 +100,10 @@ def test_example_configs_are_valid_together():
         ({"planner": {"rate_hz": 50}, "control": {"rate_hz": 40}}, "planner.rate_hz", "above control rate"),
         ({"safety": {"loop_budget_s": 0.005}}, "safety.loop_budget_s", "two control periods"),
         (
-            {"control": {"rate_hz": 400, "trigger": "mocap", "mocap_window_ms": 1.0}, "safety": {"loop_budget_s": 0.1}},
+            {
+                "control": {"rate_hz": 400, "trigger": "mocap", "mocap_window_ms": 1.0},
+                "safety": {"loop_budget_s": 0.1},
+            },
             "control.mocap_window_ms",
             "quarter of the control period",
         ),

@@ -1,7 +1,8 @@
 """The control loop phase-locked to own mocap (``control.trigger: mocap``), full stack.
 
 One daemon against the simulator with 100 Hz mocap, at real-time priority where the machine
-allows it: it flies the whole mission on the locked schedule (take-off, hold within 0.1 m of z_d, SIGTERM lands and exits 0), and its ticks take
+allows it: it flies the whole mission on the locked schedule (take-off, hold within 0.1 m of
+z_d, SIGTERM lands and exits 0), and its ticks take
 the sample that has just arrived: the median arrival-to-setpoint latency is a fraction of the
 10 ms period (a free 100 Hz timer gives about half a period). The schedule's own arithmetic is
 tested in test_schedule.py; the latency and jitter targets are measured by

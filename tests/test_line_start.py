@@ -87,7 +87,8 @@ def phase_lag_deg(t, v_true, v_est, w):
     basis = np.column_stack([np.sin(w * t), np.cos(w * t)])
     ct, _, _, _ = np.linalg.lstsq(basis, v_true, rcond=None)
     ce, _, _, _ = np.linalg.lstsq(basis, v_est, rcond=None)
-    return math.degrees((math.atan2(ct[1], ct[0]) - math.atan2(ce[1], ce[0]) + math.pi) % (2 * math.pi) - math.pi)
+    lag = math.atan2(ct[1], ct[0]) - math.atan2(ce[1], ce[0])
+    return math.degrees((lag + math.pi) % (2 * math.pi) - math.pi)
 
 
 @pytest.mark.parametrize("freq_hz", [0.5, 1.0, 2.0])

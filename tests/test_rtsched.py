@@ -10,7 +10,7 @@ import threading
 import pytest
 
 from flightd.io import rtsched
-from tests.helpers import free_tcp_port, zenoh_peer_config
+from tests.helpers import free_tcp_port
 
 
 def _rt_allowed() -> bool:
@@ -53,7 +53,7 @@ def test_set_fifo_on_a_thread_or_a_named_refusal():
 
 @pytest.mark.parametrize("prio", [0, 100, -3])
 def test_priority_out_of_range_is_refused(prio):
-    with pytest.raises(ValueError, match="1..99"):
+    with pytest.raises(ValueError, match=r"1\.\.99"):
         rtsched.set_fifo(prio)
 
 
@@ -70,42 +70,67 @@ def test_thread_names_lists_this_process():
         t.join()
 
 
-def test_boost_zenoh_threads_of_a_real_session():
-    import zenoh
-
-    port = free_tcp_port()
-    session = zenoh.open(zenoh_peer_config(port))
-    try:
-        before = {n for n in rtsched.thread_names().values() if n.startswith(rtsched.ZENOH_THREAD_PREFIXES)}
-        assert before, "a Zenoh session runs named runtime threads"
-        done: set[int] = set()
-        if not _rt_allowed():
-            with pytest.raises(rtsched.RealtimeError):
-                rtsched.boost_zenoh_threads(5, done)
-            return
-        boosted = rtsched.boost_zenoh_threads(5, done)
-        assert set(boosted) >= before  # and any thread Zenoh started since
-        for tid in done:
-            assert os.sched_getscheduler(tid) == os.SCHED_FIFO
-            assert os.sched_getparam(tid).sched_priority == 5
-        # a second call finds nothing new to do
-        assert rtsched.boost_zenoh_threads(5, done) == []
-        # no thread other than Zenoh's was touched
-        for tid, name in rtsched.thread_names().items():
-            if tid not in done:
-                assert os.sched_getscheduler(tid) != os.SCHED_FIFO, name
-    finally:
-        session.close()
-
-
-def test_fifo_process_covers_earlier_and_later_threads():
-    """In a child process (this one stays at normal priority): a thread started before the call
-    is moved too, and one started after inherits the priority."""
+def _run_child(code: str) -> dict:
+    """Run ``code`` in a fresh interpreter (real-time policies and Zenoh's process-wide runtime
+    threads stay out of the test process) and return the JSON it prints last."""
+    import json
     import subprocess
     import sys
 
-    code = r'''
-import os, threading, json
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_boost_zenoh_threads_of_a_real_session():
+    port = free_tcp_port()
+    got = _run_child(
+        f"""
+import json, os, threading, zenoh
+from flightd.io import rtsched
+from tests.helpers import zenoh_peer_config
+others = dict(rtsched.thread_names())  # before the session: none of Zenoh's
+session = zenoh.open(zenoh_peer_config({port}))
+names = rtsched.thread_names()
+zenoh_names = sorted(n for n in names.values() if n.startswith(rtsched.ZENOH_THREAD_PREFIXES))
+done = set()
+try:
+    boosted = rtsched.boost_zenoh_threads(5, done)
+except rtsched.RealtimeError as exc:
+    print(json.dumps({{"refused": exc.reason, "zenoh": zenoh_names}})); raise SystemExit(0)
+out = {{
+    "zenoh": zenoh_names,
+    "boosted": sorted(boosted),
+    "prios": sorted({{rtsched.fifo_priority(t) for t in done}}),
+    "again": rtsched.boost_zenoh_threads(5, done),
+    "others_fifo": sorted(n for t, n in others.items() if t in names and rtsched.fifo_priority(t)),
+}}
+session.close()
+print(json.dumps(out))
+"""
+    )
+    assert got["zenoh"], "a Zenoh session runs named runtime threads"
+    if "refused" in got:
+        assert not _rt_allowed()
+        assert "SCHED_FIFO 5 refused" in got["refused"]
+        return
+    assert set(got["boosted"]) >= set(got["zenoh"])  # and any thread Zenoh started since
+    assert got["prios"] == [5]
+    assert got["again"] == []  # a second call finds nothing new to do
+    assert got["others_fifo"] == []  # the interpreter's own threads were not touched
+
+
+def test_fifo_process_covers_earlier_and_later_threads():
+    """A thread started before the call is moved too, and one started after inherits."""
+    got = _run_child(
+        r"""
+import threading, json
 from flightd.io import rtsched
 ev = threading.Event()
 early = threading.Thread(target=ev.wait); early.start()
@@ -118,13 +143,8 @@ got = {n: rtsched.fifo_priority(t.native_id) for n, t in (("early", early), ("la
 got["main"] = rtsched.fifo_priority()
 ev.set(); early.join(); late.join()
 print(json.dumps(got))
-'''
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    assert r.returncode == 0, r.stderr
-    import json
-
-    got = json.loads(r.stdout.strip().splitlines()[-1])
+"""
+    )
     if "refused" in got:
         assert not _rt_allowed()
         assert "SCHED_FIFO 4 refused" in got["refused"]

@@ -57,7 +57,7 @@ def test_a_late_sample_moves_the_period_by_at_most_the_window():
     del arrivals[400]  # and one lost
     s = MocapLockedSchedule(P, 0.0015)
     s.start(0.0, arrivals[0])
-    t, lat = fly(s, arrivals, 580)
+    t, _ = fly(s, arrivals, 580)
     j = jitter(t[50:])
     assert j.max() <= 0.0015 + s.max_correction_s + 1e-9  # window plus one bounded correction
     assert s.misses >= 2 and s.locked
@@ -67,7 +67,7 @@ def test_stream_at_twice_the_control_rate_locks_too():
     arrivals = 0.0042 + 0.5 * P * np.arange(2400)
     s = MocapLockedSchedule(P, 0.0015)
     s.start(0.0)
-    t, lat = fly(s, arrivals, 1000)
+    _, lat = fly(s, arrivals, 1000)
     assert s.locked
     assert max(x for x in lat[100:] if x is not None) < 1e-3
 
@@ -76,7 +76,7 @@ def test_unrelated_rate_degrades_to_a_timer_within_the_window():
     arrivals = 0.001 + np.arange(1500) / 120.0  # 120 Hz mocap, 100 Hz loop
     s = MocapLockedSchedule(P, 0.0015)
     s.start(0.0)
-    t, lat = fly(s, arrivals, 1000)
+    t, _ = fly(s, arrivals, 1000)
     assert not s.locked
     assert jitter(t).max() <= 2 * 0.0015 + s.max_correction_s + 1e-9
     assert abs(np.mean(np.diff(t)) - P) < 1e-5  # no drift: still a 100 Hz loop

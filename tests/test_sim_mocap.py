@@ -81,7 +81,8 @@ def test_mocap_poses_on_zenoh_at_the_configured_rate(sim):
             t1 = time.monotonic()
             counts = {k: len(samples[k]) - n0[k] for k in keys}
             last = {k: samples[k][-1][1] for k in keys}
-            delays = [t_wall - decode_pose_stamped(b).stamp_s for _, b, t_wall in samples["mocap/uav1/pose"][-200:]]
+            recent = samples["mocap/uav1/pose"][-200:]
+            delays = [t_wall - decode_pose_stamped(b).stamp_s for _, b, t_wall in recent]
         sub.undeclare()
     for k in keys:
         rate = counts[k] / (t1 - t0)
@@ -265,4 +266,4 @@ def test_output_due_predicts_exactly_the_ticks_that_publish(latency_s):
         m.tick(t, lambda: {"a": (p.copy(), q.copy())})
         published.append(len(sink.out) > n0)
     assert sum(published) > 200
-    assert [k for k, (a, b) in enumerate(zip(predicted, published)) if a != b] == []
+    assert [k for k, (a, b) in enumerate(zip(predicted, published, strict=True)) if a != b] == []

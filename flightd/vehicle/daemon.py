@@ -223,7 +223,9 @@ class Daemon:
             if errs:
                 # where the taken samples arrived relative to the expected arrival
                 p1, p50, p99 = np.percentile(errs, [1, 50, 99])
-                out.update(phase_error_p1_ms=1e3 * p1, phase_error_p50_ms=1e3 * p50, phase_error_p99_ms=1e3 * p99)
+                out.update(
+                    phase_error_p1_ms=1e3 * p1, phase_error_p50_ms=1e3 * p50, phase_error_p99_ms=1e3 * p99
+                )
         return out
 
     def drop(self, source: str, why: str) -> None:
@@ -321,7 +323,7 @@ class Daemon:
     def _control_thread(self) -> None:
         try:
             self._control_loop()
-        except BaseException as exc:  # noqa: BLE001: a dead control loop must never go unnoticed
+        except BaseException as exc:  # a dead control loop must never go unnoticed
             log.critical("vehicle %d: control thread died", self.vid, exc_info=True)
             self.control_died = True
             self.exit_code = 1
@@ -1248,7 +1250,9 @@ def run_daemon(cfg: VehicleConfig) -> int:
         # and safety threads raise themselves to control.realtime_priority, Zenoh's one above.
         try:
             rtsched.fifo_process(base_priority(prio))
-            log.info("vehicle %d: SCHED_FIFO %d for the process's threads", cfg.vehicle_id, base_priority(prio))
+            log.info(
+                "vehicle %d: SCHED_FIFO %d for the process's threads", cfg.vehicle_id, base_priority(prio)
+            )
         except rtsched.RealtimeError as exc:
             log.warning("vehicle %d: %s: running at normal priority", cfg.vehicle_id, exc)
     # A thread waiting for the GIL gets it after at most this long (CPython's default is 5 ms).
