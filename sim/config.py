@@ -133,7 +133,7 @@ class SimConfig:
     physics_hz: float = 500.0
     max_lag_s: float = 0.25
     steps_per_wake: int = 2
-    #: SCHED_FIFO priority of the physics loop and the Zenoh threads (0 = normal priority)
+    #: SCHED_FIFO priority of the whole simulator process (0 = normal priority)
     realtime_priority: int = 0
     seed: int = 0
     mocap: MocapConfig = field(default_factory=MocapConfig)
