@@ -54,6 +54,8 @@ def test_example_config_is_valid():
 BAD = [
     ({"phyiscs_hz": 500}, "phyiscs_hz", "unknown key"),
     ({"physics_hz": 100}, "physics_hz", ">= 500"),
+    ({"realtime_priority": 100}, "realtime_priority", "[0, 99]"),
+    ({"realtime_priority": "high"}, "realtime_priority", "integer"),
     ({"vehicles": []}, "vehicles", "non-empty"),
     ({"vehicles": [{"flavour": "betaflight"}]}, "vehicles[0].flavour", "px4, ardupilot"),
     ({"vehicles": [{"estimate": "gps"}]}, "vehicles[0].estimate", "truth, vision"),
