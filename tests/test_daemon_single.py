@@ -124,8 +124,16 @@ def test_c_sigterm_in_flight_lands_and_exits_0(stack):
     logs = sorted(glob.glob(os.path.join(stack.out_dir, "uav1", "flight-uav1-*.mcap")))
     # one file per flight: start-up (00) plus flights A and C of this process
     assert [os.path.basename(p)[-8:] for p in logs] == ["-00.mcap", "-01.mcap", "-02.mcap"], logs
-    topics = {t for t, _, _ in read_messages(logs[-1])}
+    msgs = list(read_messages(logs[-1]))
+    topics = {t for t, _, _ in msgs}
     assert {"/setpoint", "/state", "/events", "/mocap/target", "/timing", "/planner"} <= topics, topics
+    # the planner keeps its rate (20 Hz) on average: eq. 23 advances the circle per step, so a
+    # loop that slipped would circle slow (the mean over a flight, not a timing bound per step)
+    t_plan = np.array([t for topic, t, _ in msgs if topic == "/planner"], dtype=float) / 1e9
+    gaps = np.diff(t_plan)
+    gaps = gaps[gaps < 0.5]  # within one flying phase
+    assert len(gaps) > 50
+    assert float(np.mean(gaps)) == pytest.approx(0.05, rel=0.01), float(np.mean(gaps))
 
 
 def test_d_restart_in_air_comes_up_passive(stack):

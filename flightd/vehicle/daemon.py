@@ -646,9 +646,16 @@ class Daemon:
         from concurrent.futures import ThreadPoolExecutor
 
         ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flightd-planner")
+        # Absolute deadlines: the planner advances the circle by circling_rate * period per step
+        # (eq. 23), so a loop that slips 1 ms per step (sleep(period - elapsed) does) circles 2 %
+        # slow at 20 Hz.
+        next_t = time.monotonic()
         try:
             while not self.stop_event.is_set():
                 t0 = time.monotonic()
+                next_t += period
+                if t0 - next_t > period:
+                    next_t = t0 + period  # fell a whole step behind (a stall): resume, no burst
                 for ev in self.peers.refresh(t0):
                     self.error(ev)
                 if self.mission.state in (ms.TRACK, ms.TAKEOFF, ms.HOLD):
@@ -656,7 +663,7 @@ class Daemon:
                         await loop.run_in_executor(ex, self._plan_once, t0)
                     except Exception as exc:
                         self.error(f"planner failed: {type(exc).__name__}: {exc}")
-                await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))
+                await asyncio.sleep(max(0.0, next_t - time.monotonic()))
         finally:
             ex.shutdown(wait=False)
 
