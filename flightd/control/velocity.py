@@ -25,19 +25,23 @@ import math
 
 import numpy as np
 
-#: a gap between updates beyond which the low-pass restarts, s (as the mocap velocity filter)
+from flightd.control.position import STANDARD_GRAVITY_M_S2
+from flightd.geometry import quaternion as quat
+
+#: a gap between updates beyond which a low-pass restarts, s: this compensator and the mocap
+#: velocity filter it compensates (flightd.vehicle.state) restart together
 MAX_GAP_S = 0.2
 #: thrust axes flatter than this (|tilt| > ~60 deg) give no acceleration estimate
 MIN_AXIS_Z = 0.5
 
 
-def tilt_acceleration_xy(q, gravity_m_s2: float = 9.80665) -> np.ndarray:
+_E3 = (0.0, 0.0, 1.0)
+
+
+def tilt_acceleration_xy(q, gravity_m_s2: float = STANDARD_GRAVITY_M_S2) -> np.ndarray:
     """Horizontal acceleration (2,) ENU m/s² of a vehicle holding altitude at attitude ``q``
     ([w, x, y, z], FLU→ENU): ``g n_xy / n_z`` with n the body z axis in the world."""
-    w, x, y, z = (float(c) for c in q)
-    nx = 2.0 * (x * z + w * y)
-    ny = 2.0 * (y * z - w * x)
-    nz = 1.0 - 2.0 * (x * x + y * y)
+    nx, ny, nz = quat.rotate(q, _E3).tolist()
     if nz < MIN_AXIS_Z:
         return np.zeros(2)
     return np.array([gravity_m_s2 * nx / nz, gravity_m_s2 * ny / nz])
@@ -47,7 +51,7 @@ class VelocityLagCompensator:
     """``v_c = v_lp + τ LP_τ(a_tilt)`` (module docstring). ``tau_s`` = the velocity filter's τ;
     0 disables (the velocity passes through)."""
 
-    def __init__(self, tau_s: float, gravity_m_s2: float = 9.80665):
+    def __init__(self, tau_s: float, gravity_m_s2: float = STANDARD_GRAVITY_M_S2):
         if not (math.isfinite(tau_s) and tau_s >= 0):
             raise ValueError(f"tau_s must be a non-negative number (got {tau_s!r})")
         self.tau_s = float(tau_s)

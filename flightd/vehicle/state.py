@@ -18,8 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from flightd.control.velocity import MAX_GAP_S  # the lag compensator restarts with it
+
 #: a gap in the mocap stream beyond which the velocity filter restarts, s
-MAX_GAP_S = 0.2
 #: how far a sample's stamp may run ahead of the time that passed on our clock, s
 MAX_STAMP_LEAD_S = 0.5
 #: the fastest a tracked body can plausibly move between two samples, m/s
