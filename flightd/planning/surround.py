@@ -182,13 +182,14 @@ def _xy(value, what: str) -> complex:
         value = value.reshape(-1)
     try:
         n = len(value)
-        if n not in (2, 3):
-            raise ValueError(f"{what} must have 2 or 3 components (x, y[, z]), got {n}")
+    except TypeError as exc:
+        raise ValueError(f"{what} is not a numeric position: {value!r}") from exc
+    if n not in (2, 3):
+        raise ValueError(f"{what} must have 2 or 3 components (x, y[, z]), got {n}")
+    try:
         x, y = float(value[0]), float(value[1])
         z = float(value[2]) if n == 3 else 0.0
     except (TypeError, ValueError) as exc:
-        if isinstance(exc, ValueError) and "components" in str(exc):
-            raise
         raise ValueError(f"{what} is not a numeric position: {value!r}") from exc
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
         raise ValueError(f"{what} is not finite: {[x, y, z][:n]}")
@@ -351,11 +352,10 @@ class SurroundPlanner:
             th_slot = th_base + prm.slot_gain * slot_err
             slot = pt_next + r_ref * complex(math.cos(th_slot), math.sin(th_slot))
         # Hinge on the reference p_i + h against every other vehicle and obstacle that the box
-        # can bring within reach. hinge(s - δ) = (|δ - s| - (δ - s)) / 2.
-        # Hinge against every other vehicle and obstacle. With the own velocity known, the hinge
-        # distance grows by collision_lookahead_s times the speed towards that vehicle, so that
-        # a vehicle flying at another starts to part before its momentum carries it inside c
-        # (docs/planner.md); the vehicle's measured momentum, not the reference's, sets it.
+        # can bring within reach: hinge(s - δ) = (|δ - s| - (δ - s)) / 2. With the own velocity
+        # known, the hinge distance grows by collision_lookahead_s times the speed towards that
+        # vehicle, so that a vehicle flying at another starts to part before its momentum
+        # carries it inside c (docs/planner.md); the vehicle's measured momentum sets it.
         for q in list(peer_xy.values()) + obs:
             guard = c + prm.collision_margin_m
             if own_v is not None:
