@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from flightd.control.attitude import AttitudeGains
-from flightd.planning.pso import ufunc_clip
+from flightd.numeric import ufunc_clip
 from sim.airframe import Airframe
 from sim.dynamics import RigidBodyState, rk4_inplace
 

@@ -36,16 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-def ufunc_clip():
-    """The clip ufunc (positional ``out``, no Python wrapper); np.clip where it is not exposed."""
-    for mod in ("numpy._core.umath", "numpy.core.umath"):
-        try:
-            return __import__(mod, fromlist=["clip"]).clip
-        except (ImportError, AttributeError):
-            continue
-    return lambda a, lo, hi, out: np.clip(a, lo, hi, out=out)
-
+from flightd.numeric import ufunc_clip
 
 _clip = ufunc_clip()
 
