@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.target import _point as _vec3  # (x, y[, z]) finite -> (3,), ValueError naming it
+from sim.target import point3
 
 
 def _finite(value, what: str) -> float:
@@ -65,9 +65,9 @@ class Push:
             object.__setattr__(self, "towards_vehicle_id", tv)
             object.__setattr__(self, "distance_m", _finite(self.distance_m, "push distance_m"))
         if self.displacement_m is not None:
-            object.__setattr__(self, "displacement_m", _vec3(self.displacement_m, "push displacement_m"))
+            object.__setattr__(self, "displacement_m", point3(self.displacement_m, "push displacement_m"))
         if self.impulse_n_s is not None:
-            object.__setattr__(self, "impulse_n_s", _vec3(self.impulse_n_s, "push impulse_n_s"))
+            object.__setattr__(self, "impulse_n_s", point3(self.impulse_n_s, "push impulse_n_s"))
 
     def displacement_towards(self, own_p_m, other_p_m) -> np.ndarray:
         """(3,) ENU displacement of ``distance_m`` horizontally towards ``other_p_m`` (zero when
@@ -96,7 +96,7 @@ class Gust:
         if not d > 0:
             raise ValueError(f"gust duration_s must be positive (got {d})")
         object.__setattr__(self, "duration_s", d)
-        object.__setattr__(self, "force_n", _vec3(self.force_n, "gust force_n"))
+        object.__setattr__(self, "force_n", point3(self.force_n, "gust force_n"))
         object.__setattr__(self, "vehicle_id", _vehicle(self.vehicle_id, "gust vehicle_id", True))
 
     def active(self, t_s: float) -> bool:

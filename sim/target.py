@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 
-def _point(value, what: str) -> np.ndarray:
+def point3(value, what: str) -> np.ndarray:
     """(x, y[, z]) finite → (3,) float; ValueError naming ``what``."""
     try:
         arr = np.asarray(value, dtype=float).reshape(-1)
@@ -50,7 +50,7 @@ class StaticTarget:
     """A target that stands still at ``p_m`` (ENU, m) facing ``yaw_rad``."""
 
     def __init__(self, p_m, yaw_rad: float = 0.0):
-        self.p_m = _point(p_m, "target position")
+        self.p_m = point3(p_m, "target position")
         self.yaw_rad = _number(yaw_rad, "target yaw_rad")
 
     def pose_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -70,7 +70,7 @@ class WaypointTarget:
     def __init__(self, waypoints_m, speeds_m_s, loop: bool = False, start_time_s: float = 0.0):
         if isinstance(waypoints_m, (str, bytes)) or not isinstance(waypoints_m, (Sequence, np.ndarray)):
             raise ValueError(f"waypoints_m must be a list of points (got {waypoints_m!r})")
-        pts = [_point(w, f"waypoints_m[{i}]") for i, w in enumerate(waypoints_m)]
+        pts = [point3(w, f"waypoints_m[{i}]") for i, w in enumerate(waypoints_m)]
         if len(pts) < 2:
             raise ValueError(f"waypoints_m needs at least 2 points (got {len(pts)})")
         if not isinstance(loop, bool):
@@ -152,7 +152,7 @@ class RandomWalkTarget:
             )
         self.bounds_m = b
         centre = b.mean(axis=1)
-        p0 = _point(start_m if start_m is not None else centre, "start_m")
+        p0 = point3(start_m if start_m is not None else centre, "start_m")
         if not (b[0, 0] <= p0[0] <= b[0, 1] and b[1, 0] <= p0[1] <= b[1, 1]):
             raise ValueError(f"start_m {p0[:2].tolist()} is outside bounds_m {b.tolist()}")
         self.heading_rad = _number(heading_rad, "heading_rad")
