@@ -28,6 +28,7 @@ import yaml
 
 from flightd.control.position import PositionGains, position_gain_violations
 from flightd.errors import ConfigError
+from flightd.vehicle.schedule import MocapLockedSchedule
 
 # ---------------------------------------------------------------------------------------------
 # Schema: a tree of dicts whose leaves are Field. Defaults live here and only here.
@@ -724,18 +725,12 @@ def _semantic_checks(v: dict, probs: _Problems, origin: dict, base_dir: str):
             f"planner rate {pl['rate_hz']:g} Hz above control rate {ctl['rate_hz']:g} Hz",
             at("planner.rate_hz"),
         )
-    if (
-        ctl["trigger"] == "mocap"
-        and _ok(ctl["rate_hz"], ctl["mocap_window_ms"])
-        and ctl["mocap_window_ms"] > 250.0 / ctl["rate_hz"]
-    ):
-        # the schedule's windows of neighbouring ticks must stay well apart
-        probs.add(
-            "control.mocap_window_ms",
-            f"{ctl['mocap_window_ms']:g} ms exceeds a quarter of the control period "
-            f"({250.0 / ctl['rate_hz']:g} ms at {ctl['rate_hz']:g} Hz)",
-            at("control.mocap_window_ms"),
-        )
+    if ctl["trigger"] == "mocap" and _ok(ctl["rate_hz"], ctl["mocap_window_ms"]):
+        # the schedule's own check (windows of neighbouring ticks must stay well apart)
+        try:
+            MocapLockedSchedule(1.0 / ctl["rate_hz"], ctl["mocap_window_ms"] / 1000.0)
+        except ValueError as exc:
+            probs.add("control.mocap_window_ms", str(exc), at("control.mocap_window_ms"))
     if _ok(ctl["rate_hz"], saf["loop_budget_s"]) and saf["loop_budget_s"] < 2.0 / ctl["rate_hz"]:
         probs.add(
             "safety.loop_budget_s",

@@ -108,6 +108,7 @@ def test_example_configs_are_valid_together():
             "quarter of the control period",
         ),
         ({"control": {"trigger": "event"}}, "control.trigger", "one of timer, mocap"),
+        ({"control": {"trigger": "mocap", "mocap_window_ms": 0.1}}, "control.mocap_window_ms", ">= 0.2"),
         ({"vehicle": {"max_thrust_n": 5.0}}, "vehicle.max_thrust_n", "cannot lift"),
     ],
 )

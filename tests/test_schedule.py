@@ -113,3 +113,10 @@ def test_bad_parameters_are_named(kw, words):
 def test_window_before_start_is_an_error():
     with pytest.raises(RuntimeError):
         MocapLockedSchedule(P).window()
+
+
+def test_smallest_configurable_window_is_accepted():
+    """control.mocap_window_ms allows 0.2 ms: the correction bound then shrinks with it."""
+    s = MocapLockedSchedule(P, 0.0002)
+    assert s.max_correction_s == pytest.approx(0.0002)
+    assert MocapLockedSchedule(P).max_correction_s == pytest.approx(0.00025)

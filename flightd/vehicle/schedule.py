@@ -26,6 +26,8 @@ from __future__ import annotations
 import math
 from collections import deque
 
+#: bound on one phase correction (s) unless given, and never more than the window
+DEFAULT_MAX_CORRECTION_S = 0.00025
 #: window ticks over which :attr:`MocapLockedSchedule.locked` is judged
 _LOCK_HISTORY = 50
 #: fraction of those ticks that must find their sample inside the window
@@ -39,7 +41,7 @@ class MocapLockedSchedule:
     after the expected arrival a sample still counts as this tick's sample (0 < window_s <=
     period_s / 4); ``gain`` the fraction of the phase error corrected per tick (0 < gain <= 1);
     ``max_correction_s`` the bound on one correction, so one late sample moves the schedule by
-    little and the period by at most this much.
+    little and the period by at most this much (default: 0.25 ms, or the window if smaller).
 
     Use: ``open_s, close_s = s.window()``; sleep until ``open_s``; wait for a sample that
     arrives at or after ``open_s`` until ``close_s``; tick; then ``s.after_tick(t_tick_s,
@@ -52,14 +54,19 @@ class MocapLockedSchedule:
         window_s: float = 0.001,
         *,
         gain: float = 0.2,
-        max_correction_s: float = 0.00025,
+        max_correction_s: float | None = None,
     ):
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError(f"period_s must be positive and finite, got {period_s}")
         if not 0 < window_s <= period_s / 4:
-            raise ValueError(f"window_s must be in (0, period_s/4 = {period_s / 4:g}], got {window_s}")
+            raise ValueError(
+                f"window_s = {window_s * 1e3:g} ms must be positive and at most a quarter of the "
+                f"control period ({period_s * 250:g} ms)"
+            )
         if not 0 < gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {gain}")
+        if max_correction_s is None:
+            max_correction_s = min(DEFAULT_MAX_CORRECTION_S, window_s)
         if not 0 < max_correction_s <= window_s:
             raise ValueError(f"max_correction_s must be in (0, window_s], got {max_correction_s}")
         self.period_s = float(period_s)
