@@ -9,9 +9,10 @@ spiralling. While waiting for the next deadline it waits on the given file descr
 
 Ticks run in groups of up to ``steps_per_wake`` after the last one's deadline, so a tick inside a
 group runs up to ``(steps_per_wake - 1) * dt`` late. ``on_time(i)`` (optional) says whether the
-i-th tick from now emits something that must leave at its own deadline (a mocap frame): a group
-ends at such a tick, so the mocap stream keeps the physics clock's phase instead of arriving on
-the wake-up grid (a 100 Hz stream on a 4 ms grid would jitter by ±2 ms).
+i-th tick from now emits something that must leave at its own deadline (a mocap frame): such a
+tick runs alone, woken at its own deadline, so the mocap stream keeps the physics clock's phase
+instead of arriving on the wake-up grid (a 100 Hz stream on a 4 ms grid would jitter by ±2 ms)
+or after the compute of the ticks grouped with it.
 """
 
 from __future__ import annotations
@@ -116,9 +117,14 @@ class RealtimeLoop:
     def _group_size(self) -> int:
         n = self.steps_per_wake
         if self.on_time is not None:
-            for i in range(n - 1):
+            # An on-time tick runs alone at its own deadline: as the last of a group it would
+            # start only after its partners' compute (measured: 0.5 ms late at p50, 1.5 at p99
+            # with 4 vehicles), and that lateness is the mocap stream's jitter.
+            if self.on_time(0):
+                return 1
+            for i in range(1, n):
                 if self.on_time(i):
-                    return i + 1
+                    return i
         return n
 
     def run(self, stop: threading.Event, max_steps: int | None = None) -> None:

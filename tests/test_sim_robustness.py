@@ -207,8 +207,9 @@ def test_realtime_loop_skips_ahead_instead_of_spiralling():
 
 
 def _frame_tick_lags(use_on_time: bool) -> tuple[list[float], RealtimeLoop]:
-    """400 ticks of 2 ms in groups of 2 on a fake clock, a mocap frame on every 5th tick (100 Hz
-    at 500 Hz physics); returns how late each frame tick ran after its deadline (s)."""
+    """400 ticks of 2 ms in groups of 2 on a fake clock, each costing 0.4 ms, a mocap frame on
+    every 5th tick (100 Hz at 500 Hz physics); returns how late each frame tick ran after its
+    deadline (s)."""
     dt = 0.002
     clock = [0.0]
     late = {}
@@ -216,7 +217,7 @@ def _frame_tick_lags(use_on_time: bool) -> tuple[list[float], RealtimeLoop]:
 
     def step():
         late[run[0]] = clock[0] - run[0] * dt
-        clock[0] += 0.0001
+        clock[0] += 0.0004
         run[0] += 1
 
     def frame_ahead(i):
