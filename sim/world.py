@@ -302,11 +302,14 @@ class World:
         self.steps += 1
         self.t_s = t1
         for wv in self.vehicles:
-            ap = wv.autopilot
-            ap.after_step(t1, dt)
-            ap.emit_telemetry(t1)
+            wv.autopilot.after_step(t1, dt)
+        # The mocap frame leaves before the MAVLink telemetry of the same tick: every stream is
+        # due together at multiples of 0.1 s (10, 30 and 50 Hz), and encoding those for four
+        # vehicles first delayed that frame by up to 3 ms (measured at the daemons).
         if self.mocap is not None:
             self.mocap.tick(t1, self.body_poses)
+        for wv in self.vehicles:
+            wv.autopilot.emit_telemetry(t1)
         if self._truth_f is not None and t1 + 1e-9 >= self._truth_next_s:
             self._truth_next_s += 1.0 / self.cfg.truth_csv.rate_hz
             self._write_truth(t1)

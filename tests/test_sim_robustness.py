@@ -234,8 +234,48 @@ def _frame_tick_lags(use_on_time: bool) -> tuple[list[float], RealtimeLoop]:
 
 def test_realtime_loop_runs_on_time_ticks_at_their_own_deadline():
     lags, loop = _frame_tick_lags(True)
-    assert max(lags) < 0.0005, max(lags)
+    # alone at its deadline: not even behind a group partner's 0.4 ms of compute
+    assert max(lags) < 1e-9, max(lags)
     assert loop.steps == 400 and abs(loop.stats()["drift_ms"]) < 4.0
     # without on_time every other frame waits for its group partner: one period late
     lags_grouped, _ = _frame_tick_lags(False)
     assert max(lags_grouped) > 0.0015
+
+
+def test_mocap_frame_leaves_before_its_ticks_telemetry_and_streams_are_spread():
+    """Four vehicles, 1 s of sim time: in a tick that publishes a mocap frame, the frame goes
+    out before any MAVLink telemetry; and the telemetry streams of the fleet are spread over the
+    ticks instead of all falling due together every 0.1 s."""
+    from sim.mocap import MocapSystem
+
+    cfg = parse_config(
+        {
+            "vehicles": [{"start_enu_m": [float(i), 0.0, 0.0]} for i in range(4)],
+            "zenoh": {"enabled": False},
+            "physics_hz": 500,
+            "mocap": {"rate_hz": 100.0},
+        }
+    )
+    world = World(cfg, network=False)
+    events: list[tuple[int, str]] = []
+    world.mocap = MocapSystem(
+        cfg.mocap, lambda key, payload: events.append((world.steps, "mocap")) or True, seed=1, epoch_s=0.0
+    )
+    for wv in world.vehicles:
+        wv.autopilot._send = lambda msg: events.append((world.steps, "mav"))
+    world.open()
+    while world.t_s < 1.0 - 1e-9:
+        world.step()
+    world.close()
+    by_tick: dict[int, list[str]] = {}
+    for tick, kind in events:
+        by_tick.setdefault(tick, []).append(kind)
+    frame_ticks = [k for k, v in by_tick.items() if "mocap" in v]
+    assert len(frame_ticks) == pytest.approx(100, abs=1)
+    shared = [v for k, v in by_tick.items() if "mocap" in v and "mav" in v]
+    assert shared, "no tick carried both: the ordering was not exercised"
+    for kinds in shared:
+        assert kinds.index("mav") > max(i for i, k in enumerate(kinds) if k == "mocap"), kinds
+    # 4 vehicles x (2 at 50 Hz + 30 Hz + 10 Hz) used to fall due together: 16 messages in a tick
+    busiest = max(v.count("mav") for v in by_tick.values() if v.count("mav"))
+    assert busiest <= 8, busiest
