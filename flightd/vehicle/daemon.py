@@ -427,17 +427,37 @@ class Daemon:
         return recv_s
 
     def _tick(self, now: float) -> None:
+        """One control tick: new mocap in, the setpoint out, then (when due) the pose forwarded
+        to the autopilot.
+
+        The forward comes after the setpoint because only the setpoint is time-critical: the
+        vision estimate carries its own capture stamp, while MAVSDK's mocap call costs 0.12-0.2 ms
+        (measured with 4 daemons on 2 cores) that the setpoint would otherwise wait for. It runs
+        even when the setpoint path raised: the autopilot's estimator must keep its position."""
         c = self.cfg
         recv = self._poll_self_mocap(now)
         self._poll_target_mocap()
-        tr = self.self_track
-        if recv is not None and self._connected and c.mocap_forward:
-            if now - self._last_forward_s >= 1.0 / c.mocap_forward_rate_hz - 0.002:
+        forward = (
+            recv is not None
+            and self._connected
+            and c.mocap_forward
+            and now - self._last_forward_s >= 1.0 / c.mocap_forward_rate_hz - 0.002
+        )
+        try:
+            self._setpoint(now, recv)
+        finally:
+            if forward:
+                tr = self.self_track
                 try:
                     self.link.forward_mocap(tr.stamp_s, tr.position_m, tr.q)
                     self._last_forward_s = now
                 except Exception as exc:
                     self.drop("mocap_forward", str(exc))
+
+    def _setpoint(self, now: float, recv: float | None) -> None:
+        """Compute and send this tick's setpoint (``recv``: arrival of a new own sample, or None)."""
+        c = self.cfg
+        tr = self.self_track
         req = self._phase_request
         if req is not None and tr.position_m is not None:
             self._phase_request = None
