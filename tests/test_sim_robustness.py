@@ -242,10 +242,10 @@ def test_realtime_loop_runs_on_time_ticks_at_their_own_deadline():
     assert max(lags_grouped) > 0.0015
 
 
-def test_mocap_frame_leaves_before_its_ticks_telemetry_and_streams_are_spread():
+def test_mocap_frame_leaves_before_its_ticks_telemetry():
     """Four vehicles, 1 s of sim time: in a tick that publishes a mocap frame, the frame goes
-    out before any MAVLink telemetry; and the telemetry streams of the fleet are spread over the
-    ticks instead of all falling due together every 0.1 s."""
+    out before any MAVLink telemetry (every stream falls due in the frame's tick at multiples of
+    0.1 s)."""
     from sim.mocap import MocapSystem
 
     cfg = parse_config(
@@ -276,6 +276,3 @@ def test_mocap_frame_leaves_before_its_ticks_telemetry_and_streams_are_spread():
     assert shared, "no tick carried both: the ordering was not exercised"
     for kinds in shared:
         assert kinds.index("mav") > max(i for i, k in enumerate(kinds) if k == "mocap"), kinds
-    # 4 vehicles x (2 at 50 Hz + 30 Hz + 10 Hz) used to fall due together: 16 messages in a tick
-    busiest = max(v.count("mav") for v in by_tick.values() if v.count("mav"))
-    assert busiest <= 8, busiest

@@ -58,18 +58,6 @@ STREAM_IDS = {
     "HOME_POSITION": mav.MAVLINK_MSG_ID_HOME_POSITION,
 }
 _ID_TO_STREAM = {v: k for k, v in STREAM_IDS.items()}
-
-
-def stream_phase_s(index: int, sysid: int, interval_s: float | None) -> float:
-    """First due time (s) of telemetry stream ``index`` of vehicle ``sysid``: spread over the
-    stream's interval, at most its first 0.1 s (golden-ratio steps per stream, a fifth per
-    vehicle), so the streams of a fleet do not all fall on one physics tick. With every stream
-    starting at 0, the 10, 30 and 50 Hz streams of four vehicles coincided every 0.1 s: 32
-    messages in one tick. HEARTBEAT (index 0) stays at 0, so a ground station finds the vehicle
-    at once, and no slow stream (HOME_POSITION every 5 s) starts later than 0.1 s."""
-    if not interval_s or index == 0:
-        return 0.0
-    return min(interval_s, 0.1) * ((index * 0.6180339887 + (sysid - 1) * 0.2) % 1.0)
 _ONE_SHOT = {mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, *STREAM_IDS.values()}
 
 _SENSORS = (
@@ -228,9 +216,7 @@ class Autopilot:
             iv = 1.0 / hz if hz and hz > 0 else None
             self._default_interval_s[name] = iv
             self._interval_s[name] = iv
-        self._next_due_s = {
-            name: stream_phase_s(k, sysid, self._interval_s[name]) for k, name in enumerate(STREAM_IDS)
-        }
+        self._next_due_s = {name: 0.0 for name in STREAM_IDS}
         self._next_any_due_s = 0.0
 
     # ----- flavour hooks ----------------------------------------------------------------
