@@ -304,8 +304,8 @@ class World:
         for wv in self.vehicles:
             wv.autopilot.after_step(t1, dt)
         # The mocap frame leaves before the MAVLink telemetry of the same tick: every stream is
-        # due together at multiples of 0.1 s (10, 30 and 50 Hz), and encoding those for four
-        # vehicles first delayed that frame by up to 3 ms (measured at the daemons).
+        # due together at multiples of 0.1 s (10, 30 and 50 Hz). With four vehicles' telemetry
+        # encoded first, 22-36 % of those frames reached the daemons > 1 ms late (5 % of others).
         if self.mocap is not None:
             self.mocap.tick(t1, self.body_poses)
         for wv in self.vehicles:
