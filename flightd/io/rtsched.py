@@ -62,8 +62,8 @@ def fifo_process(priority: int) -> list[str]:
                 continue
             set_fifo(priority, tid)
             done.append(name)
-        except (OSError, RealtimeError):
-            continue  # exited meanwhile
+        except OSError:  # RealtimeError included: the thread exited meanwhile
+            continue
     return done
 
 

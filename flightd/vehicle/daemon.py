@@ -168,7 +168,6 @@ class Daemon:
         #: the phase-locked tick schedule (``control.trigger: mocap``), once the loop runs
         self.schedule: MocapLockedSchedule | None = None
         self._tick_arrival_s: float | None = None
-        self._used_arrival_s: float | None = None  # arrival of the newest own sample in the track
         self.drops: dict[str, int] = {}
         self.last_error = ""
         self.plan: Plan | None = None
@@ -335,14 +334,19 @@ class Daemon:
                 # it, and it comes up passive). stop_event is a threading.Event: safe from here.
                 self.stop_event.set()
 
-    def _control_loop(self) -> None:
+    def _raise_to_control_priority(self, thread: str) -> None:
+        """SCHED_FIFO ``control.realtime_priority`` for the calling thread only (if set)."""
         prio = self.cfg.control.realtime_priority
-        if prio > 0:
-            try:
-                rtsched.set_fifo(prio)  # this thread only
-                log.info("vehicle %d: control thread SCHED_FIFO priority %d", self.vid, prio)
-            except (rtsched.RealtimeError, ValueError) as exc:
-                log.warning("vehicle %d: %s: control thread at normal priority", self.vid, exc)
+        if prio <= 0:
+            return
+        try:
+            rtsched.set_fifo(prio)
+            log.info("vehicle %d: %s thread SCHED_FIFO priority %d", self.vid, thread, prio)
+        except (rtsched.RealtimeError, ValueError) as exc:
+            log.warning("vehicle %d: %s: %s thread at its inherited priority", self.vid, exc, thread)
+
+    def _control_loop(self) -> None:
+        self._raise_to_control_priority("control")
         period = 1.0 / self.cfg.control.rate_hz
         next_t = time.monotonic()
         last_tick = None
@@ -423,7 +427,6 @@ class Daemon:
                 self.drop(key, self.self_track.last_reject)
             return None
         self._tick_arrival_s = recv_s
-        self._used_arrival_s = recv_s
         return recv_s
 
     def _tick(self, now: float) -> None:
@@ -502,8 +505,8 @@ class Daemon:
         t_sent = time.monotonic()
         if recv is not None:
             self.timing.latencies_s.append(t_sent - recv)
-        if self._used_arrival_s is not None:
-            self.timing.data_age_s.append(t_sent - self._used_arrival_s)
+        if tr.received_s is not None:  # arrival of the newest own sample the setpoint used
+            self.timing.data_age_s.append(t_sent - tr.received_s)
         self.last_setpoint = sp
         # Encoding happens on the event loop (see _drain_setpoint_log): the tick only appends.
         self._sp_log.append((time.time_ns(), sp, self.control.phase))
@@ -512,12 +515,7 @@ class Daemon:
     # safety thread
 
     def _safety_thread(self) -> None:
-        prio = self.cfg.control.realtime_priority
-        if prio > 0:
-            try:
-                rtsched.set_fifo(prio)  # the watchdog must not wait behind what it watches
-            except (rtsched.RealtimeError, ValueError) as exc:
-                log.warning("vehicle %d: %s: safety thread at its inherited priority", self.vid, exc)
+        self._raise_to_control_priority("safety")  # the watchdog must not wait behind what it watches
         while not self.stop_event.is_set():
             now = time.monotonic()
             if self.commanding and self.watchdog.stalled(now):

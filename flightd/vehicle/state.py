@@ -20,7 +20,6 @@ import numpy as np
 
 from flightd.control.velocity import MAX_GAP_S  # the lag compensator restarts with it
 
-#: a gap in the mocap stream beyond which the velocity filter restarts, s
 #: how far a sample's stamp may run ahead of the time that passed on our clock, s
 MAX_STAMP_LEAD_S = 0.5
 #: the fastest a tracked body can plausibly move between two samples, m/s
