@@ -87,6 +87,9 @@ def test_settle_time_is_the_last_entry_into_tolerance():
         p[bad, :2] *= (R + 0.5) / R
     m = compute_metrics(traj, SPEC, Criteria(), window=Window(1.0, 20.0))
     assert m["settle_time_s"] == pytest.approx(8.0 - 1.0, abs=0.02)
+    assert m["window_s"] == [1.0, 20.0]
+    # without a window, the whole record is evaluated and says so
+    assert compute_metrics(traj, SPEC, Criteria())["window_s"] == [0.0, 20.0]
     assert settle_index(np.array([True, False, True, True])) == 2
     assert settle_index(np.array([True, True, False])) is None
 

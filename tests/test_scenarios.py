@@ -89,7 +89,10 @@ def test_static_target_two_drones(tmp_path):
 
 def test_moving_target_circling_pauses_and_resumes(tmp_path):
     out = str(tmp_path / "moving")
-    r, m = run_mission("moving-target.yaml", out, 45)
+    # The target starts at a fixed simulator time (25 s) and stops about 13.5 s later; the
+    # surround phase is counted from tracking, which takeoff reaches 5-10 s into the record. 50 s
+    # of it leave >= 8 s of circling after the target has stopped and the formation re-formed.
+    r, m = run_mission("moving-target.yaml", out, 50)
     check_common(r, m, out, 2, 0.4)
     table, _ = read_truth(os.path.join(out, "truth.csv"))
     traj = mx.trajectories_from_truth(table, {1: "uav1", 2: "uav2"})
@@ -102,8 +105,14 @@ def test_moving_target_circling_pauses_and_resumes(tmp_path):
     assert np.max(err[:, moving]) < 0.5
     rate = np.gradient(np.unwrap(mx.bearings_rad(traj), axis=1), traj.t_s, axis=1).mean(axis=0)
     during = rate[moving].mean()
-    after = rate[(traj.t_s > t_stop + 8.0) & (traj.t_s < traj.t_s[-1] - 12.0)]
-    assert after.size > 0
+    # until the land command (the end of the evaluation window), not a guess at the landing time
+    t_land = m["window_s"][1]
+    after_sel = (traj.t_s > t_stop + 8.0) & (traj.t_s < t_land)
+    t_after = traj.t_s[after_sel]
+    assert t_after.size and t_after[-1] - t_after[0] >= 4.0, (
+        f"under 4 s of record between the re-forming ({t_stop + 8.0:.1f} s) and the land command ({t_land:.1f} s)"
+    )
+    after = rate[after_sel]
     # circling pauses (slows to under half its rate) while the target moves, and resumes after
     assert after.mean() == pytest.approx(0.3, rel=0.2), f"circling did not resume: {after.mean():.3f} rad/s"
     assert during < 0.5 * after.mean(), f"circling did not pause: {during:.3f} rad/s while the target moved"

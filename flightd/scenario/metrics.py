@@ -10,6 +10,9 @@ Definitions (all horizontal, as the planner works in the plane, except separatio
   gap between angular neighbours from ``2π/n`` (degrees);
 - the formation is *within tolerance* at a sample when every target distance error is at most
   ``settle_distance_tol_m`` and the spacing error at most ``settle_spacing_tol_deg``;
+- ``window_s``: ``[start, end]`` of the evaluation window in truth time (s); the surround
+  phase, from the start of tracking (plus the scenario's ``start_after_track_s``) to the land
+  command;
 - ``settle_time_s``: the first time of the evaluation window after which the formation stays
   within tolerance up to the window's end (``None`` if never);
 - pair distance: desired ``2 r sin(π k/n)`` for vehicles k places apart in angular order;
@@ -224,6 +227,7 @@ def compute_metrics(
     result: dict = {
         "scenario": scenario,
         "duration_s": float(t[-1] - t[0]) if t.size else 0.0,
+        "window_s": [float(window.start_s), float(window.end_s)],
         "vehicles": n,
         "settle_time_s": None,
         "target_distance_rms_m": None,
