@@ -10,12 +10,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightd.control.bounded import sigma_cyl
+from flightd.control.bounded import sigma_cyl_xyz
 from flightd.errors import GainConditionError
 from flightd.geometry import quaternion as quat
 
 STANDARD_GRAVITY_M_S2 = 9.80665
-_Z = np.array([0.0, 0.0, 1.0])
+_Z_T = (0.0, 0.0, 1.0)
 
 
 def _vec3(v) -> np.ndarray:
@@ -159,6 +159,10 @@ class PositionController:
         self.mass_kg = float(mass_kg)
         self.gravity_m_s2 = float(gravity_m_s2)
         self._ktka = gains.k_t * gains.k_a
+        # K_t K_a, K_a, K_b, K_t as float triples for force_xyz
+        self._gains_t = tuple(
+            tuple(np.asarray(k, dtype=float).tolist()) for k in (self._ktka, gains.k_a, gains.k_b, gains.k_t)
+        )
 
     def force(self, p_m, v_m_s, p_d_m, v_d_m_s) -> np.ndarray:
         """Bounded control force F_u [N], ENU, shape (3,).
@@ -166,14 +170,23 @@ class PositionController:
         The output lies in the cylinder ``|F_xy| <= m k_t a_xy`` (k_tx = k_ty) and
         ``|F_z - m g| <= m k_tz a_z`` for any finite input.
         """
+        return np.array(self.force_xyz(p_m, v_m_s, p_d_m, v_d_m_s))
+
+    def force_xyz(self, p_m, v_m_s, p_d_m, v_d_m_s) -> tuple[float, float, float]:
+        """:meth:`force` on plain floats: 3-tuples (or arrays) in, ``(F_x, F_y, F_z)`` out.
+        The control tick's form (no NumPy call)."""
+        px, py, pz = p_m.tolist() if isinstance(p_m, np.ndarray) else p_m
+        vx, vy, vz = v_m_s.tolist() if isinstance(v_m_s, np.ndarray) else v_m_s
+        dx, dy, dz = p_d_m.tolist() if isinstance(p_d_m, np.ndarray) else p_d_m
+        ux, uy, uz = v_d_m_s.tolist() if isinstance(v_d_m_s, np.ndarray) else v_d_m_s
+        (c0, c1, c2), (a0, a1, a2), (b0, b1, b2), (t0, t1, t2) = self._gains_t
         g = self.gains
-        e = np.asarray(p_m, dtype=float) - p_d_m
-        de = np.asarray(v_m_s, dtype=float) - v_d_m_s
-        inner = sigma_cyl(self._ktka * e + de, g.b_xy, g.b_z)
-        outer = sigma_cyl(g.k_a * de + g.k_b * inner, g.a_xy, g.a_z)
-        f = -self.mass_kg * g.k_t * outer
-        f[2] += self.mass_kg * self.gravity_m_s2
-        return f
+        ex, ey, ez = px - dx, py - dy, pz - dz
+        fx, fy, fz = vx - ux, vy - uy, vz - uz
+        ix, iy, iz = sigma_cyl_xyz(c0 * ex + fx, c1 * ey + fy, c2 * ez + fz, g.b_xy, g.b_z)
+        ox, oy, oz = sigma_cyl_xyz(a0 * fx + b0 * ix, a1 * fy + b1 * iy, a2 * fz + b2 * iz, g.a_xy, g.a_z)
+        m = self.mass_kg
+        return (-m * t0 * ox, -m * t1 * oy, m * self.gravity_m_s2 - m * t2 * oz)
 
     def force_bounds_n(self) -> tuple[float, float]:
         """(max horizontal |F_xy|, max |F_z - m g|) in newtons."""
@@ -189,15 +202,26 @@ def thrust_attitude_reference(force_n: np.ndarray) -> np.ndarray:
 
     Identity when F_u is vertical or zero.
     """
-    n = float(np.linalg.norm(force_n))
+    return np.array(thrust_attitude_reference_wxyz(force_n))
+
+
+def thrust_attitude_reference_wxyz(force_n) -> tuple[float, float, float, float]:
+    """:func:`thrust_attitude_reference` on plain floats (3-tuple or array in)."""
+    fx, fy, fz = force_n.tolist() if isinstance(force_n, np.ndarray) else force_n
+    n = math.sqrt(fx * fx + fy * fy + fz * fz)
     if not n > 1e-9:
-        return quat.IDENTITY.copy()
-    return quat.shortest_arc(_Z, np.asarray(force_n, dtype=float) / n)
+        return (1.0, 0.0, 0.0, 0.0)
+    return quat.shortest_arc_wxyz(_Z_T, (fx / n, fy / n, fz / n))
 
 
 def attitude_reference(force_n: np.ndarray, yaw_rad: float) -> np.ndarray:
     """Desired attitude ``q_d = q_t ⊗ q_z(ψ_d)`` (ENU/FLU), ``[w, x, y, z]``."""
-    return quat.multiply(thrust_attitude_reference(force_n), quat.from_yaw(yaw_rad))
+    return np.array(attitude_reference_wxyz(force_n, yaw_rad))
+
+
+def attitude_reference_wxyz(force_n, yaw_rad: float) -> tuple[float, float, float, float]:
+    """:func:`attitude_reference` on plain floats (the control tick's form)."""
+    return quat.multiply_wxyz(thrust_attitude_reference_wxyz(force_n), quat.from_yaw_wxyz(yaw_rad))
 
 
 def thrust_norm(
@@ -208,9 +232,11 @@ def thrust_norm(
 ) -> float:
     """Collective thrust |F_u| as a 0..1 autopilot thrust: ``|a| T_hover / g`` (PX4 convention).
 
-    ``hover_thrust_norm`` is the normalised thrust that holds the vehicle in hover.
+    ``hover_thrust_norm`` is the normalised thrust that holds the vehicle in hover. ``force_n``:
+    array or 3-tuple, N.
     """
-    a = float(np.linalg.norm(force_n)) / mass_kg
+    fx, fy, fz = force_n.tolist() if isinstance(force_n, np.ndarray) else force_n
+    a = math.sqrt(fx * fx + fy * fy + fz * fz) / mass_kg
     t = a * hover_thrust_norm / gravity_m_s2
     return min(1.0, max(0.0, t))
 

@@ -26,7 +26,6 @@ import math
 import numpy as np
 
 from flightd.control.position import STANDARD_GRAVITY_M_S2
-from flightd.geometry import quaternion as quat
 
 #: a gap between updates beyond which a low-pass restarts, s: this compensator and the mocap
 #: velocity filter it compensates (flightd.vehicle.state) restart together
@@ -35,16 +34,19 @@ MAX_GAP_S = 0.2
 MIN_AXIS_Z = 0.5
 
 
-_E3 = (0.0, 0.0, 1.0)
-
-
 def tilt_acceleration_xy(q, gravity_m_s2: float = STANDARD_GRAVITY_M_S2) -> np.ndarray:
     """Horizontal acceleration (2,) ENU m/s² of a vehicle holding altitude at attitude ``q``
     ([w, x, y, z], FLU→ENU): ``g n_xy / n_z`` with n the body z axis in the world."""
-    nx, ny, nz = quat.rotate(q, _E3).tolist()
+    return np.array(_tilt_acceleration(q, gravity_m_s2))
+
+
+def _tilt_acceleration(q, g: float) -> tuple[float, float]:
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
+    # the third column of q's rotation matrix: the body z axis in the world
+    nx, ny, nz = 2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)
     if nz < MIN_AXIS_Z:
-        return np.zeros(2)
-    return np.array([gravity_m_s2 * nx / nz, gravity_m_s2 * ny / nz])
+        return 0.0, 0.0
+    return g * nx / nz, g * ny / nz
 
 
 class VelocityLagCompensator:
@@ -59,21 +61,32 @@ class VelocityLagCompensator:
         self.reset()
 
     def reset(self) -> None:
-        self.acc_lp = np.zeros(2)
+        self._acc = (0.0, 0.0)
         self._t_s: float | None = None
+
+    @property
+    def acc_lp(self) -> np.ndarray:
+        """LP_τ(a_tilt), (2,) ENU m/s²."""
+        return np.array(self._acc)
 
     def update(self, t_s: float, v_lp_m_s, q) -> np.ndarray:
         """Compensated velocity (3,) at time ``t_s`` from the low-passed velocity ``v_lp_m_s``
         (3,) ENU and the measured attitude ``q``."""
-        v = np.array(v_lp_m_s, dtype=float)
+        return np.array(self.update_xyz(t_s, v_lp_m_s, q))
+
+    def update_xyz(self, t_s: float, v_lp_m_s, q) -> tuple[float, float, float]:
+        """:meth:`update` on plain floats (3-tuple / 4-tuple or arrays in): the control tick's form."""
+        vx, vy, vz = v_lp_m_s.tolist() if isinstance(v_lp_m_s, np.ndarray) else v_lp_m_s
         if self.tau_s <= 0:
-            return v
-        a = tilt_acceleration_xy(q, self.g)
+            return float(vx), float(vy), float(vz)
+        ax, ay = _tilt_acceleration(q, self.g)
         if self._t_s is None or not (0.0 <= t_s - self._t_s <= MAX_GAP_S):
-            self.acc_lp = a  # (re)start: the steady state of a constant acceleration
+            self._acc = (ax, ay)  # (re)start: the steady state of a constant acceleration
         else:
             dt = t_s - self._t_s
-            self.acc_lp = self.acc_lp + (dt / (self.tau_s + dt)) * (a - self.acc_lp)
+            k = dt / (self.tau_s + dt)
+            lx, ly = self._acc
+            self._acc = (lx + k * (ax - lx), ly + k * (ay - ly))
         self._t_s = float(t_s)
-        v[:2] += self.tau_s * self.acc_lp
-        return v
+        lx, ly = self._acc
+        return vx + self.tau_s * lx, vy + self.tau_s * ly, float(vz)

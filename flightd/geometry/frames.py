@@ -35,6 +35,12 @@ def enu_to_ned(v_enu) -> np.ndarray:
     return np.stack((v[..., 1], v[..., 0], -v[..., 2]), axis=-1)
 
 
+def enu_to_ned_xyz(v_enu) -> tuple[float, float, float]:
+    """:func:`enu_to_ned` of one vector (array or 3-tuple) as plain floats."""
+    x, y, z = v_enu.tolist() if isinstance(v_enu, np.ndarray) else v_enu
+    return float(y), float(x), -float(z)
+
+
 def ned_to_enu(v_ned) -> np.ndarray:
     """Position, velocity or acceleration: NED → ENU (the same swap)."""
     return enu_to_ned(v_ned)
@@ -78,9 +84,17 @@ def wrap_pi(angle_rad: float) -> float:
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def attitude_to_euler_ned_deg(q_enu_flu: np.ndarray) -> tuple[float, float, float]:
-    """ENU/FLU attitude → the autopilot's ``(roll_deg, pitch_deg, yaw_deg)`` (NED/FRD, Z-Y-X)."""
-    r, p, y = quat.to_euler_zyx(attitude_enu_flu_to_ned_frd(q_enu_flu))
+_Q_NED_ENU_T = tuple(Q_NED_ENU.tolist())
+_Q_FLU_FRD_T = tuple(Q_FLU_FRD.tolist())
+
+
+def attitude_to_euler_ned_deg(q_enu_flu) -> tuple[float, float, float]:
+    """ENU/FLU attitude ``[w, x, y, z]`` (array or tuple) → the autopilot's ``(roll_deg,
+    pitch_deg, yaw_deg)`` (NED/FRD, Z-Y-X). Plain floats throughout: the control tick calls it."""
+    q = quat.multiply_wxyz(quat.multiply_wxyz(_Q_NED_ENU_T, q_enu_flu), _Q_FLU_FRD_T)
+    if q[0] < 0.0:  # scalar >= 0, as attitude_enu_flu_to_ned_frd gives it
+        q = (-q[0], -q[1], -q[2], -q[3])
+    r, p, y = quat.to_euler_zyx(q)
     return math.degrees(r), math.degrees(p), math.degrees(y)
 
 

@@ -6,7 +6,9 @@ Inside flightd, W is ENU and B is FLU; :mod:`flightd.geometry.frames` converts t
 autopilot's NED/FRD at the MAVLink boundary.
 
 All functions take and return ``numpy.ndarray`` of float64: quaternions shape (4,),
-vectors shape (3,). They are pure and allocation-light (the control loop calls them).
+vectors shape (3,). They are pure and allocation-light. The ``*_wxyz`` forms take arrays or
+tuples and return plain float tuples: the control tick uses them because, woken from a sleep
+with cold caches, every NumPy call costs it several microseconds (the array forms wrap them).
 """
 
 from __future__ import annotations
@@ -21,16 +23,19 @@ _EPS = 1e-12
 
 def multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a ⊗ b`` (apply ``b`` first, then ``a``)."""
+    return np.array(multiply_wxyz(a, b))
+
+
+def multiply_wxyz(a, b) -> tuple[float, float, float, float]:
+    """:func:`multiply` on and to plain floats (the control tick's form; arrays accepted)."""
     # tolist(): unpacking numpy scalars one by one costs more than the arithmetic
     aw, ax, ay, az = a.tolist() if isinstance(a, np.ndarray) else a
     bw, bx, by, bz = b.tolist() if isinstance(b, np.ndarray) else b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
     )
 
 
@@ -131,8 +136,13 @@ def from_axis_angle(axis: np.ndarray, angle_rad: float) -> np.ndarray:
 
 def from_yaw(yaw_rad: float) -> np.ndarray:
     """Rotation about +z by ``yaw_rad``: ``q_z = [cos(ψ/2), 0, 0, sin(ψ/2)]``."""
+    return np.array(from_yaw_wxyz(yaw_rad))
+
+
+def from_yaw_wxyz(yaw_rad: float) -> tuple[float, float, float, float]:
+    """:func:`from_yaw` as plain floats."""
     h = 0.5 * yaw_rad
-    return np.array([math.cos(h), 0.0, 0.0, math.sin(h)])
+    return (math.cos(h), 0.0, 0.0, math.sin(h))
 
 
 def from_euler_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
@@ -159,7 +169,7 @@ def to_euler_zyx(q: np.ndarray) -> tuple[float, float, float]:
 
     Pitch is in [-π/2, π/2]; at gimbal lock the roll is folded into the yaw.
     """
-    w, x, y, z = q
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
     sinp = 2.0 * (w * y - z * x)
     sinp = max(-1.0, min(1.0, sinp))
     pitch = math.asin(sinp)
@@ -180,23 +190,30 @@ def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     paper's eq. (15) with its printing errors fixed (PAPER-NOTES). For ``a == b`` the identity;
     for ``a == -b`` a half turn about an axis perpendicular to ``a``.
     """
-    c = float(np.dot(a, b))
-    c = max(-1.0, min(1.0, c))
-    axis = cross3(a, b)
-    s = float(np.linalg.norm(axis))
+    return np.array(shortest_arc_wxyz(a, b))
+
+
+def shortest_arc_wxyz(a, b) -> tuple[float, float, float, float]:
+    """:func:`shortest_arc` on and to plain floats (the control tick's form; arrays accepted)."""
+    a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else a
+    b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else b
+    c = max(-1.0, min(1.0, a0 * b0 + a1 * b1 + a2 * b2))
+    x, y, z = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-12:
         if c > 0.0:
-            return IDENTITY.copy()
-        perp = cross3(a, [1.0, 0.0, 0.0])
-        if np.linalg.norm(perp) < 1e-6:
-            perp = cross3(a, [0.0, 1.0, 0.0])
-        perp = perp / np.linalg.norm(perp)
-        return np.array([0.0, perp[0], perp[1], perp[2]])
+            return (1.0, 0.0, 0.0, 0.0)
+        # a == -b: about any axis perpendicular to a; a × e_x unless a is along x, then a × e_y
+        px, py, pz = 0.0, a2, -a1
+        if math.sqrt(py * py + pz * pz) < 1e-6:
+            px, py, pz = -a2, 0.0, a0
+        n = math.sqrt(px * px + py * py + pz * pz)
+        return (0.0, px / n, py / n, pz / n)
     # the same quaternion as [sqrt((1+c)/2), axis sqrt((1-c)/2)], computed as the normalised
     # [1 + c, a × b]: sqrt(1 - c) loses half the digits for nearly parallel vectors
     w = 1.0 + c
     n = math.sqrt(w * w + s * s)
-    return np.array([w / n, axis[0] / n, axis[1] / n, axis[2] / n])
+    return (w / n, x / n, y / n, z / n)
 
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> float:

@@ -25,13 +25,27 @@ class Geofence:
     min_m: np.ndarray
     max_m: np.ndarray
 
+    def __post_init__(self) -> None:
+        # the bounds as float triples, for the per-tick forms below
+        object.__setattr__(self, "_lo", tuple(float(x) for x in np.asarray(self.min_m, dtype=float)))
+        object.__setattr__(self, "_hi", tuple(float(x) for x in np.asarray(self.max_m, dtype=float)))
+
     def clip(self, p_m) -> np.ndarray:
         """The point of the box nearest to ``p_m`` (identity inside)."""
         return np.minimum(np.maximum(np.asarray(p_m, dtype=float), self.min_m), self.max_m)
 
+    def clip_xyz(self, p_m) -> tuple[float, float, float]:
+        """:meth:`clip` on plain floats (3-tuple or array in)."""
+        x, y, z = p_m.tolist() if isinstance(p_m, np.ndarray) else p_m
+        (x0, y0, z0), (x1, y1, z1) = self._lo, self._hi
+        return (min(max(x, x0), x1), min(max(y, y0), y1), min(max(z, z0), z1))
+
     def contains(self, p_m) -> bool:
-        p = np.asarray(p_m, dtype=float)
-        return bool(np.all(np.isfinite(p)) and np.all(p >= self.min_m) and np.all(p <= self.max_m))
+        """Inside the box (bounds included); False for a non-finite point."""
+        x, y, z = p_m.tolist() if isinstance(p_m, np.ndarray) else p_m
+        (x0, y0, z0), (x1, y1, z1) = self._lo, self._hi
+        # NaN fails every comparison, so it is never inside
+        return x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1
 
     def violation(self, p_m) -> str:
         """Which side is crossed, as a sentence ('' inside)."""
