@@ -30,8 +30,6 @@ import threading
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
 from flightd.geometry import frames
 
 log = logging.getLogger("flightd.autopilot")
@@ -201,13 +199,14 @@ class AutopilotLink:
         )
         self.setpoints_sent += 1
 
-    def forward_mocap(self, stamp_s: float, position_enu_m: np.ndarray, q_enu_flu: np.ndarray) -> None:
-        """Self pose to the autopilot as VISION_POSITION_ESTIMATE (NED, FRD Euler rad)."""
+    def forward_mocap(self, stamp_s: float, position_enu_m, q_enu_flu) -> None:
+        """Self pose (ENU position (3,), FLU→ENU ``[w, x, y, z]``; arrays or tuples) to the
+        autopilot as VISION_POSITION_ESTIMATE (NED, FRD Euler rad)."""
         from mavsdk.plugins.mocap import AngleBody, Covariance, PositionBody, VisionPositionEstimate
 
-        ned = frames.enu_to_ned(position_enu_m)
+        ned = frames.enu_to_ned_xyz(position_enu_m)
         roll_deg, pitch_deg, yaw_deg = frames.attitude_to_euler_ned_deg(q_enu_flu)
-        vals = (*ned.tolist(), roll_deg, pitch_deg, yaw_deg)
+        vals = (*ned, roll_deg, pitch_deg, yaw_deg)
         if not all(math.isfinite(v) for v in vals):
             raise ValueError("non-finite mocap pose")
         est = VisionPositionEstimate(

@@ -167,6 +167,15 @@ def decode_pose_stamped(payload: bytes | bytearray | memoryview) -> Pose:
     :data:`QUAT_NORM_TOL` of 1. The returned quaternion is renormalised and given as
     ``[w, x, y, z]``. About 5-10 µs per call (two ``struct.unpack_from`` and two small arrays).
     """
+    stamp_s, frame_id, p, q = decode_pose_values(payload)
+    return _fast_pose(stamp_s, frame_id, np.array(p), np.array(q))
+
+
+def decode_pose_values(
+    payload: bytes | bytearray | memoryview,
+) -> tuple[float, str, tuple[float, float, float], tuple[float, float, float, float]]:
+    """:func:`decode_pose_stamped` without the arrays: ``(stamp_s, frame_id, (x, y, z),
+    (w, x, y, z))`` as plain floats, the same checks and errors. The control tick's form."""
     n = len(payload)
     if n < _HEAD_LEN + _MIN_BODY:
         raise DecodeError(f"PoseStamped: payload too short: {n} bytes, need at least {_HEAD_LEN + _MIN_BODY}")
@@ -225,12 +234,7 @@ def decode_pose_stamped(payload: bytes | bytearray | memoryview) -> Pose:
             f"PoseStamped: pose.orientation norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL}); "
             f"x,y,z,w = {(qx, qy, qz, qw)!r}"
         )
-    return _fast_pose(
-        sec + nanosec * 1e-9,
-        frame_id,
-        np.array((px, py, pz)),
-        np.array((qw / norm, qx / norm, qy / norm, qz / norm)),
-    )
+    return sec + nanosec * 1e-9, frame_id, (px, py, pz), (qw / norm, qx / norm, qy / norm, qz / norm)
 
 
 def _fast_pose(stamp_s: float, frame_id: str, position_m: np.ndarray, q: np.ndarray) -> Pose:

@@ -36,7 +36,7 @@ from flightd.config import VehicleConfig
 from flightd.control.position import (
     STANDARD_GRAVITY_M_S2,
     PositionController,
-    attitude_reference,
+    attitude_reference_wxyz,
     target_yaw_rad,
     thrust_norm,
 )
@@ -56,17 +56,18 @@ class Setpoint:
     """What goes to the autopilot plus what it was computed from (for the state and the log).
 
     ``roll_deg``, ``pitch_deg``, ``yaw_deg``: NED/FRD Euler (the autopilot's convention).
-    ``thrust_norm``: 0..1. ``reference_m`` (3,) ENU; ``yaw_ref_rad``: ENU yaw; ``force_n`` (3,) ENU.
+    ``thrust_norm``: 0..1. ``reference_m``, ``velocity_ref_m_s``, ``force_n``: ENU float
+    3-tuples (no arrays: one is made every tick); ``yaw_ref_rad``: ENU yaw.
     """
 
     roll_deg: float
     pitch_deg: float
     yaw_deg: float
     thrust_norm: float
-    reference_m: np.ndarray
-    velocity_ref_m_s: np.ndarray
+    reference_m: tuple[float, float, float]
+    velocity_ref_m_s: tuple[float, float, float]
     yaw_ref_rad: float
-    force_n: np.ndarray
+    force_n: tuple[float, float, float]
     note: str = ""
 
     def finite(self) -> bool:
@@ -84,8 +85,12 @@ class Plan:
 
 
 def yaw_of(q) -> float:
-    """ENU yaw of a FLU→ENU attitude (rad)."""
-    return quat.to_euler_zyx(np.asarray(q, dtype=float))[2]
+    """ENU yaw of a FLU→ENU attitude ``[w, x, y, z]`` (array or tuple), rad."""
+    return quat.to_euler_zyx(q)[2]
+
+
+def _floats(v) -> tuple[float, ...]:
+    return tuple(v.tolist()) if isinstance(v, np.ndarray) else tuple(float(x) for x in v)
 
 
 class ControlStep:
@@ -142,11 +147,14 @@ class ControlStep:
         ``target_p_m`` (3,) ENU last known target position (None = never seen). ``v_m_s`` is the
         low-passed mocap velocity; eq. 5 flies on it with the filter's lag removed
         (:class:`~flightd.control.velocity.VelocityLagCompensator`)."""
-        p = np.asarray(p_m, dtype=float)
-        v = self.velocity_comp.update(now_s, v_m_s, q)
+        # Plain floats from here on: woken cold at 100 Hz, every NumPy call costs the tick
+        # several microseconds (flightd.geometry.quaternion).
+        p = _floats(p_m)
+        q = _floats(q)
+        v = self.velocity_comp.update_xyz(now_s, v_m_s, q)
         yaw_now = yaw_of(q)
-        face = yaw_now if target_p_m is None else target_yaw_rad(p[:2], target_p_m[:2], fallback_rad=yaw_now)
-        zero = np.zeros(3)
+        face = yaw_now if target_p_m is None else target_yaw_rad(p, target_p_m, fallback_rad=yaw_now)
+        zero = (0.0, 0.0, 0.0)
         c = self.cfg
         dt = max(0.0, now_s - self.phase_t0_s)
         note = ""
@@ -154,12 +162,12 @@ class ControlStep:
         if self.phase == IDLE:
             return self._idle(p, yaw_now)
         if self.phase == TAKEOFF:
-            z0, z1 = self.anchor_m[2], c.formation.altitude_m
+            x0, y0, z0 = self.anchor_m.tolist()
+            z1 = c.formation.altitude_m
             rate = c.control.takeoff_rate_m_s
             z = min(z1, z0 + rate * dt)
-            vz = rate if z < z1 else 0.0
-            p_d = np.array([self.anchor_m[0], self.anchor_m[1], z])
-            v_d = np.array([0.0, 0.0, vz])
+            p_d = (x0, y0, z)
+            v_d = (0.0, 0.0, rate if z < z1 else 0.0)
             yaw = face
         elif self.phase == TRACK:
             fresh_plan = plan is not None and now_s - plan.t_s <= self.plan_timeout_s
@@ -169,8 +177,7 @@ class ControlStep:
                 # Hold where this started, facing where the target was last seen.
                 if not self._holding_in_track:
                     self._holding_in_track = True
-                    self.anchor_m = p.copy()
-                    self.anchor_m[2] = c.formation.altitude_m
+                    self.anchor_m = np.array([p[0], p[1], c.formation.altitude_m])
                 p_d, v_d, yaw = self.anchor_m, zero, face
                 note = "target lost: holding" if not target_fresh else "plan stale: holding"
             if fresh_plan and target_fresh:
@@ -178,52 +185,51 @@ class ControlStep:
         elif self.phase == HOLD:
             p_d, v_d, yaw = self.anchor_m, zero, face
         elif self.phase == LAND:
+            x0, y0, z0 = self.anchor_m.tolist()
             z_floor = self.ground_z_m - LAND_BELOW_GROUND_M
-            z = max(z_floor, self.anchor_m[2] - c.control.landing_rate_m_s * dt)
+            z = max(z_floor, z0 - c.control.landing_rate_m_s * dt)
             vz = -c.control.landing_rate_m_s if z > z_floor else 0.0
             if p[2] - self.ground_z_m < c.mission.ground_altitude_m:
                 self.touchdown = True
             if self.touchdown:
                 return self._idle(p, self.yaw_hold_rad, note="touchdown")
-            p_d = np.array([self.anchor_m[0], self.anchor_m[1], z])
-            v_d = np.array([0.0, 0.0, vz])
+            p_d = (x0, y0, z)
+            v_d = (0.0, 0.0, vz)
             yaw = self.yaw_hold_rad
         else:
             raise ValueError(f"unknown phase {self.phase!r}")
-        return self._track(p, v, p_d, v_d, yaw, note)
+        return self._track(p, v, _floats(p_d), _floats(v_d), yaw, note)
 
     # -- pieces ---------------------------------------------------------------------------------
 
     def _idle(self, p, yaw_enu_rad: float, note: str = "") -> Setpoint:
-        q_d = quat.from_yaw(yaw_enu_rad)
-        roll, pitch, yaw_ned = frames.attitude_to_euler_ned_deg(q_d)
+        roll, pitch, yaw_ned = frames.attitude_to_euler_ned_deg(quat.from_yaw_wxyz(yaw_enu_rad))
         thrust = 0.0 if self.climb_rate_mode else self.cfg.control.idle_thrust_norm
         return Setpoint(
             roll,
             pitch,
             yaw_ned,
             thrust,
-            np.array(p, dtype=float),
-            np.zeros(3),
+            p,
+            (0.0, 0.0, 0.0),
             yaw_enu_rad,
-            np.zeros(3),
+            (0.0, 0.0, 0.0),
             note or "idle",
         )
 
     def _track(self, p, v, p_d, v_d, yaw_enu_rad: float, note: str) -> Setpoint:
-        p_dc = self.fence.clip(p_d)
-        clipped = not np.array_equal(p_dc, p_d)
-        v_d = np.asarray(v_d, dtype=float).copy()
-        if clipped:
-            v_d[p_dc != p_d] = 0.0  # do not keep pushing through the fence
+        """``p``, ``v``, ``p_d``, ``v_d``: float 3-tuples, ENU."""
+        p_dc = self.fence.clip_xyz(p_d)
+        if p_dc != p_d:
+            # do not keep pushing through the fence
+            v_d = tuple(0.0 if a != b else w for a, b, w in zip(p_dc, p_d, v_d, strict=True))
             note = (note + "; " if note else "") + "reference clipped to geofence"
-        f = self.ctrl.force(p, v, p_dc, v_d)
-        q_d = attitude_reference(f, yaw_enu_rad)
-        roll, pitch, yaw_ned = frames.attitude_to_euler_ned_deg(q_d)
+        f = self.ctrl.force_xyz(p, v, p_dc, v_d)
+        roll, pitch, yaw_ned = frames.attitude_to_euler_ned_deg(attitude_reference_wxyz(f, yaw_enu_rad))
         if self.climb_rate_mode:
             g = self.ctrl.gains
             e_z = p[2] - p_dc[2]
-            vz_cmd = v_d[2] - max(-g.b_z, min(g.b_z, g.k_t[2] * g.k_a[2] * e_z))
+            vz_cmd = v_d[2] - max(-g.b_z, min(g.b_z, float(g.k_t[2] * g.k_a[2]) * e_z))
             thrust = min(1.0, max(0.0, 0.5 + 0.5 * vz_cmd / self.cfg.ardupilot.climb_rate_max_m_s))
         else:
             thrust = thrust_norm(f, self.cfg.mass_kg, self.cfg.hover_thrust_norm, STANDARD_GRAVITY_M_S2)

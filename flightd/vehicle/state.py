@@ -14,7 +14,7 @@ counted but does not refresh the track: frozen data is stale data.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -28,29 +28,54 @@ MAX_SPEED_M_S = 20.0
 RESYNC_AFTER = 30
 
 
-@dataclass
+def _floats(v) -> tuple[float, ...]:
+    return tuple(float(x) for x in (v.tolist() if isinstance(v, np.ndarray) else v))
+
+
 class MocapTrack:
     """Latest pose of one mocap body with freshness and a filtered velocity.
 
-    ``position_m`` (3,) ENU, ``q`` (4,) [w,x,y,z] FLU→ENU, ``velocity_m_s`` (3,) ENU.
+    ``position_m`` (3,) ENU, ``q`` (4,) [w,x,y,z] FLU→ENU, ``velocity_m_s`` (3,) ENU: fresh
+    arrays built on each read from :attr:`snapshot` (None before the first sample).
     ``received_s``: our monotonic time of the last sample that brought new data.
+
+    One thread updates, others read: every update replaces :attr:`snapshot` as one tuple, so a
+    reader never sees the position of one sample with the attitude of another. The math is on
+    plain floats because the control tick runs it cold at 100 Hz (see
+    :mod:`flightd.geometry.quaternion`).
     """
 
-    velocity_tau_s: float = 0.04
-    position_m: np.ndarray | None = None
-    q: np.ndarray | None = None
-    velocity_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    stamp_s: float | None = None
-    received_s: float | None = None
-    samples: int = 0
-    repeats: int = 0
-    _have_velocity: bool = False
-    _older: int = 0
-    last_reject: str = ""
+    def __init__(self, velocity_tau_s: float = 0.04):
+        self.velocity_tau_s = float(velocity_tau_s)
+        #: ``(position (x, y, z), q (w, x, y, z), velocity (x, y, z))`` of the newest sample taken
+        self.snapshot: tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]] | None = None
+        self.stamp_s: float | None = None
+        self.received_s: float | None = None
+        self.samples = 0
+        self.repeats = 0
+        self.last_reject = ""
+        self._have_velocity = False
+        self._older = 0
+
+    @property
+    def position_m(self) -> np.ndarray | None:
+        s = self.snapshot
+        return None if s is None else np.array(s[0])
+
+    @property
+    def q(self) -> np.ndarray | None:
+        s = self.snapshot
+        return None if s is None else np.array(s[1])
+
+    @property
+    def velocity_m_s(self) -> np.ndarray:
+        s = self.snapshot
+        return np.zeros(3) if s is None else np.array(s[2])
 
     def update(self, stamp_s: float, position_m, q, now_s: float) -> bool:
-        """Take one sample. Returns False (and keeps the old data) when it is refused; then
-        :attr:`last_reject` says why ("repeat" for a frozen stream, else a sentence).
+        """Take one sample (``position_m`` 3 and ``q`` 4 numbers: tuples or arrays). Returns
+        False (and keeps the old data) when it is refused; then :attr:`last_reject` says why
+        ("repeat" for a frozen stream, else a sentence).
 
         Refused: non-finite values; a stamp that does not advance (frozen stream); a stamp that
         jumps ahead of our own clock by more than ``MAX_STAMP_LEAD_S`` (it would lock out every
@@ -59,9 +84,12 @@ class MocapTrack:
         one bad sample that did get in cannot freeze the track for good.
         """
         self.last_reject = ""
-        p = np.asarray(position_m, dtype=float)
-        qa = np.asarray(q, dtype=float)
-        if p.shape != (3,) or qa.shape != (4,) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(qa))):
+        try:
+            p = _floats(position_m)
+            qa = _floats(q)
+        except (TypeError, ValueError):
+            p = qa = ()
+        if len(p) != 3 or len(qa) != 4 or not all(map(math.isfinite, p + qa)):
             self.last_reject = "non-finite or malformed pose"
             return False
         if not math.isfinite(stamp_s):
@@ -83,32 +111,34 @@ class MocapTrack:
                 if lead > MAX_STAMP_LEAD_S:
                     self.last_reject = f"stamp {lead:.2f} s ahead of the stream"
                     return False
-        if self.position_m is not None and self.stamp_s is not None:
+        snap = self.snapshot
+        v = (0.0, 0.0, 0.0) if snap is None else snap[2]
+        if snap is not None and self.stamp_s is not None:
+            (x0, y0, z0) = snap[0]
             dt = stamp_s - self.stamp_s
-            raw = (p - self.position_m) / dt
-            if dt <= MAX_GAP_S and float(np.linalg.norm(raw)) > MAX_SPEED_M_S:
-                self.last_reject = f"jump of {float(np.linalg.norm(p - self.position_m)):.2f} m in {dt:.3f} s"
+            dx, dy, dz = p[0] - x0, p[1] - y0, p[2] - z0
+            jump = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if dt <= MAX_GAP_S and jump / dt > MAX_SPEED_M_S:
+                self.last_reject = f"jump of {jump:.2f} m in {dt:.3f} s"
                 return False
+            raw = (dx / dt, dy / dt, dz / dt)
             if dt > MAX_GAP_S or not self._have_velocity:
                 # Restart: one raw difference after a gap is better than a filter full of stale data.
-                self.velocity_m_s = raw if dt <= MAX_GAP_S else np.zeros(3)
+                v = raw if dt <= MAX_GAP_S else (0.0, 0.0, 0.0)
                 self._have_velocity = dt <= MAX_GAP_S
             else:
                 a = dt / (self.velocity_tau_s + dt)
-                self.velocity_m_s = self.velocity_m_s + a * (raw - self.velocity_m_s)
+                v = (v[0] + a * (raw[0] - v[0]), v[1] + a * (raw[1] - v[1]), v[2] + a * (raw[2] - v[2]))
         self._older = 0
-        self.position_m = p.copy()
-        self.q = qa.copy()
+        self.snapshot = (p, qa, v)
         self.stamp_s = float(stamp_s)
         self.received_s = float(now_s)
         self.samples += 1
         return True
 
     def _restart(self) -> None:
-        self.position_m = None
-        self.q = None
+        self.snapshot = None
         self.stamp_s = None
-        self.velocity_m_s = np.zeros(3)
         self._have_velocity = False
         self._older = 0
 
