@@ -151,6 +151,7 @@ def test_mocap_track_snapshot_is_one_tuple_and_arrays_are_copies():
     before = tr.snapshot
     assert not tr.update(1.02, (1.0, 2.0), (1.0, 0.0, 0.0, 0.0), 10.02)
     assert not tr.update(1.02, ("a", 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), 10.02)
+    assert not tr.update(1.02, b"abc", (1.0, 0.0, 0.0, 0.0), 10.02)  # three bytes are not a position
     assert not tr.update(1.02, (math.nan, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), 10.02)
     assert tr.last_reject == "non-finite or malformed pose" and tr.snapshot is before
 

@@ -110,7 +110,8 @@ def test_moving_target_circling_pauses_and_resumes(tmp_path):
     after_sel = (traj.t_s > t_stop + 8.0) & (traj.t_s < t_land)
     t_after = traj.t_s[after_sel]
     assert t_after.size and t_after[-1] - t_after[0] >= 4.0, (
-        f"under 4 s of record between the re-forming ({t_stop + 8.0:.1f} s) and the land command ({t_land:.1f} s)"
+        f"under 4 s of record between the re-forming ({t_stop + 8.0:.1f} s) "
+        f"and the land command ({t_land:.1f} s)"
     )
     after = rate[after_sel]
     # circling pauses (slows to under half its rate) while the target moves, and resumes after

@@ -28,8 +28,14 @@ MAX_SPEED_M_S = 20.0
 RESYNC_AFTER = 30
 
 
-def _floats(v) -> tuple[float, ...]:
-    return tuple(float(x) for x in (v.tolist() if isinstance(v, np.ndarray) else v))
+def as_floats(v) -> tuple[float, ...]:
+    """A vector (array or sequence of numbers) as a tuple of floats; TypeError / ValueError for
+    anything else (a string or bytes is not a vector)."""
+    if isinstance(v, np.ndarray):
+        return tuple(float(x) for x in v.tolist())
+    if isinstance(v, str | bytes | bytearray):
+        raise TypeError(f"not a vector: {type(v).__name__}")
+    return tuple(float(x) for x in v)
 
 
 class MocapTrack:
@@ -85,8 +91,8 @@ class MocapTrack:
         """
         self.last_reject = ""
         try:
-            p = _floats(position_m)
-            qa = _floats(q)
+            p = as_floats(position_m)
+            qa = as_floats(q)
         except (TypeError, ValueError):
             p = qa = ()
         if len(p) != 3 or len(qa) != 4 or not all(map(math.isfinite, p + qa)):
