@@ -120,8 +120,14 @@ def encode_pose_stamped(pose: Pose, *, big_endian: bool = False) -> bytes:
         raise ValueError(f"pose has non-finite numbers: {pose!r}")
     sec, nanosec = split_stamp(pose.stamp_s)
     w, x, y, z = (float(v) for v in pose.q)
-    return encode_raw(sec, nanosec, pose.frame_id, tuple(float(v) for v in pose.position_m),
-                      (x, y, z, w), big_endian=big_endian)
+    return encode_raw(
+        sec,
+        nanosec,
+        pose.frame_id,
+        tuple(float(v) for v in pose.position_m),
+        (x, y, z, w),
+        big_endian=big_endian,
+    )
 
 
 def encode_raw(
@@ -203,9 +209,7 @@ def decode_pose_values(
     pose_off = _HEAD_LEN + body_head + ((-body_head) % 8)
     end = pose_off + pose_s.size
     if n < end:
-        raise DecodeError(
-            f"PoseStamped: payload too short: {n} bytes, frame_id length {strlen} needs {end}"
-        )
+        raise DecodeError(f"PoseStamped: payload too short: {n} bytes, frame_id length {strlen} needs {end}")
     if payload[str_end - 1] != 0:
         raise DecodeError("PoseStamped: header.frame_id is not NUL-terminated")
     raw_fid = bytes(payload[str_start : str_end - 1])

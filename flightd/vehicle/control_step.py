@@ -90,7 +90,6 @@ def yaw_of(q) -> float:
     return quat.to_euler_zyx(q)[2]
 
 
-
 class ControlStep:
     """The per-tick control law of one vehicle (see module docstring)."""
 
