@@ -70,7 +70,8 @@ def debug_key(vehicle_id: int) -> str:
 
 
 class Timing:
-    """Rolling control-loop timing: tick period and mocap-arrival-to-setpoint latency (s)."""
+    """Rolling control-loop timing (s): tick period, mocap-arrival-to-setpoint latency, data
+    age, compute time, and the spread of the own mocap stream's arrival delay."""
 
     def __init__(self, n: int = 6000):
         self.periods_s: deque[float] = deque(maxlen=n)
@@ -79,6 +80,12 @@ class Timing:
         #: a new sample reuses the previous one, so this counts what the latency leaves out)
         self.data_age_s: deque[float] = deque(maxlen=n)
         self.compute_s: deque[float] = deque(maxlen=n)
+        #: per own sample a tick took: arrival (our monotonic clock) minus its mocap stamp. The
+        #: two clocks differ by an unknown offset, so only the spread is meaningful: how much
+        #: later than the fastest recent sample each one arrived (the mocap host's jitter, the
+        #: transport and this machine's scheduling). 1000 samples: 10 s at 100 Hz, short
+        #: enough that a drift between the clocks of 10 ppm moves it by 0.1 ms at most.
+        self.mocap_offsets_s: deque[float] = deque(maxlen=min(n, 1000))
         self.overruns = 0
 
     @staticmethod
@@ -97,6 +104,8 @@ class Timing:
         lats = np.array(tuple(self.latencies_s), dtype=float)
         ages = np.array(tuple(self.data_age_s), dtype=float)
         comp = np.array(tuple(self.compute_s), dtype=float)
+        offsets = np.array(tuple(self.mocap_offsets_s), dtype=float)
+        delay50, delay99 = self._pcts(offsets - offsets.min() if offsets.size else offsets, (50, 99))
         jit = np.abs(periods - period_s)
         jit50, jit99 = self._pcts(jit, (50, 99))
         lat50, lat99 = self._pcts(lats, (50, 99))
@@ -112,6 +121,8 @@ class Timing:
             "data_age_p50_ms": age50,
             "data_age_p99_ms": age99,
             "compute_p99_ms": self._pcts(comp, (99,))[0],
+            "mocap_delay_p50_ms": delay50,
+            "mocap_delay_p99_ms": delay99,
             "overruns": self.overruns,
         }
 
@@ -436,6 +447,7 @@ class Daemon:
                 self.drop(key, self.self_track.last_reject)
             return None
         self._tick_arrival_s = recv_s
+        self.timing.mocap_offsets_s.append(recv_s - stamp_s)
         return recv_s
 
     def _tick(self, now: float) -> None:

@@ -1,0 +1,48 @@
+"""The daemon's rolling timing summary (pure: filled with made-up samples, no processes)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from flightd.vehicle.daemon import Timing
+
+
+def test_empty_summary_is_nan_not_an_error():
+    s = Timing().summary(0.01)
+    assert s["ticks"] == 0
+    for k in ("jitter_p99_ms", "latency_p99_ms", "data_age_p99_ms", "compute_p99_ms", "mocap_delay_p99_ms"):
+        assert math.isnan(s[k]), k
+
+
+def test_jitter_latency_and_compute_percentiles():
+    t = Timing()
+    # 99 periods on time and one 3 ms long: p50 jitter 0, max 3 ms
+    for i in range(100):
+        t.periods_s.append(0.013 if i == 50 else 0.010)
+        t.latencies_s.append(0.001 * (i % 10))  # 0..9 ms evenly
+        t.compute_s.append(0.0005)
+    s = t.summary(0.01)
+    assert s["ticks"] == 100
+    assert s["jitter_p50_ms"] == pytest.approx(0.0, abs=1e-9)
+    assert s["jitter_max_ms"] == pytest.approx(3.0)
+    assert s["period_mean_ms"] == pytest.approx(10.03)
+    assert s["latency_p50_ms"] == pytest.approx(4.5)
+    assert s["compute_p99_ms"] == pytest.approx(0.5)
+
+
+def test_mocap_delay_is_the_spread_above_the_fastest_recent_sample():
+    t = Timing()
+    offset = 1.7e9  # arrival on the monotonic clock minus a stamp on the mocap clock: any offset
+    for i in range(1000):
+        t.mocap_offsets_s.append(offset + (0.004 if i % 100 == 0 else 0.0001 * (i % 10)))
+    s = t.summary(0.01)
+    # 99 % of samples within 0.9 ms of the fastest, 1 % at 4 ms: the p99 lies just above 0.9
+    assert s["mocap_delay_p50_ms"] == pytest.approx(0.5, abs=1e-3)
+    assert s["mocap_delay_p99_ms"] == pytest.approx(0.931, abs=1e-3)
+    # the window is the last 1000 samples: an old burst of late ones is forgotten
+    for _ in range(1000):
+        t.mocap_offsets_s.append(offset + 0.0002)
+    s = t.summary(0.01)
+    assert s["mocap_delay_p99_ms"] == pytest.approx(0.0, abs=1e-6)
