@@ -108,7 +108,10 @@ def test_periodic_flush_makes_data_visible_while_open(tmp_path):
             fl.log("/timing", i, {"i": i})
         # nothing forces a chunk to close except the flush timer
         wait_until(lambda: len(list(read_messages(path))) == 50, 10.0, 0.05, "50 flushed messages")
-        assert fl.flushes >= 1
+        # the writer thread counts a flush after its fsync, so the data can be readable a moment
+        # before the count moves: wait for it too, never read it at once
+        wait_until(lambda: fl.flushes >= 1, 10.0, 0.01, "the flush counted")
+        assert fl.written == 50
     finally:
         fl.close()
 
