@@ -65,6 +65,10 @@ def test_shortest_arc_tuple_form_including_the_half_turn(a):
 
 def test_euler_ned_from_tuple_equals_from_array():
     for q in unit_quats(50):
+        assert frames.attitude_enu_flu_to_ned_frd_wxyz(tuple(q)) == tuple(
+            frames.attitude_enu_flu_to_ned_frd(q)
+        )
+        assert frames.attitude_enu_flu_to_ned_frd_wxyz(tuple(q))[0] >= 0.0
         t = frames.attitude_to_euler_ned_deg(tuple(q))
         assert t == frames.attitude_to_euler_ned_deg(q)
         # and it is the autopilot's NED/FRD attitude: back through the inverse conversion

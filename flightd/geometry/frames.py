@@ -27,6 +27,8 @@ _S = 1.0 / math.sqrt(2.0)
 Q_NED_ENU = np.array([0.0, _S, _S, 0.0])
 #: rotates FRD-expressed vectors into FLU (half turn about body x)
 Q_FLU_FRD = np.array([0.0, 1.0, 0.0, 0.0])
+_Q_NED_ENU_T = tuple(Q_NED_ENU.tolist())
+_Q_FLU_FRD_T = tuple(Q_FLU_FRD.tolist())
 
 
 def enu_to_ned(v_enu) -> np.ndarray:
@@ -59,8 +61,13 @@ def frd_to_flu(v_frd) -> np.ndarray:
 
 def attitude_enu_flu_to_ned_frd(q_enu_flu: np.ndarray) -> np.ndarray:
     """Attitude quaternion FLU→ENU into FRD→NED (the one MAVLink carries), scalar ≥ 0."""
-    q = quat.multiply(quat.multiply(Q_NED_ENU, q_enu_flu), Q_FLU_FRD)
-    return quat.positive(q)
+    return np.array(attitude_enu_flu_to_ned_frd_wxyz(q_enu_flu))
+
+
+def attitude_enu_flu_to_ned_frd_wxyz(q_enu_flu) -> tuple[float, float, float, float]:
+    """:func:`attitude_enu_flu_to_ned_frd` on plain floats (array or tuple in)."""
+    q = quat.multiply_wxyz(quat.multiply_wxyz(_Q_NED_ENU_T, q_enu_flu), _Q_FLU_FRD_T)
+    return (-q[0], -q[1], -q[2], -q[3]) if q[0] < 0.0 else q
 
 
 def attitude_ned_frd_to_enu_flu(q_ned_frd: np.ndarray) -> np.ndarray:
@@ -84,17 +91,10 @@ def wrap_pi(angle_rad: float) -> float:
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
-_Q_NED_ENU_T = tuple(Q_NED_ENU.tolist())
-_Q_FLU_FRD_T = tuple(Q_FLU_FRD.tolist())
-
-
 def attitude_to_euler_ned_deg(q_enu_flu) -> tuple[float, float, float]:
     """ENU/FLU attitude ``[w, x, y, z]`` (array or tuple) → the autopilot's ``(roll_deg,
     pitch_deg, yaw_deg)`` (NED/FRD, Z-Y-X). Plain floats throughout: the control tick calls it."""
-    q = quat.multiply_wxyz(quat.multiply_wxyz(_Q_NED_ENU_T, q_enu_flu), _Q_FLU_FRD_T)
-    if q[0] < 0.0:  # scalar >= 0, as attitude_enu_flu_to_ned_frd gives it
-        q = (-q[0], -q[1], -q[2], -q[3])
-    r, p, y = quat.to_euler_zyx(q)
+    r, p, y = quat.to_euler_zyx(attitude_enu_flu_to_ned_frd_wxyz(q_enu_flu))
     return math.degrees(r), math.degrees(p), math.degrees(y)
 
 

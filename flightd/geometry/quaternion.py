@@ -57,11 +57,20 @@ def positive(q: np.ndarray) -> np.ndarray:
     return -q if q[0] < 0.0 else q
 
 
-def cross3(a, b) -> np.ndarray:
-    """Cross product of two 3-vectors (numpy 2's ``np.cross`` costs ~50 µs a call; this ~2 µs)."""
-    a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else a
-    b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else b
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+def as_floats(v) -> tuple[float, ...]:
+    """A vector or quaternion (array or sequence of numbers) as a tuple of floats, the input of
+    the ``*_wxyz`` / ``*_xyz`` forms; TypeError / ValueError for anything else (a string or
+    bytes is not a vector)."""
+    if isinstance(v, np.ndarray):
+        return tuple(float(x) for x in v.tolist())
+    if isinstance(v, str | bytes | bytearray):
+        raise TypeError(f"not a vector: {type(v).__name__}")
+    return tuple(float(x) for x in v)
+
+
+def _cross(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float) -> tuple[float, float, float]:
+    # numpy 2's np.cross costs ~50 µs a call; this is plain arithmetic
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -198,15 +207,15 @@ def shortest_arc_wxyz(a, b) -> tuple[float, float, float, float]:
     a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else a
     b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else b
     c = max(-1.0, min(1.0, a0 * b0 + a1 * b1 + a2 * b2))
-    x, y, z = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    x, y, z = _cross(a0, a1, a2, b0, b1, b2)
     s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-12:
         if c > 0.0:
             return (1.0, 0.0, 0.0, 0.0)
         # a == -b: about any axis perpendicular to a; a × e_x unless a is along x, then a × e_y
-        px, py, pz = 0.0, a2, -a1
+        px, py, pz = _cross(a0, a1, a2, 1.0, 0.0, 0.0)
         if math.sqrt(py * py + pz * pz) < 1e-6:
-            px, py, pz = -a2, 0.0, a0
+            px, py, pz = _cross(a0, a1, a2, 0.0, 1.0, 0.0)
         n = math.sqrt(px * px + py * py + pz * pz)
         return (0.0, px / n, py / n, pz / n)
     # the same quaternion as [sqrt((1+c)/2), axis sqrt((1-c)/2)], computed as the normalised

@@ -44,7 +44,6 @@ from flightd.control.velocity import VelocityLagCompensator
 from flightd.geometry import frames
 from flightd.geometry import quaternion as quat
 from flightd.vehicle.safety import Geofence
-from flightd.vehicle.state import as_floats
 
 IDLE, TAKEOFF, TRACK, HOLD, LAND = "idle", "takeoff", "track", "hold", "land"
 
@@ -146,8 +145,8 @@ class ControlStep:
         (:class:`~flightd.control.velocity.VelocityLagCompensator`)."""
         # Plain floats from here on: woken cold at 100 Hz, every NumPy call costs the tick
         # several microseconds (flightd.geometry.quaternion).
-        p = as_floats(p_m)
-        q = as_floats(q)
+        p = quat.as_floats(p_m)
+        q = quat.as_floats(q)
         v = self.velocity_comp.update_xyz(now_s, v_m_s, q)
         yaw_now = yaw_of(q)
         face = yaw_now if target_p_m is None else target_yaw_rad(p, target_p_m, fallback_rad=yaw_now)
@@ -195,7 +194,7 @@ class ControlStep:
             yaw = self.yaw_hold_rad
         else:
             raise ValueError(f"unknown phase {self.phase!r}")
-        return self._track(p, v, as_floats(p_d), as_floats(v_d), yaw, note)
+        return self._track(p, v, quat.as_floats(p_d), quat.as_floats(v_d), yaw, note)
 
     # -- pieces ---------------------------------------------------------------------------------
 

@@ -472,8 +472,9 @@ class Daemon:
         finally:
             if forward:
                 tr = self.self_track
+                p, q, _ = tr.snapshot
                 try:
-                    self.link.forward_mocap(tr.stamp_s, tr.snapshot[0], tr.snapshot[1])
+                    self.link.forward_mocap(tr.stamp_s, p, q)
                     self._last_forward_s = now
                 except Exception as exc:
                     self.drop("mocap_forward", str(exc))

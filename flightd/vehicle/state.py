@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightd.control.velocity import MAX_GAP_S  # the lag compensator restarts with it
+from flightd.geometry.quaternion import as_floats
 
 #: how far a sample's stamp may run ahead of the time that passed on our clock, s
 MAX_STAMP_LEAD_S = 0.5
@@ -26,16 +27,6 @@ MAX_STAMP_LEAD_S = 0.5
 MAX_SPEED_M_S = 20.0
 #: consecutive samples with older stamps after which the track restarts from them
 RESYNC_AFTER = 30
-
-
-def as_floats(v) -> tuple[float, ...]:
-    """A vector (array or sequence of numbers) as a tuple of floats; TypeError / ValueError for
-    anything else (a string or bytes is not a vector)."""
-    if isinstance(v, np.ndarray):
-        return tuple(float(x) for x in v.tolist())
-    if isinstance(v, str | bytes | bytearray):
-        raise TypeError(f"not a vector: {type(v).__name__}")
-    return tuple(float(x) for x in v)
 
 
 class MocapTrack:
