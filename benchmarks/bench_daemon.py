@@ -17,7 +17,8 @@ Timing covers the flight from the end of take-off to the exit (tracking and land
 daemon prints it at exit as one JSON log line, which this script parses.
 
     python benchmarks/bench_daemon.py [--vehicles 4] [--track-s 40] [--mocap-hz 120]
-        [--trigger timer|mocap] [--window-ms 1.0] [--rt-priority P] [--sim-rt-priority S] [--out DIR]
+        [--trigger timer|mocap] [--window-ms 1.5] [--hold-ms 1.0] [--rt-priority P]
+        [--sim-rt-priority S] [--out DIR]
 
 ``--rt-priority P`` runs each daemon at SCHED_FIFO (control.realtime_priority) and the
 simulator, which stands for a mocap system and autopilots on their own hardware, at P + 10.
@@ -75,7 +76,8 @@ def main(argv=None) -> int:
         default=None,
         help="the simulator's realtime_priority (default: --rt-priority + 10, 0 when that is 0)",
     )
-    ap.add_argument("--window-ms", type=float, default=1.0, help="control.mocap_window_ms (trigger mocap)")
+    ap.add_argument("--window-ms", type=float, default=1.5, help="control.mocap_window_ms (trigger mocap)")
+    ap.add_argument("--hold-ms", type=float, default=1.0, help="control.mocap_hold_ms (trigger mocap)")
     args = ap.parse_args(argv)
     n = args.vehicles
     sim_prio = args.sim_rt_priority
@@ -96,6 +98,7 @@ def main(argv=None) -> int:
                 "realtime_priority": args.rt_priority,
                 "trigger": args.trigger,
                 "mocap_window_ms": args.window_ms,
+                "mocap_hold_ms": args.hold_ms,
             },
         },
     )
@@ -134,6 +137,7 @@ def main(argv=None) -> int:
         "rt_priority": args.rt_priority,
         "sim_rt_priority": sim_prio,
         "window_ms": args.window_ms,
+        "hold_ms": args.hold_ms,
         "sim_loop": sim_loop,
         "trigger": args.trigger,
         "track_s": args.track_s,

@@ -146,10 +146,18 @@ SCHEMA: dict[str, Any] = {
         ),
         "mocap_window_ms": Field(
             "float",
-            1.0,
+            1.5,
             lo=0.2,
             hi=5.0,
             doc="trigger mocap: how long a tick waits past a sample's expected arrival",
+        ),
+        "mocap_hold_ms": Field(
+            "float",
+            1.0,
+            lo=-5.0,
+            hi=5.0,
+            doc="trigger mocap: a tick never fires before this long past the expected arrival "
+            "(-window .. window)",
         ),
     },
     "mission": {
@@ -344,7 +352,8 @@ class ControlConfig:
     idle_thrust_norm: float = 0.05
     realtime_priority: int = 0
     trigger: str = "timer"
-    mocap_window_s: float = 0.001
+    mocap_window_s: float = 0.0015
+    mocap_hold_s: float = 0.001
 
 
 @dataclass(frozen=True)
@@ -731,6 +740,14 @@ def _semantic_checks(v: dict, probs: _Problems, origin: dict, base_dir: str):
             MocapLockedSchedule(1.0 / ctl["rate_hz"], ctl["mocap_window_ms"] / 1000.0)
         except ValueError as exc:
             probs.add("control.mocap_window_ms", str(exc), at("control.mocap_window_ms"))
+        else:
+            if _ok(ctl["mocap_hold_ms"]) and abs(ctl["mocap_hold_ms"]) > ctl["mocap_window_ms"]:
+                probs.add(
+                    "control.mocap_hold_ms",
+                    f"hold {ctl['mocap_hold_ms']:g} ms lies outside the window "
+                    f"(±{ctl['mocap_window_ms']:g} ms, control.mocap_window_ms)",
+                    at("control.mocap_hold_ms"),
+                )
     if _ok(ctl["rate_hz"], saf["loop_budget_s"]) and saf["loop_budget_s"] < 2.0 / ctl["rate_hz"]:
         probs.add(
             "safety.loop_budget_s",
@@ -897,6 +914,7 @@ def _build(path: str, v: dict, raw: dict) -> VehicleConfig:
             realtime_priority=ctl["realtime_priority"],
             trigger=ctl["trigger"],
             mocap_window_s=ctl["mocap_window_ms"] / 1000.0,
+            mocap_hold_s=ctl["mocap_hold_ms"] / 1000.0,
         ),
         mission=MissionConfig(**v["mission"]),
         safety=SafetyConfig(

@@ -109,6 +109,11 @@ def test_example_configs_are_valid_together():
         ),
         ({"control": {"trigger": "event"}}, "control.trigger", "one of timer, mocap"),
         ({"control": {"trigger": "mocap", "mocap_window_ms": 0.1}}, "control.mocap_window_ms", ">= 0.2"),
+        (
+            {"control": {"trigger": "mocap", "mocap_window_ms": 1.0, "mocap_hold_ms": -1.2}},
+            "control.mocap_hold_ms",
+            "outside the window",
+        ),
         ({"vehicle": {"max_thrust_n": 5.0}}, "vehicle.max_thrust_n", "cannot lift"),
     ],
 )

@@ -11,9 +11,10 @@ P = 0.01  # 100 Hz control
 
 
 def fly(sched, arrivals, ticks, wake_s=5e-5):
-    """Play the control thread's part: tick at the first arrival inside the window, else at its
-    close. ``arrivals`` sorted (s). Returns tick times and each tick's latency (tick minus the
-    arrival of the newest sample taken, None if none was new)."""
+    """Play the control thread's part: tick at the first arrival inside the window (not before
+    the schedule's earliest instant), else at its close. ``arrivals`` sorted (s). Returns tick
+    times and each tick's latency (tick minus the arrival of the newest sample taken, None if
+    none was new)."""
     arrivals = np.asarray(arrivals)
     taken = -1
     t_ticks, lat = [], []
@@ -21,7 +22,7 @@ def fly(sched, arrivals, ticks, wake_s=5e-5):
         open_s, close_s = sched.window()
         i = np.searchsorted(arrivals, open_s)  # first sample at/after open
         if i < len(arrivals) and arrivals[i] <= close_s:
-            t = arrivals[i] + wake_s
+            t = max(arrivals[i] + wake_s, sched.earliest_s())
         else:
             t = close_s
         newest = np.searchsorted(arrivals, t, side="right") - 1
@@ -90,6 +91,43 @@ def test_stall_skips_whole_periods_keeping_phase():
     assert s.skipped_periods == 5
     assert (s.due_s - due) % P == pytest.approx(0.0, abs=1e-9) or (s.due_s - due) % P == pytest.approx(P)
     assert s.window()[1] > due + 0.0555
+
+
+def test_hold_narrows_the_ticks_to_between_hold_and_the_window_close():
+    """Arrivals skewed late, as a loaded machine delivers them: most near the fastest, a tail up
+    to 2 ms behind. Without a hold, ticks follow every arrival in the window; with one, an early
+    sample waits for the hold, so the period deviates by at most the window minus the hold (plus
+    one bounded correction), and a sample is still taken within that span of its arrival."""
+    rng = np.random.default_rng(7)
+    n = 3000
+    arrivals = np.sort(0.004 + P * np.arange(n) + rng.exponential(4e-4, n).clip(0, 0.002))
+    spans = {}
+    for hold in (-0.0015, 0.0, 0.00075, 0.0015):
+        s = MocapLockedSchedule(P, 0.0015, hold_s=hold)
+        s.start(0.0, arrivals[0])
+        t, lat = fly(s, arrivals, n - 100)
+        j = jitter(t[200:])
+        assert s.locked
+        slack = 5e-5 + 2 * s.max_correction_s + 1e-9  # the wake-up, the phase's own moves
+        assert j.max() <= 0.0015 - hold + slack
+        taken = [x for x in lat[200:] if x is not None]
+        # a sample arrives no earlier than the window's open and waits at most for the hold
+        assert max(taken) <= hold + 0.0015 + slack
+        spans[hold] = (np.percentile(j, 99), np.percentile(taken, 99))
+    # the hold trades latency for regularity, monotonically
+    holds = sorted(spans)
+    jit = [spans[h][0] for h in holds]
+    lat99 = [spans[h][1] for h in holds]
+    assert jit == sorted(jit, reverse=True) and jit[-1] < 0.5 * jit[0]
+    assert lat99 == sorted(lat99) and lat99[0] < lat99[-1]
+
+
+def test_hold_outside_the_window_is_refused():
+    for hold in (-0.002, 0.002, float("nan")):
+        with pytest.raises(ValueError, match="hold_s"):
+            MocapLockedSchedule(P, 0.0015, hold_s=hold)
+    with pytest.raises(RuntimeError):
+        MocapLockedSchedule(P).earliest_s()
 
 
 @pytest.mark.parametrize(

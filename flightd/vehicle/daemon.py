@@ -376,16 +376,19 @@ class Daemon:
         last_notify = 0.0
         sched = None
         if self.cfg.control.trigger == "mocap":
-            sched = MocapLockedSchedule(period, self.cfg.control.mocap_window_s)
+            sched = MocapLockedSchedule(
+                period, self.cfg.control.mocap_window_s, hold_s=self.cfg.control.mocap_hold_s
+            )
             sched.start(next_t, self._self_slot.newest_arrival_s)
             self.schedule = sched
         slot = self._self_slot
         while not self.stop_event.is_set():
             if sched is not None:
                 open_s, close_s = sched.window()
+                earliest_s = sched.earliest_s()
                 now = time.monotonic()
-                if now < open_s:
-                    time.sleep(open_s - now)
+                if now < earliest_s:
+                    time.sleep(earliest_s - now)
                 # Clear first, then look: a sample landing in between is seen by one or the other.
                 slot.event.clear()
                 if not slot.newest_arrival_s >= open_s:

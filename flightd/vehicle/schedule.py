@@ -9,11 +9,11 @@ mocap period old when a tick takes it, and up to a whole period (10 ms at 100 Hz
 pure added delay in the position loop. Ticking on every sample instead removes the delay but
 hands the stream's own jitter (network, the mocap host's load) to the loop period. The locked
 schedule does both within bounds: ticks are due at the *expected* arrival of a sample; a tick
-waits at most ``window_s`` past it and runs at once when the sample arrives, so the period
-deviates by at most about ``2 * window_s`` from nominal while a punctual stream is used with
-no added delay. The expected phase follows the arrivals through a bounded first-order
-correction, so it tracks the stream's mean phase and a slow drift between the two clocks, never
-a single late sample.
+waits at most ``window_s`` past it and runs when the sample arrives, but not before ``hold_s``
+past it, so the period deviates by at most about ``window_s - hold_s`` from nominal while a
+sample waits at most ``window_s + hold_s``. The expected phase follows the arrivals through a
+bounded first-order correction, so it tracks the stream's mean phase and a slow drift between
+the two clocks, never a single late sample.
 
 It locks when the mocap rate is the control rate or an integer multiple of it (100 or 200 Hz
 mocap with a 100 Hz loop); at another ratio (120 Hz mocap, 100 Hz loop) the arrivals slide
@@ -39,12 +39,14 @@ class MocapLockedSchedule:
 
     Parameters (seconds): ``period_s`` the control period; ``window_s`` how far before and
     after the expected arrival a sample still counts as this tick's sample (0 < window_s <=
-    period_s / 4); ``gain`` the fraction of the phase error corrected per tick (0 < gain <= 1);
+    period_s / 4); ``hold_s`` the earliest a tick fires, relative to the expected arrival
+    (-window_s <= hold_s <= window_s; default -window_s: on every arrival in the window);
+    ``gain`` the fraction of the phase error corrected per tick (0 < gain <= 1);
     ``max_correction_s`` the bound on one correction, so one late sample moves the schedule by
     little and the period by at most this much (default: 0.25 ms, or the window if smaller).
 
-    Use: ``open_s, close_s = s.window()``; sleep until ``open_s``; wait for a sample that
-    arrives at or after ``open_s`` until ``close_s``; tick; then ``s.after_tick(t_tick_s,
+    Use: ``open_s, close_s = s.window()``; sleep until ``s.earliest_s()``; wait for a sample
+    that arrives at or after ``open_s`` until ``close_s``; tick; then ``s.after_tick(t_tick_s,
     arrival_s)`` with the arrival time of the newest sample taken (or ``None``).
     """
 
@@ -53,6 +55,7 @@ class MocapLockedSchedule:
         period_s: float,
         window_s: float = 0.001,
         *,
+        hold_s: float | None = None,
         gain: float = 0.2,
         max_correction_s: float | None = None,
     ):
@@ -63,6 +66,13 @@ class MocapLockedSchedule:
                 f"window_s = {window_s * 1e3:g} ms must be positive and at most a quarter of the "
                 f"control period ({period_s * 250:g} ms)"
             )
+        if hold_s is None:
+            hold_s = -window_s
+        if not (math.isfinite(hold_s) and -window_s <= hold_s <= window_s):
+            raise ValueError(
+                f"hold_s = {hold_s * 1e3:g} ms must lie within the window "
+                f"(-{window_s * 1e3:g} to {window_s * 1e3:g} ms)"
+            )
         if not 0 < gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {gain}")
         if max_correction_s is None:
@@ -71,6 +81,7 @@ class MocapLockedSchedule:
             raise ValueError(f"max_correction_s must be in (0, window_s], got {max_correction_s}")
         self.period_s = float(period_s)
         self.window_s = float(window_s)
+        self.hold_s = float(hold_s)
         self.gain = float(gain)
         self.max_correction_s = float(max_correction_s)
         #: expected arrival of the sample of the next tick; None until :meth:`start`
@@ -97,6 +108,14 @@ class MocapLockedSchedule:
         if self.due_s is None:
             raise RuntimeError("window() before start()")
         return self.due_s - self.window_s, self.due_s + self.window_s
+
+    def earliest_s(self) -> float:
+        """The earliest time the next tick fires: ``hold_s`` after the expected arrival.
+
+        A sample arriving between the window's open and this instant waits for it."""
+        if self.due_s is None:
+            raise RuntimeError("earliest_s() before start()")
+        return self.due_s + self.hold_s
 
     @property
     def locked(self) -> bool:
