@@ -23,6 +23,8 @@ control:                       # bounded translational control, eq. (5); conditi
   realtime_priority: 20        # SCHED_FIFO: control + safety threads 20, Zenoh's 21, the rest 10
                                # (needs CAP_SYS_NICE or LimitRTPRIO; else a warning, normal priority)
   trigger: timer               # or mocap: ticks phase-locked to own mocap (mocap rate = k x rate_hz)
+  # mocap_window_ms: 1.5       # trigger mocap: a sample up to this late is still the tick's own
+  # mocap_hold_ms: 1.0         # trigger mocap: a tick fires no earlier than this past the expected arrival
   k_t: [1.0, 1.0, 1.0]
   k_a: [2.0, 2.0, 2.0]
   k_b: [1.0, 1.0, 1.0]
