@@ -134,6 +134,12 @@ def test_c_sigterm_in_flight_lands_and_exits_0(stack):
     gaps = gaps[gaps < 0.5]  # within one flying phase
     assert len(gaps) > 50
     assert float(np.mean(gaps)) == pytest.approx(0.05, rel=0.01), float(np.mean(gaps))
+    # The planner gets the measured position and velocity and keeps its own reference chain
+    # (the leash): fed its last reference instead, its radial trim integrates the reference's
+    # error, not the vehicle's, and the collision lookahead is off (a start-up bug once did that).
+    plans = [m for topic, _, m in msgs if topic == "/planner"]
+    assert plans and all(m["own_from"] == "measured" for m in plans), {m["own_from"] for m in plans}
+    assert all(m["own_v_m_s"] is not None and len(m["own_v_m_s"]) == 3 for m in plans)
 
 
 def test_d_restart_in_air_comes_up_passive(stack):

@@ -73,8 +73,19 @@ TOPIC_SCHEMAS: dict[str, dict] = {
     ),
     "/planner": _obj(
         "flightd.Planner",
-        "Distributed PSO planner output (horizontal displacement h_m, cost, iterations).",
-        {"h_m": {"type": "array", "items": _NUM}, "cost": _NUM, "iterations": {"type": "integer"}},
+        "Distributed PSO planner step: its reference (ENU), cost, the vehicles planned for, and "
+        "what it was given for this vehicle (position, from mocap or the last reference; velocity).",
+        {
+            "p_d_m": _VEC3,
+            "v_d_m_s": _VEC3,
+            "yaw_rad": _NUM,
+            "cost": _NUM,
+            "n": {"type": "integer"},
+            "plan_s": _NUM,
+            "own_m": _VEC3,
+            "own_from": {"type": "string", "enum": ["measured", "reference"]},
+            "own_v_m_s": {"anyOf": [_VEC3, {"type": "null"}]},
+        },
     ),
     "/setpoint": _obj(
         "flightd.Setpoint",

@@ -219,6 +219,7 @@ class Daemon:
         self._planner = None
         self._sp_log: deque = deque(maxlen=2000)
         self._flight_no = 0
+        #: the planner plans from its own reference and looks ahead on the own velocity itself
         self._planner_leash = False
         self._log_decimate: dict[str, int] = {}
         self._ground_z_m = 0.0
@@ -719,6 +720,7 @@ class Daemon:
         peers_xyz = {v: p for v, p in active.items()}
         obstacles = [p[:2] for p in avoided.values()]
         own = tr.position_m
+        own_from = "measured"
         prev = self.plan
         pc = self.cfg.planner
         if (
@@ -732,8 +734,10 @@ class Daemon:
             # Plan from the last reference, not from the lagging vehicle: with f = |.| the PSO
             # steps are bang-bang, and the vehicle's lag inside that loop makes a radial limit cycle.
             own = np.array([prev.p_d_m[0], prev.p_d_m[1], own[2]])
+            own_from = "reference"
         t0 = time.perf_counter()
-        kw = {"own_v_m_s": tr.velocity_m_s} if self._planner_leash else {}
+        own_v = tr.velocity_m_s if self._planner_leash else None
+        kw = {"own_v_m_s": own_v} if own_v is not None else {}
         out = self._planner.plan(
             own, tgt.position_m, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt.velocity_m_s, **kw
         )
@@ -755,6 +759,11 @@ class Daemon:
                 "peers": sorted(active),
                 "avoided": sorted(avoided),
                 "plan_s": dt,
+                # what the planner was given for itself (it plans from its own reference chain
+                # when it has the leash; else the daemon substituted the last reference)
+                "own_m": own.tolist(),
+                "own_from": own_from,
+                "own_v_m_s": None if own_v is None else own_v.tolist(),
             },
         )
 
@@ -1182,12 +1191,6 @@ class Daemon:
         except Exception as exc:
             log.error("planner unavailable (%s): the vehicle can take off, hold and land but not track", exc)
             self._planner = None
-        self._sp_log: deque = deque(maxlen=2000)
-        self._flight_no = 0
-        self._planner_leash = False
-        self._log_decimate: dict[str, int] = {}
-        self._ground_z_m = 0.0
-        self._shutdown_s = math.inf
         self.bus.declare_liveliness(wire.alive_key(self.vid))
         # Own mocap goes straight from Zenoh's thread to the control thread (no event-loop hop).
         self.bus.session.declare_subscriber(c.mocap_self_key, self._self_slot.on_sample)
