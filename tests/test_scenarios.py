@@ -82,9 +82,14 @@ def test_static_target_two_drones(tmp_path):
     out = str(tmp_path / "static")
     r, m = run_mission("static-target.yaml", out, 25)
     check_common(r, m, out, 2, 0.15)
-    # opposite sides and circling counter-clockwise at the commanded rate (full stack: within 15 %)
+    # The scenario's own pass line is 0.15 m; the planner's radial trim holds the vehicles much
+    # closer (measured 0.038 m over 25 s, 0.030 m over 40 s). Fed its reference instead of the
+    # measured position, the trim does nothing: 0.057 m.
+    assert m["target_distance_rms_m"] <= 0.05
+    # opposite sides and circling counter-clockwise at the commanded rate (full stack: eq. 23
+    # slows it by the formation error; measured 4 % slow)
     assert m["pair_distance_rms_m"] <= 0.2
-    assert m["circling_rate_rad_s"] == pytest.approx(m["circling_rate_cmd_rad_s"], rel=0.15)
+    assert m["circling_rate_rad_s"] == pytest.approx(m["circling_rate_cmd_rad_s"], rel=0.1)
 
 
 def test_moving_target_circling_pauses_and_resumes(tmp_path):
