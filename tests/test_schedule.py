@@ -97,7 +97,7 @@ def test_hold_narrows_the_ticks_to_between_hold_and_the_window_close():
     """Arrivals skewed late, as a loaded machine delivers them: most near the fastest, a tail up
     to 2 ms behind. Without a hold, ticks follow every arrival in the window; with one, an early
     sample waits for the hold, so the period deviates by at most the window minus the hold (plus
-    one bounded correction), and a sample is still taken within that span of its arrival."""
+    the phase's bounded corrections), and a taken sample waits at most the window plus the hold."""
     rng = np.random.default_rng(7)
     n = 3000
     arrivals = np.sort(0.004 + P * np.arange(n) + rng.exponential(4e-4, n).clip(0, 0.002))
