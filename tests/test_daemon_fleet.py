@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from flightd.scenario.metrics import Criteria
-from flightd.vehicle.harness import Stack
+from flightd.scenario.stack import Stack
 
 pytestmark = pytest.mark.fullstack
 

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from flightd.vehicle.harness import Stack
+from flightd.scenario.stack import Stack
 
 pytestmark = pytest.mark.fullstack
 

@@ -28,7 +28,7 @@ import yaml
 from flightd.errors import ConfigError
 from flightd.scenario import metrics as mx
 from flightd.scenario.scenario import Scenario, load_scenario
-from flightd.vehicle.harness import Proc, spawn_logged, stop_proc
+from flightd.scenario.stack import Proc, spawn_logged, stop_proc
 from sim.airframe import DEFAULT_AIRFRAME
 
 #: daemon mission states in which a vehicle is flying the formation

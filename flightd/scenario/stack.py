@@ -1,4 +1,4 @@
-"""Full-stack harness for tests and benchmarks: the simulator and N daemons as real processes.
+"""The full stack as real processes: the simulator and N daemons (``flightd sim``, tests, benchmarks).
 
 Everything runs on loopback with free ports: the simulator listens on its own Zenoh endpoint,
 each daemon listens on its own and connects to the simulator and to the daemons before it, and
