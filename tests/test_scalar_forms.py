@@ -45,6 +45,10 @@ def test_quaternion_forms_agree_and_take_tuples():
         # the product of unit quaternions rotates like the two rotations in turn
         v = RNG.normal(size=3)
         np.testing.assert_allclose(quat.rotate(np.array(m), v), quat.rotate(a, quat.rotate(b, v)), atol=1e-12)
+        # the body z axis is the rotated e_z, from a tuple or an array
+        z_axis = quat.rotate(a, np.array([0.0, 0.0, 1.0]))
+        np.testing.assert_allclose(quat.body_z_wxyz(tuple(a.tolist())), z_axis, atol=1e-15)
+        np.testing.assert_allclose(quat.body_z_wxyz(a), z_axis, atol=1e-15)
     assert quat.from_yaw_wxyz(math.pi) == pytest.approx((0.0, 0.0, 0.0, 1.0), abs=1e-15)
     np.testing.assert_array_equal(quat.from_yaw(0.3), quat.from_yaw_wxyz(0.3))
 

@@ -26,6 +26,7 @@ import math
 import numpy as np
 
 from flightd.control.position import STANDARD_GRAVITY_M_S2
+from flightd.geometry import quaternion as quat
 
 #: a gap between updates beyond which a low-pass restarts, s: this compensator and the mocap
 #: velocity filter it compensates (flightd.vehicle.state) restart together
@@ -41,9 +42,7 @@ def tilt_acceleration_xy(q, gravity_m_s2: float = STANDARD_GRAVITY_M_S2) -> np.n
 
 
 def _tilt_acceleration(q, g: float) -> tuple[float, float]:
-    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
-    # the third column of q's rotation matrix: the body z axis in the world
-    nx, ny, nz = 2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)
+    nx, ny, nz = quat.body_z_wxyz(q)
     if nz < MIN_AXIS_Z:
         return 0.0, 0.0
     return g * nx / nz, g * ny / nz

@@ -90,6 +90,13 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     )
 
 
+def body_z_wxyz(q) -> tuple[float, float, float]:
+    """``rotate(q, e_z)`` on plain floats: the body z axis in the world (the third column of
+    :func:`to_rotation_matrix`); ``q`` an array or 4-tuple."""
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
+    return 2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)
+
+
 def rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``q* ⊗ v ⊗ q`` (world → body)."""
     return rotate(conjugate(q), v)
