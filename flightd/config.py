@@ -741,13 +741,19 @@ def _semantic_checks(v: dict, probs: _Problems, origin: dict, base_dir: str):
         except ValueError as exc:
             probs.add("control.mocap_window_ms", str(exc), at("control.mocap_window_ms"))
         else:
-            if _ok(ctl["mocap_hold_ms"]) and abs(ctl["mocap_hold_ms"]) > ctl["mocap_window_ms"]:
-                probs.add(
-                    "control.mocap_hold_ms",
-                    f"hold {ctl['mocap_hold_ms']:g} ms lies outside the window "
-                    f"(±{ctl['mocap_window_ms']:g} ms, control.mocap_window_ms)",
-                    at("control.mocap_hold_ms"),
-                )
+            if _ok(ctl["mocap_hold_ms"]):
+                try:
+                    MocapLockedSchedule(
+                        1.0 / ctl["rate_hz"],
+                        ctl["mocap_window_ms"] / 1000.0,
+                        hold_s=ctl["mocap_hold_ms"] / 1000.0,
+                    )
+                except ValueError as exc:
+                    probs.add(
+                        "control.mocap_hold_ms",
+                        f"{exc} (control.mocap_window_ms)",
+                        at("control.mocap_hold_ms"),
+                    )
     if _ok(ctl["rate_hz"], saf["loop_budget_s"]) and saf["loop_budget_s"] < 2.0 / ctl["rate_hz"]:
         probs.add(
             "safety.loop_budget_s",

@@ -112,7 +112,7 @@ def test_example_configs_are_valid_together():
         (
             {"control": {"trigger": "mocap", "mocap_window_ms": 1.0, "mocap_hold_ms": -1.2}},
             "control.mocap_hold_ms",
-            "outside the window",
+            "must lie within the window (-1 to 1 ms)",
         ),
         ({"vehicle": {"max_thrust_n": 5.0}}, "vehicle.max_thrust_n", "cannot lift"),
     ],
