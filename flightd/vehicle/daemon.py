@@ -710,16 +710,19 @@ class Daemon:
             ex.shutdown(wait=False)
 
     def _plan_once(self, now: float) -> None:
-        tr, tgt = self.self_track, self.target_track
-        if tr.position_m is None or tgt.position_m is None:
+        # One snapshot of each track: the control thread replaces them while this runs on the
+        # planner's thread, and position and velocity must come from the same sample.
+        own_snap, tgt_snap = self.self_track.snapshot, self.target_track.snapshot
+        if own_snap is None or tgt_snap is None:
             return
-        if not tgt.fresh(now, self.cfg.safety.target_timeout_s):
+        if not self.target_track.fresh(now, self.cfg.safety.target_timeout_s):
             return
+        tgt_p, tgt_v = np.array(tgt_snap[0]), np.array(tgt_snap[2])
         active = self.peers.active(now)
         avoided = self.peers.avoided(now)
         peers_xyz = {v: p for v, p in active.items()}
         obstacles = [p[:2] for p in avoided.values()]
-        own = tr.position_m
+        own = np.array(own_snap[0])
         own_from = "measured"
         prev = self.plan
         pc = self.cfg.planner
@@ -736,11 +739,9 @@ class Daemon:
             own = np.array([prev.p_d_m[0], prev.p_d_m[1], own[2]])
             own_from = "reference"
         t0 = time.perf_counter()
-        own_v = tr.velocity_m_s if self._planner_leash else None
+        own_v = np.array(own_snap[2]) if self._planner_leash else None
         kw = {"own_v_m_s": own_v} if own_v is not None else {}
-        out = self._planner.plan(
-            own, tgt.position_m, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt.velocity_m_s, **kw
-        )
+        out = self._planner.plan(own, tgt_p, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt_v, **kw)
         dt = time.perf_counter() - t0
         p_d = np.asarray(out.p_d_m, dtype=float)
         v_d = np.asarray(out.v_d_m_s, dtype=float)
