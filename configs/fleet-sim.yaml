@@ -1,6 +1,6 @@
 # Settings shared by every vehicle of the simulated two-drone fleet.
 # Each vehicle file says `include: fleet-sim.yaml` and overrides what differs (id, ports, slot).
-# Reference of every key: docs/daemon.md. Units are in the key names; world frame ENU (z up).
+# Reference of every key: docs/config-reference.md. Units are in the key names; world frame ENU (z up).
 
 formation:
   slots: 2                     # vehicles on the circle (1 + number of peers)
@@ -15,7 +15,7 @@ planner:                       # distributed PSO (eqs. 21-25), see docs/planner.
   max_speed_m_s: 0.5           # box of the PSO step; must not exceed the controller's cruise speed
   particles: 40
   iterations: 30
-  tie_break: 0.1               # lambda |h - eta| (deviation from the paper, see PAPER-NOTES)
+  tie_break: 0.1               # lambda |h - eta| (deviation from the paper, see docs/paper.md)
   seed: 0
 
 control:                       # bounded translational control, eq. (5); conditions checked on load

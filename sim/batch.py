@@ -70,10 +70,18 @@ def _pair_map(af: Airframe) -> tuple[np.ndarray, np.ndarray]:
     ox, oy, oz = (_W + k for k in range(3))
     # q' = 1/2 q ⊗ [0, Ω]
     for i, j, out, c in (
-        (qx, ox, 0, -0.5), (qy, oy, 0, -0.5), (qz, oz, 0, -0.5),
-        (qw, ox, 1, 0.5), (qy, oz, 1, 0.5), (qz, oy, 1, -0.5),
-        (qw, oy, 2, 0.5), (qx, oz, 2, -0.5), (qz, ox, 2, 0.5),
-        (qw, oz, 3, 0.5), (qx, oy, 3, 0.5), (qy, ox, 3, -0.5),
+        (qx, ox, 0, -0.5),
+        (qy, oy, 0, -0.5),
+        (qz, oz, 0, -0.5),
+        (qw, ox, 1, 0.5),
+        (qy, oz, 1, 0.5),
+        (qz, oy, 1, -0.5),
+        (qw, oy, 2, 0.5),
+        (qx, oz, 2, -0.5),
+        (qz, ox, 2, 0.5),
+        (qw, oz, 3, 0.5),
+        (qx, oy, 3, 0.5),
+        (qy, ox, 3, -0.5),
     ):
         put(i, j, _Q + out, c)
     jx, jy, jz = (float(v) for v in af.inertia_kg_m2)
@@ -191,7 +199,12 @@ class BatchDynamics:
         ground = self.ground_z_m
         np.copyto(self._z_before, x[2])
         k, sel, gather, gather2, prod, ms = (
-            self._k, self._sel, self._gather, self._gather2, self._prod, self._ms,
+            self._k,
+            self._sel,
+            self._gather,
+            self._gather2,
+            self._prod,
+            self._ms,
         )
         mul, dot, add = np.multiply, np.dot, np.add
         for i in range(4):
@@ -347,9 +360,9 @@ class ScalarInnerLoop:
     """The same 1 kHz inner step (eq. 16 then eq. 1 RK4) in plain Python floats, per vehicle.
 
     For a handful of vehicles NumPy's per-call overhead (about 60 calls per step for the
-    vectorised path, ~1 µs each on the reference machine) costs more than the arithmetic, and
-    scalar ``math`` code is faster; from about five vehicles up the vectorised classes win (see
-    benchmarks/README.md). Same layout as the batch classes: state (13, n), q_d (4, n).
+    vectorised path) costs more than the arithmetic, and scalar ``math`` code is faster; from
+    about five vehicles up the vectorised classes win (timings: benchmarks/RESULTS.md). Same
+    layout as the batch classes: state (13, n), q_d (4, n).
     """
 
     def __init__(self, gains: AttitudeGains, af: Airframe, n: int, ground_z_m: float = 0.0):
@@ -370,7 +383,9 @@ class ScalarInnerLoop:
         """Eq. (16) for vehicle ``i``: q (4 floats), Ω (3 floats) → τ [N m] body FLU."""
         return self._ctrl.torque_floats(q, w, self._qd[i])
 
-    def rk4(self, s: list, thrust_n: float, tau, dt_s: float, ext=(0.0, 0.0, 0.0)) -> tuple[bool, bool, float]:  # noqa: E501
+    def rk4(
+        self, s: list, thrust_n: float, tau, dt_s: float, ext=(0.0, 0.0, 0.0)
+    ) -> tuple[bool, bool, float]:
         """Eq. (1) RK4 step of one state ``s`` (list of 13 floats, in place): the reference
         :func:`sim.dynamics.rk4_inplace`. Returns (on_ground, touchdown, touchdown_speed_m_s)."""
         return rk4_inplace(s, thrust_n, tau, dt_s, self.af, self.ground_z_m, ext)

@@ -59,8 +59,8 @@ class LockstepConfig:
     feed_own_velocity: bool = True  # give each planner its vehicle's velocity (collision lookahead)
     # Yaw priority: the heading sent to eq. 16 stays within this of the current heading (None:
     # off). Eq. 16 tracks the full quaternion error; with a large yaw error the tilt is carried
-    # round with the yaw and the thrust points the wrong way (measured: a 170° initial yaw error
-    # flew a vehicle 20 m off at 8 m/s). PX4 and ArduPilot prioritise tilt over yaw themselves.
+    # round with the yaw and the thrust points the wrong way, so a vehicle starting far off its
+    # heading flies away (benchmarks/RESULTS.md). PX4 and ArduPilot prioritise tilt over yaw.
     max_yaw_error_rad: float | None = 0.5
     # 1 kHz inner loop: "vector" (sim.batch NumPy classes, arrays (13, n)), "scalar" (plain
     # Python floats per vehicle, faster for a few vehicles), "auto": scalar up to 4 vehicles

@@ -118,8 +118,8 @@ class RealtimeLoop:
         n = self.steps_per_wake
         if self.on_time is not None:
             # An on-time tick runs alone at its own deadline: as the last of a group it would
-            # start only after its partners' compute (measured: 0.5 ms late at p50, 1.5 at p99
-            # with 4 vehicles), and that lateness is the mocap stream's jitter.
+            # start only after its partners' compute, and that lateness would be the mocap
+            # stream's jitter (benchmarks/RESULTS.md).
             if self.on_time(0):
                 return 1
             for i in range(1, n):

@@ -102,7 +102,7 @@ class World:
             for wv in self.vehicles:
                 by_af.setdefault(_airframe_key(wv.vehicle.af), []).append(wv)
             for members in by_af.values():
-                # measured: numpy's per-call overhead makes a batch of one slower than the scalar path
+                # numpy's per-call overhead makes a batch of one slower than the scalar path
                 if len(members) >= 2:
                     self.groups.append((members, BatchPhysics([wv.vehicle for wv in members])))
         grouped = {id(wv) for members, _ in self.groups for wv in members}
@@ -304,8 +304,8 @@ class World:
         for wv in self.vehicles:
             wv.autopilot.after_step(t1, dt)
         # The mocap frame leaves before the MAVLink telemetry of the same tick: every stream is
-        # due together at multiples of 0.1 s (10, 30 and 50 Hz). With four vehicles' telemetry
-        # encoded first, 22-36 % of those frames reached the daemons > 1 ms late (5 % of others).
+        # due together at multiples of 0.1 s (10, 30 and 50 Hz), and encoding all vehicles'
+        # telemetry first would make those frames late (benchmarks/RESULTS.md).
         if self.mocap is not None:
             self.mocap.tick(t1, self.body_poses)
         for wv in self.vehicles:

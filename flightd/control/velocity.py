@@ -13,10 +13,9 @@ has no lag where that acceleration model holds, and adds no noise of its own (th
 smooth). A model error δa (drag, wind, climbing at a_z: δa ≈ a_z/g of the horizontal part)
 enters only as ``τ LP_τ(δa)``, at most ``τ |δa|`` (4 mm/s per 0.1 m/s² for τ = 0.04 s).
 
-Why (measured on the line start, configs/four-drones-line.yaml): eq. 5 flown through the simulator's attitude
-loop is lag-sensitive; replaying a full-stack flight's references through eq. 5 + eq. 16 + eq. 1
-matches the flown path to 2 cm RMS only with the 40 ms velocity lag included, and without it
-the flown path differs by up to 0.37 m. Pure numpy.
+Why: eq. 5 flown through an attitude loop is sensitive to delay in its velocity, and the
+filter's lag made neighbouring vehicles overshoot their references towards each other
+(docs/daemon.md#control-path; measurements in benchmarks/RESULTS.md). Pure numpy.
 """
 
 from __future__ import annotations

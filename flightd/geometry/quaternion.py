@@ -69,7 +69,7 @@ def as_floats(v) -> tuple[float, ...]:
 
 
 def _cross(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float) -> tuple[float, float, float]:
-    # numpy 2's np.cross costs ~50 µs a call; this is plain arithmetic
+    # plain arithmetic: np.cross's per-call overhead dwarfs a 3-vector product
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
@@ -203,8 +203,9 @@ def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Shortest rotation taking unit vector ``a`` onto unit vector ``b`` (``rotate(q, a) == b``).
 
     ``q = [sqrt((1+c)/2), axis sqrt((1-c)/2)]`` with ``c = a·b`` and ``axis = a×b/|a×b|``: the
-    paper's eq. (15) with its printing errors fixed (PAPER-NOTES). For ``a == b`` the identity;
-    for ``a == -b`` a half turn about an axis perpendicular to ``a``.
+    paper's eq. (15) with its printing errors fixed
+    (docs/paper.md#printing-errors-and-how-they-are-applied). For ``a == b`` the identity; for
+    ``a == -b`` a half turn about an axis perpendicular to ``a``.
     """
     return np.array(shortest_arc_wxyz(a, b))
 

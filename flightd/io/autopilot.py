@@ -1,6 +1,6 @@
 """The MAVSDK 4 link to one autopilot (PX4 or ArduPilot). The only module that imports mavsdk.
 
-Three kinds of call, kept apart on purpose (PLATFORM-NOTES):
+Three kinds of call, kept apart on purpose (docs/platform.md#calls-threads-and-subscriptions):
 
 - **Setpoint path** (:meth:`AutopilotLink.send_attitude`, :meth:`forward_mocap`): the plugin's
   synchronous call, straight into libmavsdk (microseconds), from whichever thread runs the

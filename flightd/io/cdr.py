@@ -171,7 +171,7 @@ def decode_pose_stamped(payload: bytes | bytearray | memoryview) -> Pose:
     Checks, in order: length, encapsulation id, nanosec range, frame_id length / NUL / UTF-8,
     total length and trailing bytes, finite numbers, quaternion norm within
     :data:`QUAT_NORM_TOL` of 1. The returned quaternion is renormalised and given as
-    ``[w, x, y, z]``. About 5-10 µs per call (two ``struct.unpack_from`` and two small arrays).
+    ``[w, x, y, z]``. Cheap: two ``struct.unpack_from`` and two small arrays.
     """
     stamp_s, frame_id, p, q = decode_pose_values(payload)
     return _fast_pose(stamp_s, frame_id, np.array(p), np.array(q))

@@ -41,7 +41,7 @@ static inline double cost_at(double x, double y, const double *c, const double *
     double s = 0.0;
     for (Py_ssize_t k = 0; k < m; k++) {
         double dx = c[2 * k] - x, dy = c[2 * k + 1] - y;
-        double dist = sqrt(dx * dx + dy * dy); /* not hypot: 5x slower, and metres never overflow */
+        double dist = sqrt(dx * dx + dy * dy); /* not hypot: slower, and metres never overflow */
         s += wa[k] * dist;
         if (k < mb) s += wb[k] * fabs(dist - d[k]);
     }

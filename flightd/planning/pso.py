@@ -24,9 +24,10 @@ not arithmetic, dominates: buffers are preallocated, every ufunc writes in place
 ``abs`` of a real (vectorised) subtraction, the update is one stacked multiply over
 ``[x_a, x_b, pbest, gbest]`` and two adds. Seeded ``numpy.random.Generator``.
 
-Even so a step costs ~12 NumPy calls per iteration (0.5 µs-1.5 µs each), so an optional C
-kernel (``_pso_c.c``, built by setup.py when a compiler is present) runs the same loops; it takes
-the random factors drawn here, so both kernels consume the RNG identically and agree to rounding.
+Even so each iteration is a dozen NumPy calls whose fixed overhead dominates (timings:
+benchmarks/RESULTS.md), so an optional C kernel (``_pso_c.c``, built by setup.py when a
+compiler is present) runs the same loops; it takes the random factors drawn here, so both
+kernels consume the RNG identically and agree to rounding.
 ``SwarmSolver(kernel="numpy")`` forces the reference.
 """
 

@@ -1,4 +1,4 @@
-"""Distributed PSO surround planner (paper eqs. 21–25, with the fixes of PAPER-NOTES).
+"""Distributed PSO surround planner (paper eqs. 21–25, errata as in docs/paper.md).
 
 Each vehicle runs one :class:`SurroundPlanner` and plans alone from the same information every
 vehicle has (its own position, the live peers' positions, the target). Per planning step it
@@ -45,7 +45,7 @@ class PlannerParams:
     safety_distance_m: float = 1.0  # c
     rho: float = 1.0
     gamma: float = 0.2
-    tie_break: float = 0.1  # λ of PAPER-NOTES (deviation from the paper, documented)
+    tie_break: float = 0.1  # λ: deviation from the paper (docs/paper.md#where-flightd-departs-from-the-paper)
     period_s: float = 0.05  # planning period (20 Hz)
     max_speed_m_s: float = 0.5  # box bound of h: |h_k| <= max_speed_m_s * period_s; <= cruise speed of eq. 5
     particles: int = 40
@@ -111,15 +111,27 @@ def planner_param_violations(p: PlannerParams) -> list[str]:
     if out:
         return out
     positive = (
-        "target_distance_m", "altitude_m", "safety_distance_m", "rho", "gamma", "period_s",
-        "max_speed_m_s", "collision_weight",
+        "target_distance_m",
+        "altitude_m",
+        "safety_distance_m",
+        "rho",
+        "gamma",
+        "period_s",
+        "max_speed_m_s",
+        "collision_weight",
     )
     for name in positive:
         if not getattr(p, name) > 0:
             out.append(f"{name} must be positive (got {getattr(p, name)})")
     for name in (
-        "tie_break", "collision_margin_m", "cognitive", "social", "spacing_weight", "reference_leash_m",
-        "collision_lookahead_s", "radial_trim_gain",
+        "tie_break",
+        "collision_margin_m",
+        "cognitive",
+        "social",
+        "spacing_weight",
+        "reference_leash_m",
+        "collision_lookahead_s",
+        "radial_trim_gain",
     ):
         if getattr(p, name) < 0:
             out.append(f"{name} must not be negative (got {getattr(p, name)})")
@@ -426,7 +438,7 @@ class SurroundPlanner:
         if prm.reference_leash_m > 0 and prm.radial_trim_gain > 0:
             # Integral trim of the reference radius on the measured distance error near the
             # circle: eq. 5 lags a circular reference outwards (no acceleration feed-forward;
-            # measured 6 cm at 1.5 m, 0.3 rad/s), the trim moves the reference in by as much.
+            # docs/planner.md#radial-trim), the trim moves the reference in by as much.
             tgt = _xy(target_p_m, "target position")
             e = abs(own - tgt) - prm.target_distance_m
             if abs(e) < 0.2:
