@@ -314,8 +314,9 @@ def test_symmetric_circling_from_any_start_kinematic(n, seed):
 
 
 def test_paper_form_needs_the_tie_break():
-    """PAPER-NOTES: eq. 21 as printed (chord spacing, f = |.|) does not circle two vehicles with a
-    little position noise; the tie-break λ = 0.1 restores it. The default slot form circles either way."""
+    """docs/paper.md (departures): eq. 21 as printed (chord spacing, f = |.|) does not circle two
+    vehicles with a little position noise; the tie-break λ = 0.1 restores it.
+    The default slot form circles either way."""
 
     def rate(**kw):
         prm = dataclasses.replace(P, reference_leash_m=0.0, **kw)
