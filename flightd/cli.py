@@ -5,6 +5,8 @@
   ``FILE: KEY.PATH: reason``, exit 0 when all are valid.
 - ``flightd ctl COMMAND (--vehicle ID | --all) --connect ENDPOINT``: send start / land / hold /
   abort to one vehicle or the whole fleet over Zenoh.
+- ``flightd router [--config FILE.json5] [--listen ENDPOINT]``: the fleet's Zenoh router (the
+  secure network's TLS and access control: configs/zenoh/router-secure.json5, docs/security.md).
 - ``flightd sim ...``: scenarios (implemented in :mod:`flightd.scenario.runner`).
 
 Exit status: 0 success, 1 runtime failure (e.g. nobody received a command), 2 invalid input.
@@ -49,10 +51,27 @@ def _parser() -> argparse.ArgumentParser:
         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
     ctl.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    ctl.add_argument("--mode", default="peer", choices=["peer", "client"])
-    ctl.add_argument("--zenoh-config", metavar="FILE.json5", help="Zenoh JSON5 config file")
+    ctl.add_argument(
+        "--mode", default=None, choices=["peer", "client"], help="default: the config file's, else peer"
+    )
+    ctl.add_argument(
+        "--zenoh-config",
+        metavar="FILE.json5",
+        help="Zenoh JSON5 config file, e.g. the ground station's TLS client config "
+        "(its endpoints apply unless --connect / --listen are given)",
+    )
     ctl.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a receiver (default 5)")
     ctl.add_argument("--sender", default="flightd-ctl")
+
+    rtr = sub.add_parser("router", help="run the fleet's Zenoh router (TLS, access control)")
+    rtr.add_argument("--config", metavar="FILE.json5", help="Zenoh JSON5 config, e.g. router-secure.json5")
+    rtr.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="replaces the file's listen endpoints (repeatable; default without a file: tcp/127.0.0.1:7447)",
+    )
 
     sim = sub.add_parser("sim", help="run a simulated scenario (see flightd sim --help)", add_help=False)
     sim.add_argument("rest", nargs=argparse.REMAINDER)
@@ -144,6 +163,10 @@ def main(argv: list[str] | None = None) -> int:
         return cmd_check(args.files)
     if args.cmd == "ctl":
         return cmd_ctl(args)
+    if args.cmd == "router":
+        from flightd.io.router import run_router
+
+        return run_router(args.config, args.listen)
     parser.print_help()
     return EXIT_INVALID
 

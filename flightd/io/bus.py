@@ -35,7 +35,7 @@ LivelinessCallback = Callable[[str, bool], None]
 
 
 def zenoh_config(
-    mode: str = "peer",
+    mode: str | None = "peer",
     listen: Iterable[str] = (),
     connect: Iterable[str] = (),
     multicast: bool = False,
@@ -49,17 +49,33 @@ def zenoh_config(
     Zenoh's default listens on all interfaces: the default ``listen=()`` means the session
     listens nowhere, so it can only reach others through its own ``connect`` endpoints (nobody
     can connect to it). ``multicast``: multicast scouting (off unless asked for: it would find
-    peers on every interface). ``config_file``: a JSON5 file loaded first; the arguments above
-    override it. ``extra_json5``: further ``{key_path: json5_value_text}`` insertions applied
-    last, e.g. ``{"transport/link/tx/lease": "2000"}`` (milliseconds, how fast a dead peer's
-    liveliness token disappears).
+    peers on every interface). ``config_file``: a JSON5 file loaded first (its TLS and access
+    control settings, for example); the arguments override it, except that with a file
+    ``mode=None`` keeps the file's mode and an empty ``listen`` / ``connect`` keeps the file's
+    endpoints (the file's listen endpoints only where it sets them: a file without any listens
+    nowhere, as above). Without a file, ``mode=None`` means ``"peer"``. ``extra_json5``: further
+    ``{key_path: json5_value_text}`` insertions applied last, e.g.
+    ``{"transport/link/tx/lease": "2000"}`` (milliseconds, how fast a dead peer's liveliness
+    token disappears).
     """
-    if mode not in ("peer", "client", "router"):
+    if mode is not None and mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
-    cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("listen/endpoints", json.dumps([str(e) for e in listen]))
-    cfg.insert_json5("connect/endpoints", json.dumps([str(e) for e in connect]))
+    listen, connect = [str(e) for e in listen], [str(e) for e in connect]
+    if config_file:
+        cfg = zenoh.Config.from_file(config_file)
+        if not listen and cfg.get_json("listen/endpoints") != zenoh.Config().get_json("listen/endpoints"):
+            listen = None  # the file's own
+        if not connect:
+            connect = None
+    else:
+        cfg = zenoh.Config()
+        mode = mode or "peer"
+    if mode is not None:
+        cfg.insert_json5("mode", json.dumps(mode))
+    if listen is not None:
+        cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect is not None:
+        cfg.insert_json5("connect/endpoints", json.dumps(connect))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
     for key, value in (extra_json5 or {}).items():
         cfg.insert_json5(key, value)
