@@ -38,6 +38,28 @@ def test_zenoh_config_sets_everything_explicitly(tmp_path):
         zenoh_config(mode="server")
 
 
+def test_zenoh_config_keeps_a_files_mode_and_endpoints_when_not_given(tmp_path):
+    f = tmp_path / "client.json5"
+    f.write_text(
+        '{ mode: "client", connect: { endpoints: ["tls/127.0.0.1:7447"] },'
+        ' listen: { endpoints: ["tcp/127.0.0.1:7448"] } }'
+    )
+    c = zenoh_config(None, (), (), False, str(f))
+    assert c.get_json("mode") == '"client"'
+    assert c.get_json("connect/endpoints") == '["tls/127.0.0.1:7447"]'
+    assert c.get_json("listen/endpoints") == '["tcp/127.0.0.1:7448"]'
+    # given ones replace the file's
+    c = zenoh_config("peer", ["tcp/127.0.0.1:7000"], ["tcp/127.0.0.1:7001"], False, str(f))
+    assert c.get_json("mode") == '"peer"'
+    assert c.get_json("listen/endpoints") == '["tcp/127.0.0.1:7000"]'
+    assert c.get_json("connect/endpoints") == '["tcp/127.0.0.1:7001"]'
+    # a file that sets no listen endpoints listens nowhere, never on Zenoh's all-interfaces default
+    g = tmp_path / "bare.json5"
+    g.write_text('{ mode: "peer" }')
+    assert zenoh_config(None, (), (), False, str(g)).get_json("listen/endpoints") == "[]"
+    assert zenoh_config(None).get_json("mode") == '"peer"'
+
+
 def _connected(a: Bus, b: Bus, key: str) -> None:
     """Wait until a publisher on ``a`` reaches a subscriber on ``b`` (route establishment)."""
     got = threading.Event()
@@ -178,7 +200,8 @@ def test_liveliness_history_undeclare_and_session_close(zenoh_buses):
         c.declare_liveliness("flightd/3/alive")
         b.subscribe_liveliness("flightd/*/alive", lambda k, alive: events.append((k, alive)))
         await async_wait_until(
-            lambda: {("flightd/1/alive", True), ("flightd/3/alive", True)} <= set(events), 10.0,
+            lambda: {("flightd/1/alive", True), ("flightd/3/alive", True)} <= set(events),
+            10.0,
             message="history of existing tokens",
         )
         tok.undeclare()
@@ -217,7 +240,10 @@ def test_liveliness_reports_a_killed_process(tmp_path):
         bus.subscribe_liveliness("flightd/*/alive", on_change)  # no loop: zenoh thread
         proc = subprocess.Popen(
             [sys.executable, "-c", PEER_SCRIPT, str(port)],
-            cwd=REPO, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "PYTHONPATH": str(REPO)},
         )
         wait_until(lambda: ("flightd/7/alive", True) in events, 30.0, message="peer token")
         proc.send_signal(signal.SIGKILL)
