@@ -11,6 +11,7 @@ Frames and units: positions ENU metres; ``yaw_enu_deg`` is the ENU heading (0 = 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -102,6 +103,9 @@ class ZenohConfig:
     listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = field(default_factory=list)
     multicast: bool = False
+    #: Zenoh JSON5 file loaded first (TLS, e.g. the mocap host's identity on the secure fleet
+    #: network: docs/security.md); relative to the YAML file; mode/listen/connect still apply
+    config_file: str | None = None
 
 
 @dataclass
@@ -446,13 +450,21 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
         )
     cfg.mocap = mc
 
-    z = c.mapping(top.get("zenoh"), "zenoh", {"enabled", "mode", "listen", "connect", "multicast"})
+    z = c.mapping(
+        top.get("zenoh"), "zenoh", {"enabled", "mode", "listen", "connect", "multicast", "config_file"}
+    )
     zc = ZenohConfig()
     zc.enabled = c.boolean(z, "enabled", "zenoh.enabled", True)
     zc.mode = c.choice(z, "mode", "zenoh.mode", "peer", ("peer", "client", "router"))
     zc.listen = c.strings(z, "listen", "zenoh.listen", zc.listen)
     zc.connect = c.strings(z, "connect", "zenoh.connect", [])
     zc.multicast = c.boolean(z, "multicast", "zenoh.multicast", False)
+    zc.config_file = c.string(z, "config_file", "zenoh.config_file", None)
+    if zc.config_file is not None:
+        if not os.path.isabs(zc.config_file) and os.path.isfile(source):
+            zc.config_file = os.path.join(os.path.dirname(os.path.abspath(source)), zc.config_file)
+        if not os.path.isfile(zc.config_file):
+            c.bad("zenoh.config_file", f"file not found: {zc.config_file}")
     for key, eps in (("listen", zc.listen), ("connect", zc.connect)):
         for k, ep in enumerate(eps):
             if "/" not in ep:

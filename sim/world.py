@@ -157,7 +157,13 @@ class World:
 
         z = self.cfg.zenoh
         self.bus = Bus.open(
-            zenoh_config(mode=z.mode, listen=z.listen, connect=z.connect, multicast=z.multicast)
+            zenoh_config(
+                mode=z.mode,
+                listen=z.listen,
+                connect=z.connect,
+                multicast=z.multicast,
+                config_file=z.config_file,
+            )
         )
         if self.cfg.mocap.enabled:
             self.mocap = MocapSystem(self.cfg.mocap, self._put, seed=self.cfg.seed, epoch_s=self.epoch_s)

@@ -78,11 +78,19 @@ BAD = [
     ({"mocap": {"freezes": [{"t_s": 1}]}}, "mocap.freezes[0]", "duration_s"),
     ({"zenoh": {"listen": ["localhost"]}}, "zenoh.listen[0]", "tcp/127.0.0.1"),
     ({"zenoh": {"mode": "broker"}}, "zenoh.mode", "peer"),
+    ({"zenoh": {"config_file": "no-such.json5"}}, "zenoh.config_file", "file not found"),
     ({"target": {"kind": "ufo"}}, "target", "kind"),
     ({"disturbances": [{"kind": "push", "t_s": 1}]}, "disturbances", "vehicle_id"),
     ({"truth_csv": {"rate_hz": 10}}, "truth_csv.rate_hz", ">= 50"),
     ({"seed": True}, "seed", "integer"),
 ]
+
+
+def test_zenoh_config_file_is_relative_to_the_yaml(tmp_path):
+    (tmp_path / "z.json5").write_text('{ mode: "client" }')
+    sim_yaml = tmp_path / "sim.yaml"
+    sim_yaml.write_text(yaml.safe_dump({"zenoh": {"mode": "client", "listen": [], "config_file": "z.json5"}}))
+    assert load_config(sim_yaml).zenoh.config_file == str(tmp_path / "z.json5")
 
 
 @pytest.mark.parametrize(("raw", "key", "fragment"), BAD)

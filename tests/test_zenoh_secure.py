@@ -209,6 +209,16 @@ def _intruder(endpoint: str, **tls: str) -> Bus:
 
 
 @needs_openssl
+def test_the_router_refuses_to_start_without_its_certificate(certs, tmp_path):
+    cfg = host_config("router-secure.json5", tmp_path / "no-such-dir", tmp_path / "router.json5")
+    argv = [sys.executable, "-m", "flightd.cli", "router", "--config", str(cfg)]
+    res = subprocess.run(
+        [*argv, "--listen", tls_endpoint(free_tcp_port())], capture_output=True, text=True, timeout=60
+    )
+    assert res.returncode == 1 and "cannot start the Zenoh router" in res.stderr, res.stderr
+
+
+@needs_openssl
 def test_sessions_without_a_valid_certificate_cannot_connect(net, certs):
     router, open_client = net
     vehicle = open_client("uav1")
@@ -342,3 +352,79 @@ def test_mocap_only_from_the_mocap_host(net):
     wait_until(lambda: pub.put(b"pose") and inbox.count("mocap/uav2/pose") >= 1, 10.0, 0.05, "mocap pose")
     assert inbox.count("mocap/uav1/pose") == 0 and inbox.count("mocap/target/pose") == 0
     assert inbox.count("mocap/uav2/pose") == inbox.count("mocap/uav2/pose", b"pose")
+
+
+# ---------------------------------------------------------------------------------------------
+# full stack: the simulator (as the mocap host) and one daemon, both clients of the secure router
+
+
+@pytest.mark.fullstack
+@needs_openssl
+def test_a_mission_flies_under_the_secure_configuration(certs, tmp_path):
+    from flightd.io import wire
+    from flightd.scenario.stack import Stack
+
+    z_d = 1.5
+    router = Router(certs, tmp_path)
+    cfg = {
+        n: host_config("client-secure.json5", certs / n, tmp_path / f"{n}.json5", router.endpoint)
+        for n in ("mocap", "uav1", "ground")
+    }
+    # every session is a TLS client of the router: no other listen or connect endpoint
+    secure = lambda name: {"mode": "client", "listen": [], "connect": [], "config_file": str(cfg[name])}  # noqa: E731
+
+    class SecureStack(Stack):
+        def open_watch(self) -> None:
+            self.bus = Bus.open(zenoh_config(None, (), (), False, str(cfg["ground"])))
+            self._states = self.bus.subscribe_latest(wire.state_key_expr())
+            self._status = self.bus.subscribe_latest("sim/status")
+
+    def ctl(command: str, name: str, timeout_s: float) -> subprocess.CompletedProcess:
+        argv = [sys.executable, "-m", "flightd.cli", "ctl", command, "--vehicle", "1"]
+        argv += ["--zenoh-config", str(cfg[name]), "--timeout", f"{timeout_s:g}"]
+        return subprocess.run(argv, capture_output=True, text=True, timeout=60)
+
+    stack = SecureStack(
+        str(tmp_path / "stack"),
+        [{"flavour": "px4", "start_enu_m": [1.5, 0.0, 0.0]}],
+        sim_cfg={"zenoh": secure("mocap")},
+        vehicle_cfg={
+            "zenoh": secure("uav1"),
+            "formation": {"altitude_m": z_d},
+            "mission": {"autostart": False},
+        },
+    )
+    try:
+        stack.start()
+        st = stack.wait_mission(1, "ready", 90)
+        assert st.healthy and not st.armed
+        alive: list[tuple[str, bool]] = []
+        stack.bus.subscribe_liveliness("flightd/*/alive", lambda k, a: alive.append((k, a)), loop=None)
+        stack.wait(lambda: ("flightd/1/alive", True) in alive, 10, "vehicle 1's liveliness token")
+        # the mocap host's certificate cannot command the vehicle
+        bad = ctl("start", "mocap", 3)
+        assert bad.returncode == 1 and "no receiver" in bad.stderr, bad.stderr
+        ok = ctl("start", "ground", 10)
+        assert ok.returncode == 0, ok.stderr
+        stack.wait_mission(1, "takeoff", 30)
+        st = stack.wait_mission(1, "track", 90)
+        assert st.armed and st.in_air and st.flight_mode == "OFFBOARD"
+        # flying on the poses that came through the router: after a 2 s settle, 3 s at altitude
+        t_settled = time.monotonic() + 2.0
+        zs: list[float] = []
+
+        def sample() -> bool:
+            if time.monotonic() >= t_settled:
+                zs.append(float(stack.state(1).position_m[2]))
+            return len(zs) >= 60
+
+        stack.wait(sample, 30, "3 s of states in track")
+        assert stack.state(1).mission_state == "track"
+        assert max(abs(z - z_d) for z in zs) <= 0.15, (min(zs), max(zs))
+        ok = ctl("land", "ground", 10)
+        assert ok.returncode == 0, ok.stderr
+        stack.wait_mission(1, ("landed", "preflight", "ready"), 90)
+        assert stack.daemons[1].alive()
+    finally:
+        stack.close()
+        router.close()
