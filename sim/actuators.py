@@ -99,6 +99,10 @@ class QuadMotors:
         sag = self.af.thrust_sag_per_min * self.run_time_s / 60.0
         return self.af.thrust_scale * max(0.0, 1.0 - sag)
 
+    def spinning(self) -> bool:
+        """Any motor still producing thrust."""
+        return any(x > 0.0 for x in self.thrust_frac)
+
     def step(self, commands, dt_s: float) -> tuple[float, tuple[float, float, float]]:
         """Advance the motors by ``dt_s`` towards ``commands`` (four 0..1 values, or None = off).
 
@@ -113,6 +117,8 @@ class QuadMotors:
         if commands is None:
             for i in range(4):
                 g[i] -= a * g[i]
+                if g[i] < 1e-9:
+                    g[i] = 0.0
         else:
             self.run_time_s += dt_s
             scale = self.true_scale()

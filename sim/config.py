@@ -19,8 +19,9 @@ import numpy as np
 import yaml
 
 from flightd.errors import ConfigError
-from sim.airframe import DEFAULT_AIRFRAME, Airframe
+from sim.airframe import PRESETS, Airframe
 from sim.autopilot.params import params_for
+from sim.plant import INNER_LOOPS
 
 #: MAVLink messages the vehicle streams, with default rates [Hz] (PX4-like onboard link).
 DEFAULT_TELEMETRY_HZ: dict[str, float] = {
@@ -54,7 +55,10 @@ class VehicleConfig:
     mavlink_port: int = PX4_FIRST_PORT
     mavlink_local_port: int = PX4_FIRST_LOCAL_PORT
     estimate: str = "truth"
-    airframe: Airframe = DEFAULT_AIRFRAME
+    #: the inner loop flown: "paper" (eq. 16, instant linear thrust) or the flavour's own
+    #: ("px4" / "ardupilot": its attitude and rate controllers, mixer, lagging motors, drag)
+    inner_loop: str = "paper"
+    airframe: Airframe = PRESETS["paper"]
     params: dict[str, float] = field(default_factory=dict)
     telemetry_hz: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_TELEMETRY_HZ))
 
@@ -290,8 +294,20 @@ _VEHICLE_KEYS = {
     "airframe",
     "params",
     "telemetry_hz",
+    "inner_loop",
 }
-_AIRFRAME_KEYS = {"mass_kg", "inertia_kg_m2", "max_thrust_n", "max_torque_nm"}
+_AIRFRAME_KEYS = {
+    "preset",
+    "mass_kg",
+    "inertia_kg_m2",
+    "max_thrust_n",
+    "max_torque_nm",
+    "motor_time_constant_s",
+    "thrust_curve_fac",
+    "rotor_drag_n_s_m",
+    "thrust_scale",
+    "thrust_sag_per_min",
+}
 
 
 def _vehicle(c: _Checker, raw: Any, i: int) -> VehicleConfig:
@@ -319,29 +335,57 @@ def _vehicle(c: _Checker, raw: Any, i: int) -> VehicleConfig:
         c.bad(f"{p}.mavlink_local_port", f"must differ from mavlink_port ({v.mavlink_port})")
     v.estimate = c.choice(d, "estimate", f"{p}.estimate", "truth", ESTIMATES)
 
+    v.inner_loop = c.choice(d, "inner_loop", f"{p}.inner_loop", "paper", INNER_LOOPS)
+    if v.inner_loop not in ("paper", v.flavour):
+        c.bad(
+            f"{p}.inner_loop",
+            f"{v.inner_loop!r} does not fit flavour {v.flavour!r} (use paper or {v.flavour})",
+        )
+        v.inner_loop = "paper"
+
     af = c.mapping(d.get("airframe"), f"{p}.airframe", _AIRFRAME_KEYS)
-    base = DEFAULT_AIRFRAME
-    mass = c.number(af, "mass_kg", f"{p}.airframe.mass_kg", base.mass_kg, 0.0, 100.0, lo_open=True)
-    inertia = c.vector(af, "inertia_kg_m2", f"{p}.airframe.inertia_kg_m2", base.inertia_kg_m2)
+    preset_name = c.choice(af, "preset", f"{p}.airframe.preset", "paper", tuple(PRESETS))
+    base = PRESETS[preset_name]
+    q = f"{p}.airframe"
+    mass = c.number(af, "mass_kg", f"{q}.mass_kg", base.mass_kg, 0.0, 100.0, lo_open=True)
+    inertia = c.vector(af, "inertia_kg_m2", f"{q}.inertia_kg_m2", base.inertia_kg_m2)
     if np.any(inertia <= 0):
-        c.bad(f"{p}.airframe.inertia_kg_m2", f"must be positive, got {inertia.tolist()}")
+        c.bad(f"{q}.inertia_kg_m2", f"must be positive, got {inertia.tolist()}")
         inertia = base.inertia_kg_m2
-    max_thrust = c.number(
-        af, "max_thrust_n", f"{p}.airframe.max_thrust_n", base.max_thrust_n, 0.0, lo_open=True
-    )
-    torque = c.vector(af, "max_torque_nm", f"{p}.airframe.max_torque_nm", base.max_torque_nm)
+    max_thrust = c.number(af, "max_thrust_n", f"{q}.max_thrust_n", base.max_thrust_n, 0.0, lo_open=True)
+    torque = c.vector(af, "max_torque_nm", f"{q}.max_torque_nm", base.max_torque_nm)
     if np.any(torque <= 0):
-        c.bad(f"{p}.airframe.max_torque_nm", f"must be positive, got {torque.tolist()}")
+        c.bad(f"{q}.max_torque_nm", f"must be positive, got {torque.tolist()}")
         torque = base.max_torque_nm
     if max_thrust <= mass * base.gravity_m_s2 * 1.2:
         c.bad(
-            f"{p}.airframe.max_thrust_n",
+            f"{q}.max_thrust_n",
             f"{max_thrust:g} N cannot lift {mass:g} kg with margin "
             f"(needs > {mass * base.gravity_m_s2 * 1.2:.2f} N)",
         )
-    v.airframe = Airframe(mass_kg=mass, inertia_kg_m2=inertia, max_thrust_n=max_thrust, max_torque_nm=torque)
+    lag = c.number(
+        af, "motor_time_constant_s", f"{q}.motor_time_constant_s", base.motor_time_constant_s, 0.0, 0.5
+    )
+    curve_fac = c.number(af, "thrust_curve_fac", f"{q}.thrust_curve_fac", base.thrust_curve_fac, 0.0, 1.0)
+    drag = c.vector(af, "rotor_drag_n_s_m", f"{q}.rotor_drag_n_s_m", base.rotor_drag_n_s_m)
+    if np.any(drag < 0):
+        c.bad(f"{q}.rotor_drag_n_s_m", f"must be >= 0, got {drag.tolist()}")
+        drag = base.rotor_drag_n_s_m
+    scale = c.number(af, "thrust_scale", f"{q}.thrust_scale", base.thrust_scale, 0.5, 1.5)
+    sag = c.number(af, "thrust_sag_per_min", f"{q}.thrust_sag_per_min", base.thrust_sag_per_min, 0.0, 0.1)
+    v.airframe = Airframe(
+        mass_kg=mass,
+        inertia_kg_m2=inertia,
+        max_thrust_n=max_thrust,
+        max_torque_nm=torque,
+        motor_time_constant_s=lag,
+        thrust_curve_fac=curve_fac,
+        rotor_drag_n_s_m=drag,
+        thrust_scale=scale,
+        thrust_sag_per_min=sag,
+    )
 
-    table = params_for(v.flavour)
+    table = params_for(v.flavour, v.inner_loop)
     praw = c.mapping(d.get("params"), f"{p}.params", set(table))
     for name, value in praw.items():
         if name not in table:

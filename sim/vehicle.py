@@ -1,5 +1,7 @@
-"""One simulated quadrotor: rigid body (eq. 1), the bounded attitude controller (eq. 16) as the
-inner loop at physics rate, and the vehicle's own state estimate (truth or fused vision).
+"""One simulated quadrotor: rigid body (eq. 1), its inner loop at physics rate (the paper's
+bounded attitude controller, eq. 16, with instant thrust; or an autopilot's own inner loop with
+mixer, motors and drag, :mod:`sim.plant`), and the vehicle's own state estimate (truth or fused
+vision).
 
 The autopilot model (:mod:`sim.autopilot`) decides *what* to fly each tick — a desired
 attitude ``q_d`` (ENU/FLU, ``[w, x, y, z]``) and a collective thrust in newtons, or motors off;
@@ -17,6 +19,7 @@ from flightd.control.position import PositionController, PositionGains
 from flightd.geometry import quaternion as quat
 from sim.airframe import Airframe
 from sim.dynamics import RigidBodyState, StepInfo, step
+from sim.plant import InnerLoopPlant
 
 #: vision older than this makes the position estimate invalid [s]
 VISION_TIMEOUT_S = 0.5
@@ -107,8 +110,12 @@ class SimVehicle:
         estimate: str = "truth",
         attitude_gains: AttitudeGains | None = None,
         position_gains: PositionGains | None = None,
+        inner_loop: str = "paper",
     ):
         self.af = airframe
+        self.inner_loop = inner_loop
+        #: the realistic plant (inner loop, mixer, motors, drag); None for the paper's eq. 16
+        self.plant = None if inner_loop == "paper" else InnerLoopPlant(airframe, inner_loop)
         q0 = quat.multiply(quat.from_yaw(yaw_enu_rad), quat.from_axis_angle(np.array([1.0, 0, 0]), roll_rad))
         self.state = RigidBodyState(p_m=np.array(start_p_m, dtype=float), q=quat.normalize(q0))
         self.att_ctrl = AttitudeController(attitude_gains or AttitudeGains(), airframe.inertia_kg_m2)
@@ -131,10 +138,13 @@ class SimVehicle:
         return math.degrees(tilt_rad(self.state.q))
 
     def step(self, dt_s: float, q_d: np.ndarray | None, thrust_n: float) -> StepInfo:
-        """Advance the physics by ``dt_s``: eq. 16 tracks ``q_d`` with ``thrust_n``; ``q_d=None``
-        means motors off. External force :attr:`ext_force_n` [N, ENU] acts while airborne."""
+        """Advance the physics by ``dt_s``: the inner loop tracks ``q_d`` with ``thrust_n`` (the
+        nominal thrust [N]: command × the airframe's max thrust); ``q_d=None`` means motors off.
+        External force :attr:`ext_force_n` [N, ENU] acts while airborne."""
         s = self.state
         f = self.ext_force_n
+        if self.plant is not None:
+            return self._plant_step(dt_s, q_d, thrust_n)
         if (
             q_d is None
             and self.on_ground
@@ -157,6 +167,28 @@ class SimVehicle:
         if not info.on_ground and (f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0):
             # operator splitting: the rigid-body step knows only thrust and torque
             s.v_m_s += f * (dt_s / self.af.mass_kg)
+        self.on_ground = info.on_ground
+        self.last_info = info
+        return info
+
+    def _plant_step(self, dt_s: float, q_d, thrust_n: float) -> StepInfo:
+        s = self.state
+        f = self.ext_force_n
+        if (
+            q_d is None
+            and self.on_ground
+            and s.p_m[2] <= 0.0
+            and not self.plant.motors.spinning()
+            and not (f[0] or f[1] or f[2])
+            and not (s.v_m_s.any() or s.omega_rad_s.any())
+        ):
+            self.thrust_n = 0.0
+            self.last_info = StepInfo(on_ground=True)
+            return self.last_info
+        ext = (0.0, 0.0, 0.0) if self.on_ground else (float(f[0]), float(f[1]), float(f[2]))
+        info = self.plant.step(s, q_d, thrust_n / self.af.max_thrust_n, dt_s, ext, self.on_ground)
+        self.thrust_n = self.plant.thrust_n
+        self.torque_nm = np.array(self.plant.torque_nm)
         self.on_ground = info.on_ground
         self.last_info = info
         return info

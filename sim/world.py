@@ -81,6 +81,7 @@ class World:
                 math.radians(vc.yaw_enu_deg),
                 math.radians(vc.start_roll_deg),
                 vc.estimate,
+                inner_loop=vc.inner_loop,
             )
             wv = WorldVehicle(vc, v, None)  # type: ignore[arg-type]
             wv.autopilot = make_autopilot(
@@ -100,7 +101,9 @@ class World:
         if batch:
             by_af: dict[tuple, list[WorldVehicle]] = {}
             for wv in self.vehicles:
-                by_af.setdefault(_airframe_key(wv.vehicle.af), []).append(wv)
+                # the vectorised step is eq. 16's; an autopilot's own inner loop steps alone
+                if wv.vehicle.plant is None:
+                    by_af.setdefault(_airframe_key(wv.vehicle.af), []).append(wv)
             for members in by_af.values():
                 # measured: numpy's per-call overhead makes a batch of one slower than the scalar path
                 if len(members) >= 2:

@@ -217,3 +217,51 @@ def test_hover_holds_altitude_with_a_matched_curve():
     for _ in range(int(1.0 / DT)):
         pl.step(s, quat.IDENTITY, af.hover_thrust_norm, DT)
     assert abs(s.v_m_s[2] - v0) < 1e-6
+
+
+# ---- configuration and parameters ----------------------------------------------------------
+def test_config_inner_loop_and_preset():
+    from flightd.errors import ConfigError
+    from sim.config import parse_config
+
+    cfg = parse_config(
+        {
+            "vehicles": [
+                {
+                    "flavour": "px4",
+                    "inner_loop": "px4",
+                    "airframe": {"preset": "micro-250g", "thrust_scale": 0.87},
+                },
+                {"flavour": "ardupilot", "inner_loop": "ardupilot", "params": {"ATC_ANG_RLL_P": 6.0}},
+                {"flavour": "px4"},
+            ]
+        }
+    )
+    v0, v1, v2 = cfg.vehicles
+    assert v0.inner_loop == "px4" and v0.airframe.mass_kg == 0.25 and v0.airframe.thrust_scale == 0.87
+    assert v1.params["ATC_ANG_RLL_P"] == 6.0
+    assert v2.inner_loop == "paper" and v2.airframe.max_torque_nm.tolist() == [0.5, 0.5, 0.3]
+    with pytest.raises(ConfigError) as e:
+        parse_config({"vehicles": [{"flavour": "px4", "inner_loop": "ardupilot"}]})
+    assert "vehicles[0].inner_loop" in str(e.value)
+    with pytest.raises(ConfigError) as e:
+        parse_config({"vehicles": [{"flavour": "px4", "params": {"MC_ROLL_P": 5.0}}]})
+    assert "vehicles[0].params.MC_ROLL_P" in str(e.value)
+    with pytest.raises(ConfigError) as e:
+        parse_config({"vehicles": [{"airframe": {"preset": "brick", "thrust_scale": 3.0}}]})
+    assert "airframe.preset" in str(e.value) and "airframe.thrust_scale" in str(e.value)
+
+
+def test_parameter_set_reaches_the_inner_loop():
+    from sim.autopilot import make_autopilot
+    from sim.vehicle import SimVehicle
+
+    v = SimVehicle(preset("default-1kg"), [0.0, 0.0, 0.0], inner_loop="px4")
+    ap = make_autopilot("px4", v, 1, lambda m: None)
+    assert ap.params["MC_ROLL_P"] == 6.5 and ap.params["THR_MDL_FAC"] == pytest.approx(0.3)
+    assert v.plant.inner.att.gain[0] == 6.5
+    ap.params["MC_ROLL_P"] = 3.0
+    ap._configure_plant()
+    assert v.plant.inner.att.gain[0] == 3.0
+    paper = make_autopilot("px4", SimVehicle(preset("paper"), [0.0, 0.0, 0.0]), 2, lambda m: None)
+    assert "MC_ROLL_P" not in paper.PARAM_TABLE

@@ -24,7 +24,7 @@ from flightd.control.attitude import limit_yaw_error
 from flightd.control.position import attitude_reference
 from flightd.geometry import frames
 from flightd.geometry import quaternion as quat
-from sim.autopilot.params import ParamSpec, decode_wire, encode_wire
+from sim.autopilot.params import THRUST_CURVE_PARAM, ParamSpec, decode_wire, encode_wire, params_for
 from sim.vehicle import SimVehicle, tilt_rad, yaw_enu_rad
 
 FORCE_MAGIC = 21196
@@ -161,11 +161,17 @@ class Autopilot:
         self.sysid = sysid
         self._send = send
         self.t_s = 0.0
+        # the vehicle's own inner loop brings its gains, limits and thrust curve as parameters
+        self.PARAM_TABLE = params_for(self.FLAVOUR, vehicle.inner_loop)
         self.params: dict[str, float | int] = {n: s.default for n, s in self.PARAM_TABLE.items()}
+        curve_param = THRUST_CURVE_PARAM.get(vehicle.inner_loop)
+        if curve_param in self.PARAM_TABLE:
+            self.params[curve_param] = self.PARAM_TABLE[curve_param].check(vehicle.af.thrust_curve_fac)
         self._init_params(vehicle)
         for n, val in (params or {}).items():
             self.params[n] = self.PARAM_TABLE[n].check(val)
         self._param_names = list(self.PARAM_TABLE)
+        self._configure_plant()
         self.home_lla = tuple(float(x) for x in home_lla)
         self.home_enu_m = vehicle.state.p_m.copy()
         self.mode = self.BOOT_MODE
@@ -1016,9 +1022,16 @@ class Autopilot:
             self.statustext(SEV_WARNING, f"Param rejected: {e}"[:50])
         else:
             self.params[name] = value
+            self._configure_plant()
             self.on_param_changed(name)
         # echo the stored value either way, so the client sees what is in force
         self.send(self._param_value_msg(name))
+
+    def _configure_plant(self) -> None:
+        """Hand the parameters to the vehicle's own inner loop, if it has one."""
+        plant = self.v.plant
+        if plant is not None:
+            plant.configure(self.params, self.params.get(THRUST_CURVE_PARAM[plant.name]))
 
     def on_param_changed(self, name: str) -> None:
         """Flavour hook after a PARAM_SET was stored."""

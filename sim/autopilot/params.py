@@ -172,13 +172,112 @@ ARDUPILOT_PARAMS = _table(
 )
 
 
-def params_for(flavour: str) -> dict[str, ParamSpec]:
-    """Parameter table of ``flavour`` ('px4' or 'ardupilot')."""
+def _inner_table(
+    defaults: dict[str, float], meta: dict[str, tuple[float, float, str]]
+) -> dict[str, ParamSpec]:
+    return _table(
+        *(ParamSpec(n, PARAM_TYPE_REAL32, defaults[n], meta[n][0], meta[n][1], meta[n][2]) for n in defaults)
+    )
+
+
+def _px4_inner_meta() -> dict[str, tuple[float, float, str]]:
+    m: dict[str, tuple[float, float, str]] = {
+        "MC_ROLL_P": (0.0, 12.0, "roll angle P gain [1/s]"),
+        "MC_PITCH_P": (0.0, 12.0, "pitch angle P gain [1/s]"),
+        "MC_YAW_P": (0.0, 5.0, "yaw angle P gain [1/s]"),
+        "MC_YAW_WEIGHT": (0.0, 1.0, "yaw weight of the attitude error (tilt first)"),
+        "MC_ROLLRATE_MAX": (0.0, 1800.0, "roll rate limit [deg/s]"),
+        "MC_PITCHRATE_MAX": (0.0, 1800.0, "pitch rate limit [deg/s]"),
+        "MC_YAWRATE_MAX": (0.0, 1800.0, "yaw rate limit [deg/s]"),
+        "MC_RR_INT_LIM": (0.0, 1.0, "roll rate integrator limit (normalised torque)"),
+        "MC_PR_INT_LIM": (0.0, 1.0, "pitch rate integrator limit (normalised torque)"),
+        "MC_YR_INT_LIM": (0.0, 1.0, "yaw rate integrator limit (normalised torque)"),
+        "IMU_GYRO_CUTOFF": (0.0, 1000.0, "gyro low-pass cutoff [Hz] (0 = off)"),
+        "IMU_DGYRO_CUTOFF": (0.0, 1000.0, "rate-derivative (D term) low-pass cutoff [Hz] (0 = off)"),
+    }
+    for axis in ("ROLL", "PITCH", "YAW"):
+        m[f"MC_{axis}RATE_P"] = (0.0, 0.6, f"{axis.lower()} rate P gain [per rad/s]")
+        m[f"MC_{axis}RATE_I"] = (0.0, 1.0, f"{axis.lower()} rate I gain")
+        m[f"MC_{axis}RATE_D"] = (0.0, 0.01, f"{axis.lower()} rate D gain")
+        m[f"MC_{axis}RATE_FF"] = (0.0, 1.0, f"{axis.lower()} rate feed-forward")
+        m[f"MC_{axis}RATE_K"] = (0.01, 5.0, f"{axis.lower()} rate controller gain (scales P, I, D)")
+    return m
+
+
+def _ardupilot_inner_meta() -> dict[str, tuple[float, float, str]]:
+    m: dict[str, tuple[float, float, str]] = {
+        "ATC_INPUT_TC": (0.0, 1.0, "attitude input time constant [s] (input shaping)"),
+        "ATC_RATE_FF_ENAB": (0.0, 1.0, "1: input shaping and rate feed-forward on"),
+    }
+    for a, name in (("RLL", "roll"), ("PIT", "pitch"), ("YAW", "yaw")):
+        m[f"ATC_ANG_{a}_P"] = (0.0, 12.0, f"{name} angle P gain [1/s]")
+        m[f"ATC_RAT_{a}_P"] = (0.0, 2.0, f"{name} rate P gain")
+        m[f"ATC_RAT_{a}_I"] = (0.0, 2.0, f"{name} rate I gain")
+        m[f"ATC_RAT_{a}_D"] = (0.0, 0.05, f"{name} rate D gain")
+        m[f"ATC_RAT_{a}_FF"] = (0.0, 0.5, f"{name} rate feed-forward")
+        m[f"ATC_RAT_{a}_IMAX"] = (0.0, 1.0, f"{name} rate integrator limit")
+        m[f"ATC_RAT_{a}_FLTT"] = (0.0, 100.0, f"{name} rate target filter [Hz] (0 = off)")
+        m[f"ATC_RAT_{a}_FLTE"] = (0.0, 100.0, f"{name} rate error filter [Hz] (0 = off)")
+        m[f"ATC_RAT_{a}_FLTD"] = (0.0, 100.0, f"{name} rate derivative filter [Hz] (0 = off)")
+    for ax, name in (("R", "roll"), ("P", "pitch"), ("Y", "yaw")):
+        m[f"ATC_ACCEL_{ax}_MAX"] = (0.0, 180000.0, f"{name} acceleration limit [cdeg/s²] (0 = off)")
+        m[f"ATC_RATE_{ax}_MAX"] = (0.0, 1080.0, f"{name} rate limit [deg/s] (0 = off)")
+    return m
+
+
+def px4_inner_params() -> dict[str, ParamSpec]:
+    """PX4's inner-loop parameters (``inner_loop: px4``), PX4 defaults, and THR_MDL_FAC."""
+    from sim.inner.px4 import PX4_INNER_DEFAULTS
+
+    t = _inner_table(PX4_INNER_DEFAULTS, _px4_inner_meta())
+    t["THR_MDL_FAC"] = ParamSpec(
+        "THR_MDL_FAC",
+        PARAM_TYPE_REAL32,
+        0.0,
+        0.0,
+        1.0,
+        "thrust curve used to linearise motor commands (default: the airframe's true curve)",
+    )
+    return t
+
+
+def ardupilot_inner_params() -> dict[str, ParamSpec]:
+    """ArduCopter's inner-loop parameters (``inner_loop: ardupilot``), Copter defaults, and
+    MOT_THST_EXPO."""
+    from sim.inner.ardupilot import ARDUPILOT_INNER_DEFAULTS
+
+    t = _inner_table(ARDUPILOT_INNER_DEFAULTS, _ardupilot_inner_meta())
+    t["MOT_THST_EXPO"] = ParamSpec(
+        "MOT_THST_EXPO",
+        PARAM_TYPE_REAL32,
+        0.65,
+        -1.0,
+        1.0,
+        "thrust curve used to linearise motor commands (default: the airframe's true curve)",
+    )
+    return t
+
+
+#: name of the autopilot parameter that linearises the motors' thrust curve, per inner loop
+THRUST_CURVE_PARAM = {"px4": "THR_MDL_FAC", "ardupilot": "MOT_THST_EXPO"}
+
+
+def params_for(flavour: str, inner_loop: str = "paper") -> dict[str, ParamSpec]:
+    """Parameter table of ``flavour`` ('px4' or 'ardupilot'); with the flavour's own inner loop
+    (``inner_loop`` equal to the flavour) its gains, limits and thrust curve too."""
     if flavour == "px4":
-        return PX4_PARAMS
-    if flavour == "ardupilot":
-        return ARDUPILOT_PARAMS
-    raise ValueError(f"unknown autopilot flavour {flavour!r} (expected 'px4' or 'ardupilot')")
+        base = PX4_PARAMS
+        inner = px4_inner_params if inner_loop == "px4" else None
+    elif flavour == "ardupilot":
+        base = ARDUPILOT_PARAMS
+        inner = ardupilot_inner_params if inner_loop == "ardupilot" else None
+    else:
+        raise ValueError(f"unknown autopilot flavour {flavour!r} (expected 'px4' or 'ardupilot')")
+    if inner_loop not in ("paper", flavour):
+        raise ValueError(
+            f"inner loop {inner_loop!r} does not fit the {flavour} flavour (use paper or {flavour})"
+        )
+    return base if inner is None else {**base, **inner()}
 
 
 def encode_wire(spec: ParamSpec, value: float | int, bytewise: bool) -> float:
