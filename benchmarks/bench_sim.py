@@ -97,12 +97,18 @@ class Drain(threading.Thread):
             s.close()
 
 
-def run_one(n: int, duration_s: float, fly: bool, workdir: Path) -> dict:
+def run_one(n: int, duration_s: float, fly: bool, workdir: Path, inner_loop: str = "paper") -> dict:
     remote = [_free_port(socket.SOCK_DGRAM) for _ in range(n)]
     local = [_free_port(socket.SOCK_DGRAM) for _ in range(n)]
+    plant = {} if inner_loop == "paper" else {"inner_loop": "px4", "airframe": {"preset": "default-1kg"}}
     cfg = {
         "vehicles": [
-            {"start_enu_m": [3.0 * i, 0.0, 0.0], "mavlink_port": remote[i], "mavlink_local_port": local[i]}
+            {
+                "start_enu_m": [3.0 * i, 0.0, 0.0],
+                "mavlink_port": remote[i],
+                "mavlink_local_port": local[i],
+                **plant,
+            }
             for i in range(n)
         ],
         "zenoh": {"listen": [f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"]},
@@ -164,13 +170,19 @@ def main() -> int:
     ap.add_argument("--duration-s", type=float, default=20.0)
     ap.add_argument("--counts", default="1,2,4,8")
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument(
+        "--inner-loop",
+        choices=("paper", "px4"),
+        default="paper",
+        help="px4: PX4's own inner loop, 1 kg preset",
+    )
     args = ap.parse_args()
     info = machine()
     results = []
     with tempfile.TemporaryDirectory() as d:
-        results.append(run_one(1, args.duration_s, False, Path(d)))
+        results.append(run_one(1, args.duration_s, False, Path(d), args.inner_loop))
         for n in [int(x) for x in args.counts.split(",")]:
-            results.append(run_one(n, args.duration_s, True, Path(d)))
+            results.append(run_one(n, args.duration_s, True, Path(d), args.inner_loop))
     info["load_avg_after"] = os.getloadavg()
     print(
         f"machine: nproc={info['nproc']} cpu={info['cpu']!r} python={info['python']} "
