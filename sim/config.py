@@ -269,6 +269,7 @@ class _Checker:
 
 _TOP_KEYS = {
     "vehicles",
+    "vehicle_defaults",
     "steps_per_wake",
     "realtime_priority",
     "physics_hz",
@@ -310,9 +311,25 @@ _AIRFRAME_KEYS = {
 }
 
 
-def _vehicle(c: _Checker, raw: Any, i: int) -> VehicleConfig:
+_DEFAULT_KEYS = {"inner_loop", "airframe"}
+
+
+def _with_defaults(d: dict, defaults: dict) -> dict:
+    """A vehicle's mapping on top of ``vehicle_defaults`` (airframe keys merged one by one);
+    ``inner_loop: own`` becomes the vehicle's flavour."""
+    out = {**{k: v for k, v in defaults.items() if k != "airframe"}, **d}
+    if isinstance(defaults.get("airframe"), dict) and isinstance(d.get("airframe", {}), dict):
+        out["airframe"] = {**defaults["airframe"], **d.get("airframe", {})}
+    if out.get("inner_loop") == "own":
+        out["inner_loop"] = out.get("flavour", "px4")
+    return out
+
+
+def _vehicle(c: _Checker, raw: Any, i: int, defaults: dict | None = None) -> VehicleConfig:
     p = f"vehicles[{i}]"
     d = c.mapping(raw, p, _VEHICLE_KEYS)
+    if defaults:
+        d = _with_defaults(d, defaults)
     v = VehicleConfig(
         index=i,
         sysid=i + 1,
@@ -408,16 +425,21 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
     """Build a :class:`SimConfig` from a parsed YAML document; raises ConfigError listing all problems."""
     c = _Checker(source)
     top = c.mapping(raw, "", _TOP_KEYS)
+    defaults = c.mapping(top.get("vehicle_defaults"), "vehicle_defaults", _DEFAULT_KEYS)
+    il = defaults.get("inner_loop", "paper")
+    if il not in (*INNER_LOOPS, "own"):
+        c.bad("vehicle_defaults.inner_loop", f"must be one of {', '.join((*INNER_LOOPS, 'own'))}, got {il!r}")
+        defaults = {k: v for k, v in defaults.items() if k != "inner_loop"}
     vraw = top.get("vehicles")
     vehicles: list[VehicleConfig] = []
     if vraw is None:
-        vehicles = [_vehicle(c, {}, 0)]
+        vehicles = [_vehicle(c, {}, 0, defaults)]
     elif not isinstance(vraw, list) or not vraw:
         c.bad("vehicles", f"must be a non-empty list, got {vraw!r}")
     elif len(vraw) > 64:
         c.bad("vehicles", f"at most 64 vehicles, got {len(vraw)}")
     else:
-        vehicles = [_vehicle(c, v, i) for i, v in enumerate(vraw)]
+        vehicles = [_vehicle(c, v, i, defaults) for i, v in enumerate(vraw)]
     seen_ids: dict[int, int] = {}
     seen_ports: dict[int, str] = {}
     for v in vehicles:

@@ -265,3 +265,21 @@ def test_parameter_set_reaches_the_inner_loop():
     assert v.plant.inner.att.gain[0] == 3.0
     paper = make_autopilot("px4", SimVehicle(preset("paper"), [0.0, 0.0, 0.0]), 2, lambda m: None)
     assert "MC_ROLL_P" not in paper.PARAM_TABLE
+
+
+def test_vehicle_defaults_give_every_vehicle_its_own_inner_loop():
+    from flightd.errors import ConfigError
+    from sim.config import parse_config
+
+    cfg = parse_config(
+        {
+            "vehicle_defaults": {"inner_loop": "own", "airframe": {"preset": "default-1kg"}},
+            "vehicles": [{"flavour": "px4"}, {"flavour": "ardupilot", "airframe": {"thrust_scale": 0.9}}],
+        }
+    )
+    px4, ap = cfg.vehicles
+    assert (px4.inner_loop, ap.inner_loop) == ("px4", "ardupilot")
+    assert ap.airframe.thrust_scale == 0.9 and ap.airframe.max_torque_nm[0] == 1.2
+    with pytest.raises(ConfigError) as e:
+        parse_config({"vehicle_defaults": {"inner_loop": "betaflight"}})
+    assert "vehicle_defaults.inner_loop" in str(e.value)
