@@ -518,7 +518,8 @@ class Autopilot:
                 self._guid_cache = self.guidance()
             cmd = self._guid_cache
         q_d, thrust_n = cmd
-        if q_d is None:
+        if q_d is None or self.v.plant is not None:
+            # an autopilot's own inner loop puts tilt before yaw itself
             return cmd
         # tilt before yaw, as PX4 and ArduPilot do
         return limit_yaw_error(q_d, self.v.state.q, MAX_YAW_ERROR_RAD), thrust_n
