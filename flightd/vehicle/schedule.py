@@ -26,6 +26,8 @@ from __future__ import annotations
 import math
 from collections import deque
 
+from flightd.timing import mocap_window_violations
+
 #: bound on one phase correction (s) unless given, and never more than the window
 DEFAULT_MAX_CORRECTION_S = 0.00025
 #: window ticks over which :attr:`MocapLockedSchedule.locked` is judged
@@ -59,20 +61,11 @@ class MocapLockedSchedule:
         gain: float = 0.2,
         max_correction_s: float | None = None,
     ):
-        if not (math.isfinite(period_s) and period_s > 0):
-            raise ValueError(f"period_s must be positive and finite, got {period_s}")
-        if not 0 < window_s <= period_s / 4:
-            raise ValueError(
-                f"window_s = {window_s * 1e3:g} ms must be positive and at most a quarter of the "
-                f"control period ({period_s * 250:g} ms)"
-            )
         if hold_s is None:
             hold_s = -window_s
-        if not (math.isfinite(hold_s) and -window_s <= hold_s <= window_s):
-            raise ValueError(
-                f"hold_s = {hold_s * 1e3:g} ms must lie within the window "
-                f"(-{window_s * 1e3:g} to {window_s * 1e3:g} ms)"
-            )
+        bad = mocap_window_violations(period_s, window_s, hold_s)
+        if bad:
+            raise ValueError(bad[0][1])
         if not 0 < gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {gain}")
         if max_correction_s is None:
