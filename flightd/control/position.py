@@ -168,7 +168,9 @@ class PositionController:
         """Bounded control force F_u [N], ENU, shape (3,).
 
         The output lies in the cylinder ``|F_xy| <= m k_t a_xy`` (k_tx = k_ty) and
-        ``|F_z - m g| <= m k_tz a_z`` for any finite input.
+        ``|F_z - m g| <= m k_tz a_z`` for any finite input, however large (an overflow inside
+        saturates in its direction). A non-finite input may give NaN, never a number that looks
+        valid; the daemon refuses non-finite mocap and setpoints.
         """
         return np.array(self.force_xyz(p_m, v_m_s, p_d_m, v_d_m_s))
 
@@ -183,7 +185,14 @@ class PositionController:
         g = self.gains
         ex, ey, ez = px - dx, py - dy, pz - dz
         fx, fy, fz = vx - ux, vy - uy, vz - uz
-        ix, iy, iz = sigma_cyl_xyz(c0 * ex + fx, c1 * ey + fy, c2 * ez + fz, g.b_xy, g.b_z)
+        wx, wy, wz = c0 * ex + fx, c1 * ey + fy, c2 * ez + fz
+        if wx != wx or wy != wy or wz != wz:
+            # huge finite input: the two terms overflowed with opposite signs (inf - inf)
+            wx, wy, wz = (
+                _overflow_safe_sum(c, p, d, v, u)
+                for c, p, d, v, u in ((c0, px, dx, vx, ux), (c1, py, dy, vy, uy), (c2, pz, dz, vz, uz))
+            )
+        ix, iy, iz = sigma_cyl_xyz(wx, wy, wz, g.b_xy, g.b_z)
         ox, oy, oz = sigma_cyl_xyz(a0 * fx + b0 * ix, a1 * fy + b1 * iy, a2 * fz + b2 * iz, g.a_xy, g.a_z)
         m = self.mass_kg
         return (-m * t0 * ox, -m * t1 * oy, m * self.gravity_m_s2 - m * t2 * oz)
@@ -195,6 +204,13 @@ class PositionController:
             self.mass_kg * float(max(g.k_t[0], g.k_t[1])) * g.a_xy,
             self.mass_kg * float(g.k_t[2]) * g.a_z,
         )
+
+
+def _overflow_safe_sum(c: float, p: float, d: float, v: float, u: float) -> float:
+    """``c (p - d) + (v - u)`` without NaN for finite inputs: on a quarter scale the differences
+    cannot overflow, so the sum is finite or ±inf and keeps the sign of the exact value
+    (barring rounding when the two terms nearly cancel). NaN only for non-finite input."""
+    return 4.0 * (c * (0.25 * p - 0.25 * d) + (0.25 * v - 0.25 * u))
 
 
 def thrust_attitude_reference(force_n: np.ndarray) -> np.ndarray:
