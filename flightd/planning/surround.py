@@ -111,15 +111,27 @@ def planner_param_violations(p: PlannerParams) -> list[str]:
     if out:
         return out
     positive = (
-        "target_distance_m", "altitude_m", "safety_distance_m", "rho", "gamma", "period_s",
-        "max_speed_m_s", "collision_weight",
+        "target_distance_m",
+        "altitude_m",
+        "safety_distance_m",
+        "rho",
+        "gamma",
+        "period_s",
+        "max_speed_m_s",
+        "collision_weight",
     )
     for name in positive:
         if not getattr(p, name) > 0:
             out.append(f"{name} must be positive (got {getattr(p, name)})")
     for name in (
-        "tie_break", "collision_margin_m", "cognitive", "social", "spacing_weight", "reference_leash_m",
-        "collision_lookahead_s", "radial_trim_gain",
+        "tie_break",
+        "collision_margin_m",
+        "cognitive",
+        "social",
+        "spacing_weight",
+        "reference_leash_m",
+        "collision_lookahead_s",
+        "radial_trim_gain",
     ):
         if getattr(p, name) < 0:
             out.append(f"{name} must not be negative (got {getattr(p, name)})")
@@ -150,9 +162,32 @@ def planner_param_violations(p: PlannerParams) -> list[str]:
     return out
 
 
+def collision_hinge_m(p: PlannerParams, closing_speed_m_s: float = 0.0) -> float:
+    """Distance [m] at which the collision hinge against another vehicle starts.
+
+    ``c + collision_margin_m + collision_lookahead_s * max(0, closing_speed_m_s)``, with
+    ``closing_speed_m_s`` the own velocity's component towards that vehicle (m/s; 0 when
+    hovering or without a measured velocity). Inside it the planner pushes the pair apart.
+    """
+    return p.safety_distance_m + p.collision_margin_m + p.collision_lookahead_s * max(0.0, closing_speed_m_s)
+
+
+def circling_closing_speed_m_s(p: PlannerParams, n: int) -> float:
+    """Own speed [m/s] towards the ring neighbour ahead while n vehicles circle a still target.
+
+    The vehicle moves along the tangent at ``|circling_rate_rad_s| d_iT`` (at most
+    ``max_speed_m_s``); the chord to the neighbour ahead makes the angle π/n with the tangent.
+    """
+    if n < 2:
+        return 0.0
+    speed = min(abs(p.circling_rate_rad_s) * p.target_distance_m, p.max_speed_m_s)
+    return speed * math.cos(math.pi / n)
+
+
 def max_formation_size(p: PlannerParams) -> int:
-    """Largest n whose ring spacing 2 d_iT sin(π/n) exceeds the hinge distance c + margin."""
-    guard = p.safety_distance_m + p.collision_margin_m
+    """Largest n whose ring spacing 2 d_iT sin(π/n) exceeds the hinge distance c + margin
+    (:func:`collision_hinge_m` of a vehicle that does not close in)."""
+    guard = collision_hinge_m(p)
     n = 2
     while n < 10_000 and p.spacing_m(n + 1) > guard:
         n += 1
@@ -357,13 +392,13 @@ class SurroundPlanner:
         # vehicle, so that a vehicle flying at another starts to part before its momentum
         # carries it inside c (docs/planner.md); the vehicle's measured momentum sets it.
         for q in list(peer_xy.values()) + obs:
-            guard = c + prm.collision_margin_m
+            towards = 0.0
             if own_v is not None:
                 to_q = q - pi
                 dq = abs(to_q)
                 if dq > 1e-9:
                     towards = (own_v.real * to_q.real + own_v.imag * to_q.imag) / dq
-                    guard += prm.collision_lookahead_s * max(0.0, towards)
+            guard = collision_hinge_m(prm, towards)
             reach = guard + math.sqrt(2.0) * prm.h_max_m + 1e-9
             if abs(q - pb) - reach > 0:
                 continue
