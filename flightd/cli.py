@@ -2,7 +2,8 @@
 
 - ``flightd run --config VEHICLE.yaml``: fly one vehicle (the systemd service's command).
 - ``flightd check FILE...``: validate configs without flying; exit 2 listing every problem as
-  ``FILE: KEY.PATH: reason``, exit 0 when all are valid.
+  ``FILE: KEY.PATH: reason``, exit 0 when all are valid. Warnings (``FILE: KEY.PATH: warning:
+  reason``, on stderr) do not fail the check.
 - ``flightd ctl COMMAND (--vehicle ID | --all) --connect ENDPOINT``: send start / land / hold /
   abort to one vehicle or the whole fleet over Zenoh.
 - ``flightd sim ...``: scenarios (implemented in :mod:`flightd.scenario.runner`).
@@ -60,11 +61,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_check(files: list[str]) -> int:
-    from flightd.config import check_files, format_problem
+    from flightd.config import check_report, format_problem, format_warning
 
-    configs, problems = check_files(files)
+    configs, problems, warnings = check_report(files)
     for prob in problems:
         print(format_problem(prob), file=sys.stderr)
+    for warn in warnings:
+        print(format_warning(warn), file=sys.stderr)
     if problems:
         print(f"{len(problems)} problem(s) in {len(files)} file(s)", file=sys.stderr)
         return EXIT_INVALID

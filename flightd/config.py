@@ -1,14 +1,18 @@
 """Vehicle configuration: load, validate and report every problem at once.
 
-One YAML file per vehicle. It may name a shared fleet file with ``include: FILE`` (relative to
-the vehicle file); the fleet file supplies defaults for every section and the vehicle file's
-values win (a deep merge, lists replaced whole). The full key reference is in ``docs/daemon.md``.
+Runs in whichever thread loads a config: the daemon's main thread at start-up, ``flightd
+check``, the scenario runner. One YAML file per vehicle. It may name a shared fleet file with
+``include: FILE`` (relative to the vehicle file); the fleet file supplies defaults for every
+section and the vehicle file's values win (a deep merge, lists replaced whole). Every key is
+declared once in :mod:`flightd.config_keys`; the reference generated from it is
+``docs/config-reference.md`` (``python -m flightd.config --markdown`` prints it).
 
 :func:`load_vehicle_config` returns a :class:`VehicleConfig` or raises
 :class:`flightd.errors.ConfigError` whose ``problems`` are ``(file, key_path, reason)`` triples,
 one per problem (unknown key, wrong type, out-of-range value, violated gain condition, ...).
 :func:`check_files` adds the cross-file checks of a fleet (duplicate vehicle id, duplicate slot,
-port clash) and is what ``flightd check`` runs.
+port clash) and is what ``flightd check`` runs; :func:`check_report` also returns the warnings
+(allowed, but worth saying), in the same triples.
 
 Units are in the key names (``_m``, ``_s``, ``_hz``, ``_deg``, ``_rad_s``). World frame ENU.
 """
@@ -16,400 +20,91 @@ Units are in the key names (``_m``, ``_s``, ``_hz``, ``_deg``, ``_rad_s``). Worl
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
 import math
 import os
 import re
-from dataclasses import dataclass, field
+import sys
+from dataclasses import field
 from typing import Any
 
-import numpy as np
 import yaml
 
-from flightd.control.position import PositionGains, position_gain_violations
+from flightd.config_keys import (
+    GAIN_KEYS,
+    KEYS,
+    ArduPilotConfig,
+    ControlConfig,
+    FormationConfig,
+    Key,
+    MissionConfig,
+    PlannerConfig,
+    SafetyConfig,
+    ZenohSettings,
+    built_from_keys,
+    reference_markdown,
+)
+from flightd.control.position import PositionGains, position_gain_violations, position_gain_warnings
 from flightd.errors import ConfigError
-from flightd.vehicle.schedule import MocapLockedSchedule
+from flightd.planning.surround import (
+    PlannerParams,
+    circling_closing_speed_m_s,
+    collision_hinge_m,
+    planner_param_violations,
+)
+from flightd.timing import mocap_window_violations
 
-# ---------------------------------------------------------------------------------------------
-# Schema: a tree of dicts whose leaves are Field. Defaults live here and only here.
-# ---------------------------------------------------------------------------------------------
+__all__ = [
+    "ArduPilotConfig",
+    "ControlConfig",
+    "FormationConfig",
+    "MissionConfig",
+    "PlannerConfig",
+    "SafetyConfig",
+    "VehicleConfig",
+    "ZenohSettings",
+    "check_files",
+    "check_report",
+    "format_problem",
+    "load_vehicle_config",
+    "make_planner_params",
+    "validate",
+    "validate_all",
+]
 
 _MISSING = object()
 
+#: one problem or warning: (file, key path, reason)
+Problem = tuple[str, str, str]
 
-@dataclass(frozen=True)
-class Field:
-    """One leaf key: accepted kind, default (``_MISSING`` = required), bounds and choices.
 
-    kind: "int", "float", "bool", "str", "vec3" (3 floats), "float_or_vec3", "list_str",
-    "list_int", "str_or_null".
+def _tree(keys: tuple[Key, ...]) -> dict[str, Any]:
+    """The declared keys as nested dicts whose leaves are :class:`Key` (the YAML's shape)."""
+    root: dict[str, Any] = {}
+    for key in keys:
+        *sections, leaf = key.path.split(".")
+        node = root
+        for sec in sections:
+            node = node.setdefault(sec, {})
+        node[leaf] = key
+    return root
+
+
+SCHEMA: dict[str, Any] = _tree(KEYS)
+
+
+@built_from_keys("", defaults=False)
+class VehicleConfig:
+    """A validated vehicle configuration (every field checked, defaults filled in).
+
+    Fields: ``path`` (the vehicle file), one per key (see ``docs/config-reference.md``; e.g.
+    ``vehicle.id`` is ``vehicle_id``, ``mocap.forward`` is ``mocap_forward``), one per section
+    (``formation``, ``planner``, ``control``, ``mission``, ``safety``, ``zenoh``, ``ardupilot``)
+    and ``raw`` (the merged YAML).
     """
 
-    kind: str
-    default: Any = _MISSING
-    lo: float | None = None
-    hi: float | None = None
-    lo_open: bool = False
-    choices: tuple | None = None
-    doc: str = ""
-
-
-def _pos(default, hi=None, doc=""):
-    return Field("float", default, lo=0.0, lo_open=True, hi=hi, doc=doc)
-
-
-SCHEMA: dict[str, Any] = {
-    "include": Field("str_or_null", None, doc="fleet file with shared defaults"),
-    "vehicle": {
-        "id": Field("int", _MISSING, lo=1, hi=254, doc="MAVLink system id; body name uav<id>"),
-        "autopilot": Field("str", "px4", choices=("px4", "ardupilot")),
-        "mavlink_url": Field("str", _MISSING, doc="MAVSDK connection URL, e.g. udpin://127.0.0.1:14541"),
-        "connect_timeout_s": _pos(60.0),
-        "mass_kg": _pos(1.0),
-        "max_thrust_n": _pos(20.0),
-        "hover_thrust_norm": Field("float", 0.5, lo=0.05, hi=0.95),
-        "ardupilot": {
-            "guided_mode": Field("str", "guided", choices=("guided", "guided_nogps")),
-            "guid_options_thrust": Field(
-                "bool", False, doc="GUID_OPTIONS bit 3 set: thrust is thrust, else a climb rate"
-            ),
-            "climb_rate_max_m_s": _pos(2.5, doc="PILOT_SPEED_UP/DN: climb rate at thrust 1 / 0"),
-        },
-    },
-    "zenoh": {
-        "mode": Field("str", "peer", choices=("peer", "client", "router")),
-        "listen": Field("list_str", []),
-        "connect": Field("list_str", []),
-        "multicast": Field("bool", False),
-        "config_file": Field("str_or_null", None, doc="Zenoh JSON5 file; listen/connect still apply"),
-    },
-    "mocap": {
-        "self_key": Field("str", "", doc="default mocap/uav<id>/pose"),
-        "target_key": Field("str", "mocap/target/pose"),
-        "forward": Field("bool", True, doc="forward self pose to the autopilot (mocap plugin)"),
-        "forward_rate_hz": Field("float", 40.0, lo=30.0, hi=50.0),
-    },
-    "peers": Field("list_int", []),
-    "formation": {
-        "slots": Field("int", 1, lo=1, hi=32),
-        "slot": Field("int", 0, lo=0, hi=31),
-        "target_distance_m": _pos(1.5, hi=50.0),
-        "circling_rate_rad_s": Field("float", 0.3, lo=0.0, hi=2.0),
-        "direction": Field("str", "ccw", choices=("ccw", "cw")),
-        "altitude_m": _pos(1.5, hi=50.0),
-    },
-    "planner": {
-        "rate_hz": Field("float", 20.0, lo=1.0, hi=100.0),
-        "safety_distance_m": _pos(1.0),
-        "rho": _pos(1.0),
-        "gamma": _pos(0.2),
-        "tie_break": Field("float", 0.1, lo=0.0, hi=10.0),
-        "max_speed_m_s": _pos(0.5, hi=10.0),
-        "particles": Field("int", 40, lo=2, hi=1000),
-        "iterations": Field("int", 30, lo=1, hi=1000),
-        "inertia": Field("float", 0.7, lo=0.0, hi=2.0),
-        "cognitive": Field("float", 1.5, lo=0.0, hi=5.0),
-        "social": Field("float", 1.5, lo=0.0, hi=5.0),
-        "seed": Field("int", 0, lo=0, hi=2**31 - 1),
-        "collision_margin_m": Field("float", 0.1, lo=0.0, hi=5.0),
-        "collision_weight": _pos(10.0),
-        "target_feedforward": Field("bool", True),
-        "own_position": Field(
-            "str",
-            "reference",
-            choices=("reference", "measured"),
-            doc="p_i given to the planner: the last reference (smooth) or the mocap",
-        ),
-        "reanchor_distance_m": _pos(0.3, hi=10.0, doc="reference mode: re-anchor on the mocap beyond this"),
-    },
-    "control": {
-        "rate_hz": Field("float", 100.0, lo=20.0, hi=500.0),
-        "k_t": Field("float_or_vec3", [1.0, 1.0, 1.0]),
-        "k_a": Field("float_or_vec3", [2.0, 2.0, 2.0]),
-        "k_b": Field("float_or_vec3", [1.0, 1.0, 1.0]),
-        "a_xy": _pos(3.0),
-        "a_z": _pos(4.0),
-        "b_xy": _pos(1.0),
-        "b_z": _pos(1.0),
-        "velocity_filter_tau_s": Field("float", 0.04, lo=0.0, hi=1.0),
-        "takeoff_rate_m_s": _pos(0.5, hi=5.0),
-        "landing_rate_m_s": _pos(0.4, hi=5.0),
-        "idle_thrust_norm": Field("float", 0.05, lo=0.0, hi=0.3),
-        "realtime_priority": Field(
-            "int", 0, lo=0, hi=99, doc="SCHED_FIFO: control thread P, Zenoh P+1, the rest P-10"
-        ),
-        "trigger": Field(
-            "str",
-            "timer",
-            choices=("timer", "mocap"),
-            doc="tick on a free timer, or phase-locked to own mocap",
-        ),
-        "mocap_window_ms": Field(
-            "float",
-            1.5,
-            lo=0.2,
-            hi=5.0,
-            doc="trigger mocap: how long a tick waits past a sample's expected arrival",
-        ),
-        "mocap_hold_ms": Field(
-            "float",
-            1.0,
-            lo=-5.0,
-            hi=5.0,
-            doc="trigger mocap: a tick never fires before this long past the expected arrival "
-            "(-window .. window)",
-        ),
-    },
-    "mission": {
-        "autostart": Field("bool", False),
-        "setpoint_warmup_s": Field("float", 1.2, lo=1.0, hi=10.0),
-        "takeoff_tolerance_m": _pos(0.1, hi=1.0),
-        "ground_altitude_m": _pos(0.15, hi=2.0),
-        "land_timeout_s": _pos(30.0),
-        "disarm_timeout_s": _pos(10.0),
-        "shutdown_timeout_s": _pos(40.0),
-        "arm_retries": Field("int", 3, lo=1, hi=20),
-    },
-    "safety": {
-        "geofence_min_m": Field("vec3", [-10.0, -10.0, -0.5]),
-        "geofence_max_m": Field("vec3", [10.0, 10.0, 5.0]),
-        "mocap_timeout_s": _pos(0.3, hi=5.0),
-        "target_timeout_s": _pos(0.5, hi=10.0),
-        "peer_timeout_s": _pos(1.0, hi=30.0),
-        "peer_forget_s": _pos(10.0, hi=600.0),
-        "max_tilt_deg": Field("float", 35.0, lo=1.0, hi=80.0),
-        "failsafe": Field("str", "land", choices=("land", "hold")),
-        "loop_budget_s": _pos(0.1, hi=5.0),
-    },
-    "state": {
-        "publish_rate_hz": Field("float", 25.0, lo=20.0, hi=200.0),
-    },
-    "log": {
-        "dir": Field("str", "runs/flightd"),
-        "level": Field("str", "INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR")),
-        "flight_log": Field("bool", True),
-    },
-    "debug": {
-        "allow_stall": Field("bool", False, doc="test hook: accept the debug_stall command"),
-    },
-}
-
-_DOCS = {
-    "vehicle.autopilot": "autopilot flavour (mode numbers, thrust semantics)",
-    "vehicle.connect_timeout_s": "wait for the autopilot per attempt, then retry",
-    "vehicle.mass_kg": "vehicle mass for eq. (5)",
-    "vehicle.max_thrust_n": "collective thrust at thrust 1.0 (worst-case thrust check)",
-    "vehicle.hover_thrust_norm": "thrust (0..1) that holds hover (PX4 MPC_THR_HOVER); simulator: 0.49",
-    "vehicle.ardupilot.guided_mode": "GUIDED or GUIDED_NOGPS (set after MAVSDK's offboard start)",
-    "zenoh.mode": "Zenoh session mode",
-    "zenoh.listen": "own endpoints, e.g. tcp/127.0.0.1:7451 (always explicit)",
-    "zenoh.connect": "endpoints to connect to (mocap bridge, peers, ground station)",
-    "zenoh.multicast": "multicast scouting (off: it would scout every interface)",
-    "mocap.target_key": "key of the target's CDR PoseStamped",
-    "mocap.forward_rate_hz": "rate of VISION_POSITION_ESTIMATE to the autopilot",
-    "peers": "vehicle ids of the other vehicles of the fleet",
-    "formation.slots": "vehicles in the formation (= 1 + number of peers)",
-    "formation.slot": "own slot (unique in the fleet)",
-    "formation.target_distance_m": "d_iT: circle radius around the target",
-    "formation.circling_rate_rad_s": "angular speed around the target (>= 0)",
-    "formation.direction": "ccw (seen from above, ENU) or cw",
-    "formation.altitude_m": "z_d: ENU altitude of the formation",
-    "planner.rate_hz": "PSO planning rate",
-    "planner.safety_distance_m": "c: minimum distance to any other vehicle",
-    "planner.rho": "weight of the target-distance term",
-    "planner.gamma": "gamma of a_ij = 1 + exp((c - d)/gamma)",
-    "planner.tie_break": "lambda |h - eta| (deviation from the paper)",
-    "planner.max_speed_m_s": "PSO box: |h| <= max_speed * period per axis",
-    "planner.particles": "PSO particles",
-    "planner.iterations": "PSO iterations per step (bounded time)",
-    "planner.inertia": "PSO inertia weight",
-    "planner.cognitive": "PSO cognitive weight",
-    "planner.social": "PSO social weight",
-    "planner.seed": "PSO random seed (reproducible runs)",
-    "planner.collision_margin_m": "collision hinge starts at c + margin",
-    "planner.collision_weight": "kappa: slope of the collision hinge",
-    "planner.target_feedforward": "use the target's velocity to predict the next step",
-    "control.rate_hz": "attitude + thrust setpoints per second",
-    "control.k_t": "K_t diagonal (scalar or [x, y, z]), eq. (5)",
-    "control.k_a": "K_a diagonal, eq. (5)",
-    "control.k_b": "K_b diagonal, eq. (5)",
-    "control.a_xy": "sigma_a horizontal bound",
-    "control.a_z": "sigma_a vertical bound",
-    "control.b_xy": "sigma_b horizontal bound (m/s)",
-    "control.b_z": "sigma_b vertical bound (m/s)",
-    "control.velocity_filter_tau_s": "low-pass time constant of the mocap velocity estimate",
-    "control.takeoff_rate_m_s": "rate of the take-off reference ramp",
-    "control.landing_rate_m_s": "rate of the landing reference ramp",
-    "control.idle_thrust_norm": "thrust on the ground (warm-up, touchdown)",
-    "mission.autostart": "start by itself once ready (never after coming up passive)",
-    "mission.setpoint_warmup_s": "setpoints streamed before switching to offboard",
-    "mission.takeoff_tolerance_m": "|z - z_d| that ends the take-off",
-    "mission.ground_altitude_m": "height above the take-off ground that counts as touchdown",
-    "mission.land_timeout_s": "landing longer than this: failsafe land",
-    "mission.disarm_timeout_s": "disarm not confirmed after this: logged, retried",
-    "mission.shutdown_timeout_s": "SIGTERM in flight: land within this, else failsafe and exit",
-    "mission.arm_retries": "arming attempts",
-    "safety.geofence_min_m": "geofence box corner (ENU)",
-    "safety.geofence_max_m": "geofence box corner (ENU)",
-    "safety.mocap_timeout_s": "own mocap older than this: failsafe",
-    "safety.target_timeout_s": "target older than this: hold, face its last position",
-    "safety.peer_timeout_s": "peer state older than this: dropped from the planner",
-    "safety.peer_forget_s": "how long a lost peer's last position stays an obstacle",
-    "safety.max_tilt_deg": "tilt bound (gain check, and the last gate before sending)",
-    "safety.failsafe": "what the autopilot is told after offboard is stopped",
-    "safety.loop_budget_s": "largest control-loop gap before the failsafe",
-    "state.publish_rate_hz": "VehicleState rate on flightd/<id>/state",
-    "log.dir": "directory of the MCAP flight logs",
-    "log.level": "logging level",
-    "log.flight_log": "write an MCAP flight log per run",
-}
-
-
-def _apply_docs(schema: dict, prefix: str = "") -> None:
-    import dataclasses
-
-    for k, v in schema.items():
-        if isinstance(v, dict):
-            _apply_docs(v, prefix + k + ".")
-        elif not v.doc and prefix + k in _DOCS:
-            schema[k] = dataclasses.replace(v, doc=_DOCS[prefix + k])
-
-
-_apply_docs(SCHEMA)
-_KNOWN_TOP = set(SCHEMA)
-
-
-# ---------------------------------------------------------------------------------------------
-# Typed result
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ArduPilotConfig:
-    """ArduPilot specifics. ``guid_options_thrust``: GUID_OPTIONS bit 3 (thrust is thrust)."""
-
-    guided_mode: str = "guided"
-    guid_options_thrust: bool = False
-    climb_rate_max_m_s: float = 2.5
-
-
-@dataclass(frozen=True)
-class ZenohSettings:
-    """Session settings handed to :func:`flightd.io.bus.zenoh_config`."""
-
-    mode: str = "peer"
-    listen: tuple[str, ...] = ()
-    connect: tuple[str, ...] = ()
-    multicast: bool = False
-    config_file: str | None = None
-
-
-@dataclass(frozen=True)
-class FormationConfig:
-    """Formation: ``slots`` vehicles on a circle of ``target_distance_m``; own ``slot``."""
-
-    slots: int = 1
-    slot: int = 0
-    target_distance_m: float = 1.5
-    circling_rate_rad_s: float = 0.3
-    direction: str = "ccw"
-    altitude_m: float = 1.5
-
-    @property
-    def signed_circling_rate_rad_s(self) -> float:
-        """Counter-clockwise (seen from above, ENU) is positive."""
-        return self.circling_rate_rad_s if self.direction == "ccw" else -self.circling_rate_rad_s
-
-
-@dataclass(frozen=True)
-class PlannerConfig:
-    rate_hz: float = 20.0
-    safety_distance_m: float = 1.0
-    rho: float = 1.0
-    gamma: float = 0.2
-    tie_break: float = 0.1
-    max_speed_m_s: float = 0.5
-    particles: int = 40
-    iterations: int = 30
-    inertia: float = 0.7
-    cognitive: float = 1.5
-    social: float = 1.5
-    seed: int = 0
-    collision_margin_m: float = 0.1
-    collision_weight: float = 10.0
-    target_feedforward: bool = True
-    own_position: str = "reference"
-    reanchor_distance_m: float = 0.3
-
-
-@dataclass(frozen=True)
-class ControlConfig:
-    rate_hz: float = 100.0
-    gains: PositionGains = field(default_factory=PositionGains)
-    velocity_filter_tau_s: float = 0.04
-    takeoff_rate_m_s: float = 0.5
-    landing_rate_m_s: float = 0.4
-    idle_thrust_norm: float = 0.05
-    realtime_priority: int = 0
-    trigger: str = "timer"
-    mocap_window_s: float = 0.0015
-    mocap_hold_s: float = 0.001
-
-
-@dataclass(frozen=True)
-class MissionConfig:
-    autostart: bool = False
-    setpoint_warmup_s: float = 1.2
-    takeoff_tolerance_m: float = 0.1
-    ground_altitude_m: float = 0.15
-    land_timeout_s: float = 30.0
-    disarm_timeout_s: float = 10.0
-    shutdown_timeout_s: float = 40.0
-    arm_retries: int = 3
-
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    geofence_min_m: np.ndarray = field(default_factory=lambda: np.array([-10.0, -10.0, -0.5]))
-    geofence_max_m: np.ndarray = field(default_factory=lambda: np.array([10.0, 10.0, 5.0]))
-    mocap_timeout_s: float = 0.3
-    target_timeout_s: float = 0.5
-    peer_timeout_s: float = 1.0
-    peer_forget_s: float = 10.0
-    max_tilt_deg: float = 35.0
-    failsafe: str = "land"
-    loop_budget_s: float = 0.1
-
-
-@dataclass(frozen=True)
-class VehicleConfig:
-    """A validated vehicle configuration (every field checked, defaults filled in)."""
-
     path: str
-    vehicle_id: int
-    autopilot: str
-    mavlink_url: str
-    connect_timeout_s: float
-    mass_kg: float
-    max_thrust_n: float
-    hover_thrust_norm: float
-    ardupilot: ArduPilotConfig
-    zenoh: ZenohSettings
-    mocap_self_key: str
-    mocap_target_key: str
-    mocap_forward: bool
-    mocap_forward_rate_hz: float
-    peers: tuple[int, ...]
-    formation: FormationConfig
-    planner: PlannerConfig
-    control: ControlConfig
-    mission: MissionConfig
-    safety: SafetyConfig
-    state_publish_rate_hz: float
-    log_dir: str
-    log_level: str
-    flight_log: bool
-    allow_stall: bool
     raw: dict = field(repr=False, default_factory=dict)
 
     @property
@@ -429,7 +124,7 @@ class VehicleConfig:
 class _Problems:
     def __init__(self, file: str):
         self.file = file
-        self.items: list[tuple[str, str, str]] = []
+        self.items: list[Problem] = []
 
     def add(self, key_path: str, reason: str, file: str | None = None):
         self.items.append((file or self.file, key_path, reason))
@@ -472,7 +167,7 @@ def _is_number(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
-def _coerce(f: Field, v, key: str, probs: _Problems, file: str):
+def _coerce(f: Key, v, key: str, probs: _Problems, file: str):
     """Check one leaf; returns the value or _MISSING after recording a problem."""
 
     def bad(reason):
@@ -521,12 +216,15 @@ def _coerce(f: Field, v, key: str, probs: _Problems, file: str):
     raise AssertionError(f"unknown field kind {k}")
 
 
-def _range(f: Field, v, key, probs, file):
+def _range(f: Key, v, key, probs, file):
+    def num(x):
+        return str(x) if f.kind == "int" else f"{x:g}"
+
     if f.lo is not None and (v <= f.lo if f.lo_open else v < f.lo):
-        probs.add(key, f"must be {'>' if f.lo_open else '>='} {f.lo:g} (got {v:g})", file)
+        probs.add(key, f"must be {'>' if f.lo_open else '>='} {num(f.lo)} (got {num(v)})", file)
         return _MISSING
-    if f.hi is not None and v > f.hi:
-        probs.add(key, f"must be <= {f.hi:g} (got {v:g})", file)
+    if f.hi is not None and (v >= f.hi if f.hi_open else v > f.hi):
+        probs.add(key, f"must be {'<' if f.hi_open else '<='} {num(f.hi)} (got {num(v)})", file)
         return _MISSING
     return v
 
@@ -554,7 +252,7 @@ def _walk(schema: dict, data: dict, prefix: str, probs: _Problems, origin: dict)
             continue
         if key in data:
             val = _coerce(spec, data[key], path, probs, file)
-        elif spec.default is _MISSING:
+        elif spec.required:
             probs.add(path, "required key is missing", file)
             val = _MISSING
         else:
@@ -579,6 +277,7 @@ _URL_RE = re.compile(r"^(udpin|udpout|tcpin|tcpout|udp|tcp|serial)://(.*)$")
 
 
 def _url_port(url: str) -> int | None:
+    """The port of a MAVSDK URL (None for serial or no port)."""
     m = _URL_RE.match(url)
     if not m or m.group(1) == "serial":
         return None
@@ -635,8 +334,10 @@ def _check_endpoints(eps: list[str], key: str, probs: _Problems, file: str):
             probs.add(f"{key}[{i}]", f"port must be 1..65535 (got {port})", file)
 
 
-def _semantic_checks(v: dict, probs: _Problems, origin: dict, base_dir: str):
-    """Checks that need several keys together. Only runs on keys that passed their own checks."""
+def _semantic_checks(v: dict, probs: _Problems, warns: _Problems, origin: dict, base_dir: str):
+    """Checks that need several keys together. Only runs on keys that passed their own checks.
+
+    ``warns`` collects what is allowed but worth saying (it does not fail the check)."""
 
     def at(path):
         return origin.get(path, probs.file)
@@ -703,13 +404,14 @@ def _semantic_checks(v: dict, probs: _Problems, origin: dict, base_dir: str):
             )
 
     # Controller gain conditions (eq. 5 and the vehicle's needs).
-    gkeys = ("k_t", "k_a", "k_b", "a_xy", "a_z", "b_xy", "b_z")
-    if _ok(*(ctl[k] for k in gkeys), veh["mass_kg"], veh["max_thrust_n"], saf["max_tilt_deg"]):
-        gains = PositionGains(**{k: ctl[k] for k in gkeys})
+    if _ok(*(ctl[k] for k in GAIN_KEYS), veh["mass_kg"], veh["max_thrust_n"], saf["max_tilt_deg"]):
+        gains = PositionGains(**{k: ctl[k] for k in GAIN_KEYS})
         for msg in position_gain_violations(
             gains, mass_kg=veh["mass_kg"], max_thrust_n=veh["max_thrust_n"], max_tilt_deg=saf["max_tilt_deg"]
         ):
             probs.add("control", f"gain condition violated: {msg}", at("control"))
+        for msg in position_gain_warnings(gains):
+            warns.add("control.k_t", msg, at("control.k_t"))
         ctl["_gains"] = gains
         if _ok(pl["max_speed_m_s"]) and gains.cruise_speed_xy_m_s < pl["max_speed_m_s"]:
             probs.add(
@@ -735,25 +437,19 @@ def _semantic_checks(v: dict, probs: _Problems, origin: dict, base_dir: str):
             at("planner.rate_hz"),
         )
     if ctl["trigger"] == "mocap" and _ok(ctl["rate_hz"], ctl["mocap_window_ms"]):
-        # the schedule's own check (windows of neighbouring ticks must stay well apart)
-        try:
-            MocapLockedSchedule(1.0 / ctl["rate_hz"], ctl["mocap_window_ms"] / 1000.0)
-        except ValueError as exc:
-            probs.add("control.mocap_window_ms", str(exc), at("control.mocap_window_ms"))
-        else:
-            if _ok(ctl["mocap_hold_ms"]):
-                try:
-                    MocapLockedSchedule(
-                        1.0 / ctl["rate_hz"],
-                        ctl["mocap_window_ms"] / 1000.0,
-                        hold_s=ctl["mocap_hold_ms"] / 1000.0,
-                    )
-                except ValueError as exc:
-                    probs.add(
-                        "control.mocap_hold_ms",
-                        f"{exc} (control.mocap_window_ms)",
-                        at("control.mocap_hold_ms"),
-                    )
+        # the schedule's own rules (windows of neighbouring ticks must stay well apart)
+        hold_ms = ctl["mocap_hold_ms"]
+        for param, msg in mocap_window_violations(
+            1.0 / ctl["rate_hz"],
+            ctl["mocap_window_ms"] / 1000.0,
+            None if hold_ms is _MISSING else hold_ms / 1000.0,
+        ):
+            if param == "hold_s":
+                probs.add(
+                    "control.mocap_hold_ms", f"{msg} (control.mocap_window_ms)", at("control.mocap_hold_ms")
+                )
+            else:
+                probs.add("control.mocap_window_ms", msg, at("control.mocap_window_ms"))
     if _ok(ctl["rate_hz"], saf["loop_budget_s"]) and saf["loop_budget_s"] < 2.0 / ctl["rate_hz"]:
         probs.add(
             "safety.loop_budget_s",
@@ -777,73 +473,85 @@ def _semantic_checks(v: dict, probs: _Problems, origin: dict, base_dir: str):
                 f"altitude {form['altitude_m']:g} m outside the geofence z range {lo[2]:g}..{hi[2]:g} m",
                 at("formation.altitude_m"),
             )
-    if _ok(form["target_distance_m"], pl["safety_distance_m"], form["slots"]) and form["slots"] >= 2:
-        spacing = 2 * form["target_distance_m"] * math.sin(math.pi / form["slots"])
-        if spacing <= pl["safety_distance_m"]:
-            probs.add(
-                "planner.safety_distance_m",
-                f"neighbour spacing 2 r sin(pi/n) = {spacing:.3f} m on the formation circle is not "
-                f"above the safety distance {pl['safety_distance_m']:g} m",
-                at("planner.safety_distance_m"),
-            )
     if _ok(saf["mocap_timeout_s"], ctl["rate_hz"]) and saf["mocap_timeout_s"] < 2.0 / ctl["rate_hz"]:
         probs.add(
             "safety.mocap_timeout_s", "timeout shorter than two control periods", at("safety.mocap_timeout_s")
         )
 
-    # Planner's own parameter conditions, when the planner module provides them.
-    try:
-        from flightd.planning.surround import PlannerParams, planner_param_violations
-    except ImportError:  # the planner lands separately; its checks then run at start-up
-        PlannerParams = None
-    if PlannerParams is not None and all(_ok(x) for x in pl.values()) and _ok(*form.values()):
-        try:
-            params = make_planner_params_from(pl, form)
-            for msg in planner_param_violations(params):
-                probs.add("planner", f"planner condition violated: {msg}", at("planner"))
-        except (TypeError, ValueError) as exc:
-            probs.add("planner", f"planner parameters rejected: {exc}", at("planner"))
+    # The planner's own parameter conditions, and whether the formation fits its collision hinge.
+    if all(_ok(x) for x in pl.values()) and _ok(*form.values()):
+        params = make_planner_params_from(pl, form)
+        bad = planner_param_violations(params)
+        for msg in bad:
+            probs.add("planner", f"planner condition violated: {msg}", at("planner"))
+        n = form["slots"]
+        if not bad and n >= 2:
+            _check_ring_spacing(params, n, probs, warns, at("planner.safety_distance_m"))
+
+
+def _check_ring_spacing(params: PlannerParams, n: int, probs: _Problems, warns: _Problems, file: str):
+    """Ring neighbours of n slots, 2 d_iT sin(π/n) apart, must sit outside the collision hinge.
+
+    Inside where the hinge starts for a vehicle that does not close in (c + margin), the planner
+    pushes every pair of neighbours apart against the target-distance term, and the slots never
+    spread evenly: a problem. Inside where it starts while circling (the lookahead along the
+    circling speed towards the neighbour ahead), the formation spreads but circles slower than
+    ``circling_rate_rad_s``: a warning.
+    """
+    spacing = params.spacing_m(n)
+    still = collision_hinge_m(params)
+    key = "planner.safety_distance_m"
+    if spacing <= still:
+        probs.add(
+            key,
+            f"neighbour spacing 2 r sin(pi/n) = {spacing:.3f} m of {n} slots on the formation circle is "
+            f"not above where the planner's collision hinge starts, safety distance + collision margin "
+            f"= {still:.3f} m: the slots can never spread evenly",
+            file,
+        )
+        return
+    closing = circling_closing_speed_m_s(params, n)
+    moving = collision_hinge_m(params, closing)
+    if spacing <= moving:
+        warns.add(
+            key,
+            f"neighbour spacing {spacing:.3f} m of {n} slots is inside the collision hinge while "
+            f"circling ({still:.3f} m + lookahead {params.collision_lookahead_s:g} s x {closing:.3f} m/s "
+            f"towards the neighbour ahead = {moving:.3f} m): the formation circles slower than "
+            "formation.circling_rate_rad_s",
+            file,
+        )
 
 
 def _ok(*vals) -> bool:
     return all(x is not _MISSING for x in vals)
 
 
-def make_planner_params_from(pl: dict, form: dict):
-    """PlannerParams from the validated ``planner`` and ``formation`` sections (dicts)."""
-    from flightd.planning.surround import PlannerParams
+def make_planner_params_from(pl: dict, form: dict) -> PlannerParams:
+    """PlannerParams from the validated ``planner`` and ``formation`` sections (dicts).
 
-    kwargs = dict(
-        target_distance_m=form["target_distance_m"],
-        altitude_m=form["altitude_m"],
-        circling_rate_rad_s=form["circling_rate_rad_s"]
-        if form["direction"] == "ccw"
-        else -form["circling_rate_rad_s"],
-        safety_distance_m=pl["safety_distance_m"],
-        rho=pl["rho"],
-        gamma=pl["gamma"],
-        tie_break=pl["tie_break"],
-        period_s=1.0 / pl["rate_hz"],
-        max_speed_m_s=pl["max_speed_m_s"],
-        particles=pl["particles"],
-        iterations=pl["iterations"],
-        inertia=pl["inertia"],
-        cognitive=pl["cognitive"],
-        social=pl["social"],
-        seed=pl["seed"],
-        collision_margin_m=pl["collision_margin_m"],
-        collision_weight=pl["collision_weight"],
-        target_feedforward=pl["target_feedforward"],
-        # The planner plans from its last reference on this leash (0 = the paper's eq. 25).
-        reference_leash_m=pl["reanchor_distance_m"] if pl["own_position"] == "reference" else 0.0,
-    )
-    import dataclasses
-
-    names = {f.name for f in dataclasses.fields(PlannerParams)}
-    return PlannerParams(**{k: val for k, val in kwargs.items() if k in names})
+    Keys that set a planner field unchanged are those declared with ``core="PlannerParams.x"``;
+    three differ in form: ``planner.rate_hz`` gives ``period_s = 1 / rate_hz``,
+    ``formation.direction`` signs ``circling_rate_rad_s`` (cw negative), and
+    ``planner.reanchor_distance_m`` is ``reference_leash_m`` in ``own_position: reference``
+    (0, eq. 25 as printed, in ``measured``). The planner's other fields keep its own defaults.
+    """
+    sections = {"planner": pl, "formation": form}
+    kwargs: dict[str, Any] = {}
+    for key in _PLANNER_KEYS:
+        section, _, name = key.path.partition(".")
+        kwargs[key.core.partition(".")[2]] = sections[section][name]
+    sign = 1.0 if form["direction"] == "ccw" else -1.0
+    kwargs["circling_rate_rad_s"] = sign * form["circling_rate_rad_s"]
+    kwargs["period_s"] = 1.0 / pl["rate_hz"]
+    kwargs["reference_leash_m"] = pl["reanchor_distance_m"] if pl["own_position"] == "reference" else 0.0
+    return PlannerParams(**kwargs)
 
 
-def make_planner_params(cfg: VehicleConfig):
+_PLANNER_KEYS = tuple(k for k in KEYS if k.core.startswith("PlannerParams."))
+
+
+def make_planner_params(cfg: VehicleConfig) -> PlannerParams:
     """PlannerParams for this vehicle's planner."""
     return make_planner_params_from(cfg.planner.__dict__, cfg.formation.__dict__)
 
@@ -857,8 +565,7 @@ def _load_merged(path: str, probs: _Problems) -> tuple[dict | None, dict]:
     if inc is None:
         return data, origin
     if not isinstance(inc, str):
-        probs.add("include", f"expected a file name, got {type(inc).__name__} {inc!r}")
-        return data, origin
+        return data, origin  # the key walk reports the wrong type
     full = inc if os.path.isabs(inc) else os.path.join(os.path.dirname(os.path.abspath(path)), inc)
     fleet = _read_yaml(full, probs, "include")
     if fleet is None:
@@ -874,73 +581,52 @@ def _load_merged(path: str, probs: _Problems) -> tuple[dict | None, dict]:
     return merged, forigin
 
 
-def validate(path: str) -> tuple[VehicleConfig | None, list[tuple[str, str, str]]]:
-    """Load and validate one vehicle file. Returns (config or None, problems)."""
-    probs = _Problems(path)
+def validate_all(path: str) -> tuple[VehicleConfig | None, list[Problem], list[Problem]]:
+    """Load and validate one vehicle file. Returns (config or None, problems, warnings).
+
+    The config is None when there is any problem; warnings never prevent it."""
+    probs, warns = _Problems(path), _Problems(path)
     data, origin = _load_merged(path, probs)
     if data is None:
-        return None, probs.items
+        return None, probs.items, warns.items
     v = _walk(SCHEMA, data, "", probs, origin)
-    _semantic_checks(v, probs, origin, os.path.dirname(os.path.abspath(path)))
+    _semantic_checks(v, probs, warns, origin, os.path.dirname(os.path.abspath(path)))
     if probs.items:
-        return None, probs.items
-    return _build(path, v, data), []
+        return None, probs.items, warns.items
+    return _build(path, v, data), [], warns.items
+
+
+def validate(path: str) -> tuple[VehicleConfig | None, list[Problem]]:
+    """Load and validate one vehicle file. Returns (config or None, problems)."""
+    cfg, problems, _ = validate_all(path)
+    return cfg, problems
 
 
 def _build(path: str, v: dict, raw: dict) -> VehicleConfig:
-    veh, z, mc, ctl, saf = v["vehicle"], v["zenoh"], v["mocap"], v["control"], v["safety"]
-    vid = veh["id"]
-    return VehicleConfig(
-        path=path,
-        vehicle_id=vid,
-        autopilot=veh["autopilot"],
-        mavlink_url=veh["mavlink_url"],
-        connect_timeout_s=veh["connect_timeout_s"],
-        mass_kg=veh["mass_kg"],
-        max_thrust_n=veh["max_thrust_n"],
-        hover_thrust_norm=veh["hover_thrust_norm"],
-        ardupilot=ArduPilotConfig(**veh["ardupilot"]),
-        zenoh=ZenohSettings(
-            z["mode"], tuple(z["listen"]), tuple(z["connect"]), z["multicast"], z["config_file"]
-        ),
-        mocap_self_key=mc["self_key"] or f"mocap/uav{vid}/pose",
-        mocap_target_key=mc["target_key"],
-        mocap_forward=mc["forward"],
-        mocap_forward_rate_hz=mc["forward_rate_hz"],
-        peers=tuple(v["peers"]),
-        formation=FormationConfig(**v["formation"]),
-        planner=PlannerConfig(**v["planner"]),
-        control=ControlConfig(
-            rate_hz=ctl["rate_hz"],
-            gains=ctl["_gains"],
-            velocity_filter_tau_s=ctl["velocity_filter_tau_s"],
-            takeoff_rate_m_s=ctl["takeoff_rate_m_s"],
-            landing_rate_m_s=ctl["landing_rate_m_s"],
-            idle_thrust_norm=ctl["idle_thrust_norm"],
-            realtime_priority=ctl["realtime_priority"],
-            trigger=ctl["trigger"],
-            mocap_window_s=ctl["mocap_window_ms"] / 1000.0,
-            mocap_hold_s=ctl["mocap_hold_ms"] / 1000.0,
-        ),
-        mission=MissionConfig(**v["mission"]),
-        safety=SafetyConfig(
-            geofence_min_m=np.array(saf["geofence_min_m"]),
-            geofence_max_m=np.array(saf["geofence_max_m"]),
-            mocap_timeout_s=saf["mocap_timeout_s"],
-            target_timeout_s=saf["target_timeout_s"],
-            peer_timeout_s=saf["peer_timeout_s"],
-            peer_forget_s=saf["peer_forget_s"],
-            max_tilt_deg=saf["max_tilt_deg"],
-            failsafe=saf["failsafe"],
-            loop_budget_s=saf["loop_budget_s"],
-        ),
-        state_publish_rate_hz=v["state"]["publish_rate_hz"],
-        log_dir=v["log"]["dir"],
-        log_level=v["log"]["level"],
-        flight_log=v["log"]["flight_log"],
-        allow_stall=v["debug"]["allow_stall"],
-        raw=raw,
-    )
+    """The typed config from the validated values: each key's value lands on its ``attr``."""
+    top: dict[str, Any] = {"path": path, "raw": raw}
+    sections: dict[str, dict[str, Any]] = {name: {} for name in _SECTIONS}
+    for key in KEYS:
+        if key.attr is None:
+            continue
+        node = v
+        for part in key.path.split("."):
+            node = node[part]
+        owner, _, name = key.attr.rpartition(".")
+        (sections[owner] if owner else top)[name] = key.to_attr(node)
+    sections["control"]["gains"] = v["control"]["_gains"]
+    if not top["mocap_self_key"]:
+        top["mocap_self_key"] = f"mocap/uav{top['vehicle_id']}/pose"
+    for name, cls in _SECTIONS.items():
+        top[name] = cls(**sections[name])
+    return VehicleConfig(**top)
+
+
+_SECTIONS: dict[str, type] = {
+    f.name: f.type
+    for f in dataclasses.fields(VehicleConfig)
+    if isinstance(f.type, type) and dataclasses.is_dataclass(f.type)
+}
 
 
 def load_vehicle_config(path: str) -> VehicleConfig:
@@ -952,17 +638,25 @@ def load_vehicle_config(path: str) -> VehicleConfig:
     return cfg
 
 
-def check_files(paths: list[str]) -> tuple[list[VehicleConfig], list[tuple[str, str, str]]]:
-    """Validate each file, then the fleet they form together.
+def check_files(paths: list[str]) -> tuple[list[VehicleConfig], list[Problem]]:
+    """Validate each file, then the fleet they form together: (valid configs, problems).
 
     Cross-file problems: the same vehicle id twice, the same formation slot twice, and a
     MAVLink or Zenoh listen port used by two vehicles (``port clash``).
     """
+    configs, problems, _ = check_report(paths)
+    return configs, problems
+
+
+def check_report(paths: list[str]) -> tuple[list[VehicleConfig], list[Problem], list[Problem]]:
+    """:func:`check_files` plus the warnings of every file: (configs, problems, warnings)."""
     configs: list[VehicleConfig] = []
-    problems: list[tuple[str, str, str]] = []
+    problems: list[Problem] = []
+    warnings: list[Problem] = []
     for p in paths:
-        cfg, probs = validate(p)
+        cfg, probs, warns = validate_all(p)
         problems += probs
+        warnings += warns
         if cfg is not None:
             configs.append(cfg)
     ids: dict[int, str] = {}
@@ -1011,10 +705,30 @@ def check_files(paths: list[str]) -> tuple[list[VehicleConfig], list[tuple[str, 
                         f"vehicles {sorted(missing)} checked together with this one are not listed as peers",
                     )
                 )
-    return configs, problems
+    return configs, problems, warnings
 
 
-def format_problem(problem: tuple[str, str, str]) -> str:
+def format_problem(problem: Problem) -> str:
     """``FILE: KEY.PATH: reason`` (one line)."""
     f, k, r = problem
     return f"{f}: {k}: {r}"
+
+
+def format_warning(warning: Problem) -> str:
+    """``FILE: KEY.PATH: warning: reason`` (one line)."""
+    f, k, r = warning
+    return f"{f}: {k}: warning: {r}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m flightd.config --markdown``: print the key reference (docs/config-reference.md)."""
+    argv = sys.argv[1:] if argv is None else argv
+    if argv != ["--markdown"]:
+        print("usage: python -m flightd.config --markdown", file=sys.stderr)
+        return 2
+    sys.stdout.write(reference_markdown())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

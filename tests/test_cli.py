@@ -143,3 +143,14 @@ def test_sim_subcommand_dispatches_to_the_scenario_runner():
     r = flightd("sim", "--help")
     assert r.returncode == 0
     assert "usage" in r.stdout.lower()
+
+
+def test_check_prints_warnings_and_still_passes(tmp_path):
+    path = write(tmp_path, "v.yaml", vehicle(control={"k_t": [1.0, 1.2, 1.0]}))
+    r = flightd("check", path)
+    assert r.returncode == 0, r.stderr
+    assert f"{path}: OK (vehicle 1" in r.stdout
+    line = next(
+        (ln for ln in r.stderr.splitlines() if ln.startswith(f"{path}: control.k_t: warning: ")), None
+    )
+    assert line is not None and "ellipse" in line, r.stderr

@@ -226,3 +226,61 @@ def test_control_rate_is_accepted_only_in_range(tmp_path, rate):
         assert cfg is not None and cfg.control.rate_hz == float(rate)
     else:
         assert cfg is None and "control.rate_hz" in keys_of(problems)
+
+
+# ---- the formation against the planner's collision hinge, and warnings -----------------------
+
+
+def ring_of(n: int, **sections):
+    """Vehicle 1 of an n-vehicle formation (peers 2..n), with extra section values."""
+    form = {"slots": n, "slot": 0, **sections.pop("formation", {})}
+    return merged(peers=list(range(2, n + 1)), formation=form, **sections)
+
+
+def test_ring_spacing_is_checked_against_where_the_hinge_starts(tmp_path):
+    """9 slots at 1.5 m are 1.026 m apart: above c = 1 m, but inside the hinge at c + margin =
+    1.1 m, where the planner pushes every pair of neighbours apart; they never spread evenly."""
+    cfg, problems = validate(write(tmp_path, "v.yaml", ring_of(9)))
+    hits = [r for _, k, r in problems if k == "planner.safety_distance_m"]
+    assert cfg is None and hits, problems
+    assert "1.026 m" in hits[0] and "1.100 m" in hits[0] and "never spread evenly" in hits[0]
+    # the margin counts: without it the same ring is outside the hinge
+    cfg, problems = validate(write(tmp_path, "v.yaml", ring_of(9, planner={"collision_margin_m": 0.0})))
+    assert "planner.safety_distance_m" not in keys_of(problems)
+
+
+def test_ring_inside_the_moving_hinge_is_a_warning(tmp_path):
+    """6 slots at 1.4 m (1.4 m apart) circling at 0.3 rad/s close on the neighbour ahead at
+    0.42 cos(30°) m/s: the 1 s lookahead moves the hinge to 1.464 m, so the ring spreads but
+    circles slower than asked. Allowed, and said."""
+    from flightd.config import validate_all
+
+    cfg, problems, warnings = validate_all(
+        write(tmp_path, "v.yaml", ring_of(6, formation={"target_distance_m": 1.4}))
+    )
+    assert cfg is not None and problems == []
+    hits = [r for _, k, r in warnings if k == "planner.safety_distance_m"]
+    assert hits and "1.464 m" in hits[0] and "circles slower" in hits[0], warnings
+    slow = ring_of(6, formation={"target_distance_m": 1.4, "circling_rate_rad_s": 0.1})
+    _, _, warnings = validate_all(write(tmp_path, "v.yaml", slow))
+    assert "planner.safety_distance_m" not in keys_of(warnings)
+
+
+def test_elliptic_force_bound_is_reported_as_a_warning(tmp_path):
+    from flightd.config import check_report
+
+    path = write(tmp_path, "v.yaml", merged(control={"k_t": [1.0, 1.2, 1.0]}))
+    configs, problems, warnings = check_report([path])
+    assert problems == [] and len(configs) == 1
+    assert [(f, k) for f, k, _ in warnings] == [(path, "control.k_t")]
+    assert "ellipse" in warnings[0][2] and "k_ty (1.2)" in warnings[0][2]
+    # and check_files still answers with (configs, problems): a warning is not a problem
+    assert check_files([path])[1] == []
+
+
+def test_a_warning_is_blamed_on_the_file_the_key_came_from(tmp_path):
+    from flightd.config import validate_all
+
+    fleet = write(tmp_path, "fleet.yaml", {"control": {"k_t": [1.2, 1.0, 1.0]}})
+    _, problems, warnings = validate_all(write(tmp_path, "v.yaml", merged(include="fleet.yaml")))
+    assert problems == [] and [(f, k) for f, k, _ in warnings] == [(fleet, "control.k_t")]

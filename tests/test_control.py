@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from flightd.control.attitude import AttitudeController, AttitudeGains, attitude_gain_violations
-from flightd.control.bounded import sigma_cyl
+from flightd.control.bounded import sigma_cyl, sigma_cyl_xyz
 from flightd.control.position import (
     STANDARD_GRAVITY_M_S2,
     PositionController,
@@ -63,6 +64,60 @@ def test_sigma_continuous_at_the_boundary():
         assert np.max(np.abs(inside - outside)) < 3 * eps
 
 
+# ---- σ over the whole float range ------------------------------------------------------------
+
+finite = st.floats(allow_nan=False, allow_infinity=False)
+anyf = st.floats(allow_nan=True, allow_infinity=True)
+
+
+def sigma_reference(x: float, y: float, z: float, bxy: float, bz: float) -> tuple[float, float, float]:
+    """σ in exact rational arithmetic (no overflow, no rounding before the final scaling)."""
+    big_x, big_y = Fraction(x), Fraction(y)
+    if big_x * big_x + big_y * big_y > Fraction(bxy) ** 2:
+        m = max(abs(big_x), abs(big_y))
+        u, w = float(big_x / m), float(big_y / m)
+        n = math.hypot(u, w)
+        x, y = bxy * u / n, bxy * w / n
+    return x, y, min(max(z, -bz), bz)
+
+
+@given(finite, finite, finite, bound, bound)
+@example(1.5e308, 1.5e308, 0.0, 1.0, 1.0)  # the norm overflows a float
+@example(1.7976931348623157e308, -1e-300, 1e308, 2.0, 3.0)
+def test_sigma_is_bounded_and_exact_for_every_finite_input(x, y, z, bxy, bz):
+    sx, sy, sz = sigma_cyl_xyz(x, y, z, bxy, bz)
+    assert all(math.isfinite(c) for c in (sx, sy, sz))
+    assert math.hypot(sx, sy) <= bxy * (1 + 1e-12) and abs(sz) <= bz
+    rx, ry, rz = sigma_reference(x, y, z, bxy, bz)
+    assert abs(sx - rx) <= 1e-12 * bxy and abs(sy - ry) <= 1e-12 * bxy and sz == rz
+    # the array form gives the same numbers
+    np.testing.assert_array_equal(sigma_cyl(np.array([x, y, z]), bxy, bz), [sx, sy, sz])
+
+
+@given(anyf, anyf, anyf, bound, bound)
+@example(math.inf, 3.0, 0.0, 1.0, 1.0)
+@example(math.inf, -math.inf, -math.inf, 1.0, 2.0)
+@example(math.nan, math.inf, math.nan, 1.0, 1.0)
+def test_sigma_saturates_infinite_components_and_passes_nan_on(x, y, z, bxy, bz):
+    sx, sy, sz = sigma_cyl_xyz(x, y, z, bxy, bz)
+    if math.isnan(x) or math.isnan(y):
+        assert math.isnan(sx) and math.isnan(sy)
+    elif math.isinf(x) or math.isinf(y):
+        ux = math.copysign(1.0, x) if math.isinf(x) else 0.0
+        uy = math.copysign(1.0, y) if math.isinf(y) else 0.0
+        n = math.hypot(ux, uy)
+        assert sx == pytest.approx(bxy * ux / n, abs=1e-12 * bxy)
+        assert sy == pytest.approx(bxy * uy / n, abs=1e-12 * bxy)
+    else:
+        assert math.hypot(sx, sy) <= bxy * (1 + 1e-12)
+    if math.isnan(z):
+        assert math.isnan(sz)
+    elif math.isinf(z):
+        assert sz == math.copysign(bz, z)
+    else:
+        assert abs(sz) <= bz
+
+
 # ---- position control --------------------------------------------------------------------
 
 CTRL = PositionController(PositionGains(), AF.mass_kg, max_thrust_n=AF.max_thrust_n, max_tilt_deg=35.0)
@@ -76,6 +131,58 @@ def test_force_stays_in_its_cylinder_for_any_state(p, v, pd, vd):
     assert math.hypot(f[0], f[1]) <= fxy_max * (1 + 1e-12)
     assert abs(f[2] - AF.mass_kg * G) <= fz_max * (1 + 1e-12)
     assert f[2] > 0  # thrust never reverses
+
+
+def force_reference(g: PositionGains, m: float, p, v, pd, vd) -> np.ndarray:
+    """Eq. (5) written out in NumPy, independently of the controller's plain-float code."""
+
+    def sigma(a, bxy, bz):
+        out = np.array(a, dtype=float)
+        n = np.linalg.norm(out[:2])
+        if n > bxy:
+            out[:2] *= bxy / n
+        out[2] = np.clip(out[2], -bz, bz)
+        return out
+
+    e, de = np.subtract(p, pd), np.subtract(v, vd)
+    inner = sigma(g.k_t * g.k_a * e + de, g.b_xy, g.b_z)
+    outer = sigma(g.k_a * de + g.k_b * inner, g.a_xy, g.a_z)
+    return -m * g.k_t * outer + np.array([0.0, 0.0, m * G])
+
+
+AXES = PositionGains(k_t=[1.0, 1.0, 1.5], k_a=[2.0, 2.2, 2.5], k_b=[1.0, 0.9, 0.8])
+CTRL_AXES = PositionController(AXES, 1.2)
+
+
+@given(vec, vec, vec, vec)
+def test_force_xyz_is_eq5(p, v, pd, vd):
+    ref = force_reference(AXES, 1.2, p, v, pd, vd)
+    got = CTRL_AXES.force_xyz(tuple(p), tuple(v), tuple(pd), tuple(vd))
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-9)
+
+
+huge3 = st.tuples(finite, finite, finite)
+
+
+@given(huge3, huge3, huge3, huge3)
+@example((1e308, 0.0, 0.0), (-1e308, 0.0, 0.0), (-1e308, 0.0, 0.0), (1e308, 0.0, 0.0))  # inf - inf inside
+@example((0.0, 1e308, -1e308), (0.0, 1.7e308, 1e308), (0.0, -1e308, 1e308), (0.0, -1.7e308, -1e308))
+def test_force_is_bounded_for_every_finite_input(p, v, pd, vd):
+    """The promise of eq. (5)'s docstring: any finite state and reference, however large, gives
+    a force inside the cylinder, from the tick's tuple form and from the array form."""
+    for ctrl, m in ((CTRL, AF.mass_kg), (CTRL_AXES, 1.2)):
+        fxy_max, fz_max = ctrl.force_bounds_n()
+        f = ctrl.force_xyz(p, v, pd, vd)
+        assert all(math.isfinite(c) for c in f), f
+        assert math.hypot(f[0], f[1]) <= fxy_max * (1 + 1e-12)
+        assert abs(f[2] - m * G) <= fz_max * (1 + 1e-12)
+        np.testing.assert_array_equal(ctrl.force(np.array(p), np.array(v), np.array(pd), np.array(vd)), f)
+
+
+def test_force_saturates_towards_a_huge_error():
+    """An error too large for a float sum still pulls the vehicle back along its direction."""
+    f = CTRL.force_xyz((1e308, 0.0, 1.0), (1.7e308, 0.0, 0.0), (-1e308, 0.0, 1.0), (-1e308, 0.0, 0.0))
+    assert f[0] == pytest.approx(-AF.mass_kg * 3.0) and f[1] == 0.0
 
 
 def test_force_absurd_references_are_bounded():
