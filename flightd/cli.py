@@ -83,6 +83,8 @@ def cmd_check(files: list[str]) -> int:
     from flightd.config import check_report, format_problem, format_warning
 
     configs, problems, warnings = check_report(files)
+    net_problems, net_warnings = _network_checks(configs)
+    problems, warnings = problems + net_problems, warnings + net_warnings
     for prob in problems:
         print(format_problem(prob), file=sys.stderr)
     for warn in warnings:
@@ -93,6 +95,24 @@ def cmd_check(files: list[str]) -> int:
     for cfg in configs:
         print(f"{cfg.path}: OK (vehicle {cfg.vehicle_id}, slot {cfg.formation.slot}/{cfg.formation.slots})")
     return EXIT_OK
+
+
+def _network_checks(configs) -> tuple[list, list]:
+    """The links' own checks for valid configs: the Zenoh config file's TLS files (problems) and
+    a MAVLink URL that reaches beyond this machine (a warning). Kept out of flightd.config, which
+    sits below the I/O layer; each is reported as ``(file, key path, reason)``."""
+    from flightd.io.zenoh_files import mavlink_url_warning, zenoh_config_problems
+
+    problems, warnings = [], []
+    for cfg in configs:
+        if cfg.zenoh.config_file:
+            for key_path, why in zenoh_config_problems(cfg.zenoh.config_file):
+                key = "zenoh.config_file" + (f" ({key_path})" if key_path else "")
+                problems.append((cfg.path, key, why))
+        warn = mavlink_url_warning(cfg.mavlink_url)
+        if warn:
+            warnings.append((cfg.path, "vehicle.mavlink_url", warn))
+    return problems, warnings
 
 
 def cmd_run(path: str) -> int:

@@ -154,3 +154,21 @@ def test_check_prints_warnings_and_still_passes(tmp_path):
         (ln for ln in r.stderr.splitlines() if ln.startswith(f"{path}: control.k_t: warning: ")), None
     )
     assert line is not None and "ellipse" in line, r.stderr
+
+
+def test_check_warns_of_a_mavlink_link_beyond_loopback(tmp_path):
+    """An autopilot link that listens on every interface is allowed (exit 0) but named."""
+    f = write(tmp_path, "v.yaml", vehicle(vehicle={"mavlink_url": f"udpin://0.0.0.0:{free_udp_port()}"}))
+    r = flightd("check", f)
+    assert r.returncode == 0, r.stderr
+    assert f"{f}: vehicle.mavlink_url: warning:" in r.stderr and "not loopback" in r.stderr
+
+
+def test_check_names_a_missing_tls_file_of_the_zenoh_config(tmp_path):
+    """The Zenoh config file's TLS files are checked by ``flightd check``: the shipped secure
+    client config points at /etc/flightd/tls, which does not exist here."""
+    client = os.path.join(REPO, "configs", "zenoh", "client-secure.json5")
+    f = write(tmp_path, "v.yaml", vehicle(zenoh={"listen": [], "config_file": client}))
+    r = flightd("check", f)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert f"{f}: zenoh.config_file (transport/link/tls/" in r.stderr and "file not found" in r.stderr
