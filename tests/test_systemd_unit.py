@@ -4,18 +4,29 @@
 template to ``<tmp>/flightd@3.service``. ``ExecStart`` is ``/usr/bin/env flightd ...``, so the
 binary verify checks for is ``/usr/bin/env``, which exists on every system; the test also checks
 a copy whose ExecStart binary does not exist is rejected, proving verify really checks.
+
+The syscall filter is expanded the way systemd reads it (groups from ``systemd-analyze
+syscall-filter``, lines in order) and checked against ``flightd.io.rtsched.SYSCALLS_USED``, which a
+test derives from rtsched's own calls. Where a systemd instance runs, the daemon is also started
+under the unit's sandbox with ``systemd-run`` and its control thread must reach SCHED_FIFO.
 """
 
 from __future__ import annotations
 
+import ast
+import os
 import re
 import shutil
 import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
-UNIT = Path(__file__).resolve().parent.parent / "systemd" / "flightd@.service"
+REPO = Path(__file__).resolve().parent.parent
+UNIT = REPO / "systemd" / "flightd@.service"
+RTSCHED = REPO / "flightd" / "io" / "rtsched.py"
 ANALYZE = shutil.which("systemd-analyze")
 #: The unit must score at or below this exposure (0 = locked down, 10 = unprotected; <= 3.9 "OK").
 MAX_EXPOSURE = 2.5
@@ -86,7 +97,6 @@ def test_required_settings_present():
     assert "PrivateDevices" not in s and "PrivateNetwork" not in s  # would break serial / network
 
 
-
 def test_unit_allows_the_real_time_priority_the_fleet_config_asks_for():
     import yaml
 
@@ -101,8 +111,212 @@ def test_unit_allows_the_real_time_priority_the_fleet_config_asks_for():
 
 def test_security_threshold_catches_an_unhardened_unit(tmp_path):
     bare = "[Service]\nType=notify\nExecStart=/usr/bin/env flightd run\n"
-    r = _run("security", "--offline=true", f"--threshold={round(MAX_EXPOSURE * 10)}",
-             str(_instance(tmp_path, bare)), cwd=tmp_path)
+    r = _run(
+        "security",
+        "--offline=true",
+        f"--threshold={round(MAX_EXPOSURE * 10)}",
+        str(_instance(tmp_path, bare)),
+        cwd=tmp_path,
+    )
     m = re.search(r"Overall exposure level for flightd@3\.service: (\d+\.\d+)", r.stdout)
     assert m and float(m.group(1)) > MAX_EXPOSURE
     assert r.returncode != 0
+
+
+# ---- the syscall filter against the real-time setup ----------------------------------------------
+
+
+def _syscall_groups() -> dict[str, list[str]]:
+    """Every group ``systemd-analyze syscall-filter`` knows: ``{"@name": [call or "@group", ...]}``."""
+    r = subprocess.run([ANALYZE, "syscall-filter"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    groups: dict[str, list[str]] = {}
+    current = None
+    for raw in r.stdout.splitlines():
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        if not raw[0].isspace():
+            current = line
+            groups[current] = []
+        elif current is not None:
+            groups[current].append(line)
+    assert {"@system-service", "@resources", "@default", "@known"} <= groups.keys(), sorted(groups)
+    return groups
+
+
+def _expand(item: str, groups: dict[str, list[str]]) -> set[str]:
+    if not item.startswith("@"):
+        return {item}
+    return set().union(*(_expand(m, groups) for m in groups[item]))
+
+
+def _filter_allows(filter_lines: list[str], groups: dict[str, list[str]]):
+    """``allowed(call) -> bool`` for ``SystemCallFilter=`` lines taken in order, as systemd does:
+    the first line decides allow-list (plus @default) or deny-list; each later line adds its calls
+    to that list when it has the same sense and removes them when it has the other."""
+    assert filter_lines, "the unit has no SystemCallFilter="
+    allow_list = not filter_lines[0].startswith("~")
+    listed = _expand("@default", groups) if allow_list else set()
+    for line in filter_lines:
+        deny = line.startswith("~")
+        calls = set().union(*(_expand(w, groups) for w in line.lstrip("~").split()))
+        if deny != allow_list:  # same sense as the list
+            listed |= calls
+        else:
+            listed -= calls
+    return (lambda call: call in listed) if allow_list else (lambda call: call not in listed)
+
+
+def _os_calls(path: Path) -> set[str]:
+    """Names ``X`` of every ``os.X(...)`` call in a module."""
+    tree = ast.parse(path.read_text())
+    return {
+        n.func.attr
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Call)
+        and isinstance(n.func, ast.Attribute)
+        and isinstance(n.func.value, ast.Name)
+        and n.func.value.id == "os"
+    }
+
+
+def test_syscalls_used_is_what_rtsched_calls():
+    from flightd.io import rtsched
+
+    tree = ast.parse(RTSCHED.read_text())
+    imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom) for a in n.names}
+    froms = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    # every system call goes through `os.X(...)`, so the list below is complete
+    assert "os" not in froms and "ctypes" not in imported, "rtsched reaches the kernel another way"
+    known = _expand("@known", _syscall_groups())
+    calls = {c for c in _os_calls(RTSCHED) if c in known}
+    assert calls == set(rtsched.SYSCALLS_USED)
+
+
+def test_unit_allows_every_call_of_the_real_time_setup_and_no_other_resource_call():
+    from flightd.io import rtsched
+
+    groups = _syscall_groups()
+    allowed = _filter_allows(_settings()["SystemCallFilter"], groups)
+    refused = [c for c in rtsched.SYSCALLS_USED if not allowed(c)]
+    assert not refused, f"the unit refuses {refused}: the daemon would run without SCHED_FIFO"
+    # nothing more than those: the rest of @resources (sched_setattr, setpriority, ...) stays refused
+    resources = _expand("@resources", groups)
+    assert {c for c in resources if allowed(c)} == resources & set(rtsched.SYSCALLS_USED)
+    for still_refused in ("sched_setattr", "sched_setparam", "setpriority", "sched_setaffinity", "setrlimit"):
+        assert not allowed(still_refused), still_refused
+    assert _settings()["SystemCallErrorNumber"] == ["EPERM"]
+
+
+def test_filter_expansion_sees_a_unit_that_refuses_sched_setscheduler():
+    """Without the line that adds it back, ~@resources refuses sched_setscheduler: the check
+    above can fail."""
+    lines = [ln for ln in _settings()["SystemCallFilter"] if ln.split() != ["sched_setscheduler"]]
+    assert len(lines) == len(_settings()["SystemCallFilter"]) - 1
+    allowed = _filter_allows(lines, _syscall_groups())
+    assert not allowed("sched_setscheduler")
+    assert allowed("sched_getscheduler") and allowed("read")
+
+
+# ---- the daemon under the unit's sandbox (needs a running systemd) ------------------------------
+
+#: [Service] settings not passed to systemd-run, and why: the test runs a checkout's daemon with
+#: files in its temporary directory instead of an installed one with /etc and /var/lib.
+NOT_PASSED = {
+    # lifecycle: the test starts and stops the unit itself, as a plain service
+    "Type": "lifecycle",
+    "NotifyAccess": "lifecycle",
+    "WatchdogSec": "lifecycle",
+    "ExecStart": "replaced by this interpreter and the test's config",
+    "Environment": "replaced by the test's config path",
+    "Restart": "lifecycle",
+    "RestartSec": "lifecycle",
+    "TimeoutStartSec": "lifecycle",
+    # identity and files of an installed vehicle
+    "DynamicUser": "the dynamic user cannot read the checkout",
+    "SupplementaryGroups": "with DynamicUser",
+    "ConfigurationDirectory": "the config is in the test's directory",
+    "ConfigurationDirectoryMode": "with ConfigurationDirectory",
+    "StateDirectory": "with DynamicUser",
+    "LogsDirectory": "log.dir is in the test's directory",
+    "RuntimeDirectory": "with DynamicUser",
+    "PrivateTmp": "the test's directory is under /tmp",
+    "ProtectHome": "passed as read-only: the interpreter may live under a home directory",
+}
+
+
+def _service_properties() -> list[str]:
+    props = []
+    section = None
+    for line in UNIT.read_text().splitlines():
+        line = line.strip()
+        if line.startswith("["):
+            section = line
+        elif section == "[Service]" and line and not line.startswith("#") and "=" in line:
+            key = line.split("=", 1)[0]
+            if key not in NOT_PASSED:
+                props.append(line)
+    return props
+
+
+def _no_system_manager() -> str | None:
+    """Why the daemon cannot be run under systemd here (None: it can)."""
+    if shutil.which("systemd-run") is None or shutil.which("systemctl") is None:
+        return "systemd-run is not installed"
+    r = subprocess.run(["systemctl", "is-system-running"], capture_output=True, text=True, timeout=30)
+    state = r.stdout.strip()
+    if state not in ("running", "degraded"):
+        return f"no running systemd instance (systemctl is-system-running: {state or r.stderr.strip()})"
+    if os.geteuid() != 0:
+        return "starting a system unit with systemd-run needs root"
+    return None
+
+
+@pytest.mark.fullstack
+def test_daemon_started_under_the_units_sandbox_runs_at_sched_fifo(tmp_path):
+    reason = _no_system_manager()
+    if reason:
+        pytest.skip(reason)
+    from sim.scenario.stack import Stack
+
+    prio = 20
+    unit = f"flightd-sandbox-test-{os.getpid()}"
+    log = tmp_path / "daemon-under-systemd.log"
+    with Stack(
+        str(tmp_path / "run"), [{"flavour": "px4"}], vehicle_cfg={"control": {"realtime_priority": prio}}
+    ) as stack:
+        stack.start(daemons=False)
+        argv = ["systemd-run", f"--unit={unit}", "--quiet", "--collect", f"--setenv=PYTHONPATH={REPO}"]
+        props = [*_service_properties(), "ProtectHome=read-only", f"ReadWritePaths={tmp_path}"]
+        props += [f"WorkingDirectory={REPO}", f"StandardOutput=append:{log}", f"StandardError=append:{log}"]
+        argv += [f"--property={p}" for p in props]
+        argv += [sys.executable, "-m", "flightd.cli", "run", "--config", stack.vehicle_yamls[0]]
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        try:
+            wanted = f"control thread SCHED_FIFO priority {prio}"
+            deadline = time.monotonic() + 90.0
+            text = ""
+            while time.monotonic() < deadline:
+                text = log.read_text() if log.exists() else ""
+                if wanted in text or "thread at its inherited priority" in text:
+                    break
+                time.sleep(0.1)
+            assert wanted in text, f"no {wanted!r} in the daemon's log:\n{text[-3000:]}"
+            assert "running at normal priority" not in text, text[-3000:]
+            pid = int(
+                subprocess.run(
+                    ["systemctl", "show", "--property=MainPID", "--value", unit],
+                    capture_output=True,
+                    text=True,
+                    timeout=30,
+                ).stdout.strip()
+            )
+            tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+            prios = {
+                os.sched_getparam(t).sched_priority for t in tids if os.sched_getscheduler(t) == os.SCHED_FIFO
+            }
+            assert prio in prios, prios  # the kernel's view: a thread of the unit's daemon at SCHED_FIFO prio
+        finally:
+            subprocess.run(["systemctl", "stop", unit], capture_output=True, timeout=90)
