@@ -39,7 +39,7 @@ import time
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from flightd.scenario.stack import Stack  # noqa: E402
+from sim.scenario.stack import Stack  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:

@@ -5,7 +5,9 @@
   ``FILE: KEY.PATH: reason``, exit 0 when all are valid.
 - ``flightd ctl COMMAND (--vehicle ID | --all) --connect ENDPOINT``: send start / land / hold /
   abort to one vehicle or the whole fleet over Zenoh.
-- ``flightd sim ...``: scenarios (implemented in :mod:`flightd.scenario.runner`).
+- ``flightd sim ...``: scenarios. The simulator is not part of the onboard package: the command
+  is the ``sim`` entry point of the ``flightd.commands`` group (``sim.scenario.runner:main``),
+  loaded only when ``flightd sim`` runs; without the ``[sim]`` extra it prints what to install.
 
 Exit status: 0 success, 1 runtime failure (e.g. nobody received a command), 2 invalid input.
 """
@@ -21,6 +23,10 @@ from flightd import __version__
 EXIT_OK = 0
 EXIT_FAIL = 1
 EXIT_INVALID = 2
+
+#: entry-point group of commands that live outside the onboard package
+COMMANDS_GROUP = "flightd.commands"
+SIM_EXTRA_HINT = "pip install 'flightd[sim]'"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -130,12 +136,34 @@ def cmd_ctl(args) -> int:
         bus.close()
 
 
+def cmd_sim(argv: list[str]) -> int:
+    """``flightd sim ARGS``: hand over to the simulator's mission runner, found by entry point."""
+    from importlib.metadata import entry_points
+
+    found = entry_points(group=COMMANDS_GROUP, name="sim")
+    if not found:
+        print(
+            f"flightd sim is not installed (no 'sim' entry point in {COMMANDS_GROUP}): {SIM_EXTRA_HINT}",
+            file=sys.stderr,
+        )
+        return EXIT_INVALID
+    try:
+        sim_main = next(iter(found)).load()
+    except ImportError as exc:
+        missing = (exc.name or "").partition(".")[0]
+        if missing in ("", "flightd", "sim"):
+            raise  # a defect of this project, not a missing extra: keep the traceback
+        print(
+            f"flightd sim needs the simulator extra ({missing} is missing): {SIM_EXTRA_HINT}", file=sys.stderr
+        )
+        return EXIT_INVALID
+    return sim_main(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "sim":
-        from flightd.scenario.runner import main as sim_main
-
-        return sim_main(argv[1:])
+        return cmd_sim(argv[1:])
     parser = _parser()
     args = parser.parse_args(argv)
     if args.cmd == "run":

@@ -142,4 +142,35 @@ def test_ctl_delivers_the_command(target, key):
 def test_sim_subcommand_dispatches_to_the_scenario_runner():
     r = flightd("sim", "--help")
     assert r.returncode == 0
-    assert "usage" in r.stdout.lower()
+    assert r.stdout.startswith("usage: flightd sim ")  # the mission runner's own parser
+
+
+@pytest.mark.parametrize("missing", ["matplotlib", "pymavlink"])
+def test_sim_without_the_simulator_extra_says_what_to_install(tmp_path, missing):
+    """As after ``pip install .`` without ``[sim]``: a ``sitecustomize`` makes ``missing``
+    unimportable (``None`` in ``sys.modules`` is what the import system reports as not found),
+    and ``flightd sim`` prints one line naming the extra and exits 2, before starting anything."""
+    (tmp_path / "sitecustomize.py").write_text(f"import sys\nsys.modules[{missing!r}] = None\n")
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), REPO, os.environ.get("PYTHONPATH", "")])
+    )
+    out_dir = tmp_path / "run"
+    probe = subprocess.run(
+        [sys.executable, "-c", f"import {missing}"], capture_output=True, text=True, timeout=60, env=env
+    )
+    assert probe.returncode != 0  # the stand-in for an uninstalled package works
+    r = subprocess.run(
+        [sys.executable, "-m", "flightd.cli", "sim", "--out", str(out_dir)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+        env=env,
+    )
+    assert r.returncode == 2
+    assert r.stdout == ""
+    lines = r.stderr.splitlines()
+    assert lines == [
+        f"flightd sim needs the simulator extra ({missing} is missing): pip install 'flightd[sim]'"
+    ]
+    assert not out_dir.exists()  # nothing was started or written

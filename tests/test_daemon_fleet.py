@@ -2,7 +2,7 @@
 
 Simulator with two PX4 vehicles started at unequal bearings; both daemons autostart (a fleet
 launched together). Pass criteria are the scenario metrics' own thresholds
-(:class:`flightd.scenario.metrics.Criteria`): every target distance within
+(:class:`sim.scenario.metrics.Criteria`): every target distance within
 ``settle_distance_tol_m`` of d_iT and the spacing within ``settle_spacing_tol_deg`` of the
 symmetric 180 deg, held for 5 s; the two never closer than the safety distance. Then one daemon
 is killed: the other drops it from the planner (visible in its published state), and a
@@ -18,8 +18,8 @@ import time
 import numpy as np
 import pytest
 
-from flightd.scenario.metrics import Criteria
-from flightd.scenario.stack import Stack
+from sim.scenario.metrics import Criteria
+from sim.scenario.stack import Stack
 
 pytestmark = pytest.mark.fullstack
 

@@ -21,7 +21,7 @@ import pytest
 
 from flightd.io import wire
 from flightd.io.cdr import encode_raw
-from flightd.scenario.stack import Stack
+from sim.scenario.stack import Stack
 
 pytestmark = pytest.mark.fullstack
 

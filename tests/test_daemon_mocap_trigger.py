@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from flightd.scenario.stack import Stack
+from sim.scenario.stack import Stack
 
 pytestmark = pytest.mark.fullstack
 

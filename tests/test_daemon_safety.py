@@ -21,11 +21,11 @@ from hypothesis import strategies as st
 
 from flightd.config import load_vehicle_config
 from flightd.geometry import quaternion as quat
-from flightd.scenario.stack import Stack
 from flightd.vehicle import mission as ms
 from flightd.vehicle.control_step import HOLD, IDLE, LAND, TAKEOFF, TRACK, ControlStep, Plan
 from flightd.vehicle.safety import Geofence, LoopWatchdog, evaluate, setpoint_is_sane
 from flightd.vehicle.state import MocapTrack, PeerTable, formation_slot
+from sim.scenario.stack import Stack
 
 finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
 

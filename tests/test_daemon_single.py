@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import yaml
 
-from flightd.scenario.stack import Stack
+from sim.scenario.stack import Stack
 
 pytestmark = pytest.mark.fullstack
 

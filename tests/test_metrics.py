@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from flightd.geometry import quaternion as quat
-from flightd.scenario.metrics import (
+from sim.scenario.metrics import (
     Criteria,
     FormationSpec,
     Trajectories,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flightd.scenario.plots import write_all
+from sim.scenario.plots import write_all
 from tests.test_metrics import circle
 
 

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from flightd.errors import ConfigError
-from flightd.scenario.scenario import DEFAULT_SCENARIO, load_scenario, parse_scenario
+from sim.scenario.scenario import DEFAULT_SCENARIO, load_scenario, parse_scenario
 
 
 def test_default_scenario_is_two_drones_3m_apart_moving_target():

@@ -18,8 +18,8 @@ import sys
 import numpy as np
 import pytest
 
-from flightd.scenario import metrics as mx
-from flightd.scenario.runner import read_truth
+from sim.scenario import metrics as mx
+from sim.scenario.runner import read_truth
 
 pytestmark = pytest.mark.fullstack
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

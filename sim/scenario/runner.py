@@ -26,10 +26,16 @@ import numpy as np
 import yaml
 
 from flightd.errors import ConfigError
-from flightd.scenario import metrics as mx
-from flightd.scenario.scenario import Scenario, load_scenario
-from flightd.scenario.stack import Proc, spawn_logged, stop_proc
+
+# sim.config (pymavlink, through the autopilots) and the figures (matplotlib) are imported here,
+# not where they are used, so that a missing simulator extra stops ``flightd sim`` before any
+# process starts.
 from sim.airframe import DEFAULT_AIRFRAME
+from sim.config import load_config
+from sim.scenario import metrics as mx
+from sim.scenario.plots import write_all
+from sim.scenario.scenario import Scenario, load_scenario
+from sim.scenario.stack import Proc, spawn_logged, stop_proc
 
 #: daemon mission states in which a vehicle is flying the formation
 TRACKING = {"track"}
@@ -148,7 +154,6 @@ def _dump(path: str, data: dict, comment: str) -> None:
 def validate_generated(files: RunFiles) -> list[tuple[str, str, str]]:
     """Problems the simulator's and the daemon's own loaders find in the generated files."""
     from flightd.config import check_files
-    from sim.config import load_config
 
     probs: list[tuple[str, str, str]] = []
     try:
@@ -425,7 +430,6 @@ def evaluate(sc: Scenario, files: RunFiles, times: MissionTimes, info: dict) -> 
     """metrics.json content, plus the figures."""
     from flightd.config import load_vehicle_config
     from flightd.control.position import PositionController
-    from flightd.scenario.plots import write_all
 
     ids = [v.sysid for v in sc.vehicles]
     table, epoch = read_truth(files.truth_csv)

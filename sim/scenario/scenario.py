@@ -10,7 +10,7 @@ A scenario is one YAML document::
     target: {...}           # the ground vehicle (sim.target.target_from_config)
     disturbances: [...]     # pushes and gusts (sim.disturbances.disturbances_from_config)
     sim: {...}              # other simulator settings (physics_hz, mocap, seed; see docs/simulator.md)
-    criteria: {...}         # flightd.scenario.metrics.Criteria fields
+    criteria: {...}         # sim.scenario.metrics.Criteria fields
 
 The runner turns it into a simulator config and one flightd config per vehicle; both are
 validated by their own loaders, so a bad key inside ``fleet`` or ``sim`` is reported by them with
@@ -27,7 +27,7 @@ from typing import Any
 import yaml
 
 from flightd.errors import ConfigError
-from flightd.scenario.metrics import Criteria
+from sim.scenario.metrics import Criteria
 
 DEFAULT_SCENARIO: dict[str, Any] = {
     "name": "default",

@@ -1,7 +1,7 @@
 """PNG figures like the paper's: top view (Fig. 5/9/12), x(t) and y(t) with the planner reference
 (Fig. 6/8/10), distances to the target and between vehicles (Fig. 13).
 
-Matplotlib with the Agg backend (no display). Inputs are :class:`~flightd.scenario.metrics.Trajectories`
+Matplotlib with the Agg backend (no display). Inputs are :class:`~sim.scenario.metrics.Trajectories`
 plus optional planner references ``{vehicle_id: (t_s (K,), p_ref_m (K, 3))}``.
 """
 
@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from flightd.scenario.metrics import Trajectories, target_distances_m
+from sim.scenario.metrics import Trajectories, target_distances_m
 
 References = Mapping[int, tuple[np.ndarray, np.ndarray]]
 
