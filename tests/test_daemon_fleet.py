@@ -97,8 +97,15 @@ def test_two_daemons_reach_the_formation(fleet):
 
 
 def test_lost_peer_is_dropped_and_the_rest_lands(fleet):
-    st = fleet.state(1)
-    assert st.peers_active == (2,) and st.peers_avoided == ()
+    # both flying the formation (whether or not the test before ran)
+    fleet.wait_mission(1, "track", 120)
+    fleet.wait_mission(2, "track", 120)
+    st = fleet.wait(
+        lambda: (s := fleet.state(1)) and s.peers_active == (2,) and s,
+        15,
+        "vehicle 1 flying in formation with peer 2",
+    )
+    assert st.peers_avoided == ()
     fleet.stop_daemon(2, timeout_s=5, sig=signal.SIGKILL)
     st = fleet.wait(
         lambda: (s := fleet.state(1)) and "peer 2 lost" in s.last_error and s,

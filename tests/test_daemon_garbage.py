@@ -10,6 +10,7 @@ key names no vehicle. The daemon must stay in ``track`` in OFFBOARD at z_d, and 
 
 from __future__ import annotations
 
+import glob
 import json
 import math
 import os
@@ -106,7 +107,12 @@ def test_garbage_everywhere_keeps_flying_and_counts_drops(gstack):
     s.wait_mission(1, "ready", 90)
     s.command("start", 1)
     s.wait_mission(1, "track", 90)
-    time.sleep(2.0)
+    # the take-off transient is over before the garbage starts
+    s.wait(
+        lambda: abs((v := s.state(1)).position_m[2] - Z_D) <= 0.05 and abs(v.velocity_m_s[2]) < 0.05,
+        30,
+        "settled at z_d",
+    )
     keys = {
         "mocap/uav1/pose": "pose",
         "mocap/target/pose": "pose",
@@ -139,6 +145,7 @@ def test_garbage_everywhere_keeps_flying_and_counts_drops(gstack):
             time.sleep(0.025)
 
     th = threading.Thread(target=spam, daemon=True)
+    t_spam_ns = time.time_ns()
     th.start()
     zs = []
     try:
@@ -152,6 +159,7 @@ def test_garbage_everywhere_keeps_flying_and_counts_drops(gstack):
     finally:
         stop.set()
         th.join(5)
+        t_spam_end_ns = time.time_ns()
     token.undeclare()
     zs = np.array(zs)
     assert np.all(np.abs(zs - Z_D) < 0.15), (zs.min(), zs.max())
@@ -172,4 +180,20 @@ def test_garbage_everywhere_keeps_flying_and_counts_drops(gstack):
     s.command("land", 1)
     s.wait_mission(1, ("landed", "preflight", "ready"), 60)
     assert s.stop_daemon(1, timeout_s=20) == 0
-    assert os.path.exists(s.out_dir)
+    # the flight log shows the control loop kept its rate under the garbage, every setpoint finite
+    from flightd.config import load_vehicle_config
+    from flightd.io.flightlog import read_messages
+
+    rate_hz = load_vehicle_config(s.vehicle_yamls[0]).control.rate_hz
+    logs = sorted(glob.glob(os.path.join(s.out_dir, "uav1", "flight-uav1-*.mcap")))
+    assert logs, os.listdir(os.path.join(s.out_dir, "uav1"))
+    sps = [
+        m
+        for p in logs
+        for topic, t_ns, m in read_messages(p)
+        if topic == "/setpoint" and t_spam_ns <= t_ns <= t_spam_end_ns
+    ]
+    window_s = (t_spam_end_ns - t_spam_ns) / 1e9
+    assert len(sps) >= 0.5 * rate_hz * window_s, (len(sps), rate_hz, window_s)
+    assert all(math.isfinite(m[k]) for m in sps for k in ("roll_deg", "pitch_deg", "yaw_deg", "thrust_norm"))
+    assert all(0.0 <= m["thrust_norm"] <= 1.0 for m in sps)

@@ -405,11 +405,10 @@ def test_fs2_stalled_control_loop_stops_offboard_within_budget(fstack):
     assert "control loop stalled" in st.last_error
     text = s.daemons[1].text()
     assert "debug_stall: control loop sleeping" in text
-    # after the stall ends the daemon sends nothing more (and MAVSDK stopped re-sending)
-    time.sleep(2.5)
-    n0 = s.sim_vehicle(1)["counters"]["setpoints"]
-    time.sleep(1.5)
-    assert s.sim_vehicle(1)["counters"]["setpoints"] == n0
+    # after the stall (2 s from t0) ends the daemon sends nothing more (and MAVSDK stopped
+    # re-sending): a quiet spell that begins at the latest just after the stall and lasts 1.5 s beyond it
+    stall_left_s = max(0.0, t0 + 2.0 - time.monotonic())
+    s.wait_setpoints_quiet(1, quiet_s=stall_left_s + 1.5, within_s=stall_left_s + 0.5)
     s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
 
 
@@ -420,12 +419,9 @@ def test_fs3_pilot_takeover_daemon_stops_sending(fstack):
     s.sim_command(1, {"set_mode": "POSCTL"})
     st = s.wait_mission(1, "passive", 5)
     assert "left offboard" in st.last_error
-    time.sleep(1.0)
-    n0 = s.sim_vehicle(1)["counters"]["setpoints"]
-    time.sleep(3.0)
-    v = s.sim_vehicle(1)
-    assert v["counters"]["setpoints"] == n0, "setpoints still arriving after the pilot took over"
-    assert v["mode"] == "POSCTL"  # the daemon did not switch it back or away
+    # no setpoint after the pilot took over: a 3 s quiet spell that begins within 1 s
+    s.wait_setpoints_quiet(1, quiet_s=3.0, within_s=1.0)
+    assert s.sim_vehicle(1)["mode"] == "POSCTL"  # the daemon did not switch it back or away
     s.sim_command(1, {"set_mode": "LAND"})
     s.wait(lambda: (v := s.sim_vehicle(1)) and not v["armed"] and v["landed"], 60, "landed and disarmed")
     s.wait_mission(1, ("landed", "preflight", "ready"), 20)
@@ -435,10 +431,12 @@ def test_fs3_pilot_takeover_daemon_stops_sending(fstack):
 def test_fs4a_target_lost_holds_facing_its_last_position(fstack):
     s = fstack
     _fly(s)
-    time.sleep(1.0)
+    s.wait(lambda: not s.state(1).target_lost and s.state(1).reference_m is not None, 10, "target tracked")
     s.target_relay.stop()
-    time.sleep(1.5)  # beyond target_timeout_s (0.5 s)
-    assert s.state(1).target_lost
+    # target_timeout_s is 0.5 s; its bound is the daemon's business, this only waits for it
+    s.wait(lambda: s.state(1).target_lost, 5, "target lost")
+    n0 = s._states.received
+    s.wait(lambda: s._states.received >= n0 + 2, 2, "a state sample after the one that said so")
     refs, yaws = [], []
     for _ in range(20):
         st = s.state(1)

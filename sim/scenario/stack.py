@@ -193,6 +193,7 @@ class Stack:
         self._states = None
         self._status = None
         self._seq = 0
+        self._cmd_pubs: dict = {}
 
     # -- processes -----------------------------------------------------------------------------
 
@@ -294,6 +295,32 @@ class Stack:
             time.sleep(step_s)
         raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what} (last {last!r})")
 
+    def wait_setpoints_quiet(self, sysid: int, quiet_s: float, within_s: float) -> int:
+        """Wait until the simulator has counted no attitude setpoint for vehicle ``sysid`` for
+        ``quiet_s``, a quiet spell that must begin within ``within_s``; returns the count.
+
+        Raises AssertionError when a setpoint still arrives later than ``within_s`` from now.
+        """
+
+        def count() -> int:
+            v = self.wait(lambda: self.sim_vehicle(sysid), 5.0, "simulator status")
+            return v["counters"]["setpoints"]
+
+        start = last_change = time.monotonic()
+        n = count()
+        while True:
+            time.sleep(0.05)
+            now, c = time.monotonic(), count()
+            if c != n:
+                n, last_change = c, now
+                if last_change - start > within_s:
+                    raise AssertionError(
+                        f"vehicle {sysid}: setpoints still arriving {last_change - start:.1f} s on "
+                        f"(allowed {within_s:g} s)"
+                    )
+            elif now - last_change >= quiet_s:
+                return n
+
     def wait_mission(self, sysid: int, states, timeout_s: float):
         states = {states} if isinstance(states, str) else set(states)
         return self.wait(
@@ -304,12 +331,23 @@ class Stack:
 
     # -- inputs ------------------------------------------------------------------------------------
 
-    def command(self, command: str, sysid: int | str) -> None:
+    def command(self, command: str, sysid: int | str, timeout_s: float = 10.0) -> None:
+        """Send ``command`` to vehicle ``sysid`` (or ``"all"``) once a daemon subscribes to it."""
         from flightd.io import wire
 
         self._seq += 1
         payload = wire.encode_command(wire.Command(command, self._seq, time.time(), "harness"))
-        pub = self.bus.publisher(wire.command_key(sysid), realtime=False)
+        key = wire.command_key(sysid)
+        pub = self._cmd_pubs.get(key)
+        if pub is None:
+            pub = self._cmd_pubs[key] = self.bus.session.declare_publisher(key)
+        deadline = time.monotonic() + timeout_s
+        while not pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no daemon subscribes to {key} within {timeout_s:g} s")
+            time.sleep(0.02)
+        # Matching is seen before every route is up: the same seq three times, a few ms apart
+        # (the daemon drops repeats), as `flightd ctl` does.
         for _ in range(3):
             pub.put(payload)
             time.sleep(0.03)
@@ -353,6 +391,10 @@ class Stack:
     def close(self) -> None:
         for sid in list(self.daemons):
             self.stop_daemon(sid, timeout_s=30.0)
+        for pub in self._cmd_pubs.values():
+            with contextlib.suppress(Exception):
+                pub.undeclare()
+        self._cmd_pubs.clear()
         if self.bus is not None:
             self.bus.close()
             self.bus = None
