@@ -180,7 +180,16 @@ async def _px4_hover_and_frames(port: int) -> None:
 
         # right roll (positive roll in NED/FRD): must accelerate east (+y NED)
         await link.offboard.set_attitude(Attitude(tilt, 0.0, 0.0, t_tilt))
-        await asyncio.sleep(0.3)
+        # measured from the moment the roll is reached (the pitch before is being undone)
+        await wait_for(
+            lambda: (
+                abs(link.tel.attitude_euler().roll_deg - tilt) < 1.0
+                and abs(link.tel.attitude_euler().pitch_deg) < 1.0
+            ),
+            3.0,
+            f"roll {tilt} deg, level in pitch",
+            interval_s=0.01,
+        )
         n0, e0, _ = link.velocity_ned()
         await asyncio.sleep(1.0)
         n1, e1, _ = link.velocity_ned()
