@@ -2,7 +2,7 @@
 
 Simulator with two PX4 vehicles started at unequal bearings; both daemons autostart (a fleet
 launched together). Pass criteria are the scenario metrics' own thresholds
-(:class:`flightd.scenario.metrics.Criteria`): every target distance within
+(:class:`sim.scenario.metrics.Criteria`): every target distance within
 ``settle_distance_tol_m`` of d_iT and the spacing within ``settle_spacing_tol_deg`` of the
 symmetric 180 deg, held for 5 s; the two never closer than the safety distance. Then one daemon
 is killed: the other drops it from the planner (visible in its published state), and a
@@ -18,8 +18,8 @@ import time
 import numpy as np
 import pytest
 
-from flightd.scenario.metrics import Criteria
-from flightd.scenario.stack import Stack
+from sim.scenario.metrics import Criteria
+from sim.scenario.stack import Stack
 
 pytestmark = pytest.mark.fullstack
 
@@ -97,8 +97,15 @@ def test_two_daemons_reach_the_formation(fleet):
 
 
 def test_lost_peer_is_dropped_and_the_rest_lands(fleet):
-    st = fleet.state(1)
-    assert st.peers_active == (2,) and st.peers_avoided == ()
+    # both flying the formation (whether or not the test before ran)
+    fleet.wait_mission(1, "track", 120)
+    fleet.wait_mission(2, "track", 120)
+    st = fleet.wait(
+        lambda: (s := fleet.state(1)) and s.peers_active == (2,) and s,
+        15,
+        "vehicle 1 flying in formation with peer 2",
+    )
+    assert st.peers_avoided == ()
     fleet.stop_daemon(2, timeout_s=5, sig=signal.SIGKILL)
     st = fleet.wait(
         lambda: (s := fleet.state(1)) and "peer 2 lost" in s.last_error and s,

@@ -362,7 +362,7 @@ def test_mocap_only_from_the_mocap_host(net):
 @needs_openssl
 def test_a_mission_flies_under_the_secure_configuration(certs, tmp_path):
     from flightd.io import wire
-    from flightd.scenario.stack import Stack
+    from sim.scenario.stack import Stack
 
     z_d = 1.5
     router = Router(certs, tmp_path)
