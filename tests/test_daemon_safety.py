@@ -24,7 +24,7 @@ from flightd.geometry import quaternion as quat
 from flightd.scenario.stack import Stack
 from flightd.vehicle import mission as ms
 from flightd.vehicle.control_step import HOLD, IDLE, LAND, TAKEOFF, TRACK, ControlStep, Plan
-from flightd.vehicle.safety import Geofence, LoopWatchdog, evaluate, setpoint_is_sane
+from flightd.vehicle.safety import Geofence, LoopWatchdog, evaluate, setpoint_problem
 from flightd.vehicle.state import MocapTrack, PeerTable, formation_slot
 
 finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
@@ -159,11 +159,11 @@ def test_watchdog_and_verdicts():
 
 
 def test_setpoint_gate():
-    assert setpoint_is_sane(1, 2, 3, 0.5, 35) == ""
-    assert "non-finite" in setpoint_is_sane(math.nan, 0, 0, 0.5, 35)
-    assert "non-finite" in setpoint_is_sane(0, 0, math.inf, 0.5, 35)
-    assert "thrust" in setpoint_is_sane(0, 0, 0, 1.5, 35)
-    assert "tilt" in setpoint_is_sane(40, 0, 0, 0.5, 35)
+    assert setpoint_problem(1, 2, 3, 0.5, 35) == ""
+    assert "non-finite" in setpoint_problem(math.nan, 0, 0, 0.5, 35)
+    assert "non-finite" in setpoint_problem(0, 0, math.inf, 0.5, 35)
+    assert "thrust" in setpoint_problem(0, 0, 0, 1.5, 35)
+    assert "tilt" in setpoint_problem(40, 0, 0, 0.5, 35)
 
 
 def test_mission_table():
@@ -293,7 +293,7 @@ def test_control_step_output_always_finite_and_within_tilt(p, v, tgt, yaw):
     plan = Plan(np.array(tgt), np.zeros(3), yaw, 0.0)
     sp = c.step(0.01, p, v, quat.from_yaw(yaw), np.array(tgt), True, plan)
     assert (
-        setpoint_is_sane(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm, cfg.safety.max_tilt_deg) == ""
+        setpoint_problem(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm, cfg.safety.max_tilt_deg) == ""
     )
 
 
@@ -494,27 +494,27 @@ def test_control_thread_death_on_the_ground_stops_the_daemon_with_status_1(cfg):
     def broken_loop():
         raise ZeroDivisionError("schedule arithmetic")
 
-    d._control_loop = broken_loop
-    t = threading.Thread(target=d._control_thread)
+    d.control_loop._loop = broken_loop
+    t = threading.Thread(target=d.control_loop.run)
     t.start()
     t.join(5)
     assert not t.is_alive()
     assert d.control_died and d.exit_code == 1 and d.stop_event.is_set()
     assert "control thread died: ZeroDivisionError" in d.last_error
-    assert not d.failsafe_tripped  # nothing was commanded: nothing to hand over
+    assert not d.gate.tripped  # nothing was commanded: nothing to hand over
 
 
 def test_control_thread_death_in_flight_trips_the_failsafe(cfg):
     from flightd.vehicle.daemon import Daemon
 
     d = Daemon(cfg)
-    d.commanding = True
+    assert d.gate.start()
 
     def broken_loop():
         raise RuntimeError("boom")
 
-    d._control_loop = broken_loop
-    d._control_thread()
-    assert d.failsafe_tripped and not d.commanding and d.exit_code == 1
-    reason, action, _ = d.failsafe_queue.get_nowait()
+    d.control_loop._loop = broken_loop
+    d.control_loop.run()
+    assert d.gate.tripped and not d.gate.commanding and d.exit_code == 1
+    reason, action, _ = d.gate.failsafe_queue.get_nowait()
     assert "control thread died" in reason and action == cfg.safety.failsafe

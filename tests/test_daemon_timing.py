@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from flightd.vehicle.daemon import Timing
+from flightd.vehicle.timing import Timing
 
 
 def test_empty_summary_is_nan_not_an_error():

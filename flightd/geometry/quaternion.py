@@ -167,16 +167,21 @@ def from_euler_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndar
     This is the aerospace convention used by MAVLink and both autopilots; applied in a given
     frame pair (ENU/FLU or NED/FRD) it gives that pair's Euler angles.
     """
+    return np.array(from_euler_zyx_wxyz(roll_rad, pitch_rad, yaw_rad))
+
+
+def from_euler_zyx_wxyz(
+    roll_rad: float, pitch_rad: float, yaw_rad: float
+) -> tuple[float, float, float, float]:
+    """:func:`from_euler_zyx` as plain floats (the control tick's form)."""
     cr, sr = math.cos(0.5 * roll_rad), math.sin(0.5 * roll_rad)
     cp, sp = math.cos(0.5 * pitch_rad), math.sin(0.5 * pitch_rad)
     cy, sy = math.cos(0.5 * yaw_rad), math.sin(0.5 * yaw_rad)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
     )
 
 

@@ -4,7 +4,7 @@
   failsafe.
 - :class:`LoopWatchdog`: the control loop's heartbeat; a gap beyond the budget is a stall.
 - :func:`evaluate`: one verdict per control tick from the freshness of the inputs.
-- :func:`setpoint_is_sane`: the last gate before a setpoint goes to the autopilot.
+- :func:`setpoint_problem`: the last gate before a setpoint goes to the autopilot.
 
 The daemon, not the autopilot, owns these rules, because MAVSDK re-sends the last offboard
 setpoint by itself: a stalled daemon would otherwise keep the vehicle on an old command forever.
@@ -16,6 +16,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from flightd.geometry import quaternion as quat
 
 
 @dataclass(frozen=True)
@@ -112,15 +114,31 @@ def evaluate(
     return Verdict(target_lost=not target_age_s <= target_timeout_s)
 
 
-def setpoint_is_sane(
+def tilt_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> float:
+    """Total tilt (deg, 0..180) of the attitude with Z-Y-X Euler angles ``roll_deg``,
+    ``pitch_deg``, ``yaw_deg``: the angle between the body z axis and the world z axis.
+
+    The same in NED/FRD as in ENU/FLU (both axes flip together), so the autopilot's angles
+    can be given as they are sent. Roll and pitch compose: 35 deg of each is 47.9 deg of tilt.
+    """
+    q = quat.from_euler_zyx_wxyz(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
+    bx, by, bz = quat.body_z_wxyz(q)
+    # atan2, not acos(bz): acos loses half the digits near level
+    return math.degrees(math.atan2(math.sqrt(bx * bx + by * by), bz))
+
+
+def setpoint_problem(
     roll_deg: float, pitch_deg: float, yaw_deg: float, thrust_norm: float, max_tilt_deg: float
 ) -> str:
-    """'' when the setpoint may go out, else why not (non-finite, thrust outside 0..1, tilt)."""
+    """Why the setpoint (the autopilot's Euler angles, deg, and thrust 0..1) must not go out,
+    or '' when it may: non-finite values, thrust outside 0..1, or a total tilt
+    (:func:`tilt_deg`) beyond ``max_tilt_deg``."""
     vals = (roll_deg, pitch_deg, yaw_deg, thrust_norm)
     if not all(math.isfinite(v) for v in vals):
         return f"non-finite setpoint {vals}"
     if not 0.0 <= thrust_norm <= 1.0:
         return f"thrust {thrust_norm:g} outside 0..1"
-    if abs(roll_deg) > max_tilt_deg + 1e-6 or abs(pitch_deg) > max_tilt_deg + 1e-6:
-        return f"tilt roll {roll_deg:.1f} / pitch {pitch_deg:.1f} deg beyond {max_tilt_deg:g} deg"
+    tilt = tilt_deg(roll_deg, pitch_deg, yaw_deg)
+    if tilt > max_tilt_deg + 1e-6:
+        return f"tilt {tilt:.1f} deg (roll {roll_deg:.1f}, pitch {pitch_deg:.1f}) beyond {max_tilt_deg:g} deg"
     return ""

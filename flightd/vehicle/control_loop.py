@@ -1,0 +1,296 @@
+"""The control loop: one vehicle's fixed-rate tick, from mocap in to the setpoint out.
+
+Thread: :meth:`ControlLoop.run` is the body of the control thread (``flightd-control``); the
+other methods are its narrow interface to the rest of the daemon and may be called from any
+thread (each hands over one value the next tick picks up).
+
+Each tick (on absolute deadlines, or phase-locked to the own-mocap stream with
+``control.trigger: mocap``, see :mod:`flightd.vehicle.schedule`) it takes the newest mocap
+samples of self and of the target straight from their Zenoh slots, updates the tracks and
+their velocity filters (this loop is the only writer of both tracks), checks the safety rules
+and, while the gate is open, computes one attitude + thrust setpoint and sends it through the
+gate (:class:`~flightd.vehicle.gate.Gate`, the synchronous MAVSDK call). Then, when due, it
+forwards the own pose to the autopilot. It beats the loop watchdog, sends systemd's
+WATCHDOG=1 and keeps the :class:`~flightd.vehicle.timing.Timing` record.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+
+from flightd.vehicle.control_step import ControlStep, Plan, Setpoint, yaw_of
+from flightd.vehicle.gate import Gate, raise_to_priority
+from flightd.vehicle.inputs import DropCounter, MocapInput
+from flightd.vehicle.safety import evaluate
+from flightd.vehicle.schedule import MocapLockedSchedule
+from flightd.vehicle.state import MocapTrack
+from flightd.vehicle.timing import Timing, loop_summary
+
+log = logging.getLogger("flightd.daemon")
+
+#: a pose forward this much before its period is due still goes (s): the tick that would take
+#: it falls just short of the period more often than not
+FORWARD_EARLY_S = 0.002
+#: one ``/mocap/target`` flight-log record per this many target samples
+TARGET_RECORD_EVERY = 4
+
+
+class ControlLoop:
+    """The control thread of one vehicle (see module docstring).
+
+    ``own_mocap``, ``target_mocap``: the Zenoh inputs of the two bodies; ``drops``: where bad
+    samples are counted; ``gate``: the commanding gate; ``recorder``: the flight log
+    (``record_setpoint``, ``log_every``); ``link_up``: set once the autopilot is connected;
+    ``stop_event``: the daemon stops; ``notifier``: systemd's (or None); ``on_death(why)``: the
+    loop died of an exception (called on this thread).
+    """
+
+    def __init__(
+        self,
+        cfg,
+        *,
+        gate: Gate,
+        own_mocap: MocapInput,
+        target_mocap: MocapInput,
+        drops: DropCounter,
+        recorder,
+        link_up: threading.Event,
+        stop_event: threading.Event,
+        notifier=None,
+        on_death: Callable[[str], None],
+    ):
+        self.cfg = cfg
+        self.vid = cfg.vehicle_id
+        self.period_s = 1.0 / cfg.control.rate_hz
+        self._gate = gate
+        self._own = own_mocap
+        self._target = target_mocap
+        self._drops = drops
+        self._recorder = recorder
+        self._link_up = link_up
+        self._stop_event = stop_event
+        self._notifier = notifier
+        self._on_death = on_death
+        #: the autopilot link (the daemon replaces it when it reconnects)
+        self.link = None
+        #: the control law (its phase, anchor and touchdown are read by the supervisor)
+        self.step = ControlStep(cfg)
+        #: written by this loop only; read anywhere through ``snapshot`` (one sample per read)
+        self.self_track = MocapTrack(cfg.control.velocity_filter_tau_s)
+        self.target_track = MocapTrack(cfg.control.velocity_filter_tau_s)
+        self.timing = Timing()
+        #: the phase-locked tick schedule (``control.trigger: mocap``), once the loop runs
+        self.schedule: MocapLockedSchedule | None = None
+        #: the last setpoint sent, and whether the last commanding tick found the target stale
+        self.last_setpoint: Setpoint | None = None
+        self.target_lost = False
+        self._plan: Plan | None = None
+        self._phase_request: tuple | None = None
+        self._stall_request_s = 0.0
+        self._last_forward_s = -math.inf
+        self._tick_arrival_s: float | None = None
+        self._forward_every_s = 1.0 / cfg.mocap_forward_rate_hz - FORWARD_EARLY_S
+
+    # -- interface (any thread) -------------------------------------------------------------
+
+    def set_phase(self, phase: str, ground_z_m: float | None = None) -> None:
+        """Enter ``phase`` at the next tick (from the state that tick sees)."""
+        self._phase_request = (phase, ground_z_m)
+
+    def set_plan(self, plan: Plan) -> None:
+        """The planner's newest reference."""
+        self._plan = plan
+
+    def request_stall(self, seconds: float) -> None:
+        """Test hook: sleep ``seconds`` after the next tick (``debug.allow_stall``)."""
+        self._stall_request_s = float(seconds)
+
+    def reset_timing(self) -> None:
+        """Start a new timing record (the flight proper, from the end of take-off)."""
+        self.timing = Timing()
+
+    def timing_summary(self) -> dict:
+        """Loop timing in ms (see :func:`~flightd.vehicle.timing.loop_summary`)."""
+        return loop_summary(self.timing, self.period_s, self._own.slot.intervals_s, self.schedule)
+
+    # -- the thread ---------------------------------------------------------------------------
+
+    def run(self) -> None:
+        """Body of the control thread."""
+        try:
+            self._loop()
+        except BaseException as exc:  # a dead control loop must never go unnoticed
+            log.critical("vehicle %d: control thread died", self.vid, exc_info=True)
+            self._on_death(f"control thread died: {type(exc).__name__}: {exc}")
+
+    def _loop(self) -> None:
+        raise_to_priority(self.cfg.control.realtime_priority, self.vid, "control")
+        period = self.period_s
+        next_t = time.monotonic()
+        last_tick = None
+        notifier = self._notifier
+        notify_every = notifier.watchdog_period_s if notifier is not None else None
+        last_notify = 0.0
+        sched = None
+        slot = self._own.slot
+        if self.cfg.control.trigger == "mocap":
+            sched = MocapLockedSchedule(
+                period, self.cfg.control.mocap_window_s, hold_s=self.cfg.control.mocap_hold_s
+            )
+            sched.start(next_t, slot.newest_arrival_s)
+            self.schedule = sched
+        while not self._stop_event.is_set():
+            if sched is not None:
+                open_s, close_s = sched.window()
+                earliest_s = sched.earliest_s()
+                now = time.monotonic()
+                if now < earliest_s:
+                    time.sleep(earliest_s - now)
+                # Clear first, then look: a sample landing in between is seen by one or the other.
+                slot.event.clear()
+                if not slot.newest_arrival_s >= open_s:
+                    wait_s = close_s - time.monotonic()
+                    if wait_s > 0:
+                        slot.event.wait(wait_s)
+            else:
+                next_t += period
+                now = time.monotonic()
+                if now > next_t:
+                    # Missed whole periods (a stall): restart the schedule instead of bursting.
+                    self.timing.overruns += 1
+                    next_t = now + period
+                else:
+                    time.sleep(next_t - now)
+            t0 = time.monotonic()
+            timing = self.timing
+            if last_tick is not None:
+                timing.periods_s.append(t0 - last_tick)
+            last_tick = t0
+            self._gate.heartbeat(t0)
+            if notify_every and t0 - last_notify >= notify_every:
+                notifier.watchdog()
+                last_notify = t0
+            try:
+                self._tick(t0)
+            except Exception as exc:  # a bug in one tick must become a failsafe, never a silent death
+                log.exception("control tick failed")
+                if self._gate.commanding:
+                    self._gate.trip(f"control tick raised {type(exc).__name__}: {exc}")
+            timing.compute_s.append(time.monotonic() - t0)
+            if sched is not None:
+                skipped = sched.skipped_periods
+                sched.after_tick(t0, self._tick_arrival_s)
+                if sched.skipped_periods != skipped:
+                    timing.overruns += 1
+            if self._stall_request_s > 0:
+                s, self._stall_request_s = self._stall_request_s, 0.0
+                log.warning("vehicle %d: debug_stall: control loop sleeping %.2f s on purpose", self.vid, s)
+                time.sleep(s)
+
+    # -- one tick -----------------------------------------------------------------------------
+
+    def _poll_self_mocap(self) -> float | None:
+        """Take the newest self sample into the track; returns its arrival time when it was new."""
+        self._tick_arrival_s = None
+        got = self._own.take()
+        if got is None:
+            return None
+        stamp_s, p, q, recv_s = got
+        tr = self.self_track
+        if not tr.update(stamp_s, p, q, recv_s):
+            if tr.last_reject != "repeat":
+                self._drops.count(self._own.key, tr.last_reject)
+            return None
+        self._tick_arrival_s = recv_s
+        self.timing.mocap_offsets_s.append(recv_s - stamp_s)
+        return recv_s
+
+    def _poll_target_mocap(self) -> None:
+        got = self._target.take()
+        if got is None:
+            return
+        stamp_s, p, q, recv_s = got
+        tr = self.target_track
+        if tr.update(stamp_s, p, q, recv_s):
+            self._recorder.log_every(
+                "/mocap/target", TARGET_RECORD_EVERY, {"stamp_s": stamp_s, "position_m": list(p)}
+            )
+        elif tr.last_reject != "repeat":
+            self._drops.count(self._target.key, tr.last_reject)
+
+    def _tick(self, now: float) -> None:
+        """One control tick: new mocap in, the setpoint out, then (when due) the pose forwarded
+        to the autopilot.
+
+        The forward comes after the setpoint because only the setpoint is time-critical: the
+        vision estimate carries its own capture stamp, while the setpoint would otherwise wait
+        for MAVSDK's mocap call. It runs even when the setpoint path raised: the autopilot's
+        estimator must keep its position."""
+        c = self.cfg
+        recv = self._poll_self_mocap()
+        self._poll_target_mocap()
+        forward = (
+            recv is not None
+            and c.mocap_forward
+            and self._link_up.is_set()
+            and now - self._last_forward_s >= self._forward_every_s
+        )
+        try:
+            self._setpoint(now, recv)
+        finally:
+            if forward:
+                tr = self.self_track
+                p, q, _ = tr.snapshot
+                try:
+                    self.link.forward_mocap(tr.stamp_s, p, q)
+                    self._last_forward_s = now
+                except Exception as exc:
+                    self._drops.count("mocap_forward", str(exc))
+
+    def _setpoint(self, now: float, recv: float | None) -> None:
+        """Compute and send this tick's setpoint (``recv``: arrival of a new own sample, or None)."""
+        c = self.cfg
+        tr = self.self_track
+        own = tr.snapshot  # (position, q, velocity) as float tuples: no arrays in the tick
+        req = self._phase_request
+        if req is not None and own is not None:
+            self._phase_request = None
+            phase, ground_z = req
+            self.step.begin(phase, now, own[0], yaw_of(own[1]), ground_z)
+        gate = self._gate
+        if not gate.commanding:
+            return
+        if own is None:
+            gate.trip("no mocap of self while commanding")
+            return
+        tgt = self.target_track.snapshot
+        verdict = evaluate(
+            self_age_s=tr.age_s(now),
+            target_age_s=self.target_track.age_s(now),
+            position_m=own[0],
+            mocap_timeout_s=c.safety.mocap_timeout_s,
+            target_timeout_s=c.safety.target_timeout_s,
+            fence=self.step.fence,
+        )
+        if verdict.failsafe:
+            gate.trip(verdict.failsafe)
+            return
+        self.target_lost = verdict.target_lost
+        sp = self.step.step(
+            now, own[0], own[2], own[1], None if tgt is None else tgt[0], not verdict.target_lost, self._plan
+        )
+        if not gate.send(sp):
+            return
+        t_sent = time.monotonic()
+        timing = self.timing
+        if recv is not None:
+            timing.latencies_s.append(t_sent - recv)
+        if tr.received_s is not None:  # arrival of the newest own sample the setpoint used
+            timing.data_age_s.append(t_sent - tr.received_s)
+        self.last_setpoint = sp
+        # Encoding happens on the event loop (outputs.FlightRecorder.drain_setpoints).
+        self._recorder.record_setpoint(time.time_ns(), sp, self.step.phase)

@@ -1,0 +1,171 @@
+"""The commanding gate: whether setpoints of ours may reach the autopilot, and the failsafe.
+
+Threads: :meth:`Gate.send` runs on the control thread; :meth:`Gate.start`, :meth:`Gate.stop`,
+:meth:`Gate.trip` and :meth:`Gate.rearm` on any thread (the supervisor on the event loop, the
+control thread, the safety thread); :meth:`Gate.run_safety` is the body of the safety thread
+(``flightd-safety``), which watches the control loop's heartbeat and carries out failsafes with
+blocking MAVSDK calls, so a failsafe still happens when the control thread or the event loop is
+stuck.
+
+The one rule: stopping commanding is always done by clearing :attr:`Gate.commanding` under
+:attr:`Gate.send_lock` first, and every setpoint is sent under the same lock after checking it
+(:func:`~flightd.vehicle.safety.setpoint_problem`, then the flag). So once a failsafe or a pilot
+takeover has cleared the gate, no setpoint of ours leaves again.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+
+from flightd.io import rtsched
+from flightd.vehicle.safety import LoopWatchdog, setpoint_problem
+
+log = logging.getLogger("flightd.daemon")
+
+
+def raise_to_priority(priority: int, vehicle_id: int, thread: str) -> None:
+    """SCHED_FIFO ``priority`` for the calling thread only (nothing when ``priority`` <= 0)."""
+    if priority <= 0:
+        return
+    try:
+        rtsched.set_fifo(priority)
+        log.info("vehicle %d: %s thread SCHED_FIFO priority %d", vehicle_id, thread, priority)
+    except (rtsched.RealtimeError, ValueError) as exc:
+        log.warning("vehicle %d: %s: %s thread at its inherited priority", vehicle_id, exc, thread)
+
+
+class Gate:
+    """The commanding gate of one vehicle (see module docstring).
+
+    ``link``: the :class:`~flightd.io.autopilot.AutopilotLink` (the daemon replaces it when it
+    reconnects); ``link_up``: set once the autopilot is connected; ``stop_event``: the daemon
+    stops; ``on_trip(reason)``: called once per failsafe on the tripping thread, after the gate
+    is shut (the daemon reports it and moves the mission to failsafe on the event loop);
+    ``log_event(record)``: an ``/events`` flight-log record.
+    """
+
+    def __init__(
+        self,
+        cfg,
+        *,
+        link,
+        link_up: threading.Event,
+        stop_event: threading.Event,
+        on_trip: Callable[[str], None],
+        log_event: Callable[[dict], None],
+    ):
+        self.vid = cfg.vehicle_id
+        self.link = link
+        self._failsafe_action = cfg.safety.failsafe
+        self._max_tilt_deg = cfg.safety.max_tilt_deg
+        self._budget_s = cfg.safety.loop_budget_s
+        self._priority = cfg.control.realtime_priority
+        self._link_up = link_up
+        self._stop_event = stop_event
+        self._on_trip = on_trip
+        self._log_event = log_event
+        self.send_lock = threading.Lock()
+        self._commanding = False
+        self._tripped = False
+        #: the control loop's heartbeat (the control thread beats it through :meth:`heartbeat`)
+        self.watchdog = LoopWatchdog(cfg.safety.loop_budget_s)
+        #: ``(reason, action, monotonic time of the trip)`` per failsafe, for the safety thread
+        self.failsafe_queue: queue.Queue = queue.Queue()
+        self.failsafe_reason = ""
+
+    # -- state (reads are lock-free: one bool each) ---------------------------------------------
+
+    @property
+    def commanding(self) -> bool:
+        """Setpoints of ours may go out."""
+        return self._commanding
+
+    @property
+    def tripped(self) -> bool:
+        """A failsafe was tripped and not cleared by :meth:`rearm`: :meth:`start` refuses."""
+        return self._tripped
+
+    # -- on / off ---------------------------------------------------------------------------
+
+    def start(self) -> bool:
+        """Open the gate, unless a failsafe is tripped. Returns whether it is open."""
+        with self.send_lock:
+            if not self._tripped:
+                self._commanding = True
+            return self._commanding
+
+    def stop(self) -> None:
+        """Close the gate: no setpoint of ours leaves after this returns."""
+        with self.send_lock:
+            self._commanding = False
+
+    def rearm(self) -> None:
+        """Forget a tripped failsafe (the vehicle is on the ground and disarmed, or arming anew)."""
+        with self.send_lock:
+            self._tripped = False
+
+    def trip(self, reason: str, action: str | None = None) -> None:
+        """Stop sending at once and have the safety thread hand the vehicle to the autopilot
+        (``action``: ``hold`` or ``land``; default ``safety.failsafe``). Only the first trip
+        until :meth:`rearm` counts."""
+        with self.send_lock:
+            if self._tripped:
+                return
+            self._tripped = True
+            self._commanding = False
+        action = action or self._failsafe_action
+        self.failsafe_reason = reason
+        log.error("vehicle %d FAILSAFE (%s): %s", self.vid, action, reason)
+        self.failsafe_queue.put((reason, action, time.monotonic()))
+        self._on_trip(reason)
+
+    # -- the setpoint path (control thread) -------------------------------------------------
+
+    def heartbeat(self, now_s: float) -> None:
+        """The control loop is alive at monotonic ``now_s``."""
+        self.watchdog.beat(now_s)
+
+    def send(self, sp) -> bool:
+        """Send one :class:`~flightd.vehicle.control_step.Setpoint` if it is sane and the gate
+        is open; an insane one trips the failsafe. Returns whether it left."""
+        bad = setpoint_problem(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm, self._max_tilt_deg)
+        if bad:
+            self.trip(f"refused to send setpoint: {bad}")
+            return False
+        link = self.link
+        with self.send_lock:
+            if not self._commanding:
+                return False
+            try:
+                link.send_attitude(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm)
+            except Exception as exc:
+                link.setpoint_errors += 1
+                if link.setpoint_errors <= 3:
+                    log.warning("setpoint not sent: %s", exc)
+                return False
+        return True
+
+    # -- safety thread ----------------------------------------------------------------------
+
+    def run_safety(self) -> None:
+        """Body of the safety thread: the loop watchdog, and the failsafes' blocking MAVSDK calls."""
+        raise_to_priority(self._priority, self.vid, "safety")  # not behind what it watches
+        while not self._stop_event.is_set():
+            now = time.monotonic()
+            if self._commanding and self.watchdog.stalled(now):
+                gap = self.watchdog.gap_s(now)
+                self.trip(f"control loop stalled: no tick for {gap:.3f} s (budget {self._budget_s:g} s)")
+            try:
+                reason, action, t_trip = self.failsafe_queue.get(timeout=0.01)
+            except queue.Empty:
+                continue
+            done = self.link.failsafe_sync(action) if self._link_up.is_set() else "not connected"
+            dt = time.monotonic() - t_trip
+            log.error("vehicle %d failsafe carried out in %.3f s: %s", self.vid, dt, done)
+            self._log_event(
+                {"event": "failsafe_done", "reason": reason, "action": action, "done": done, "latency_s": dt}
+            )

@@ -1,0 +1,248 @@
+"""What comes in over Zenoh: decoding, counting bad payloads, de-duplicating commands.
+
+Threads: :meth:`LatestSlot.on_sample` runs on Zenoh's callback thread (own and target mocap go
+straight from there to the control thread, no hop through the event loop);
+:meth:`MocapInput.take` runs on the control thread; the :class:`Inputs` handlers
+(``on_peer_state``, ``on_peer_alive``, ``on_command``, ``on_debug``) run on the event loop,
+where :class:`~flightd.io.bus.Bus` delivers them.
+
+Nothing here decides anything: a decoded command goes to the callback the daemon gives (the
+supervisor's command inbox), a stall request to the control loop's, a peer's state into the
+peer table; a bad payload is counted in :class:`DropCounter` and dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+from flightd.errors import DecodeError
+from flightd.io import rtsched, wire
+from flightd.io.cdr import decode_pose_values
+from flightd.vehicle.state import PeerTable
+
+log = logging.getLogger("flightd.daemon")
+
+DEBUG_KEY_FMT = "flightd/{vid}/debug"
+
+#: commands remembered for de-duplication (``flightd ctl`` sends each one a few times)
+SEEN_COMMANDS = 256
+
+
+def debug_key(vehicle_id: int) -> str:
+    """Test hook key: JSON ``{"command": "debug_stall", "seconds": S}``, honoured only with
+    ``debug.allow_stall: true``."""
+    return DEBUG_KEY_FMT.format(vid=int(vehicle_id))
+
+
+class DropCounter:
+    """Bad payloads per source (a key or a name). Counted from the event loop and the control
+    thread; each source is counted by one of them."""
+
+    def __init__(self, vehicle_id: int):
+        self.vid = vehicle_id
+        self._counts: dict[str, int] = {}
+
+    def count(self, source: str, why: str) -> None:
+        """Count one bad payload from ``source``; log the first few and then every 100th."""
+        n = self._counts.get(source, 0) + 1
+        self._counts[source] = n
+        if n <= 3 or n % 100 == 0:
+            log.warning("vehicle %d dropped payload #%d from %s: %s", self.vid, n, source, why)
+
+    def snapshot(self) -> dict[str, int]:
+        """A copy of the counts."""
+        return dict(self._counts)
+
+
+class LatestSlot:
+    """The newest payload of one Zenoh key, for a thread that polls it, plus a wake-up event.
+
+    ``on_sample`` runs on Zenoh's thread: it stores ``(payload, time.monotonic())`` (overwriting
+    an older one not yet taken, counted in ``overwritten``) and sets ``event``.
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._item: tuple[bytes, float] | None = None
+        self.event = threading.Event()
+        self.received = 0
+        self.overwritten = 0
+        #: arrival (monotonic s) of the newest sample received, taken or not; -inf before any
+        self.newest_arrival_s = -math.inf
+        #: recent arrival intervals (s): how regular the stream is where the daemon sees it
+        self.intervals_s: deque[float] = deque(maxlen=6000)
+
+    def on_sample(self, sample) -> None:
+        t = time.monotonic()
+        try:
+            payload = sample.payload.to_bytes()
+        except Exception:  # a sample without a readable payload: nothing to hand over
+            return
+        with self._lock:
+            if self._item is not None:
+                self.overwritten += 1
+            self._item = (payload, t)
+            self.received += 1
+            if self.newest_arrival_s > -math.inf:
+                self.intervals_s.append(t - self.newest_arrival_s)
+            self.newest_arrival_s = t
+        self.event.set()
+
+    def take(self) -> tuple[bytes, float] | None:
+        with self._lock:
+            item, self._item = self._item, None
+        return item
+
+
+class MocapInput:
+    """One mocap body's stream (``key``): Zenoh's thread fills :attr:`slot`, the control thread
+    takes the newest pose decoded."""
+
+    def __init__(self, key: str, drops: DropCounter):
+        self.key = key
+        self.slot = LatestSlot()
+        self._drops = drops
+
+    def take(self) -> tuple[float, tuple, tuple, float] | None:
+        """``(stamp_s, position_m (3,) ENU, q (4,) [w, x, y, z], arrival_s)`` of the newest
+        sample not yet taken; None when there is none or it does not decode (counted)."""
+        item = self.slot.take()
+        if item is None:
+            return None
+        payload, recv_s = item
+        try:
+            stamp_s, _, p, q = decode_pose_values(payload)
+        except DecodeError as exc:
+            self._drops.count(self.key, str(exc))
+            return None
+        except Exception as exc:  # anything else a hostile payload provokes
+            self._drops.count(self.key, f"{type(exc).__name__}: {exc}")
+            return None
+        return stamp_s, p, q, recv_s
+
+
+class Inputs:
+    """The vehicle's Zenoh inputs (see module docstring).
+
+    ``on_command(command)``: a new, decoded command name (repeats dropped);
+    ``on_stall(seconds)``: a valid ``debug_stall`` request when ``debug.allow_stall`` is set;
+    ``log_record(topic, record)`` and ``log_every(topic, every, record, key)``: the flight log.
+    """
+
+    def __init__(
+        self,
+        cfg,
+        *,
+        on_command: Callable[[str], None],
+        on_stall: Callable[[float], None],
+        log_record: Callable[[str, dict], None],
+        log_every: Callable[..., None],
+    ):
+        self.cfg = cfg
+        self.vid = cfg.vehicle_id
+        self.drops = DropCounter(self.vid)
+        self.own_mocap = MocapInput(cfg.mocap_self_key, self.drops)
+        self.target_mocap = MocapInput(cfg.mocap_target_key, self.drops)
+        #: filled here; the planner applies its lost-peer rules and reads it
+        self.peers = PeerTable(cfg.peers, cfg.safety.peer_timeout_s, cfg.safety.peer_forget_s)
+        self._on_command = on_command
+        self._on_stall = on_stall
+        self._log = log_record
+        self._log_every = log_every
+        self._seen_cmds: deque = deque(maxlen=SEEN_COMMANDS)
+        self._zenoh_rt_tids: set[int] = set()
+        self._zenoh_rt_refused = False
+
+    # -- handlers (event loop) ----------------------------------------------------------------
+
+    def on_peer_state(self, key: str, payload: bytes, recv_s: float) -> None:
+        try:
+            vid = wire.vehicle_id_from_key(key)
+            st = wire.decode_state(payload)
+        except Exception as exc:
+            self.drops.count(key, str(exc))
+            return
+        if vid == self.vid:
+            return
+        if st.vehicle_id != vid:
+            self.drops.count(key, f"state of vehicle {st.vehicle_id} published on the key of vehicle {vid}")
+            return
+        if self.peers.update_state(vid, st.position_m, st.in_air, st.mission_state, recv_s):
+            self._log_every(
+                "/peers",
+                3,
+                {
+                    "vehicle_id": vid,
+                    "position_m": st.position_m.tolist(),
+                    "in_air": st.in_air,
+                    "mission_state": st.mission_state,
+                },
+                key=f"peer{vid}",
+            )
+
+    def on_peer_alive(self, key: str, alive: bool) -> None:
+        try:
+            vid = wire.vehicle_id_from_key(key)
+        except DecodeError as exc:
+            self.drops.count(key, str(exc))
+            return
+        if vid != self.vid and self.peers.set_alive(vid, alive, time.monotonic()):
+            log.info("vehicle %d: peer %d liveliness %s", self.vid, vid, "up" if alive else "gone")
+            self._log("/peers", {"vehicle_id": vid, "alive": alive})
+
+    def on_command(self, key: str, payload: bytes, recv_s: float) -> None:
+        try:
+            cmd = wire.decode_command(payload)
+        except Exception as exc:
+            self.drops.count(key, str(exc))
+            return
+        ident = (cmd.sender, cmd.seq, cmd.command)
+        if ident in self._seen_cmds:
+            return  # a repeat of one we have (ctl sends each command a few times)
+        self._seen_cmds.append(ident)
+        log.info("vehicle %d: command %s from %s (seq %d)", self.vid, cmd.command, cmd.sender, cmd.seq)
+        self._log(
+            "/events", {"event": "command", "command": cmd.command, "sender": cmd.sender, "seq": cmd.seq}
+        )
+        self._on_command(cmd.command)
+
+    def on_debug(self, key: str, payload: bytes, recv_s: float) -> None:
+        try:
+            obj = json.loads(bytes(payload).decode("utf-8"))
+            if not isinstance(obj, dict) or obj.get("command") != "debug_stall":
+                raise ValueError('expected {"command": "debug_stall", "seconds": S}')
+            secs = obj.get("seconds")
+            if isinstance(secs, bool) or not isinstance(secs, int | float) or not 0 < secs <= 10:
+                raise ValueError(f"seconds must be a number in (0, 10], got {secs!r}")
+        except Exception as exc:
+            self.drops.count(key, str(exc))
+            return
+        if not self.cfg.allow_stall:
+            self.drops.count(key, "debug_stall refused: debug.allow_stall is false")
+            return
+        self._on_stall(float(secs))
+
+    # -- Zenoh's threads ----------------------------------------------------------------------
+
+    def boost_zenoh_threads(self) -> None:
+        """With a real-time control thread, Zenoh's threads run one above it: own mocap comes
+        through them and their work per sample is tiny, so they preempt a tick rather than make
+        the next tick's sample late (benchmarks/RESULTS.md has the comparison). Zenoh starts
+        threads lazily (a link per peer): call this now and then to pick up new ones."""
+        prio = self.cfg.control.realtime_priority
+        if prio <= 0 or self._zenoh_rt_refused:
+            return
+        try:
+            names = rtsched.boost_zenoh_threads(min(99, prio + 1), self._zenoh_rt_tids)
+        except rtsched.RealtimeError as exc:
+            self._zenoh_rt_refused = True
+            log.warning("vehicle %d: Zenoh threads stay at normal priority: %s", self.vid, exc)
+            return
+        if names:
+            log.info("vehicle %d: SCHED_FIFO %d for Zenoh threads %s", self.vid, min(99, prio + 1), names)

@@ -1,0 +1,268 @@
+"""What goes out besides setpoints: the published vehicle state and the flight log.
+
+Threads: :class:`StatePublisher` runs on the event loop (``state.publish_rate_hz``). The
+:class:`FlightRecorder` is written from every thread (one record per call, the flight log
+encodes and writes on its own thread); the control thread only appends its setpoints to a
+queue (:meth:`FlightRecorder.record_setpoint`), which the event loop drains and encodes, so the
+tick never encodes anything. Opening, rotating and closing run on the event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+from flightd.io import wire
+from flightd.vehicle import mission as ms
+from flightd.vehicle.state import formation_slot
+
+log = logging.getLogger("flightd.daemon")
+
+#: setpoints queued for the flight log between two drains (the event loop drains at the state
+#: publisher's rate, so this is seconds of margin at the control rate)
+SETPOINT_QUEUE = 2000
+#: one ``/state`` record per this many published states
+STATE_RECORD_EVERY = 5
+
+
+class FlightRecorder:
+    """The flight log of one vehicle: one MCAP file per flight (a new one at each arming; 00
+    covers start-up on the ground) in ``log_dir``, or nothing when ``flight_log`` is off.
+    ``factory(path)``: the writer (default :class:`flightd.io.flightlog.FlightLog`). An error of
+    the writer disables it and the vehicle flies on without one."""
+
+    def __init__(self, cfg, factory=None):
+        self.vid = cfg.vehicle_id
+        self.enabled = bool(cfg.flight_log)
+        self.log_dir = cfg.log_dir
+        self._factory = factory
+        self._log = None
+        self._flight_no = 0
+        self._sp_queue: deque = deque(maxlen=SETPOINT_QUEUE)
+        self._decimate: dict[str, int] = {}
+
+    @property
+    def writing(self) -> bool:
+        """A flight log is open."""
+        return self._log is not None
+
+    # -- records (any thread) -----------------------------------------------------------------
+
+    def log(self, topic: str, rec: dict) -> None:
+        """One record on ``topic``, stamped now (wall clock, ns)."""
+        self.log_at(topic, time.time_ns(), rec)
+
+    def log_at(self, topic: str, t_ns: int, rec: dict) -> None:
+        fl = self._log
+        if fl is not None:
+            try:
+                fl.log(topic, t_ns, rec)
+            except Exception as exc:  # the flight log must never take the vehicle down
+                self._log = None
+                log.error("flight log disabled after an error: %s", exc)
+
+    def log_every(self, topic: str, every: int, rec: dict, key: str = "") -> None:
+        """One record in ``every`` per ``key`` (default: the topic): high-rate inputs are
+        downsampled in the flight log."""
+        k = key or topic
+        n = self._decimate.get(k, 0)
+        self._decimate[k] = n + 1
+        if n % every == 0:
+            self.log(topic, rec)
+
+    def record_setpoint(self, t_ns: int, sp, phase: str) -> None:
+        """Queue a sent setpoint (control thread: an append, nothing else)."""
+        self._sp_queue.append((t_ns, sp, phase))
+
+    def drain_setpoints(self) -> None:
+        """Write the queued setpoints as ``/setpoint`` records (event loop)."""
+        q = self._sp_queue
+        while q:
+            t_ns, sp, phase = q.popleft()
+            if self._log is None:
+                continue
+            self.log_at(
+                "/setpoint",
+                t_ns,
+                {
+                    "roll_deg": sp.roll_deg,
+                    "pitch_deg": sp.pitch_deg,
+                    "yaw_deg": sp.yaw_deg,
+                    "thrust_norm": sp.thrust_norm,
+                    "reference_m": list(sp.reference_m),
+                    "velocity_ref_m_s": list(sp.velocity_ref_m_s),
+                    "yaw_ref_rad": sp.yaw_ref_rad,
+                    "force_n": list(sp.force_n),
+                    "phase": phase,
+                    "note": sp.note,
+                },
+            )
+
+    # -- files (event loop) -------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Open the current flight's file (nothing when the flight log is off)."""
+        if not self.enabled:
+            return
+        try:
+            factory = self._factory
+            if factory is None:
+                from flightd.io.flightlog import FlightLog as factory
+            os.makedirs(self.log_dir, exist_ok=True)
+            name = time.strftime(f"flight-uav{self.vid}-%Y%m%dT%H%M%S", time.gmtime())
+            name += f"-{self._flight_no:02d}.mcap"
+            path = os.path.join(self.log_dir, name)
+            self._log = factory(path)
+            log.info("vehicle %d: flight log %s", self.vid, path)
+        except Exception as exc:
+            log.error("flight log not available (%s): flying without one", exc)
+            self._log = None
+
+    async def rotate(self) -> None:
+        """Start the next flight's file; the old one is closed off the event loop."""
+        if not self.enabled:
+            return
+        self.drain_setpoints()
+        old = self._log
+        self._flight_no += 1
+        self.open()
+        if old is not None:
+            await asyncio.get_running_loop().run_in_executor(None, old.close)
+
+    def close(self, timing: dict) -> None:
+        """Drain, write the final ``/timing`` record and close (at exit)."""
+        if self._log is None:
+            return
+        self.drain_setpoints()
+        self.log("/timing", timing)
+        fl, self._log = self._log, None
+        try:
+            fl.close()
+        except Exception as exc:
+            log.error("closing the flight log: %s", exc)
+
+
+class Status(NamedTuple):
+    """What the daemon itself knows for the state message."""
+
+    mission_state: str
+    last_error: str
+    telemetry: object  # flightd.io.autopilot.Telemetry
+    connected: bool
+
+
+class StatePublisher:
+    """The ``flightd/<id>/state`` stream, the ``/state`` and ``/timing`` records, and the
+    flight-log drain, at ``state.publish_rate_hz`` on the event loop.
+
+    Reads (never writes) the other parts: ``control`` (the control loop: ``self_track``,
+    ``last_setpoint``, ``target_lost``, ``timing_summary()``), ``gate`` (``commanding``,
+    ``tripped``), ``inputs`` (``drops``, ``peers``) and ``status()`` (a :class:`Status`).
+    ``every_second``: callables run about once a second (housekeeping such as Zenoh's thread
+    priorities).
+    """
+
+    def __init__(
+        self,
+        cfg,
+        recorder: FlightRecorder,
+        *,
+        control,
+        gate,
+        inputs,
+        status: Callable[[], Status],
+        every_second: tuple[Callable[[], None], ...] = (),
+    ):
+        self.cfg = cfg
+        self.vid = cfg.vehicle_id
+        self.recorder = recorder
+        self._control = control
+        self._gate = gate
+        self._inputs = inputs
+        self._status = status
+        self._every_second = every_second
+
+    def state_message(self, now: float) -> wire.VehicleState:
+        """The vehicle's state at monotonic ``now``."""
+        tr = self._control.self_track
+        # One snapshot: the control thread replaces the track while this runs, and position,
+        # velocity and attitude must come from the same sample.
+        snap = tr.snapshot
+        status = self._status()
+        tel = status.telemetry
+        sp = self._control.last_setpoint if self._gate.commanding else None
+        peers = self._inputs.peers
+        active = peers.active(now)
+        healthy = (
+            tr.fresh(now, self.cfg.safety.mocap_timeout_s) and status.connected and not self._gate.tripped
+        )
+        if snap is None:
+            p, q, v = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+        else:
+            p, q, v = np.array(snap[0]), np.array(snap[1]), np.array(snap[2])
+        return wire.VehicleState(
+            vehicle_id=self.vid,
+            stamp_s=time.time(),
+            mission_state=status.mission_state,
+            position_m=p,
+            velocity_m_s=v,
+            q=q,
+            reference_m=None if sp is None else sp.reference_m,
+            yaw_ref_rad=None if sp is None else sp.yaw_ref_rad,
+            flight_mode=tel.flight_mode,
+            armed=tel.armed,
+            in_air=tel.in_air,
+            healthy=bool(healthy),
+            last_error=status.last_error,
+            drops=self._inputs.drops.snapshot(),
+            formation_slot=formation_slot(self.vid, active) if status.mission_state in ms.FLYING else None,
+            target_lost=bool(self._control.target_lost),
+            peers_active=tuple(active),
+            peers_avoided=tuple(peers.avoided(now)),
+        )
+
+    async def run(self, publisher, stop_event) -> None:
+        """Publish until ``stop_event`` (a :class:`threading.Event`) is set. ``publisher``: a
+        Zenoh publisher on the state key."""
+        rate_hz = self.cfg.state_publish_rate_hz
+        period = 1.0 / rate_hz
+        per_second = max(1, int(rate_hz))
+        n = 0
+        while not stop_event.is_set():
+            t0 = time.monotonic()
+            try:
+                self.recorder.drain_setpoints()
+                msg = self.state_message(t0)
+                publisher.put(wire.encode_state(msg))
+                n += 1
+                if n % per_second == 1 % per_second:
+                    for hook in self._every_second:
+                        hook()
+                if n % STATE_RECORD_EVERY == 0:
+                    self.recorder.log(
+                        "/state",
+                        {
+                            "mission_state": msg.mission_state,
+                            "position_m": msg.position_m.tolist(),
+                            "velocity_m_s": msg.velocity_m_s.tolist(),
+                            "flight_mode": msg.flight_mode,
+                            "armed": msg.armed,
+                            "in_air": msg.in_air,
+                            "drops": msg.drops,
+                            "target_lost": msg.target_lost,
+                            "peers": self._inputs.peers.summary(t0),
+                            "last_error": msg.last_error,
+                        },
+                    )
+                if n % per_second == 0:
+                    self.recorder.log("/timing", self._control.timing_summary())
+            except Exception as exc:
+                log.exception("state publish failed: %s", exc)
+            await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))

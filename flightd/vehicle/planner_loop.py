@@ -1,0 +1,161 @@
+"""The planner loop: the PSO surround planner at ``planner.rate_hz``, its reference to the
+control loop.
+
+Threads: :meth:`PlannerLoop.run` is a task on the event loop (it also applies the lost-peer
+rules there); each planning step (:meth:`PlannerLoop.plan_once`) runs on the planner's own
+worker thread (``flightd-planner``), so a slow step never blocks the event loop. The reference
+reaches the control thread through :meth:`~flightd.vehicle.control_loop.ControlLoop.set_plan`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from flightd.config import make_planner_params
+from flightd.vehicle import mission as ms
+from flightd.vehicle.control_step import Plan
+
+log = logging.getLogger("flightd.daemon")
+
+#: mission states in which the planner plans
+PLANNING_STATES = (ms.TRACK, ms.TAKEOFF, ms.HOLD)
+
+
+def make_planner(cfg):
+    """``(planner, leash)``: the surround planner of ``cfg`` (None when it cannot be built: the
+    vehicle can then take off, hold and land but not track) and whether it plans from its own
+    reference leash (with own-velocity lookahead) itself."""
+    try:
+        from flightd.planning.surround import SurroundPlanner
+
+        params = make_planner_params(cfg)
+        return SurroundPlanner(params, cfg.vehicle_id), hasattr(params, "reference_leash_m")
+    except Exception as exc:
+        log.error("planner unavailable (%s): the vehicle can take off, hold and land but not track", exc)
+        return None, False
+
+
+class PlannerLoop:
+    """Plans for one vehicle (see module docstring).
+
+    ``planner``, ``leash``: from :func:`make_planner`; ``control``: the control loop (its
+    ``self_track`` and ``target_track`` are read, ``set_plan`` takes the result); ``peers``:
+    the peer table; ``mission_state()``: the mission's state; ``error(text)``: report a problem;
+    ``log_record(topic, record)``: the flight log.
+    """
+
+    def __init__(
+        self,
+        cfg,
+        planner,
+        leash: bool,
+        *,
+        control,
+        peers,
+        mission_state: Callable[[], str],
+        error: Callable[[str], None],
+        log_record: Callable[[str, dict], None],
+    ):
+        self.cfg = cfg
+        self._planner = planner
+        self._leash = leash
+        self._control = control
+        self._peers = peers
+        self._mission_state = mission_state
+        self._error = error
+        self._log = log_record
+        #: the last reference made (the next step may plan from it)
+        self.plan: Plan | None = None
+
+    async def run(self, stop_event) -> None:
+        """Plan until ``stop_event`` (a :class:`threading.Event`) is set."""
+        period = 1.0 / self.cfg.planner.rate_hz
+        loop = asyncio.get_running_loop()
+        ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flightd-planner")
+        # Absolute deadlines: the planner advances the circle by circling_rate * period per step
+        # (eq. 23), so a loop that slips a little per step circles slow.
+        next_t = time.monotonic()
+        try:
+            while not stop_event.is_set():
+                t0 = time.monotonic()
+                next_t += period
+                if t0 - next_t > period:
+                    next_t = t0 + period  # fell a whole step behind (a stall): resume, no burst
+                for ev in self._peers.refresh(t0):
+                    self._error(ev)
+                if self._mission_state() in PLANNING_STATES:
+                    try:
+                        await loop.run_in_executor(ex, self.plan_once, t0)
+                    except Exception as exc:
+                        self._error(f"planner failed: {type(exc).__name__}: {exc}")
+                await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+        finally:
+            ex.shutdown(wait=False)
+
+    def plan_once(self, now: float) -> None:
+        """One planning step at monotonic ``now`` (planner thread)."""
+        # One snapshot of each track: the control thread replaces them while this runs on the
+        # planner's thread, and position and velocity must come from the same sample.
+        own_snap, tgt_snap = self._control.self_track.snapshot, self._control.target_track.snapshot
+        if own_snap is None or tgt_snap is None:
+            return
+        if not self._control.target_track.fresh(now, self.cfg.safety.target_timeout_s):
+            return
+        tgt_p, tgt_v = np.array(tgt_snap[0]), np.array(tgt_snap[2])
+        active = self._peers.active(now)
+        avoided = self._peers.avoided(now)
+        peers_xyz = {v: p for v, p in active.items()}
+        obstacles = [p[:2] for p in avoided.values()]
+        own = np.array(own_snap[0])
+        own_from = "measured"
+        prev = self.plan
+        pc = self.cfg.planner
+        if (
+            pc.own_position == "reference"
+            and not self._leash
+            and prev is not None
+            and self._mission_state() == ms.TRACK
+            and now - prev.t_s <= 3.0 / pc.rate_hz
+            and float(np.linalg.norm(prev.p_d_m[:2] - own[:2])) <= pc.reanchor_distance_m
+        ):
+            # Plan from the last reference, not from the lagging vehicle: with f = |.| the PSO
+            # steps are bang-bang, and the vehicle's lag inside that loop makes a radial limit cycle.
+            own = np.array([prev.p_d_m[0], prev.p_d_m[1], own[2]])
+            own_from = "reference"
+        t0 = time.perf_counter()
+        own_v = np.array(own_snap[2]) if self._leash else None
+        kw = {"own_v_m_s": own_v} if own_v is not None else {}
+        out = self._planner.plan(own, tgt_p, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt_v, **kw)
+        dt = time.perf_counter() - t0
+        p_d = np.asarray(out.p_d_m, dtype=float)
+        v_d = np.asarray(out.v_d_m_s, dtype=float)
+        if not (np.all(np.isfinite(p_d)) and np.all(np.isfinite(v_d)) and math.isfinite(out.yaw_rad)):
+            self._error("planner produced a non-finite reference: ignored")
+            return
+        self.plan = Plan(p_d, v_d, float(out.yaw_rad), time.monotonic())
+        self._control.set_plan(self.plan)
+        self._log(
+            "/planner",
+            {
+                "p_d_m": p_d.tolist(),
+                "v_d_m_s": v_d.tolist(),
+                "yaw_rad": float(out.yaw_rad),
+                "cost": float(getattr(out, "cost", math.nan)),
+                "n": 1 + len(active),
+                "peers": sorted(active),
+                "avoided": sorted(avoided),
+                "plan_s": dt,
+                # what the planner was given for itself (it plans from its own reference chain
+                # when it has the leash; else the last reference was substituted above)
+                "own_m": own.tolist(),
+                "own_from": own_from,
+                "own_v_m_s": None if own_v is None else own_v.tolist(),
+            },
+        )
