@@ -16,7 +16,12 @@ Phases (what the reference is):
 - ``land``: xy held, z ramped down at ``landing_rate_m_s`` to below the ground; once within
   ``ground_altitude_m`` of the ground, idle thrust (touchdown).
 
-Every reference is clipped into the geofence. Thrust mapping (``thrust_norm``):
+Every reference is clipped into the geofence. The total tilt of every setpoint (the angle
+between body z and world z) is at most ``safety.max_tilt_deg`` for any state and reference:
+the attitude points body z along eq. (5)'s force, which lies in a cylinder (horizontal at most
+``m max(k_tx, k_ty) a_xy``, vertical at least ``m (g - k_tz a_z)``), and the gain check refuses
+gains whose worst-case tilt, the cylinder's rim, reaches the bound. Thrust mapping
+(``thrust_norm``):
 
 - PX4, and ArduPilot with GUID_OPTIONS bit 3: ``|F_u| T_hover / (m g)`` (thrust is thrust).
 - ArduPilot without bit 3: the thrust field is a climb rate, 0.5 = hold altitude, 1 / 0 = climb /

@@ -119,12 +119,21 @@ class Daemon:
             every_second=(self.inputs.boost_zenoh_threads,),
         )
         self.planner_loop: PlannerLoop | None = None
-        # What the supervisor reads of the parts (the same objects, owned by the control loop).
-        self.control = self.control_loop.step
-        self.self_track = self.control_loop.self_track
-        self.target_track = self.control_loop.target_track
-        self.peers = self.inputs.peers
         self.link = AutopilotLink(cfg.mavlink_url, self.vid, cfg.autopilot, cfg.ardupilot.guided_mode)
+
+    # What the supervisor reads of the control loop (read-only; the control thread writes them).
+
+    @property
+    def control(self) -> cs.ControlStep:
+        return self.control_loop.step
+
+    @property
+    def self_track(self):
+        return self.control_loop.self_track
+
+    @property
+    def target_track(self):
+        return self.control_loop.target_track
 
     @property
     def link(self) -> AutopilotLink:

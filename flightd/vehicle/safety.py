@@ -132,7 +132,12 @@ def setpoint_problem(
 ) -> str:
     """Why the setpoint (the autopilot's Euler angles, deg, and thrust 0..1) must not go out,
     or '' when it may: non-finite values, thrust outside 0..1, or a total tilt
-    (:func:`tilt_deg`) beyond ``max_tilt_deg``."""
+    (:func:`tilt_deg`) beyond ``max_tilt_deg``.
+
+    The bound a user sets is the total tilt, and the control step keeps to it by construction
+    (see :mod:`flightd.vehicle.control_step`), so nothing here limits a setpoint: one refused
+    is a fault (a non-finite input, a bug), and the gate trips the failsafe instead of flying it.
+    """
     vals = (roll_deg, pitch_deg, yaw_deg, thrust_norm)
     if not all(math.isfinite(v) for v in vals):
         return f"non-finite setpoint {vals}"
