@@ -222,10 +222,10 @@ def decode_pose_values(
             f"PoseStamped: header.frame_id is not valid UTF-8: {e.reason} at byte {e.start}"
         ) from None
     if n > end:
-        extra = bytes(payload[end:])
-        if len(extra) > 7 or any(extra):
+        # the length first: a huge payload is rejected without copying it
+        if n - end > 7 or any(bytes(payload[end:])):
             raise DecodeError(
-                f"PoseStamped: {len(extra)} trailing bytes after the message (wrong message type?)"
+                f"PoseStamped: {n - end} trailing bytes after the message (wrong message type?)"
             )
     px, py, pz, qx, qy, qz, qw = pose_s.unpack_from(payload, pose_off)
     if not all(map(math.isfinite, (px, py, pz))):

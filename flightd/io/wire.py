@@ -9,8 +9,12 @@ Decoding is strict, because these payloads come from the network: the payload mu
 :data:`MAX_PAYLOAD_BYTES`, valid UTF-8, one JSON object without duplicate keys, with exactly the
 fields of the schema (missing or unknown fields are errors), each of the right type (``true`` is
 not an integer, ``1`` is accepted where a float is expected), every number finite (``NaN`` and
-``Infinity`` are rejected). Every failure raises :class:`~flightd.errors.DecodeError` whose message
-names the field.
+``Infinity`` are rejected), every integer within the range of a signed 64-bit integer (so that
+other implementations read the same value), every string valid Unicode (a JSON escape of a lone
+surrogate such as ``"\\ud800"`` is rejected). Names that end up in logs (a command's ``sender``,
+a state's ``mission_state`` and ``flight_mode``) are at most :data:`MAX_NAME_CHARS` characters
+without control characters. Every failure raises :class:`~flightd.errors.DecodeError` whose
+message names the field. ``docs/input-validation.md`` lists every rule.
 
 Key expressions (see :func:`mocap_key`, :func:`state_key`, :func:`command_key`,
 :func:`alive_key`). Mocap body names: ``uav<sysid>`` for a vehicle (``sysid`` = MAVLink system id,
@@ -31,6 +35,12 @@ from flightd.errors import DecodeError
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024
+#: the longest ``sender``, ``mission_state`` or ``flight_mode`` accepted, characters
+MAX_NAME_CHARS = 64
+#: integers on the wire fit a signed 64-bit integer
+MAX_INT = 2**63 - 1
+#: formation slots index the vehicles of one fleet (MAVLink system ids 1..255)
+MAX_FORMATION_SLOT = 254
 
 #: Commands a ground station may send. ``start``: take off and run the mission; ``land``: land
 #: where you are; ``hold``: stop following and hover; ``abort``: leave offboard, autopilot lands.
@@ -228,8 +238,11 @@ def encode_command(c: Command) -> bytes:
     """Compact JSON bytes of ``c``; raises ValueError for an unknown command or bad values."""
     if c.command not in COMMANDS:
         raise ValueError(f"unknown command {c.command!r}; known: {sorted(COMMANDS)}")
-    if isinstance(c.seq, bool) or not isinstance(c.seq, int) or c.seq < 0:
-        raise ValueError(f"seq must be an int >= 0, got {c.seq!r}")
+    if isinstance(c.seq, bool) or not isinstance(c.seq, int) or not 0 <= c.seq <= MAX_INT:
+        raise ValueError(f"seq must be an int in 0..2**63-1, got {c.seq!r}")
+    why = _name_problem(c.sender)
+    if why:
+        raise ValueError(f"sender {c.sender!r}: {why}")
     return _dumps(
         {
             "v": SCHEMA_VERSION,
@@ -282,22 +295,25 @@ def _load(
     v = obj.get("v", None)
     if "v" not in obj:
         raise DecodeError(f"{what}: missing field 'v' (schema version)")
-    if isinstance(v, bool) or v != SCHEMA_VERSION:
-        raise DecodeError(f"{what}: field 'v': unsupported schema version {v!r} (expected {SCHEMA_VERSION})")
+    if type(v) is not int or v != SCHEMA_VERSION:
+        raise DecodeError(
+            f"{what}: field 'v': unsupported schema version {_short(v)} (expected {SCHEMA_VERSION})"
+        )
     missing = sorted(fields - obj.keys())
     if missing:
         raise DecodeError(f"{what}: missing field(s) {missing}")
     unknown = sorted(obj.keys() - fields - optional - {"v"})
     if unknown:
-        raise DecodeError(f"{what}: unknown field(s) {unknown}")
+        more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+        raise DecodeError(f"{what}: unknown field(s) {[k[:40] for k in unknown[:5]]}{more}")
     return obj
 
 
-def _int(what: str, name: str, v: Any, lo: int | None = None, hi: int | None = None) -> int:
+def _int(what: str, name: str, v: Any, lo: int = -MAX_INT - 1, hi: int = MAX_INT) -> int:
     if isinstance(v, bool) or not isinstance(v, int):
         raise DecodeError(f"{what}: field {name!r} must be an integer, got {_tname(v)}")
-    if (lo is not None and v < lo) or (hi is not None and v > hi):
-        raise DecodeError(f"{what}: field {name!r} = {v} out of range {lo}..{hi}")
+    if not lo <= v <= hi:
+        raise DecodeError(f"{what}: field {name!r} = {_short(v)} out of range {lo}..{hi}")
     return v
 
 
@@ -313,7 +329,40 @@ def _float(what: str, name: str, v: Any) -> float:
 def _str(what: str, name: str, v: Any) -> str:
     if not isinstance(v, str):
         raise DecodeError(f"{what}: field {name!r} must be a string, got {_tname(v)}")
+    if not _is_unicode(v):
+        raise DecodeError(f"{what}: field {name!r} is not valid Unicode (a lone surrogate escape)")
     return v
+
+
+def _name(what: str, name: str, v: Any) -> str:
+    s = _str(what, name, v)
+    why = _name_problem(s)
+    if why:
+        raise DecodeError(f"{what}: field {name!r}: {why}")
+    return s
+
+
+def _is_unicode(s: str) -> bool:
+    # json.loads turns "\ud800" into a lone surrogate, which no UTF-8 writer (log, file) accepts
+    try:
+        s.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def _name_problem(s: str) -> str:
+    """Why ``s`` is not a name fit for a log line ("" when it is)."""
+    if not isinstance(s, str):
+        return f"must be a string, got {_tname(s)}"
+    if len(s) > MAX_NAME_CHARS:
+        return f"{len(s)} characters, more than {MAX_NAME_CHARS}"
+    if not _is_unicode(s):
+        return "not valid Unicode (a lone surrogate escape)"
+    bad = sorted({c for c in s if not c.isprintable()})
+    if bad:
+        return f"contains control or non-printable characters {bad!r}"
+    return ""
 
 
 def _bool(what: str, name: str, v: Any) -> bool:
@@ -328,6 +377,14 @@ def _vector(what: str, name: str, v: Any, n: int) -> np.ndarray:
     return np.array([_float(what, f"{name}[{i}]", x) for i, x in enumerate(v)])
 
 
+def _short(v: Any, limit: int = 40) -> str:
+    """``repr(v)`` cut to ``limit`` characters: error messages name hostile values, not copy them."""
+    if isinstance(v, int) and not isinstance(v, bool) and v.bit_length() > 64:
+        return f"a {v.bit_length()}-bit integer"
+    r = repr(v)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
+
+
 def _tname(v: Any) -> str:
     if v is None:
         return "null"
@@ -338,8 +395,20 @@ def _tname(v: Any) -> str:
 
 _STATE_FIELDS = frozenset(
     {
-        "vehicle_id", "stamp_s", "mission_state", "position_m", "velocity_m_s", "q", "reference_m",
-        "yaw_ref_rad", "flight_mode", "armed", "in_air", "healthy", "last_error", "drops",
+        "vehicle_id",
+        "stamp_s",
+        "mission_state",
+        "position_m",
+        "velocity_m_s",
+        "q",
+        "reference_m",
+        "yaw_ref_rad",
+        "flight_mode",
+        "armed",
+        "in_air",
+        "healthy",
+        "last_error",
+        "drops",
         "formation_slot",
     }
 )
@@ -358,7 +427,9 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
     """Parse a :class:`VehicleState`; raises DecodeError naming the bad field.
 
     Beyond types, it checks: ``vehicle_id`` in 1..255, ``q`` within 1e-2 of unit norm (returned
-    renormalised), ``drops`` values integers >= 0, ``formation_slot`` >= 0.
+    renormalised), ``drops`` values integers >= 0, ``formation_slot`` in 0..254,
+    ``mission_state`` and ``flight_mode`` names (see :func:`_name_problem`). Whether the id
+    matches the key it came on is the caller's check (:func:`flightd.io.plausibility.peer_state_problem`).
     """
     w = "VehicleState"
     o = _load(w, payload, _STATE_FIELDS, _STATE_OPTIONAL)
@@ -369,17 +440,17 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
     drops_raw = o["drops"]
     if not isinstance(drops_raw, dict):
         raise DecodeError(f"{w}: field 'drops' must be an object of counters, got {_tname(drops_raw)}")
-    drops = {k: _int(w, f"drops[{k!r}]", v, 0) for k, v in drops_raw.items()}
+    drops = {_str(w, "drops key", k): _int(w, f"drops[{_short(k)}]", v, 0) for k, v in drops_raw.items()}
     return VehicleState(
         vehicle_id=_int(w, "vehicle_id", o["vehicle_id"], 1, 255),
         stamp_s=_float(w, "stamp_s", o["stamp_s"]),
-        mission_state=_str(w, "mission_state", o["mission_state"]),
+        mission_state=_name(w, "mission_state", o["mission_state"]),
         position_m=_vector(w, "position_m", o["position_m"], 3),
         velocity_m_s=_vector(w, "velocity_m_s", o["velocity_m_s"], 3),
         q=q / norm,
         reference_m=None if o["reference_m"] is None else _vector(w, "reference_m", o["reference_m"], 3),
         yaw_ref_rad=None if o["yaw_ref_rad"] is None else _float(w, "yaw_ref_rad", o["yaw_ref_rad"]),
-        flight_mode=_str(w, "flight_mode", o["flight_mode"]),
+        flight_mode=_name(w, "flight_mode", o["flight_mode"]),
         armed=_bool(w, "armed", o["armed"]),
         in_air=_bool(w, "in_air", o["in_air"]),
         healthy=_bool(w, "healthy", o["healthy"]),
@@ -387,7 +458,7 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
         drops=drops,
         formation_slot=None
         if o["formation_slot"] is None
-        else _int(w, "formation_slot", o["formation_slot"], 0),
+        else _int(w, "formation_slot", o["formation_slot"], 0, MAX_FORMATION_SLOT),
         target_lost=_bool(w, "target_lost", o.get("target_lost", False)),
         peers_active=_ids(w, "peers_active", o.get("peers_active", [])),
         peers_avoided=_ids(w, "peers_avoided", o.get("peers_avoided", [])),
@@ -400,10 +471,10 @@ def decode_command(payload: bytes | bytearray | memoryview) -> Command:
     o = _load(w, payload, _COMMAND_FIELDS)
     cmd = _str(w, "command", o["command"])
     if cmd not in COMMANDS:
-        raise DecodeError(f"{w}: field 'command': unknown command {cmd!r}; known: {sorted(COMMANDS)}")
+        raise DecodeError(f"{w}: field 'command': unknown command {_short(cmd)}; known: {sorted(COMMANDS)}")
     return Command(
         command=cmd,
         seq=_int(w, "seq", o["seq"], 0),
         stamp_s=_float(w, "stamp_s", o["stamp_s"]),
-        sender=_str(w, "sender", o["sender"]),
+        sender=_name(w, "sender", o["sender"]),
     )
