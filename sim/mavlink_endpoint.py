@@ -8,7 +8,17 @@ too (e.g. a pilot takeover with DO_SET_MODE).
 
 Every datagram is parsed with a parser of its own per sender address, with pymavlink's robust
 parsing: garbage, bad CRCs, truncated frames and unknown message ids are counted and dropped,
-never raised. Nothing here blocks: :meth:`poll` drains what is queued in the socket.
+never raised. Nothing here blocks: :meth:`poll` drains what is queued in the socket, bounded in
+datagrams and bytes per call (a flood waits in the kernel's buffer, which drops the excess,
+instead of stalling the physics loop). A datagram longer than :data:`MAX_DATAGRAM_BYTES` is not
+parsed at all: MAVLink frames are at most 280 bytes and senders put one, or a few, in a datagram.
+
+Counters (``counters``, published in the simulator's status under ``link``): ``bad_frames`` is
+the total of the rejected frames and datagrams, split by reason into ``bad_crc``,
+``bad_prefix`` (bytes that start no frame), ``bad_header`` (e.g. unknown incompatibility
+flags), ``truncated`` (a partial frame at the end of a datagram), ``oversize`` and ``empty``
+datagrams, and ``unparseable`` (pymavlink raised). ``unknown_messages`` are frames with a
+message id the dialect does not know (their CRC cannot be checked).
 """
 
 from __future__ import annotations
@@ -26,6 +36,12 @@ log = logging.getLogger(__name__)
 PEER_TIMEOUT_S = 10.0
 _MAX_PEERS = 16
 _MAX_DATAGRAMS_PER_POLL = 256
+#: a datagram longer than this is dropped unparsed [bytes]
+MAX_DATAGRAM_BYTES = 4096
+#: at most this many bytes are parsed per poll; the rest waits for the next [bytes]
+_MAX_BYTES_PER_POLL = 16384
+#: reasons a frame or datagram is rejected, each a counter; ``bad_frames`` is their total
+BAD_FRAME_REASONS = ("bad_crc", "bad_prefix", "bad_header", "truncated", "oversize", "empty", "unparseable")
 
 
 def _reset(parser: mavlink2.MAVLink) -> None:
@@ -75,6 +91,7 @@ class MavlinkEndpoint:
             "datagrams_in": 0,
             "messages_in": 0,
             "bad_frames": 0,
+            **dict.fromkeys(BAD_FRAME_REASONS, 0),
             "unknown_messages": 0,
             "handler_errors": 0,
             "messages_out": 0,
@@ -113,7 +130,10 @@ class MavlinkEndpoint:
     def poll(self) -> int:
         """Read and dispatch every queued datagram (bounded per call); returns messages handled."""
         handled = 0
+        budget = _MAX_BYTES_PER_POLL
         for _ in range(_MAX_DATAGRAMS_PER_POLL):
+            if budget <= 0:
+                break
             try:
                 data, addr = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
@@ -123,33 +143,46 @@ class MavlinkEndpoint:
                 log.debug("recv on %s: %s", self.local_port, e)
                 continue
             self.counters["datagrams_in"] += 1
+            budget -= len(data)
             handled += self._handle_datagram(data, addr)
         return handled
 
+    def _bad(self, reason: str) -> None:
+        self.counters["bad_frames"] += 1
+        self.counters[reason] += 1
+
     def _handle_datagram(self, data: bytes, addr: tuple) -> int:
+        if not data:
+            self._bad("empty")
+            return 0
+        if len(data) > MAX_DATAGRAM_BYTES:
+            self._bad("oversize")
+            return 0
         parser = self._parser(addr)
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception as e:  # pymavlink raises a zoo of errors on hostile input
-            self.counters["bad_frames"] += 1
+            self._bad("unparseable")
             log.debug("unparseable datagram from %s: %s", addr, e)
             _reset(parser)
             return 0
         if parser.buf_len() > 0:
             # UDP carries whole frames: a partial frame left at the end of a datagram is garbage
             # and must not swallow the start of the next datagram
-            self.counters["bad_frames"] += 1
+            self._bad("truncated")
             _reset(parser)
         n = 0
         good = False
         for msg in msgs:
             mtype = msg.get_type()
             if mtype == "BAD_DATA":
-                self.counters["bad_frames"] += 1
+                why = str(getattr(msg, "reason", ""))
+                self._bad("bad_crc" if "CRC" in why else "bad_prefix" if "prefix" in why else "bad_header")
                 continue
             if mtype.startswith("UNKNOWN"):
+                # counted, but it does not make the sender a telemetry destination: without the
+                # message's CRC seed its checksum proves nothing
                 self.counters["unknown_messages"] += 1
-                good = True
                 continue
             good = True
             self.counters["messages_in"] += 1

@@ -74,6 +74,27 @@ _SENSORS = (
     | mav.MAV_SYS_STATUS_AHRS
     | mav.MAV_SYS_STATUS_SENSOR_BATTERY
 )
+#: setpoints beyond these are garbage, not commands: refused and counted as invalid. A body
+#: rate above a MEMS gyro's full scale (2000 deg/s), a speed no quadrotor reaches, a position
+#: (or vision estimate) further from the origin than any mocap arena.
+MAX_BODY_RATE_RAD_S = 35.0
+MAX_TARGET_SPEED_M_S = 100.0
+MAX_POSITION_M = 1e5
+#: MAVLink messages the autopilot acts on, and the method that handles each; every other
+#: well-formed message is counted as ``unhandled`` (a name-built dispatch would let a message
+#: type reach any method whose name happens to match)
+HANDLERS = {
+    "SET_ATTITUDE_TARGET": "on_set_attitude_target",
+    "SET_POSITION_TARGET_LOCAL_NED": "on_set_position_target_local_ned",
+    "VISION_POSITION_ESTIMATE": "on_vision_position_estimate",
+    "ODOMETRY": "on_odometry",
+    "SET_MODE": "on_set_mode",
+    "COMMAND_LONG": "on_command_long",
+    "COMMAND_INT": "on_command_int",
+    "PARAM_REQUEST_LIST": "on_param_request_list",
+    "PARAM_REQUEST_READ": "on_param_request_read",
+    "PARAM_SET": "on_param_set",
+}
 #: MAV_FRAME ids of NED-aligned local frames (LOCAL_NED 1, MOCAP_NED 14, VISION_NED 16,
 #: ESTIM_NED 18, LOCAL_FRD 20); several are deprecated and missing from newer dialects
 _ODOMETRY_NED_FRAMES = frozenset({1, 14, 16, 18, 20})
@@ -205,6 +226,7 @@ class Autopilot:
             "bad_fields": 0,
             "failsafes": 0,
             "not_for_us": 0,
+            "unhandled": 0,
         }
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=64)
         #: command id -> count of commands answered UNSUPPORTED (what clients ask for that we lack)
@@ -719,11 +741,12 @@ class Autopilot:
         return ok
 
     def handle(self, msg, addr=None) -> None:
-        """Dispatch one parsed MAVLink message (pymavlink object) from any client."""
-        mtype = msg.get_type()
-        h = getattr(self, "on_" + mtype.lower(), None)
-        if h is not None:
-            h(msg)
+        """Dispatch one parsed MAVLink message (pymavlink object) from any client (:data:`HANDLERS`)."""
+        name = HANDLERS.get(msg.get_type())
+        if name is None:
+            self.counters["unhandled"] += 1
+            return
+        getattr(self, name)(msg)
 
     def on_set_attitude_target(self, m) -> None:
         if not self._for_us(m):
@@ -753,6 +776,10 @@ class Autopilot:
             thrust is None
             or not (-1e-6 <= thrust <= 1.0 + 1e-6)
             or (ignore_att and (mask & rate_bits) == rate_bits)
+            or (
+                ignore_att
+                and any(abs(r) > MAX_BODY_RATE_RAD_S for i, r in enumerate(rates) if not mask & (1 << i))
+            )
         ):
             self.counters["invalid_setpoints"] += 1
             self.warn_once("bad-sp", SEV_WARNING, "Ignoring invalid attitude setpoint(s)")
@@ -798,6 +825,12 @@ class Autopilot:
             self.counters["nan_setpoints"] += 1
             self.warn_once("nan-sp", SEV_WARNING, "Ignoring non-finite setpoint(s)")
             return
+        if (use_pos and max(abs(m.x), abs(m.y), abs(m.z)) > MAX_POSITION_M) or (
+            use_vel and math.sqrt(m.vx * m.vx + m.vy * m.vy + m.vz * m.vz) > MAX_TARGET_SPEED_M_S
+        ):
+            self.counters["invalid_setpoints"] += 1
+            self.warn_once("range-pos-sp", SEV_WARNING, "Ignoring out-of-range position setpoint(s)")
+            return
         p_d = frames.ned_to_enu(np.array([m.x, m.y, m.z])) if use_pos else None
         v_d = frames.ned_to_enu(np.array([m.vx, m.vy, m.vz])) if use_vel else None
         yaw = frames.yaw_ned_to_enu(float(m.yaw)) if use_yaw else None
@@ -822,7 +855,7 @@ class Autopilot:
         """Flavour hook on every valid attitude setpoint."""
 
     def _vision(self, x: float, y: float, z: float) -> None:
-        if not _finite(x, y, z) or max(abs(x), abs(y), abs(z)) > 1e5:
+        if not _finite(x, y, z) or max(abs(x), abs(y), abs(z)) > MAX_POSITION_M:
             self.counters["vision_rejected"] += 1
             self.warn_once("bad-vision", SEV_WARNING, "Ignoring invalid vision position")
             return
