@@ -320,7 +320,12 @@ def _int(what: str, name: str, v: Any, lo: int = -MAX_INT - 1, hi: int = MAX_INT
 def _float(what: str, name: str, v: Any) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise DecodeError(f"{what}: field {name!r} must be a number, got {_tname(v)}")
-    f = float(v)  # huge ints overflow to inf here, so check after the conversion
+    try:
+        f = float(v)
+    except OverflowError:  # an integer literal beyond the float range (JSON allows 4300 digits)
+        raise DecodeError(
+            f"{what}: field {name!r} is not finite (an integer beyond the float range)"
+        ) from None
     if not math.isfinite(f):
         raise DecodeError(f"{what}: field {name!r} is not finite")
     return f
