@@ -421,18 +421,220 @@ def garbage_fields(rng: random.Random, msgid: int, target: tuple[int, int] | Non
     cls = mav.mavlink_map[msgid]
     fmt = cls.unpacker.format
     vals = list(struct.unpack(fmt, rng.randbytes(struct.calcsize(fmt))))
-    order = [(n, cls.fieldtypes[cls.fieldnames.index(n)]) for n in cls.ordered_fieldnames]
+    tokens = re.findall(r"(\d*)([a-zA-Z?])", fmt.lstrip("<>=!@"))
     flat = 0
-    for name, ftype in order:
-        length = cls.array_lengths[cls.fieldnames.index(name)]
-        count = 1 if ftype == "char" or length == 0 else length
-        for k in range(count):
-            i = flat + k
-            if ftype == "float" and rng.random() < 0.5:
+    for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True):
+        n = 1 if code == "s" else int(count or 1)
+        for i in range(flat, flat + n):
+            if code == "f" and rng.random() < 0.5:
                 vals[i] = rng.choice([math.nan, math.inf, -math.inf, 0.0, 1.0, -1.0, 0.5, 3.0e38, 1e-3])
             if target is not None and name == "target_system":
                 vals[i] = target[0]
             if target is not None and name == "target_component":
                 vals[i] = target[1]
-        flat += count
+        flat += n
     return struct.pack(fmt, *vals)
+
+
+class MavlinkCampaign:
+    """Hostile MAVLink for one simulated vehicle (system 1, component 1), as UDP datagrams.
+
+    :meth:`exact` makes ``n`` datagrams per category whose effect on the simulator's counters is
+    known exactly; :meth:`garbage` makes frames with a correct CRC and random fields for the
+    messages the autopilot handles (and some it does not), whose effect is only bounded.
+    ``expected`` holds, per (``"link"`` or ``"counters"``, counter), what :meth:`exact` added.
+    """
+
+    #: command ids no autopilot implements (vendor range) and a few unsupported standard ones
+    UNKNOWN_COMMANDS = (31010, 31011, 42000, 65535, 0)
+
+    def __init__(self, rng: random.Random, sysid: int = 250):
+        from pymavlink.dialects.v20 import common as mav
+
+        self.mav = mav
+        self.rng = rng
+        self.enc = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.expected: dict[tuple[str, str], int] = {}
+        self.sent_by_category: dict[str, int] = {}
+
+    def _add(self, where: str, counter: str, k: int = 1) -> None:
+        self.expected[(where, counter)] = self.expected.get((where, counter), 0) + k
+
+    def _pack(self, msg) -> bytes:
+        return msg.pack(self.enc)
+
+    def exact(self, n: int) -> list[bytes]:
+        mav, rng = self.mav, self.rng
+        out: list[tuple[str, bytes]] = []
+        q_level = [1.0, 0.0, 0.0, 0.0]
+        for k in range(n):
+            hb = self._pack(
+                mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+            )
+            out.append(("heartbeat (valid, unhandled)", hb))
+            self._add("link", "messages_in")
+            self._add("counters", "unhandled")
+
+            good = self._pack(
+                mav.MAVLink_command_long_message(
+                    1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+                )
+            )
+            bad = bytearray(good)
+            bad[-1 - k % 2] ^= 1 << rng.randrange(8)
+            out.append(("bad CRC (an arm command)", bytes(bad)))
+            self._add("link", "bad_crc")
+            self._add("link", "bad_frames")
+
+            out.append(("truncated", good[: rng.randrange(1, len(good))]))
+            self._add("link", "truncated")
+            self._add("link", "bad_frames")
+
+            out.append(
+                ("unknown message id", mavlink_frame(200_000 + k, rng.randbytes(rng.randint(1, 40)), seq=k))
+            )
+            self._add("link", "unknown_messages")
+
+            nan_q = [math.nan, 0.0, 0.0, 0.0] if k % 2 else q_level
+            thrust = 0.5 if k % 2 else rng.choice([math.nan, math.inf, -math.inf])
+            out.append(
+                (
+                    "NaN SET_ATTITUDE_TARGET",
+                    self._pack(mav.MAVLink_set_attitude_target_message(0, 1, 1, 7, nan_q, 0, 0, 0, thrust)),
+                )
+            )
+            self._add("link", "messages_in")
+            self._add("counters", "nan_setpoints")
+
+            rate = rng.choice([100.0, -1e3, 3.0e38])
+            out.append(
+                (
+                    "body rate beyond a gyro's range",
+                    self._pack(
+                        mav.MAVLink_set_attitude_target_message(0, 1, 1, 128, q_level, rate, 0, 0, 0.5)
+                    ),
+                )
+            )
+            self._add("link", "messages_in")
+            self._add("counters", "invalid_setpoints")
+
+            cmd = self.UNKNOWN_COMMANDS[k % len(self.UNKNOWN_COMMANDS)]
+            out.append(
+                (
+                    "unknown COMMAND_LONG",
+                    self._pack(
+                        mav.MAVLink_command_long_message(
+                            1, 1, cmd, 0, *[rng.uniform(-1e6, 1e6) for _ in range(7)]
+                        )
+                    ),
+                )
+            )
+            self._add("link", "messages_in")
+            self._add("counters", "commands")
+            self._add("counters", "commands_unsupported")
+
+            name = rng.choice(
+                [b"NOT_A_PARAM", b"\xff\xfe\xfd", b"COM_OF_LOSS_TT", b"x" * 16, b"MPC_" + rng.randbytes(8)]
+            )
+            out.append(
+                (
+                    "PARAM_SET of an unknown name",
+                    self._pack(mav.MAVLink_param_set_message(1, 1, name, 1.0, mav.MAV_PARAM_TYPE_REAL32)),
+                )
+            )
+            self._add("link", "messages_in")
+            self._add("counters", "bad_fields")
+
+            out.append(
+                (
+                    "not for this vehicle",
+                    self._pack(
+                        mav.MAVLink_command_long_message(
+                            99, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+                        )
+                    ),
+                )
+            )
+            self._add("link", "messages_in")
+            self._add("counters", "not_for_us")
+
+            out.append(("oversize datagram", (good * 200)[: 4097 + rng.randrange(4000)]))
+            self._add("link", "oversize")
+            self._add("link", "bad_frames")
+
+            out.append(("empty datagram", b""))
+            self._add("link", "empty")
+            self._add("link", "bad_frames")
+
+            out.append(
+                (
+                    "random bytes without a start marker",
+                    bytes(b for b in rng.randbytes(rng.randint(1, 200)) if b not in (0xFD, 0xFE)) or b"x",
+                )
+            )
+            self._add("link", "bad_prefix")
+            self._add("link", "bad_frames")
+        for cat, _ in out:
+            self.sent_by_category[cat] = self.sent_by_category.get(cat, 0) + 1
+        rng.shuffle(out)
+        return [d for _, d in out]
+
+    def garbage(self, n: int) -> list[bytes]:
+        """``n`` frames with a correct CRC and random fields (and ~1 in 8 of them also mutated)."""
+        mav, rng = self.mav, self.rng
+        from sim.autopilot.base import HANDLERS
+
+        ids = {cls.msgname: mid for mid, cls in mav.mavlink_map.items()}
+        handled = [ids[name] for name in HANDLERS]
+        every = sorted(ids.values())
+        mut = Mutator(rng, [self._pack(mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))])
+        out = []
+        for k in range(n):
+            if rng.random() < 0.3:
+                out.append(self._command_garbage())
+                continue
+            mid = rng.choice(handled) if rng.random() < 0.8 else rng.choice(every)
+            target = rng.choice([(1, 1), (0, 0), (1, 0), (2, 1), (1, 190)])
+            frame = mavlink_frame(mid, garbage_fields(rng, mid, target), seq=k)
+            if rng.random() < 0.125:
+                frame = mut.mutate(frame)
+            out.append(frame)
+        self.sent_by_category["garbage fields, valid CRC"] = (
+            self.sent_by_category.get("garbage fields, valid CRC", 0) + n
+        )
+        return out
+
+    #: the commands the simulated autopilots implement
+    SUPPORTED_COMMANDS = (400, 176, 22, 21, 20, 185, 510, 511, 512, 520, 410)
+
+    def _command_garbage(self) -> bytes:
+        """A supported command (or a mode or parameter request) with hostile parameters. Never a
+        valid arm (param1 exactly 0 or 1), so that a vehicle under this fuzz stays on the ground."""
+        mav, rng = self.mav, self.rng
+        edge = [math.nan, math.inf, -math.inf, -0.0, 0.5, 1.5, 2.0, -1.0, 1e30, -1e30, 3.0e38, 1e-40, 21196.0]
+
+        def p():
+            return rng.choice(edge) if rng.random() < 0.7 else rng.uniform(-1e4, 1e4)
+
+        kind = rng.randrange(4)
+        if kind <= 1:
+            cmd = rng.choice(self.SUPPORTED_COMMANDS)
+            params = [p() for _ in range(7)]
+            if cmd == 400 and params[0] in (0.0, 1.0):
+                params[0] = 0.5
+            if kind == 0:
+                return self._pack(mav.MAVLink_command_long_message(1, 1, cmd, rng.randrange(256), *params))
+            x, y = rng.randrange(-(2**31), 2**31), rng.randrange(-(2**31), 2**31)
+            return self._pack(
+                mav.MAVLink_command_int_message(
+                    1, 1, rng.randrange(256), cmd, 0, 0, *params[:4], x, y, params[6]
+                )
+            )
+        if kind == 2:
+            return self._pack(mav.MAVLink_set_mode_message(1, rng.randrange(256), rng.randrange(2**32)))
+        from sim.autopilot.params import params_for
+
+        names = [*params_for("px4"), *params_for("ardupilot")]
+        return self._pack(
+            mav.MAVLink_param_set_message(1, 1, rng.choice(names).encode(), p(), rng.randrange(12))
+        )
