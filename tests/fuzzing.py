@@ -437,7 +437,7 @@ def garbage_fields(rng: random.Random, msgid: int, target: tuple[int, int] | Non
 
 
 class MavlinkCampaign:
-    """Hostile MAVLink for one simulated vehicle (system 1, component 1), as UDP datagrams.
+    """Hostile MAVLink for one simulated vehicle (system ``target``, component 1), as UDP datagrams.
 
     :meth:`exact` makes ``n`` datagrams per category whose effect on the simulator's counters is
     known exactly; :meth:`garbage` makes frames with a correct CRC and random fields for the
@@ -448,11 +448,12 @@ class MavlinkCampaign:
     #: command ids no autopilot implements (vendor range) and a few unsupported standard ones
     UNKNOWN_COMMANDS = (31010, 31011, 42000, 65535, 0)
 
-    def __init__(self, rng: random.Random, sysid: int = 250):
+    def __init__(self, rng: random.Random, sysid: int = 250, target: int = 1):
         from pymavlink.dialects.v20 import common as mav
 
         self.mav = mav
         self.rng = rng
+        self.target = target
         self.enc = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.expected: dict[tuple[str, str], int] = {}
         self.sent_by_category: dict[str, int] = {}
@@ -477,7 +478,7 @@ class MavlinkCampaign:
 
             good = self._pack(
                 mav.MAVLink_command_long_message(
-                    1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+                    self.target, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
                 )
             )
             bad = bytearray(good)
@@ -500,7 +501,9 @@ class MavlinkCampaign:
             out.append(
                 (
                     "NaN SET_ATTITUDE_TARGET",
-                    self._pack(mav.MAVLink_set_attitude_target_message(0, 1, 1, 7, nan_q, 0, 0, 0, thrust)),
+                    self._pack(
+                        mav.MAVLink_set_attitude_target_message(0, self.target, 1, 7, nan_q, 0, 0, 0, thrust)
+                    ),
                 )
             )
             self._add("link", "messages_in")
@@ -511,7 +514,9 @@ class MavlinkCampaign:
                 (
                     "body rate beyond a gyro's range",
                     self._pack(
-                        mav.MAVLink_set_attitude_target_message(0, 1, 1, 128, q_level, rate, 0, 0, 0.5)
+                        mav.MAVLink_set_attitude_target_message(
+                            0, self.target, 1, 128, q_level, rate, 0, 0, 0.5
+                        )
                     ),
                 )
             )
@@ -524,7 +529,7 @@ class MavlinkCampaign:
                     "unknown COMMAND_LONG",
                     self._pack(
                         mav.MAVLink_command_long_message(
-                            1, 1, cmd, 0, *[rng.uniform(-1e6, 1e6) for _ in range(7)]
+                            self.target, 1, cmd, 0, *[rng.uniform(-1e6, 1e6) for _ in range(7)]
                         )
                     ),
                 )
@@ -539,7 +544,9 @@ class MavlinkCampaign:
             out.append(
                 (
                     "PARAM_SET of an unknown name",
-                    self._pack(mav.MAVLink_param_set_message(1, 1, name, 1.0, mav.MAV_PARAM_TYPE_REAL32)),
+                    self._pack(
+                        mav.MAVLink_param_set_message(self.target, 1, name, 1.0, mav.MAV_PARAM_TYPE_REAL32)
+                    ),
                 )
             )
             self._add("link", "messages_in")
@@ -594,7 +601,8 @@ class MavlinkCampaign:
                 out.append(self._command_garbage())
                 continue
             mid = rng.choice(handled) if rng.random() < 0.8 else rng.choice(every)
-            target = rng.choice([(1, 1), (0, 0), (1, 0), (2, 1), (1, 190)])
+            t = self.target
+            target = rng.choice([(t, 1), (0, 0), (t, 0), (t % 255 + 1, 1), (t, 190)])
             frame = mavlink_frame(mid, garbage_fields(rng, mid, target), seq=k)
             if rng.random() < 0.125:
                 frame = mut.mutate(frame)
@@ -623,7 +631,9 @@ class MavlinkCampaign:
             if cmd == 400 and params[0] in (0.0, 1.0):
                 params[0] = 0.5
             if kind == 0:
-                return self._pack(mav.MAVLink_command_long_message(1, 1, cmd, rng.randrange(256), *params))
+                return self._pack(
+                    mav.MAVLink_command_long_message(self.target, 1, cmd, rng.randrange(256), *params)
+                )
             x, y = rng.randrange(-(2**31), 2**31), rng.randrange(-(2**31), 2**31)
             return self._pack(
                 mav.MAVLink_command_int_message(
@@ -631,10 +641,12 @@ class MavlinkCampaign:
                 )
             )
         if kind == 2:
-            return self._pack(mav.MAVLink_set_mode_message(1, rng.randrange(256), rng.randrange(2**32)))
+            return self._pack(
+                mav.MAVLink_set_mode_message(self.target, rng.randrange(256), rng.randrange(2**32))
+            )
         from sim.autopilot.params import params_for
 
         names = [*params_for("px4"), *params_for("ardupilot")]
         return self._pack(
-            mav.MAVLink_param_set_message(1, 1, rng.choice(names).encode(), p(), rng.randrange(12))
+            mav.MAVLink_param_set_message(self.target, 1, rng.choice(names).encode(), p(), rng.randrange(12))
         )

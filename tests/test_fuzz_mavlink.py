@@ -223,7 +223,7 @@ def test_simulator_survives_mavlink_fuzz_over_udp(sim, index):
             client.wait(
                 lambda c: vehicle() is not None and "HEARTBEAT" in c.latest, 15.0, "status, heartbeat"
             )
-            c = MavlinkCampaign(random.Random(20 + index))
+            c = MavlinkCampaign(random.Random(20 + index), target=sysid)
             dest = ("127.0.0.1", sim.local[index])
 
             def settled(n_datagrams):
@@ -235,11 +235,10 @@ def test_simulator_survives_mavlink_fuzz_over_udp(sim, index):
                 return client.wait(lambda c_: (v := vehicle()) is not first and v, 3.0, "a later status")
 
             before = vehicle()
-            if sysid == 1:  # the campaign's exact part addresses system 1
-                exact = c.exact(25)
-                send_paced(raw, dest, exact, vehicle, client)
-                mid = settled(before["link"]["datagrams_in"] + len(exact))
-                _check_expected(c, mid["link"], mid["counters"], before["link"], before["counters"])
+            exact = c.exact(25)
+            send_paced(raw, dest, exact, vehicle, client)
+            mid = settled(before["link"]["datagrams_in"] + len(exact))
+            _check_expected(c, mid["link"], mid["counters"], before["link"], before["counters"])
             start = vehicle()
             send_paced(raw, dest, c.garbage(400), vehicle, client)
             v = settled(start["link"]["datagrams_in"] + 400)
