@@ -40,10 +40,12 @@ import numpy as np
 from flightd.config import VehicleConfig, make_planner_params
 from flightd.errors import DecodeError
 from flightd.io import rtsched, wire
-from flightd.io.autopilot import AutopilotError, AutopilotLink
+from flightd.io.autopilot import AutopilotLink
 from flightd.io.cdr import decode_pose_values
 from flightd.vehicle import control_step as cs
 from flightd.vehicle import mission as ms
+from flightd.vehicle import mission_exec as mx
+from flightd.vehicle import supervisor as sv
 from flightd.vehicle.control_step import ControlStep, Plan, yaw_of
 from flightd.vehicle.safety import LoopWatchdog, evaluate, setpoint_is_sane
 from flightd.vehicle.schedule import MocapLockedSchedule
@@ -199,9 +201,8 @@ class Daemon:
         self.failsafe_reason = ""
         self.failsafe_tripped = False
         self.target_lost = False
-        self.start_requested = False
-        self.autostart_pending = cfg.mission.autostart
-        self.pending_command: str | None = None
+        #: operator commands, de-duplicated, for the supervisor to take one per step
+        self._commands: deque[str] = deque(maxlen=16)
         self.shutdown_requested = False
         self.stall_request_s = 0.0
         self.exit_code = 0
@@ -222,8 +223,6 @@ class Daemon:
         #: the planner plans from its own reference and looks ahead on the own velocity itself
         self._planner_leash = False
         self._log_decimate: dict[str, int] = {}
-        self._ground_z_m = 0.0
-        self._shutdown_s = math.inf
 
     # ------------------------------------------------------------------------------------------
     # bookkeeping
@@ -650,34 +649,12 @@ class Daemon:
         self.stall_request_s = float(secs)
 
     def handle_command(self, command: str) -> None:
-        st = self.mission.state
-        if command == "start":
-            if st in (ms.READY, ms.PREFLIGHT, ms.LANDED):
-                self.start_requested = True
-            elif st == ms.HOLD:
-                self.set_phase(cs.TRACK)
-                self._to(ms.TRACK, "start command")
-            else:
-                self.error(f"start ignored in state {st}")
-        elif command == "hold":
-            if st in (ms.TRACK, ms.TAKEOFF):
-                self.set_phase(cs.HOLD)
-                self._to(ms.HOLD, "hold command")
-            else:
-                self.error(f"hold ignored in state {st}")
-        elif command == "land":
-            self.start_requested = False
-            if st in (ms.TAKEOFF, ms.TRACK, ms.HOLD):
-                self.set_phase(cs.LAND)
-                self._to(ms.LAND, "land command")
-            elif st in (ms.WARMUP, ms.OFFBOARD, ms.ARM):
-                self.pending_command = "land"
-        elif command == "abort":
-            self.start_requested = False
-            if self.mission.state in ms.COMMANDING or st == ms.ARM:
-                self.trip_failsafe("abort command", action="land")
-            else:
-                self.error(f"abort in state {st}: nothing to abort")
+        """Queue an operator command (already de-duplicated) for the supervisor's next step; what
+        it does in each state is the supervisor's table (docs/mission-states.md)."""
+        if command not in sv.COMMANDS:
+            self.error(f"unknown command {command!r} ignored")
+            return
+        self._commands.append(command)
 
     # ------------------------------------------------------------------------------------------
     # planner and state publisher (event loop)
@@ -921,186 +898,14 @@ class Daemon:
         return True
 
     async def _supervise(self) -> None:
-        c = self.cfg
-        tel = self.link.telemetry
+        """Connect, then step the supervisor (flightd/vehicle/supervisor.py) until it exits."""
         if not await self._connect():
             return
-        tel = self.link.telemetry
-        if tel.armed or tel.in_air:
-            self.autostart_pending = False
-            self._to(ms.PASSIVE, "vehicle already armed or in the air at start-up: not taking control")
-        else:
-            self._to(ms.WAIT_MOCAP, "autopilot connected")
-        offboard_seen_s = None
-        touchdown_s = None
-        last_disarm_s = -math.inf
-        while True:
-            await asyncio.sleep(0.04)
-            now = time.monotonic()
-            st = self.mission.state
-            self_fresh = self.self_track.fresh(now, c.safety.mocap_timeout_s)
-            target_fresh = self.target_track.fresh(now, c.safety.target_timeout_s)
-            if self.shutdown_requested:
-                if now - self._shutdown_s > c.mission.shutdown_timeout_s and not self.failsafe_tripped:
-                    self.trip_failsafe("shutdown: landing did not finish in time", action="land")
-                    await asyncio.sleep(0.5)
-                    self._to(ms.SHUTDOWN, "shutdown timeout")
-                    return
-                if st in (ms.TAKEOFF, ms.TRACK, ms.HOLD):
-                    self.set_phase(cs.LAND)
-                    self._to(ms.LAND, "shutdown requested")
-                    continue
-                if st in (ms.WARMUP, ms.OFFBOARD, ms.ARM):
-                    self.stop_commanding()
-                    await self._try(self.link.disarm(), "disarm")
-                    self._to(ms.SHUTDOWN, "shutdown on the ground")
-                    return
-                if st not in (ms.LAND, ms.DISARM):
-                    self._to(ms.SHUTDOWN, "shutdown")
-                    return
-            if st == ms.WAIT_MOCAP:
-                if self_fresh and target_fresh:
-                    self._to(ms.FORWARD_MOCAP, "fresh mocap of self and target")
-            elif st == ms.FORWARD_MOCAP:
-                if not self_fresh:
-                    self._to(ms.WAIT_MOCAP, "mocap of self lost")
-                elif self.link.mocap_forwarded >= 15 or not c.mocap_forward:
-                    self._to(ms.PREFLIGHT, f"{self.link.mocap_forwarded} poses forwarded to the autopilot")
-            elif st in (ms.PREFLIGHT, ms.LANDED):
-                problems = self._preflight_problems(now)
-                if not problems:
-                    self._to(ms.READY, "pre-flight checks passed") if st == ms.PREFLIGHT else self._to(
-                        ms.PREFLIGHT, "landed, checking again"
-                    )
-                elif self.mission.time_in_state_s() > 2.0 and self.last_error != "pre-flight: " + problems:
-                    self.error("pre-flight: " + problems)
-            elif st == ms.READY:
-                if not (self_fresh and target_fresh):
-                    self._to(ms.WAIT_MOCAP, "mocap lost while ready")
-                elif self.start_requested or self.autostart_pending:
-                    why = "start command" if self.start_requested else "autostart"
-                    self.start_requested = self.autostart_pending = False
-                    await self._arm_and_warm_up(why)
-            elif st == ms.WARMUP:
-                if self.pending_command == "land":
-                    self.pending_command = None
-                    await self._abort_on_ground("land command during warm-up")
-                elif (
-                    self.mission.time_in_state_s() >= c.mission.setpoint_warmup_s
-                    and self.link.setpoints_sent > 0
-                ):
-                    self._to(ms.OFFBOARD, f"{self.link.setpoints_sent} setpoints streamed")
-                    try:
-                        await self.link.start_offboard()
-                    except AutopilotError as exc:
-                        self.error(str(exc))
-                        await self._abort_on_ground("offboard refused")
-                        continue
-                    offboard_seen_s = None
-                elif not tel.armed and self.mission.time_in_state_s() > 1.0:
-                    self.stop_commanding()
-                    self._to(ms.DISARM, "disarmed during warm-up")
-            elif st == ms.OFFBOARD:
-                if tel.offboard(c.autopilot):
-                    offboard_seen_s = offboard_seen_s or now
-                    self.set_phase(cs.TAKEOFF, ground_z_m=self.ground_z_m)
-                    self._to(ms.TAKEOFF, f"autopilot in {tel.flight_mode}")
-                elif self.mission.time_in_state_s() > 5.0:
-                    self.error(f"autopilot did not enter offboard (mode {tel.flight_mode})")
-                    await self._abort_on_ground("offboard not confirmed")
-            elif st in ms.FLYING:
-                if not tel.offboard(c.autopilot):
-                    if not self.failsafe_tripped:
-                        self.go_passive(
-                            f"autopilot left offboard (now {tel.flight_mode}): not fighting for control"
-                        )
-                    continue
-                if not tel.armed and self.mission.time_in_state_s() > 1.0 and st != ms.LAND:
-                    self.go_passive("vehicle disarmed by someone else")
-                    continue
-                if st == ms.TAKEOFF:
-                    if self.mission.time_in_state_s() > (
-                        c.formation.altitude_m / c.control.takeoff_rate_m_s
-                    ) and self.control.takeoff_done(self.self_track.position_m):
-                        self.set_phase(cs.TRACK)
-                        self._to(ms.TRACK, f"reached z_d = {c.formation.altitude_m:g} m")
-                    elif (
-                        self.mission.time_in_state_s()
-                        > c.formation.altitude_m / c.control.takeoff_rate_m_s + 30
-                    ):
-                        self.error("take-off did not reach z_d in time: holding")
-                        self.set_phase(cs.HOLD)
-                        self._to(ms.HOLD, "take-off timeout")
-                elif st == ms.LAND:
-                    if self.control.touchdown:
-                        touchdown_s = touchdown_s or now
-                        if not tel.in_air or now - touchdown_s > 2.0:
-                            self._to(ms.DISARM, "touchdown")
-                            touchdown_s = None
-                            last_disarm_s = now
-                            await self._try(self.link.disarm(), "disarm")
-                    elif self.mission.time_in_state_s() > c.mission.land_timeout_s:
-                        self.trip_failsafe("landing did not finish in time", action="land")
-            elif st == ms.DISARM:
-                if not tel.armed:
-                    self.stop_commanding()
-                    self.set_phase(cs.IDLE)
-                    self._to(ms.LANDED, "disarmed")
-                    if tel.offboard(c.autopilot):
-                        # Leave offboard on the ground: MAVSDK would keep re-sending our last
-                        # setpoint, and an autopilot left in offboard refuses the next arming.
-                        await self._try(self.link.stop_offboard(), "offboard stop after landing")
-                    if self.shutdown_requested:
-                        self._to(ms.SHUTDOWN, "landed after shutdown request")
-                        return
-                elif now - last_disarm_s > 1.0:
-                    if self.mission.time_in_state_s() > c.mission.disarm_timeout_s:
-                        self.error("disarm not confirmed in time; still trying")
-                    last_disarm_s = now
-                    await self._try(self.link.disarm(), "disarm")
-            elif st in (ms.FAILSAFE, ms.PASSIVE):
-                if self.shutdown_requested:
-                    self._to(ms.SHUTDOWN, "shutdown")
-                    return
-                if not tel.armed and not tel.in_air and self.mission.time_in_state_s() > 2.0:
-                    with self.send_lock:
-                        self.failsafe_tripped = False
-                    self._to(ms.LANDED, "vehicle on the ground and disarmed")
+        runner = mx.MissionRunner(_SupervisorPort(self), mx.supervisor_params(self.cfg))
+        await runner.run()
 
-    @property
-    def ground_z_m(self) -> float:
-        return self._ground_z_m
-
-    def _preflight_problems(self, now: float) -> str:
-        c, tel = self.cfg, self.link.telemetry
-        out = []
-        if not self.self_track.fresh(now, c.safety.mocap_timeout_s):
-            out.append("mocap of self stale")
-        elif not self.control.fence.contains(self.self_track.position_m):
-            out.append(
-                "vehicle outside the geofence: " + self.control.fence.violation(self.self_track.position_m)
-            )
-        if not self.target_track.fresh(now, c.safety.target_timeout_s):
-            out.append("mocap of target stale")
-        if tel.heartbeat_s is None or now - tel.heartbeat_s > 3.5:
-            out.append("no autopilot heartbeat")
-        if tel.armed:
-            out.append("vehicle already armed")
-        if tel.in_air:
-            out.append("vehicle reports in air")
-        if not tel.armable:
-            out.append("autopilot not armable (pre-arm checks)")
-        return "; ".join(out)
-
-    async def _try(self, coro, what: str) -> bool:
-        try:
-            await coro
-            return True
-        except AutopilotError as exc:
-            self.error(f"{what}: {exc}")
-            return False
-
-    async def _rotate_flight_log(self) -> None:
+    def _rotate_flight_log(self) -> None:
+        """One flight log file per flight: open the next one now, close the old one off the loop."""
         if not self.cfg.flight_log:
             return
         self._drain_setpoint_log()
@@ -1108,34 +913,7 @@ class Daemon:
         self._flight_no += 1
         self._open_flight_log()
         if old is not None:
-            await asyncio.get_running_loop().run_in_executor(None, old.close)
-
-    async def _arm_and_warm_up(self, why: str) -> None:
-        await self._rotate_flight_log()
-        self._to(ms.ARM, why)
-        self._ground_z_m = float(self.self_track.position_m[2])
-        self.failsafe_tripped = False
-        self.set_phase(cs.IDLE, ground_z_m=self._ground_z_m)
-        for attempt in range(self.cfg.mission.arm_retries):
-            if await self._try(self.link.arm(), f"arm (attempt {attempt + 1})"):
-                break
-            await asyncio.sleep(0.5)
-        else:
-            self._to(ms.READY, "arming failed")
-            return
-        if not await self._wait(lambda: self.link.telemetry.armed, 3.0):
-            self.error("arm acknowledged but telemetry does not show armed")
-            self._to(ms.READY, "arming not confirmed")
-            return
-        self.start_commanding()
-        self._to(ms.WARMUP, "armed; streaming setpoints before offboard")
-
-    async def _abort_on_ground(self, why: str) -> None:
-        self.stop_commanding()
-        if self.link.offboard_active():
-            await self._try(self.link.stop_offboard(), "offboard stop")
-        self._to(ms.DISARM, why)
-        await self._try(self.link.disarm(), "disarm")
+            asyncio.get_running_loop().run_in_executor(None, old.close)
 
     # ------------------------------------------------------------------------------------------
     # main
@@ -1152,9 +930,10 @@ class Daemon:
             signame,
             "landing first" if airborne else "not commanding: exiting at once",
         )
+        # The supervisor decides what a shutdown means in its state; before it steps (still
+        # connecting) there is nothing to decide.
         self.shutdown_requested = True
-        self._shutdown_s = time.monotonic()
-        if not airborne:
+        if self.mission.state == ms.CONNECT:
             self.stop_event.set()
         if self.notifier is not None:
             self.notifier.stopping(f"vehicle {self.vid}: {signame}, state {self.mission.state}")
@@ -1274,6 +1053,115 @@ class Daemon:
         except Exception as exc:
             log.error("flight log not available (%s): flying without one", exc)
             self.flight_log = None
+
+
+class _SupervisorPort:
+    """The daemon's side of :class:`flightd.vehicle.mission_exec.MissionPort`, on the event loop."""
+
+    def __init__(self, d: Daemon):
+        self.d = d
+
+    # -- reads
+    def connected(self) -> bool:
+        return self.d._connected
+
+    def telemetry(self) -> mx.Telemetry:
+        tel = self.d.link.telemetry
+        return mx.Telemetry(
+            armed=tel.armed,
+            in_air=tel.in_air,
+            armable=tel.armable,
+            offboard_mode=tel.offboard(self.d.cfg.autopilot),
+            flight_mode=tel.flight_mode,
+            heartbeat_s=tel.heartbeat_s,
+        )
+
+    def track_ages_s(self, now_s: float) -> tuple[float, float]:
+        return self.d.self_track.age_s(now_s), self.d.target_track.age_s(now_s)
+
+    def own_position_m(self):
+        snap = self.d.self_track.snapshot
+        return None if snap is None else snap[0]
+
+    def fence_violation(self, p_m) -> str:
+        fence = self.d.control.fence
+        return "" if fence.contains(p_m) else fence.violation(p_m)
+
+    def link_counters(self) -> tuple[int, int]:
+        return self.d.link.mocap_forwarded, self.d.link.setpoints_sent
+
+    def offboard_plugin_active(self) -> bool:
+        return self.d.link.offboard_active()
+
+    def control_status(self) -> tuple[bool, bool]:
+        p = self.own_position_m()
+        return (p is not None and self.d.control.takeoff_done(p)), bool(self.d.control.touchdown)
+
+    def failsafe_reason(self) -> str | None:
+        return (self.d.failsafe_reason or "failsafe") if self.d.failsafe_tripped else None
+
+    def loop_stalled(self, now_s: float) -> bool:
+        return self.d.watchdog.stalled(now_s)
+
+    def control_died(self) -> bool:
+        return self.d.control_died
+
+    def peer_lost(self, now_s: float) -> bool:
+        return bool(self.d.peers.avoided(now_s))
+
+    def shutdown_requested(self) -> bool:
+        return self.d.shutdown_requested
+
+    def take_command(self) -> str | None:
+        return self.d._commands.popleft() if self.d._commands else None
+
+    # -- the commanding gate and the control thread
+    def start_commanding(self) -> None:
+        self.d.start_commanding()
+
+    def stop_commanding(self) -> None:
+        self.d.stop_commanding()
+
+    def trip_failsafe(self, reason: str, action: str) -> None:
+        self.d.trip_failsafe(reason, action=action)
+
+    def clear_failsafe(self) -> None:
+        with self.d.send_lock:
+            self.d.failsafe_tripped = False
+
+    def release_control(self, reason: str) -> None:
+        self.d.stop_commanding()
+        try:
+            self.d.link.release_offboard()
+        except Exception as exc:  # must not keep us from going passive
+            log.error("releasing the offboard plugin failed: %s", exc)
+
+    def set_phase(self, phase: str, ground_z_m: float | None) -> None:
+        self.d.set_phase(phase, ground_z_m)
+
+    # -- the autopilot link
+    async def arm(self) -> None:
+        await self.d.link.arm()
+
+    async def disarm(self) -> None:
+        await self.d.link.disarm()
+
+    async def start_offboard(self) -> None:
+        await self.d.link.start_offboard()
+
+    async def stop_offboard(self) -> None:
+        await self.d.link.stop_offboard()
+
+    # -- outputs
+    def enter(self, state: str, reason: str) -> None:
+        if self.d.mission.state != state:  # the fast path may have moved it to FAILSAFE already
+            self.d.mission.to(state, reason)
+
+    def error(self, text: str) -> None:
+        self.d.error(text)
+
+    def rotate_flight_log(self) -> None:
+        self.d._rotate_flight_log()
 
 
 def setup_logging(level: str) -> None:

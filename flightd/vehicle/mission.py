@@ -1,10 +1,11 @@
 """The mission state machine: named states, allowed transitions, one log line per transition.
 
-Pure bookkeeping (no I/O besides ``logging``); the daemon's supervisor decides *when* to move,
-this module decides *whether* a move is legal and records it. States, in flight order::
+Pure bookkeeping (no I/O besides ``logging``); the supervisor (:mod:`flightd.vehicle.supervisor`,
+its table in ``docs/mission-states.md``) decides *when* to move, this module decides *whether* a
+move is legal and records it. States, in flight order::
 
     connect -> wait_mocap -> forward_mocap -> preflight -> ready
-      -> arm -> warmup -> offboard -> takeoff -> track <-> hold -> land -> disarm -> landed -> ready
+      -> arm -> warmup -> offboard -> takeoff -> track <-> hold -> land -> disarm -> landed -> preflight
 
 plus ``failsafe`` (the daemon stopped commanding and handed the vehicle to the autopilot's
 hold/land), ``passive`` (someone else flies: the pilot switched mode, or the daemon started
@@ -65,23 +66,24 @@ COMMANDING = frozenset({WARMUP, OFFBOARD, TAKEOFF, TRACK, HOLD, LAND, DISARM})
 #: States in which the autopilot is in offboard under our control.
 FLYING = frozenset({TAKEOFF, TRACK, HOLD, LAND})
 
-_ANY = frozenset(STATES)
+#: state -> the states it may move to. The supervisor's table (flightd/vehicle/supervisor.py)
+#: decides the moves; this is what its rules can do, checked equal to it by a test.
 ALLOWED: dict[str, frozenset[str]] = {
     CONNECT: frozenset({WAIT_MOCAP, PASSIVE, SHUTDOWN}),
-    WAIT_MOCAP: frozenset({FORWARD_MOCAP, PASSIVE, SHUTDOWN}),
-    FORWARD_MOCAP: frozenset({PREFLIGHT, WAIT_MOCAP, PASSIVE, SHUTDOWN}),
-    PREFLIGHT: frozenset({READY, WAIT_MOCAP, PASSIVE, SHUTDOWN}),
-    READY: frozenset({ARM, PREFLIGHT, WAIT_MOCAP, PASSIVE, SHUTDOWN}),
-    ARM: frozenset({WARMUP, READY, FAILSAFE, PASSIVE, SHUTDOWN}),
-    WARMUP: frozenset({OFFBOARD, DISARM, FAILSAFE, PASSIVE, SHUTDOWN}),
-    OFFBOARD: frozenset({TAKEOFF, DISARM, FAILSAFE, PASSIVE, SHUTDOWN}),
+    WAIT_MOCAP: frozenset({FORWARD_MOCAP, SHUTDOWN}),
+    FORWARD_MOCAP: frozenset({PREFLIGHT, WAIT_MOCAP, SHUTDOWN}),
+    PREFLIGHT: frozenset({READY, WAIT_MOCAP, SHUTDOWN}),
+    READY: frozenset({ARM, PREFLIGHT, WAIT_MOCAP, SHUTDOWN}),
+    ARM: frozenset({WARMUP, DISARM, FAILSAFE, SHUTDOWN}),
+    WARMUP: frozenset({OFFBOARD, DISARM, FAILSAFE, SHUTDOWN}),
+    OFFBOARD: frozenset({TAKEOFF, DISARM, FAILSAFE, SHUTDOWN}),
     TAKEOFF: frozenset({TRACK, HOLD, LAND, FAILSAFE, PASSIVE, SHUTDOWN}),
     TRACK: frozenset({HOLD, LAND, FAILSAFE, PASSIVE, SHUTDOWN}),
     HOLD: frozenset({TRACK, LAND, FAILSAFE, PASSIVE, SHUTDOWN}),
     LAND: frozenset({DISARM, FAILSAFE, PASSIVE, SHUTDOWN}),
-    DISARM: frozenset({LANDED, FAILSAFE, PASSIVE, SHUTDOWN}),
-    LANDED: frozenset({READY, PREFLIGHT, WAIT_MOCAP, PASSIVE, SHUTDOWN}),
-    FAILSAFE: frozenset({PASSIVE, LANDED, SHUTDOWN}),
+    DISARM: frozenset({LANDED, FAILSAFE, SHUTDOWN}),
+    LANDED: frozenset({PREFLIGHT, SHUTDOWN}),
+    FAILSAFE: frozenset({LANDED, SHUTDOWN}),
     PASSIVE: frozenset({LANDED, SHUTDOWN}),
     SHUTDOWN: frozenset(),
 }

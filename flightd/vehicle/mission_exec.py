@@ -1,0 +1,258 @@
+"""The mission supervisor at work: sample its inputs, step it, carry out its actions.
+
+Runs on the daemon's event loop (asyncio): :meth:`MissionRunner.run` takes one step per
+supervisor period. Each step reads one :class:`~flightd.vehicle.supervisor.Inputs` through the
+port (:func:`sample_inputs`), calls the pure :func:`~flightd.vehicle.supervisor.step` and carries
+out the actions in order. The step itself never waits: a MAVSDK command (arm, disarm, offboard
+start / stop) runs as its own task, and its outcome comes back as a
+:class:`~flightd.vehicle.supervisor.Result` in a later step's inputs.
+
+The fast failsafe path is not here: the control and safety threads trip the failsafe under the
+send lock themselves; the supervisor reads that through :meth:`MissionPort.failsafe_reason`.
+
+**The interface to the rest of the daemon** is :class:`MissionPort`, exactly these operations:
+
+reads (sampled once per step, on the event loop)
+    ``connected()``; ``telemetry()`` → :class:`Telemetry`; ``track_ages_s(now_s)`` → (own,
+    target) mocap ages in s; ``own_position_m()`` → ENU (3,) or None; ``fence_violation(p)`` →
+    "" inside; ``link_counters()`` → (poses forwarded, setpoints sent);
+    ``offboard_plugin_active()``; ``control_status()`` → (take-off done, touchdown) of the
+    control step; ``failsafe_reason()`` → str or None (the gate's latch); ``loop_stalled(now_s)``
+    (the watchdog's verdict); ``control_died()``; ``peer_lost(now_s)``;
+    ``shutdown_requested()``; ``take_command()`` → the next de-duplicated command or None.
+the commanding gate
+    ``start_commanding()``, ``stop_commanding()``, ``trip_failsafe(reason, action)``,
+    ``clear_failsafe()``, ``release_control(reason)`` (stop sending, drop the offboard plugin,
+    send no mode command).
+the control thread
+    ``set_phase(phase, ground_z_m)``.
+the autopilot link (coroutines; raising means refused)
+    ``arm()``, ``disarm()``, ``start_offboard()``, ``stop_offboard()``.
+outputs
+    ``enter(state, reason)`` (the mission record: log, publish, flight log), ``error(text)``,
+    ``rotate_flight_log()`` (non-blocking).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+from flightd.io.autopilot import AutopilotError
+from flightd.vehicle import supervisor as sv
+
+log = logging.getLogger("flightd.mission")
+
+#: s, one supervisor step each
+SUPERVISOR_PERIOD_S = 0.04
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """The autopilot telemetry a step reads. ``heartbeat_s``: monotonic receive time (None:
+    never); ``offboard_mode``: the heartbeat shows the mode the daemon flies in."""
+
+    armed: bool
+    in_air: bool
+    armable: bool
+    offboard_mode: bool
+    flight_mode: str
+    heartbeat_s: float | None
+
+
+class MissionPort(Protocol):
+    """What the supervisor's executor needs from the daemon (see the module docstring)."""
+
+    def connected(self) -> bool: ...
+    def telemetry(self) -> Telemetry: ...
+    def track_ages_s(self, now_s: float) -> tuple[float, float]: ...
+    def own_position_m(self) -> tuple[float, float, float] | None: ...
+    def fence_violation(self, p_m) -> str: ...
+    def link_counters(self) -> tuple[int, int]: ...
+    def offboard_plugin_active(self) -> bool: ...
+    def control_status(self) -> tuple[bool, bool]: ...
+    def failsafe_reason(self) -> str | None: ...
+    def loop_stalled(self, now_s: float) -> bool: ...
+    def control_died(self) -> bool: ...
+    def peer_lost(self, now_s: float) -> bool: ...
+    def shutdown_requested(self) -> bool: ...
+    def take_command(self) -> str | None: ...
+
+    def start_commanding(self) -> None: ...
+    def stop_commanding(self) -> None: ...
+    def trip_failsafe(self, reason: str, action: str) -> None: ...
+    def clear_failsafe(self) -> None: ...
+    def release_control(self, reason: str) -> None: ...
+    def set_phase(self, phase: str, ground_z_m: float | None) -> None: ...
+
+    async def arm(self) -> None: ...
+    async def disarm(self) -> None: ...
+    async def start_offboard(self) -> None: ...
+    async def stop_offboard(self) -> None: ...
+
+    def enter(self, state: str, reason: str) -> None: ...
+    def error(self, text: str) -> None: ...
+    def rotate_flight_log(self) -> None: ...
+
+
+def supervisor_params(cfg) -> sv.SupervisorParams:
+    """The supervisor's parameters from a validated :class:`flightd.config.VehicleConfig`."""
+    m = cfg.mission
+    return sv.SupervisorParams.for_flight(
+        cfg.formation.altitude_m,
+        cfg.control.takeoff_rate_m_s,
+        setpoint_warmup_s=m.setpoint_warmup_s,
+        land_timeout_s=m.land_timeout_s,
+        disarm_timeout_s=m.disarm_timeout_s,
+        shutdown_timeout_s=m.shutdown_timeout_s,
+        arm_attempts=m.arm_retries,
+        autostart=m.autostart,
+        mocap_forward=cfg.mocap_forward,
+        mocap_timeout_s=cfg.safety.mocap_timeout_s,
+        target_timeout_s=cfg.safety.target_timeout_s,
+        failsafe_action=cfg.safety.failsafe,
+    )
+
+
+def sample_inputs(port: MissionPort, now_s: float, results: tuple[sv.Result, ...] = ()) -> sv.Inputs:
+    """One sample of everything a step reads (takes at most one command off the port)."""
+    tel = port.telemetry()
+    own_age, target_age = port.track_ages_s(now_s)
+    p = port.own_position_m()
+    forwarded, sent = port.link_counters()
+    takeoff_done, touchdown = port.control_status()
+    return sv.Inputs(
+        now_s=now_s,
+        connected=port.connected(),
+        heartbeat_age_s=math.inf if tel.heartbeat_s is None else now_s - tel.heartbeat_s,
+        armed=tel.armed,
+        in_air=tel.in_air,
+        armable=tel.armable,
+        offboard_mode=tel.offboard_mode,
+        flight_mode=tel.flight_mode,
+        own_age_s=own_age,
+        target_age_s=target_age,
+        own_z_m=None if p is None else float(p[2]),
+        fence_violation="" if p is None else port.fence_violation(p),
+        peer_lost=port.peer_lost(now_s),
+        poses_forwarded=forwarded,
+        setpoints_sent=sent,
+        offboard_plugin_active=port.offboard_plugin_active(),
+        takeoff_done=takeoff_done,
+        touchdown=touchdown,
+        command=port.take_command(),
+        shutdown_requested=port.shutdown_requested(),
+        failsafe_reason=port.failsafe_reason(),
+        loop_stalled=port.loop_stalled(now_s),
+        control_died=port.control_died(),
+        results=results,
+    )
+
+
+class MissionRunner:
+    """Steps the supervisor on the event loop and carries out its actions through ``port``."""
+
+    def __init__(
+        self,
+        port: MissionPort,
+        params: sv.SupervisorParams,
+        period_s: float = SUPERVISOR_PERIOD_S,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.port = port
+        self.params = params
+        self.period_s = period_s
+        self._clock = clock
+        self.state = sv.State.initial(clock(), params)
+        self._results: list[sv.Result] = []
+        self._tasks: set[asyncio.Task] = set()
+
+    async def run(self) -> None:
+        """Step until the supervisor says exit. MAVSDK tasks still running then are cancelled."""
+        try:
+            while True:
+                now = self._clock()
+                results, self._results = tuple(self._results), []
+                inputs = sample_inputs(self.port, now, results)
+                self.state, actions = sv.step(self.state, inputs, self.params)
+                if self.execute(actions):
+                    return
+                await asyncio.sleep(max(0.0, self.period_s - (self._clock() - now)))
+        finally:
+            for t in list(self._tasks):
+                t.cancel()
+            if self._tasks:
+                await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    def execute(self, actions: tuple[sv.Action, ...]) -> bool:
+        """Carry out ``actions`` in order; True when one of them is EXIT (done after the rest).
+        A failing action is reported and does not keep the others from running."""
+        exit_now = False
+        for a in actions:
+            try:
+                if a.kind == sv.EXIT:
+                    exit_now = True
+                else:
+                    self._do(a)
+            except Exception as exc:  # one broken action must not skip the transition after it
+                log.exception("mission action %s failed", a.kind)
+                try:
+                    self.port.error(f"{a.kind} failed: {type(exc).__name__}: {exc}")
+                except Exception:
+                    pass
+        return exit_now
+
+    def _do(self, a: sv.Action) -> None:
+        port = self.port
+        k = a.kind
+        if k == sv.ENTER:
+            port.enter(a.state, a.text)
+        elif k == sv.ERROR:
+            port.error(a.text)
+        elif k == sv.SET_PHASE:
+            port.set_phase(a.phase, a.ground_z_m)
+        elif k == sv.START_COMMANDING:
+            port.start_commanding()
+        elif k == sv.STOP_COMMANDING:
+            port.stop_commanding()
+        elif k == sv.TRIP_FAILSAFE:
+            port.trip_failsafe(a.text, a.failsafe)
+        elif k == sv.CLEAR_FAILSAFE:
+            port.clear_failsafe()
+        elif k == sv.RELEASE_CONTROL:
+            port.release_control(a.text)
+        elif k == sv.ROTATE_LOG:
+            port.rotate_flight_log()
+        elif k in sv.ASYNC_KINDS:
+            self._launch(a)
+        else:
+            raise ValueError(f"unknown action kind {k!r}")
+
+    def _launch(self, a: sv.Action) -> None:
+        fn = {
+            sv.ARM: self.port.arm,
+            sv.DISARM: self.port.disarm,
+            sv.START_OFFBOARD: self.port.start_offboard,
+            sv.STOP_OFFBOARD: self.port.stop_offboard,
+        }[a.kind]
+
+        async def call() -> None:
+            try:
+                await fn()
+                result = sv.Result(a.seq, a.kind, True)
+            except asyncio.CancelledError:
+                raise
+            except AutopilotError as exc:  # its text says what failed and why
+                result = sv.Result(a.seq, a.kind, False, str(exc))
+            except Exception as exc:  # MAVSDK's own errors count as refusals too
+                result = sv.Result(a.seq, a.kind, False, f"{a.kind} failed: {type(exc).__name__}: {exc}")
+            self._results.append(result)
+
+        task = asyncio.get_running_loop().create_task(call(), name=f"mission-{a.kind}-{a.seq}")
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
