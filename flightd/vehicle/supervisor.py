@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 
 from flightd.vehicle import mission as ms
 
@@ -65,64 +65,87 @@ ARMED_OR_ARMING = frozenset(ms.COMMANDING | {ms.ARM})
 # parameters, inputs, state, actions
 
 
+def _param(default, doc: str):
+    """A parameter with its doc (unit first where it has one), shown in docs/mission-states.md."""
+    return field(default=default, metadata={"doc": doc})
+
+
 @dataclass(frozen=True)
 class SupervisorParams:
     """Every time, count and switch a decision uses. Built by the daemon from its configuration
     (plain values: this module reads no config); the defaults are the daemon's own."""
 
-    #: s, idle setpoints streamed (armed, on the ground) before asking for offboard
-    setpoint_warmup_s: float = 1.2
-    #: s, from entering ``offboard`` until the heartbeat must show the offboard mode
-    offboard_confirm_timeout_s: float = 5.0
-    #: offboard-start requests per flight (the first plus retries after a refusal)
-    offboard_attempts: int = 2
-    #: s, length of the take-off ramp (z_d / take-off rate): ``track`` not before
-    takeoff_min_s: float = 3.0
-    #: s, in ``takeoff`` without reaching z_d: hold there instead
-    takeoff_timeout_s: float = 33.0
-    #: m, z_d (for the transition's reason text)
-    altitude_m: float = 1.5
-    #: s, in ``land`` without touchdown: failsafe land
-    land_timeout_s: float = 30.0
-    #: s, in ``disarm`` still armed: reported on every retry from then on
-    disarm_timeout_s: float = 10.0
-    #: s, between disarm requests while the vehicle stays armed
-    disarm_retry_s: float = 1.0
-    #: s, from the first SIGTERM/SIGINT until the daemon gives up landing itself (failsafe land)
-    shutdown_timeout_s: float = 40.0
-    #: s, in ``shutdown`` before exiting after a failsafe (the safety thread carries it out)
-    exit_grace_s: float = 0.5
-    #: arm requests per flight (the first plus retries)
-    arm_attempts: int = 3
-    #: s, after a refused arm before the next request
-    arm_retry_backoff_s: float = 0.5
-    #: s, after the arm is acknowledged until telemetry must show armed
-    arm_confirm_timeout_s: float = 3.0
-    #: s, a MAVSDK command without an answer this long counts as refused ("no answer")
-    command_timeout_s: float = 10.0
-    #: start once by itself when first ``ready`` (``mission.autostart``)
-    autostart: bool = False
-    #: the own pose goes to the autopilot (``mocap.forward``)
-    mocap_forward: bool = True
-    #: poses forwarded before the pre-flight checks (the autopilot's estimator must have one)
-    forward_poses_needed: int = 15
-    #: s, own mocap older than this is stale (``safety.mocap_timeout_s``)
-    mocap_timeout_s: float = 0.3
-    #: s, target mocap older than this is stale (``safety.target_timeout_s``)
-    target_timeout_s: float = 0.5
-    #: s, autopilot heartbeat older than this fails the pre-flight checks
-    heartbeat_timeout_s: float = 3.5
-    #: s, in ``preflight`` before failed checks are reported (each new text once)
-    preflight_report_s: float = 2.0
-    #: s, in a state before "not armed" counts as disarmed by someone else (telemetry lag)
-    disarmed_grace_s: float = 1.0
-    #: s, after touchdown still reported in air: disarm anyway
-    touchdown_disarm_s: float = 2.0
-    #: s, in ``failsafe`` / ``passive`` disarmed and on the ground before ``landed``
-    on_ground_settle_s: float = 2.0
-    #: the autopilot's action for failsafes the supervisor trips itself: "land" or "hold"
-    #: (``safety.failsafe``; ``abort`` and the time-outs always land)
-    failsafe_action: str = "land"
+    setpoint_warmup_s: float = _param(
+        1.2,
+        "s, idle setpoints streamed (armed, on the ground) before asking for offboard "
+        "(``mission.setpoint_warmup_s``)",
+    )
+    offboard_confirm_timeout_s: float = _param(
+        5.0, "s, from entering ``offboard`` until the heartbeat must show the offboard mode"
+    )
+    offboard_attempts: int = _param(
+        2, "offboard-start requests per flight (the first plus retries after a refusal)"
+    )
+    takeoff_min_s: float = _param(
+        3.0,
+        "s, length of the take-off ramp, ``formation.altitude_m / control.takeoff_rate_m_s``: "
+        "``track`` not before",
+    )
+    takeoff_timeout_s: float = _param(
+        33.0, "s, in ``takeoff`` without reaching z_d: hold there instead (the ramp plus 30 s)"
+    )
+    altitude_m: float = _param(1.5, "m, z_d, ``formation.altitude_m`` (for the transition's reason text)")
+    land_timeout_s: float = _param(
+        30.0, "s, in ``land`` without touchdown: failsafe land (``mission.land_timeout_s``)"
+    )
+    disarm_timeout_s: float = _param(
+        10.0,
+        "s, in ``disarm`` still armed: reported on every retry from then on (``mission.disarm_timeout_s``)",
+    )
+    disarm_retry_s: float = _param(1.0, "s, between disarm requests while the vehicle stays armed")
+    shutdown_timeout_s: float = _param(
+        40.0,
+        "s, from the first SIGTERM/SIGINT until the daemon gives up landing itself: failsafe land "
+        "(``mission.shutdown_timeout_s``)",
+    )
+    exit_grace_s: float = _param(
+        0.5, "s, in ``shutdown`` before exiting after a failsafe (the safety thread carries it out)"
+    )
+    arm_attempts: int = _param(3, "arm requests per flight, the first plus retries (``mission.arm_retries``)")
+    arm_retry_backoff_s: float = _param(0.5, "s, after a refused arm before the next request")
+    arm_confirm_timeout_s: float = _param(
+        3.0, "s, after the arm is acknowledged until telemetry must show armed"
+    )
+    command_timeout_s: float = _param(
+        10.0, 's, a MAVSDK command without an answer this long counts as refused ("no answer")'
+    )
+    autostart: bool = _param(False, "start once by itself when first ``ready`` (``mission.autostart``)")
+    mocap_forward: bool = _param(True, "the own pose goes to the autopilot (``mocap.forward``)")
+    forward_poses_needed: int = _param(
+        15, "poses forwarded before the pre-flight checks (the autopilot's estimator must have one)"
+    )
+    mocap_timeout_s: float = _param(0.3, "s, own mocap older than this is stale (``safety.mocap_timeout_s``)")
+    target_timeout_s: float = _param(
+        0.5, "s, target mocap older than this is stale (``safety.target_timeout_s``)"
+    )
+    heartbeat_timeout_s: float = _param(
+        3.5, "s, autopilot heartbeat older than this fails the pre-flight checks"
+    )
+    preflight_report_s: float = _param(
+        2.0, "s, in ``preflight`` before failed checks are reported (each new text once)"
+    )
+    disarmed_grace_s: float = _param(
+        1.0, 's, in a state before "not armed" counts as disarmed by someone else (telemetry lag)'
+    )
+    touchdown_disarm_s: float = _param(2.0, "s, after touchdown still reported in air: disarm anyway")
+    on_ground_settle_s: float = _param(
+        2.0, "s, in ``failsafe`` / ``passive`` disarmed and on the ground before ``landed``"
+    )
+    failsafe_action: str = _param(
+        "land",
+        'the autopilot\'s action for failsafes the supervisor trips itself, "land" or "hold" '
+        "(``safety.failsafe``; ``abort`` and the time-outs always land)",
+    )
 
     def __post_init__(self):
         bad = []
@@ -234,7 +257,7 @@ class State:
     outcomes: tuple[tuple[str, str], ...] = ()
     #: requests of this state's command (arm / offboard start) sent so far
     attempts: int = 0
-    #: earliest time of the next retry after a refusal
+    #: earliest time of the next retry after a refusal (-inf: no retry due)
     retry_at_s: float = -math.inf
     #: when the arm was acknowledged (waiting for telemetry to show armed)
     acked_s: float | None = None
@@ -408,6 +431,7 @@ def _t_retry_due(kind: str) -> Pred:
             and not s.pending_kind(kind)
             and s.outcome(kind) is None
             and s.acked_s is None
+            and s.retry_at_s != -math.inf  # only after a refusal
             and i.now_s >= s.retry_at_s
         ):
             return f"{kind} retry {s.attempts + 1} of {limit(p)}"
@@ -632,11 +656,8 @@ def _ignored(on: str, doc: str) -> Rule:
     return Rule(on, None, (), doc)
 
 
-def _refuse(cmd: str, why: str = "") -> Rule:
-    tail = f": {why}" if why else ""
-    return Rule(
-        cmd, None, (f"error:{cmd} ignored in state {{state}}{tail}",), f"reported, nothing else{tail}"
-    )
+def _refuse(cmd: str, why: str) -> Rule:
+    return Rule(cmd, None, (f"error:{cmd} ignored in state {{state}}: {why}",), "reported, nothing else")
 
 
 # Error templates are one token each in _r()'s `do` (split on spaces), so they are built as Rules.
@@ -683,6 +704,9 @@ _LOOP_FAILSAFE = _r(
 )
 _MOCAP_FAILSAFE = _r(
     "mocap lost", ms.FAILSAFE, "failsafe:configured", "trip the failsafe (the control thread does too)"
+)
+_DIED_FAILSAFE = _r(
+    "control died", ms.FAILSAFE, "failsafe:configured", "trip the failsafe (the dying thread does too)"
 )
 _ABORT = _r("abort", ms.FAILSAFE, "failsafe:land", "stop offboard, autopilot LAND")
 _SHUTDOWN_TIMEOUT = _r("shutdown timeout", ms.SHUTDOWN, "failsafe:land =exit_grace", "autopilot LAND, exit")
@@ -736,10 +760,11 @@ def _flying(state: str) -> tuple[Rule, ...]:
         _PASSIVE_LEFT,
         _PASSIVE_DISARMED,
         _LOOP_FAILSAFE,
+        _DIED_FAILSAFE,
         _MOCAP_FAILSAFE,
+        _ABORT,
         _SHUTDOWN_TIMEOUT,
         _r("shutdown", ms.LAND, "phase:land", "land on our controller, then exit"),
-        _ABORT,
         _r("land", ms.LAND, "phase:land", "land where it is on our controller"),
         *own[state],
         _TARGET_HOLD,
@@ -754,7 +779,9 @@ def _before_takeoff_common(state: str) -> tuple[Rule, ...]:
     return (
         _FAILSAFE_FOLLOW,
         _LOOP_FAILSAFE,
+        _DIED_FAILSAFE,
         _MOCAP_FAILSAFE,
+        _ABORT,
         _SHUTDOWN_TIMEOUT,
         _r(
             "shutdown",
@@ -763,7 +790,6 @@ def _before_takeoff_common(state: str) -> tuple[Rule, ...]:
             "on the ground: stop, disarm, then exit",
             reason="shutdown on the ground",
         ),
-        _ABORT,
         _r(
             "land",
             ms.DISARM,
@@ -849,6 +875,7 @@ TABLE: dict[str, tuple[Rule, ...]] = {
     ),
     ms.ARM: (
         _FAILSAFE_FOLLOW,
+        _ABORT,
         _SHUTDOWN_TIMEOUT,
         _r(
             "shutdown",
@@ -857,7 +884,13 @@ TABLE: dict[str, tuple[Rule, ...]] = {
             "on the ground: disarm, then exit",
             reason="shutdown on the ground",
         ),
-        _ABORT,
+        _r(
+            "control died",
+            ms.DISARM,
+            "disarm",
+            "no control loop: never take off",
+            reason="arming stopped: {reason}",
+        ),
         _r(
             "land",
             ms.DISARM,
@@ -953,9 +986,10 @@ TABLE: dict[str, tuple[Rule, ...]] = {
         _FAILSAFE_FOLLOW,
         _PASSIVE_LEFT,
         _LOOP_FAILSAFE,
+        _DIED_FAILSAFE,
         _MOCAP_FAILSAFE,
-        _SHUTDOWN_TIMEOUT,
         _ABORT,
+        _SHUTDOWN_TIMEOUT,
         _r("touchdown", ms.DISARM, "disarm", "disarm"),
         _r("touchdown, in air", None, "=touchdown", "disarm after `touchdown_disarm_s` at the latest"),
         _r(
@@ -978,9 +1012,10 @@ TABLE: dict[str, tuple[Rule, ...]] = {
     ms.DISARM: (
         _FAILSAFE_FOLLOW,
         _LOOP_FAILSAFE,
+        _DIED_FAILSAFE,
         _MOCAP_FAILSAFE,
-        _SHUTDOWN_TIMEOUT,
         _ABORT,
+        _SHUTDOWN_TIMEOUT,
         _r(
             "disarm confirmed",
             ms.LANDED,
@@ -1010,8 +1045,8 @@ TABLE: dict[str, tuple[Rule, ...]] = {
     ms.LANDED: (
         _SHUTDOWN_GROUND,
         _DIED_GROUND,
-        _r("landed", ms.PREFLIGHT, "", "check again for the next flight"),
         *_ground_commands(ms.LANDED),
+        _r("landed", ms.PREFLIGHT, "", "check again for the next flight"),
         *_ground_ignored(),
     ),
     ms.FAILSAFE: (
@@ -1106,7 +1141,7 @@ def _async(s: State, kind: str, now_s: float, out: list[Action]) -> State:
     out.append(Action(kind, seq=s.seq))
     s = replace(s, seq=s.seq + 1, pending=(*s.pending, Pending(kind, s.seq, now_s)))
     if kind in (ARM, START_OFFBOARD):
-        s = replace(s, attempts=s.attempts + 1)
+        s = replace(s, attempts=s.attempts + 1, retry_at_s=-math.inf)
     if kind == DISARM:
         s = replace(s, last_disarm_s=now_s)
     return s
@@ -1115,12 +1150,13 @@ def _async(s: State, kind: str, now_s: float, out: list[Action]) -> State:
 def _apply(
     rule: Rule, old: State, s: State, i: Inputs, p: SupervisorParams, reason: str, out: list[Action]
 ) -> State:
-    """Carry out one rule: the state's bookkeeping and the actions, in the rule's order, the
-    transition last."""
+    """Carry out one rule: the state's bookkeeping and the actions, in the rule's order, then
+    the transition, then an exit."""
     enter_reason = (rule.reason or "{reason}").format(reason=reason, state=old.mission)
     if rule.to is not None and rule.to != old.mission:
         s = _enter(s, rule.to, enter_reason, i.now_s)
     fmt = {"reason": reason, "state": old.mission, "attempts": old.attempts}
+    late: list[Action] = []  # EXIT comes after the transition
     for spec in rule.do:
         if spec.startswith("error:"):
             out.append(Action(ERROR, text=spec[len("error:") :].format(**fmt)))
@@ -1141,10 +1177,10 @@ def _apply(
         elif spec in (START_COMMANDING, STOP_COMMANDING, CLEAR_FAILSAFE, RELEASE_CONTROL, ROTATE_LOG):
             out.append(Action(spec, text=reason if spec == RELEASE_CONTROL else ""))
         elif spec == EXIT:
-            out.append(Action(EXIT))
+            late.append(Action(EXIT))
         elif spec == "exit_now":
             if not s.pending:  # else the SHUTDOWN state's exit rule waits for the answers
-                out.append(Action(EXIT))
+                late.append(Action(EXIT))
                 s = replace(s, exited=True)
         elif spec == "=ground_z":
             s = replace(s, ground_z_m=s.ground_z_m if i.own_z_m is None else float(i.own_z_m))
@@ -1168,6 +1204,7 @@ def _apply(
             raise ValueError(f"unknown action spec {spec!r} in {old.mission}/{rule.on}")
     if rule.to is not None and rule.to != old.mission:
         out.append(Action(ENTER, state=rule.to, text=enter_reason))
+    out.extend(late)
     return s
 
 
@@ -1198,18 +1235,19 @@ def first_rule(state: State, inputs: Inputs, params: SupervisorParams) -> Rule |
 # the table as reference text
 
 
-def _fmt_do(rule: Rule) -> str:
+def _fmt_do(state: str, rule: Rule) -> str:
     parts = []
     for spec in rule.do:
         if spec.startswith("error:"):
-            parts.append(f'error "{spec[6:]}"')
+            text = spec[6:].format(state=state, reason="<reason>", attempts="<n>")
+            parts.append(f'error "{text}"')
         elif spec.startswith("="):
             continue
         elif spec == "exit_now":
             parts.append("exit")
         else:
-            parts.append(spec.replace("failsafe:configured", "failsafe:`safety.failsafe`"))
-    return ", ".join(f"`{p}`" if not p.startswith("error") and "`" not in p else p for p in parts)
+            parts.append(f"`{spec.replace('failsafe:configured', 'failsafe:safety.failsafe')}`")
+    return ", ".join(parts)
 
 
 def table_markdown() -> str:
@@ -1232,6 +1270,11 @@ def table_markdown() -> str:
         "The control and safety threads trip the failsafe on their own (stale own mocap, geofence,",
         "a bad setpoint, a stalled loop: see the safety section of `docs/daemon.md`); the",
         "supervisor follows (`failsafe tripped`).",
+        "",
+        "Actions: `phase:P` sets the control phase; `failsafe:A` trips the failsafe with the",
+        "autopilot action A (`safety.failsafe`: the configured one); `stop_offboard?` stops",
+        "offboard only when our offboard plugin is active or the mode is ours; `release_control`",
+        "stops sending and drops the offboard plugin without a mode command (passive).",
         "",
         "Flight order:",
         "",
@@ -1257,7 +1300,19 @@ def table_markdown() -> str:
                 lines.append(f"| {r.on} | *ignored* | | {r.doc} |")
             else:
                 nxt = f"`{r.to}`" if r.to is not None else "(stays)"
-                lines.append(f"| {r.on} | {nxt} | {_fmt_do(r)} | {r.doc} |")
+                lines.append(f"| {r.on} | {nxt} | {_fmt_do(state, r)} | {r.doc} |")
+    lines += [
+        "",
+        "## Parameters",
+        "",
+        "`flightd/vehicle/supervisor.py: SupervisorParams`; the daemon fills in the configuration",
+        "keys named, the rest are fixed.",
+        "",
+        "| parameter | default | what |",
+        "|---|---|---|",
+    ]
+    for f in fields(SupervisorParams):
+        lines.append(f"| `{f.name}` | {f.default!r} | {f.metadata['doc'].replace('``', '`')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -1281,3 +1336,7 @@ __all__ = [
     "step",
     "table_markdown",
 ]
+
+
+if __name__ == "__main__":  # python -m flightd.vehicle.supervisor > docs/mission-states.md
+    print(table_markdown(), end="")
