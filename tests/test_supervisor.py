@@ -117,7 +117,8 @@ CASES = [*sv.COMMANDS, *sv.EVENTS, "failsafe tripped", "control died"]
 _ERR = ("=", "error")
 _SHUT_NOW = (ms.SHUTDOWN, "enter exit")
 _GROUND = {
-    "start": _ERR, "land": _ERR, "hold": _ERR, "abort": _ERR, "shutdown": _SHUT_NOW, "control died": _SHUT_NOW,
+    "start": _ERR, "land": _ERR, "hold": _ERR, "abort": _ERR,
+    "shutdown": _SHUT_NOW, "control died": _SHUT_NOW,
 }
 _FS_TRIP = (ms.FAILSAFE, "trip_failsafe enter")
 _FS_FOLLOW = (ms.FAILSAFE, "enter")
@@ -477,9 +478,9 @@ def test_touchdown_disarms_and_a_stuck_landing_fails_safe():
 def test_disarm_retried_every_period_and_reported_when_overdue():
     s, i = calm(ms.DISARM)
     s = replace(s, pending=())
-    s2, acts = sv.step(s, i, P)
+    _, acts = sv.step(s, i, P)
     assert acts == ()  # the last request was 0.5 s ago
-    s2, acts = sv.step(s, replace(i, now_s=NOW + 0.6), P)
+    _, acts = sv.step(s, replace(i, now_s=NOW + 0.6), P)
     assert [a.kind for a in acts] == [sv.DISARM]
     s = replace(s, entered_s=NOW - P.disarm_timeout_s - 1)
     _, acts = sv.step(s, replace(i, now_s=NOW + 0.6), P)

@@ -1154,8 +1154,13 @@ class _SupervisorPort:
 
     # -- outputs
     def enter(self, state: str, reason: str) -> None:
-        if self.d.mission.state != state:  # the fast path may have moved it to FAILSAFE already
-            self.d.mission.to(state, reason)
+        m = self.d.mission
+        if m.state == state:  # the fast path may have moved it to FAILSAFE already
+            return
+        if not m.can(state):  # only after the fast path moved it; the supervisor follows next
+            log.warning("vehicle %d: mission %s -> %s not taken (%s)", self.d.vid, m.state, state, reason)
+            return
+        m.to(state, reason)
 
     def error(self, text: str) -> None:
         self.d.error(text)

@@ -1211,6 +1211,7 @@ def _apply(
 def step(state: State, inputs: Inputs, params: SupervisorParams) -> tuple[State, tuple[Action, ...]]:
     """One decision: the new state and the actions to carry out, in order. Deterministic."""
     s, out = _bookkeep(state, inputs, params)
+    applied = None
     for rule in TABLE[s.mission]:
         if rule.ignored:
             continue
@@ -1218,8 +1219,33 @@ def step(state: State, inputs: Inputs, params: SupervisorParams) -> tuple[State,
         if reason is None:
             continue
         s = _apply(rule, state, s, inputs, params, reason, out)
+        applied = (rule, reason)
         break
+    cmd = inputs.command
+    if cmd is not None and (applied is None or applied[0].on != cmd) and _accepts(state.mission, cmd):
+        # an earlier rule won the step: the command is not kept for later, and the operator
+        # is told (the failsafe, a pilot or a shutdown came first)
+        why = "nothing" if applied is None else applied[1]
+        out.insert(
+            len(out) - _trailing_enter(out),
+            Action(ERROR, text=f"{cmd} dropped in state {state.mission}: {why}"),
+        )
     return s, tuple(out)
+
+
+def _accepts(state: str, command: str) -> bool:
+    """Whether ``state`` has a rule that acts on ``command`` (not an ignored one)."""
+    return any(r.on == command and not r.ignored for r in TABLE[state])
+
+
+def _trailing_enter(out: list[Action]) -> int:
+    """How many actions at the end are the transition and the exit (reports go before them)."""
+    n = 0
+    for a in reversed(out):
+        if a.kind not in (ENTER, EXIT):
+            break
+        n += 1
+    return n
 
 
 def first_rule(state: State, inputs: Inputs, params: SupervisorParams) -> Rule | None:
@@ -1261,7 +1287,8 @@ def table_markdown() -> str:
         "land, fail safe and give up control. Once per supervisor period it reads one sample of",
         "its inputs and applies the **first** rule of the current state whose trigger holds; a",
         "rule marked *ignored* is listed for the record and never applies. Commands (`flightd ctl`)",
-        "are acted on in the step they arrive or dropped: nothing is latched for later.",
+        "are acted on in the step they arrive or dropped: nothing is latched for later. A command",
+        "that an earlier rule beats to its step is reported (`<command> dropped in state ...`).",
         "",
         "In every state, before the rules: each refused or unanswered MAVSDK command (arm, disarm,",
         "offboard start / stop) is reported once as an error; no command is sent again while the",

@@ -1,0 +1,201 @@
+"""The supervisor's executor on a real event loop, against a recording port (no vehicle).
+
+The port stands in for the daemon's side of :class:`flightd.vehicle.mission_exec.MissionPort`
+(its gate, link and outputs); the MAVSDK link itself is exercised by the full-stack tests.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+from flightd.io.autopilot import AutopilotError
+from flightd.vehicle import mission as ms
+from flightd.vehicle import mission_exec as mx
+from flightd.vehicle import supervisor as sv
+
+
+class Port:
+    """A vehicle on the ground that arms when told; records every call in order."""
+
+    def __init__(self, refuse_arm: int = 0):
+        self.calls: list[tuple] = []
+        self.state = ms.CONNECT
+        self.armed = False
+        self.refuse_arm = refuse_arm
+        self.commands: list[str] = []
+        self.shutdown = False
+        self.errors: list[str] = []
+
+    # reads
+    def connected(self):
+        return True
+
+    def telemetry(self):
+        return mx.Telemetry(self.armed, False, True, False, "HOLD", heartbeat_s=time.monotonic())
+
+    def track_ages_s(self, now_s):
+        return 0.01, 0.01
+
+    def own_position_m(self):
+        return (0.0, 0.0, 0.02)
+
+    def fence_violation(self, p_m):
+        return ""
+
+    def link_counters(self):
+        return 100, 0
+
+    def offboard_plugin_active(self):
+        return False
+
+    def control_status(self):
+        return False, False
+
+    def failsafe_reason(self):
+        return None
+
+    def loop_stalled(self, now_s):
+        return False
+
+    def control_died(self):
+        return False
+
+    def peer_lost(self, now_s):
+        return False
+
+    def shutdown_requested(self):
+        return self.shutdown
+
+    def take_command(self):
+        return self.commands.pop(0) if self.commands else None
+
+    # writes
+    def start_commanding(self):
+        self.calls.append(("start_commanding",))
+
+    def stop_commanding(self):
+        self.calls.append(("stop_commanding",))
+
+    def trip_failsafe(self, reason, action):
+        self.calls.append(("trip_failsafe", reason, action))
+
+    def clear_failsafe(self):
+        self.calls.append(("clear_failsafe",))
+
+    def release_control(self, reason):
+        self.calls.append(("release_control", reason))
+
+    def set_phase(self, phase, ground_z_m):
+        if phase == "broken":
+            raise RuntimeError("no such phase")
+        self.calls.append(("set_phase", phase, ground_z_m))
+
+    async def arm(self):
+        self.calls.append(("arm",))
+        await asyncio.sleep(0.01)
+        if self.refuse_arm > 0:
+            self.refuse_arm -= 1
+            raise AutopilotError("arm failed: COMMAND_DENIED")
+        self.armed = True
+
+    async def disarm(self):
+        self.calls.append(("disarm",))
+        self.armed = False
+
+    async def start_offboard(self):
+        raise RuntimeError("plugin gone")
+
+    async def stop_offboard(self):
+        await asyncio.sleep(10)  # never answers in these tests
+
+    def enter(self, state, reason):
+        self.calls.append(("enter", state, reason))
+        self.state = state
+
+    def error(self, text):
+        self.errors.append(text)
+
+    def rotate_flight_log(self):
+        self.calls.append(("rotate_flight_log",))
+
+
+async def _poll(pred) -> None:
+    while not pred():
+        await asyncio.sleep(0.005)
+
+
+async def _run_until(runner, pred, timeout_s=5.0):
+    task = asyncio.create_task(runner.run())
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while not pred() and asyncio.get_running_loop().time() < deadline and not task.done():
+        await asyncio.sleep(0.005)
+    return task
+
+
+def test_arm_refused_retried_then_armed_and_shutdown_exits():
+    async def go():
+        port = Port(refuse_arm=1)
+        params = sv.SupervisorParams(arm_retry_backoff_s=0.05)
+        runner = mx.MissionRunner(port, params, period_s=0.01)
+        task = await _run_until(runner, lambda: port.state == ms.READY)
+        port.commands.append("start")
+        await asyncio.wait_for(_poll(lambda: port.state == ms.WARMUP or task.done()), 5.0)
+        assert port.state == ms.WARMUP, (port.calls, port.errors)
+        assert port.errors == ["arm failed: COMMAND_DENIED"]
+        assert [c[0] for c in port.calls].count("arm") == 2
+        i_rot = port.calls.index(("rotate_flight_log",))
+        assert port.calls[i_rot + 1] == ("clear_failsafe",)
+        assert port.calls[i_rot + 2] == ("set_phase", "idle", 0.02)
+        assert ("start_commanding",) in port.calls
+        port.shutdown = True
+        await asyncio.wait_for(task, 5.0)  # warm-up on the ground: disarm, landed, exit
+        assert port.state == ms.SHUTDOWN and not port.armed
+        assert ("disarm",) in port.calls
+
+    asyncio.run(go())
+
+
+def test_a_failing_action_is_reported_and_the_rest_still_runs():
+    async def go():
+        port = Port()
+        runner = mx.MissionRunner(port, sv.SupervisorParams())
+        done = runner.execute(
+            (
+                sv.Action(sv.SET_PHASE, phase="broken"),
+                sv.Action(sv.EXIT),
+                sv.Action(sv.ENTER, state=ms.WAIT_MOCAP, text="why"),
+            )
+        )
+        assert done and port.calls == [("enter", ms.WAIT_MOCAP, "why")]
+        assert port.errors == ["set_phase failed: RuntimeError: no such phase"]
+        # an async action that raises something else than AutopilotError comes back as refused
+        runner.execute((sv.Action(sv.START_OFFBOARD, seq=7),))
+        for _ in range(100):
+            if runner._results:
+                break
+            await asyncio.sleep(0.005)
+        assert runner._results == [
+            sv.Result(7, sv.START_OFFBOARD, False, "start_offboard failed: RuntimeError: plugin gone")
+        ]
+
+    asyncio.run(go())
+
+
+def test_exit_cancels_commands_still_outstanding():
+    async def go():
+        port = Port()
+        runner = mx.MissionRunner(port, sv.SupervisorParams(), period_s=0.01)
+        runner.execute((sv.Action(sv.STOP_OFFBOARD, seq=3),))
+        assert len(runner._tasks) == 1
+        port.shutdown = True  # CONNECT -> SHUTDOWN: waits for the stop (no answer) ...
+        runner.state = sv.State(
+            mission=ms.READY, pending=(sv.Pending(sv.STOP_OFFBOARD, 3, time.monotonic()),)
+        )
+        task = await _run_until(runner, lambda: port.state == ms.SHUTDOWN)
+        assert port.state == ms.SHUTDOWN and not task.done()
+        task.cancel()  # ... the daemon's own exit (stop_event) ends it: no task left behind
+        await asyncio.gather(task, return_exceptions=True)
+        assert not runner._tasks
+
+    asyncio.run(go())
