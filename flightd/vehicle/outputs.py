@@ -125,8 +125,9 @@ class FlightRecorder:
             log.error("flight log not available (%s): flying without one", exc)
             self._log = None
 
-    async def rotate(self) -> None:
-        """Start the next flight's file; the old one is closed off the event loop."""
+    def rotate(self) -> None:
+        """Start the next flight's file (event loop); the old one is closed in the loop's
+        executor, so the loop does not wait for its flush."""
         if not self.enabled:
             return
         self.drain_setpoints()
@@ -134,7 +135,7 @@ class FlightRecorder:
         self._flight_no += 1
         self.open()
         if old is not None:
-            await asyncio.get_running_loop().run_in_executor(None, old.close)
+            asyncio.get_running_loop().run_in_executor(None, old.close)
 
     def close(self, timing: dict) -> None:
         """Drain, write the final ``/timing`` record and close (at exit)."""
