@@ -239,7 +239,10 @@ KEYS: tuple[Key, ...] = (
         "zenoh.config_file",
         "str_or_null",
         None,
-        doc="Zenoh JSON5 file (relative to the vehicle file); listen/connect still apply",
+        doc=(
+            "Zenoh JSON5 file (relative to the vehicle file); non-empty listen/connect replace "
+            "its endpoints, empty ones keep them (security.md)"
+        ),
         rule="the file exists",
     ),
     # -- mocap --------------------------------------------------------------------------------
