@@ -1,10 +1,11 @@
-"""``flightd-sim [--config SIM.yaml]``: run the simulated world in real time.
+"""``flightd-sim [--config SIM.yaml] [--live]``: run the simulated world in real time.
 
 Prints the MAVLink URLs and Zenoh keys to use, then a line ``READY`` once every endpoint is
 bound and Zenoh is open (a parent process waits for it), then a ``STATUS ...`` line every
 ``status.print_period_s``. SIGINT and SIGTERM stop it cleanly (exit 0). A bad configuration
 prints every problem (file: key: reason) to stderr and exits 2; a port or Zenoh endpoint that
-cannot be opened exits 3.
+cannot be opened exits 3. With ``--live`` (:mod:`sim.live`) it also serves the Foxglove live view
+and prints ``live view: ws://HOST:PORT`` before ``READY``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", help="SIM.yaml (default: one PX4 vehicle, static target, mocap on)")
     ap.add_argument("--check", action="store_true", help="only validate the config and exit")
     ap.add_argument("--log-level", default="WARNING")
+    from sim import live as live_view
+
+    live_view.add_arguments(ap)
     args = ap.parse_args(argv)
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
@@ -42,6 +46,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config)
     except ConfigError as e:
         print(f"flightd-sim: invalid configuration:\n{e}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        live_settings = live_view.settings_from_args(args)
+    except ValueError as e:
+        print(f"flightd-sim: {e}", file=sys.stderr)
         return EXIT_CONFIG
     if args.check:
         print(f"{cfg.source}: OK ({len(cfg.vehicles)} vehicles)")
@@ -80,6 +89,12 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:
         print(f"flightd-sim: cannot open endpoints: {e}", file=sys.stderr)
         return EXIT_RUNTIME
+    try:
+        live = live_view.start_live(live_settings, world)
+    except RuntimeError as e:
+        print(f"flightd-sim: {e}", file=sys.stderr)
+        world.close()
+        return EXIT_RUNTIME
 
     out = sys.stdout
     for wv in world.vehicles:
@@ -103,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{'' if cfg.mocap.enabled else ' (mocap disabled)'}",
             file=out,
         )
+    if live is not None:
+        print(f"live view: {live.url} (Foxglove WebSocket; see docs/live-view.md)", file=out)
     world.print_fn = lambda line: print(line, file=out, flush=True)
     loop = RealtimeLoop(
         world.step,
@@ -119,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
         orig_step()
         if world.steps % 50 == 0:
             world.loop_stats = loop.stats()
+        if live is not None:
+            live.tick()
 
     loop.step = step_with_stats
     print(f"READY physics_hz={cfg.physics_hz:g} vehicles={len(world.vehicles)}", file=out, flush=True)
@@ -127,8 +146,12 @@ def main(argv: list[str] | None = None) -> int:
         loop.run(stop)
     except Exception:
         logging.getLogger("sim").exception("simulator loop failed")
+        if live is not None:
+            live.close()
         world.close()
         return EXIT_RUNTIME
+    if live is not None:
+        live.close()
     world.close()
     print(f"STOPPED {loop.stats()}", file=out, flush=True)
     return 0
@@ -143,10 +166,11 @@ class SimProcess:
     SIGTERM (SIGKILL after ``timeout_s``) and returns the exit code. Only this child is signalled.
     """
 
-    def __init__(self, config: dict, workdir, name: str = "sim"):
+    def __init__(self, config: dict, workdir, name: str = "sim", extra_args: list[str] | None = None):
         import pathlib
 
         self.config = config
+        self.extra_args = list(extra_args or [])
         self.workdir = pathlib.Path(workdir)
         self.name = name
         self.config_path = self.workdir / f"{name}.yaml"
@@ -165,7 +189,7 @@ class SimProcess:
         log = open(self.log_path, "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sim.cli", "--config", str(self.config_path)],
+            [sys.executable, "-m", "sim.cli", "--config", str(self.config_path), *self.extra_args],
             stdout=log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
