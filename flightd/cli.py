@@ -4,7 +4,8 @@
 - ``flightd check FILE...``: validate configs without flying; exit 2 listing every problem as
   ``FILE: KEY.PATH: reason``, exit 0 when all are valid.
 - ``flightd ctl COMMAND (--vehicle ID | --all) --connect ENDPOINT``: send start / land / hold /
-  abort to one vehicle or the whole fleet over Zenoh.
+  abort to one vehicle or the whole fleet over Zenoh; prints which vehicles acted on it.
+- ``flightd ctl status [--watch] --connect ENDPOINT``: the fleet table (:mod:`flightd.console`).
 - ``flightd sim ...``: scenarios (implemented in :mod:`flightd.scenario.runner`).
 
 Exit status: 0 success, 1 runtime failure (e.g. nobody received a command), 2 invalid input.
@@ -37,8 +38,9 @@ def _parser() -> argparse.ArgumentParser:
     chk.add_argument("files", nargs="+", metavar="FILE")
 
     ctl = sub.add_parser("ctl", help="send a command to one vehicle or all over Zenoh")
-    ctl.add_argument("command", choices=["start", "land", "hold", "abort"])
-    who = ctl.add_mutually_exclusive_group(required=True)
+    ctl.add_argument("command", choices=["start", "land", "hold", "abort", "status"])
+    ctl.add_argument("--watch", action="store_true", help="status: redraw the table until Ctrl-C")
+    who = ctl.add_mutually_exclusive_group()
     who.add_argument("--vehicle", type=int, metavar="ID", help="vehicle id (MAVLink system id)")
     who.add_argument("--all", action="store_true", help="every vehicle of the fleet")
     ctl.add_argument(
@@ -51,7 +53,9 @@ def _parser() -> argparse.ArgumentParser:
     ctl.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     ctl.add_argument("--mode", default="peer", choices=["peer", "client"])
     ctl.add_argument("--zenoh-config", metavar="FILE.json5", help="Zenoh JSON5 config file")
-    ctl.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a receiver (default 5)")
+    ctl.add_argument(
+        "--timeout", type=float, help="seconds to wait for a receiver (default 5; status: to listen, 1.5)"
+    )
     ctl.add_argument("--sender", default="flightd-ctl")
 
     sim = sub.add_parser("sim", help="run a simulated scenario (see flightd sim --help)", add_help=False)
@@ -91,6 +95,9 @@ def cmd_ctl(args) -> int:
     from flightd.io import wire
     from flightd.io.bus import Bus, zenoh_config
 
+    if args.command != "status" and args.vehicle is None and not args.all:
+        print("give --vehicle ID or --all", file=sys.stderr)
+        return EXIT_INVALID
     if args.vehicle is not None and not 1 <= args.vehicle <= 255:
         print(f"--vehicle must be 1..255 (got {args.vehicle})", file=sys.stderr)
         return EXIT_INVALID
@@ -102,6 +109,11 @@ def cmd_ctl(args) -> int:
     except Exception as exc:
         print(f"bad Zenoh settings: {exc}", file=sys.stderr)
         return EXIT_INVALID
+    if args.command == "status":
+        from flightd.console import cmd_status
+
+        return cmd_status(args, lambda: Bus.open(cfg))
+    args.timeout = 5.0 if args.timeout is None else args.timeout
     key = wire.command_key(wire.ALL_VEHICLES if args.all else args.vehicle)
     # Time-based so that a later ctl invocation never reuses a seq the daemon has seen.
     seq = time.time_ns() // 1000
@@ -112,6 +124,9 @@ def cmd_ctl(args) -> int:
         print(f"cannot open a Zenoh session: {exc}", file=sys.stderr)
         return EXIT_FAIL
     try:
+        from flightd.console import Acks
+
+        acks = Acks(bus.session, None if args.all else args.vehicle)
         pub = bus.session.declare_publisher(key)
         deadline = time.monotonic() + args.timeout
         while time.monotonic() < deadline and not pub.matching_status.matching:
@@ -120,10 +135,12 @@ def cmd_ctl(args) -> int:
             print(f"no receiver on {key} within {args.timeout:g} s", file=sys.stderr)
             return EXIT_FAIL
         # Matching is seen before every route is up; repeat the same seq (the daemon drops repeats).
+        acks.mark_sent()
         for _ in range(3):
             pub.put(payload)
             time.sleep(0.05)
-        print(f"sent {args.command} to {key} (seq {seq})")
+        print(f"sent {args.command} to {key} (seq {seq})", flush=True)
+        acks.report(args.command)
         pub.undeclare()
         return EXIT_OK
     finally:
