@@ -10,8 +10,9 @@ FrameTransform per vehicle (``world`` -> ``uav<sysid>``) and for the target (``w
 ``target``); SceneUpdates for the body models (arms and a front arrow, locked to their frames),
 the trails, the daemons' references p_d, the safety-distance discs, the target's path and the
 formation circle; JSON scalar channels per vehicle and for the fleet, for plots. Every stream is
-rate-limited (``rate_hz`` for poses, references, discs and scalars; :data:`SLOW_HZ` for trails,
-path and circle; :data:`STATIC_HZ` for the body models, re-sent so a late client gets them).
+rate-limited: ``rate_hz`` for poses, references and discs; :data:`SCALAR_HZ` for the scalars;
+:data:`SLOW_HZ` for trails, path and circle; :data:`STATIC_HZ` for the body models (re-sent so
+that a client that joins late gets them).
 
 The simulator does not know the daemons' formation settings: the circle radius and the safety
 distance come from the command line (defaults: flightd's defaults); the circle is drawn at the
@@ -35,6 +36,8 @@ from flightd.io import wire
 
 log = logging.getLogger(__name__)
 
+#: per-vehicle and fleet scalars (plots) [Hz]
+SCALAR_HZ = 10.0
 #: trails, target path and formation circle [Hz]
 SLOW_HZ = 5.0
 #: body models (frame-locked, so they only need re-sending for clients that join late) [Hz]
@@ -132,13 +135,13 @@ def circle_xy(radius_m: float, n: int = CIRCLE_POINTS) -> np.ndarray:
 @dataclass(frozen=True)
 class LiveSettings:
     """``host``/``port``: where the WebSocket server listens (port 0: any free port).
-    ``rate_hz``: poses, references, discs and scalars. ``trail_s``: trail length [s].
+    ``rate_hz``: poses, references and discs. ``trail_s``: trail length [s].
     ``target_distance_m``: formation circle radius; ``safety_distance_m``: disc diameter (two
     discs overlap exactly when two vehicles are closer than it)."""
 
     host: str = "127.0.0.1"
     port: int = 8765
-    rate_hz: float = 25.0
+    rate_hz: float = 20.0
     trail_s: float = 30.0
     target_distance_m: float = DEFAULT_TARGET_DISTANCE_M
     safety_distance_m: float = DEFAULT_SAFETY_DISTANCE_M
@@ -161,7 +164,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--live", action="store_true", help="serve the live view to the Foxglove app")
     g.add_argument("--live-port", type=int, default=8765, help="WebSocket port (default 8765; 0: any)")
     g.add_argument("--live-host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    g.add_argument("--live-rate-hz", type=float, default=25.0, help="pose/scalar rate (default 25)")
+    g.add_argument("--live-rate-hz", type=float, default=20.0, help="pose rate (default 20)")
     g.add_argument(
         "--live-target-distance-m",
         type=float,
@@ -226,6 +229,7 @@ class LiveView:
         self._period_s = 1.0 / settings.rate_hz
         self._next_s = 0.0
         self._next_slow_s = 0.0
+        self._next_scalar_s = 0.0
         self._next_static_s = 0.0
         self._trail_dt_s = 1.0 / SLOW_HZ
         self._lock = threading.Lock()
@@ -338,6 +342,9 @@ class LiveView:
                 tr.trail.append((float(p[0]), float(p[1]), float(p[2])))
             tp, _v, _yaw = w.target.pose_at(t_s)
             self._target_trail.append((float(tp[0]), float(tp[1]), float(tp[2])))
+        scalars = t_s + 1e-9 >= self._next_scalar_s
+        if scalars:
+            self._next_scalar_s = t_s + 1.0 / SCALAR_HZ
         static = t_s + 1e-9 >= self._next_static_s
         if static:
             self._next_static_s = t_s + 1.0 / STATIC_HZ
@@ -355,15 +362,21 @@ class LiveView:
         log_ns = int(stamp_s * 1e9)
         now = time.monotonic()
         tgt_p, tgt_q = w.target_pose(t_s)
-        poses = [(tr, tr.wv.vehicle.state.p_m.copy(), tr.wv.vehicle.state.q.copy()) for tr in self.tracks]
+        # plain tuples: numpy's per-call overhead dominates on 3-vectors
+        poses = [
+            (tr, tuple(tr.wv.vehicle.state.p_m.tolist()), tuple(tr.wv.vehicle.state.q.tolist()))
+            for tr in self.tracks
+        ]
         fresh = {
             tr.sysid: tr.state
             for tr in self.tracks
             if tr.state is not None and now - tr.state_recv_s < REFERENCE_STALE_S
         }
-        refs = {vid: st.reference_m for vid, st in fresh.items() if st.reference_m is not None}
+        refs = {
+            vid: tuple(st.reference_m.tolist()) for vid, st in fresh.items() if st.reference_m is not None
+        }
         if refs:
-            self._altitude_m = float(np.mean([r[2] for r in refs.values()]))
+            self._altitude_m = sum(r[2] for r in refs.values()) / len(refs)
 
         # frame transforms
         for tr, p, q in poses:
@@ -372,47 +385,8 @@ class LiveView:
         if self.target_tf.has_sinks():
             self.target_tf.log(self._tf(m, ts, "target", tgt_p, tgt_q), log_time=log_ns)
 
-        # scalars
-        bearings = np.array([math.atan2(p[1] - tgt_p[1], p[0] - tgt_p[0]) for _, p, _ in poses])
-        spacing = spacing_errors_deg(bearings)
-        for k, (tr, p, q) in enumerate(poses):
-            if not tr.metrics.has_sinks():
-                continue
-            v = tr.wv.vehicle
-            ap = tr.wv.autopilot
-            dist = math.hypot(p[0] - tgt_p[0], p[1] - tgt_p[1])
-            st = fresh.get(tr.sysid)
-            msg = {
-                "t_s": round(t_s, 4),
-                "distance_to_target_m": dist,
-                "target_distance_error_m": dist - self.s.target_distance_m,
-                "spacing_error_deg": float(spacing[k]),
-                "heading_error_deg": heading_error_deg(p, q, tgt_p),
-                "thrust_norm": v.thrust_n / v.af.max_thrust_n,
-                "tilt_deg": v.tilt_deg,
-                "altitude_m": float(p[2]),
-                "speed_m_s": float(np.linalg.norm(v.state.v_m_s)),
-                "autopilot_mode": ap.mode,
-                "armed": bool(ap.armed),
-                "mission_state": st.mission_state if st is not None else "",
-            }
-            if tr.sysid in refs:
-                msg["reference_error_m"] = float(np.linalg.norm(p - refs[tr.sysid]))
-            tr.metrics.log(msg, log_time=log_ns)
-        if self.fleet.has_sinks():
-            sep = math.inf
-            for i in range(len(poses)):
-                for j in range(i + 1, len(poses)):
-                    sep = min(sep, float(np.linalg.norm(poses[i][1] - poses[j][1])))
-            fleet = {
-                "t_s": round(t_s, 4),
-                "vehicles": len(poses),
-                "spacing_error_max_deg": float(np.max(np.abs(spacing))) if len(spacing) else 0.0,
-                "states_heard": len(fresh),
-            }
-            if math.isfinite(sep):
-                fleet["min_separation_m"] = sep
-            self.fleet.log(fleet, log_time=log_ns)
+        if scalars:
+            self._publish_scalars(t_s, log_ns, poses, fresh, refs, tgt_p)
 
         # references p_d: a sphere, and a line from the vehicle to it
         if self.scene_refs.has_sinks():
@@ -474,6 +448,48 @@ class LiveView:
             self._publish_slow(m, ts, log_ns, tgt_p)
         if static:
             self._publish_static(m, ts, log_ns)
+
+    def _publish_scalars(self, t_s: float, log_ns: int, poses, fresh, refs, tgt_p) -> None:
+        bearings = np.array([math.atan2(p[1] - tgt_p[1], p[0] - tgt_p[0]) for _, p, _ in poses])
+        spacing = spacing_errors_deg(bearings)
+        for k, (tr, p, q) in enumerate(poses):
+            if not tr.metrics.has_sinks():
+                continue
+            v = tr.wv.vehicle
+            ap = tr.wv.autopilot
+            dist = math.hypot(p[0] - tgt_p[0], p[1] - tgt_p[1])
+            st = fresh.get(tr.sysid)
+            msg = {
+                "t_s": round(t_s, 4),
+                "distance_to_target_m": dist,
+                "target_distance_error_m": dist - self.s.target_distance_m,
+                "spacing_error_deg": float(spacing[k]),
+                "heading_error_deg": heading_error_deg(p, q, tgt_p),
+                "thrust_norm": v.thrust_n / v.af.max_thrust_n,
+                "tilt_deg": v.tilt_deg,
+                "altitude_m": float(p[2]),
+                "speed_m_s": math.hypot(*v.state.v_m_s.tolist()),
+                "autopilot_mode": ap.mode,
+                "armed": bool(ap.armed),
+                "mission_state": st.mission_state if st is not None else "",
+            }
+            if tr.sysid in refs:
+                msg["reference_error_m"] = math.dist(p, refs[tr.sysid])
+            tr.metrics.log(msg, log_time=log_ns)
+        if self.fleet.has_sinks():
+            sep = math.inf
+            for i in range(len(poses)):
+                for j in range(i + 1, len(poses)):
+                    sep = min(sep, math.dist(poses[i][1], poses[j][1]))
+            fleet = {
+                "t_s": round(t_s, 4),
+                "vehicles": len(poses),
+                "spacing_error_max_deg": float(np.max(np.abs(spacing))) if len(spacing) else 0.0,
+                "states_heard": len(fresh),
+            }
+            if math.isfinite(sep):
+                fleet["min_separation_m"] = sep
+            self.fleet.log(fleet, log_time=log_ns)
 
     def _publish_slow(self, m, ts, log_ns: int, tgt_p: np.ndarray) -> None:
         if self.scene_trails.has_sinks():
