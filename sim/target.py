@@ -63,6 +63,8 @@ class WaypointTarget:
 
     waypoints_m: (k >= 2, 2|3) ENU metres. speeds_m_s: one speed for all segments or one per
     segment (k - 1, or k with ``loop``, where the last segment returns to the first waypoint).
+    With ``loop``, a last waypoint equal to the first is the closed form of the same path (k - 1
+    segments, no repeated closing segment).
     The target waits at the first waypoint until ``start_time_s``; without ``loop`` it stops at the
     last waypoint (velocity 0, heading of the last segment); with ``loop`` it goes round for ever.
     """
@@ -77,7 +79,7 @@ class WaypointTarget:
             raise ValueError(f"loop must be true or false (got {loop!r})")
         self.loop = loop
         self.start_time_s = _number(start_time_s, "start_time_s")
-        if loop:
+        if loop and not (len(pts) > 2 and np.allclose(pts[-1], pts[0], rtol=0.0, atol=1e-9)):
             pts.append(pts[0])
         self.points_m = np.array(pts)
         nseg = len(pts) - 1

@@ -59,6 +59,29 @@ def test_waypoints_per_segment_speed_and_loop():
         prev = p
 
 
+def test_a_loop_may_repeat_its_first_waypoint_at_the_end():
+    """The closed form [A, B, C, A] of a loop is the same path as [A, B, C]: no zero-length segment."""
+    square = [[0, 0], [2, 0], [2, 1.5], [0, 1.5]]
+    open_form = target_from_config(
+        {"kind": "waypoints", "waypoints_m": square, "speed_m_s": 0.3, "loop": True}
+    )
+    closed = target_from_config(
+        {"kind": "waypoints", "waypoints_m": [*square, [0, 0, 0]], "speed_m_s": 0.3, "loop": True}
+    )
+    assert closed.lap_time_s == pytest.approx(open_form.lap_time_s) == pytest.approx(7.0 / 0.3)
+    assert len(closed.points_m) == len(open_form.points_m) == 5
+    for ts in np.arange(0.0, 3 * open_form.lap_time_s, 0.37):
+        for a, b in zip(closed.pose_at(ts), open_form.pose_at(ts), strict=True):
+            assert a == pytest.approx(b, abs=1e-12), ts
+    # per-segment speeds count the segments of the closed form as written
+    t = WaypointTarget([[0, 0], [2, 0], [0, 0]], [1.0, 2.0], loop=True)
+    assert t.lap_time_s == pytest.approx(3.0)
+    # without loop the repeat is an ordinary closing segment; a loop of one repeated point is not
+    assert WaypointTarget([*square, [0, 0]], 0.3).lap_time_s == pytest.approx(7.0 / 0.3)
+    with pytest.raises(ValueError, match="zero-length"):
+        WaypointTarget([[1, 1], [1, 1]], 1.0, loop=True)
+
+
 @pytest.mark.parametrize(
     ("args", "msg"),
     [
