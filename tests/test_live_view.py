@@ -273,3 +273,25 @@ def test_decoded_poses_match_truth_while_a_vehicle_takes_off(sim):
     assert metrics[-1]["reference_error_m"] == pytest.approx(
         float(np.linalg.norm(np.array(tfs["uav1"][-1][1]) - REFERENCE)), abs=0.2
     )
+
+
+def test_the_shipped_layout_plots_only_fields_the_view_publishes():
+    import json
+    import pathlib
+    import re
+
+    layout = json.loads((pathlib.Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text())
+    fields = {"/fleet/metrics": set(live.FLEET_METRICS_SCHEMA["properties"])}
+    paths = [p["value"] for cfg in layout["configById"].values() for p in cfg.get("paths", [])]
+    assert len(paths) > 20
+    for path in paths:
+        topic, field = path.split(".", 1)
+        allowed = fields.get(topic) or (
+            set(live.VEHICLE_METRICS_SCHEMA["properties"])
+            if re.fullmatch(r"/uav\d+/metrics", topic)
+            else set()
+        )
+        assert field in allowed, path
+    shown = set(layout["configById"]["3D!live"]["topics"])
+    assert shown == {"/scene/bodies", "/scene/references", "/scene/safety", "/scene/trails", "/scene/target"}
+    assert layout["configById"]["3D!live"]["followTf"] == "world"
