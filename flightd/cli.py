@@ -5,7 +5,8 @@
   ``FILE: KEY.PATH: reason``, exit 0 when all are valid. Warnings (``FILE: KEY.PATH: warning:
   reason``, on stderr) do not fail the check.
 - ``flightd ctl COMMAND (--vehicle ID | --all) --connect ENDPOINT``: send start / land / hold /
-  abort to one vehicle or the whole fleet over Zenoh.
+  abort to one vehicle or the whole fleet over Zenoh; prints which vehicles acted on it.
+- ``flightd ctl status [--watch] --connect ENDPOINT``: the fleet table (:mod:`flightd.console`).
 - ``flightd router [--config FILE.json5] [--listen ENDPOINT]``: the fleet's Zenoh router (the
   secure network's TLS and access control: configs/zenoh/router-secure.json5, docs/security.md).
 - ``flightd sim ...``: scenarios. The simulator is not part of the onboard package: the command
@@ -46,8 +47,9 @@ def _parser() -> argparse.ArgumentParser:
     chk.add_argument("files", nargs="+", metavar="FILE")
 
     ctl = sub.add_parser("ctl", help="send a command to one vehicle or all over Zenoh")
-    ctl.add_argument("command", choices=["start", "land", "hold", "abort"])
-    who = ctl.add_mutually_exclusive_group(required=True)
+    ctl.add_argument("command", choices=["start", "land", "hold", "abort", "status"])
+    ctl.add_argument("--watch", action="store_true", help="status: redraw the table until Ctrl-C")
+    who = ctl.add_mutually_exclusive_group()
     who.add_argument("--vehicle", type=int, metavar="ID", help="vehicle id (MAVLink system id)")
     who.add_argument("--all", action="store_true", help="every vehicle of the fleet")
     ctl.add_argument(
@@ -67,7 +69,9 @@ def _parser() -> argparse.ArgumentParser:
         help="Zenoh JSON5 config file, e.g. the ground station's TLS client config "
         "(its endpoints apply unless --connect / --listen are given)",
     )
-    ctl.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a receiver (default 5)")
+    ctl.add_argument(
+        "--timeout", type=float, help="seconds to wait for a receiver (default 5; status: to listen, 1.5)"
+    )
     ctl.add_argument("--sender", default="flightd-ctl")
 
     rtr = sub.add_parser("router", help="run the fleet's Zenoh router (TLS, access control)")
@@ -139,6 +143,9 @@ def cmd_ctl(args) -> int:
     from flightd.io import wire
     from flightd.io.bus import Bus, zenoh_config
 
+    if args.command != "status" and args.vehicle is None and not args.all:
+        print("give --vehicle ID or --all", file=sys.stderr)
+        return EXIT_INVALID
     if args.vehicle is not None and not 1 <= args.vehicle <= 255:
         print(f"--vehicle must be 1..255 (got {args.vehicle})", file=sys.stderr)
         return EXIT_INVALID
@@ -150,6 +157,11 @@ def cmd_ctl(args) -> int:
     except Exception as exc:
         print(f"bad Zenoh settings: {exc}", file=sys.stderr)
         return EXIT_INVALID
+    if args.command == "status":
+        from flightd.console import cmd_status
+
+        return cmd_status(args, lambda: Bus.open(cfg))
+    args.timeout = 5.0 if args.timeout is None else args.timeout
     key = wire.command_key(wire.ALL_VEHICLES if args.all else args.vehicle)
     # Time-based so that a later ctl invocation never reuses a seq the daemon has seen.
     seq = time.time_ns() // 1000
@@ -160,6 +172,9 @@ def cmd_ctl(args) -> int:
         print(f"cannot open a Zenoh session: {exc}", file=sys.stderr)
         return EXIT_FAIL
     try:
+        from flightd.console import Acks
+
+        acks = Acks(bus.session, None if args.all else args.vehicle)
         pub = bus.session.declare_publisher(key)
         deadline = time.monotonic() + args.timeout
         while time.monotonic() < deadline and not pub.matching_status.matching:
@@ -168,10 +183,12 @@ def cmd_ctl(args) -> int:
             print(f"no receiver on {key} within {args.timeout:g} s", file=sys.stderr)
             return EXIT_FAIL
         # Matching is seen before every route is up; repeat the same seq (the daemon drops repeats).
+        acks.mark_sent()
         for _ in range(3):
             pub.put(payload)
             time.sleep(0.05)
-        print(f"sent {args.command} to {key} (seq {seq})")
+        print(f"sent {args.command} to {key} (seq {seq})", flush=True)
+        acks.report(args.command)
         pub.undeclare()
         return EXIT_OK
     finally:
