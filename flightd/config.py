@@ -429,6 +429,18 @@ def _semantic_checks(v: dict, probs: _Problems, warns: _Problems, origin: dict, 
                 at("vehicle.max_thrust_n"),
             )
 
+    # The hover-thrust estimate starts from the configured value, inside its bounds.
+    hte = ctl["hover_thrust_estimator"]
+    if _ok(hte["min_norm"], hte["max_norm"], veh["hover_thrust_norm"]) and not (
+        hte["min_norm"] < veh["hover_thrust_norm"] < hte["max_norm"]
+    ):
+        probs.add(
+            "control.hover_thrust_estimator",
+            f"need min_norm {hte['min_norm']:g} < vehicle.hover_thrust_norm {veh['hover_thrust_norm']:g}"
+            f" < max_norm {hte['max_norm']:g}",
+            at("control.hover_thrust_estimator"),
+        )
+
     # Rates: the planner cannot run faster than the control loop.
     if _ok(ctl["rate_hz"], pl["rate_hz"]) and pl["rate_hz"] > ctl["rate_hz"]:
         probs.add(

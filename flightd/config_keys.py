@@ -483,6 +483,87 @@ KEYS: tuple[Key, ...] = (
         attr="control.mocap_hold_s",
         divisor=1000.0,
     ),
+    Key(
+        "control.hover_thrust_estimator.enabled",
+        "bool",
+        True,
+        doc="map thrust with an online hover-thrust estimate instead of vehicle.hover_thrust_norm "
+        "(not in ArduPilot climb-rate mode)",
+        attr="hover_thrust_estimator.enabled",
+    ),
+    Key(
+        "control.hover_thrust_estimator.initial_std_norm",
+        "float",
+        0.1,
+        "0..1",
+        "1 sigma of vehicle.hover_thrust_norm at each take-off",
+        **_POS,
+        hi=0.5,
+        attr="hover_thrust_estimator.initial_std_norm",
+    ),
+    Key(
+        "control.hover_thrust_estimator.process_noise_std",
+        "float",
+        0.0036,
+        "1/√s (of 0..1)",
+        "how fast the true hover thrust may drift (1 sigma per √s; battery sag)",
+        lo=0.0,
+        hi=0.1,
+        attr="hover_thrust_estimator.process_noise_std",
+    ),
+    Key(
+        "control.hover_thrust_estimator.accel_noise_std_m_s2",
+        "float",
+        0.5,
+        "m/s²",
+        "initial 1 sigma of the vertical acceleration from differenced mocap (adapted in flight)",
+        **_POS,
+        hi=20.0,
+        attr="hover_thrust_estimator.accel_noise_std_m_s2",
+    ),
+    Key(
+        "control.hover_thrust_estimator.gate_sigma",
+        "float",
+        3.0,
+        "sigma",
+        "innovation gate: a measurement further off is rejected",
+        lo=1.0,
+        hi=10.0,
+        attr="hover_thrust_estimator.gate_sigma",
+    ),
+    Key(
+        "control.hover_thrust_estimator.min_norm",
+        "float",
+        0.1,
+        "0..1",
+        "lower bound of the estimate",
+        **_POS,
+        hi=1.0,
+        hi_open=True,
+        rule="< vehicle.hover_thrust_norm",
+        attr="hover_thrust_estimator.min_norm",
+    ),
+    Key(
+        "control.hover_thrust_estimator.max_norm",
+        "float",
+        0.9,
+        "0..1",
+        "upper bound of the estimate",
+        **_POS,
+        hi=1.0,
+        rule="> vehicle.hover_thrust_norm",
+        attr="hover_thrust_estimator.max_norm",
+    ),
+    Key(
+        "control.hover_thrust_estimator.liftoff_ramp_rate",
+        "float",
+        0.1,
+        "1/s",
+        "take-off, still on the ground with the reference above it: the estimate rises this fast (0: off)",
+        lo=0.0,
+        hi=1.0,
+        attr="hover_thrust_estimator.liftoff_ramp_rate",
+    ),
     # -- mission ------------------------------------------------------------------------------
     Key("mission.autostart", "bool", False, doc="start by itself once ready (never after coming up passive)"),
     Key(
@@ -711,6 +792,13 @@ class ControlConfig:
     land in seconds (``mocap_window_s``, ``mocap_hold_s``)."""
 
     gains: PositionGains = field(default_factory=PositionGains)
+
+
+@built_from_keys("hover_thrust_estimator")
+class HoverThrustEstimatorConfig:
+    """``control.hover_thrust_estimator``: the online hover-thrust estimate
+    (:class:`flightd.control.hover_thrust.HoverThrustEstimator`, fed by
+    :class:`flightd.vehicle.control_step.ControlStep`)."""
 
 
 @built_from_keys("mission")

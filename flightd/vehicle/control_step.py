@@ -28,6 +28,19 @@ gains whose worst-case tilt, the cylinder's rim, reaches the bound. Thrust mappi
   sink at ``climb_rate_max_m_s``. The vertical channel then sends the climb rate eq. (5)'s
   inner loop asks for, ``v_z = v_dz - sat_bz(k_tz k_az e_z)``, as ``0.5 + 0.5 v_z / v_max``; the
   tilt still comes from F_u.
+
+``T_hover`` is the configured ``vehicle.hover_thrust_norm`` or, with
+``control.hover_thrust_estimator.enabled``, the online estimate
+(:class:`~flightd.control.hover_thrust.HoverThrustEstimator`): eq. (5) has no integral and its
+vertical correction is bounded, so a hover thrust off by more than about ``k_tz a_z / g`` could
+never be held. The estimate starts from the configured value at each take-off and learns only
+while airborne (above ``mission.ground_altitude_m``) in take-off, track, hold and land before
+touchdown, from the thrust sent on the previous tick projected on world up and the tick-to-tick
+change of the mocap vertical velocity, both through the same low-pass (``ACCEL_FILTER_HZ``).
+While the vehicle is still on the ground in take-off and the reference ramp has left it more
+than ``mission.ground_altitude_m`` behind, the estimate rises at ``liftoff_ramp_rate`` (per second)
+(ground contact hides the thrust error the filter would learn from, and a hover thrust set too
+low would otherwise never lift off). Not in climb-rate mode: there the thrust field is a rate.
 """
 
 from __future__ import annotations
@@ -45,6 +58,7 @@ from flightd.control.position import (
     target_yaw_rad,
     thrust_norm,
 )
+from flightd.control.hover_thrust import HoverThrustEstimator, HoverThrustParams
 from flightd.control.velocity import VelocityLagCompensator
 from flightd.geometry import frames
 from flightd.geometry import quaternion as quat
@@ -54,6 +68,11 @@ IDLE, TAKEOFF, TRACK, HOLD, LAND = "idle", "takeoff", "track", "hold", "land"
 
 #: how far below the ground the landing reference goes, m (it must press the vehicle down)
 LAND_BELOW_GROUND_M = 0.3
+#: corner frequency of the low-pass on the differenced vertical velocity and on the thrust fed
+#: to the hover-thrust estimate, Hz (differencing amplifies mocap noise)
+ACCEL_FILTER_HZ = 5.0
+#: a tick gap longer than this restarts the estimator's input filter, s
+MAX_ESTIMATOR_GAP_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -63,6 +82,9 @@ class Setpoint:
     ``roll_deg``, ``pitch_deg``, ``yaw_deg``: NED/FRD Euler (the autopilot's convention).
     ``thrust_norm``: 0..1. ``reference_m``, ``velocity_ref_m_s``, ``force_n``: ENU float
     3-tuples (no arrays: one is made every tick); ``yaw_ref_rad``: ENU yaw.
+    ``hover_thrust_norm``: the hover thrust the thrust was mapped with (configured or
+    estimated, 0..1); ``hover_test_ratio``: the estimator's last innovation test ratio (> 1:
+    rejected; 0 with the estimator off).
     """
 
     roll_deg: float
@@ -74,6 +96,8 @@ class Setpoint:
     yaw_ref_rad: float
     force_n: tuple[float, float, float]
     note: str = ""
+    hover_thrust_norm: float = 0.0
+    hover_test_ratio: float = 0.0
 
     def finite(self) -> bool:
         return all(math.isfinite(x) for x in (self.roll_deg, self.pitch_deg, self.yaw_deg, self.thrust_norm))
@@ -118,6 +142,32 @@ class ControlStep:
         self.yaw_hold_rad = 0.0
         self.touchdown = False
         self._holding_in_track = False
+        he = cfg.hover_thrust_estimator
+        #: the online hover-thrust estimate (None: the configured hover thrust is used)
+        self.hover_estimator: HoverThrustEstimator | None = None
+        if he.enabled and not self.climb_rate_mode:
+            self.hover_estimator = HoverThrustEstimator(
+                HoverThrustParams(
+                    initial_norm=min(he.max_norm, max(he.min_norm, cfg.hover_thrust_norm)),
+                    initial_std=he.initial_std_norm,
+                    process_noise_std_per_s=he.process_noise_std,
+                    accel_noise_std_m_s2=he.accel_noise_std_m_s2,
+                    gate_sigma=he.gate_sigma,
+                    min_norm=he.min_norm,
+                    max_norm=he.max_norm,
+                )
+            )
+        self._last_thrust_norm = 0.0  # what the previous tick sent (controller thrust only)
+        self._est_t_s: float | None = None  # time of the previous estimator input
+        self._est_vz_m_s = 0.0
+        self._est_accel_m_s2 = 0.0  # low-passed vertical acceleration
+        self._est_thrust_up = 0.0  # the thrust, through the same low-pass
+
+    @property
+    def hover_thrust_norm(self) -> float:
+        """The hover thrust the thrust map uses now (the estimate, or the configured value)."""
+        est = self.hover_estimator
+        return self.cfg.hover_thrust_norm if est is None else est.hover_thrust_norm
 
     # -- phase changes (called from the supervisor through the daemon) -------------------------
 
@@ -131,6 +181,9 @@ class ControlStep:
         self._holding_in_track = False
         if ground_z_m is not None:
             self.ground_z_m = float(ground_z_m)
+        if phase == TAKEOFF and self.hover_estimator is not None:
+            self.hover_estimator.reset()
+        self._est_t_s = None
 
     # -- the tick -------------------------------------------------------------------------------
 
@@ -160,6 +213,8 @@ class ControlStep:
         dt = max(0.0, now_s - self.phase_t0_s)
         note = ""
 
+        if self.hover_estimator is not None:
+            self._update_hover_estimate(now_s, p, v_m_s, q)
         if self.phase == IDLE:
             return self._idle(p, yaw_now)
         if self.phase == TAKEOFF:
@@ -203,9 +258,45 @@ class ControlStep:
 
     # -- pieces ---------------------------------------------------------------------------------
 
+    def _update_hover_estimate(self, now_s: float, p, v_m_s, q) -> None:
+        """Feed the estimator one tick (see module docstring); ``v_m_s`` the low-passed mocap
+        velocity (before lag compensation: its own filter lag matches the thrust's below)."""
+        est = self.hover_estimator
+        c = self.cfg
+        vz = float(v_m_s[2])
+        t_prev = self._est_t_s
+        self._est_t_s = now_s
+        dt = 0.0 if t_prev is None else now_s - t_prev
+        height = p[2] - self.ground_z_m
+        airborne = height > c.mission.ground_altitude_m
+        phase = self.phase
+        flying = phase in (TAKEOFF, TRACK, HOLD) or (phase == LAND and not self.touchdown)
+        if not (0.0 < dt <= MAX_ESTIMATOR_GAP_S) or not flying or self._last_thrust_norm <= 0.0:
+            # (re)start the input filter at rest
+            self._est_vz_m_s = vz
+            self._est_accel_m_s2 = 0.0
+            self._est_thrust_up = self._last_thrust_norm * quat.body_z_wxyz(q)[2]
+            return
+        thrust_up = self._last_thrust_norm * quat.body_z_wxyz(q)[2]
+        accel = (vz - self._est_vz_m_s) / dt
+        self._est_vz_m_s = vz
+        k = dt / (dt + 1.0 / (2.0 * math.pi * ACCEL_FILTER_HZ))
+        self._est_accel_m_s2 += k * (accel - self._est_accel_m_s2)
+        self._est_thrust_up += k * (thrust_up - self._est_thrust_up)
+        if airborne:
+            est.update(self._est_thrust_up, self._est_accel_m_s2, dt)
+        elif phase == TAKEOFF:
+            ramp = c.hover_thrust_estimator.liftoff_ramp_rate
+            ramp_s = now_s - self.phase_t0_s
+            z_ref = min(c.formation.altitude_m, float(self.anchor_m[2]) + c.control.takeoff_rate_m_s * ramp_s)
+            if ramp > 0.0 and z_ref - p[2] > c.mission.ground_altitude_m:
+                hp = est.params
+                est.hover_thrust_norm = min(hp.max_norm, est.hover_thrust_norm + ramp * dt)
+
     def _idle(self, p, yaw_enu_rad: float, note: str = "") -> Setpoint:
         roll, pitch, yaw_ned = frames.attitude_to_euler_ned_deg(quat.from_yaw_wxyz(yaw_enu_rad))
         thrust = 0.0 if self.climb_rate_mode else self.cfg.control.idle_thrust_norm
+        self._last_thrust_norm = 0.0
         return Setpoint(
             roll,
             pitch,
@@ -216,6 +307,7 @@ class ControlStep:
             yaw_enu_rad,
             (0.0, 0.0, 0.0),
             note or "idle",
+            self.hover_thrust_norm,
         )
 
     def _track(self, p, v, p_d, v_d, yaw_enu_rad: float, note: str) -> Setpoint:
@@ -233,8 +325,22 @@ class ControlStep:
             vz_cmd = v_d[2] - max(-g.b_z, min(g.b_z, float(g.k_t[2] * g.k_a[2]) * e_z))
             thrust = min(1.0, max(0.0, 0.5 + 0.5 * vz_cmd / self.cfg.ardupilot.climb_rate_max_m_s))
         else:
-            thrust = thrust_norm(f, self.cfg.mass_kg, self.cfg.hover_thrust_norm, STANDARD_GRAVITY_M_S2)
-        return Setpoint(roll, pitch, yaw_ned, thrust, p_dc, v_d, yaw_enu_rad, f, note)
+            thrust = thrust_norm(f, self.cfg.mass_kg, self.hover_thrust_norm, STANDARD_GRAVITY_M_S2)
+        self._last_thrust_norm = thrust
+        est = self.hover_estimator
+        return Setpoint(
+            roll,
+            pitch,
+            yaw_ned,
+            thrust,
+            p_dc,
+            v_d,
+            yaw_enu_rad,
+            f,
+            note,
+            self.hover_thrust_norm,
+            0.0 if est is None else est.test_ratio,
+        )
 
     def takeoff_done(self, p_m) -> bool:
         """The ramp has reached z_d and the vehicle is within the take-off tolerance of it."""

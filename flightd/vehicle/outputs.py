@@ -100,6 +100,8 @@ class FlightRecorder:
                     "velocity_ref_m_s": list(sp.velocity_ref_m_s),
                     "yaw_ref_rad": sp.yaw_ref_rad,
                     "force_n": list(sp.force_n),
+                    "hover_thrust_norm": sp.hover_thrust_norm,
+                    "hover_test_ratio": sp.hover_test_ratio,
                     "phase": phase,
                     "note": sp.note,
                 },
