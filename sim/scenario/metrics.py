@@ -22,7 +22,10 @@ Definitions (all horizontal, as the planner works in the plane, except separatio
 - heading error: angle between the body x axis (projected on the plane) and the bearing to the
   target;
 - circling rate: mean over vehicles of the unwrapped bearing change around the target per second
-  over the settled part of the window.
+  over the settled part of the window;
+- altitude error (when the formation's altitude z_d is given): ``|z_i - z_d|`` over the settled
+  part of the window, its largest value and RMS over every vehicle (the criterion
+  ``altitude_error_max_m`` bounds the largest).
 """
 
 from __future__ import annotations
@@ -61,15 +64,18 @@ class Criteria:
     max_settle_time_s: float | None = None
     circling_rate_tol_frac: float | None = None
     collision_distance_m: float = 0.35
+    altitude_error_max_m: float | None = None
 
 
 @dataclass(frozen=True)
 class FormationSpec:
-    """What the formation should be: radius d_iT (m), commanded rate (rad/s, signed), c (m)."""
+    """What the formation should be: radius d_iT (m), commanded rate (rad/s, signed), c (m),
+    altitude z_d (m, ENU; None: not evaluated)."""
 
     target_distance_m: float
     circling_rate_cmd_rad_s: float
     safety_distance_m: float
+    altitude_m: float | None = None
 
 
 def bearings_rad(traj: Trajectories) -> np.ndarray:
@@ -237,6 +243,8 @@ def compute_metrics(
         "max_heading_error_deg": None,
         "circling_rate_rad_s": None,
         "circling_rate_cmd_rad_s": spec.circling_rate_cmd_rad_s,
+        "altitude_error_max_m": None,
+        "altitude_error_rms_m": None,
         "control_bound_violations": int(control_bound_violations),
         "collisions": contact_events(traj, criteria.collision_distance_m) + int(crashes),
         "criteria": {**asdict(criteria), "safety_distance_m": spec.safety_distance_m},
@@ -257,6 +265,10 @@ def compute_metrics(
         span = float(w.t_s[-1] - w.t_s[k0])
         if span > 0:
             result["circling_rate_rad_s"] = float(np.mean((b[:, -1] - b[:, 0]) / span))
+        if spec.altitude_m is not None:
+            ez = np.stack([w.positions_m[i][k0:, 2] - spec.altitude_m for i in w.vehicle_ids])
+            result["altitude_error_max_m"] = float(np.max(np.abs(ez)))
+            result["altitude_error_rms_m"] = float(np.sqrt(np.mean(ez**2)))
     result["failures"] = _failures(result, criteria, spec)
     result["passed"] = not result["failures"]
     return result
@@ -280,6 +292,9 @@ def _failures(m: dict, c: Criteria, spec: FormationSpec) -> list[str]:
         cmd = spec.circling_rate_cmd_rad_s
         if abs(m["circling_rate_rad_s"] - cmd) > c.circling_rate_tol_frac * abs(cmd):
             f.append(f"circling rate {m['circling_rate_rad_s']:.3f} rad/s vs {cmd:g} commanded")
+    if c.altitude_error_max_m is not None and m["altitude_error_max_m"] is not None:
+        if m["altitude_error_max_m"] > c.altitude_error_max_m:
+            f.append(f"altitude error {m['altitude_error_max_m']:.3f} m > {c.altitude_error_max_m:g} m")
     return f + _safety_failures(m, spec)
 
 

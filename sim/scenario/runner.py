@@ -438,7 +438,7 @@ def evaluate(sc: Scenario, files: RunFiles, times: MissionTimes, info: dict) -> 
     cfgs = [load_vehicle_config(p) for p in files.vehicle_yamls]
     form = cfgs[0].formation
     rate = form.circling_rate_rad_s * (1.0 if form.direction == "ccw" else -1.0)
-    spec = mx.FormationSpec(form.target_distance_m, rate, cfgs[0].planner.safety_distance_m)
+    spec = mx.FormationSpec(form.target_distance_m, rate, cfgs[0].planner.safety_distance_m, form.altitude_m)
     window = None
     if math.isfinite(times.all_tracking) and math.isfinite(times.land_cmd):
         window = mx.Window(times.all_tracking - t_sim0 + sc.start_after_track_s, times.land_cmd - t_sim0)
@@ -514,6 +514,7 @@ def summary_table(m: dict) -> str:
         ("min separation", fmt(m["min_separation_m"], " m")),
         ("max heading error", fmt(m["max_heading_error_deg"], " deg")),
         ("circling rate", f"{fmt(m['circling_rate_rad_s'])} rad/s (cmd {m['circling_rate_cmd_rad_s']:g})"),
+        ("altitude error max", fmt(m.get("altitude_error_max_m"), " m")),
         ("control bound violations", m["control_bound_violations"]),
         ("collisions", m["collisions"]),
         ("passed", "yes" if m["passed"] else "NO"),
