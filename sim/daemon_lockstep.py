@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import heapq
 import math
-import os
 import tempfile
 from dataclasses import dataclass, field, replace
 
@@ -156,7 +155,13 @@ def _write_configs(sc: Scenario, out_dir: str):
 
     n = len(sc.vehicles)
     # never bound: the configs only need well-formed, distinct ports
-    ports = Ports(47000, 47001, list(range(47002, 47002 + n)), list(range(47100, 47100 + n)), list(range(47200, 47200 + n)))
+    ports = Ports(
+        47000,
+        47001,
+        list(range(47002, 47002 + n)),
+        list(range(47100, 47100 + n)),
+        list(range(47200, 47200 + n)),
+    )
     return write_configs(sc, out_dir, ports)
 
 
@@ -190,7 +195,9 @@ def run_mission(
                     yaml.safe_dump(doc, fh)
         sim_cfg = load_config(files.sim_yaml)
         cfgs = [load_vehicle_config(p) for p in files.vehicle_yamls]
-    return _fly(sc, sim_cfg, cfgs, duration_s if duration_s is not None else sc.duration_s, physics_hz, max_time_s)
+    return _fly(
+        sc, sim_cfg, cfgs, duration_s if duration_s is not None else sc.duration_s, physics_hz, max_time_s
+    )
 
 
 def _fly(sc, sim_cfg, cfgs, duration_s, physics_hz, max_time_s) -> MissionResult:
@@ -209,7 +216,14 @@ def _fly(sc, sim_cfg, cfgs, duration_s, physics_hz, max_time_s) -> MissionResult
     rec_every = max(1, round(1.0 / (RECORD_HZ * dt)))
     queue: list = []  # (deliver_s, seq, vehicle index or -1 target, stamp, p, q)
     seq = 0
-    rec_t, rec_p, rec_q, rec_tp, rec_zr, rec_h = [], {i: [] for i in ids}, {i: [] for i in ids}, [], {i: [] for i in ids}, {i: [] for i in ids}
+    rec_t, rec_p, rec_q, rec_tp, rec_zr, rec_h = (
+        [],
+        {i: [] for i in ids},
+        {i: [] for i in ids},
+        [],
+        {i: [] for i in ids},
+        {i: [] for i in ids},
+    )
     t_all_track = None
     t_land = None
     ramp_s = c0.formation.altitude_m / c0.control.takeoff_rate_m_s
@@ -219,7 +233,7 @@ def _fly(sc, sim_cfg, cfgs, duration_s, physics_hz, max_time_s) -> MissionResult
         t = k * dt
         if t > max_time_s:
             break
-        tp, tv, _ = target.pose_at(t)
+        tp, _tv, _ = target.pose_at(t)
         # mocap: sample, then deliver what the latency lets through
         if k % mocap_every == 0:
             bodies = [(i, v.sim.state.p_m, v.sim.state.q) for i, v in enumerate(veh)]
@@ -227,8 +241,14 @@ def _fly(sc, sim_cfg, cfgs, duration_s, physics_hz, max_time_s) -> MissionResult
             for i, p, q in bodies:
                 if mc.drop_fraction > 0 and rng.random() < mc.drop_fraction:
                     continue
-                pm = p + rng.normal(0.0, mc.position_noise_std_m, 3) if mc.position_noise_std_m > 0 else p.copy()
-                heapq.heappush(queue, (t + mc.latency_s, seq, i, t, tuple(pm.tolist()), tuple(np.asarray(q).tolist())))
+                pm = (
+                    p + rng.normal(0.0, mc.position_noise_std_m, 3)
+                    if mc.position_noise_std_m > 0
+                    else p.copy()
+                )
+                heapq.heappush(
+                    queue, (t + mc.latency_s, seq, i, t, tuple(pm.tolist()), tuple(np.asarray(q).tolist()))
+                )
                 seq += 1
         while queue and queue[0][0] <= t + 1e-12:
             _, _, i, stamp, p, q = heapq.heappop(queue)
@@ -240,7 +260,11 @@ def _fly(sc, sim_cfg, cfgs, duration_s, physics_hz, max_time_s) -> MissionResult
         if k % plan_every == 0:
             for v in veh:
                 v.port.now_s = t
-                v.peers.positions = {u.vid: np.array(u.port.self_track.snapshot[0]) for u in veh if u is not v and u.port.self_track.snapshot}
+                v.peers.positions = {
+                    u.vid: np.array(u.port.self_track.snapshot[0])
+                    for u in veh
+                    if u is not v and u.port.self_track.snapshot
+                }
                 if v.mission_state == ms.TRACK:
                     v.planner.plan_once(t)
         if k % ctrl_every == 0:
@@ -254,7 +278,11 @@ def _fly(sc, sim_cfg, cfgs, duration_s, physics_hz, max_time_s) -> MissionResult
                 for v in veh:
                     if v.mission_state == ms.TRACK:
                         _begin(v, t, cs.LAND, ms.LAND)
-            if t_all_track is None and not any(tracking) and all(v.out.failure or v.mission_state == ms.TRACK for v in veh):
+            if (
+                t_all_track is None
+                and not any(tracking)
+                and all(v.out.failure or v.mission_state == ms.TRACK for v in veh)
+            ):
                 break  # every vehicle failed before tracking
             if t_land is not None and all(v.mission_state in ("landed", "failed") for v in veh):
                 break
@@ -288,7 +316,9 @@ def _fly(sc, sim_cfg, cfgs, duration_s, physics_hz, max_time_s) -> MissionResult
         k += 1
 
     t_arr = np.array(rec_t)
-    traj = mx.Trajectories(t_arr, {i: np.array(rec_p[i]) for i in ids}, {i: np.array(rec_q[i]) for i in ids}, np.array(rec_tp))
+    traj = mx.Trajectories(
+        t_arr, {i: np.array(rec_p[i]) for i in ids}, {i: np.array(rec_q[i]) for i in ids}, np.array(rec_tp)
+    )
     f0 = c0.formation
     spec = mx.FormationSpec(
         f0.target_distance_m, f0.signed_circling_rate_rad_s, c0.planner.safety_distance_m, f0.altitude_m
@@ -327,7 +357,9 @@ def _begin(v: _Vehicle, t: float, phase: str, state: str) -> None:
     p = v.port.self_track.snapshot
     pos = v.sim.state.p_m if p is None else p[0]
     q = v.sim.state.q if p is None else p[1]
-    v.step.begin(phase, t, pos, cs.yaw_of(q), v.ground_z_m if phase in (cs.TAKEOFF, cs.LAND, cs.IDLE) else None)
+    v.step.begin(
+        phase, t, pos, cs.yaw_of(q), v.ground_z_m if phase in (cs.TAKEOFF, cs.LAND, cs.IDLE) else None
+    )
     v.mission_state = state
     v.t_phase_s = t
 

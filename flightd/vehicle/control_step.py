@@ -51,6 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightd.config import VehicleConfig
+from flightd.control.hover_thrust import HoverThrustEstimator, HoverThrustParams
 from flightd.control.position import (
     STANDARD_GRAVITY_M_S2,
     PositionController,
@@ -58,7 +59,6 @@ from flightd.control.position import (
     target_yaw_rad,
     thrust_norm,
 )
-from flightd.control.hover_thrust import HoverThrustEstimator, HoverThrustParams
 from flightd.control.velocity import VelocityLagCompensator
 from flightd.geometry import frames
 from flightd.geometry import quaternion as quat
