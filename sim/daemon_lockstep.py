@@ -296,7 +296,8 @@ def _fly(sc, sim_cfg, cfgs, duration_s, physics_hz, max_time_s) -> MissionResult
                 rec_zr[v.vid].append(c0.formation.altitude_m if v.mission_state == ms.TRACK else math.nan)
                 rec_h[v.vid].append(sp.hover_thrust_norm)
         # disturbances
-        for push in dist.pushes_between(t, t + dt):
+        # [k dt, (k + 1) dt): the next step's start exactly, so no push falls in two steps
+        for push in dist.pushes_between(t, (k + 1) * dt):
             if push.vehicle_id in ids:
                 i = ids.index(push.vehicle_id)
                 disp = np.zeros(3) if push.displacement_m is None else push.displacement_m.copy()
