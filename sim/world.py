@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -32,6 +33,29 @@ from sim.mavlink_endpoint import MavlinkEndpoint
 from sim.vehicle import BatchPhysics, SimVehicle, _airframe_key
 
 log = logging.getLogger(__name__)
+
+
+#: the columns of the truth CSV
+TRUTH_COLUMNS = ("t_s", "body", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
+
+
+def truth_meta_path(csv_path: str) -> str:
+    """The sidecar of a truth CSV: ``truth.csv`` → ``truth.json``."""
+    root, ext = os.path.splitext(csv_path)
+    return (root if ext.lower() == ".csv" else csv_path) + ".json"
+
+
+def truth_meta(epoch_s: float) -> dict:
+    """What the truth CSV's numbers mean: its clock's wall-time epoch, frames and units."""
+    return {
+        "wall_epoch_s": round(epoch_s, 6),
+        "t_s": "simulation seconds; the Unix time of a row is wall_epoch_s + t_s",
+        "frame": "ENU",
+        "body_frame": "FLU",
+        "quaternion": "wxyz, body to world",
+        "position_unit": "m",
+        "columns": list(TRUTH_COLUMNS),
+    }
 
 
 @dataclass
@@ -363,8 +387,10 @@ class World:
 
     def _start_truth(self) -> None:
         self._truth_header_done = True
-        self._truth_f.write(f"# wall_epoch_s={self.epoch_s:.6f} frame=ENU quaternion=wxyz\n")
-        self._truth_f.write("t_s,body,x_m,y_m,z_m,qw,qx,qy,qz\n")
+        # the CSV stays plain (one header row) so that any CSV reader takes it as it is
+        with open(truth_meta_path(self.cfg.truth_csv.path), "w", encoding="utf-8") as f:
+            json.dump(truth_meta(self.epoch_s), f, indent=2)
+        self._truth_f.write(",".join(TRUTH_COLUMNS) + "\n")
         self._write_truth(self.t_s)
         self._truth_next_s = self.t_s + 1.0 / self.cfg.truth_csv.rate_hz
 

@@ -80,3 +80,41 @@ def test_flightd_sim_exits_2_on_a_bad_file(tmp_path):
         [sys.executable, "-m", "flightd.cli", "sim", str(notyaml)], capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 2 and "invalid YAML" in r.stderr
+
+
+_WAYPOINTS = {"kind": "waypoints", "waypoints_m": [[0, 0, 0], [1, 0, 0]], "speed_m_s": 0.3}
+
+
+@pytest.mark.parametrize(
+    ("target", "key", "needle"),
+    [
+        ({**_WAYPOINTS, "colour": "red"}, "target.colour", "unknown key"),
+        (
+            {"kind": "waypoints", "waypoints_m": [[0, 0, 0], [1, 0, 0]], "speeed_m_s": 0.3},
+            "target.speeed_m_s",
+            "misspelling of 'speed_m_s'",
+        ),
+        ({**_WAYPOINTS, "loop": 3}, "target.loop", "loop"),
+        ({"kind": "boat"}, "target.kind", "must be one of"),
+    ],
+)
+def test_bad_target_key_is_named_in_the_scenario(target, key, needle):
+    with pytest.raises(ConfigError) as exc:
+        parse_scenario({**DEFAULT_SCENARIO, "target": target}, "s.yaml")
+    hits = [p for p in exc.value.problems if p[1] == key]
+    assert hits, exc.value.problems
+    assert hits[0][0] == "s.yaml" and needle in hits[0][2]
+
+
+def test_flightd_sim_names_the_scenario_file_for_a_bad_target_key(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({**DEFAULT_SCENARIO, "target": {**_WAYPOINTS, "colour": "red"}}))
+    r = subprocess.run(
+        [sys.executable, "-m", "flightd.cli", "sim", str(bad), "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2, r.stderr
+    assert f"{bad}: target.colour: " in r.stderr
+    assert "sim.yaml" not in r.stderr

@@ -5,6 +5,7 @@ disturbances."""
 from __future__ import annotations
 
 import csv
+import json
 import math
 import threading
 import time
@@ -196,8 +197,10 @@ def test_truth_csv_and_disturbances(tmp_path):
         w.step()
     w.close()
     lines = path.read_text().splitlines()
-    assert lines[0].startswith("# wall_epoch_s=")
-    rows = list(csv.DictReader(lines[1:]))
+    rows = list(csv.DictReader(lines))  # a plain CSV: the epoch is in the sidecar
+    meta = json.loads((tmp_path / "truth.json").read_text())
+    assert meta["wall_epoch_s"] == pytest.approx(w.epoch_s, abs=1e-6)
+    assert meta["columns"] == list(rows[0])
     assert list(rows[0]) == ["t_s", "body", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz"]
     by_body: dict[str, list[dict]] = {}
     for r in rows:

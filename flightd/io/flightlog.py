@@ -2,8 +2,10 @@
 
 Topics (JSON schema per topic, see :data:`TOPIC_SCHEMAS` and ``docs/wire-formats.md``):
 ``/mocap/self``, ``/mocap/target``, ``/peers``, ``/planner``, ``/setpoint``, ``/state``,
-``/timing``, ``/events``. Other topics starting with ``/`` are accepted with a generic object
-schema.
+``/timing``, ``/events``; and Foxglove's well-known types with their published JSON schemas
+(:data:`FOXGLOVE_TOPICS`, ``docs/flight-log-foxglove.md``): ``/tf`` (foxglove.FrameTransform),
+``/reference`` (foxglove.PoseInFrame), ``/scene`` (foxglove.SceneUpdate). Other topics starting
+with ``/`` are accepted with a generic object schema.
 
 Crash safety: the open MCAP chunk lives in memory until it is closed, and the index is written
 only by :meth:`FlightLog.close`. So the writer thread closes the chunk (``Writer.flush``) and
@@ -40,6 +42,8 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
+
+from flightd.io import foxglove_schemas
 
 log = logging.getLogger(__name__)
 
@@ -102,8 +106,26 @@ TOPIC_SCHEMAS: dict[str, dict] = {
         {"event": {"type": "string"}, "detail": {"type": "string"}},
     ),
 }
-TOPICS = tuple(TOPIC_SCHEMAS)
+#: topics recorded as Foxglove well-known types: topic → schema name (flightd.io.foxglove_schemas)
+FOXGLOVE_TOPICS: dict[str, str] = {
+    "/tf": "foxglove.FrameTransform",
+    "/reference": "foxglove.PoseInFrame",
+    "/scene": "foxglove.SceneUpdate",
+}
+TOPICS = tuple(TOPIC_SCHEMAS) + tuple(FOXGLOVE_TOPICS)
 _GENERIC_SCHEMA = _obj("flightd.Generic", "Unlisted topic.")
+
+
+def schema_for(topic: str) -> tuple[str, bytes]:
+    """``(schema name, JSON schema bytes)`` of ``topic`` in a flight log (encoding ``jsonschema``)."""
+    fox = FOXGLOVE_TOPICS.get(topic)
+    if fox is not None:
+        return fox, foxglove_schemas.schema_bytes(fox)
+    known = TOPIC_SCHEMAS.get(topic)
+    if known is not None:
+        return known["title"], json.dumps(known).encode()
+    return f"flightd.Generic{topic}", json.dumps(_GENERIC_SCHEMA).encode()
+
 
 _STOP = object()
 
@@ -248,12 +270,8 @@ class FlightLog:
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            schema = TOPIC_SCHEMAS.get(topic, _GENERIC_SCHEMA)
-            sid = self._writer.register_schema(
-                name=schema["title"] if topic in TOPIC_SCHEMAS else f"flightd.Generic{topic}",
-                encoding="jsonschema",
-                data=json.dumps(schema).encode(),
-            )
+            name, data = schema_for(topic)
+            sid = self._writer.register_schema(name=name, encoding="jsonschema", data=data)
             cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self._channels[topic] = cid
             self._seq[topic] = 0
@@ -301,7 +319,10 @@ class FlightLog:
                 if item is not _STOP:
                     topic, t_ns, data = item
                     self._writer.add_message(
-                        channel_id=self._channel(topic), log_time=t_ns, data=data, publish_time=t_ns,
+                        channel_id=self._channel(topic),
+                        log_time=t_ns,
+                        data=data,
+                        publish_time=t_ns,
                         sequence=self._seq[topic],
                     )
                     self._seq[topic] += 1
@@ -363,8 +384,13 @@ def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict
             try:
                 records = _parse_record(opcode, body)
             except Exception as e:  # corrupt record: everything before it is still good
-                log.warning("%s: unreadable record (opcode %d) at offset %d: %s; stopping",
-                            path, opcode, offset - 9 - length, e)
+                log.warning(
+                    "%s: unreadable record (opcode %d) at offset %d: %s; stopping",
+                    path,
+                    opcode,
+                    offset - 9 - length,
+                    e,
+                )
                 return
             for rec in records:
                 if isinstance(rec, Channel):

@@ -1,5 +1,10 @@
 """What goes out besides setpoints: the published vehicle state and the flight log.
 
+The flight log also carries Foxglove's well-known types (``/tf``, ``/reference``, ``/scene``;
+see :mod:`flightd.io.foxglove_schemas` and ``docs/flight-log-foxglove.md``), decimated to
+:data:`FOXGLOVE_POSE_HZ` and :data:`FOXGLOVE_SCENE_HZ`; their cost is in
+``benchmarks/RESULTS.md``.
+
 Threads: :class:`StatePublisher` runs on the event loop (``state.publish_rate_hz``). The
 :class:`FlightRecorder` is written from every thread (one record per call, the flight log
 encodes and writes on its own thread); the control thread only appends its setpoints to a
@@ -19,6 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from flightd.io import foxglove_schemas as fx
 from flightd.io import wire
 from flightd.vehicle import mission as ms
 from flightd.vehicle.state import formation_slot
@@ -30,6 +36,58 @@ log = logging.getLogger("flightd.daemon")
 SETPOINT_QUEUE = 2000
 #: one ``/state`` record per this many published states
 STATE_RECORD_EVERY = 5
+#: about this rate (Hz) of ``/tf`` and ``/reference`` records (smooth enough to replay in 3D)
+FOXGLOVE_POSE_HZ = 10.0
+#: about this rate (Hz) of ``/scene`` records (the target and the peers as this vehicle saw them)
+FOXGLOVE_SCENE_HZ = 2.0
+
+_TARGET_RGBA = (1.0, 0.55, 0.0, 0.9)
+_PEER_RGBA = {"active": (0.2, 0.8, 0.2, 0.9), "avoided": (0.9, 0.1, 0.1, 0.9), "stale": (0.6, 0.6, 0.6, 0.6)}
+_LABEL_RGBA = (1.0, 1.0, 1.0, 1.0)
+
+
+def seen_scene(
+    t_ns: int, target_m, target_lost: bool, peers: dict, active: dict, avoided: dict, lifetime_s: float
+) -> dict:
+    """foxglove.SceneUpdate (frame ``world``) of the target and the peers as one vehicle sees
+    them: ``target_m`` (3,) ENU or None; ``peers`` id → :class:`flightd.vehicle.state.PeerInfo`;
+    ``active`` / ``avoided`` id → position (the peer table's verdicts). Entities expire after
+    ``lifetime_s`` unless renewed, so a target or peer no longer heard disappears."""
+    ents = []
+    if target_m is not None:
+        label = "target (lost)" if target_lost else "target"
+        ents.append(
+            fx.entity(
+                t_ns,
+                fx.WORLD_FRAME,
+                "target",
+                lifetime_s=lifetime_s,
+                cylinders=[fx.cylinder(target_m, 0.4, 0.1, _TARGET_RGBA)],
+                texts=[fx.text((target_m[0], target_m[1], target_m[2] + 0.3), label, _LABEL_RGBA)],
+            )
+        )
+    for vid, info in peers.items():
+        p = info.position_m
+        if p is None:
+            continue
+        verdict = "active" if vid in active else "avoided" if vid in avoided else "stale"
+        ents.append(
+            fx.entity(
+                t_ns,
+                fx.WORLD_FRAME,
+                f"peer{vid}",
+                lifetime_s=lifetime_s,
+                spheres=[fx.sphere(p, 0.3, _PEER_RGBA[verdict])],
+                texts=[
+                    fx.text(
+                        (p[0], p[1], p[2] + 0.3),
+                        f"{fx.vehicle_frame(vid)} {info.mission_state} ({verdict})",
+                        _LABEL_RGBA,
+                    )
+                ],
+            )
+        )
+    return fx.scene_update(ents)
 
 
 class FlightRecorder:
@@ -229,12 +287,50 @@ class StatePublisher:
             peers_avoided=tuple(peers.avoided(now)),
         )
 
+    def record_pose(self, msg: wire.VehicleState) -> None:
+        """``/tf`` (world → ``uav<id>``) and, while commanding, ``/reference`` of ``msg``."""
+        if self._control.self_track.snapshot is None:
+            return  # no pose yet: the state's placeholder is not a pose
+        t_ns = time.time_ns()
+        rec = self.recorder
+        rec.log_at(
+            "/tf",
+            t_ns,
+            fx.frame_transform(t_ns, fx.WORLD_FRAME, fx.vehicle_frame(self.vid), msg.position_m, msg.q),
+        )
+        if msg.reference_m is not None:
+            yaw = 0.0 if msg.yaw_ref_rad is None else msg.yaw_ref_rad
+            rec.log_at(
+                "/reference", t_ns, fx.pose_in_frame(t_ns, fx.WORLD_FRAME, msg.reference_m, fx.yaw_quat(yaw))
+            )
+
+    def record_scene(self, now: float, lifetime_s: float) -> None:
+        """``/scene``: the target and the peers as this vehicle sees them at monotonic ``now``."""
+        t_ns = time.time_ns()
+        snap = self._control.target_track.snapshot
+        peers = self._inputs.peers
+        self.recorder.log_at(
+            "/scene",
+            t_ns,
+            seen_scene(
+                t_ns,
+                None if snap is None else snap[0],
+                bool(self._control.target_lost),
+                peers.peers,
+                peers.active(now),
+                peers.avoided(now),
+                lifetime_s,
+            ),
+        )
+
     async def run(self, publisher, stop_event) -> None:
         """Publish until ``stop_event`` (a :class:`threading.Event`) is set. ``publisher``: a
         Zenoh publisher on the state key."""
         rate_hz = self.cfg.state_publish_rate_hz
         period = 1.0 / rate_hz
         per_second = max(1, int(rate_hz))
+        pose_every = max(1, round(rate_hz / FOXGLOVE_POSE_HZ))
+        scene_every = max(1, round(rate_hz / FOXGLOVE_SCENE_HZ))
         n = 0
         while not stop_event.is_set():
             t0 = time.monotonic()
@@ -264,6 +360,11 @@ class StatePublisher:
                     )
                 if n % per_second == 0:
                     self.recorder.log("/timing", self._control.timing_summary())
+                if self.recorder.writing:
+                    if n % pose_every == 0:
+                        self.record_pose(msg)
+                    if n % scene_every == 0:
+                        self.record_scene(t0, 2.5 * scene_every / rate_hz)
             except Exception as exc:
                 log.exception("state publish failed: %s", exc)
             await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))

@@ -33,9 +33,12 @@ from flightd.errors import ConfigError
 from sim.airframe import DEFAULT_AIRFRAME
 from sim.config import load_config
 from sim.scenario import metrics as mx
+from sim.scenario import mission_log
 from sim.scenario.plots import write_all
+from sim.scenario.progress import Progress, status_line
 from sim.scenario.scenario import Scenario, load_scenario
 from sim.scenario.stack import Proc, spawn_logged, stop_proc
+from sim.world import truth_meta_path
 
 #: daemon mission states in which a vehicle is flying the formation
 TRACKING = {"track"}
@@ -259,9 +262,17 @@ class MissionTimes:
 
 
 def fly(
-    sc: Scenario, files: RunFiles, ports: Ports, *, stop_event: threading.Event, print_fn=print
+    sc: Scenario,
+    files: RunFiles,
+    ports: Ports,
+    *,
+    stop_event: threading.Event,
+    progress: Progress | None = None,
 ) -> tuple[MissionTimes, list[Proc], dict]:
-    """Run the processes and the mission; returns the marks, the processes and exit info."""
+    """Run the processes and the mission; returns the marks, the processes and exit info.
+    ``progress``: where the status line and the messages go (default: stdout)."""
+    progress = progress if progress is not None else Progress()
+    print_fn = progress.message
     py = sys.executable
     ids = [v.sysid for v in sc.vehicles]
     times = MissionTimes()
@@ -330,13 +341,17 @@ def fly(
                     raise MissionFailed("vehicle left the mission: " + "; ".join(bad))
             if now >= end_at:
                 break
-            if now - last_print >= 1.0:
+            if now - last_print >= progress.status_period_s:
                 last_print = now
-                err = formation_error_m(st, watch.target_xy(), radius)
-                print_fn(
-                    f"[flightd sim] t={now - t0:6.1f} s  "
-                    + "  ".join(f"uav{v}:{s.mission_state if s else '?'}" for v, s in st.items())
-                    + (f"  formation error {err:.2f} m" if err is not None else "")
+                progress.status(
+                    status_line(
+                        now - t0,
+                        {v: s.mission_state if s else None for v, s in st.items()},
+                        formation_error_m(st, watch.target_xy(), radius),
+                        remaining_s=None if phase == "takeoff" else max(0.0, end_at - now),
+                        phase=phase,
+                        interactive=progress.interactive,
+                    )
                 )
             time.sleep(0.05)
         times.land_cmd = time.time()
@@ -360,6 +375,7 @@ def fly(
             with contextlib.suppress(Exception):
                 watch.send("land")
     finally:
+        progress.close()
         if watch is not None:
             watch.close()
         # daemons first (they land if still flying), then the simulator
@@ -372,15 +388,29 @@ def fly(
 # ---- after the flight ---------------------------------------------------------------------
 
 
+def read_truth_meta(path: str) -> dict | None:
+    """The sidecar of truth.csv (``truth.json``: its wall-clock epoch, frames), or None."""
+    try:
+        with open(truth_meta_path(path), encoding="utf-8") as f:
+            meta = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) else None
+
+
 def read_truth(path: str) -> tuple[mx.TruthTable, float | None]:
-    """truth.csv → per-body arrays, and the wall-clock epoch of t_s = 0 when the file states it."""
+    """truth.csv → per-body arrays, and the wall-clock epoch of t_s = 0 when its sidecar (or,
+    in runs made before the sidecar, a leading ``# wall_epoch_s=`` line) states it."""
     rows: dict[str, list[list[float]]] = {}
+    meta = read_truth_meta(path)
     epoch = None
+    if meta is not None and isinstance(meta.get("wall_epoch_s"), int | float):
+        epoch = float(meta["wall_epoch_s"])
     with open(path, encoding="utf-8") as f:
         first = f.readline()
         if first.startswith("#"):
             for tok in first[1:].split():
-                if tok.startswith("wall_epoch_s="):
+                if tok.startswith("wall_epoch_s=") and epoch is None:
                     epoch = float(tok.split("=", 1)[1])
         else:
             f.seek(0)
@@ -393,6 +423,16 @@ def read_truth(path: str) -> tuple[mx.TruthTable, float | None]:
         a = np.array(vals)
         table.bodies[body] = (a[:, 0], a[:, 1:4], a[:, 4:8])
     return table, epoch
+
+
+def flight_log_files(out_dir: str, ids: list[int]) -> dict[int, list[str]]:
+    """Every vehicle's MCAP flight logs in the run folder, in flight order."""
+    out = {}
+    for vid in ids:
+        folder = os.path.join(out_dir, f"uav{vid}")
+        if os.path.isdir(folder):
+            out[vid] = [os.path.join(folder, n) for n in sorted(os.listdir(folder)) if n.endswith(".mcap")]
+    return out
 
 
 def read_flight_logs(out_dir: str, ids: list[int]) -> tuple[dict, dict]:
@@ -471,6 +511,23 @@ def evaluate(sc: Scenario, files: RunFiles, times: MissionTimes, info: dict) -> 
     bad_exit = {k: v for k, v in info.get("exit_codes", {}).items() if v != 0}
     if bad_exit:
         m["failures"].append(f"processes exited with non-zero status: {bad_exit}")
+        m["passed"] = False
+    m["truth"] = {
+        "file": os.path.basename(files.truth_csv),
+        **(read_truth_meta(files.truth_csv) or {"wall_epoch_s": t_sim0, "epoch_source": "runner"}),
+    }
+    try:
+        mission_log.write_mission_log(
+            os.path.join(files.out_dir, mission_log.MISSION_LOG),
+            flight_log_files(files.out_dir, ids),
+            table,
+            t_sim0,
+            spec.target_distance_m,
+            scenario=sc.name,
+        )
+        m["mission_log"] = mission_log.MISSION_LOG
+    except (OSError, ValueError) as e:
+        m["failures"].append(f"mission log not written: {e}")
         m["passed"] = False
     refs = {vid: (t - t_sim0, p) for vid, (t, p) in refs.items()}
     m["figures"] = [
@@ -572,6 +629,7 @@ def main(argv: list[str] | None = None) -> int:
     print(summary_table(m))
     print(
         f"[flightd sim] wrote {files.out_dir}: metrics.json, truth.csv, flight logs, "
+        + (f"{m['mission_log']}, " if m.get("mission_log") else "")
         + ", ".join(m["figures"])
     )
     return 0 if m["passed"] else 1

@@ -14,13 +14,16 @@ A scenario is one YAML document::
 
 The runner turns it into a simulator config and one flightd config per vehicle; both are
 validated by their own loaders, so a bad key inside ``fleet`` or ``sim`` is reported by them with
-its key path.
+its key path. ``target`` and ``disturbances`` are checked here, by the simulator's own builders,
+so that their errors name the scenario file and the key path inside it.
 """
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
+import re
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -199,6 +202,7 @@ def parse_scenario(raw: Any, source: str) -> Scenario:
     for k in ("vehicle", "zenoh", "peers", "log", "include"):
         if k in sections["fleet"]:
             bad(f"fleet.{k}", "is set per vehicle by the scenario runner")
+    _check_world(sections["target"], sections["disturbances"], bad)
     if probs:
         raise ConfigError(probs)
     return Scenario(
@@ -214,6 +218,49 @@ def parse_scenario(raw: Any, source: str) -> Scenario:
         start_after_track_s=float(start_after),
         source=source,
     )
+
+
+def _check_world(target: dict, disturbances: list, bad) -> None:
+    """The target and disturbance sections, built by the simulator's own code; errors go to
+    ``bad(key_path, why)`` with the path inside the scenario (``target.speeed_m_s``)."""
+    from sim.target import target_from_config
+
+    try:
+        target_from_config(target)
+    except (ValueError, TypeError, KeyError) as e:
+        key, why = _target_key_path(target, str(e))
+        bad(key, why)
+    if disturbances:
+        from sim.disturbances import disturbances_from_config
+
+        try:
+            disturbances_from_config(disturbances)
+        except (ValueError, TypeError, KeyError) as e:
+            m = re.search(r"disturbances?\[(\d+)\]", str(e))
+            bad(f"disturbances[{m.group(1)}]" if m else "disturbances", str(e))
+
+
+def _target_key_path(target: dict, msg: str) -> tuple[str, str]:
+    """The key path inside the scenario that ``target_from_config``'s message ``msg`` is about,
+    and the message with a hint when a missing key looks like a misspelt one the file has."""
+    unknown = re.search(r"unknown key\(s\) ([\w, ]+)", msg)
+    if unknown:
+        return f"target.{unknown.group(1).split(',')[0].strip()}", msg
+    missing = re.search(r"missing key\(s\) ([\w, ]+)", msg)
+    if missing:
+        names = [n.strip() for n in missing.group(1).split(",")]
+        given = [str(k) for k in target if k != "kind"]
+        for name in names:
+            close = difflib.get_close_matches(name, given, n=1)
+            if close:
+                return f"target.{close[0]}", f"{msg} (is {close[0]!r} a misspelling of {name!r}?)"
+        return "target", msg
+    if "target.kind" in msg:
+        return "target.kind", msg
+    for k in sorted((str(k) for k in target), key=len, reverse=True):
+        if re.search(rf"\b{re.escape(k)}\b", msg):
+            return f"target.{k}", msg
+    return "target", msg
 
 
 def load_scenario(path: str | None) -> Scenario:
