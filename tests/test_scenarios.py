@@ -65,12 +65,12 @@ def check_common(r, m: dict, out_dir: str, n: int, rms_max: float):
         assert os.path.getsize(os.path.join(out_dir, name)) > 10_000
     for vid in range(1, n + 1):
         assert glob.glob(os.path.join(out_dir, f"uav{vid}", "*.mcap")), f"no flight log for uav{vid}"
+    assert os.path.getsize(os.path.join(out_dir, "mission.mcap")) > 10_000
     # the progress lines and the summary table went to stdout
     assert "formation error" in r.stdout and "passed" in r.stdout
     # truth.csv: every body, ENU, at >= 50 Hz
     with open(os.path.join(out_dir, "truth.csv"), encoding="utf-8") as f:
-        assert f.readline().startswith("#")
-        rows = list(csv.DictReader(f))
+        rows = list(csv.DictReader(f))  # a plain CSV; its epoch is in truth.json and metrics.json
     assert list(rows[0]) == ["t_s", "body", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz"]
     bodies = {row["body"] for row in rows}
     assert bodies == {"target"} | {f"uav{i}" for i in range(1, n + 1)}
