@@ -526,8 +526,8 @@ def evaluate(sc: Scenario, files: RunFiles, times: MissionTimes, info: dict) -> 
             scenario=sc.name,
         )
         m["mission_log"] = mission_log.MISSION_LOG
-    except (OSError, ValueError) as e:
-        m["failures"].append(f"mission log not written: {e}")
+    except Exception as e:  # a broken flight log must not cost the run its metrics
+        m["failures"].append(f"mission log not written: {type(e).__name__}: {e}")
         m["passed"] = False
     refs = {vid: (t - t_sim0, p) for vid, (t, p) in refs.items()}
     m["figures"] = [
