@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -77,9 +78,49 @@ def test_bad_messages_are_refused_not_raised(tmp_path):
 def test_never_overwrites_an_existing_file(tmp_path):
     p = tmp_path / "f.mcap"
     p.write_bytes(b"previous flight")
-    with pytest.raises(FileExistsError):
-        FlightLog(p)
+    fl = FlightLog(p)  # the writer thread creates the file: the constructor does no I/O
+    wait_until(lambda: fl.write_error is not None, 10.0, 0.01, "the writer refuses the file")
+    assert isinstance(fl.write_error, FileExistsError)
+    assert fl.log("/events", 1, {"x": 1}) is False
+    fl.close()
+    assert fl.counters()["dropped_write_error"] == 1
     assert p.read_bytes() == b"previous flight"
+
+
+def test_full_disk_drops_and_counts(tmp_path):
+    """A disk with no space left (/dev/full answers every write with ENOSPC): no call raises or
+    waits, every record is counted as dropped."""
+    fl = FlightLog(tmp_path / "f.mcap", opener=lambda _p: open("/dev/full", "wb"), flush_period_s=0.05)
+    wait_until(lambda: fl.write_error is not None, 10.0, 0.01, "the writer sees the full disk")
+    assert isinstance(fl.write_error, OSError) and fl.write_error.errno == errno.ENOSPC
+    ok = sum(fl.log("/setpoint", i, {"i": i}) for i in range(1000))
+    fl.close()
+    c = fl.counters()
+    assert ok == 0 and c["written"] == 0
+    assert c["dropped"] == c["dropped_write_error"] == 1000 and fl.dropped_by_topic == {"/setpoint": 1000}
+
+
+def test_disk_that_blocks_never_blocks_the_caller(tmp_path):
+    """The file is a named pipe nobody reads: the writer thread blocks opening it (as on a hung
+    disk). Callers still return at once; once the queue is full every record is a counted drop.
+    The calls run on a thread with a deadline: a blocking call fails the test instead of hanging."""
+    fifo = tmp_path / "stuck.mcap"
+    os.mkfifo(fifo)
+    fl = FlightLog(fifo, queue_size=50, opener=lambda p: open(p, "wb"))
+    results: list[bool] = []
+    caller = threading.Thread(
+        target=lambda: results.extend(fl.log("/state", i, {"i": i}) for i in range(500))
+    )
+    caller.start()
+    caller.join(30.0)
+    assert not caller.is_alive(), "log() blocked behind a stuck disk"
+    assert sum(results) == 50 and fl.written == 0
+    assert fl.counters()["dropped_queue_full"] == 450 == fl.dropped
+    fl.close(timeout_s=0.5)  # the writer is still stuck: close gives up instead of hanging
+    # unblock the writer (a reader appears) so that its thread ends with the test
+    with open(fifo, "rb") as reader:
+        while reader.read(65536):
+            pass
 
 
 def test_full_queue_drops_and_counts_without_blocking(tmp_path):
@@ -107,7 +148,10 @@ def test_periodic_flush_makes_data_visible_while_open(tmp_path):
         for i in range(50):
             fl.log("/timing", i, {"i": i})
         # nothing forces a chunk to close except the flush timer
-        wait_until(lambda: len(list(read_messages(path))) == 50, 10.0, 0.05, "50 flushed messages")
+        # (the writer thread creates the file: it may not be there yet)
+        wait_until(
+            lambda: path.exists() and len(list(read_messages(path))) == 50, 10.0, 0.05, "50 flushed messages"
+        )
         # the writer thread counts a flush after its fsync, so the data can be readable a moment
         # before the count moves: wait for it too, never read it at once
         wait_until(lambda: fl.flushes >= 1, 10.0, 0.01, "the flush counted")
@@ -166,9 +210,11 @@ def test_sigkilled_writer_leaves_a_readable_file(tmp_path):
     path = tmp_path / "crash.mcap"
     proc = subprocess.Popen(
         [sys.executable, "-c", WRITER_SCRIPT, str(path)],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
     )
     try:
+
         def count_timing():
             if not path.exists():
                 return 0

@@ -5,6 +5,11 @@ Topics (JSON schema per topic, see :data:`TOPIC_SCHEMAS` and ``docs/wire-formats
 ``/timing``, ``/events``. Other topics starting with ``/`` are accepted with a generic object
 schema.
 
+Threads: :meth:`FlightLog.log` runs on any thread (the control thread, the event loop, the
+safety thread) and only encodes and enqueues; the file is created, written, flushed and closed
+on the log's own writer thread (``flightlog:<file name>``), so no caller ever waits for a disk,
+and a full or failing disk means dropped records, counted (:meth:`FlightLog.counters`).
+
 Crash safety: the open MCAP chunk lives in memory until it is closed, and the index is written
 only by :meth:`FlightLog.close`. So the writer thread closes the chunk (``Writer.flush``) and
 fsyncs the file every ``flush_period_s`` (default 0.5 s) and whenever a chunk fills
@@ -29,7 +34,7 @@ import queue
 import struct
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -145,11 +150,19 @@ def encode_json(msg: Mapping[str, Any]) -> bytes:
 class FlightLog:
     """Non-blocking MCAP flight log.
 
-    ``log(topic, t_ns, msg)`` encodes ``msg`` and enqueues it (never waits for I/O; returns False
-    and counts a drop when the queue of ``queue_size`` messages is full or ``msg`` cannot be
-    encoded). A daemon thread writes, closing a chunk and fsyncing at least every
-    ``flush_period_s``. :meth:`close` drains the queue, writes the index and a ``flightlog``
-    metadata record with the counters, and fsyncs.
+    ``log(topic, t_ns, msg)`` encodes ``msg`` and enqueues it: it never waits for I/O and never
+    raises; it returns False and counts a drop when the queue of ``queue_size`` messages is full
+    (a slow disk), when the file cannot be written (a full disk, an I/O error: see
+    :attr:`write_error`) or when ``msg`` cannot be encoded. A daemon thread owns the file: it
+    creates it (never overwriting one), writes the header, the records and a closed chunk plus
+    an fsync at least every ``flush_period_s``, so the constructor does no I/O at all and a
+    disk that blocks stalls only that thread. :meth:`close` drains the queue, writes the index
+    and a ``flightlog`` metadata record with the counters, and fsyncs.
+
+    After a write error the file ends at its last whole record (:func:`read_messages` reads it)
+    and every record from then on is dropped and counted; the writer does not retry. ``opener``:
+    how the file is opened (default: exclusive create, binary); tests use it for a file whose
+    writes block.
     """
 
     def __init__(
@@ -161,30 +174,33 @@ class FlightLog:
         chunk_size: int = 64 * 1024,
         compression: CompressionType = CompressionType.ZSTD,
         metadata: Mapping[str, str] | None = None,
+        opener: Callable[[Path], BinaryIO] | None = None,
     ):
         self.path = Path(path)
         self.flush_period_s = float(flush_period_s)
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
         self._lock = threading.Lock()
+        #: records not written, in total and per topic (``dropped_queue_full`` + ``dropped_write_error``)
         self.dropped = 0
         self.dropped_by_topic: dict[str, int] = {}
+        #: records dropped because the queue was full (the writer fell behind: a slow disk)
+        self.dropped_queue_full = 0
+        #: records dropped because the file could not be written (see :attr:`write_error`)
+        self.dropped_write_error = 0
         self.encode_errors = 0
         self.written = 0
         self.flushes = 0
+        #: why the writer stopped writing (a full disk, an I/O error, the file existing), or None
         self.write_error: BaseException | None = None
         self._closed = False
-        self._file: BinaryIO = open(self.path, "xb")  # closed by the writer thread; never overwrite a flight
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
-        self._writer.start(profile="", library="flightd")
-        if metadata:
-            self._writer.add_metadata("flight", {str(k): str(v) for k, v in metadata.items()})
+        self._chunk_size = chunk_size
+        self._compression = compression
+        self._metadata = dict(metadata or {})
+        self._opener = opener or (lambda p: open(p, "xb"))  # never overwrite a flight
+        self._file: BinaryIO | None = None
+        self._writer: Writer | None = None
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
-        for topic in TOPICS:
-            self._channel(topic)
-        self._writer.flush()
-        self._file.flush()
-        os.fsync(self._file.fileno())
         self._thread = threading.Thread(target=self._run, name=f"flightlog:{self.path.name}", daemon=True)
         self._thread.start()
 
@@ -193,6 +209,9 @@ class FlightLog:
     def log(self, topic: str, t_ns: int, msg: Mapping[str, Any]) -> bool:
         """Queue ``msg`` for ``topic`` at log time ``t_ns`` (int ns). Never blocks, never raises."""
         if self._closed:
+            return False
+        if self.write_error is not None:  # nothing reaches the file any more: count, skip the encoding
+            self._count_drop(topic, full=False)
             return False
         try:
             data = encode_json(msg)
@@ -214,14 +233,25 @@ class FlightLog:
         try:
             self._queue.put_nowait(item)
         except queue.Full:
-            with self._lock:
-                self.dropped += 1
-                self.dropped_by_topic[topic] = self.dropped_by_topic.get(topic, 0) + 1
+            self._count_drop(topic, full=True)
             return False
         return True
 
+    def counters(self) -> dict[str, int]:
+        """``written``, ``dropped`` (of which ``dropped_queue_full``, ``dropped_write_error``)
+        and ``encode_errors`` so far (any thread)."""
+        with self._lock:
+            return {
+                "written": self.written,
+                "dropped": self.dropped,
+                "dropped_queue_full": self.dropped_queue_full,
+                "dropped_write_error": self.dropped_write_error,
+                "encode_errors": self.encode_errors,
+            }
+
     def close(self, timeout_s: float = 10.0) -> None:
-        """Write what is queued, finish the file (summary + index), fsync and close. Idempotent."""
+        """Write what is queued, finish the file (summary + index), fsync and close. Idempotent.
+        Waits at most ``timeout_s`` for the writer (a blocked disk: the file then has no index)."""
         if self._closed:
             return
         self._closed = True
@@ -243,7 +273,27 @@ class FlightLog:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _count_drop(self, topic: str, *, full: bool) -> None:
+        with self._lock:
+            self.dropped += 1
+            self.dropped_by_topic[topic] = self.dropped_by_topic.get(topic, 0) + 1
+            if full:
+                self.dropped_queue_full += 1
+            else:
+                self.dropped_write_error += 1
+
     # --- writer thread ---------------------------------------------------------------------
+
+    def _open(self) -> None:
+        self._file = self._opener(self.path)
+        self._writer = Writer(self._file, chunk_size=self._chunk_size, compression=self._compression)
+        self._writer.start(profile="", library="flightd")
+        if self._metadata:
+            self._writer.add_metadata("flight", {str(k): str(v) for k, v in self._metadata.items()})
+        for topic in TOPICS:
+            self._channel(topic)
+        self._sync()
+        self.flushes = 0  # the header's sync is not a periodic flush
 
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
@@ -259,6 +309,15 @@ class FlightLog:
             self._seq[topic] = 0
         return cid
 
+    def _add(self, item: tuple[str, int, bytes]) -> None:
+        topic, t_ns, data = item
+        cid = self._channel(topic)
+        seq = self._seq[topic]
+        self._seq[topic] = seq + 1
+        self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
+        with self._lock:
+            self.written += 1
+
     def _sync(self) -> None:
         self._writer.flush()  # closes the open chunk and writes it out
         self._file.flush()
@@ -266,46 +325,9 @@ class FlightLog:
         self.flushes += 1
 
     def _run(self) -> None:
-        next_flush = time.monotonic() + self.flush_period_s
-        dirty = False
         try:
-            while True:
-                timeout = max(0.0, next_flush - time.monotonic())
-                try:
-                    item = self._queue.get(timeout=timeout)
-                except queue.Empty:
-                    item = None
-                if item is _STOP:
-                    break
-                if item is not None:
-                    topic, t_ns, data = item
-                    cid = self._channel(topic)
-                    seq = self._seq[topic]
-                    self._seq[topic] = seq + 1
-                    self._writer.add_message(
-                        channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq
-                    )
-                    self.written += 1
-                    dirty = True
-                if time.monotonic() >= next_flush:
-                    if dirty:
-                        self._sync()
-                        dirty = False
-                    next_flush = time.monotonic() + self.flush_period_s
-            # drain anything queued after the stop marker raced in (log() after close is refused)
-            while True:
-                try:
-                    item = self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if item is not _STOP:
-                    topic, t_ns, data = item
-                    self._writer.add_message(
-                        channel_id=self._channel(topic), log_time=t_ns, data=data, publish_time=t_ns,
-                        sequence=self._seq[topic],
-                    )
-                    self._seq[topic] += 1
-                    self.written += 1
+            self._open()
+            self._write_until_stop()
             with self._lock:
                 counters = {
                     "written": str(self.written),
@@ -318,13 +340,57 @@ class FlightLog:
             os.fsync(self._file.fileno())
         except BaseException as e:  # disk full, I/O error: keep the daemon flying, say why
             self.write_error = e
-            self._closed = True
-            log.error("flight log %s: writer stopped: %s", self.path, e)
+            log.error("flight log %s: writer stopped, records from now on are dropped: %s", self.path, e)
+            self._drop_until_stop()
         finally:
+            if self._file is not None:
+                try:
+                    self._file.close()
+                except OSError:  # the buffered tail cannot be written either
+                    pass
+
+    def _write_until_stop(self) -> None:
+        next_flush = time.monotonic() + self.flush_period_s
+        dirty = False
+        while True:
+            timeout = max(0.0, next_flush - time.monotonic())
             try:
-                self._file.close()
-            except OSError:
-                pass
+                item = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                if self._closed:  # close() gave up waiting for room for the marker
+                    break
+                item = None
+            if item is _STOP:
+                break
+            if item is not None:
+                self._add(item)
+                dirty = True
+            if time.monotonic() >= next_flush:
+                if dirty:
+                    self._sync()
+                    dirty = False
+                next_flush = time.monotonic() + self.flush_period_s
+        # anything queued after the stop marker raced in (log() after close is refused)
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if item is not _STOP:
+                self._add(item)
+
+    def _drop_until_stop(self) -> None:
+        """After a write error: take what is queued and count it as dropped, until :meth:`close`."""
+        while True:
+            try:
+                item = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                if self._closed:
+                    return
+                continue
+            if item is _STOP:
+                return
+            self._count_drop(item[0], full=False)
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -363,8 +429,13 @@ def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict
             try:
                 records = _parse_record(opcode, body)
             except Exception as e:  # corrupt record: everything before it is still good
-                log.warning("%s: unreadable record (opcode %d) at offset %d: %s; stopping",
-                            path, opcode, offset - 9 - length, e)
+                log.warning(
+                    "%s: unreadable record (opcode %d) at offset %d: %s; stopping",
+                    path,
+                    opcode,
+                    offset - 9 - length,
+                    e,
+                )
                 return
             for rec in records:
                 if isinstance(rec, Channel):
