@@ -148,8 +148,9 @@ class Daemon:
     # bookkeeping
 
     def timing_summary(self) -> dict:
-        """The control loop's timing (see :func:`flightd.vehicle.timing.loop_summary`)."""
-        return self.control_loop.timing_summary()
+        """The control loop's timing (see :func:`flightd.vehicle.timing.loop_summary`) and the
+        flight log's written / dropped records (:meth:`FlightRecorder.counters`)."""
+        return {**self.control_loop.timing_summary(), **self.recorder.counters()}
 
     def error(self, text: str) -> None:
         self.last_error = text

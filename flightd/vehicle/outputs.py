@@ -1,8 +1,10 @@
 """What goes out besides setpoints: the published vehicle state and the flight log.
 
 Threads: :class:`StatePublisher` runs on the event loop (``state.publish_rate_hz``). The
-:class:`FlightRecorder` is written from every thread (one record per call, the flight log
-encodes and writes on its own thread); the control thread only appends its setpoints to a
+:class:`FlightRecorder` is written from every thread (one record per call: the flight log
+encodes and enqueues it, and only its own writer thread touches the file, so a full or blocked
+disk drops records, counted in the state's ``drops`` and the ``/timing`` record, and never
+stalls a caller); the control thread only appends its setpoints to a
 queue (:meth:`FlightRecorder.record_setpoint`), which the event loop drains and encodes, so the
 tick never encodes anything. Opening, rotating and closing run on the event loop.
 """
@@ -45,6 +47,11 @@ class FlightRecorder:
         self._factory = factory
         self._log = None
         self._flight_no = 0
+        #: every file opened so far (its counters add up to the run's), and records offered while
+        #: the log was on but no file could be opened
+        self._files: list = []
+        self._unavailable = 0
+        self._open_failed = False
         self._sp_queue: deque = deque(maxlen=SETPOINT_QUEUE)
         self._decimate: dict[str, int] = {}
 
@@ -61,7 +68,10 @@ class FlightRecorder:
 
     def log_at(self, topic: str, t_ns: int, rec: dict) -> None:
         fl = self._log
-        if fl is not None:
+        if fl is None:
+            if self._open_failed:
+                self._unavailable += 1
+        else:
             try:
                 fl.log(topic, t_ns, rec)
             except Exception as exc:  # the flight log must never take the vehicle down
@@ -105,6 +115,27 @@ class FlightRecorder:
                 },
             )
 
+    def counters(self) -> dict[str, int]:
+        """Flight-log records written and dropped over the whole run (every file of it; any
+        thread): ``flight_log_written``, ``flight_log_dropped`` (a full or failing disk, a writer
+        behind a slow disk, no file at all) and ``flight_log_encode_errors``."""
+        written = dropped = encode = 0
+        for fl in list(self._files):
+            c = fl.counters() if hasattr(fl, "counters") else {}
+            written += c.get("written", 0)
+            dropped += c.get("dropped", 0)
+            encode += c.get("encode_errors", 0)
+        return {
+            "flight_log_written": written,
+            "flight_log_dropped": dropped + self._unavailable,
+            "flight_log_encode_errors": encode,
+        }
+
+    def drops(self) -> dict[str, int]:
+        """For the state message's ``drops``: ``{"flight_log": n}`` once records were dropped."""
+        n = self.counters()["flight_log_dropped"]
+        return {"flight_log": n} if n else {}
+
     # -- files (event loop) -------------------------------------------------------------------
 
     def open(self) -> None:
@@ -120,10 +151,13 @@ class FlightRecorder:
             name += f"-{self._flight_no:02d}.mcap"
             path = os.path.join(self.log_dir, name)
             self._log = factory(path)
+            self._files.append(self._log)
+            self._open_failed = False
             log.info("vehicle %d: flight log %s", self.vid, path)
         except Exception as exc:
             log.error("flight log not available (%s): flying without one", exc)
             self._log = None
+            self._open_failed = True
 
     def rotate(self) -> None:
         """Start the next flight's file (event loop); the old one is closed in the loop's
@@ -222,7 +256,7 @@ class StatePublisher:
             in_air=tel.in_air,
             healthy=bool(healthy),
             last_error=status.last_error,
-            drops=self._inputs.drops.snapshot(),
+            drops={**self._inputs.drops.snapshot(), **self.recorder.drops()},
             formation_slot=formation_slot(self.vid, active) if status.mission_state in ms.FLYING else None,
             target_lost=bool(self._control.target_lost),
             peers_active=tuple(active),
@@ -263,7 +297,9 @@ class StatePublisher:
                         },
                     )
                 if n % per_second == 0:
-                    self.recorder.log("/timing", self._control.timing_summary())
+                    self.recorder.log(
+                        "/timing", {**self._control.timing_summary(), **self.recorder.counters()}
+                    )
             except Exception as exc:
                 log.exception("state publish failed: %s", exc)
             await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))
