@@ -126,8 +126,15 @@ class Gate:
     # -- the setpoint path (control thread) -------------------------------------------------
 
     def heartbeat(self, now_s: float) -> None:
-        """The control loop is alive at monotonic ``now_s``."""
+        """The control loop is alive at monotonic ``now_s``. A beat that comes later than the
+        budget after the previous one, while commanding, trips the failsafe itself: the safety
+        thread may have been starved with the control thread (a higher-priority process on
+        their CPU) and woken only after it, so neither may take the late tick for health."""
+        last_s = self.watchdog.last_beat_s
         self.watchdog.beat(now_s)
+        if last_s is not None and self._commanding and now_s - last_s > self._budget_s:
+            gap = now_s - last_s
+            self.trip(f"control loop stalled: no tick for {gap:.3f} s (budget {self._budget_s:g} s)")
 
     def send(self, sp) -> bool:
         """Send one :class:`~flightd.vehicle.control_step.Setpoint` if it is sane and the gate
