@@ -50,12 +50,17 @@ class InnerLoopPlant:
         self.thrust_n = 0.0
         self.torque_nm = (0.0, 0.0, 0.0)
         self._running = False
+        #: the :class:`sim.batch_plant.BatchPlant` stepping this vehicle, if any (it keeps the
+        #: states then; this object keeps the configuration)
+        self.batch = None
 
     def configure(self, params, curve_fac: float | None = None) -> None:
         """New gains (a parameter was set); ``curve_fac`` the autopilot's thrust-curve parameter."""
         self.inner.configure(params)
         if curve_fac is not None:
             self.curve_fac = float(curve_fac)
+        if self.batch is not None:
+            self.batch.dirty = True
 
     def step(
         self,

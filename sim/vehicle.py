@@ -279,3 +279,80 @@ class BatchPhysics:
             v.last_info = info
             v.on_ground = info.on_ground
             v.thrust_n = float(thrust[k])
+
+
+def plant_key(af: Airframe, inner_loop: str) -> tuple:
+    """Vehicles with equal keys can share one :class:`BatchPlantPhysics` (the whole airframe,
+    actuator fields included, and the inner loop)."""
+    return (
+        *_airframe_key(af),
+        af.motor_time_constant_s,
+        af.thrust_curve_fac,
+        tuple(af.rotor_drag_n_s_m),
+        af.thrust_scale,
+        af.thrust_sag_per_min,
+        inner_loop,
+    )
+
+
+class BatchPlantPhysics:
+    """Steps several :class:`SimVehicle` with an own inner loop (one airframe, one inner loop)
+    together with :class:`sim.batch_plant.BatchPlant`: :meth:`SimVehicle.step` for each of them,
+    vectorised. As in :class:`BatchPhysics` the vehicles' state arrays become views into the
+    batch state."""
+
+    def __init__(self, vehicles: list[SimVehicle]):
+        from sim.batch_plant import BatchPlant
+
+        if not vehicles:
+            raise ValueError("BatchPlantPhysics needs at least one vehicle")
+        if any(v.plant is None for v in vehicles):
+            raise ValueError("BatchPlantPhysics needs vehicles with an own inner loop")
+        key = plant_key(vehicles[0].af, vehicles[0].inner_loop)
+        if any(plant_key(v.af, v.inner_loop) != key for v in vehicles):
+            raise ValueError("BatchPlantPhysics needs one airframe and one inner loop")
+        n = len(vehicles)
+        self.vehicles = vehicles
+        self.plant = BatchPlant(vehicles[0].af, [v.plant for v in vehicles])
+        x = self.plant.x
+        for k, v in enumerate(vehicles):
+            x[:, k] = v.state.as_vector()
+            v.state = RigidBodyState(p_m=x[0:3, k], v_m_s=x[3:6, k], q=x[6:10, k], omega_rad_s=x[10:13, k])
+        self._q_d = np.zeros((4, n))
+        self._q_d[0] = 1.0
+        self._thrust = np.zeros(n)
+        self._on = np.zeros(n, dtype=bool)
+        self._ground = np.zeros(n, dtype=bool)
+        self._ext = np.zeros((3, n))
+        self._max_thrust_n = vehicles[0].af.max_thrust_n
+
+    def step(self, dt_s: float, commands: list[tuple[np.ndarray | None, float]]) -> None:
+        """One step of every vehicle; ``commands[k] = (q_d or None for motors off, thrust_n)``."""
+        q_d, thrust, on, ground = self._q_d, self._thrust, self._on, self._ground
+        ext = None
+        for k, (q, t) in enumerate(commands):
+            v = self.vehicles[k]
+            ground[k] = v.on_ground
+            if q is None:
+                on[k] = False
+                thrust[k] = 0.0
+            else:
+                on[k] = True
+                q_d[:, k] = q
+                thrust[k] = t
+            f = v.ext_force_n
+            if f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0:
+                if ext is None:
+                    ext = self._ext
+                    ext[:] = 0.0
+                ext[:, k] = f
+        pl = self.plant
+        on_ground, touchdown, speed = pl.step(q_d, on, thrust / self._max_thrust_n, dt_s, ext, ground)
+        thrust_n = pl.thrust_n.tolist()
+        tau = pl.torque_nm  # a new array every step: the views below stay valid
+        for k, v in enumerate(self.vehicles):
+            info = StepInfo(bool(on_ground[k]), float(speed[k]), bool(touchdown[k]))
+            v.last_info = info
+            v.on_ground = info.on_ground
+            v.thrust_n = thrust_n[k]
+            v.torque_nm = tau[:, k]

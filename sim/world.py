@@ -29,9 +29,13 @@ from flightd.geometry import quaternion as quat
 from sim.autopilot import Autopilot, make_autopilot
 from sim.config import SimConfig, VehicleConfig
 from sim.mavlink_endpoint import MavlinkEndpoint
-from sim.vehicle import BatchPhysics, SimVehicle, _airframe_key
+from sim.vehicle import BatchPhysics, BatchPlantPhysics, SimVehicle, _airframe_key, plant_key
 
 log = logging.getLogger(__name__)
+
+#: vehicles with an own inner loop are batched from this many of one plant up (below it the
+#: scalar path is cheaper; timings: benchmarks/RESULTS.md)
+PLANT_BATCH_MIN = 2
 
 
 @dataclass
@@ -97,17 +101,21 @@ class World:
         self.by_sysid = {wv.cfg.sysid: wv for wv in self.vehicles}
         # vehicles of one airframe share a vectorised physics step (sim.batch); batch=False keeps
         # the scalar reference path (sim.dynamics.step + AttitudeController) per vehicle
-        self.groups: list[tuple[list[WorldVehicle], BatchPhysics]] = []
+        self.groups: list[tuple[list[WorldVehicle], BatchPhysics | BatchPlantPhysics]] = []
         if batch:
             by_af: dict[tuple, list[WorldVehicle]] = {}
             for wv in self.vehicles:
-                # the vectorised step is eq. 16's; an autopilot's own inner loop steps alone
-                if wv.vehicle.plant is None:
-                    by_af.setdefault(_airframe_key(wv.vehicle.af), []).append(wv)
+                v = wv.vehicle
+                # eq. 16 (sim.batch) and an autopilot's own plant (sim.batch_plant) batch apart
+                key = _airframe_key(v.af) if v.plant is None else plant_key(v.af, v.inner_loop)
+                by_af.setdefault(key, []).append(wv)
             for members in by_af.values():
-                # numpy's per-call overhead makes a batch of one slower than the scalar path
-                if len(members) >= 2:
-                    self.groups.append((members, BatchPhysics([wv.vehicle for wv in members])))
+                vs = [wv.vehicle for wv in members]
+                # numpy's per-call overhead makes small batches slower than the scalar path
+                if vs[0].plant is None and len(members) >= 2:
+                    self.groups.append((members, BatchPhysics(vs)))
+                elif vs[0].plant is not None and len(members) >= PLANT_BATCH_MIN:
+                    self.groups.append((members, BatchPlantPhysics(vs)))
         grouped = {id(wv) for members, _ in self.groups for wv in members}
         self._singles = [wv for wv in self.vehicles if id(wv) not in grouped]
         self._zero_force = np.zeros(3)
