@@ -83,6 +83,28 @@ class FreezeWindow:
     body: str | None = None
 
 
+#: ``mocap.preset``: default values of the mocap model's keys (any key given explicitly wins).
+#: "ideal" (the default): exact poses, no latency. "realistic": a camera system on a lab network,
+#: 10 ms from exposure to the Zenoh sample plus up to 2 ms of jitter, 0.5 mm and 0.1° of noise
+#: per axis (1 sigma), 1 % of the frames lost.
+MOCAP_PRESETS: dict[str, dict[str, float]] = {
+    "ideal": {
+        "latency_s": 0.0,
+        "latency_jitter_s": 0.0,
+        "position_noise_std_m": 0.0,
+        "attitude_noise_std_rad": 0.0,
+        "drop_fraction": 0.0,
+    },
+    "realistic": {
+        "latency_s": 0.010,
+        "latency_jitter_s": 0.002,
+        "position_noise_std_m": 0.0005,
+        "attitude_noise_std_rad": math.radians(0.1),
+        "drop_fraction": 0.01,
+    },
+}
+
+
 @dataclass
 class MocapConfig:
     enabled: bool = True
@@ -90,6 +112,7 @@ class MocapConfig:
     position_noise_std_m: float = 0.0
     attitude_noise_std_rad: float = 0.0
     latency_s: float = 0.0
+    latency_jitter_s: float = 0.0
     drop_fraction: float = 0.0
     freezes: list[FreezeWindow] = field(default_factory=list)
     key: str = "mocap/{body}/pose"
@@ -315,7 +338,7 @@ _AIRFRAME_KEYS = {
 }
 
 
-_DEFAULT_KEYS = {"inner_loop", "airframe"}
+_DEFAULT_KEYS = {"inner_loop", "airframe", "estimate"}
 
 
 def _with_defaults(d: dict, defaults: dict) -> dict:
@@ -473,7 +496,9 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
             "rate_hz",
             "position_noise_std_m",
             "attitude_noise_std_rad",
+            "preset",
             "latency_s",
+            "latency_jitter_s",
             "drop_fraction",
             "freezes",
             "key",
@@ -482,16 +507,28 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
         },
     )
     mc = MocapConfig()
+    pre = MOCAP_PRESETS["ideal"]
+    if "preset" in m:
+        name = m["preset"]
+        if not isinstance(name, str) or name not in MOCAP_PRESETS:
+            c.bad("mocap.preset", f"must be one of {', '.join(MOCAP_PRESETS)}, got {name!r}")
+        else:
+            pre = MOCAP_PRESETS[name]
     mc.enabled = c.boolean(m, "enabled", "mocap.enabled", True)
     mc.rate_hz = c.number(m, "rate_hz", "mocap.rate_hz", 120.0, 0.0, 1000.0, lo_open=True)
     if mc.rate_hz > cfg.physics_hz:
         c.bad("mocap.rate_hz", f"{mc.rate_hz:g} Hz exceeds physics_hz {cfg.physics_hz:g}")
-    mc.position_noise_std_m = c.number(m, "position_noise_std_m", "mocap.position_noise_std_m", 0.0, 0.0, 1.0)
-    mc.attitude_noise_std_rad = c.number(
-        m, "attitude_noise_std_rad", "mocap.attitude_noise_std_rad", 0.0, 0.0, 0.5
+    mc.position_noise_std_m = c.number(
+        m, "position_noise_std_m", "mocap.position_noise_std_m", pre["position_noise_std_m"], 0.0, 1.0
     )
-    mc.latency_s = c.number(m, "latency_s", "mocap.latency_s", 0.0, 0.0, 1.0)
-    mc.drop_fraction = c.number(m, "drop_fraction", "mocap.drop_fraction", 0.0, 0.0, 1.0)
+    mc.attitude_noise_std_rad = c.number(
+        m, "attitude_noise_std_rad", "mocap.attitude_noise_std_rad", pre["attitude_noise_std_rad"], 0.0, 0.5
+    )
+    mc.latency_s = c.number(m, "latency_s", "mocap.latency_s", pre["latency_s"], 0.0, 1.0)
+    mc.latency_jitter_s = c.number(
+        m, "latency_jitter_s", "mocap.latency_jitter_s", pre["latency_jitter_s"], 0.0, 0.1
+    )
+    mc.drop_fraction = c.number(m, "drop_fraction", "mocap.drop_fraction", pre["drop_fraction"], 0.0, 1.0)
     mc.key = c.string(m, "key", "mocap.key", mc.key) or mc.key
     if "{body}" not in mc.key:
         c.bad("mocap.key", f"must contain '{{body}}', got {mc.key!r}")

@@ -7,7 +7,9 @@ loses the body: nothing is published for it); position noise is Gaussian per axi
 (``position_noise_std_m``), attitude noise a Gaussian rotation vector (``attitude_noise_std_rad``
 per axis) applied in the body frame. The header stamp is the capture time (``epoch_s + t_s``,
 so in real time it is Unix time, as a ROS driver stamps it); the sample is published
-``latency_s`` later.
+``latency_s`` later, plus a per-frame jitter drawn uniformly from ``[0, latency_jitter_s)``
+(every body of a frame shares it: a frame travels as one packet; the draws come from their own
+seeded stream, so noise and drops do not change with it).
 
 No Zenoh here: the world passes a ``publish(key, payload)`` callable.
 """
@@ -45,11 +47,17 @@ class MocapSystem:
         self.epoch_s = float(epoch_s)
         self.period_s = 1.0 / cfg.rate_hz
         self._rng = np.random.default_rng(seed)
+        self._jitter_rng = np.random.default_rng([seed, 1])
+        self._next_jitter_s = self._draw_jitter()
         self._frame = 0
         self._queue: list[tuple[float, int, str, bytes]] = []
         self._seq = itertools.count()
         self._keys: dict[str, str] = {}
         self.counters = {"frames": 0, "published": 0, "dropped": 0, "frozen": 0, "errors": 0}
+
+    def _draw_jitter(self) -> float:
+        j = self.cfg.latency_jitter_s
+        return float(self._jitter_rng.uniform(0.0, j)) if j > 0 else 0.0
 
     def key(self, body: str) -> str:
         k = self._keys.get(body)
@@ -69,7 +77,8 @@ class MocapSystem:
 
     def output_due(self, t_s: float) -> bool:
         """True when a tick at sim time ``t_s`` would publish (a frame, or a delayed sample)."""
-        lat = self.cfg.latency_s
+        # the next frame's jitter is drawn ahead, so this stays exact with jitter too
+        lat = self.cfg.latency_s + self._next_jitter_s
         if lat <= 0:
             return self.due(t_s)
         return bool(self._queue and self._queue[0][0] <= t_s + 1e-9) or self.due(t_s - lat)
@@ -86,6 +95,8 @@ class MocapSystem:
 
     def _take(self, t_s: float, poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
         c = self.cfg
+        latency_s = c.latency_s + self._next_jitter_s
+        self._next_jitter_s = self._draw_jitter()
         for body, (p, q) in poses.items():
             if self.frozen(body, t_s):
                 self.counters["frozen"] += 1
@@ -112,10 +123,10 @@ class MocapSystem:
             except ValueError:
                 self.counters["errors"] += 1
                 continue
-            if c.latency_s <= 0:
+            if latency_s <= 0:
                 self._out(self.key(body), payload)
             else:
-                heapq.heappush(self._queue, (t_s + c.latency_s, next(self._seq), self.key(body), payload))
+                heapq.heappush(self._queue, (t_s + latency_s, next(self._seq), self.key(body), payload))
 
     def _release(self, t_s: float) -> None:
         q = self._queue

@@ -11,6 +11,7 @@ this module flies it. World ENU, body FLU, SI units throughout. No I/O.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -23,8 +24,12 @@ from sim.plant import InnerLoopPlant
 
 #: vision older than this makes the position estimate invalid [s]
 VISION_TIMEOUT_S = 0.5
-#: low-pass weight of a new differenced vision velocity (0..1)
-_VISION_VEL_ALPHA = 0.35
+#: time constant of the vision correction of the position [s]
+VISION_TAU_S = 0.05
+#: an innovation longer than this resets the estimate onto the sample [m]
+VISION_RESET_M = 0.5
+#: longest EKF vision delay the estimate's truth history covers [s]
+MAX_VISION_DELAY_S = 0.3
 
 
 def tilt_rad(q: np.ndarray) -> float:
@@ -40,41 +45,88 @@ def yaw_enu_rad(q: np.ndarray) -> float:
 
 
 class Estimator:
-    """The autopilot's position/velocity estimate, ENU.
+    """The autopilot's position/velocity estimate, ENU, updated once per physics step.
 
-    ``source='truth'``: the simulated truth (a perfect GPS/INS). ``source='vision'``: positions
-    from VISION_POSITION_ESTIMATE / ODOMETRY, velocity by differencing them through a low-pass
-    filter, extrapolated between samples; invalid when no vision arrived for VISION_TIMEOUT_S.
+    ``source='truth'``: the simulated truth (a perfect GPS/INS).
+
+    ``source='vision'``: an external-vision navigation filter as on a mocap rig. Between vision
+    samples the estimate is propagated from an ideal IMU: it moves exactly as the truth does, so
+    it is the truth plus a position error ``e_p`` that only the vision changes, and its velocity
+    is the truth's. Each vision position (VISION_POSITION_ESTIMATE, ODOMETRY, [m, ENU]) is
+    fused at its arrival time minus the EKF's vision delay (:attr:`delay_s`: PX4
+    EKF2_EV_DELAY, ArduPilot VISO_DELAY_MS): the innovation is taken against the estimate at
+    that past time (a truth history plus ``e_p``) and ``e_p`` moves by α = 1 − exp(−T/τ) of it
+    (sample interval T, τ = :data:`VISION_TAU_S`). The first sample, the first after
+    :data:`VISION_TIMEOUT_S` without one, and a sample whose innovation exceeds
+    :data:`VISION_RESET_M` reset the estimate onto it (an EKF rejects such a jump, then resets
+    onto the vision). No vision for VISION_TIMEOUT_S = no estimate.
     Attitude always comes from the simulated AHRS (truth).
     """
 
-    def __init__(self, source: str):
+    def __init__(self, source: str, delay_s: float = 0.0):
         if source not in ("truth", "vision"):
             raise ValueError(f"estimate source must be 'truth' or 'vision', got {source!r}")
         self.source = source
         self.p_m = np.zeros(3)
         self.v_m_s = np.zeros(3)
         self.valid = source == "truth"
+        self.delay_s = float(delay_s)
+        self._delay_param: tuple[dict, str, float] | None = None
         self._vis_t_s: float | None = None
-        self._vis_p_m = np.zeros(3)
-        self._vis_v_m_s = np.zeros(3)
+        self._e_p = [0.0, 0.0, 0.0]
+        self._t_s = 0.0
+        #: (t_s, x, y, z) of the truth at each update, newest last
+        self._hist: deque[tuple[float, float, float, float]] = deque(maxlen=4096)
         self.vision_samples = 0
+        self.last_innovation_m = (0.0, 0.0, 0.0)
+
+    def bind_delay(self, params: dict, name: str, scale: float) -> None:
+        """Read the vision delay from ``params[name] * scale`` [s] at each sample (the
+        autopilot's parameter table, so a PARAM_SET takes effect at once)."""
+        self._delay_param = (params, name, float(scale))
+
+    def _delay(self) -> float:
+        if self._delay_param is not None:
+            params, name, scale = self._delay_param
+            self.delay_s = float(params.get(name, 0.0)) * scale
+        return min(MAX_VISION_DELAY_S, max(0.0, self.delay_s))
+
+    def _truth_at(self, t_s: float) -> tuple[float, float, float] | None:
+        """The truth position at (the last update at or before) ``t_s``; None if not kept."""
+        for t, x, y, z in reversed(self._hist):
+            if t <= t_s + 1e-9:
+                return x, y, z
+        return None
 
     def on_vision(self, t_s: float, p_enu_m: np.ndarray) -> None:
-        """A vision position [m, ENU] received at sim time ``t_s``."""
+        """A vision position [m, ENU] arrived at sim time ``t_s`` (an update at ``t_s`` came first)."""
         self.vision_samples += 1
-        if self._vis_t_s is not None:
-            dt = t_s - self._vis_t_s
-            if dt > 1e-3:
-                v_raw = (p_enu_m - self._vis_p_m) / dt
-                if dt > VISION_TIMEOUT_S:
-                    self._vis_v_m_s = np.zeros(3)
-                else:
-                    self._vis_v_m_s = self._vis_v_m_s + _VISION_VEL_ALPHA * (v_raw - self._vis_v_m_s)
-            elif dt < 0:
-                return
+        if self.source != "vision":
+            return
+        z = [float(p_enu_m[0]), float(p_enu_m[1]), float(p_enu_m[2])]
+        last = self._vis_t_s
+        if last is not None and t_s < last:
+            return
+        now = self._t_s
+        t_m = min(now, t_s) - self._delay()
+        truth = self._truth_at(t_m)
+        if truth is None:
+            truth = self._truth_at(now)
+            t_m = now
+        if truth is None:
+            return
         self._vis_t_s = t_s
-        self._vis_p_m = np.array(p_enu_m, dtype=float)
+        ep = self._e_p
+        y = [z[i] - (truth[i] + ep[i]) for i in range(3)]
+        self.last_innovation_m = (y[0], y[1], y[2])
+        if last is None or t_s - last > VISION_TIMEOUT_S or math.hypot(*y) > VISION_RESET_M:
+            # reset onto the sample: the estimate at t_m is z
+            for i in range(3):
+                ep[i] = z[i] - truth[i]
+            return
+        alpha = 1.0 - math.exp(-min(0.2, max(1e-3, t_s - last)) / VISION_TAU_S)
+        for i in range(3):
+            ep[i] += alpha * y[i]
 
     def vision_age_s(self, t_s: float) -> float:
         return math.inf if self._vis_t_s is None else t_s - self._vis_t_s
@@ -86,11 +138,20 @@ class Estimator:
             self.v_m_s = truth.v_m_s
             self.valid = True
             return
-        age = self.vision_age_s(t_s)
-        self.valid = age <= VISION_TIMEOUT_S
+        self._t_s = t_s
+        p, v = truth.p_m, truth.v_m_s
+        px, py, pz = float(p[0]), float(p[1]), float(p[2])
+        h = self._hist
+        while h and h[-1][0] >= t_s:
+            h.pop()
+        h.append((t_s, px, py, pz))
+        while h[0][0] < t_s - MAX_VISION_DELAY_S - 0.05:
+            h.popleft()
+        self.valid = self.vision_age_s(t_s) <= VISION_TIMEOUT_S
         if self.valid:
-            self.p_m = self._vis_p_m + self._vis_v_m_s * age
-            self.v_m_s = self._vis_v_m_s.copy()
+            ep = self._e_p
+            self.p_m = np.array((px + ep[0], py + ep[1], pz + ep[2]))
+            self.v_m_s = v.copy()
 
 
 class SimVehicle:

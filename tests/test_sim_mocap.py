@@ -250,12 +250,13 @@ def test_batched_and_scalar_physics_fly_the_same():
     assert a.vehicles[0].vehicle.state.p_m[2] > 2.0 and a.vehicles[0].autopilot.mode == "HOLD"
 
 
-@pytest.mark.parametrize("latency_s", [0.0, 0.013])
-def test_output_due_predicts_exactly_the_ticks_that_publish(latency_s):
+@pytest.mark.parametrize("latency_s, jitter_s", [(0.0, 0.0), (0.013, 0.0), (0.010, 0.002), (0.004, 0.005)])
+def test_output_due_predicts_exactly_the_ticks_that_publish(latency_s, jitter_s):
     """The real-time loop schedules on ``output_due``: it must be true at the ticks that publish
     and (apart from ticks where a late frame is also taken) nowhere else."""
     sink = _Collect()
-    m = MocapSystem(MocapConfig(rate_hz=120.0, latency_s=latency_s), sink, seed=1, epoch_s=0.0)
+    cfg = MocapConfig(rate_hz=120.0, latency_s=latency_s, latency_jitter_s=jitter_s)
+    m = MocapSystem(cfg, sink, seed=1, epoch_s=0.0)
     p, q = np.zeros(3), quat.from_yaw(0.0)
     predicted, published = [], []
     for k in range(1, 1001):
@@ -267,3 +268,45 @@ def test_output_due_predicts_exactly_the_ticks_that_publish(latency_s):
         published.append(len(sink.out) > n0)
     assert sum(published) > 200
     assert [k for k, (a, b) in enumerate(zip(predicted, published, strict=True)) if a != b] == []
+
+
+def test_latency_jitter_per_frame():
+    cfg = MocapConfig(rate_hz=100.0, latency_s=0.01, latency_jitter_s=0.004)
+    _, sink, _, _ = _run(cfg, 4.0)
+    delays = np.array([t_pub - s.stamp_s for t_pub, _, s in sink.out])
+    assert delays.min() >= 0.01 - 1e-9 and delays.max() < 0.014 + 0.0021
+    # on the 2 ms tick grid, 10 ms + U(0, 4 ms) is released after 12 or 14 ms, about half each
+    assert set(np.round(delays, 4)) == {0.012, 0.014}
+    assert np.mean(np.round(delays, 4) == 0.014) == pytest.approx(0.5, abs=0.15)
+    # one delay per frame for all bodies
+    by_stamp: dict[float, set] = {}
+    for t_pub, _, s in sink.out:
+        by_stamp.setdefault(round(s.stamp_s, 6), set()).add(round(t_pub, 6))
+    assert all(len(v) == 1 for v in by_stamp.values())
+    # jitter draws do not disturb the noise stream
+    a = _run(MocapConfig(rate_hz=100.0, position_noise_std_m=0.01), 1.0)[1]
+    b = _run(MocapConfig(rate_hz=100.0, position_noise_std_m=0.01, latency_jitter_s=0.004), 1.0)[1]
+    assert [s[2].position_m.tolist() for s in a.out][:50] == [s[2].position_m.tolist() for s in b.out][:50]
+
+
+def test_mocap_presets():
+    from flightd.errors import ConfigError
+    from sim.config import parse_config
+
+    ideal = parse_config({}).mocap
+    assert (ideal.latency_s, ideal.latency_jitter_s, ideal.position_noise_std_m, ideal.drop_fraction) == (
+        0,
+        0,
+        0,
+        0,
+    )
+    real = parse_config({"mocap": {"preset": "realistic"}}).mocap
+    assert real.latency_s == 0.010 and real.latency_jitter_s == 0.002 and real.drop_fraction == 0.01
+    assert real.position_noise_std_m == 0.0005 and real.attitude_noise_std_rad == pytest.approx(
+        math.radians(0.1)
+    )
+    mixed = parse_config({"mocap": {"preset": "realistic", "latency_s": 0.03}}).mocap
+    assert mixed.latency_s == 0.03 and mixed.drop_fraction == 0.01
+    with pytest.raises(ConfigError) as e:
+        parse_config({"mocap": {"preset": "vicon"}})
+    assert "mocap.preset" in str(e.value) and "realistic" in str(e.value)

@@ -79,6 +79,8 @@ class ArduPilotAutopilot(Autopilot):
         self.params["MOT_THST_HOVER"] = min(
             spec.max_value, max(spec.min_value, round(vehicle.af.hover_thrust_norm, 4))
         )
+        # the vision estimate reads its fusion delay from the parameter table at each sample
+        vehicle.estimator.bind_delay(self.params, "VISO_DELAY_MS", 1e-3)
 
     def custom_mode(self) -> int:
         return _NUMBERS[self.mode]

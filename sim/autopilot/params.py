@@ -103,6 +103,14 @@ PX4_PARAMS = _table(
         "auto-disarm when armed on the ground without takeoff [s] (<= 0 disables)",
     ),
     ParamSpec("MIS_TAKEOFF_ALT", PARAM_TYPE_REAL32, 2.5, 0.0, 100.0, "takeoff altitude above home [m]"),
+    ParamSpec(
+        "EKF2_EV_DELAY",
+        PARAM_TYPE_REAL32,
+        0.0,
+        0.0,
+        300.0,
+        "vision delay [ms]: a vision position is fused at its arrival minus this (estimate: vision)",
+    ),
     ParamSpec("MPC_LAND_SPEED", PARAM_TYPE_REAL32, 0.7, 0.1, 3.0, "landing descent speed [m/s]"),
     ParamSpec("MPC_TKO_SPEED", PARAM_TYPE_REAL32, 1.5, 0.3, 5.0, "takeoff climb speed [m/s]"),
     ParamSpec(
@@ -116,6 +124,14 @@ PX4_PARAMS = _table(
 )
 
 ARDUPILOT_PARAMS = _table(
+    ParamSpec(
+        "VISO_DELAY_MS",
+        PARAM_TYPE_INT16,
+        10,
+        0,
+        250,
+        "vision delay [ms]: a vision position is fused at its arrival minus this (estimate: vision)",
+    ),
     ParamSpec(
         "GUID_OPTIONS",
         PARAM_TYPE_INT32,

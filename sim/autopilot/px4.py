@@ -75,6 +75,8 @@ class Px4Autopilot(Autopilot):
         self.params["MPC_THR_HOVER"] = min(
             spec.max_value, max(spec.min_value, round(vehicle.af.hover_thrust_norm, 4))
         )
+        # the vision estimate reads its fusion delay from the parameter table at each sample
+        vehicle.estimator.bind_delay(self.params, "EKF2_EV_DELAY", 1e-3)
 
     def custom_mode(self) -> int:
         main, sub = _WIRE[self.mode]
