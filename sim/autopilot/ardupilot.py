@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from sim.autopilot.base import GUIDANCE_HZ, Autopilot, ModeSpec, _finite
 from sim.autopilot.params import ARDUPILOT_PARAMS
+from sim.position_control import AutopilotPositionControl, own_position_controller
 
 _NUMBERS = {
     "STABILIZE": 0,
@@ -35,6 +36,11 @@ _NUMBERS = {
 }
 _BY_NUMBER = {v: k for k, v in _NUMBERS.items()}
 GUID_OPTION_THRUST = 8
+
+
+#: ArduPilot's vertical integrator (PSC_ACCZ_I, on an acceleration error) as eq. 5's velocity-error
+#: integral gain [1/s]: PX4's MPC_Z_VEL_I_ACC default, not a parameter here
+Z_VEL_I_ACC = 2.0
 
 
 class ArduPilotAutopilot(Autopilot):
@@ -81,6 +87,13 @@ class ArduPilotAutopilot(Autopilot):
         )
         # the vision estimate reads its fusion delay from the parameter table at each sample
         vehicle.estimator.bind_delay(self.params, "VISO_DELAY_MS", 1e-3)
+        # the own position modes integrate the vertical velocity error (sim/position_control.py)
+        vehicle.pos_ctrl = AutopilotPositionControl(
+            own_position_controller(vehicle.pos_ctrl),
+            clock=lambda: self.t_s,
+            frozen=lambda: self.landed or not self.armed,
+            k_i=lambda: Z_VEL_I_ACC,
+        )
 
     def custom_mode(self) -> int:
         return _NUMBERS[self.mode]

@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from sim.autopilot.base import SEV_CRITICAL, Autopilot, ModeSpec, _finite
 from sim.autopilot.params import PX4_PARAMS
+from sim.position_control import AutopilotPositionControl, own_position_controller
 
 # (main, sub) of PX4's custom modes
 _WIRE = {
@@ -77,6 +78,13 @@ class Px4Autopilot(Autopilot):
         )
         # the vision estimate reads its fusion delay from the parameter table at each sample
         vehicle.estimator.bind_delay(self.params, "EKF2_EV_DELAY", 1e-3)
+        # the own position modes integrate the vertical velocity error (sim/position_control.py)
+        vehicle.pos_ctrl = AutopilotPositionControl(
+            own_position_controller(vehicle.pos_ctrl),
+            clock=lambda: self.t_s,
+            frozen=lambda: self.landed or not self.armed,
+            k_i=lambda: self.params["MPC_Z_VEL_I_ACC"],
+        )
 
     def custom_mode(self) -> int:
         main, sub = _WIRE[self.mode]
