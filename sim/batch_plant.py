@@ -34,6 +34,15 @@ _SYA = np.array(_SY)[:, None]
 _SZA = np.array(_SZ)[:, None]
 
 
+def _rows(*rows) -> np.ndarray:
+    """(k, n) array of k rows of shape (n,): cheaper than ``np.stack`` for a handful of rows."""
+    r0 = rows[0]
+    out = np.empty((len(rows), *r0.shape), dtype=r0.dtype)
+    for i, r in enumerate(rows):
+        out[i] = r
+    return out
+
+
 def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product per column: a (4, n) ⊗ b (4, n) → (4, n)."""
     n = a.shape[1]
@@ -47,7 +56,7 @@ def conj(q: np.ndarray) -> np.ndarray:
 def zaxis(q: np.ndarray) -> np.ndarray:
     """Body z axis in the world (3, n) of attitudes q (4, n)."""
     w, x, y, z = q
-    return np.stack((2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)))
+    return _rows(2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y))
 
 
 def arc(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -60,7 +69,7 @@ def arc(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     w = 1.0 + c
     nrm = np.sqrt(w * w + x * x + y * y + z * z)
     valid = nrm >= 1e-9
-    q = np.stack((w, x, y, z))
+    q = _rows(w, x, y, z)
     if valid.all():
         return q / nrm, valid
     q = np.where(valid, q / np.where(valid, nrm, 1.0), np.array([1.0, 0.0, 0.0, 0.0])[:, None])
@@ -82,7 +91,7 @@ def from_rotvec(v: np.ndarray) -> np.ndarray:
     a = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     small = a < 1e-12
     s = np.where(small, 0.5, np.sin(0.5 * a) / np.where(small, 1.0, a))
-    return np.concatenate((np.where(small, 1.0, np.cos(0.5 * a))[None], s * v))
+    return _rows(np.where(small, 1.0, np.cos(0.5 * a)), *(s * v))
 
 
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -91,12 +100,10 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     t0 = 2.0 * (y * v[2] - z * v[1])
     t1 = 2.0 * (z * v[0] - x * v[2])
     t2 = 2.0 * (x * v[1] - y * v[0])
-    return np.stack(
-        (
-            v[0] + w * t0 + (y * t2 - z * t1),
-            v[1] + w * t1 + (z * t0 - x * t2),
-            v[2] + w * t2 + (x * t1 - y * t0),
-        )
+    return _rows(
+        v[0] + w * t0 + (y * t2 - z * t1),
+        v[1] + w * t1 + (z * t0 - x * t2),
+        v[2] + w * t2 + (x * t1 - y * t0),
     )
 
 
@@ -149,7 +156,7 @@ def mix(thrust: np.ndarray, u: np.ndarray, factors) -> tuple[np.ndarray, np.ndar
     f = np.minimum(1.0, np.maximum(0.0, f + scale_y * yaw))
     cut_rp = scale_rp < 1.0 - 1e-9
     cut_y = scale_y < 1.0 - 1e-9
-    cut = np.stack((cut_rp, cut_rp, cut_y))
+    cut = _rows(cut_rp, cut_rp, cut_y)
     return f, cut & (u > 0.0), cut & (u < 0.0)
 
 
@@ -175,12 +182,10 @@ def rotor_drag_force_n(d, q: np.ndarray, v: np.ndarray) -> np.ndarray:
     bx = d0 * (r00 * vx + r10 * vy + r20 * vz)
     by = d1 * (r01 * vx + r11 * vy + r21 * vz)
     bz = d2 * (r02 * vx + r12 * vy + r22 * vz)
-    return np.stack(
-        (
-            -(r00 * bx + r01 * by + r02 * bz),
-            -(r10 * bx + r11 * by + r12 * bz),
-            -(r20 * bx + r21 * by + r22 * bz),
-        )
+    return _rows(
+        -(r00 * bx + r01 * by + r02 * bz),
+        -(r10 * bx + r11 * by + r12 * bz),
+        -(r20 * bx + r21 * by + r22 * bz),
     )
 
 
@@ -242,10 +247,9 @@ class BatchPx4InnerLoop:
         dyaw = np.where(dyaw[0] < 0.0, -dyaw, dyaw)
         c0 = np.minimum(1.0, np.maximum(-1.0, dyaw[0]))
         c3 = np.minimum(1.0, np.maximum(-1.0, dyaw[3]))
-        zero = np.zeros_like(c0)
-        yaw_scaled = np.stack(
-            (np.cos(self.yaw_w * np.arccos(c0)), zero, zero, np.sin(self.yaw_w * np.arcsin(c3)))
-        )
+        yaw_scaled = np.zeros((4, c0.shape[0]))
+        yaw_scaled[0] = np.cos(self.yaw_w * np.arccos(c0))
+        yaw_scaled[3] = np.sin(self.yaw_w * np.arcsin(c3))
         qd = qmul(qd_red, yaw_scaled)
         qe = qmul(conj(q), qd)
         s = np.where(qe[0] >= 0.0, 2.0, -2.0)
@@ -375,7 +379,7 @@ class BatchArduPilotInnerLoop:
         rest = np.where(rest[0] < 0.0, -rest, rest)
         heading = 2.0 * np.arctan2(rest[3], rest[0])
         tilt_err = np.sqrt(tilt[0] * tilt[0] + tilt[1] * tilt[1])
-        err = np.concatenate((tilt[:2], heading[None]))
+        err = _rows(tilt[0], tilt[1], heading)
         out = sqrt_controller(err, self.ang_p, self.accel_ang, dt_s)
         rm = self.rate_max
         out = np.where(rm > 0.0, np.minimum(rm, np.maximum(-rm, out)), out)
@@ -386,7 +390,7 @@ class BatchArduPilotInnerLoop:
         out2 = np.where(
             tilt_err > 2.0 * t, w[2], np.where(tilt_err > t, w[2] * (1.0 - k) + yaw_ff * k, yaw_ff)
         )
-        return np.stack((out[0] + ff[0], out[1] + ff[1], out2))
+        return _rows(out[0] + ff[0], out[1] + ff[1], out2)
 
     def rate(self, w, target, dt_s: float, landed, sat_pos, sat_neg) -> np.ndarray:
         """:meth:`ArduPilotRateControl.update` per column: normalised torque (3, n)."""
@@ -484,12 +488,10 @@ class BatchPlant:
         self.g = g
         tm = af._tau_max
         self.thrust_n = 0.25 * af.max_thrust_n * (g[0] + g[1] + g[2] + g[3])
-        self.torque_nm = np.stack(
-            (
-                0.5 * tm[0] * (_SX[0] * g[0] + _SX[1] * g[1] + _SX[2] * g[2] + _SX[3] * g[3]),
-                0.5 * tm[1] * (_SY[0] * g[0] + _SY[1] * g[1] + _SY[2] * g[2] + _SY[3] * g[3]),
-                0.5 * tm[2] * (_SZ[0] * g[0] + _SZ[1] * g[1] + _SZ[2] * g[2] + _SZ[3] * g[3]),
-            )
+        self.torque_nm = _rows(
+            0.5 * tm[0] * (_SX[0] * g[0] + _SX[1] * g[1] + _SX[2] * g[2] + _SX[3] * g[3]),
+            0.5 * tm[1] * (_SY[0] * g[0] + _SY[1] * g[1] + _SY[2] * g[2] + _SY[3] * g[3]),
+            0.5 * tm[2] * (_SZ[0] * g[0] + _SZ[1] * g[1] + _SZ[2] * g[2] + _SZ[3] * g[3]),
         )
 
     def step(
