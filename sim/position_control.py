@@ -4,15 +4,19 @@ rate, position offboard / GUIDED targets). Runs on the simulator's loop thread; 
 
 Eq. 5 alone has no integral and its position term is bounded (k_b b_z), so a vehicle whose true
 hover thrust is not the nominal one holds off its target altitude, or cannot hold at all. Real
-autopilots integrate the vertical velocity error: PX4's MPC_Z_VEL_I_ACC (default 2 m/s² per
-m/s·s) and ArduPilot's PSC_ACCZ_I. Here, on eq. 5's vertical sliding variable
-``s_z = (k_t k_a)_z e_z + ė_z`` (the velocity error against eq. 5's own velocity reference):
+autopilots learn the missing thrust: ArduPilot integrates the vertical acceleration error
+(PSC_ACCZ_I), PX4 the vertical velocity error (MPC_Z_VEL_I_ACC) and estimates the hover thrust.
+Here, in ArduPilot's manner, the integrator compares the vertical acceleration eq. 5 asked for
+over the last interval with the one measured (the estimate's vertical velocity differenced):
 
-    I ← clamp(I − k_i s_z dt, ±I_max),    F_u,z ← F_u,z + m I
+    a_asked = F_eq5,z / m − g,   a_meas = Δv_z / Δt,
+    I ← clamp(I + k_i (a_asked − a_meas) Δt, ±I_max),    F_u,z ← F_eq5,z + m I
 
-with ``k_i`` [1/s] from the flavour (PX4: MPC_Z_VEL_I_ACC; ArduPilot: the same default) and
-``I_max`` = 0.5 g (covers a hover thrust off by half). The integrator is frozen while the
-autopilot reports landed or disarmed (as PX4 and ArduPilot freeze theirs on the ground) and is
+so at rest ``I = (F_eq5,z / m)(1/s − 1)`` for a true thrust scale ``s``: the vehicle accelerates
+as eq. 5 asks, whatever its hover thrust, and the position loop's own transients (a ramp it
+lags behind) do not wind it up. ``k_i`` [1/s] from the flavour (the SIM_Z_ACC_I parameter,
+default 2: a time constant of 0.5 s); ``I_max`` = 0.5 g (a hover thrust off by up to a third).
+Frozen while the autopilot reports landed or disarmed (as both freeze theirs on the ground),
 kept across mode changes. ENU, SI units. With the nominal hover thrust it stays near zero.
 """
 
@@ -56,7 +60,8 @@ class AutopilotPositionControl:
         self.k_i = k_i
         self.integral_m_s2 = 0.0
         self._t_last_s: float | None = None
-        self._ktka_z = float(inner.gains.k_t[2] * inner.gains.k_a[2])
+        self._v_last_z = 0.0
+        self._asked_m_s2 = 0.0
         self._i_max = I_MAX_G * inner.gravity_m_s2
 
     @property
@@ -71,17 +76,21 @@ class AutopilotPositionControl:
         self.integral_m_s2 = 0.0
         self._t_last_s = None
 
-    def _integrate(self, p_z: float, v_z: float, p_d_z: float, v_d_z: float) -> None:
+    def _integrate(self, v_z: float) -> None:
         t = self.clock()
         last = self._t_last_s
+        if last is not None and t == last:
+            return  # a second call in the same tick: nothing measured since
         self._t_last_s = t
+        v_last = self._v_last_z
+        self._v_last_z = v_z
         if last is None or self.frozen():
             return
         dt = t - last
         if not 0.0 < dt <= _MAX_DT_S:
             return
-        s_z = self._ktka_z * (p_z - p_d_z) + (v_z - v_d_z)
-        i = self.integral_m_s2 - float(self.k_i()) * s_z * dt
+        err = self._asked_m_s2 - (v_z - v_last) / dt
+        i = self.integral_m_s2 + float(self.k_i()) * err * dt
         if i == i:  # not NaN
             self.integral_m_s2 = min(self._i_max, max(-self._i_max, i))
 
@@ -91,5 +100,8 @@ class AutopilotPositionControl:
 
     def force_xyz(self, p_m, v_m_s, p_d_m, v_d_m_s) -> tuple[float, float, float]:
         fx, fy, fz = self.inner.force_xyz(p_m, v_m_s, p_d_m, v_d_m_s)
-        self._integrate(float(p_m[2]), float(v_m_s[2]), float(p_d_m[2]), float(v_d_m_s[2]))
-        return fx, fy, fz + self.inner.mass_kg * self.integral_m_s2
+        self._integrate(float(v_m_s[2]))
+        m = self.inner.mass_kg
+        if fz == fz:
+            self._asked_m_s2 = fz / m - self.inner.gravity_m_s2
+        return fx, fy, fz + m * self.integral_m_s2

@@ -1,7 +1,7 @@
 """The simulated autopilots' own position modes (TAKEOFF → HOLD / GUIDED hold, LAND) on a vehicle
 whose true hover thrust is not the nominal one: the vertical integrator
-(sim/position_control.py) holds the altitude, and without it (PX4 MPC_Z_VEL_I_ACC = 0) the mode
-holds off its target. Lockstep worlds without sockets; plus the integrator on its own."""
+(sim/position_control.py) holds the altitude, and without it (SIM_Z_ACC_I = 0) the mode holds
+off its target. Lockstep worlds without sockets; plus the integrator on its own."""
 
 from __future__ import annotations
 
@@ -71,11 +71,26 @@ def test_hold_reaches_and_keeps_the_takeoff_altitude_with_a_wrong_hover_thrust(f
     assert integral == pytest.approx(9.80665 * (1.0 / thrust_scale - 1.0), rel=0.1)
 
 
+def test_the_integrator_is_not_wound_up_by_a_take_off_ramp():
+    """On the nominal vehicle (paper plant) the integrator learns nothing from the position
+    loop lagging the take-off ramp: the flight is the one of eq. 5 alone."""
+    zs = {}
+    for k_i in (0.0, 2.0):
+        w = World(
+            parse_config({"vehicles": [{"params": {"SIM_Z_ACC_I": k_i}}], "zenoh": {"enabled": False}}),
+            network=False,
+        )
+        _take_off(w)
+        zs[k_i] = _run(w, 10.0)
+        assert abs(w.vehicles[0].vehicle.pos_ctrl.integral_m_s2) < 1e-6
+    assert max(abs(a - b) for a, b in zip(zs[0.0], zs[2.0], strict=True)) < 1e-6
+
+
 def test_without_the_integral_the_hold_is_off_its_target():
-    """PX4 with MPC_Z_VEL_I_ACC = 0 (eq. 5 alone): with 13 % too little thrust the take-off
-    never reaches the altitude; with 15 % too much the vehicle climbs through it."""
+    """SIM_Z_ACC_I = 0 (eq. 5 alone): with 13 % too little thrust the take-off never reaches
+    the altitude; with 15 % too much the vehicle climbs through it."""
     for scale in (0.87, 1.15):
-        w = _world("px4", scale, {"MPC_Z_VEL_I_ACC": 0.0})
+        w = _world("px4", scale, {"SIM_Z_ACC_I": 0.0})
         _take_off(w)
         zs = _run(w, 20.0)
         assert abs(zs[-1] - TAKEOFF_ALT_M) > 0.3, f"scale {scale}: z = {zs[-1]:.2f} m"
@@ -97,28 +112,34 @@ def _controller(t: list[float], frozen: list[bool]) -> AutopilotPositionControl:
     return AutopilotPositionControl(inner, clock=lambda: t[0], frozen=lambda: frozen[0], k_i=lambda: 2.0)
 
 
-def test_integrator_frozen_bounded_and_skips_gaps():
+def test_integrator_learns_a_thrust_deficit_frozen_bounded_and_skips_gaps():
+    """A point mass whose true thrust is 80 % of the commanded: the integrator converges to
+    g (1/0.8 − 1); frozen it does not move; a gap is not integrated; it stays within ±0.5 g."""
     t, frozen = [0.0], [False]
     c = _controller(t, frozen)
-    p, v, z = (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
-    f0 = c.inner.force_xyz(p, v, (0.0, 0.0, 2.0), z)
-    for k in range(101):  # 1 s, 1 m below the reference: I grows by k_i (k_t k_a) e dt
-        t[0] = 0.01 * k
-        c.force_xyz(p, v, (0.0, 0.0, 2.0), z)
-    assert c.integral_m_s2 == pytest.approx(2.0 * 2.0 * 1.0 * 1.0, rel=1e-9)
-    assert c.force_xyz(p, v, (0.0, 0.0, 2.0), z)[2] == pytest.approx(f0[2] + 4.0)
+    g = 9.80665
+    z, vz, dt = 1.0, 0.0, 0.01
+    for k in range(1000):  # 10 s of hold at 1 m
+        t[0] = k * dt
+        fz = c.force_xyz((0.0, 0.0, z), (0.0, 0.0, vz), (0.0, 0.0, 1.0), (0.0, 0.0, 0.0))[2]
+        vz += (0.8 * fz - g) * dt
+        z += vz * dt
+    assert c.integral_m_s2 == pytest.approx(g * (1 / 0.8 - 1), rel=0.02)
+    assert z == pytest.approx(1.0, abs=0.01)
+    held = c.integral_m_s2
     frozen[0] = True
-    t[0] += 0.01
-    c.force_xyz(p, v, (0.0, 0.0, 2.0), z)
-    assert c.integral_m_s2 == pytest.approx(4.0)
+    for _ in range(10):
+        t[0] += dt
+        c.force_xyz((0.0, 0.0, z), (0.0, 0.0, vz + 5.0), (0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
+    assert c.integral_m_s2 == held
     frozen[0] = False
     t[0] += 1.0  # a gap: not integrated over
-    c.force_xyz(p, v, (0.0, 0.0, 2.0), z)
-    assert c.integral_m_s2 == pytest.approx(4.0)
-    for _ in range(1000):
-        t[0] += 0.01
-        c.force_xyz(p, v, (0.0, 0.0, 2.0), z)
-    assert c.integral_m_s2 == pytest.approx(I_MAX_G * 9.80665)
-    t[0] += 0.01
-    c.force_xyz(p, v, (0.0, 0.0, 2.0), (math.nan, math.nan, math.nan))
-    assert c.integral_m_s2 == pytest.approx(I_MAX_G * 9.80665)
+    c.force_xyz((0.0, 0.0, z), (0.0, 0.0, vz - 50.0), (0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
+    assert c.integral_m_s2 == held
+    for _ in range(500):  # the vehicle does not respond at all: bounded
+        t[0] += dt
+        c.force_xyz((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
+    assert c.integral_m_s2 == pytest.approx(I_MAX_G * g)
+    t[0] += dt
+    c.force_xyz((0.0, 0.0, 0.0), (0.0, 0.0, math.nan), (0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
+    assert c.integral_m_s2 == pytest.approx(I_MAX_G * g)

@@ -38,11 +38,6 @@ _BY_NUMBER = {v: k for k, v in _NUMBERS.items()}
 GUID_OPTION_THRUST = 8
 
 
-#: ArduPilot's vertical integrator (PSC_ACCZ_I, on an acceleration error) as eq. 5's velocity-error
-#: integral gain [1/s]: PX4's MPC_Z_VEL_I_ACC default, not a parameter here
-Z_VEL_I_ACC = 2.0
-
-
 class ArduPilotAutopilot(Autopilot):
     FLAVOUR = "ardupilot"
     MAV_AUTOPILOT = mav.MAV_AUTOPILOT_ARDUPILOTMEGA
@@ -87,12 +82,12 @@ class ArduPilotAutopilot(Autopilot):
         )
         # the vision estimate reads its fusion delay from the parameter table at each sample
         vehicle.estimator.bind_delay(self.params, "VISO_DELAY_MS", 1e-3)
-        # the own position modes integrate the vertical velocity error (sim/position_control.py)
+        # the own position modes learn the missing thrust (sim/position_control.py)
         vehicle.pos_ctrl = AutopilotPositionControl(
             own_position_controller(vehicle.pos_ctrl),
             clock=lambda: self.t_s,
             frozen=lambda: self.landed or not self.armed,
-            k_i=lambda: Z_VEL_I_ACC,
+            k_i=lambda: self.params["SIM_Z_ACC_I"],
         )
 
     def custom_mode(self) -> int:

@@ -104,14 +104,6 @@ PX4_PARAMS = _table(
     ),
     ParamSpec("MIS_TAKEOFF_ALT", PARAM_TYPE_REAL32, 2.5, 0.0, 100.0, "takeoff altitude above home [m]"),
     ParamSpec(
-        "MPC_Z_VEL_I_ACC",
-        PARAM_TYPE_REAL32,
-        2.0,
-        0.0,
-        3.0,
-        "vertical velocity error integral gain [1/s] of the own position modes (0 = none)",
-    ),
-    ParamSpec(
         "EKF2_EV_DELAY",
         PARAM_TYPE_REAL32,
         0.0,
@@ -128,6 +120,14 @@ PX4_PARAMS = _table(
         0.5,
         50.0,
         "simulator only: touchdown speed [m/s] above which the vehicle is crashed",
+    ),
+    ParamSpec(
+        "SIM_Z_ACC_I",
+        PARAM_TYPE_REAL32,
+        2.0,
+        0.0,
+        10.0,
+        "simulator only: vertical acceleration-error integral gain [1/s] of the own position modes",
     ),
 )
 
@@ -192,6 +192,14 @@ ARDUPILOT_PARAMS = _table(
         0.5,
         50.0,
         "simulator only: touchdown speed [m/s] above which the vehicle is crashed",
+    ),
+    ParamSpec(
+        "SIM_Z_ACC_I",
+        PARAM_TYPE_REAL32,
+        2.0,
+        0.0,
+        10.0,
+        "simulator only: vertical acceleration-error integral gain [1/s] of the own position modes",
     ),
 )
 

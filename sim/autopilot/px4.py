@@ -78,12 +78,12 @@ class Px4Autopilot(Autopilot):
         )
         # the vision estimate reads its fusion delay from the parameter table at each sample
         vehicle.estimator.bind_delay(self.params, "EKF2_EV_DELAY", 1e-3)
-        # the own position modes integrate the vertical velocity error (sim/position_control.py)
+        # the own position modes learn the missing thrust (sim/position_control.py)
         vehicle.pos_ctrl = AutopilotPositionControl(
             own_position_controller(vehicle.pos_ctrl),
             clock=lambda: self.t_s,
             frozen=lambda: self.landed or not self.armed,
-            k_i=lambda: self.params["MPC_Z_VEL_I_ACC"],
+            k_i=lambda: self.params["SIM_Z_ACC_I"],
         )
 
     def custom_mode(self) -> int:
