@@ -33,9 +33,10 @@ from sim.vehicle import BatchPhysics, BatchPlantPhysics, SimVehicle, _airframe_k
 
 log = logging.getLogger(__name__)
 
-#: vehicles with an own inner loop are batched from this many of one plant up (below it the
-#: scalar path is cheaper; timings: benchmarks/RESULTS.md)
-PLANT_BATCH_MIN = 2
+#: vehicles with an own inner loop are batched from this many of one plant up: the vectorised
+#: plant has a fixed cost of a few hundred NumPy calls per step, which below it exceeds the
+#: scalar path's per-vehicle cost (timings: benchmarks/RESULTS.md)
+PLANT_BATCH_MIN = 8
 
 
 @dataclass

@@ -135,7 +135,11 @@ def _world(batch: bool, flavour: str) -> World:
 
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
-def test_world_batches_own_inner_loops_and_flies_as_the_scalar_path(flavour):
+def test_world_batches_own_inner_loops_and_flies_as_the_scalar_path(flavour, monkeypatch):
+    import sim.world
+
+    assert not _world(True, flavour).groups  # 4 vehicles: the scalar path is cheaper
+    monkeypatch.setattr(sim.world, "PLANT_BATCH_MIN", 4)
     a, b = _world(True, flavour), _world(False, flavour)
     assert len(a.groups) == 1 and isinstance(a.groups[0][1], BatchPlantPhysics) and not a._singles
     assert not b.groups
