@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from sim.autopilot.base import GUIDANCE_HZ, Autopilot, ModeSpec, _finite
 from sim.autopilot.params import ARDUPILOT_PARAMS
+from sim.position_control import AutopilotPositionControl, own_position_controller
 
 _NUMBERS = {
     "STABILIZE": 0,
@@ -78,6 +79,15 @@ class ArduPilotAutopilot(Autopilot):
         spec = self.PARAM_TABLE["MOT_THST_HOVER"]
         self.params["MOT_THST_HOVER"] = min(
             spec.max_value, max(spec.min_value, round(vehicle.af.hover_thrust_norm, 4))
+        )
+        # the vision estimate reads its fusion delay from the parameter table at each sample
+        vehicle.estimator.bind_delay(self.params, "VISO_DELAY_MS", 1e-3)
+        # the own position modes learn the missing thrust (sim/position_control.py)
+        vehicle.pos_ctrl = AutopilotPositionControl(
+            own_position_controller(vehicle.pos_ctrl),
+            clock=lambda: self.t_s,
+            frozen=lambda: self.landed or not self.armed,
+            k_i=lambda: self.params["SIM_Z_ACC_I"],
         )
 
     def custom_mode(self) -> int:

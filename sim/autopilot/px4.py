@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from sim.autopilot.base import SEV_CRITICAL, Autopilot, ModeSpec, _finite
 from sim.autopilot.params import PX4_PARAMS
+from sim.position_control import AutopilotPositionControl, own_position_controller
 
 # (main, sub) of PX4's custom modes
 _WIRE = {
@@ -74,6 +75,15 @@ class Px4Autopilot(Autopilot):
         spec = self.PARAM_TABLE["MPC_THR_HOVER"]
         self.params["MPC_THR_HOVER"] = min(
             spec.max_value, max(spec.min_value, round(vehicle.af.hover_thrust_norm, 4))
+        )
+        # the vision estimate reads its fusion delay from the parameter table at each sample
+        vehicle.estimator.bind_delay(self.params, "EKF2_EV_DELAY", 1e-3)
+        # the own position modes learn the missing thrust (sim/position_control.py)
+        vehicle.pos_ctrl = AutopilotPositionControl(
+            own_position_controller(vehicle.pos_ctrl),
+            clock=lambda: self.t_s,
+            frozen=lambda: self.landed or not self.armed,
+            k_i=lambda: self.params["SIM_Z_ACC_I"],
         )
 
     def custom_mode(self) -> int:
