@@ -39,6 +39,7 @@ from flightd.config_keys import (
     FormationConfig,
     Key,
     MissionConfig,
+    MocapGateConfig,
     PlannerConfig,
     SafetyConfig,
     ZenohSettings,
@@ -60,6 +61,7 @@ __all__ = [
     "ControlConfig",
     "FormationConfig",
     "MissionConfig",
+    "MocapGateConfig",
     "PlannerConfig",
     "SafetyConfig",
     "VehicleConfig",
@@ -476,6 +478,34 @@ def _semantic_checks(v: dict, probs: _Problems, warns: _Problems, origin: dict, 
     if _ok(saf["mocap_timeout_s"], ctl["rate_hz"]) and saf["mocap_timeout_s"] < 2.0 / ctl["rate_hz"]:
         probs.add(
             "safety.mocap_timeout_s", "timeout shorter than two control periods", at("safety.mocap_timeout_s")
+        )
+
+    # The mocap arena: a box, and the geofence inside it (a pose outside the arena is refused, so
+    # a fence beyond it could never be reached with a valid pose).
+    moc = v["mocap"]
+    alo, ahi = moc["arena_min_m"], moc["arena_max_m"]
+    if _ok(alo, ahi):
+        bad_axes = [axis for i, axis in enumerate("xyz") if not alo[i] < ahi[i]]
+        for axis in bad_axes:
+            probs.add("mocap.arena_max_m", f"{axis}: max must be above min", at("mocap.arena_max_m"))
+        if not bad_axes and _ok(lo, hi):
+            out = [
+                f"{axis}: geofence {lo[i]:g}..{hi[i]:g} m beyond the arena {alo[i]:g}..{ahi[i]:g} m"
+                for i, axis in enumerate("xyz")
+                if lo[i] < alo[i] or hi[i] > ahi[i]
+            ]
+            if out:
+                probs.add(
+                    "mocap.arena_min_m",
+                    "the arena must contain safety.geofence: " + "; ".join(out),
+                    at("mocap.arena_min_m"),
+                )
+    warn_s, max_s = saf["mocap_latency_warn_s"], saf["mocap_latency_max_s"]
+    if _ok(warn_s, max_s) and not max_s > warn_s:
+        probs.add(
+            "safety.mocap_latency_max_s",
+            f"{max_s:g} s must be above safety.mocap_latency_warn_s ({warn_s:g} s)",
+            at("safety.mocap_latency_max_s"),
         )
 
     # The planner's own parameter conditions, and whether the formation fits its collision hinge.

@@ -269,6 +269,75 @@ KEYS: tuple[Key, ...] = (
         attr="mocap_forward_rate_hz",
     ),
     Key(
+        "mocap.max_speed_m_s",
+        "float",
+        10.0,
+        "m/s",
+        "own body: a pose further from the last one than this speed allows is refused (too_fast)",
+        **_POS,
+        hi=100.0,
+    ),
+    Key(
+        "mocap.target_max_speed_m_s",
+        "float",
+        5.0,
+        "m/s",
+        "the target: as `mocap.max_speed_m_s`",
+        **_POS,
+        hi=100.0,
+    ),
+    Key(
+        "mocap.arena_min_m",
+        "vec3",
+        [-20.0, -20.0, -1.0],
+        "m",
+        "corner of the volume the mocap system sees (ENU); a pose outside it is refused",
+    ),
+    Key(
+        "mocap.arena_max_m",
+        "vec3",
+        [20.0, 20.0, 10.0],
+        "m",
+        "corner of the mocap volume (ENU)",
+        rule="above arena_min_m on every axis; the arena contains the geofence",
+    ),
+    Key(
+        "mocap.position_noise_m",
+        "float",
+        0.01,
+        "m",
+        "position noise allowed on top of the speed limit between two samples",
+        lo=0.0,
+        hi=1.0,
+    ),
+    Key(
+        "mocap.max_stamp_lead_s",
+        "float",
+        0.5,
+        "s",
+        "how far stamps may advance beyond the time passed on our clock (stamp_ahead)",
+        **_POS,
+        hi=10.0,
+    ),
+    Key(
+        "mocap.jump_bridge_s",
+        "float",
+        0.1,
+        "s",
+        "a too-fast sample followed by a plausible one within this is a spike (dropped); "
+        "longer is a jump (a fault)",
+        **_POS,
+        hi=2.0,
+    ),
+    Key(
+        "mocap.replay_window",
+        "int",
+        256,
+        doc="accepted samples remembered per body to recognise a replay",
+        lo=1,
+        hi=100000,
+    ),
+    Key(
         "peers",
         "list_int",
         [],
@@ -586,6 +655,71 @@ KEYS: tuple[Key, ...] = (
         choices=("land", "hold"),
     ),
     Key(
+        "safety.mocap_frozen_s",
+        "float",
+        0.3,
+        "s",
+        "own pose bit-identical this long while in the air (fresh stamps or not): frozen, a fault",
+        **_POS,
+        hi=5.0,
+    ),
+    Key(
+        "safety.mocap_latency_warn_s",
+        "float",
+        0.05,
+        "s",
+        "own or target mocap later than its best recent arrival by this: reported",
+        **_POS,
+        hi=5.0,
+    ),
+    Key(
+        "safety.mocap_latency_max_s",
+        "float",
+        0.25,
+        "s",
+        "own mocap later than its best recent arrival by this: failsafe (pre-flight check fails)",
+        **_POS,
+        hi=5.0,
+        rule="above mocap_latency_warn_s",
+    ),
+    Key(
+        "safety.crosscheck_tilt_deg",
+        "float",
+        20.0,
+        "deg",
+        "mocap tilt and the autopilot's (IMU) tilt further apart than this: disagreement",
+        **_POS,
+        hi=90.0,
+    ),
+    Key(
+        "safety.crosscheck_velocity_m_s",
+        "float",
+        1.5,
+        "m/s",
+        "mocap velocity and the autopilot's estimate further apart than this: disagreement",
+        **_POS,
+        hi=20.0,
+    ),
+    Key(
+        "safety.crosscheck_s",
+        "float",
+        0.5,
+        "s",
+        "a disagreement with the autopilot sustained this long is a mocap fault",
+        **_POS,
+        hi=10.0,
+    ),
+    Key(
+        "safety.mocap_reset_stable_s",
+        "float",
+        2.0,
+        "s",
+        "on the ground, a new track after a jump must be consistent this long before "
+        "`start` can accept it (the target's is taken then)",
+        **_POS,
+        hi=60.0,
+    ),
+    Key(
         "safety.loop_budget_s",
         "float",
         0.1,
@@ -716,6 +850,12 @@ class ControlConfig:
 @built_from_keys("mission")
 class MissionConfig:
     """The ``mission`` section: start, warm-up, take-off, landing and shutdown."""
+
+
+@built_from_keys("mocap")
+class MocapGateConfig:
+    """The plausibility limits of the ``mocap`` section (:class:`flightd.io.plausibility.PoseGate`);
+    the keys and forwarding settings land on :class:`flightd.config.VehicleConfig` itself."""
 
 
 @built_from_keys("safety")

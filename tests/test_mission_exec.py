@@ -70,6 +70,9 @@ class Port:
     def take_command(self):
         return self.commands.pop(0) if self.commands else None
 
+    def mocap_fault(self):
+        return "", False
+
     # writes
     def start_commanding(self):
         self.calls.append(("start_commanding",))
@@ -118,6 +121,9 @@ class Port:
 
     def rotate_flight_log(self):
         self.calls.append(("rotate_flight_log",))
+
+    def accept_mocap(self):
+        self.calls.append(("accept_mocap",))
 
 
 async def _poll(pred) -> None:

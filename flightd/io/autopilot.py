@@ -11,8 +11,9 @@ Three kinds of call, kept apart on purpose (docs/platform.md#calls-threads-and-s
 - **Failsafe commands** (:meth:`failsafe_sync`): the same commands as blocking synchronous calls,
   for the safety thread, which must work while the event loop or the pool is busy.
 
-Telemetry (armed, in air, landed state, health, flight mode) arrives by callbacks on MAVSDK's
-threads and is kept as latest values only (no queues: a slow reader must never read stale data).
+Telemetry (armed, in air, landed state, health, flight mode, attitude, velocity) arrives by
+callbacks on MAVSDK's threads and is kept as latest values only (no queues: a slow reader must
+never read stale data).
 The flight mode is taken from the autopilot's HEARTBEAT ``custom_mode`` so that PX4 and
 ArduPilot (whose GUIDED_NOGPS MAVSDK does not name) are handled the same way.
 
@@ -29,6 +30,8 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+
+import numpy as np
 
 from flightd.geometry import frames
 
@@ -90,6 +93,10 @@ class Telemetry:
     flight_mode: str = ""
     heartbeat_s: float | None = None
     mode_changed_s: float | None = None
+    #: ``(q [w, x, y, z] FLU→ENU, monotonic receive s)``: the autopilot's own attitude (IMU), or None
+    attitude: tuple[tuple[float, float, float, float], float] | None = None
+    #: ``(velocity (3,) ENU m/s, monotonic receive s)``: the autopilot's velocity estimate, or None
+    velocity: tuple[tuple[float, float, float], float] | None = None
 
     def offboard(self, autopilot: str) -> bool:
         return self.custom_mode is not None and is_offboard_mode(autopilot, self.custom_mode)
@@ -152,6 +159,8 @@ class AutopilotLink:
         t.subscribe_in_air(self._on_in_air)
         t.subscribe_landed_state(self._on_landed)
         t.subscribe_health(self._on_health)
+        t.subscribe_attitude_quaternion(self._on_attitude)
+        t.subscribe_velocity_ned(self._on_velocity)
         self._direct.subscribe_message("HEARTBEAT", self._on_heartbeat)
         return True
 
@@ -166,6 +175,26 @@ class AutopilotLink:
 
     def _on_health(self, h, _ud=None):
         self.telemetry.armable = bool(getattr(h, "is_armable", False))
+
+    def _on_attitude(self, q, _ud=None):
+        try:
+            q_ned = (float(q.w), float(q.x), float(q.y), float(q.z))
+        except (AttributeError, TypeError, ValueError):
+            return
+        if not all(map(math.isfinite, q_ned)):
+            return
+        q_enu = frames.attitude_ned_frd_to_enu_flu(np.array(q_ned))
+        self.telemetry.attitude = (tuple(float(x) for x in q_enu), time.monotonic())
+
+    def _on_velocity(self, v, _ud=None):
+        try:
+            v_ned = (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s))
+        except (AttributeError, TypeError, ValueError):
+            return
+        if not all(map(math.isfinite, v_ned)):
+            return
+        v_enu = frames.ned_to_enu(np.array(v_ned))
+        self.telemetry.velocity = (tuple(float(x) for x in v_enu), time.monotonic())
 
     def _on_heartbeat(self, msg, _ud=None):
         if msg.system_id != self.sysid or msg.component_id != 1:

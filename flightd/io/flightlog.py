@@ -301,7 +301,10 @@ class FlightLog:
                 if item is not _STOP:
                     topic, t_ns, data = item
                     self._writer.add_message(
-                        channel_id=self._channel(topic), log_time=t_ns, data=data, publish_time=t_ns,
+                        channel_id=self._channel(topic),
+                        log_time=t_ns,
+                        data=data,
+                        publish_time=t_ns,
                         sequence=self._seq[topic],
                     )
                     self._seq[topic] += 1
@@ -363,8 +366,13 @@ def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict
             try:
                 records = _parse_record(opcode, body)
             except Exception as e:  # corrupt record: everything before it is still good
-                log.warning("%s: unreadable record (opcode %d) at offset %d: %s; stopping",
-                            path, opcode, offset - 9 - length, e)
+                log.warning(
+                    "%s: unreadable record (opcode %d) at offset %d: %s; stopping",
+                    path,
+                    opcode,
+                    offset - 9 - length,
+                    e,
+                )
                 return
             for rec in records:
                 if isinstance(rec, Channel):

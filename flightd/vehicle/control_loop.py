@@ -25,6 +25,7 @@ from collections.abc import Callable
 from flightd.vehicle.control_step import ControlStep, Plan, Setpoint, yaw_of
 from flightd.vehicle.gate import Gate, raise_to_priority
 from flightd.vehicle.inputs import DropCounter, MocapInput
+from flightd.vehicle.mocap_health import REJECT_FROZEN, BodyMonitor, CrossCheck
 from flightd.vehicle.safety import evaluate
 from flightd.vehicle.schedule import MocapLockedSchedule
 from flightd.vehicle.state import MocapTrack
@@ -37,6 +38,8 @@ log = logging.getLogger("flightd.daemon")
 FORWARD_EARLY_S = 0.002
 #: one ``/mocap/target`` flight-log record per this many target samples
 TARGET_RECORD_EVERY = 4
+#: s, autopilot telemetry older than this is not used to cross-check mocap
+TELEMETRY_MAX_AGE_S = 0.5
 
 
 class ControlLoop:
@@ -46,7 +49,9 @@ class ControlLoop:
     samples are counted; ``gate``: the commanding gate; ``recorder``: the flight log
     (``record_setpoint``, ``log_every``); ``link_up``: set once the autopilot is connected;
     ``stop_event``: the daemon stops; ``notifier``: systemd's (or None); ``on_death(why)``: the
-    loop died of an exception (called on this thread).
+    loop died of an exception (called on this thread); ``report(text)``: a mocap fault or
+    warning for the state's ``last_error``, the log and the flight log (called on this thread,
+    once per change).
     """
 
     def __init__(
@@ -62,6 +67,7 @@ class ControlLoop:
         stop_event: threading.Event,
         notifier=None,
         on_death: Callable[[str], None],
+        report: Callable[[str], None] | None = None,
     ):
         self.cfg = cfg
         self.vid = cfg.vehicle_id
@@ -94,6 +100,36 @@ class ControlLoop:
         self._last_forward_s = -math.inf
         self._tick_arrival_s: float | None = None
         self._forward_every_s = 1.0 / cfg.mocap_forward_rate_hz - FORWARD_EARLY_S
+        self._report = report or (lambda text: log.warning("vehicle %d: %s", self.vid, text))
+        m, saf = cfg.mocap, cfg.safety
+        limits = {
+            "max_speed_m_s": m.max_speed_m_s,
+            "arena_min_m": tuple(float(x) for x in m.arena_min_m),
+            "arena_max_m": tuple(float(x) for x in m.arena_max_m),
+            "position_noise_m": m.position_noise_m,
+            "max_stamp_lead_s": m.max_stamp_lead_s,
+            "bridge_s": m.jump_bridge_s,
+            "replay_window": m.replay_window,
+        }
+        #: the mocap fault detectors (docs/mocap-faults.md); this thread only
+        self.own_health = BodyMonitor(
+            limits, frozen_s=saf.mocap_frozen_s, reset_stable_s=saf.mocap_reset_stable_s
+        )
+        self.target_health = BodyMonitor(
+            {**limits, "max_speed_m_s": m.target_max_speed_m_s},
+            frozen_s=None,
+            reset_stable_s=saf.mocap_reset_stable_s,
+        )
+        self.crosscheck = CrossCheck(saf.crosscheck_tilt_deg, saf.crosscheck_velocity_m_s, saf.crosscheck_s)
+        #: what fails the pre-flight check about own mocap ("" when nothing); read by the supervisor
+        self.mocap_fault = ""
+        #: ``mocap_fault`` includes a re-established track that a ``start`` may accept
+        self.mocap_accept_needed = False
+        self._own_code = ""
+        self._crosscheck_fault = ""
+        self._pending_accept = ""
+        self._accept_request = False
+        self._reported: dict[str, str] = {}
 
     # -- interface (any thread) -------------------------------------------------------------
 
@@ -108,6 +144,21 @@ class ControlLoop:
     def request_stall(self, seconds: float) -> None:
         """Test hook: sleep ``seconds`` after the next tick (``debug.allow_stall``)."""
         self._stall_request_s = float(seconds)
+
+    def accept_own_mocap(self) -> None:
+        """The operator accepted the re-established own track (``start`` in pre-flight)."""
+        self._accept_request = True
+
+    def mocap_summary(self) -> dict:
+        """The mocap detectors' view for the flight log's ``/state`` record (any thread)."""
+        return {
+            "own_latency_s": self.own_health.latency.extra_s,
+            "own_frozen_s": self.own_health.frozen_for_s,
+            "own_broken": self.own_health.break_detail,
+            "target_latency_s": self.target_health.latency.extra_s,
+            "target_broken": self.target_health.break_detail,
+            "fault": self.mocap_fault,
+        }
 
     def reset_timing(self) -> None:
         """Start a new timing record (the flight proper, from the end of take-off)."""
@@ -193,17 +244,29 @@ class ControlLoop:
 
     # -- one tick -----------------------------------------------------------------------------
 
+    def _airborne(self) -> bool:
+        """The autopilot reports the vehicle in the air (False before any telemetry)."""
+        link = self.link
+        return link is not None and bool(link.telemetry.in_air)
+
     def _poll_self_mocap(self) -> float | None:
         """Take the newest self sample into the track; returns its arrival time when it was new."""
         self._tick_arrival_s = None
+        self._own_code = ""
         got = self._own.take()
         if got is None:
             return None
         stamp_s, p, q, recv_s = got
+        h = self.own_health
+        code = h.admit(stamp_s, p, q, recv_s, airborne=self._airborne())
+        if code:
+            self._own_code = code
+            self._drops.count(self._own.key, h.detail, code)
+            return None
         tr = self.self_track
         if not tr.update(stamp_s, p, q, recv_s):
             if tr.last_reject != "repeat":
-                self._drops.count(self._own.key, tr.last_reject)
+                self._drops.count(self._own.key, tr.last_reject, "track")
             return None
         self._tick_arrival_s = recv_s
         self.timing.mocap_offsets_s.append(recv_s - stamp_s)
@@ -214,13 +277,136 @@ class ControlLoop:
         if got is None:
             return
         stamp_s, p, q, recv_s = got
+        h = self.target_health
+        code = h.admit(stamp_s, p, q, recv_s)
+        if code:
+            self._drops.count(self._target.key, h.detail, code)
+            return
         tr = self.target_track
         if tr.update(stamp_s, p, q, recv_s):
             self._recorder.log_every(
                 "/mocap/target", TARGET_RECORD_EVERY, {"stamp_s": stamp_s, "position_m": list(p)}
             )
         elif tr.last_reject != "repeat":
-            self._drops.count(self._target.key, tr.last_reject)
+            self._drops.count(self._target.key, tr.last_reject, "track")
+
+    def _say(self, topic: str, text: str) -> None:
+        """Report ``text`` once per change of ``topic`` ("" clears it silently)."""
+        if self._reported.get(topic, "") != text:
+            self._reported[topic] = text
+            if text:
+                self._report(text)
+
+    def _judge_mocap(self, now: float, recv: float | None) -> None:
+        """The mocap fault rules of one tick (docs/mocap-faults.md): trip the failsafe while
+        commanding, else keep the pre-flight fault and report."""
+        gate = self._gate
+        saf = self.cfg.safety
+        h = self.own_health
+        airborne = self._airborne()
+        faults: list[str] = []
+        if self._accept_request:
+            self._accept_request = False
+            if self._pending_accept:
+                self._report("mocap of self: the re-established track was accepted by start")
+            self._pending_accept = ""
+        # a jump or a break of the own stream
+        if h.broken:
+            what = "jumped" if h.jump_latched else "refused"
+            text = f"mocap of self {what}: {h.break_detail}"
+            if gate.commanding:
+                gate.trip(text)
+            elif not airborne and h.candidate_stable_s(now) >= h.reset_stable_s:
+                why = h.reestablish()
+                self.self_track.restart()
+                self.crosscheck.reset()
+                self._pending_accept = (
+                    f"mocap of self {what} ({why}); a new track has been consistent for "
+                    f"{h.reset_stable_s:g} s: send start to accept it"
+                )
+            else:
+                faults.append(text)
+            self._say("own_break", text)
+        else:
+            self._say("own_break", "")
+        # frozen in the air
+        if self._own_code == REJECT_FROZEN:
+            text = f"mocap of self frozen: {h.detail}"
+            if gate.commanding:
+                gate.trip(text)
+            self._say("own_frozen", text)
+        elif not (airborne and h.frozen_for_s >= saf.mocap_frozen_s):
+            self._say("own_frozen", "")
+        # latency
+        late_s = h.latency.extra_s
+        if late_s >= saf.mocap_latency_max_s:
+            text = (
+                f"mocap of self late by {late_s:.3f} s over its best arrival "
+                f"(limit {saf.mocap_latency_max_s:g} s)"
+            )
+            if gate.commanding:
+                gate.trip(text)
+            faults.append(text)
+            self._say("own_latency", text)
+        elif late_s >= saf.mocap_latency_warn_s:
+            self._say(
+                "own_latency",
+                f"warning: mocap of self late by {late_s:.3f} s over its best arrival "
+                f"(warn {saf.mocap_latency_warn_s:g} s)",
+            )
+        elif late_s < 0.5 * saf.mocap_latency_warn_s and self._reported.get("own_latency"):
+            self._say("own_latency", "")
+            self._report(f"mocap of self on time again (late by {late_s:.3f} s)")
+        # mocap against the autopilot's own measurements
+        own = self.self_track.snapshot
+        link = self.link
+        if own is None or not self.self_track.fresh(now, saf.mocap_timeout_s):
+            self._crosscheck_fault = ""
+            self.crosscheck.reset()
+        elif recv is not None and link is not None:
+            tel = link.telemetry
+            att, vel = tel.attitude, tel.velocity
+            q_ap = att[0] if att is not None and now - att[1] <= TELEMETRY_MAX_AGE_S else None
+            v_ap = vel[0] if vel is not None and now - vel[1] <= TELEMETRY_MAX_AGE_S else None
+            self._crosscheck_fault = self.crosscheck.update(now, own[1], own[2], q_ap, v_ap)
+        if self._crosscheck_fault:
+            text = f"mocap of self: {self._crosscheck_fault}"
+            if gate.commanding:
+                gate.trip(text)
+            faults.append(text)
+            self._say(
+                "own_crosscheck",
+                f"mocap of self disagrees with the autopilot's own measurements for "
+                f"{saf.crosscheck_s:g} s or more",
+            )
+        else:
+            self._say("own_crosscheck", "")
+        # the target: refused while broken (the target counts as lost: hold), re-taken when stable
+        th = self.target_health
+        if th.broken:
+            text = (
+                f"mocap of target refused ({th.break_detail}): holding until a new track is "
+                f"consistent for {th.reset_stable_s:g} s"
+            )
+            self._say("target_break", text)
+            if th.candidate_stable_s(now) >= th.reset_stable_s:
+                why = th.reestablish()
+                self.target_track.restart()
+                self._say("target_break", "")
+                self._report(f"mocap of target: new track taken after {th.reset_stable_s:g} s ({why})")
+        t_late = th.latency.extra_s
+        if t_late >= saf.mocap_latency_warn_s:
+            self._say(
+                "target_latency",
+                f"warning: mocap of target late by {t_late:.3f} s over its best arrival "
+                f"(warn {saf.mocap_latency_warn_s:g} s)",
+            )
+        elif t_late < 0.5 * saf.mocap_latency_warn_s:
+            self._say("target_latency", "")
+        if self._pending_accept:
+            faults.append(self._pending_accept)
+        self.mocap_accept_needed = bool(self._pending_accept)
+        self.mocap_fault = "; ".join(faults)
 
     def _tick(self, now: float) -> None:
         """One control tick: new mocap in, the setpoint out, then (when due) the pose forwarded
@@ -233,6 +419,7 @@ class ControlLoop:
         c = self.cfg
         recv = self._poll_self_mocap()
         self._poll_target_mocap()
+        self._judge_mocap(now, recv)
         forward = (
             recv is not None
             and c.mocap_forward

@@ -106,6 +106,7 @@ class Daemon:
             stop_event=self.stop_event,
             notifier=notifier,
             on_death=self._on_control_death,
+            report=self.error,
         )
         self.publisher = StatePublisher(
             cfg,
@@ -334,6 +335,8 @@ class Daemon:
         self.bus.session.declare_subscriber(c.mocap_target_key, inp.target_mocap.slot.on_sample)
         for p in c.peers:
             self.bus.subscribe_latest(wire.state_key(p), inp.on_peer_state)
+        # our own key too: a state there that we did not publish is an impostor (counted)
+        self.bus.subscribe_latest(wire.state_key(self.vid), inp.on_peer_state)
         self.bus.subscribe_liveliness(wire.alive_key_expr(), inp.on_peer_alive, history=True)
         self.bus.subscribe_latest(wire.command_key(self.vid), inp.on_command)
         self.bus.subscribe_latest(wire.command_key(wire.ALL_VEHICLES), inp.on_command)
@@ -344,7 +347,7 @@ class Daemon:
         ]
         for t in threads:
             t.start()
-        state_pub = self.bus.publisher(wire.state_key(self.vid), realtime=True)
+        state_pub = _NotingPublisher(self.bus.publisher(wire.state_key(self.vid), realtime=True), inp)
         tasks = [asyncio.create_task(self.publisher.run(state_pub, self.stop_event), name="publisher")]
         if self.planner_loop is not None:
             tasks.append(asyncio.create_task(self.planner_loop.run(self.stop_event), name="planner"))
@@ -386,6 +389,21 @@ class Daemon:
         # the second signal: leave now, whatever the state (a dead control thread stays an error)
         if not self.control_died:
             self.exit_code = 0
+
+
+class _NotingPublisher:
+    """The state publisher, telling the inputs each state it sends (its echo is not an impostor)."""
+
+    def __init__(self, publisher, inputs: Inputs):
+        self._pub = publisher
+        self._inputs = inputs
+
+    def put(self, payload: bytes) -> None:
+        self._inputs.note_published(payload)
+        self._pub.put(payload)
+
+    def __getattr__(self, name):
+        return getattr(self._pub, name)
 
 
 class _SupervisorPort:
@@ -449,6 +467,10 @@ class _SupervisorPort:
     def take_command(self) -> str | None:
         return self.d._commands.popleft() if self.d._commands else None
 
+    def mocap_fault(self) -> tuple[str, bool]:
+        cl = self.d.control_loop
+        return cl.mocap_fault, cl.mocap_accept_needed
+
     # -- the commanding gate and the control thread
     def start_commanding(self) -> None:
         self.d.gate.start()
@@ -471,6 +493,9 @@ class _SupervisorPort:
 
     def set_phase(self, phase: str, ground_z_m: float | None) -> None:
         self.d.control_loop.set_phase(phase, ground_z_m)
+
+    def accept_mocap(self) -> None:
+        self.d.control_loop.accept_own_mocap()
 
     # -- the autopilot link
     async def arm(self) -> None:

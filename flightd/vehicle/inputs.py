@@ -22,6 +22,7 @@ from collections import deque
 from collections.abc import Callable
 
 from flightd.errors import DecodeError
+from flightd.io import plausibility as pl
 from flightd.io import rtsched, wire
 from flightd.io.cdr import decode_pose_values
 from flightd.vehicle.state import PeerTable
@@ -41,17 +42,25 @@ def debug_key(vehicle_id: int) -> str:
 
 
 class DropCounter:
-    """Bad payloads per source (a key or a name). Counted from the event loop and the control
-    thread; each source is counted by one of them."""
+    """Bad payloads per source (a key or a name), and per source and reason code. Counted from
+    the event loop and the control thread; each source is counted by one of them.
+
+    The snapshot holds ``source`` → all drops of it and, for drops counted with a reason code,
+    ``"source:reason"`` → those of that reason (e.g. ``mocap/uav1/pose:too_fast``)."""
 
     def __init__(self, vehicle_id: int):
         self.vid = vehicle_id
         self._counts: dict[str, int] = {}
 
-    def count(self, source: str, why: str) -> None:
-        """Count one bad payload from ``source``; log the first few and then every 100th."""
+    def count(self, source: str, why: str, reason: str = "") -> None:
+        """Count one bad payload from ``source`` (``why``: a sentence; ``reason``: a short code,
+        counted apart when given); log the first few of each and then every 100th."""
         n = self._counts.get(source, 0) + 1
         self._counts[source] = n
+        if reason:
+            sub = f"{source}:{reason}"
+            n = self._counts.get(sub, 0) + 1
+            self._counts[sub] = n
         if n <= 3 or n % 100 == 0:
             log.warning("vehicle %d dropped payload #%d from %s: %s", self.vid, n, source, why)
 
@@ -119,10 +128,10 @@ class MocapInput:
         try:
             stamp_s, _, p, q = decode_pose_values(payload)
         except DecodeError as exc:
-            self._drops.count(self.key, str(exc))
+            self._drops.count(self.key, str(exc), "decode")
             return None
         except Exception as exc:  # anything else a hostile payload provokes
-            self._drops.count(self.key, f"{type(exc).__name__}: {exc}")
+            self._drops.count(self.key, f"{type(exc).__name__}: {exc}", "decode")
             return None
         return stamp_s, p, q, recv_s
 
@@ -151,6 +160,19 @@ class Inputs:
         self.target_mocap = MocapInput(cfg.mocap_target_key, self.drops)
         #: filled here; the planner applies its lost-peer rules and reads it
         self.peers = PeerTable(cfg.peers, cfg.safety.peer_timeout_s, cfg.safety.peer_forget_s)
+        m = cfg.mocap
+        #: peer states that cannot be true (another vehicle's id, an impostor of ours, a jump)
+        self.peer_gate = pl.PeerStateGate(
+            self.vid,
+            max_speed_m_s=m.max_speed_m_s,
+            arena_min_m=tuple(m.arena_min_m),
+            arena_max_m=tuple(m.arena_max_m),
+            position_noise_m=m.position_noise_m,
+            max_stamp_lead_s=m.max_stamp_lead_s,
+            bridge_s=m.jump_bridge_s,
+            replay_window=m.replay_window,
+        )
+        self._peer_jump_since: dict[int, float] = {}
         self._on_command = on_command
         self._on_stall = on_stall
         self._log = log_record
@@ -162,16 +184,30 @@ class Inputs:
     # -- handlers (event loop) ----------------------------------------------------------------
 
     def on_peer_state(self, key: str, payload: bytes, recv_s: float) -> None:
+        """A state on a peer's key, or on our own (an impostor unless it is our own echo)."""
         try:
             vid = wire.vehicle_id_from_key(key)
             st = wire.decode_state(payload)
         except Exception as exc:
-            self.drops.count(key, str(exc))
+            self.drops.count(key, str(exc), "decode")
             return
-        if vid == self.vid:
+        gate = self.peer_gate
+        why = gate.check(vid, st.vehicle_id, st.stamp_s, st.position_m.tolist(), st.q.tolist(), recv_s)
+        if why == pl.OWN_ECHO:
             return
-        if st.vehicle_id != vid:
-            self.drops.count(key, f"state of vehicle {st.vehicle_id} published on the key of vehicle {vid}")
+        if why == pl.REJECT_JUMP and vid in gate.gates:
+            # A peer whose track jumped (its own mocap re-established) is lost to us meanwhile (its
+            # last position avoided); after peer_timeout_s its new track is taken: refusing a
+            # true peer for good would leave a stale obstacle where the vehicle no longer is.
+            since = self._peer_jump_since.setdefault(vid, recv_s)
+            if recv_s - since > self.cfg.safety.peer_timeout_s:
+                gate.gates[vid].reset()
+                self._peer_jump_since.pop(vid, None)
+                log.warning("vehicle %d: peer %d track re-taken after a jump: %s", self.vid, vid, gate.detail)
+        elif not why:
+            self._peer_jump_since.pop(vid, None)
+        if why:
+            self.drops.count(key, gate.detail, why)
             return
         if self.peers.update_state(vid, st.position_m, st.in_air, st.mission_state, recv_s):
             self._log_every(
@@ -185,6 +221,13 @@ class Inputs:
                 },
                 key=f"peer{vid}",
             )
+
+    def note_published(self, payload: bytes) -> None:
+        """Our own state message is going out: its echo on our key is not an impostor."""
+        try:
+            self.peer_gate.published(wire.decode_state(payload).stamp_s)
+        except Exception:  # our own encoder's output: cannot fail, and must not stop publishing
+            pass
 
     def on_peer_alive(self, key: str, alive: bool) -> None:
         try:

@@ -19,13 +19,15 @@ reads (sampled once per step, on the event loop)
     ``offboard_plugin_active()``; ``control_status()`` → (take-off done, touchdown) of the
     control step; ``failsafe_reason()`` → str or None (the gate's latch); ``loop_stalled(now_s)``
     (the watchdog's verdict); ``control_died()``; ``peer_lost(now_s)``;
-    ``shutdown_requested()``; ``take_command()`` → the next de-duplicated command or None.
+    ``shutdown_requested()``; ``take_command()`` → the next de-duplicated command or None;
+    ``mocap_fault()`` → (what fails about own mocap, "" when nothing; whether ``start`` may
+    accept a re-established track).
 the commanding gate
     ``start_commanding()``, ``stop_commanding()``, ``trip_failsafe(reason, action)``,
     ``clear_failsafe()``, ``release_control(reason)`` (stop sending, drop the offboard plugin,
     send no mode command).
 the control thread
-    ``set_phase(phase, ground_z_m)``.
+    ``set_phase(phase, ground_z_m)``, ``accept_mocap()``.
 the autopilot link (coroutines; raising means refused)
     ``arm()``, ``disarm()``, ``start_offboard()``, ``stop_offboard()``.
 outputs
@@ -82,6 +84,7 @@ class MissionPort(Protocol):
     def peer_lost(self, now_s: float) -> bool: ...
     def shutdown_requested(self) -> bool: ...
     def take_command(self) -> str | None: ...
+    def mocap_fault(self) -> tuple[str, bool]: ...
 
     def start_commanding(self) -> None: ...
     def stop_commanding(self) -> None: ...
@@ -89,6 +92,7 @@ class MissionPort(Protocol):
     def clear_failsafe(self) -> None: ...
     def release_control(self, reason: str) -> None: ...
     def set_phase(self, phase: str, ground_z_m: float | None) -> None: ...
+    def accept_mocap(self) -> None: ...
 
     async def arm(self) -> None: ...
     async def disarm(self) -> None: ...
@@ -126,6 +130,7 @@ def sample_inputs(port: MissionPort, now_s: float, results: tuple[sv.Result, ...
     p = port.own_position_m()
     forwarded, sent = port.link_counters()
     takeoff_done, touchdown = port.control_status()
+    mocap_fault, accept_needed = port.mocap_fault()
     return sv.Inputs(
         now_s=now_s,
         connected=port.connected(),
@@ -150,6 +155,8 @@ def sample_inputs(port: MissionPort, now_s: float, results: tuple[sv.Result, ...
         failsafe_reason=port.failsafe_reason(),
         loop_stalled=port.loop_stalled(now_s),
         control_died=port.control_died(),
+        mocap_fault=mocap_fault,
+        mocap_accept_needed=accept_needed,
         results=results,
     )
 
@@ -228,6 +235,8 @@ class MissionRunner:
             port.release_control(a.text)
         elif k == sv.ROTATE_LOG:
             port.rotate_flight_log()
+        elif k == sv.ACCEPT_MOCAP:
+            port.accept_mocap()
         elif k in sv.ASYNC_KINDS:
             self._launch(a)
         else:

@@ -164,7 +164,7 @@ class StatePublisher:
     flight-log drain, at ``state.publish_rate_hz`` on the event loop.
 
     Reads (never writes) the other parts: ``control`` (the control loop: ``self_track``,
-    ``last_setpoint``, ``target_lost``, ``timing_summary()``), ``gate`` (``commanding``,
+    ``last_setpoint``, ``target_lost``, ``timing_summary()``, ``mocap_summary()``), ``gate`` (``commanding``,
     ``tripped``), ``inputs`` (``drops``, ``peers``) and ``status()`` (a :class:`Status`).
     ``every_second``: callables run about once a second (housekeeping such as Zenoh's thread
     priorities).
@@ -260,6 +260,7 @@ class StatePublisher:
                             "target_lost": msg.target_lost,
                             "peers": self._inputs.peers.summary(t0),
                             "last_error": msg.last_error,
+                            "mocap": self._control.mocap_summary(),
                         },
                     )
                 if n % per_second == 0:

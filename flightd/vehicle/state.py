@@ -133,6 +133,11 @@ class MocapTrack:
         self.samples += 1
         return True
 
+    def restart(self) -> None:
+        """Forget the track: the next sample starts it again (the caller re-established it)."""
+        self._restart()
+        self.received_s = None
+
     def _restart(self) -> None:
         self.snapshot = None
         self.stamp_s = None

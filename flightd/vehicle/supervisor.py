@@ -52,6 +52,7 @@ CLEAR_FAILSAFE = "clear_failsafe"  #: reset the gate's failsafe latch (vehicle d
 RELEASE_CONTROL = "release_control"  #: go passive: stop sending, drop the offboard plugin, no mode command
 ERROR = "error"  #: report ``text`` (``last_error``, log, flight log)
 ROTATE_LOG = "rotate_flight_log"  #: start a new flight log file (one per flight)
+ACCEPT_MOCAP = "accept_mocap"  #: the operator accepts the own mocap track re-established after a jump
 EXIT = "exit"  #: the supervisor is done: the daemon exits
 
 #: action kinds that are MAVSDK commands: answered later by a Result
@@ -227,6 +228,11 @@ class Inputs:
     loop_stalled: bool = False
     #: the control thread is dead
     control_died: bool = False
+    #: what fails about own mocap besides its age (a jump, a disagreement with the autopilot, a
+    #: latency beyond the limit; docs/mocap-faults.md), "" when nothing
+    mocap_fault: str = ""
+    #: ``mocap_fault`` includes a track re-established after a jump that ``start`` may accept
+    mocap_accept_needed: bool = False
     #: outcomes of async actions that arrived since the last step
     results: tuple[Result, ...] = ()
 
@@ -325,6 +331,8 @@ def preflight_problems(i: Inputs, p: SupervisorParams) -> str:
         out.append("mocap of self stale")
     elif i.fence_violation:
         out.append("vehicle outside the geofence: " + i.fence_violation)
+    if i.mocap_fault:
+        out.append(i.mocap_fault)
     if not target_fresh(i, p):
         out.append("mocap of target stale")
     if not i.heartbeat_age_s <= p.heartbeat_timeout_s:
@@ -563,6 +571,10 @@ TRIGGERS: dict[str, tuple[str, Pred]] = {
     "checks fail (report)": (
         "checks fail for `preflight_report_s`, with a text not reported yet",
         _t_checks_report,
+    ),
+    "start (accept mocap)": (
+        "command `start` while the own track re-established after a jump waits to be accepted",
+        lambda s, i, p: "start command" if i.command == "start" and i.mocap_accept_needed else None,
     ),
     "autostart": (
         "`mission.autostart` and not used yet",
@@ -843,6 +855,13 @@ TABLE: dict[str, tuple[Rule, ...]] = {
         _DIED_GROUND,
         _r("mocap lost", ms.WAIT_MOCAP, "", ""),
         _r("checks pass", ms.READY, "", ""),
+        _with_error(
+            "start (accept mocap)",
+            None,
+            "accept_mocap",
+            "mocap of self: new track accepted by {reason}; send start again to fly",
+            doc="accept the new own track (docs/mocap-faults.md); the checks run again",
+        ),
         _with_error("checks fail (report)", None, "", "pre-flight: {reason}", "=reported", doc="report once"),
         _refuse("start", "pre-flight checks fail"),
         _refuse("land", "on the ground"),
@@ -1174,7 +1193,14 @@ def _apply(
         elif spec == "stop_offboard?":
             if i.offboard_plugin_active or i.offboard_mode:
                 s = _async(s, STOP_OFFBOARD, i.now_s, out)
-        elif spec in (START_COMMANDING, STOP_COMMANDING, CLEAR_FAILSAFE, RELEASE_CONTROL, ROTATE_LOG):
+        elif spec in (
+            START_COMMANDING,
+            STOP_COMMANDING,
+            CLEAR_FAILSAFE,
+            RELEASE_CONTROL,
+            ROTATE_LOG,
+            ACCEPT_MOCAP,
+        ):
             out.append(Action(spec, text=reason if spec == RELEASE_CONTROL else ""))
         elif spec == EXIT:
             late.append(Action(EXIT))
