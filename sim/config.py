@@ -83,6 +83,33 @@ class FreezeWindow:
     body: str | None = None
 
 
+#: what a scheduled mocap fault does to its body's frames (docs/simulator.md)
+MOCAP_FAULT_KINDS = ("freeze", "freeze_stamp", "jump", "spike", "latency", "drop", "loss")
+
+
+@dataclass
+class MocapFault:
+    """One scheduled fault of the mocap system on ``body`` (None = every body), from sim time
+    ``at_s`` for ``duration_s`` (inf: to the end; a ``spike`` is the one frame at ``at_s``).
+
+    ``freeze``: the pose of the first frame repeated, bit-identical, with fresh stamps;
+    ``freeze_stamp``: that whole sample repeated (the same stamp too); ``jump``: every pose
+    offset by ``offset_m`` (ENU, m; the body re-identified); ``spike``: one frame offset by
+    ``offset_m``; ``latency``: each sample published ``latency_s`` later than it would be;
+    ``drop``: each frame lost with probability ``fraction``; ``loss``: nothing published."""
+
+    kind: str
+    at_s: float
+    duration_s: float = math.inf
+    body: str | None = None
+    offset_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    latency_s: float = 0.0
+    fraction: float = 0.0
+
+    def active(self, t_s: float) -> bool:
+        return self.at_s <= t_s < self.at_s + self.duration_s
+
+
 @dataclass
 class MocapConfig:
     enabled: bool = True
@@ -92,6 +119,7 @@ class MocapConfig:
     latency_s: float = 0.0
     drop_fraction: float = 0.0
     freezes: list[FreezeWindow] = field(default_factory=list)
+    faults: list[MocapFault] = field(default_factory=list)
     key: str = "mocap/{body}/pose"
     frame_id: str = "world"
     include_target: bool = True
@@ -476,6 +504,7 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
             "latency_s",
             "drop_fraction",
             "freezes",
+            "faults",
             "key",
             "frame_id",
             "include_target",
@@ -514,6 +543,11 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
                 c.string(fd, "body", f"{fp}.body", None),
             )
         )
+    mc.faults = _mocap_faults(c, m.get("faults", []))
+    bodies = {v.body for v in cfg.vehicles} | {"target"}
+    for j, f in enumerate(mc.faults):
+        if f.body is not None and f.body not in bodies:
+            c.bad(f"mocap.faults[{j}].body", f"no body {f.body!r} (bodies: {', '.join(sorted(bodies))})")
     cfg.mocap = mc
 
     z = c.mapping(
@@ -574,6 +608,46 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
     if c.problems:
         raise ConfigError(c.problems)
     return cfg
+
+
+def _mocap_faults(c: _Checker, raw: Any) -> list[MocapFault]:
+    """``mocap.faults``: a list of scheduled faults, each checked with the key path named."""
+    if not isinstance(raw, list):
+        c.bad("mocap.faults", f"must be a list, got {raw!r}")
+        return []
+    out = []
+    for j, f in enumerate(raw):
+        fp = f"mocap.faults[{j}]"
+        fd = c.mapping(f, fp, {"kind", "at_s", "duration_s", "body", "offset_m", "latency_s", "fraction"})
+        if not isinstance(f, dict):
+            continue
+        missing = [k for k in ("kind", "at_s") if k not in fd]
+        if missing:
+            c.bad(fp, f"needs {' and '.join(missing)}")
+            continue
+        n_bad = len(c.problems)
+        kind = c.choice(fd, "kind", f"{fp}.kind", "", MOCAP_FAULT_KINDS)
+        dur = math.inf
+        if fd.get("duration_s") is not None:
+            dur = c.number(fd, "duration_s", f"{fp}.duration_s", math.inf, 0.0, lo_open=True)
+        fault = MocapFault(
+            kind=kind,
+            at_s=c.number(fd, "at_s", f"{fp}.at_s", 0.0, 0.0),
+            duration_s=dur,
+            body=c.string(fd, "body", f"{fp}.body", None),
+            offset_m=c.vector(fd, "offset_m", f"{fp}.offset_m", np.zeros(3)),
+            latency_s=c.number(fd, "latency_s", f"{fp}.latency_s", 0.0, 0.0, 5.0),
+            fraction=c.number(fd, "fraction", f"{fp}.fraction", 0.0, 0.0, 1.0),
+        )
+        needs = {"jump": "offset_m", "spike": "offset_m", "latency": "latency_s", "drop": "fraction"}
+        if kind in needs and needs[kind] not in fd:
+            c.bad(f"{fp}.{needs[kind]}", f"kind {kind} needs {needs[kind]}")
+        for k in ("offset_m", "latency_s", "fraction"):
+            if k in fd and needs.get(kind) != k:
+                c.bad(f"{fp}.{k}", f"not used by kind {kind or '?'}")
+        if len(c.problems) == n_bad:
+            out.append(fault)
+    return out
 
 
 def _check_world_sections(c: _Checker, cfg: SimConfig) -> None:

@@ -9,6 +9,11 @@ per axis) applied in the body frame. The header stamp is the capture time (``epo
 so in real time it is Unix time, as a ROS driver stamps it); the sample is published
 ``latency_s`` later.
 
+Scheduled faults (``mocap.faults``, :class:`sim.config.MocapFault`) act on their body's frames
+while active: a frozen pose (fresh stamps, or the whole sample repeated), a jump or a one-frame
+spike of ``offset_m``, extra latency, random frame loss, or total loss. Each is counted in
+``counters`` under ``fault_<kind>``.
+
 No Zenoh here: the world passes a ``publish(key, payload)`` callable.
 """
 
@@ -50,6 +55,11 @@ class MocapSystem:
         self._seq = itertools.count()
         self._keys: dict[str, str] = {}
         self.counters = {"frames": 0, "published": 0, "dropped": 0, "frozen": 0, "errors": 0}
+        for f in cfg.faults:
+            self.counters[f"fault_{f.kind}"] = 0
+        #: per (fault index, body): the pose (freeze) or payload (freeze_stamp) taken at its start,
+        #: or True once a spike was sent
+        self._fault_memory: dict[tuple[int, str], object] = {}
 
     def key(self, body: str) -> str:
         k = self._keys.get(body)
@@ -70,8 +80,6 @@ class MocapSystem:
     def output_due(self, t_s: float) -> bool:
         """True when a tick at sim time ``t_s`` would publish (a frame, or a delayed sample)."""
         lat = self.cfg.latency_s
-        if lat <= 0:
-            return self.due(t_s)
         return bool(self._queue and self._queue[0][0] <= t_s + 1e-9) or self.due(t_s - lat)
 
     def tick(self, t_s: float, poses: Callable[[], dict[str, tuple[np.ndarray, np.ndarray]]]) -> None:
@@ -90,9 +98,28 @@ class MocapSystem:
             if self.frozen(body, t_s):
                 self.counters["frozen"] += 1
                 continue
+            faults = [(j, f) for j, f in enumerate(c.faults) if f.body is None or f.body == body]
+            active = [(j, f) for j, f in faults if f.active(t_s)]
+            for j, f in faults:
+                if not f.active(t_s) and f.kind in ("freeze", "freeze_stamp"):
+                    self._fault_memory.pop((j, body), None)  # a later window takes a new pose
+            if any(f.kind == "loss" for _, f in active):
+                self.counters["fault_loss"] += 1
+                continue
+            if any(f.kind == "drop" and self._rng.random() < f.fraction for _, f in active):
+                self.counters["fault_drop"] += 1
+                continue
             if c.drop_fraction > 0 and self._rng.random() < c.drop_fraction:
                 self.counters["dropped"] += 1
                 continue
+            for j, f in active:
+                if f.kind == "jump":
+                    p = p + f.offset_m
+                    self.counters["fault_jump"] += 1
+                elif f.kind == "spike" and (j, body) not in self._fault_memory:
+                    self._fault_memory[(j, body)] = True
+                    p = p + f.offset_m
+                    self.counters["fault_spike"] += 1
             if c.position_noise_std_m > 0:
                 p = p + self._rng.normal(0.0, c.position_noise_std_m, 3)
             if c.attitude_noise_std_rad > 0:
@@ -105,6 +132,13 @@ class MocapSystem:
             if not all(math.isfinite(v) for v in (w, x, y, z, px, py, pz)):
                 self.counters["errors"] += 1
                 continue
+            for j, f in active:
+                if f.kind == "freeze":
+                    # the same floats, every bit, with the stamp of each new frame
+                    px, py, pz, w, x, y, z = self._fault_memory.setdefault(
+                        (j, body), (px, py, pz, w, x, y, z)
+                    )
+                    self.counters["fault_freeze"] += 1
             try:
                 # encode_raw: the PoseStamped layout without building a Pose (this runs ~500/s)
                 sec, nanosec = split_stamp(self.epoch_s + t_s)
@@ -112,10 +146,17 @@ class MocapSystem:
             except ValueError:
                 self.counters["errors"] += 1
                 continue
-            if c.latency_s <= 0:
+            for j, f in active:
+                if f.kind == "freeze_stamp":
+                    payload = self._fault_memory.setdefault((j, body), payload)
+                    self.counters["fault_freeze_stamp"] += 1
+            delay_s = c.latency_s + sum(f.latency_s for _, f in active if f.kind == "latency")
+            if any(f.kind == "latency" for _, f in active):
+                self.counters["fault_latency"] += 1
+            if delay_s <= 0:
                 self._out(self.key(body), payload)
             else:
-                heapq.heappush(self._queue, (t_s + c.latency_s, next(self._seq), self.key(body), payload))
+                heapq.heappush(self._queue, (t_s + delay_s, next(self._seq), self.key(body), payload))
 
     def _release(self, t_s: float) -> None:
         q = self._queue

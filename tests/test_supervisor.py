@@ -555,6 +555,52 @@ def test_preflight_problems_reported_once_each():
     ]
 
 
+# (state, inputs changed from the calm sample) -> (next state, action kinds): the mocap faults
+# of docs/mocap-faults.md as the supervisor sees them
+JUMP = "mocap of self jumped (...); a new track has been consistent for 2 s: send start to accept it"
+MOCAP_CASES = [
+    (ms.READY, dict(mocap_fault="mocap of self: mocap disagrees with the autopilot"), ms.PREFLIGHT, "enter"),
+    (ms.READY, dict(mocap_fault=JUMP, mocap_accept_needed=True), ms.PREFLIGHT, "enter"),
+    (ms.PREFLIGHT, dict(armable=True, mocap_fault="mocap of self late by 0.3 s"), ms.PREFLIGHT, ""),
+    (ms.PREFLIGHT, dict(armable=True, mocap_fault=JUMP, mocap_accept_needed=True), ms.PREFLIGHT, ""),
+    (
+        ms.PREFLIGHT,
+        dict(armable=True, mocap_fault=JUMP, mocap_accept_needed=True, command="start"),
+        ms.PREFLIGHT,
+        "accept_mocap error",
+    ),
+    (ms.PREFLIGHT, dict(armable=True, mocap_fault="late", command="start"), ms.PREFLIGHT, "error"),
+    # accepted: the checks pass again and the next start flies
+    (ms.PREFLIGHT, dict(armable=True), ms.READY, "enter"),
+    # the accept is only for the own track on the ground: start means nothing else in flight
+    (ms.TRACK, dict(mocap_fault=JUMP, mocap_accept_needed=True, command="start"), ms.TRACK, "error"),
+    (
+        ms.WAIT_MOCAP,
+        dict(mocap_fault=JUMP, mocap_accept_needed=True, command="start"),
+        ms.WAIT_MOCAP,
+        "error",
+    ),
+]
+
+
+@pytest.mark.parametrize(("state", "change", "want", "kinds"), MOCAP_CASES)
+def test_mocap_faults_fail_preflight_and_start_accepts_a_reestablished_track(state, change, want, kinds):
+    s, i = calm(state)
+    s2, acts = sv.step(s, replace(i, **change), P)
+    assert s2.mission == want and [a.kind for a in acts] == kinds.split(), acts
+    if "mocap_fault" in change and want == ms.PREFLIGHT and state == ms.READY:
+        assert change["mocap_fault"] in acts[-1].text
+    if sv.ACCEPT_MOCAP in kinds:
+        assert "start again to fly" in acts[-1].text
+
+
+def test_mocap_fault_is_reported_with_the_preflight_problems():
+    s = sv.State(mission=ms.PREFLIGHT, entered_s=NOW - 3.0)
+    i = sv.Inputs(now_s=NOW, **{**GOOD, "mocap_fault": JUMP, "mocap_accept_needed": True})
+    _, acts = sv.step(s, i, P)
+    assert [a.text for a in acts] == [f"pre-flight: {JUMP}"]
+
+
 def test_land_while_arming_waits_for_the_outstanding_arm_before_landed():
     s, i = calm(ms.ARM)
     s, _ = sv.step(s, replace(i, command="land"), P)

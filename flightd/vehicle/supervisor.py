@@ -1248,7 +1248,9 @@ def step(state: State, inputs: Inputs, params: SupervisorParams) -> tuple[State,
         applied = (rule, reason)
         break
     cmd = inputs.command
-    if cmd is not None and (applied is None or applied[0].on != cmd) and _accepts(state.mission, cmd):
+    # a rule on "<command> (...)" is a variant of that command's (``start (accept mocap)``)
+    taken = None if applied is None else applied[0].on.split(" (", 1)[0]
+    if cmd is not None and taken != cmd and _accepts(state.mission, cmd):
         # an earlier rule won the step: the command is not kept for later, and the operator
         # is told (the failsafe, a pilot or a shutdown came first)
         why = "nothing" if applied is None else applied[1]

@@ -1,0 +1,273 @@
+"""The mocap fault detectors (flightd.vehicle.mocap_health), pure: frozen poses, the jump latch
+and re-establishment, latency against the best recent arrival, the cross-check against the
+autopilot; and the simulator's scheduled mocap faults (sim.mocap), frame by frame."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from flightd.geometry import quaternion as quat
+from flightd.io import plausibility as pl
+from flightd.io.cdr import decode_pose_values
+from flightd.vehicle import mocap_health as mh
+from sim.config import MocapConfig, MocapFault, parse_config
+from sim.mocap import MocapSystem
+
+Q1 = (1.0, 0.0, 0.0, 0.0)
+LIMITS = {"max_speed_m_s": 10.0, "arena_min_m": (-20, -20, -1), "arena_max_m": (20, 20, 10)}
+RATE_HZ = 100.0
+
+
+def body(frozen_s: float | None = 0.3, reset_stable_s: float = 2.0) -> mh.BodyMonitor:
+    return mh.BodyMonitor(LIMITS, frozen_s=frozen_s, reset_stable_s=reset_stable_s)
+
+
+def hover(t: float) -> tuple[float, float, float]:
+    """A hovering body with a little motion (a real pose always differs in its low bits)."""
+    return (0.01 * math.sin(7 * t), 0.01 * math.cos(5 * t), 1.5 + 0.005 * math.sin(3 * t))
+
+
+def feed(m: mh.BodyMonitor, t0: float, t1: float, pose=hover, offset=(0, 0, 0), airborne=True, delay_s=0.0):
+    """Samples at RATE_HZ with stamps t (mocap clock = ours + 1000 s); returns the codes."""
+    out = []
+    n0, n1 = round(t0 * RATE_HZ), round(t1 * RATE_HZ)
+    for n in range(n0, n1):
+        t = n / RATE_HZ
+        p = tuple(a + b for a, b in zip(pose(t), offset, strict=True))
+        out.append(m.admit(1000.0 + t, p, Q1, t + delay_s, airborne=airborne))
+    return out
+
+
+# --- frozen -------------------------------------------------------------------------------------
+
+
+def test_a_frozen_pose_with_fresh_stamps_is_refused_after_frozen_s_in_the_air():
+    m = body(frozen_s=0.3)
+    assert set(feed(m, 0.0, 1.0)) == {""}
+    frozen = hover(1.0)
+    codes = feed(m, 1.0, 2.0, pose=lambda t: frozen)
+    first = codes.index(mh.REJECT_FROZEN)
+    # detected at 0.3 s after the first repeat (the first frozen frame is still a new pose)
+    assert first == pytest.approx(31, abs=1), first
+    assert set(codes[first:]) == {mh.REJECT_FROZEN}
+    assert "bit-identical" in m.detail and m.frozen_for_s >= 0.3
+    # motion again: accepted at once
+    assert feed(m, 2.0, 2.1)[0] == ""
+
+
+def test_a_still_pose_on_the_ground_is_not_frozen_and_the_target_is_never_judged():
+    m = body(frozen_s=0.3)
+    still = (1.0, 2.0, 0.0)
+    assert set(feed(m, 0.0, 2.0, pose=lambda t: still, airborne=False)) == {""}
+    assert m.frozen_for_s == pytest.approx(1.99)
+    target = body(frozen_s=None)
+    assert set(feed(target, 0.0, 2.0, pose=lambda t: still, airborne=True)) == {""}
+
+
+def test_the_same_stamp_again_is_a_repeat_not_frozen():
+    m = body()
+    assert m.admit(10.0, hover(0), Q1, 0.0) == ""
+    assert m.admit(10.0, hover(0), Q1, 0.01) == pl.REJECT_REPEAT
+
+
+# --- jump latch and re-establishment ------------------------------------------------------------
+
+
+def test_a_one_frame_spike_is_dropped_and_the_stream_stays_whole():
+    m = body()
+    feed(m, 0.0, 1.0)
+    codes = feed(m, 1.0, 1.01, offset=(2.0, 0, 0)) + feed(m, 1.01, 1.5)
+    assert codes[0] == pl.REJECT_TOO_FAST and set(codes[1:]) == {""}
+    assert not m.broken and m.counts() == {pl.REJECT_TOO_FAST: 1}
+
+
+def test_a_persistent_jump_latches_and_is_never_resynced_by_itself():
+    m = body(reset_stable_s=2.0)
+    feed(m, 0.0, 1.0)
+    codes = feed(m, 1.0, 5.0, offset=(2.0, 0, 0))
+    assert codes[0] == pl.REJECT_TOO_FAST
+    # the bridge (0.1 s) passes, then every sample is a jump, for as long as it lasts
+    jump_from = codes.index(pl.REJECT_JUMP)
+    assert 9 <= jump_from <= 11 and set(codes[jump_from:]) == {pl.REJECT_JUMP}
+    assert m.broken and m.jump_latched and "jumped" in m.break_detail
+    # the new track has been consistent for ~4 s: stable enough, but only the caller switches
+    assert m.candidate_stable_s(5.0) == pytest.approx(3.9, abs=0.05)
+    assert "jumped" in m.reestablish()
+    assert not m.broken
+    assert feed(m, 5.0, 5.5, offset=(2.0, 0, 0)) == [""] * 50
+
+
+def test_the_candidate_restarts_when_the_refused_samples_are_not_one_track():
+    m = body(reset_stable_s=1.0)
+    feed(m, 0.0, 1.0)
+    feed(m, 1.0, 2.0, offset=(2.0, 0, 0))
+    assert m.candidate_stable_s(2.0) > 0.8
+    feed(m, 2.0, 2.01, offset=(-3.0, 0, 0))  # yet another body: the candidate starts again
+    assert m.candidate_stable_s(2.01) == 0.0
+    feed(m, 2.01, 2.5, offset=(-3.0, 0, 0))
+    assert m.candidate_stable_s(2.5) == pytest.approx(0.48, abs=0.02)
+    # a candidate that stopped coming for longer than reset_stable_s counts for nothing
+    assert m.candidate_stable_s(4.0) == 0.0
+
+
+def test_a_restarted_mocap_clock_is_a_break_too():
+    m = body()
+    feed(m, 0.0, 1.0)
+    codes = [m.admit(500.0 + k / RATE_HZ, hover(1 + k / RATE_HZ), Q1, 1 + k / RATE_HZ) for k in range(50)]
+    assert set(codes) == {pl.REJECT_BACKWARDS}
+    assert m.broken and not m.jump_latched and "older" in m.break_detail
+
+
+def test_one_late_reordered_sample_is_not_a_break():
+    m = body()
+    feed(m, 0.0, 1.0)
+    assert m.admit(1000.505, hover(0.505), Q1, 1.0) == pl.REJECT_BACKWARDS
+    assert feed(m, 1.0, 1.5) == [""] * 50 and not m.broken
+
+
+# --- latency ------------------------------------------------------------------------------------
+
+
+def test_latency_is_measured_above_the_best_arrival_and_jitter_does_not_count():
+    lm = mh.LatencyMonitor()
+    rng = np.random.default_rng(1)
+    for n in range(1000):  # 10 s with up to 20 ms of jitter, clocks 1000 s apart
+        t = n / RATE_HZ
+        lm.update(1000.0 + t, t + 0.003 + 0.02 * rng.random() ** 4)
+    assert lm.extra_s < 0.005
+    for n in range(1000, 1100):  # 200 ms more from here on
+        t = n / RATE_HZ
+        lm.update(1000.0 + t, t + 0.203)
+    assert lm.extra_s == pytest.approx(0.2, abs=0.003)
+    for n in range(1100, 1200):
+        t = n / RATE_HZ
+        lm.update(1000.0 + t, t + 0.003)
+    assert lm.extra_s < 0.003
+
+
+def test_latency_baseline_follows_a_slow_clock_drift():
+    lm = mh.LatencyMonitor()
+    for n in range(60000):  # 10 min at 100 Hz, the clocks drifting apart by 50 ppm
+        t = n / RATE_HZ
+        lm.update(1000.0 + t, t * (1 + 50e-6) + 0.003)
+    assert lm.extra_s < 0.003
+
+
+def test_the_body_monitor_reports_latency_of_accepted_samples():
+    m = body()
+    feed(m, 0.0, 2.0)
+    feed(m, 2.0, 3.0, delay_s=0.2)
+    assert m.latency.extra_s == pytest.approx(0.2, abs=1e-3)
+
+
+# --- cross-check against the autopilot ----------------------------------------------------------
+
+
+def test_tilt_between_ignores_heading():
+    yawed = tuple(quat.from_euler_zyx_wxyz(0.0, 0.0, 1.2))
+    assert mh.tilt_between_deg(Q1, yawed) == pytest.approx(0.0, abs=1e-9)
+    rolled = tuple(quat.from_euler_zyx_wxyz(math.radians(25), 0.0, 0.7))
+    assert mh.tilt_between_deg(Q1, rolled) == pytest.approx(25.0, abs=1e-6)
+
+
+def test_crosscheck_needs_a_sustained_disagreement():
+    cc = mh.CrossCheck(tilt_deg=20.0, velocity_m_s=1.5, sustain_s=0.5)
+    tilted = tuple(quat.from_euler_zyx_wxyz(math.radians(30), 0.0, 0.0))
+    v0 = (0.0, 0.0, 0.0)
+    assert cc.update(0.0, Q1, v0, Q1, v0) == ""
+    # a short disagreement (0.3 s) then agreement: nothing
+    assert all(cc.update(t, Q1, v0, tilted, v0) == "" for t in np.arange(0.1, 0.4, 0.01))
+    assert cc.update(0.4, Q1, v0, Q1, v0) == ""
+    # a sustained one: a fault after 0.5 s, naming what disagrees
+    out = [cc.update(t, Q1, v0, tilted, (2.0, 0.0, 0.0)) for t in np.arange(1.0, 1.7, 0.01)]
+    first = next(k for k, x in enumerate(out) if x)
+    assert first == pytest.approx(50, abs=1)
+    assert "tilt 30.0 deg" in out[-1] and "velocity 2.00 m/s" in out[-1]
+    # missing telemetry is not judged and clears the timer
+    assert cc.update(2.0, Q1, v0, None, None) == ""
+    assert cc.update(2.1, Q1, v0, tilted, None) == ""
+
+
+# --- the simulator's scheduled faults -----------------------------------------------------------
+
+
+def run_mocap(faults, t_end_s=1.0, rate_hz=RATE_HZ, **kw):
+    """Run a MocapSystem on a body moving at 1 m/s in x; returns [(sim time published, stamp,
+    position)] of uav1's samples."""
+    cfg = MocapConfig(rate_hz=rate_hz, faults=list(faults), **kw)
+    out = []
+    clock = [0.0]
+
+    def publish(key, payload):
+        stamp, _, p, _ = decode_pose_values(payload)
+        if key == "mocap/uav1/pose":
+            out.append((clock[0], stamp, p))
+
+    ms = MocapSystem(cfg, publish, seed=3)
+    for n in range(int(t_end_s * 1000)):
+        t = n / 1000.0
+        clock[0] = t
+        ms.tick(
+            t,
+            lambda t=t: {
+                "uav1": (np.array([t, 0.0, 1.0]), np.array(Q1)),
+                "target": (np.zeros(3), np.array(Q1)),
+            },
+        )
+    return out, ms.counters
+
+
+def test_sim_freeze_repeats_the_pose_bit_identical_with_fresh_stamps():
+    out, counters = run_mocap(
+        [MocapFault("freeze", at_s=0.3, duration_s=0.2, body="uav1")], position_noise_std_m=0.001
+    )
+    during = [(s, p) for t, s, p in out if 0.3 <= t < 0.5]
+    assert len(during) == 20 and len({p for _, p in during}) == 1
+    assert len({s for s, _ in during}) == 20
+    after = [p for t, _, p in out if t >= 0.5]
+    assert after[0] != during[0][1]
+    assert counters["fault_freeze"] == 20
+
+
+def test_sim_freeze_stamp_repeats_the_whole_sample():
+    out, _ = run_mocap([MocapFault("freeze_stamp", at_s=0.3, duration_s=0.2)])
+    during = [(s, p) for t, s, p in out if 0.3 <= t < 0.5]
+    assert len(during) == 20 and len(set(during)) == 1
+
+
+def test_sim_jump_spike_latency_drop_and_loss():
+    out, c = run_mocap([MocapFault("jump", at_s=0.5, offset_m=np.array([2.0, 0, 0]), body="uav1")])
+    assert all(abs(p[0] - (s - 0.0) - (2.0 if t >= 0.5 else 0.0)) < 1e-6 for t, s, p in out)
+    out, c = run_mocap([MocapFault("spike", at_s=0.5, offset_m=np.array([2.0, 0, 0]))])
+    assert sum(1 for _, s, p in out if abs(p[0] - s) > 1.0) == 1 and c["fault_spike"] == 2  # uav1 and target
+    out, c = run_mocap([MocapFault("latency", at_s=0.5, duration_s=0.3, latency_s=0.2)])
+    lags = {round(t - s, 3) for t, s, _ in out}
+    assert lags == {0.0, 0.2}
+    out, c = run_mocap([MocapFault("drop", at_s=0.0, fraction=0.3, body="uav1")], t_end_s=10.0)
+    assert 0.25 < 1 - len(out) / 1000 < 0.35
+    out, c = run_mocap([MocapFault("loss", at_s=0.5, duration_s=0.2)])
+    assert not [t for t, _, _ in out if 0.5 <= t < 0.7] and len(out) == 80
+
+
+def test_sim_fault_schedule_is_validated_naming_the_key():
+    cfg = parse_config(
+        {"mocap": {"faults": [{"body": "uav1", "at_s": 30, "kind": "jump", "offset_m": [2, 0, 0]}]}}
+    )
+    assert cfg.mocap.faults[0].offset_m.tolist() == [2.0, 0.0, 0.0]
+    bad = [
+        ({"at_s": 1, "kind": "melt"}, "mocap.faults[0].kind"),
+        ({"at_s": 1, "kind": "drop"}, "mocap.faults[0].fraction"),
+        ({"at_s": 1, "kind": "spike", "offset_m": [1, 2]}, "mocap.faults[0].offset_m"),
+        ({"at_s": 1, "kind": "loss", "latency_s": 0.2}, "mocap.faults[0].latency_s"),
+        ({"at_s": -1, "kind": "loss"}, "mocap.faults[0].at_s"),
+        ({"at_s": 1, "kind": "loss", "duration_s": 0}, "mocap.faults[0].duration_s"),
+        ({"at_s": 1, "kind": "loss", "body": "uav9"}, "mocap.faults[0].body"),
+        ({"kind": "loss"}, "mocap.faults[0]"),
+        ({"at_s": 1, "kind": "loss", "when": 3}, "mocap.faults[0].when"),
+    ]
+    for fault, key in bad:
+        with pytest.raises(Exception, match=key.replace("[", r"\[").replace("]", r"\]")):
+            parse_config({"mocap": {"faults": [fault]}})
