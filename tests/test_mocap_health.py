@@ -271,3 +271,182 @@ def test_sim_fault_schedule_is_validated_naming_the_key():
     for fault, key in bad:
         with pytest.raises(Exception, match=key.replace("[", r"\[").replace("]", r"\]")):
             parse_config({"mocap": {"faults": [fault]}})
+
+
+# --- the control loop's reactions (the rules of docs/mocap-faults.md, one tick at a time) -------
+
+
+class _Input:
+    """A mocap input the test fills: ``take()`` hands over one decoded sample."""
+
+    def __init__(self, key: str):
+        self.key = key
+        self.items: list = []
+
+    def take(self):
+        return self.items.pop(0) if self.items else None
+
+
+class _Recorder:
+    def log_every(self, *a, **k):
+        pass
+
+
+class _Link:
+    def __init__(self, in_air: bool):
+        from flightd.io.autopilot import Telemetry
+
+        self.telemetry = Telemetry(in_air=in_air)
+
+
+class Loop:
+    """A ControlLoop with a real Gate, driven sample by sample (no thread, no setpoints)."""
+
+    def __init__(self, tmp_path, in_air=True, commanding=True):
+        import threading
+
+        import yaml
+
+        from flightd.config import load_vehicle_config
+        from flightd.vehicle.control_loop import ControlLoop
+        from flightd.vehicle.gate import Gate
+        from flightd.vehicle.inputs import DropCounter
+
+        path = tmp_path / "v.yaml"
+        path.write_text(
+            yaml.safe_dump(
+                {
+                    "vehicle": {"id": 1, "mavlink_url": "udpin://127.0.0.1:14541", "hover_thrust_norm": 0.49},
+                    "zenoh": {"listen": ["tcp/127.0.0.1:7451"]},
+                    "log": {"flight_log": False},
+                }
+            )
+        )
+        cfg = load_vehicle_config(str(path))
+        self.trips: list[str] = []
+        self.reports: list[str] = []
+        self.gate = Gate(
+            cfg,
+            link=None,
+            link_up=threading.Event(),
+            stop_event=threading.Event(),
+            on_trip=self.trips.append,
+            log_event=lambda rec: None,
+        )
+        if commanding:
+            self.gate.start()
+        self.own, self.target = _Input("mocap/uav1/pose"), _Input("mocap/target/pose")
+        self.drops = DropCounter(1)
+        self.cl = ControlLoop(
+            cfg,
+            gate=self.gate,
+            own_mocap=self.own,
+            target_mocap=self.target,
+            drops=self.drops,
+            recorder=_Recorder(),
+            link_up=threading.Event(),
+            stop_event=threading.Event(),
+            on_death=lambda why: None,
+            report=self.reports.append,
+        )
+        self.cl.link = _Link(in_air)
+
+    def run(self, t0, t1, pose=hover, offset=(0, 0, 0), delay_s=0.0, attitude=None):
+        for n in range(round(t0 * RATE_HZ), round(t1 * RATE_HZ)):
+            t = n / RATE_HZ
+            p = tuple(a + b for a, b in zip(pose(t), offset, strict=True))
+            self.own.items.append((1000.0 + t, p, Q1, t + delay_s))
+            self.target.items.append((1000.0 + t, (0.0, 0.0, 0.0), Q1, t))
+            if attitude is not None:
+                self.cl.link.telemetry.attitude = (attitude(t), t + delay_s)
+            recv = self.cl._poll_self_mocap()
+            self.cl._poll_target_mocap()
+            self.cl._judge_mocap(t + delay_s, recv)
+
+
+def test_loop_a_jump_in_flight_trips_the_failsafe(tmp_path):
+    lp = Loop(tmp_path)
+    lp.run(0.0, 1.0)
+    assert lp.trips == []
+    lp.run(1.0, 1.3, offset=(2.0, 0, 0))
+    assert len(lp.trips) == 1 and lp.trips[0].startswith("mocap of self jumped"), lp.trips
+    assert lp.drops.snapshot()["mocap/uav1/pose:jump"] > 0
+
+
+def test_loop_a_spike_in_flight_is_dropped_and_counted(tmp_path):
+    lp = Loop(tmp_path)
+    lp.run(0.0, 1.0)
+    lp.run(1.0, 1.01, offset=(2.0, 0, 0))
+    lp.run(1.01, 2.0)
+    assert lp.trips == [] and lp.drops.snapshot() == {"mocap/uav1/pose": 1, "mocap/uav1/pose:too_fast": 1}
+
+
+def test_loop_frozen_in_flight_trips_unless_the_autopilot_is_still_too(tmp_path):
+    moving = lambda t: tuple(quat.from_euler_zyx_wxyz(0.01 * math.sin(9 * t), 0.0, 0.0))  # noqa: E731
+    frozen = hover(1.0)
+    lp = Loop(tmp_path)
+    lp.run(0.0, 1.0, attitude=moving)
+    lp.run(1.0, 1.5, pose=lambda t: frozen, attitude=moving)
+    assert len(lp.trips) == 1 and "frozen" in lp.trips[0] and "bit-identical" in lp.trips[0]
+    # a vehicle whose own IMU attitude is bit-identical too is still (a noiseless source)
+    lp = Loop(tmp_path)
+    lp.run(0.0, 1.0, attitude=moving)
+    lp.run(1.0, 2.0, pose=lambda t: frozen, attitude=lambda t: Q1)
+    assert lp.trips == []
+    # on the ground a still pose is nothing
+    lp = Loop(tmp_path, in_air=False)
+    lp.run(0.0, 2.0, pose=lambda t: frozen)
+    assert lp.trips == [] and lp.cl.mocap_fault == ""
+
+
+def test_loop_latency_is_reported_then_fails_safe_beyond_the_limit(tmp_path):
+    lp = Loop(tmp_path)
+    lp.run(0.0, 2.0)
+    lp.run(2.0, 3.0, delay_s=0.2)
+    assert lp.trips == []
+    assert any(r.startswith("warning: mocap of self late by 0.2") for r in lp.reports), lp.reports
+    lp.run(3.0, 3.5)
+    assert any("on time again" in r for r in lp.reports)
+    lp.run(3.5, 4.5, delay_s=0.3)
+    assert len(lp.trips) == 1 and "late by" in lp.trips[0]
+
+
+def test_loop_crosscheck_against_the_autopilots_attitude_trips_when_sustained(tmp_path):
+    tilted = tuple(quat.from_euler_zyx_wxyz(math.radians(30), 0.0, 0.0))
+    lp = Loop(tmp_path)
+    lp.run(0.0, 1.0, attitude=lambda t: Q1)
+    lp.run(1.0, 1.3, attitude=lambda t: tilted)
+    assert lp.trips == []
+    lp.run(1.3, 1.7, attitude=lambda t: tilted)
+    assert len(lp.trips) == 1 and "disagrees with the autopilot" in lp.trips[0] and "tilt 30.0" in lp.trips[0]
+
+
+def test_loop_a_jump_on_the_ground_needs_a_stable_track_and_an_accepting_start(tmp_path):
+    lp = Loop(tmp_path, in_air=False, commanding=False)
+    lp.run(0.0, 1.0)
+    lp.run(1.0, 2.0, offset=(2.0, 0, 0))
+    assert lp.trips == [] and "jumped" in lp.cl.mocap_fault and not lp.cl.mocap_accept_needed
+    assert lp.cl.self_track.age_s(2.0) > 0.9  # the jumped samples do not refresh the track
+    lp.run(2.0, 3.5, offset=(2.0, 0, 0))  # consistent for 2 s: re-established, not yet accepted
+    assert lp.cl.mocap_accept_needed and "send start to accept it" in lp.cl.mocap_fault
+    assert lp.cl.self_track.position_m[0] == pytest.approx(2.0, abs=0.02)
+    lp.cl.accept_own_mocap()
+    lp.run(3.5, 3.6, offset=(2.0, 0, 0))
+    assert lp.cl.mocap_fault == "" and not lp.cl.mocap_accept_needed
+    assert any("accepted by start" in r for r in lp.reports)
+
+
+def test_loop_a_target_jump_holds_then_takes_the_new_track(tmp_path):
+    lp = Loop(tmp_path)
+    lp.run(0.0, 1.0)
+    for n in range(100, 400):  # the target jumps 3 m for good at 1 s
+        t = n / RATE_HZ
+        lp.target.items.append((1000.0 + t, (3.0, 0.0, 0.0), Q1, t))
+        lp.cl._poll_target_mocap()
+        lp.cl._judge_mocap(t, None)
+        if n == 150:
+            assert lp.cl.target_track.age_s(t) > 0.4  # refused: the target goes stale (hold)
+    assert lp.trips == []
+    assert any("mocap of target refused" in r for r in lp.reports)
+    assert any("mocap of target: new track taken" in r for r in lp.reports)
+    assert lp.cl.target_track.position_m[0] == pytest.approx(3.0)
