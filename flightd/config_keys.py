@@ -308,7 +308,7 @@ KEYS: tuple[Key, ...] = (
         "m",
         "position noise allowed on top of the speed limit between two samples",
         lo=0.0,
-        hi=1.0,
+        hi=0.5,
     ),
     Key(
         "mocap.max_stamp_lead_s",
@@ -327,7 +327,7 @@ KEYS: tuple[Key, ...] = (
         "a too-fast sample followed by a plausible one within this is a spike (dropped); "
         "longer is a jump (a fault)",
         **_POS,
-        hi=2.0,
+        hi=1.0,
     ),
     Key(
         "mocap.replay_window",

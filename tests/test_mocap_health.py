@@ -450,3 +450,35 @@ def test_loop_a_target_jump_holds_then_takes_the_new_track(tmp_path):
     assert any("mocap of target refused" in r for r in lp.reports)
     assert any("mocap of target: new track taken" in r for r in lp.reports)
     assert lp.cl.target_track.position_m[0] == pytest.approx(3.0)
+
+
+# --- configuration --------------------------------------------------------------------------------
+
+
+def _problems(tmp_path, extra: dict) -> list[str]:
+    import yaml
+
+    from flightd.config import validate
+
+    data = {
+        "vehicle": {"id": 1, "mavlink_url": "udpin://127.0.0.1:14541", "hover_thrust_norm": 0.49},
+        "zenoh": {"listen": ["tcp/127.0.0.1:7451"]},
+    }
+    for k, v in extra.items():
+        data.setdefault(k, {}).update(v)
+    path = tmp_path / "v.yaml"
+    path.write_text(yaml.safe_dump(data))
+    _, problems = validate(str(path))
+    return [str(p) for p in problems]
+
+
+def test_config_the_arena_must_contain_the_geofence_and_latency_limits_must_be_ordered(tmp_path):
+    assert _problems(tmp_path, {}) == []
+    probs = _problems(tmp_path, {"mocap": {"arena_max_m": [20, 5, 10]}})
+    assert len(probs) == 1 and "mocap.arena_min_m" in probs[0] and "y: geofence" in probs[0], probs
+    probs = _problems(tmp_path, {"mocap": {"arena_min_m": [0, 0, 0], "arena_max_m": [0, 1, 1]}})
+    assert any("mocap.arena_max_m" in p and "x: max must be above min" in p for p in probs), probs
+    probs = _problems(tmp_path, {"safety": {"mocap_latency_warn_s": 0.3, "mocap_latency_max_s": 0.25}})
+    assert len(probs) == 1 and "safety.mocap_latency_max_s" in probs[0], probs
+    probs = _problems(tmp_path, {"mocap": {"max_speed_m_s": 0}})
+    assert len(probs) == 1 and "mocap.max_speed_m_s" in probs[0], probs
