@@ -25,7 +25,7 @@ from sim.scenario.stack import Stack
 pytestmark = pytest.mark.fullstack
 
 #: sim time (s) of the first fault: after start-up, arming and take-off
-T_FAULT_S = 28.0
+T_FAULT_S = 24.0
 FROZEN_S = 0.3
 MOCAP_TIMEOUT_S = 0.3
 KEY = "mocap/uav1/pose"

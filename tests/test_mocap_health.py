@@ -482,3 +482,18 @@ def test_config_the_arena_must_contain_the_geofence_and_latency_limits_must_be_o
     assert len(probs) == 1 and "safety.mocap_latency_max_s" in probs[0], probs
     probs = _problems(tmp_path, {"mocap": {"max_speed_m_s": 0}})
     assert len(probs) == 1 and "mocap.max_speed_m_s" in probs[0], probs
+
+
+def test_loop_a_short_burst_of_older_stamps_in_flight_is_dropped_not_a_failsafe(tmp_path):
+    """When an extra latency ends, fresh samples overtake the delayed ones; for a moment the
+    daemon may see only the older: refused, and no failsafe unless it outlasts the timeout."""
+    lp = Loop(tmp_path)
+    lp.run(0.0, 1.0)
+    for n in range(20):  # 0.2 s of samples stamped 0.2 s ago (never seen), arriving now
+        t = 1.0 + n / RATE_HZ
+        x, y, z = hover(t - 0.2)
+        lp.own.items.append((1000.0 + t - 0.2 - 0.005, (x + 1e-4, y, z), Q1, t))
+        lp.cl._judge_mocap(t, lp.cl._poll_self_mocap())
+    assert lp.trips == [] and lp.drops.snapshot()["mocap/uav1/pose:backwards"] == 20
+    lp.run(1.2, 1.5)
+    assert lp.trips == [] and not lp.cl.own_health.broken

@@ -334,8 +334,15 @@ class ControlLoop:
         if h.broken:
             what = "jumped" if h.jump_latched else "refused"
             text = f"mocap of self {what}: {h.break_detail}"
+            fence, p_new = self.step.fence, h.refused_position_m
+            if h.jump_latched and p_new is not None and not fence.contains(p_new):
+                text += f"; at the jumped pose the vehicle is outside the geofence ({fence.violation(p_new)})"
             if gate.commanding:
-                gate.trip(text)
+                # A jump fails safe at once. Other breaks (stamps going back, e.g. a burst of
+                # late samples overtaken by fresh ones) refuse their samples: if they last, the
+                # track goes stale and the mocap timeout fails safe.
+                if h.jump_latched:
+                    gate.trip(text)
             elif not airborne and h.candidate_stable_s(now) >= h.reset_stable_s:
                 why = h.reestablish()
                 self.self_track.restart()

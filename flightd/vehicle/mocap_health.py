@@ -174,6 +174,8 @@ class BodyMonitor:
         self.detail = ""
         #: the first refusal of the current break (a sentence), "" while the stream is whole
         self.break_detail = ""
+        #: position (ENU m) of the last refused sample, None before any
+        self.refused_position_m: tuple[float, ...] | None = None
         self._cand: pl.PoseGate | None = None
         self._cand_since_s = 0.0
         self._cand_last_s = 0.0
@@ -194,6 +196,10 @@ class BodyMonitor:
         code = self.gate.check(stamp_s, position_m, q, recv_s)
         if code:
             self.detail = self.gate.detail
+            try:
+                self.refused_position_m = tuple(float(x) for x in position_m)
+            except (TypeError, ValueError):
+                self.refused_position_m = None
             if code in BREAK_REASONS:
                 if code == pl.REJECT_JUMP or self.break_detail:
                     self.break_detail = self.break_detail or self.gate.detail
