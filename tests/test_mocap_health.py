@@ -497,3 +497,67 @@ def test_loop_a_short_burst_of_older_stamps_in_flight_is_dropped_not_a_failsafe(
     assert lp.trips == [] and lp.drops.snapshot()["mocap/uav1/pose:backwards"] == 20
     lp.run(1.2, 1.5)
     assert lp.trips == [] and not lp.cl.own_health.broken
+
+
+# --- peer states -------------------------------------------------------------------------------
+
+
+def test_peer_states_id_mismatch_impostor_echo_and_a_start_up_placeholder(tmp_path):
+    import yaml
+
+    from flightd.config import load_vehicle_config
+    from flightd.io import wire
+    from flightd.vehicle.inputs import Inputs
+
+    path = tmp_path / "v.yaml"
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "vehicle": {"id": 1, "mavlink_url": "udpin://127.0.0.1:14541", "hover_thrust_norm": 0.49},
+                "zenoh": {"listen": ["tcp/127.0.0.1:7451"]},
+                "peers": [2],
+                "formation": {"slots": 2, "slot": 0},
+                "log": {"flight_log": False},
+            }
+        )
+    )
+    inp = Inputs(
+        load_vehicle_config(str(path)),
+        on_command=lambda c: None,
+        on_stall=lambda s: None,
+        log_record=lambda t, r: None,
+        log_every=lambda *a, **k: None,
+    )
+
+    def state(vid, stamp, p, healthy=True):
+        return wire.encode_state(
+            wire.VehicleState(
+                vehicle_id=vid,
+                stamp_s=stamp,
+                mission_state="track",
+                position_m=list(p),
+                velocity_m_s=[0.0, 0.0, 0.0],
+                q=list(Q1),
+                in_air=True,
+                healthy=healthy,
+            )
+        )
+
+    k1, k2 = wire.state_key(1), wire.state_key(2)
+    # before its mocap a peer says the origin, unhealthy; then its true place: both taken
+    inp.on_peer_state(k2, state(2, 100.0, (0, 0, 0), healthy=False), 5.0)
+    inp.on_peer_state(k2, state(2, 100.04, (2.5, 0, 1), healthy=True), 5.04)
+    assert inp.peers.peers[2].position_m.tolist() == [2.5, 0.0, 1.0]
+    # a healthy peer that jumps 3 m is refused
+    inp.on_peer_state(k2, state(2, 100.08, (5.5, 0, 1)), 5.08)
+    assert inp.peers.peers[2].position_m.tolist() == [2.5, 0.0, 1.0]
+    # vehicle 3's state on vehicle 2's key; a state claiming our id that we did not publish
+    inp.on_peer_state(k2, state(3, 100.12, (2.5, 0, 1)), 5.12)
+    inp.on_peer_state(k1, state(1, 100.16, (0, 0, 1)), 5.16)
+    # our own state, echoed back: ignored, not counted
+    mine = state(1, 100.2, (0, 0, 1))
+    inp.note_published(mine)
+    inp.on_peer_state(k1, mine, 5.2)
+    drops = inp.drops.snapshot()
+    assert drops[f"{k2}:too_fast"] == 1 and drops[f"{k2}:id_mismatch"] == 1, drops
+    assert drops[f"{k1}:impostor"] == 1 and drops[k1] == 1, drops

@@ -193,6 +193,10 @@ class Inputs:
             return
         gate = self.peer_gate
         why = gate.check(vid, st.vehicle_id, st.stamp_s, st.position_m.tolist(), st.q.tolist(), recv_s)
+        if not st.healthy and vid in gate.gates:
+            # An unhealthy peer's position is no measurement (before its first mocap it says the
+            # origin): its motion is not judged, and its next healthy state starts a new track.
+            gate.gates[vid].reset()
         if why == pl.OWN_ECHO:
             return
         if why == pl.REJECT_JUMP and vid in gate.gates:
