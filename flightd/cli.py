@@ -121,8 +121,25 @@ def _network_checks(configs) -> tuple[list, list]:
     return problems, warnings
 
 
+def listen_ports(cfg) -> list[tuple[str, int]]:
+    """The local ports a daemon binds, as (proto, port): the MAVSDK ``udpin``/``tcpin`` URL's
+    and each Zenoh ``listen`` endpoint's (``tcp/`` or ``udp/``, port 0 excluded)."""
+    import re
+
+    out = []
+    m = re.match(r"^(udpin|udp|tcpin)://.*:(\d+)$", cfg.mavlink_url)
+    if m:
+        out.append(("tcp" if m.group(1) == "tcpin" else "udp", int(m.group(2))))
+    for e in cfg.zenoh.listen:
+        m = re.match(r"^(tcp|udp)/.*:(\d+)(#.*)?$", e)
+        if m and int(m.group(2)) != 0:
+            out.append((m.group(1), int(m.group(2))))
+    return out
+
+
 def cmd_run(path: str) -> int:
     from flightd.config import format_problem, validate
+    from flightd.io.portholders import PortInUse, check_free
 
     cfg, problems = validate(path)
     if problems:
@@ -130,6 +147,11 @@ def cmd_run(path: str) -> int:
             print(format_problem(prob), file=sys.stderr)
         print(f"refusing to start: {len(problems)} problem(s) in {path}", file=sys.stderr)
         return EXIT_INVALID
+    try:
+        check_free(listen_ports(cfg))
+    except PortInUse as exc:
+        print(f"flightd run: refusing to start: {exc}", file=sys.stderr)
+        return EXIT_FAIL
     from flightd.vehicle.daemon import run_daemon
 
     return run_daemon(cfg)

@@ -26,6 +26,7 @@ import numpy as np
 import yaml
 
 from flightd.errors import ConfigError
+from flightd.io.portholders import PortInUse, check_free
 
 # sim.config (pymavlink, through the autopilots) and the figures (matplotlib) are imported here,
 # not where they are used, so that a missing simulator extra stops ``flightd sim`` before any
@@ -67,6 +68,11 @@ class Ports:
             udp.add(_free_port(socket.SOCK_DGRAM))
         t, u = sorted(tcp), sorted(udp)
         return Ports(t[0], t[1], t[2:], u[:n], u[n:])
+
+    def listed(self) -> list[tuple[str, int]]:
+        """Every port as (proto, port), for :func:`flightd.io.portholders.check_free`."""
+        tcp = [self.zenoh_sim, self.zenoh_runner, *self.zenoh_vehicles]
+        return [("tcp", p) for p in tcp] + [("udp", p) for p in (*self.mavlink, *self.mavlink_local)]
 
 
 def _ep(port: int) -> str:
@@ -550,6 +556,13 @@ def main(argv: list[str] | None = None) -> int:
         for f, k, why in e.problems:
             print(f"{f}: {k}: {why}" if k else f"{f}: {why}", file=sys.stderr)
         return 2
+    try:
+        # free when allocated; taken since (a leftover of a killed run that restarted?): refuse,
+        # naming the holder, and each daemon checks its own ports again when it starts
+        check_free(ports.listed())
+    except PortInUse as e:
+        print(f"[flightd sim] refusing to start: {e}", file=sys.stderr)
+        return 1
     print(f"[flightd sim] scenario {sc.name}: {len(sc.vehicles)} vehicles, output in {files.out_dir}")
     stop = threading.Event()
 

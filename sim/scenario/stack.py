@@ -6,12 +6,17 @@ a watcher session (this process) connects to all of them. MAVLink: vehicle i of 
 sends to a free UDP port that its daemon's MAVSDK binds (``udpin://127.0.0.1:P``).
 
 Only processes started here are signalled, by their own PID, and :meth:`Stack.close` always
-stops them (SIGTERM, then SIGKILL after a timeout).
+stops them (SIGTERM, then SIGKILL after a timeout). A parent killed outright (SIGKILL) cannot
+stop them, so every child is started with the kernel's parent-death signal (``PR_SET_PDEATHSIG``,
+SIGTERM): it ends with its parent. The kernel sends it when the *thread* that forked the child
+exits, not the process: spawn only from a thread that lives as long as the children (the main
+thread, as ``flightd sim`` and the tests do).
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import os
 import signal
@@ -64,13 +69,36 @@ class Proc:
             return ""
 
 
+#: prctl option: the signal a child gets when the thread that forked it exits
+PR_SET_PDEATHSIG = 1
+#: what a child of a dead parent gets: SIGTERM, so a daemon on the ground exits at once and one
+#: in the air lands first (a child that ignores it is the same leftover as before)
+PARENT_DEATH_SIGNAL = signal.SIGTERM
+
+
+def _die_with_parent(parent_pid: int):
+    """A ``preexec_fn`` (runs in the child between fork and exec): ask for PARENT_DEATH_SIGNAL
+    when the forking thread exits, and take it at once if the parent is already gone (it may
+    have died between the fork and the prctl). Only async-signal-safe calls."""
+    libc = ctypes.CDLL(None, use_errno=True)
+
+    def preexec() -> None:
+        if libc.prctl(PR_SET_PDEATHSIG, int(PARENT_DEATH_SIGNAL), 0, 0, 0) != 0:
+            return  # not Linux-like: no parent-death signal (the parent's own stop still works)
+        if os.getppid() != parent_pid:
+            os.kill(os.getpid(), PARENT_DEATH_SIGNAL)
+
+    return preexec
+
+
 def spawn_logged(
     name: str, argv: list[str], out_dir: str, capture_stdout: bool = False, extra_env: dict | None = None
 ) -> Proc:
     """Start ``argv`` in its own session (a terminal's Ctrl-C reaches only the parent, which stops
     its children in order), stdout/stderr into ``out_dir/<name>.log``; with ``capture_stdout``
     stdout is also kept line by line in ``Proc.lines``. systemd's notify variables are not
-    inherited: only the parent talks to systemd."""
+    inherited: only the parent talks to systemd. The child gets SIGTERM when the calling
+    thread exits (see the module docstring): call from the main thread."""
     log_path = os.path.join(out_dir, f"{name}.log")
     logf = open(log_path, "w", encoding="utf-8")  # closed when the process ends
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -85,6 +113,7 @@ def spawn_logged(
         env=env,
         text=True,
         start_new_session=True,
+        preexec_fn=_die_with_parent(os.getpid()),
     )
     proc = Proc(name, p, log_path)
     if capture_stdout:
