@@ -8,6 +8,8 @@
   abort to one vehicle or the whole fleet over Zenoh.
 - ``flightd router [--config FILE.json5] [--listen ENDPOINT]``: the fleet's Zenoh router (the
   secure network's TLS and access control: configs/zenoh/router-secure.json5, docs/security.md).
+- ``flightd log repair FILE.mcap [--out OUT.mcap]``: a flight log cut by a kill (no index, no
+  footer) rewritten as a finished file the indexed readers open (docs/flight-log.md).
 - ``flightd sim ...``: scenarios. The simulator is not part of the onboard package: the command
   is the ``sim`` entry point of the ``flightd.commands`` group (``sim.scenario.runner:main``),
   loaded only when ``flightd sim`` runs; without the ``[sim]`` extra it prints what to install.
@@ -79,6 +81,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="replaces the file's listen endpoints (repeatable; default without a file: tcp/127.0.0.1:7447)",
     )
+
+    lg = sub.add_parser("log", help="flight-log tools (docs/flight-log.md)")
+    lsub = lg.add_subparsers(dest="log_cmd", metavar="ACTION", required=True)
+    rep = lsub.add_parser("repair", help="rewrite a flight log cut by a kill as a finished, indexed file")
+    rep.add_argument("file", metavar="FILE.mcap")
+    rep.add_argument("--out", metavar="OUT.mcap", help="default: FILE.repaired.mcap (never overwritten)")
 
     sim = sub.add_parser("sim", help="run a simulated scenario (see flightd sim --help)", add_help=False)
     sim.add_argument("rest", nargs=argparse.REMAINDER)
@@ -200,6 +208,30 @@ def cmd_ctl(args) -> int:
         bus.close()
 
 
+def cmd_log_repair(path: str, out: str | None) -> int:
+    import contextlib
+    import os
+
+    from mcap.exceptions import McapError
+
+    from flightd.io.flightlog import repair
+
+    dst = out or (path[: -len(".mcap")] if path.endswith(".mcap") else path) + ".repaired.mcap"
+    try:
+        n = repair(path, dst)
+    except FileExistsError:
+        print(f"flightd log repair: {dst} exists (never overwritten): pass --out", file=sys.stderr)
+        return EXIT_INVALID
+    except (OSError, McapError) as exc:
+        print(f"flightd log repair: {path}: {exc}", file=sys.stderr)
+        with contextlib.suppress(OSError):
+            if os.path.getsize(dst) == 0:
+                os.remove(dst)
+        return EXIT_INVALID
+    print(f"{dst}: {n} messages")
+    return EXIT_OK
+
+
 def cmd_sim(argv: list[str]) -> int:
     """``flightd sim ARGS``: hand over to the simulator's mission runner, found by entry point."""
     from importlib.metadata import entry_points
@@ -236,6 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         return cmd_check(args.files)
     if args.cmd == "ctl":
         return cmd_ctl(args)
+    if args.cmd == "log":
+        return cmd_log_repair(args.file, args.out)
     if args.cmd == "router":
         from flightd.io.router import run_router
 

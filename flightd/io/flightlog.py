@@ -400,3 +400,39 @@ def _parse_record(opcode: int, body: bytes) -> list[Any]:
             out.append(rec)
         return out
     return []  # header, schema, indexes, statistics, metadata: not needed for the messages
+
+
+def repair(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
+    """Write every message :func:`read_messages` finds in ``src`` (a file cut by a kill: no
+    summary, no footer) to a new, finished MCAP file ``dst`` (never overwritten), with the
+    index and footer the standard seeking readers need. Returns the number of messages.
+
+    Runs on the calling thread (``flightd log repair``), never in the daemon."""
+    n = 0
+    with open(dst, "xb") as out:
+        w = Writer(out, compression=CompressionType.ZSTD)
+        w.start(profile="", library="flightd log repair")
+        channels: dict[str, int] = {}
+        seq: dict[str, int] = {}
+        for topic, t_ns, msg in read_messages(src):
+            cid = channels.get(topic)
+            if cid is None:
+                schema = TOPIC_SCHEMAS.get(topic, _GENERIC_SCHEMA)
+                sid = w.register_schema(
+                    name=schema["title"] if topic in TOPIC_SCHEMAS else f"flightd.Generic{topic}",
+                    encoding="jsonschema",
+                    data=json.dumps(schema).encode(),
+                )
+                cid = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+                channels[topic] = cid
+                seq[topic] = 0
+            seq[topic] += 1
+            w.add_message(
+                channel_id=cid, log_time=t_ns, data=encode_json(msg), publish_time=t_ns, sequence=seq[topic]
+            )
+            n += 1
+        w.add_metadata("flightlog_repair", {"source": os.path.basename(os.fspath(src)), "messages": str(n)})
+        w.finish()
+        out.flush()
+        os.fsync(out.fileno())
+    return n
