@@ -9,8 +9,14 @@ thread (the real-time loop's); Zenoh callbacks only enqueue.
 Pilot takeover / test hooks: a JSON command on ``sim/<sysid>/cmd`` (``status.cmd_key``):
 ``{"set_mode": "POSCTL"}`` (a mode name of the vehicle's flavour, or POSITION / HOLD / LAND /
 OFFBOARD aliases), ``{"push": {"displacement_m": [e, n, u]}}`` or
-``{"push": {"impulse_n_s": [e, n, u]}}`` (ENU). A MAVLink client may equally send
-DO_SET_MODE to the vehicle's local port: commands from every client are obeyed.
+``{"push": {"impulse_n_s": [e, n, u]}}`` (ENU), and the autopilot refusing:
+``{"refuse": {"arm": true}}`` denies every arm request, ``{"refuse": {"offboard": true}}``
+denies entering the offboard mode by command (PX4 OFFBOARD, ArduPilot GUIDED / GUIDED_NOGPS),
+``{"refuse": {"silent": true}}`` leaves every arm/disarm, mode, take-off, land and return
+command unanswered and not carried out (an autopilot that never answers); each key is set on
+its own, ``false`` undoes it. The autopilot's counters (status) count ``arm_requests``,
+``mode_requests`` and ``commands_unanswered``. A MAVLink client may equally send DO_SET_MODE to
+the vehicle's local port: commands from every client are obeyed.
 """
 
 from __future__ import annotations
@@ -231,9 +237,18 @@ class World:
         if not isinstance(obj, dict) or not obj:
             return "command must be a non-empty JSON object"
         for k in obj:
-            if k not in ("set_mode", "push"):
-                return f"unknown command key {k!r} (allowed: set_mode, push)"
+            if k not in ("set_mode", "push", "refuse"):
+                return f"unknown command key {k!r} (allowed: set_mode, push, refuse)"
         ap = wv.autopilot
+        if "refuse" in obj:
+            r = obj["refuse"]
+            if (
+                not isinstance(r, dict)
+                or not r
+                or any(k not in ap.refuse or not isinstance(v, bool) for k, v in r.items())
+            ):
+                return f"refuse must be an object of {sorted(ap.refuse)} to true/false, got {r!r}"
+            ap.refuse.update(r)
         if "set_mode" in obj:
             name = ap.resolve_mode_name(obj["set_mode"]) if isinstance(obj["set_mode"], str) else None
             if name is None:

@@ -58,6 +58,16 @@ STREAM_IDS = {
     "HOME_POSITION": mav.MAVLINK_MSG_ID_HOME_POSITION,
 }
 _ID_TO_STREAM = {v: k for k, v in STREAM_IDS.items()}
+#: the commands ``refuse.silent`` leaves unanswered: the ones that change what the vehicle does
+_SILENCED = frozenset(
+    {
+        mav.MAV_CMD_COMPONENT_ARM_DISARM,
+        mav.MAV_CMD_DO_SET_MODE,
+        mav.MAV_CMD_NAV_TAKEOFF,
+        mav.MAV_CMD_NAV_LAND,
+        mav.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    }
+)
 _ONE_SHOT = {mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, *STREAM_IDS.values()}
 
 _SENSORS = (
@@ -233,7 +243,16 @@ class Autopilot:
             "failsafes": 0,
             "not_for_us": 0,
             "unhandled": 0,
+            #: COMMAND_LONG/INT arm requests (param1 = 1), each MAVSDK retransmission counted
+            "arm_requests": 0,
+            #: mode changes asked for by command (DO_SET_MODE and SET_MODE)
+            "mode_requests": 0,
+            #: commands dropped unanswered by ``refuse.silent``
+            "commands_unanswered": 0,
         }
+        #: test hooks (the simulator's ``refuse`` command): deny arming, deny entering the
+        #: offboard mode (PX4 OFFBOARD / ArduPilot GUIDED*), or answer no arm/disarm/mode command
+        self.refuse = {"arm": False, "offboard": False, "silent": False}
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=64)
         #: command id -> count of commands answered UNSUPPORTED (what clients ask for that we lack)
         self.unsupported_commands: dict[int, int] = {}
@@ -884,6 +903,10 @@ class Autopilot:
         if m.target_system not in (0, self.sysid):
             self.counters["not_for_us"] += 1
             return
+        self.counters["mode_requests"] += 1
+        if self.refuse["silent"]:
+            self.counters["commands_unanswered"] += 1
+            return
         self._do_set_mode(
             mav.MAV_CMD_DO_SET_MODE, *self.split_custom_mode(m.base_mode, m.custom_mode), (0, 0), ack=False
         )
@@ -912,6 +935,13 @@ class Autopilot:
     def _command(self, cmd: int, p: list, who: tuple[int, int]) -> None:
         self.counters["commands"] += 1
         c = mav
+        if cmd == c.MAV_CMD_COMPONENT_ARM_DISARM and _finite(p[0]) and p[0] == 1.0:
+            self.counters["arm_requests"] += 1
+        if cmd == c.MAV_CMD_DO_SET_MODE:
+            self.counters["mode_requests"] += 1
+        if self.refuse["silent"] and cmd in _SILENCED:
+            self.counters["commands_unanswered"] += 1
+            return None
         if cmd == c.MAV_CMD_COMPONENT_ARM_DISARM:
             force = _finite(p[1]) and round(p[1]) == FORCE_MAGIC
             if not _finite(p[0]) or p[0] not in (0.0, 1.0):
@@ -919,7 +949,7 @@ class Autopilot:
                 self.statustext(SEV_WARNING, f"Arm/disarm: invalid param1 {p[0]}"[:50])
                 return self.ack(cmd, c.MAV_RESULT_DENIED, who)
             if p[0] == 1.0:
-                ok, why = self.arm(force)
+                ok, why = (False, "refused (test hook)") if self.refuse["arm"] else self.arm(force)
                 if not ok:
                     self.statustext(SEV_CRITICAL, f"{self.ARM_PREFIX}: {why}"[:50])
             else:
@@ -989,7 +1019,10 @@ class Autopilot:
             if ack:
                 self.ack(cmd, mav.MAV_RESULT_UNSUPPORTED, who)
             return
-        ok, why = self.set_mode(name, "command")
+        if self.refuse["offboard"] and name in (self.resolve_mode_name("OFFBOARD"), "GUIDED_NOGPS"):
+            ok, why = False, "refused (test hook)"
+        else:
+            ok, why = self.set_mode(name, "command")
         if not ok:
             self.statustext(SEV_CRITICAL, f"Mode {name} denied: {why}"[:50])
         if ack:
@@ -1085,5 +1118,6 @@ class Autopilot:
             "p_enu_m": [round(float(x), 4) for x in s.p_m],
             "tilt_deg": round(self.v.tilt_deg, 2),
             "counters": dict(self.counters),
+            "refuse": dict(self.refuse),
             "unsupported_commands": {str(k): v for k, v in self.unsupported_commands.items()},
         }
