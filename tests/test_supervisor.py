@@ -107,6 +107,11 @@ def _event(name: str, s: sv.State, i: sv.Inputs) -> tuple[sv.State, sv.Inputs]:
         return s, replace(i, failsafe_reason="mocap of self stale (0.35 s > 0.3 s)")
     if name == "control died":
         return s, replace(i, control_died=True)
+    if name == "link lost":
+        return s, replace(i, link_age_s=1.0)
+    if name == "link back":
+        # lost 2 s ago; messages again and a heartbeat from after the loss
+        return replace(s, link_lost_since_s=NOW - 2.0), replace(i, link_age_s=0.01, heartbeat_age_s=0.2)
     raise AssertionError(name)
 
 
@@ -217,6 +222,14 @@ EXPECTED: dict[str, dict[str, tuple[str, str]]] = {
     ms.SHUTDOWN: {},
 }
 # fmt: on
+# the autopilot link going silent and coming back: reported in every state but shutdown, the
+# mission unchanged (what follows is the heartbeat's mode: `offboard left`); before connecting
+# there is no link to lose
+EXPECTED[ms.CONNECT] = dict(_GROUND)
+for _state, _cases in EXPECTED.items():
+    if _state not in (ms.SHUTDOWN, ms.CONNECT):
+        _cases.setdefault("link lost", _ERR)
+        _cases.setdefault("link back", _ERR)
 
 
 @pytest.mark.parametrize("state", ms.STATES)

@@ -34,6 +34,10 @@ from flightd.geometry import frames
 
 log = logging.getLogger("flightd.autopilot")
 
+#: s, no message from the autopilot for this long: the link counts as lost. Attitude streams at
+#: tens of Hz and the heartbeat at 1 Hz, so a healthy link never stays silent this long.
+LINK_TIMEOUT_S = 0.5
+
 # PX4 custom_mode = main << 16 | sub << 24
 PX4_MAIN_OFFBOARD = 6
 PX4_MAIN_AUTO = 4
@@ -90,6 +94,8 @@ class Telemetry:
     flight_mode: str = ""
     heartbeat_s: float | None = None
     mode_changed_s: float | None = None
+    #: any message from the autopilot (heartbeat, attitude, state), the link's liveness
+    link_s: float | None = None
 
     def offboard(self, autopilot: str) -> bool:
         return self.custom_mode is not None and is_offboard_mode(autopilot, self.custom_mode)
@@ -117,7 +123,11 @@ class AutopilotLink:
         self._mocap = None
         self._direct = None
         self._lock = threading.Lock()
+        #: setpoints handed to MAVSDK while the link was up (they may arrive)
         self.setpoints_sent = 0
+        #: setpoints handed to MAVSDK while nothing came from the autopilot for LINK_TIMEOUT_S:
+        #: not counted as sent, since nothing says they arrive
+        self.setpoints_unconfirmed = 0
         self.setpoint_errors = 0
         self.mocap_forwarded = 0
         self._closed = False
@@ -152,14 +162,32 @@ class AutopilotLink:
         t.subscribe_in_air(self._on_in_air)
         t.subscribe_landed_state(self._on_landed)
         t.subscribe_health(self._on_health)
+        t.subscribe_attitude_quaternion(self._on_attitude)
         self._direct.subscribe_message("HEARTBEAT", self._on_heartbeat)
         return True
 
+    def link_age_s(self, now_s: float) -> float:
+        """s since the last message from the autopilot (inf: none yet)."""
+        seen = self.telemetry.link_s
+        return math.inf if seen is None else now_s - seen
+
+    def link_lost(self, now_s: float | None = None) -> bool:
+        """Nothing came from the autopilot for LINK_TIMEOUT_S (False before the first message:
+        not connected is not lost)."""
+        if self.telemetry.link_s is None:
+            return False
+        return self.link_age_s(time.monotonic() if now_s is None else now_s) > LINK_TIMEOUT_S
+
+    def _on_attitude(self, _q, _ud=None):
+        self.telemetry.link_s = time.monotonic()
+
     def _on_armed(self, v, _ud=None):
         self.telemetry.armed = bool(v)
+        self.telemetry.link_s = time.monotonic()
 
     def _on_in_air(self, v, _ud=None):
         self.telemetry.in_air = bool(v)
+        self.telemetry.link_s = time.monotonic()
 
     def _on_landed(self, v, _ud=None):
         self.telemetry.landed_state = getattr(v, "name", str(v))
@@ -180,7 +208,7 @@ class AutopilotLink:
             tel.mode_changed_s = time.monotonic()
         tel.custom_mode = mode
         tel.flight_mode = mode_name(self.autopilot, mode)
-        tel.heartbeat_s = time.monotonic()
+        tel.heartbeat_s = tel.link_s = time.monotonic()
 
     # -- setpoint path (synchronous, no executor) ------------------------------------------------
 
@@ -197,7 +225,10 @@ class AutopilotLink:
         self._offboard._plugin.set_attitude(
             Attitude(float(roll_deg), float(pitch_deg), float(yaw_deg), float(thrust_norm))
         )
-        self.setpoints_sent += 1
+        if self.link_lost():
+            self.setpoints_unconfirmed += 1
+        else:
+            self.setpoints_sent += 1
 
     def forward_mocap(self, stamp_s: float, position_enu_m, q_enu_flu) -> None:
         """Self pose (ENU position (3,), FLU→ENU ``[w, x, y, z]``; arrays or tuples) to the

@@ -48,6 +48,9 @@ log = logging.getLogger("flightd.daemon")
 
 __all__ = ["Daemon", "base_priority", "debug_key", "run_daemon", "setup_logging"]
 
+#: ms, the Zenoh link lease: a silent peer counts as gone this long after its last keep-alive
+PEER_LEASE_MS = 1500
+
 #: CPython GIL switch interval of a daemon process (s); see run_daemon
 GIL_SWITCH_INTERVAL_S = 0.0005
 
@@ -157,7 +160,9 @@ class Daemon:
         self.recorder.log("/events", {"event": "error", "text": text})
 
     def _status(self) -> Status:
-        return Status(self.mission.state, self.last_error, self.link.telemetry, self.link_up.is_set())
+        # a silent link is not a connected one: the published state shows the vehicle unhealthy
+        connected = self.link_up.is_set() and not self.link.link_lost()
+        return Status(self.mission.state, self.last_error, self.link.telemetry, connected)
 
     def _on_transition(self, tr: ms.Transition) -> None:
         if tr.new == ms.TRACK and tr.old == ms.TAKEOFF:
@@ -310,7 +315,10 @@ class Daemon:
             c.zenoh.connect,
             c.zenoh.multicast,
             c.zenoh.config_file,
-            extra_json5={"transport/link/tx/lease": "3000"},
+            # A peer killed outright is seen gone at once (its TCP links close); one cut off
+            # silently when its links miss this lease (keep-alives every lease / 4): 1.5 s keeps
+            # a lost peer's notice within 2 s.
+            extra_json5={"transport/link/tx/lease": str(PEER_LEASE_MS)},
         )
         self.bus = await self.loop.run_in_executor(None, Bus.open, zcfg)
         self.recorder.open()
@@ -407,6 +415,7 @@ class _SupervisorPort:
             offboard_mode=tel.offboard(self.d.cfg.autopilot),
             flight_mode=tel.flight_mode,
             heartbeat_s=tel.heartbeat_s,
+            link_s=tel.link_s,
         )
 
     def track_ages_s(self, now_s: float) -> tuple[float, float]:

@@ -43,7 +43,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from flightd.io.autopilot import AutopilotError
+from flightd.io.autopilot import LINK_TIMEOUT_S, AutopilotError
 from flightd.vehicle import supervisor as sv
 
 log = logging.getLogger("flightd.mission")
@@ -63,6 +63,8 @@ class Telemetry:
     offboard_mode: bool
     flight_mode: str
     heartbeat_s: float | None
+    #: monotonic receive time of the last message of any kind (None: never)
+    link_s: float | None = None
 
 
 class MissionPort(Protocol):
@@ -116,6 +118,7 @@ def supervisor_params(cfg) -> sv.SupervisorParams:
         mocap_timeout_s=cfg.safety.mocap_timeout_s,
         target_timeout_s=cfg.safety.target_timeout_s,
         failsafe_action=cfg.safety.failsafe,
+        link_timeout_s=LINK_TIMEOUT_S,
     )
 
 
@@ -130,6 +133,7 @@ def sample_inputs(port: MissionPort, now_s: float, results: tuple[sv.Result, ...
         now_s=now_s,
         connected=port.connected(),
         heartbeat_age_s=math.inf if tel.heartbeat_s is None else now_s - tel.heartbeat_s,
+        link_age_s=0.0 if tel.link_s is None else now_s - tel.link_s,
         armed=tel.armed,
         in_air=tel.in_air,
         armable=tel.armable,

@@ -131,6 +131,10 @@ class SupervisorParams:
     heartbeat_timeout_s: float = _param(
         3.5, "s, autopilot heartbeat older than this fails the pre-flight checks"
     )
+    link_timeout_s: float = _param(
+        0.5,
+        "s, nothing from the autopilot this long: the link is lost (``flightd.io.autopilot.LINK_TIMEOUT_S``)",
+    )
     preflight_report_s: float = _param(
         2.0, "s, in ``preflight`` before failed checks are reported (each new text once)"
     )
@@ -193,6 +197,8 @@ class Inputs:
     #: MAVSDK connected and the first telemetry in
     connected: bool = False
     heartbeat_age_s: float = math.inf
+    #: since the last message of any kind from the autopilot (0: a port without that measure)
+    link_age_s: float = 0.0
     armed: bool = False
     in_air: bool = False
     #: the autopilot's pre-arm checks pass
@@ -276,6 +282,8 @@ class State:
     #: in ``shutdown``: when the daemon may exit
     exit_at_s: float = math.inf
     exited: bool = False
+    #: when the autopilot link went silent (None: not lost); kept across states
+    link_lost_since_s: float | None = None
 
     @classmethod
     def initial(cls, now_s: float, params: SupervisorParams) -> State:
@@ -514,6 +522,24 @@ def _t_on_ground(s, i, p):
     return None
 
 
+def _t_link_lost(s, i, p):
+    if s.link_lost_since_s is None and i.connected and i.link_age_s > p.link_timeout_s:
+        return (
+            f"autopilot link lost: nothing from the autopilot for {i.link_age_s:.2f} s; "
+            "setpoints not counted as sent"
+        )
+    return None
+
+
+def _t_link_back(s, i, p):
+    since = s.link_lost_since_s
+    # back once a heartbeat newer than the loss is in: its mode, not the one from before the
+    # loss, is what the rules read next
+    if since is not None and i.link_age_s <= p.link_timeout_s and i.heartbeat_age_s < i.now_s - since:
+        return f"autopilot link back after {i.now_s - since:.1f} s (mode {i.flight_mode or 'unknown'})"
+    return None
+
+
 def _t_exit_due(s, i, p):
     return "exit" if not s.exited and i.now_s >= s.exit_at_s and not s.pending else None
 
@@ -606,6 +632,8 @@ TRIGGERS: dict[str, tuple[str, Pred]] = {
     "on the ground": ("disarmed and not in air for `on_ground_settle_s`", _t_on_ground),
     "landed": ("always (the next step)", lambda s, i, p: "landed, checking again"),
     "exit due": ("the exit time has come and no command is outstanding", _t_exit_due),
+    "link lost": ("connected, and nothing from the autopilot for `link_timeout_s`", _t_link_lost),
+    "link back": ("after a loss: messages again, and a heartbeat newer than the loss", _t_link_back),
 }
 
 #: the events every state's table lists (accepted or ignored), besides the commands
@@ -619,6 +647,8 @@ EVENTS = (
     "loop overrun",
     "arm refused",
     "offboard refused",
+    "link lost",
+    "link back",
 )
 
 
@@ -1057,7 +1087,11 @@ TABLE: dict[str, tuple[Rule, ...]] = {
         _refuse("hold", "the autopilot is in charge"),
         _ignored("abort", "already failed safe"),
         _ignored("failsafe tripped", "already failed safe"),
-        *(_ignored(e, "the autopilot is in charge") for e in EVENTS if e not in ("shutdown", "peer lost")),
+        *(
+            _ignored(e, "the autopilot is in charge")
+            for e in EVENTS
+            if e not in ("shutdown", "peer lost", "link lost", "link back")
+        ),
         _PEER_IGNORED,
     ),
     ms.PASSIVE: (
@@ -1067,7 +1101,11 @@ TABLE: dict[str, tuple[Rule, ...]] = {
         _refuse("land", "someone else flies"),
         _refuse("hold", "someone else flies"),
         _refuse("abort", "someone else flies"),
-        *(_ignored(e, "someone else flies") for e in EVENTS if e not in ("shutdown", "peer lost")),
+        *(
+            _ignored(e, "someone else flies")
+            for e in EVENTS
+            if e not in ("shutdown", "peer lost", "link lost", "link back")
+        ),
         _PEER_IGNORED,
     ),
     ms.SHUTDOWN: (
@@ -1075,6 +1113,37 @@ TABLE: dict[str, tuple[Rule, ...]] = {
         *(_ignored(c, "exiting") for c in COMMANDS),
         *(_ignored(e, "exiting") for e in EVENTS),
     ),
+}
+
+
+_LINK_LOST = _with_error(
+    "link lost",
+    None,
+    "",
+    "{reason}",
+    "=link_lost",
+    doc="report; setpoints sent meanwhile are not counted as sent (the published state shows the "
+    "vehicle unhealthy); nothing reaches the autopilot, whose own offboard-loss failsafe decides",
+)
+_LINK_BACK = _with_error(
+    "link back",
+    None,
+    "",
+    "{reason}",
+    "=link_back",
+    doc="report; the fresh heartbeat decides: still offboard, the flight goes on; "
+    "left offboard, `offboard left` makes it passive (never re-taking control)",
+)
+# shutdown lists every event as ignored already
+TABLE = {
+    state: (
+        (*rules, _ignored("link lost", "not connected yet"), _ignored("link back", "not connected yet"))
+        if state == ms.CONNECT
+        else rules
+        if state == ms.SHUTDOWN
+        else (*rules, _LINK_LOST, _LINK_BACK)
+    )
+    for state, rules in TABLE.items()
 }
 
 
@@ -1200,6 +1269,10 @@ def _apply(
             s = replace(s, exit_at_s=i.now_s + p.exit_grace_s)
         elif spec == "=exited":
             s = replace(s, exited=True)
+        elif spec == "=link_lost":
+            s = replace(s, link_lost_since_s=i.now_s - i.link_age_s)
+        elif spec == "=link_back":
+            s = replace(s, link_lost_since_s=None)
         else:  # pragma: no cover - the table test checks every spec
             raise ValueError(f"unknown action spec {spec!r} in {old.mission}/{rule.on}")
     if rule.to is not None and rule.to != old.mission:
