@@ -33,7 +33,14 @@ def _repo_files(pattern: str) -> list[Path]:
     """Files matching ``pattern`` under the repository, skipping VCS, virtualenv and output dirs."""
     out = []
     for root, dirs, files in os.walk(REPO):
-        dirs[:] = [d for d in dirs if d not in SKIP_DIRS and not d.endswith(".egg-info")]
+        # a virtual environment of any name (CI's is .ci-venv) holds other projects' files
+        dirs[:] = [
+            d
+            for d in dirs
+            if d not in SKIP_DIRS
+            and not d.endswith(".egg-info")
+            and not (Path(root) / d / "pyvenv.cfg").exists()
+        ]
         out.extend(Path(root) / f for f in files if fnmatch.fnmatch(f, pattern))
     return sorted(out)
 
