@@ -311,11 +311,15 @@ class ControlLoop:
             self._drops.count(self._target.key, tr.last_reject, "track")
 
     def _say(self, topic: str, text: str) -> None:
-        """Report ``text`` once per change of ``topic`` ("" clears it silently)."""
-        if self._reported.get(topic, "") != text:
-            self._reported[topic] = text
-            if text:
-                self._report(text)
+        """Report ``text`` once per change of ``topic`` ("" clears it silently). A warning is
+        reported once while it lasts: its text carries a measured value that changes every
+        sample, and a report per sample would flood the log from the control thread."""
+        old = self._reported.get(topic, "")
+        if old == text or (text.startswith("warning: ") and old.startswith("warning: ")):
+            return
+        self._reported[topic] = text
+        if text:
+            self._report(text)
 
     def _judge_mocap(self, now: float, recv: float | None) -> None:
         """The mocap fault rules of one tick (docs/mocap-faults.md): trip the failsafe while
