@@ -185,6 +185,12 @@ class HomeConfig:
     alt_m: float = 488.0
 
 
+#: SCHED_FIFO priority a ``flightd sim`` run and the test stack give the simulator: above any
+#: shipped daemon's ``control.realtime_priority`` (configs/fleet-sim.yaml: 20), because the
+#: mocap system and the autopilots it stands for run on their own hardware in the field
+SIM_REALTIME_PRIORITY = 30
+
+
 @dataclass
 class SimConfig:
     vehicles: list[VehicleConfig]

@@ -2,9 +2,28 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
+from sim import ports
 from tests.helpers import free_tcp_port, free_udp_port, zenoh_peer_config
+
+
+def _worker_port_range() -> None:
+    """Under pytest-xdist, give each worker its own slice of 20000-32767 (below the kernel's
+    ephemeral range) in ``FLIGHTD_PORT_RANGE``, inherited by every process its tests start, so
+    two workers never pick the same port."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    if not worker.startswith("gw") or os.environ.get(ports.ENV):
+        return
+    count = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+    width = (32767 - 20000 + 1) // count
+    lo = 20000 + int(worker[2:]) * width
+    os.environ[ports.ENV] = f"{lo}-{lo + width - 1}"
+
+
+_worker_port_range()
 
 
 @pytest.fixture

@@ -13,15 +13,15 @@ import time
 from collections.abc import Awaitable, Callable, Iterable
 from typing import Any
 
+from sim import ports
+
 LOOPBACK = "127.0.0.1"
 
 
 def _free_port(kind: int) -> int:
-    # The kernel picks an unused ephemeral port; a tiny race remains until the test binds it,
-    # which is why callers should bind soon after asking.
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind((LOOPBACK, 0))
-        return s.getsockname()[1]
+    # A small race remains until the test binds it, which is why callers should bind soon after
+    # asking; parallel workers get disjoint ranges (conftest), so they never race each other.
+    return ports.free_port(kind)
 
 
 def free_tcp_port() -> int:

@@ -32,7 +32,8 @@ from flightd.io.portholders import PortInUse, check_free
 # not where they are used, so that a missing simulator extra stops ``flightd sim`` before any
 # process starts.
 from sim.airframe import DEFAULT_AIRFRAME
-from sim.config import load_config
+from sim.config import SIM_REALTIME_PRIORITY, load_config
+from sim.ports import free_port
 from sim.scenario import metrics as mx
 from sim.scenario import mission_log
 from sim.scenario.plots import write_all
@@ -47,12 +48,6 @@ TRACKING = {"track"}
 FINAL = {"landed", "passive", "shutdown"}
 
 
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @dataclass
 class Ports:
     zenoh_sim: int
@@ -65,10 +60,10 @@ class Ports:
     def allocate(n: int) -> Ports:
         tcp = set()
         while len(tcp) < n + 2:
-            tcp.add(_free_port(socket.SOCK_STREAM))
+            tcp.add(free_port(socket.SOCK_STREAM))
         udp = set()
         while len(udp) < 2 * n:
-            udp.add(_free_port(socket.SOCK_DGRAM))
+            udp.add(free_port(socket.SOCK_DGRAM))
         t, u = sorted(tcp), sorted(udp)
         return Ports(t[0], t[1], t[2:], u[:n], u[n:])
 
@@ -97,6 +92,9 @@ def write_configs(sc: Scenario, out_dir: str, ports: Ports) -> RunFiles:
     n = len(sc.vehicles)
     truth = os.path.join(out_dir, "truth.csv")
     sim_cfg = dict(sc.sim)
+    # the mocap system and the autopilots run on their own hardware in the field: keep their
+    # timing off the load of the daemons sharing this machine (refused: normal priority, said)
+    sim_cfg.setdefault("realtime_priority", SIM_REALTIME_PRIORITY)
     sim_cfg.update(
         {
             "vehicles": [

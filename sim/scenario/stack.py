@@ -29,13 +29,15 @@ from dataclasses import dataclass, field
 
 import yaml
 
+from sim import ports
+from sim.config import SIM_REALTIME_PRIORITY
+
 LOOPBACK = "127.0.0.1"
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind((LOOPBACK, 0))
-        return s.getsockname()[1]
+    """A free loopback port (:func:`sim.ports.free_port`, honouring ``FLIGHTD_PORT_RANGE``)."""
+    return ports.free_port(kind)
 
 
 def ep(port: int) -> str:
@@ -186,6 +188,8 @@ class Stack:
             "zenoh": {"mode": "peer", "listen": [ep(self.zenoh_sim)], "connect": [], "multicast": False},
             "target": target or {"kind": "static", "position_m": [0.0, 0.0, 0.0]},
             "status": {"rate_hz": 10.0, "print_period_s": 5.0},
+            # as in a ``flightd sim`` run: the simulated outside world keeps real time
+            "realtime_priority": SIM_REALTIME_PRIORITY,
         }
         deep_update(sim, sim_cfg or {})
         self.sim_yaml = os.path.join(out_dir, "sim.yaml")
