@@ -759,7 +759,7 @@ KEYS: tuple[Key, ...] = (
     Key(
         "safety.mocap_latency_max_s",
         "float",
-        0.5,
+        0.25,
         "s",
         "own mocap later than its best recent arrival by this: failsafe (pre-flight check fails)",
         **_POS,

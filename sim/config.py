@@ -189,6 +189,10 @@ class HomeConfig:
 #: shipped daemon's ``control.realtime_priority`` (configs/fleet-sim.yaml: 20), because the
 #: mocap system and the autopilots it stands for run on their own hardware in the field
 SIM_REALTIME_PRIORITY = 30
+#: ``control.realtime_priority`` a ``flightd sim`` run and the test stack give the daemons, as
+#: configs/fleet-sim.yaml and the systemd unit do on a vehicle (a scenario's ``fleet:`` or a
+#: test may set another; refused, a daemon warns and runs at normal priority)
+DAEMON_REALTIME_PRIORITY = 20
 
 
 @dataclass

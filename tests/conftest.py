@@ -10,12 +10,18 @@ from sim import ports
 from tests.helpers import free_tcp_port, free_udp_port, zenoh_peer_config
 
 
-def _worker_port_range() -> None:
+def _xdist_worker_env() -> None:
     """Under pytest-xdist, give each worker its own slice of 20000-32767 (below the kernel's
     ephemeral range) in ``FLIGHTD_PORT_RANGE``, inherited by every process its tests start, so
     two workers never pick the same port."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
-    if not worker.startswith("gw") or os.environ.get(ports.ENV):
+    if not worker.startswith("gw"):
+        return
+    # xdist gives its workers an 80 x 24 terminal size in the environment; the processes our
+    # tests start (under tmux, say) must see their own terminal, as they do without xdist
+    os.environ.pop("COLUMNS", None)
+    os.environ.pop("LINES", None)
+    if os.environ.get(ports.ENV):
         return
     count = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
     width = (32767 - 20000 + 1) // count
@@ -23,7 +29,7 @@ def _worker_port_range() -> None:
     os.environ[ports.ENV] = f"{lo}-{lo + width - 1}"
 
 
-_worker_port_range()
+_xdist_worker_env()
 
 
 @pytest.fixture

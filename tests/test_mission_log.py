@@ -124,6 +124,9 @@ def test_progress_updates_one_line_in_place_on_a_terminal(tmp_path):
     )
     sock = str(tmp_path / "tmux.sock")
     env = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    # the pane's own size, not one inherited from the test runner's environment
+    env.pop("COLUMNS", None)
+    env.pop("LINES", None)
     subprocess.run(
         ["tmux", "-S", sock, "new-session", "-d", "-x", "120", "-y", "20", f"{sys.executable} {script}"],
         check=True,

@@ -407,7 +407,7 @@ def test_loop_latency_is_reported_then_fails_safe_beyond_the_limit(tmp_path):
     assert any(r.startswith("warning: mocap of self late by 0.2") for r in lp.reports), lp.reports
     lp.run(3.0, 3.5)
     assert any("on time again" in r for r in lp.reports)
-    lp.run(3.5, 4.5, delay_s=0.6)  # beyond safety.mocap_latency_max_s (0.5 s)
+    lp.run(3.5, 4.5, delay_s=0.3)
     assert len(lp.trips) == 1 and "late by" in lp.trips[0]
 
 

@@ -60,6 +60,19 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
+def _threads(pid: int) -> list[str]:
+    """Each thread's name, state and kernel wait channel, to say where a leftover hangs."""
+    out = []
+    with contextlib.suppress(OSError):
+        for tid in sorted(os.listdir(f"/proc/{pid}/task")):
+            base = f"/proc/{pid}/task/{tid}"
+            with contextlib.suppress(OSError), open(f"{base}/stat") as f, open(f"{base}/wchan") as w:
+                st = f.read()
+                name = st[st.index("(") + 1 : st.rindex(")")]
+                out.append(f"{name}:{st.rsplit(')', 1)[1].split()[0]}:{w.read().strip()}")
+    return out
+
+
 def _my_cmdline() -> str:
     return _cmdline(os.getpid()).strip()
 
@@ -137,12 +150,11 @@ def test_children_of_a_killed_flightd_sim_end_with_it(tmp_path):
         assert len(kids) == 5, [_cmdline(k) for k in kids]
         os.kill(runner.pid, signal.SIGKILL)
         runner.wait(10)
-        wait_until(
-            lambda: not [k for k in kids if _alive(k)],
-            30.0,
-            0.1,
-            "every child of the killed flightd sim to end",
-        )
+        try:
+            wait_until(lambda: not [k for k in kids if _alive(k)], 30.0, 0.1, "every child to end")
+        except AssertionError:
+            left = {k: (_cmdline(k), _threads(k)) for k in kids if _alive(k)}
+            raise AssertionError(f"children of the killed flightd sim still running: {left}") from None
     finally:
         if runner.poll() is None:
             runner.kill()

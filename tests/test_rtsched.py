@@ -122,7 +122,8 @@ print(json.dumps(out))
         return
     assert set(got["boosted"]) >= set(got["zenoh"])  # and any thread Zenoh started since
     assert got["prios"] == [5]
-    assert got["again"] == []  # a second call finds nothing new to do
+    # a second call does nothing twice: only a thread Zenoh started lazily since may be new
+    assert not set(got["again"]) & set(got["boosted"]), got
     assert got["others_fifo"] == []  # the interpreter's own threads were not touched
 
 

@@ -32,7 +32,7 @@ from flightd.io.portholders import PortInUse, check_free
 # not where they are used, so that a missing simulator extra stops ``flightd sim`` before any
 # process starts.
 from sim.airframe import DEFAULT_AIRFRAME
-from sim.config import SIM_REALTIME_PRIORITY, load_config
+from sim.config import DAEMON_REALTIME_PRIORITY, SIM_REALTIME_PRIORITY, load_config
 from sim.ports import free_port
 from sim.scenario import metrics as mx
 from sim.scenario import mission_log
@@ -119,6 +119,8 @@ def write_configs(sc: Scenario, out_dir: str, ports: Ports) -> RunFiles:
     sim_yaml = os.path.join(out_dir, "sim.yaml")
     _dump(sim_yaml, sim_cfg, f"simulator config generated from scenario {sc.name}")
     fleet = json.loads(json.dumps(sc.fleet))  # deep copy
+    # real-time priority as on a vehicle (configs/fleet-sim.yaml, the systemd unit)
+    fleet.setdefault("control", {}).setdefault("realtime_priority", DAEMON_REALTIME_PRIORITY)
     fleet.setdefault("formation", {})["slots"] = n
     fleet_yaml = os.path.join(out_dir, "fleet.yaml")
     _dump(fleet_yaml, fleet, f"fleet settings shared by every vehicle of scenario {sc.name}")

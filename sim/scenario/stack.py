@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import yaml
 
 from sim import ports
-from sim.config import SIM_REALTIME_PRIORITY
+from sim.config import DAEMON_REALTIME_PRIORITY, SIM_REALTIME_PRIORITY
 
 LOOPBACK = "127.0.0.1"
 
@@ -210,6 +210,8 @@ class Stack:
                 "peers": peers,
                 "formation": {"slots": n, "slot": i},
                 "log": {"dir": os.path.join(out_dir, f"uav{sid}")},
+                # as on a vehicle, and as in a ``flightd sim`` run
+                "control": {"realtime_priority": DAEMON_REALTIME_PRIORITY},
             }
             if vehicles[i].get("flavour") == "ardupilot":
                 v["vehicle"]["autopilot"] = "ardupilot"
