@@ -10,6 +10,11 @@ the bench publishes a daemon-like state with a reference for every vehicle at 20
 process's CPU (user + system, from /proc, all its threads: the sdk's server included) over
 ``--duration-s`` of wall time and prints the medians: the live view's cost is the difference,
 as a fraction of one core and relative to the simulator without it.
+
+With ``--py-spy FILE``, one more ``--live`` run (not in the medians) is sampled by py-spy over
+the measuring window, every thread, without pausing the process; its collapsed stacks go to
+FILE (``py-spy`` must be installed). With ``--live-only``, only ``--live`` runs are made (for
+profiling).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import json
 import os
 import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -114,6 +120,7 @@ def run_one(
     tag: str,
     client: bool = True,
     feed_states: bool = True,
+    spy_out: str | None = None,
 ) -> dict:
     remote = [_free_port(socket.SOCK_DGRAM) for _ in range(n)]
     local = [_free_port(socket.SOCK_DGRAM) for _ in range(n)]
@@ -155,6 +162,16 @@ def run_one(
             feed.start()
         time.sleep(6.0)  # climb to the takeoff altitude, then HOLD
         pid = sim.proc.pid
+        spy = None
+        if spy_out:
+            spy = subprocess.Popen(
+                [
+                    *("py-spy", "record", "--pid", str(pid), "--duration", str(round(duration_s))),
+                    *("--rate", "100", "--nonblocking", "--threads", "--format", "raw", "-o", spy_out),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
         c0, w0 = cpu_s(pid), time.monotonic()
         m0 = viewer.msgs if viewer else 0
         b0 = viewer.bytes if viewer else 0
@@ -162,6 +179,8 @@ def run_one(
         c1, w1 = cpu_s(pid), time.monotonic()
         m1 = viewer.msgs if viewer else 0
         b1 = viewer.bytes if viewer else 0
+        if spy is not None:
+            spy.wait(duration_s + 30.0)
     finally:
         if feed is not None:
             feed.close()
@@ -188,12 +207,16 @@ def main() -> int:
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--no-client", action="store_true", help="--live runs without a WebSocket client")
     ap.add_argument("--no-states", action="store_true", help="--live runs without daemon states on Zenoh")
+    ap.add_argument(
+        "--py-spy", metavar="FILE", help="one more --live run sampled by py-spy (collapsed stacks)"
+    )
+    ap.add_argument("--live-only", action="store_true", help="no runs without --live (profiling)")
     args = ap.parse_args()
     info = machine()
     runs = []
     with tempfile.TemporaryDirectory() as d:
         for k in range(args.reps):
-            for live in (False, True):
+            for live in (True,) if args.live_only else (False, True):
                 r = run_one(
                     args.vehicles,
                     args.duration_s,
@@ -209,7 +232,28 @@ def main() -> int:
                     f"live msgs/s {r['live_msgs_per_s']:.0f} kB/s {r['live_kbytes_per_s']:.0f}",
                     flush=True,
                 )
+        if args.py_spy:
+            r = run_one(
+                args.vehicles,
+                args.duration_s,
+                True,
+                Path(d),
+                "spy",
+                client=not args.no_client,
+                feed_states=not args.no_states,
+                spy_out=args.py_spy,
+            )
+            print(
+                f"  py-spy run (not in the medians): CPU/core {r['cpu_core_fraction']:.3f}, "
+                f"stacks in {args.py_spy}"
+            )
     info["load_avg_after"] = os.getloadavg()
+    if args.live_only:
+        on = statistics.median(r["cpu_core_fraction"] for r in runs)
+        print(
+            f"{args.vehicles} vehicles hovering with --live: simulator {on:.3f} core (median of {len(runs)})"
+        )
+        return 0
     off = statistics.median(r["cpu_core_fraction"] for r in runs if not r["live"])
     on = statistics.median(r["cpu_core_fraction"] for r in runs if r["live"])
     on_runs = [r for r in runs if r["live"]]

@@ -2,21 +2,23 @@
 
 Threads: :meth:`LiveView.tick` runs on the simulator's real-time loop thread, after a physics
 step; it returns at once unless a publication is due and a client subscribes to something. The
-daemons' state messages (``flightd/<id>/state``) arrive on a Zenoh thread, which only stores the
-latest payload per vehicle. The WebSocket server (foxglove-sdk) runs on the sdk's own threads.
+daemons' state messages (``flightd/<id>/state``) wait in Zenoh's own queue and are drained on
+the loop thread when the view draws them. The WebSocket server (foxglove-sdk) runs on the sdk's
+own threads.
 
 What it serves, frames ENU, fixed frame ``world`` (topics in ``docs/live-view.md``): one
-FrameTransform per vehicle (``world`` -> ``uav<sysid>``) and for the target (``world`` ->
-``target``); SceneUpdates for the body models (arms and a front arrow, locked to their frames),
-the trails, the daemons' references p_d, the safety-distance discs, the target's path and the
-formation circle; JSON scalar channels per vehicle and for the fleet, for plots. Every stream is
-rate-limited: ``rate_hz`` for poses, references and discs; :data:`SCALAR_HZ` for the scalars;
-:data:`SLOW_HZ` for trails, path and circle; :data:`STATIC_HZ` for the body models (re-sent so
-that a client that joins late gets them).
+FrameTransforms message on ``/tf`` with every frame (``world`` -> ``uav<sysid>``, the vehicle's
+pose; ``world`` -> ``uav<sysid>/level``, its position without its attitude; ``world`` ->
+``target``); SceneUpdates for the body models (arms and a front arrow), the safety-distance
+discs, the target, its route and the formation circle (all locked to their frames, so they move
+with ``/tf`` and are re-sent only for clients that join late), the daemons' references p_d and
+the trails; JSON scalar channels per vehicle and for the fleet, for plots. Each stream has its
+rate: ``rate_hz`` for ``/tf``; :data:`SCALAR_HZ` for the references and the scalars;
+:data:`SLOW_HZ` for the trails; :data:`STATIC_HZ` for the frame-locked scene.
 
 The simulator does not know the daemons' formation settings: the circle radius and the safety
-distance come from the command line (defaults: flightd's defaults); the circle is drawn at the
-mean height of the references heard, else at :data:`DEFAULT_ALTITUDE_M`.
+distance come from the command line (``flightd sim --live`` passes the fleet's); the circle is
+drawn at the mean height of the references heard, else at :data:`DEFAULT_ALTITUDE_M`.
 """
 
 from __future__ import annotations
@@ -24,7 +26,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -36,12 +37,16 @@ from flightd.io import wire
 
 log = logging.getLogger(__name__)
 
-#: per-vehicle and fleet scalars (plots) [Hz]
+#: references p_d, per-vehicle and fleet scalars (plots) [Hz]
 SCALAR_HZ = 10.0
-#: trails, target path and formation circle [Hz]
+#: trails (sampled and sent), and a random-walk target's path [Hz]
 SLOW_HZ = 5.0
-#: body models (frame-locked, so they only need re-sending for clients that join late) [Hz]
+#: the frame-locked scene: bodies, discs, target, route, circle (re-sent for late clients) [Hz]
 STATIC_HZ = 1.0
+#: daemon states queued between two drains (the newest per vehicle is kept)
+STATE_QUEUE = 256
+#: the formation circle is rebuilt when its drawing height moves by more than this [m]
+CIRCLE_REBUILD_M = 0.01
 #: flightd's defaults (``formation.target_distance_m``, ``planner.safety_distance_m``,
 #: ``formation.altitude_m``), used when the command line gives none
 DEFAULT_TARGET_DISTANCE_M = 1.5
@@ -135,7 +140,7 @@ def circle_xy(radius_m: float, n: int = CIRCLE_POINTS) -> np.ndarray:
 @dataclass(frozen=True)
 class LiveSettings:
     """``host``/``port``: where the WebSocket server listens (port 0: any free port).
-    ``rate_hz``: poses, references and discs. ``trail_s``: trail length [s].
+    ``rate_hz``: the frame transforms (poses). ``trail_s``: trail length [s].
     ``target_distance_m``: formation circle radius; ``safety_distance_m``: disc diameter (two
     discs overlap exactly when two vehicles are closer than it)."""
 
@@ -164,7 +169,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--live", action="store_true", help="serve the live view to the Foxglove app")
     g.add_argument("--live-port", type=int, default=8765, help="WebSocket port (default 8765; 0: any)")
     g.add_argument("--live-host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    g.add_argument("--live-rate-hz", type=float, default=20.0, help="pose rate (default 20)")
+    g.add_argument(
+        "--live-rate-hz", type=float, default=20.0, help="frame transform (pose) rate (default 20)"
+    )
     g.add_argument(
         "--live-target-distance-m",
         type=float,
@@ -197,28 +204,30 @@ def settings_from_args(args: argparse.Namespace) -> LiveSettings | None:
 
 
 class _Track:
-    """Per vehicle: channels, trail and the last daemon state heard."""
+    """Per vehicle: its metrics channel, trail (Point3 messages, built once per sample), cached
+    body-model primitives and the last daemon state heard."""
 
     def __init__(self, wv, colour, trail_len: int, fg, ctx):
-        from foxglove.channels import FrameTransformChannel
-
         self.wv = wv
         self.sysid = wv.cfg.sysid
         self.frame = wv.cfg.body
+        self.level_frame = f"{self.frame}/level"
         self.colour = colour
-        self.trail: deque[tuple[float, float, float]] = deque(maxlen=trail_len)
-        self.tf = FrameTransformChannel(f"/{self.frame}/tf", context=ctx)
+        self.trail: deque = deque(maxlen=trail_len)
         self.metrics = fg.Channel(f"/{self.frame}/metrics", schema=VEHICLE_METRICS_SCHEMA, context=ctx)
         self.state: wire.VehicleState | None = None
         self.state_recv_s = -math.inf
+        self.body_prims: dict = {}
+        self.safety_prims: dict = {}
 
 
 class LiveView:
     """Serves the world ``world`` (a :class:`sim.world.World`) to Foxglove clients.
 
-    :meth:`start` opens the server (raises OSError-like RuntimeError when the port is taken) and,
-    when the world has a Zenoh session, subscribes to the daemons' states. Call :meth:`tick`
-    after every physics step and :meth:`close` before the world closes its Zenoh session.
+    :meth:`start` opens the server (raises RuntimeError naming the address when it cannot
+    listen) and, when the world has a Zenoh session, subscribes to the daemons' states. Call
+    :meth:`tick` after every physics step and :meth:`close` before the world closes its Zenoh
+    session.
     """
 
     def __init__(self, world, settings: LiveSettings):
@@ -232,22 +241,21 @@ class LiveView:
         self._next_scalar_s = 0.0
         self._next_static_s = 0.0
         self._trail_dt_s = 1.0 / SLOW_HZ
-        self._lock = threading.Lock()
-        self._payloads: dict[int, tuple[bytes, float]] = {}
         self._sub = None
         self.counters = {"publications": 0, "states": 0, "bad_states": 0}
         self.last_state_error = ""
         self._altitude_m = DEFAULT_ALTITUDE_M
-        self._target_trail: deque[tuple[float, float, float]] = deque(
-            maxlen=max(2, round(settings.trail_s * 2 * SLOW_HZ))
-        )
+        self._target_trail: deque = deque(maxlen=max(2, round(settings.trail_s * 2 * SLOW_HZ)))
+        self._circle_z_m = math.nan
+        self._circle_prim = None
 
     # ----- setup --------------------------------------------------------------------------
     def start(self) -> LiveView:
         import foxglove as fg
-        from foxglove.channels import FrameTransformChannel, SceneUpdateChannel
+        from foxglove import messages as m
+        from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
 
-        self._fg = fg
+        self._m = m
         ctx = self._ctx = fg.Context()
         trail_len = max(2, round(self.s.trail_s * SLOW_HZ))
         self.tracks = [
@@ -255,15 +263,14 @@ class LiveView:
             for i, wv in enumerate(self.world.vehicles)
         ]
         self.by_sysid = {t.sysid: t for t in self.tracks}
-        self.target_tf = FrameTransformChannel("/target/tf", context=ctx)
-        self.scene_bodies = SceneUpdateChannel("/scene/bodies", context=ctx)
+        self.tf = FrameTransformsChannel("/tf", context=ctx)
+        self.scene_static = SceneUpdateChannel("/scene/static", context=ctx)
         self.scene_refs = SceneUpdateChannel("/scene/references", context=ctx)
-        self.scene_safety = SceneUpdateChannel("/scene/safety", context=ctx)
         self.scene_trails = SceneUpdateChannel("/scene/trails", context=ctx)
-        self.scene_target = SceneUpdateChannel("/scene/target", context=ctx)
         self.fleet = fg.Channel("/fleet/metrics", schema=FLEET_METRICS_SCHEMA, context=ctx)
-        self._channels = [t.tf for t in self.tracks] + [t.metrics for t in self.tracks]
-        self._channels += [self.target_tf, self.scene_refs, self.scene_safety, self.fleet]
+        self._channels = [self.tf, self.scene_static, self.scene_refs, self.scene_trails, self.fleet]
+        self._channels += [t.metrics for t in self.tracks]
+        self._build_static_primitives()
         try:
             self.server = fg.start_server(name="flightd-sim", host=self.s.host, port=self.s.port, context=ctx)
         except Exception as e:  # the sdk raises its own error type for a taken port
@@ -271,9 +278,13 @@ class LiveView:
         self.port = int(self.server.port)
         bus = getattr(self.world, "bus", None)
         if bus is not None:
-            # keep the subscriber object: dropping it undeclares the subscription
+            import zenoh
+
+            # samples wait in Zenoh's own queue (no Python on Zenoh's threads); the loop thread
+            # drains it when it draws, keeping the newest per vehicle. Keep the subscriber
+            # object: dropping it undeclares the subscription.
             self._sub = bus.session.declare_subscriber(
-                wire.state_key_expr(self.s.state_prefix), self._on_state
+                wire.state_key_expr(self.s.state_prefix), zenoh.handlers.RingChannel(STATE_QUEUE)
             )
         return self
 
@@ -292,28 +303,26 @@ class LiveView:
             self.server.stop()
             self.server = None
 
-    # Zenoh thread: store only
-    def _on_state(self, sample) -> None:
-        try:
-            vid = wire.vehicle_id_from_key(str(sample.key_expr), self.s.state_prefix)
-            payload = bytes(sample.payload.to_bytes())
-        except (DecodeError, Exception):
-            return
-        with self._lock:
-            self._payloads[vid] = (payload, time.monotonic())
-
     def _take_states(self) -> None:
-        with self._lock:
-            if not self._payloads:
-                return
-            payloads, self._payloads = self._payloads, {}
-        for vid, (payload, recv_s) in payloads.items():
+        """Decode the newest queued state of every vehicle (loop thread)."""
+        if self._sub is None:
+            return
+        newest: dict[int, bytes] = {}
+        while (sample := self._sub.try_recv()) is not None:
+            try:
+                vid = wire.vehicle_id_from_key(str(sample.key_expr), self.s.state_prefix)
+            except DecodeError:
+                self.counters["bad_states"] += 1
+                continue
+            newest[vid] = sample.payload
+        now = time.monotonic()
+        for vid, payload in newest.items():
             tr = self.by_sysid.get(vid)
             if tr is None:
                 continue
             try:
-                tr.state = wire.decode_state(payload)
-                tr.state_recv_s = recv_s
+                tr.state = wire.decode_state(bytes(payload.to_bytes()))
+                tr.state_recv_s = now
                 self.counters["states"] += 1
             except DecodeError as e:
                 self.counters["bad_states"] += 1
@@ -331,127 +340,102 @@ class LiveView:
         self.publish(t)
 
     def publish(self, t_s: float) -> None:
-        """Publish the world at sim time ``t_s`` (the fast group, and the slower ones when due)."""
+        """Publish the world at sim time ``t_s``: the transforms, and each slower group when due."""
+        m = self._m
         w = self.world
-        stamp_s = w.epoch_s + t_s
         slow = t_s + 1e-9 >= self._next_slow_s
-        if slow:
+        if slow:  # trails are sampled whether or not anyone watches: a client sees the past
             self._next_slow_s = t_s + self._trail_dt_s
             for tr in self.tracks:
                 p = tr.wv.vehicle.state.p_m
-                tr.trail.append((float(p[0]), float(p[1]), float(p[2])))
-            tp, _v, _yaw = w.target.pose_at(t_s)
-            self._target_trail.append((float(tp[0]), float(tp[1]), float(tp[2])))
+                tr.trail.append(m.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2])))
+            if getattr(w.target, "points_m", None) is None:
+                tp, _v, _yaw = w.target.pose_at(t_s)
+                self._target_trail.append(m.Point3(x=float(tp[0]), y=float(tp[1]), z=float(tp[2])))
         scalars = t_s + 1e-9 >= self._next_scalar_s
         if scalars:
             self._next_scalar_s = t_s + 1.0 / SCALAR_HZ
         static = t_s + 1e-9 >= self._next_static_s
         if static:
             self._next_static_s = t_s + 1.0 / STATIC_HZ
-        if not (
-            any(c.has_sinks() for c in self._channels)
-            or self.scene_bodies.has_sinks()
-            or self.scene_trails.has_sinks()
-            or self.scene_target.has_sinks()
-        ):
+        if not any(c.has_sinks() for c in self._channels):
             return
-        self._take_states()
         self.counters["publications"] += 1
-        m = self._messages()
+        stamp_s = w.epoch_s + t_s
         ts = m.Timestamp.from_epoch_secs(stamp_s)
         log_ns = int(stamp_s * 1e9)
-        now = time.monotonic()
         tgt_p, tgt_q = w.target_pose(t_s)
+        tgt_p = tuple(tgt_p.tolist())
         # plain tuples: numpy's per-call overhead dominates on 3-vectors
         poses = [
             (tr, tuple(tr.wv.vehicle.state.p_m.tolist()), tuple(tr.wv.vehicle.state.q.tolist()))
             for tr in self.tracks
         ]
-        fresh = {
-            tr.sysid: tr.state
-            for tr in self.tracks
-            if tr.state is not None and now - tr.state_recv_s < REFERENCE_STALE_S
-        }
-        refs = {
-            vid: tuple(st.reference_m.tolist()) for vid, st in fresh.items() if st.reference_m is not None
-        }
-        if refs:
-            self._altitude_m = sum(r[2] for r in refs.values()) / len(refs)
-
-        # frame transforms
-        for tr, p, q in poses:
-            if tr.tf.has_sinks():
-                tr.tf.log(self._tf(m, ts, tr.frame, p, q), log_time=log_ns)
-        if self.target_tf.has_sinks():
-            self.target_tf.log(self._tf(m, ts, "target", tgt_p, tgt_q), log_time=log_ns)
-
+        if self.tf.has_sinks():
+            tfs = []
+            for tr, p, q in poses:
+                tfs.append(self._tf(m, ts, tr.frame, p, q))
+                tfs.append(self._tf(m, ts, tr.level_frame, p, None))
+            tfs.append(self._tf(m, ts, "target", tgt_p, tuple(tgt_q.tolist())))
+            self.tf.log(m.FrameTransforms(transforms=tfs), log_time=log_ns)
         if scalars:
+            self._take_states()
+            now = time.monotonic()
+            fresh = {
+                tr.sysid: tr.state
+                for tr in self.tracks
+                if tr.state is not None and now - tr.state_recv_s < REFERENCE_STALE_S
+            }
+            refs = {
+                vid: tuple(st.reference_m.tolist()) for vid, st in fresh.items() if st.reference_m is not None
+            }
+            if refs:
+                self._altitude_m = sum(r[2] for r in refs.values()) / len(refs)
+            self._publish_references(m, ts, log_ns, poses, refs)
             self._publish_scalars(t_s, log_ns, poses, fresh, refs, tgt_p)
+        if slow:
+            self._publish_trails(m, ts, log_ns)
+        if static:
+            self._publish_static(m, ts, log_ns, tgt_p)
 
-        # references p_d: a sphere, and a line from the vehicle to it
-        if self.scene_refs.has_sinks():
-            ents = []
-            for tr, p, _q in poses:
-                r = refs.get(tr.sysid)
-                if r is None:
-                    continue  # the last one drawn expires with its lifetime
-                c = self._colour(m, tr.colour, 0.9)
-                ents.append(
-                    self._entity(
-                        m,
-                        ts,
-                        "world",
-                        f"{tr.frame}/reference",
-                        lifetime_s=REFERENCE_STALE_S,
-                        spheres=[
-                            m.SpherePrimitive(
-                                pose=self._pose(m, r), size=self._v3(m, (0.12, 0.12, 0.12)), color=c
-                            )
-                        ],
-                        lines=[
-                            m.LinePrimitive(
-                                type=m.LinePrimitiveLineType.LineStrip,
-                                thickness=0.015,
-                                points=[self._p3(m, p), self._p3(m, r)],
-                                color=c,
-                            )
-                        ],
-                    )
-                )
-            if ents:
-                self.scene_refs.log(m.SceneUpdate(entities=ents), log_time=log_ns)
-
-        # safety discs: horizontal, centred on the vehicle, diameter c
-        if self.scene_safety.has_sinks():
-            d = self.s.safety_distance_m
-            ents = [
+    def _publish_references(self, m, ts, log_ns: int, poses, refs) -> None:
+        """p_d as a sphere and a line from the vehicle to it, in ``world``."""
+        if not self.scene_refs.has_sinks():
+            return
+        ents = []
+        for tr, p, _q in poses:
+            r = refs.get(tr.sysid)
+            if r is None:
+                continue  # the last one drawn expires with its lifetime
+            c = self._colour(m, tr.colour, 0.9)
+            ents.append(
                 self._entity(
                     m,
                     ts,
                     "world",
-                    f"{tr.frame}/safety",
-                    cylinders=[
-                        m.CylinderPrimitive(
-                            pose=self._pose(m, p),
-                            size=self._v3(m, (d, d, 0.01)),
-                            bottom_scale=1.0,
-                            top_scale=1.0,
-                            color=self._colour(m, tr.colour, 0.18),
+                    f"{tr.frame}/reference",
+                    lifetime_s=REFERENCE_STALE_S,
+                    spheres=[
+                        m.SpherePrimitive(
+                            pose=self._pose(m, r), size=self._v3(m, (0.12, 0.12, 0.12)), color=c
+                        )
+                    ],
+                    lines=[
+                        m.LinePrimitive(
+                            type=m.LinePrimitiveLineType.LineStrip,
+                            thickness=0.015,
+                            points=[self._p3(m, p), self._p3(m, r)],
+                            color=c,
                         )
                     ],
                 )
-                for tr, p, _q in poses
-            ]
-            self.scene_safety.log(m.SceneUpdate(entities=ents), log_time=log_ns)
-
-        if slow:
-            self._publish_slow(m, ts, log_ns, tgt_p)
-        if static:
-            self._publish_static(m, ts, log_ns)
+            )
+        if ents:
+            self.scene_refs.log(m.SceneUpdate(entities=ents), log_time=log_ns)
 
     def _publish_scalars(self, t_s: float, log_ns: int, poses, fresh, refs, tgt_p) -> None:
         bearings = np.array([math.atan2(p[1] - tgt_p[1], p[0] - tgt_p[0]) for _, p, _ in poses])
-        spacing = spacing_errors_deg(bearings)
+        spacing = spacing_errors_deg(bearings).tolist()
         for k, (tr, p, q) in enumerate(poses):
             if not tr.metrics.has_sinks():
                 continue
@@ -459,16 +443,19 @@ class LiveView:
             ap = tr.wv.autopilot
             dist = math.hypot(p[0] - tgt_p[0], p[1] - tgt_p[1])
             st = fresh.get(tr.sysid)
+            vx, vy, vz = v.state.v_m_s.tolist()
+            _w, x, y, _z = q
             msg = {
                 "t_s": round(t_s, 4),
                 "distance_to_target_m": dist,
                 "target_distance_error_m": dist - self.s.target_distance_m,
-                "spacing_error_deg": float(spacing[k]),
+                "spacing_error_deg": spacing[k],
                 "heading_error_deg": heading_error_deg(p, q, tgt_p),
                 "thrust_norm": v.thrust_n / v.af.max_thrust_n,
-                "tilt_deg": v.tilt_deg,
-                "altitude_m": float(p[2]),
-                "speed_m_s": math.hypot(*v.state.v_m_s.tolist()),
+                # angle between body z and world z: its cosine is R[2][2]
+                "tilt_deg": math.degrees(math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))),
+                "altitude_m": p[2],
+                "speed_m_s": math.sqrt(vx * vx + vy * vy + vz * vz),
                 "autopilot_mode": ap.mode,
                 "armed": bool(ap.armed),
                 "mission_state": st.mission_state if st is not None else "",
@@ -484,178 +471,175 @@ class LiveView:
             fleet = {
                 "t_s": round(t_s, 4),
                 "vehicles": len(poses),
-                "spacing_error_max_deg": float(np.max(np.abs(spacing))) if len(spacing) else 0.0,
+                "spacing_error_max_deg": max((abs(e) for e in spacing), default=0.0),
                 "states_heard": len(fresh),
             }
             if math.isfinite(sep):
                 fleet["min_separation_m"] = sep
             self.fleet.log(fleet, log_time=log_ns)
 
-    def _publish_slow(self, m, ts, log_ns: int, tgt_p: np.ndarray) -> None:
-        if self.scene_trails.has_sinks():
-            ents = []
-            for tr in self.tracks:
-                if len(tr.trail) < 2:
-                    continue
-                ents.append(
-                    self._entity(
-                        m,
-                        ts,
-                        "world",
-                        f"{tr.frame}/trail",
-                        lines=[
-                            m.LinePrimitive(
-                                type=m.LinePrimitiveLineType.LineStrip,
-                                thickness=0.02,
-                                points=[m.Point3(x=a, y=b, z=c) for a, b, c in tr.trail],
-                                color=self._colour(m, tr.colour, 0.8),
-                            )
-                        ],
-                    )
-                )
-            if ents:
-                self.scene_trails.log(m.SceneUpdate(entities=ents), log_time=log_ns)
-        if self.scene_target.has_sinks():
-            path = self._target_path()
-            grey = self._colour(m, (0.3, 0.3, 0.3), 0.9)
-            ents = []
-            if len(path) >= 2:
-                ents.append(
-                    self._entity(
-                        m,
-                        ts,
-                        "world",
-                        "target/path",
-                        lines=[
-                            m.LinePrimitive(
-                                type=m.LinePrimitiveLineType.LineStrip,
-                                thickness=0.02,
-                                points=[m.Point3(x=float(a), y=float(b), z=float(c)) for a, b, c in path],
-                                color=grey,
-                            )
-                        ],
-                    )
-                )
-            # locked to the target's frame: the circle rides with the target between updates
-            z = self._altitude_m - float(tgt_p[2])
-            ents.append(
-                self._entity(
-                    m,
-                    ts,
-                    "target",
-                    "formation/circle",
-                    frame_locked=True,
-                    lines=[
-                        m.LinePrimitive(
-                            type=m.LinePrimitiveLineType.LineLoop,
-                            thickness=0.02,
-                            points=[
-                                m.Point3(x=float(a), y=float(b), z=z)
-                                for a, b in circle_xy(self.s.target_distance_m)
-                            ],
-                            color=self._colour(m, (0.0, 0.6, 0.6), 0.8),
-                        )
-                    ],
-                )
-            )
-            self.scene_target.log(m.SceneUpdate(entities=ents), log_time=log_ns)
-
-    def _target_path(self) -> list[tuple[float, float, float]]:
-        pts = getattr(self.world.target, "points_m", None)
-        if pts is not None:  # a waypoint path: the whole route (closed when it loops)
-            return [tuple(p) for p in pts]
-        return list(self._target_trail)
-
-    def _publish_static(self, m, ts, log_ns: int) -> None:
-        if not self.scene_bodies.has_sinks():
+    def _publish_trails(self, m, ts, log_ns: int) -> None:
+        if not self.scene_trails.has_sinks():
             return
-        a = ARM_LENGTH_M * math.sqrt(0.5)
-        rotors = [(a, a), (-a, -a), (a, -a), (-a, a)]
         ents = []
         for tr in self.tracks:
+            if len(tr.trail) >= 2:
+                ents.append(self._line_entity(m, ts, f"{tr.frame}/trail", list(tr.trail), tr.colour, 0.8))
+        if len(self._target_trail) >= 2:  # a random walk: its last minute
+            ents.append(
+                self._line_entity(m, ts, "target/path", list(self._target_trail), (0.3, 0.3, 0.3), 0.9)
+            )
+        if ents:
+            self.scene_trails.log(m.SceneUpdate(entities=ents), log_time=log_ns)
+
+    def _line_entity(self, m, ts, ident: str, points: list, rgb, alpha: float):
+        return self._entity(
+            m,
+            ts,
+            "world",
+            ident,
+            lines=[
+                m.LinePrimitive(
+                    type=m.LinePrimitiveLineType.LineStrip,
+                    thickness=0.02,
+                    points=points,
+                    color=self._colour(m, rgb, alpha),
+                )
+            ],
+        )
+
+    def _build_static_primitives(self) -> None:
+        """The primitives of the frame-locked entities, built once (re-sent at STATIC_HZ)."""
+        m = self._m
+        a = ARM_LENGTH_M * math.sqrt(0.5)
+        rotors = [(a, a), (-a, -a), (a, -a), (-a, a)]
+        d = self.s.safety_distance_m
+        for tr in self.tracks:
             c = self._colour(m, tr.colour, 1.0)
+            tr.body_prims = {
+                "lines": [
+                    m.LinePrimitive(
+                        type=m.LinePrimitiveLineType.LineList,
+                        thickness=0.025,
+                        points=[m.Point3(x=x, y=y, z=0.0) for x, y in rotors],
+                        color=c,
+                    )
+                ],
+                "cylinders": [
+                    m.CylinderPrimitive(
+                        pose=self._pose(m, (x, y, 0.01)),
+                        size=self._v3(m, (0.12, 0.12, 0.01)),
+                        bottom_scale=1.0,
+                        top_scale=1.0,
+                        color=self._colour(m, tr.colour, 0.5),
+                    )
+                    for x, y in rotors
+                ],
+                "arrows": [
+                    m.ArrowPrimitive(
+                        pose=self._pose(m, (0.0, 0.0, 0.0)),
+                        shaft_length=0.22,
+                        shaft_diameter=0.02,
+                        head_length=0.08,
+                        head_diameter=0.06,
+                        color=self._colour(m, (0.9, 0.1, 0.1), 1.0),
+                    )
+                ],
+                "texts": [
+                    m.TextPrimitive(
+                        pose=self._pose(m, (0.0, 0.0, 0.2)),
+                        billboard=True,
+                        font_size=14.0,
+                        scale_invariant=True,
+                        color=c,
+                        text=tr.frame,
+                    )
+                ],
+            }
+            # horizontal because its frame is the vehicle's position without its attitude
+            tr.safety_prims = {
+                "cylinders": [
+                    m.CylinderPrimitive(
+                        pose=self._pose(m, (0.0, 0.0, 0.0)),
+                        size=self._v3(m, (d, d, 0.01)),
+                        bottom_scale=1.0,
+                        top_scale=1.0,
+                        color=self._colour(m, tr.colour, 0.18),
+                    )
+                ]
+            }
+        self._target_prims = {
+            "cubes": [
+                m.CubePrimitive(
+                    pose=self._pose(m, (0.0, 0.0, 0.1)),
+                    size=self._v3(m, (0.4, 0.25, 0.2)),
+                    color=self._colour(m, (0.2, 0.2, 0.2), 0.9),
+                )
+            ],
+            "arrows": [
+                m.ArrowPrimitive(
+                    pose=self._pose(m, (0.2, 0.0, 0.1)),
+                    shaft_length=0.15,
+                    shaft_diameter=0.03,
+                    head_length=0.08,
+                    head_diameter=0.07,
+                    color=self._colour(m, (0.9, 0.1, 0.1), 1.0),
+                )
+            ],
+        }
+        pts = getattr(self.world.target, "points_m", None)
+        self._route_prim = None
+        if pts is not None and len(pts) >= 2:  # a waypoint path: the whole route (closed when it loops)
+            self._route_prim = m.LinePrimitive(
+                type=m.LinePrimitiveLineType.LineStrip,
+                thickness=0.02,
+                points=[m.Point3(x=float(a), y=float(b), z=float(c)) for a, b, c in pts],
+                color=self._colour(m, (0.3, 0.3, 0.3), 0.9),
+            )
+
+    def _circle(self, m, z_m: float):
+        """The formation circle at height ``z_m`` in the target's frame (rebuilt when it moves)."""
+        if self._circle_prim is None or abs(z_m - self._circle_z_m) > CIRCLE_REBUILD_M:
+            self._circle_z_m = z_m
+            self._circle_prim = m.LinePrimitive(
+                type=m.LinePrimitiveLineType.LineLoop,
+                thickness=0.02,
+                points=[
+                    m.Point3(x=float(a), y=float(b), z=z_m) for a, b in circle_xy(self.s.target_distance_m)
+                ],
+                color=self._colour(m, (0.0, 0.6, 0.6), 0.8),
+            )
+        return self._circle_prim
+
+    def _publish_static(self, m, ts, log_ns: int, tgt_p) -> None:
+        """Everything that moves only with a frame, re-sent so that a client that joins late gets it."""
+        if not self.scene_static.has_sinks():
+            return
+        ents = []
+        for tr in self.tracks:
+            ents.append(self._entity(m, ts, tr.frame, f"{tr.frame}/body", frame_locked=True, **tr.body_prims))
             ents.append(
                 self._entity(
-                    m,
-                    ts,
-                    tr.frame,
-                    f"{tr.frame}/body",
-                    frame_locked=True,
-                    lines=[
-                        m.LinePrimitive(
-                            type=m.LinePrimitiveLineType.LineList,
-                            thickness=0.025,
-                            points=[m.Point3(x=x, y=y, z=0.0) for x, y in rotors],
-                            color=c,
-                        )
-                    ],
-                    cylinders=[
-                        m.CylinderPrimitive(
-                            pose=self._pose(m, (x, y, 0.01)),
-                            size=self._v3(m, (0.12, 0.12, 0.01)),
-                            bottom_scale=1.0,
-                            top_scale=1.0,
-                            color=self._colour(m, tr.colour, 0.5),
-                        )
-                        for x, y in rotors
-                    ],
-                    arrows=[
-                        m.ArrowPrimitive(
-                            pose=self._pose(m, (0.0, 0.0, 0.0)),
-                            shaft_length=0.22,
-                            shaft_diameter=0.02,
-                            head_length=0.08,
-                            head_diameter=0.06,
-                            color=self._colour(m, (0.9, 0.1, 0.1), 1.0),
-                        )
-                    ],
-                    texts=[
-                        m.TextPrimitive(
-                            pose=self._pose(m, (0.0, 0.0, 0.2)),
-                            billboard=True,
-                            font_size=14.0,
-                            scale_invariant=True,
-                            color=c,
-                            text=tr.frame,
-                        )
-                    ],
+                    m, ts, tr.level_frame, f"{tr.frame}/safety", frame_locked=True, **tr.safety_prims
                 )
             )
+        ents.append(self._entity(m, ts, "target", "target/body", frame_locked=True, **self._target_prims))
+        # locked to the target's frame: the circle rides with the target between updates
         ents.append(
             self._entity(
                 m,
                 ts,
                 "target",
-                "target/body",
+                "formation/circle",
                 frame_locked=True,
-                cubes=[
-                    m.CubePrimitive(
-                        pose=self._pose(m, (0.0, 0.0, 0.1)),
-                        size=self._v3(m, (0.4, 0.25, 0.2)),
-                        color=self._colour(m, (0.2, 0.2, 0.2), 0.9),
-                    )
-                ],
-                arrows=[
-                    m.ArrowPrimitive(
-                        pose=self._pose(m, (0.2, 0.0, 0.1)),
-                        shaft_length=0.15,
-                        shaft_diameter=0.03,
-                        head_length=0.08,
-                        head_diameter=0.07,
-                        color=self._colour(m, (0.9, 0.1, 0.1), 1.0),
-                    )
-                ],
+                lines=[self._circle(m, self._altitude_m - float(tgt_p[2]))],
             )
         )
-        self.scene_bodies.log(m.SceneUpdate(entities=ents), log_time=log_ns)
+        if self._route_prim is not None:
+            ents.append(self._entity(m, ts, "world", "target/path", lines=[self._route_prim]))
+        self.scene_static.log(m.SceneUpdate(entities=ents), log_time=log_ns)
 
     # ----- message helpers --------------------------------------------------------------------
-    @staticmethod
-    def _messages():
-        from foxglove import messages
-
-        return messages
-
     @staticmethod
     def _v3(m, v):
         return m.Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
@@ -677,12 +661,16 @@ class LiveView:
 
     @staticmethod
     def _tf(m, ts, child: str, p, q):
+        """``world`` -> ``child`` at ``p`` (ENU), attitude ``q`` ``[w, x, y, z]`` (None: level)."""
+        rot = m.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+        if q is not None:
+            rot = m.Quaternion(x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0]))
         return m.FrameTransform(
             timestamp=ts,
             parent_frame_id="world",
             child_frame_id=child,
             translation=m.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-            rotation=m.Quaternion(x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])),
+            rotation=rot,
         )
 
     @staticmethod

@@ -33,8 +33,9 @@ async def collect(url: str, listen_s: float) -> tuple[dict[str, dict], dict[str,
         async def run():
             async for topic, _ns, payload in c.messages():
                 msg = c.decode(topic, payload)
-                if topic.endswith("/tf"):
-                    tfs[msg["child_frame_id"]] = msg
+                if topic.endswith("/tf"):  # FrameTransforms, or one FrameTransform
+                    for tf in msg.get("transforms", [msg]):
+                        tfs[tf["child_frame_id"]] = tf
                 else:
                     for e in msg.get("entities", []):
                         ents[e["id"]] = e

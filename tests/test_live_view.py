@@ -1,14 +1,21 @@
-"""The simulator's live view (``flightd-sim --live``, :mod:`sim.live`) seen by a real WebSocket
-client: channels advertised with their schemas, FrameTransform and SceneUpdate decoded with the
-schemas the server advertises, vehicle poses equal to the simulator's truth while one vehicle
-takes off under MAVSDK, a daemon's reference drawn where its state message puts it."""
+"""The simulator's live view (``flightd-sim --live`` and ``flightd sim --live``, :mod:`sim.live`)
+seen by a real WebSocket client: channels advertised with their schemas, FrameTransforms and
+SceneUpdate decoded with the schemas the server advertises, vehicle poses equal to the
+simulator's truth while one vehicle takes off under MAVSDK, a daemon's reference drawn where its
+state message puts it; and a whole ``flightd sim --live`` mission watched as it flies, its
+decoded poses against the run's truth.csv."""
 
 from __future__ import annotations
 
 import asyncio
 import base64
 import bisect
+import datetime as dt
+import json
 import math
+import os
+import subprocess
+import sys
 import threading
 import time
 
@@ -19,7 +26,7 @@ from flightd.io import wire
 from flightd.io.cdr import decode_pose_stamped
 from sim import live
 from sim.cli import SimProcess
-from tests.helpers import free_tcp_port, free_udp_port, zenoh_peer_config
+from tests.helpers import free_tcp_port, free_udp_port, wait_until, zenoh_peer_config
 
 pytest.importorskip("foxglove")
 pytest.importorskip("websockets")
@@ -78,40 +85,59 @@ def test_live_settings_refuse_bad_values():
             live.LiveSettings(**bad)
 
 
-@pytest.mark.fullstack
-def test_channels_are_advertised_with_their_schemas(sim):
+def check_channels(channels: dict, vehicles: int) -> None:
+    """Every topic the view advertises, each with its schema: the well-known ones as protobuf
+    with a FileDescriptorSet declaring the message, the scalars as JSON schema."""
     from google.protobuf import descriptor_pb2
 
-    async def run():
-        async with LiveClient(sim.url) as c:
-            assert c.ws.subprotocol in SUBPROTOCOLS
-            return c.channels
-
-    channels = asyncio.run(run())
-    expected = {f"/uav{i}/{leaf}" for i in (1, 2) for leaf in ("tf", "metrics")} | {
-        "/target/tf",
+    expected = {f"/uav{i}/metrics" for i in range(1, vehicles + 1)} | {
+        "/tf",
         "/fleet/metrics",
-        "/scene/bodies",
+        "/scene/static",
         "/scene/references",
-        "/scene/safety",
         "/scene/trails",
-        "/scene/target",
     }
     assert set(channels) == expected
     for topic, ch in channels.items():
-        if topic.endswith("/tf") or topic.startswith("/scene/"):
-            name = "foxglove.FrameTransform" if topic.endswith("/tf") else "foxglove.SceneUpdate"
+        if topic == "/tf" or topic.startswith("/scene/"):
+            name = "foxglove.FrameTransforms" if topic == "/tf" else "foxglove.SceneUpdate"
             assert (ch.encoding, ch.schema_name, ch.schema_encoding) == ("protobuf", name, "protobuf"), topic
             fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(ch.schema))
             declared = {f"{f.package}.{m.name}" for f in fds.file for m in f.message_type}
             assert name in declared, (topic, declared)
         else:
             assert (ch.encoding, ch.schema_encoding) == ("json", "jsonschema"), topic
-            import json
-
             props = json.loads(ch.schema)["properties"]
             want = live.FLEET_METRICS_SCHEMA if topic == "/fleet/metrics" else live.VEHICLE_METRICS_SCHEMA
             assert set(props) == set(want["properties"]), topic
+
+
+def stamp(d: dict) -> float:
+    """Seconds since the epoch of a decoded message's ``timestamp`` (protobuf's JSON form:
+    RFC 3339, UTC, fraction present only when not zero)."""
+    text = d["timestamp"].rstrip("Z")
+    head, _, frac = text.partition(".")
+    base = dt.datetime.fromisoformat(head).replace(tzinfo=dt.UTC).timestamp()
+    return base + (float("0." + frac) if frac else 0.0)
+
+
+def transforms(msg: dict) -> list[tuple[str, float, tuple, dict]]:
+    """``(child frame, stamp s, translation, rotation)`` of every transform in a decoded
+    FrameTransforms message."""
+    out = []
+    for tf in msg.get("transforms", []):
+        out.append((tf["child_frame_id"], stamp(tf), translation(tf), tf.get("rotation", {})))
+    return out
+
+
+@pytest.mark.fullstack
+def test_channels_are_advertised_with_their_schemas(sim):
+    async def run():
+        async with LiveClient(sim.url) as c:
+            assert c.ws.subprotocol in SUBPROTOCOLS
+            return c.channels
+
+    check_channels(asyncio.run(run()), len(STARTS))
 
 
 class _Truth:
@@ -166,18 +192,10 @@ def test_decoded_poses_match_truth_while_a_vehicle_takes_off(sim):
     from flightd.io.bus import Bus
 
     truth = _Truth()
-    tfs: dict[str, list[tuple[float, tuple]]] = {"uav1": [], "uav2": []}
+    tfs: dict[str, list[tuple[float, tuple]]] = {}
+    level_rot: list[dict] = []
     scenes: dict[str, list[dict]] = {}
     metrics: list[dict] = []
-
-    def stamp(d: dict) -> float:
-        # protobuf JSON form of a Timestamp: RFC 3339 with nanoseconds, UTC
-        import datetime as dt
-
-        text = d["timestamp"]
-        head, frac = text.rstrip("Z").split(".")
-        base = dt.datetime.fromisoformat(head).replace(tzinfo=dt.UTC).timestamp()
-        return base + float("0." + frac)
 
     async def run(bus) -> None:
         pub = bus.publisher(wire.state_key(1))
@@ -201,30 +219,24 @@ def test_decoded_poses_match_truth_while_a_vehicle_takes_off(sim):
         mav = None
         try:
             async with LiveClient(sim.url) as c:
-                await c.subscribe(
-                    [
-                        "/uav1/tf",
-                        "/uav2/tf",
-                        "/uav1/metrics",
-                        "/scene/safety",
-                        "/scene/references",
-                        "/scene/bodies",
-                    ]
-                )
+                await c.subscribe(["/tf", "/uav1/metrics", "/scene/static", "/scene/references"])
                 mav, *_plugins = await _takeoff(sim.mavlink_ports[0])
                 deadline = time.monotonic() + 40.0
                 climbing = False
                 async for topic, _ns, payload in c.messages():
                     msg = c.decode(topic, payload)
-                    if topic.endswith("/tf"):
-                        tfs[msg["child_frame_id"]].append((stamp(msg), translation(msg)))
+                    if topic == "/tf":
+                        for child, t_s, p, rot in transforms(msg):
+                            tfs.setdefault(child, []).append((t_s, p))
+                            if child.endswith("/level"):
+                                level_rot.append(rot)
                     elif topic == "/uav1/metrics":
                         metrics.append(msg)
                     else:
                         scenes.setdefault(topic, []).append(msg)
-                    up = [p[2] for _, p in tfs["uav1"]]
+                    up = [p[2] for _, p in tfs.get("uav1", [])]
                     climbing = bool(up) and up[-1] > 1.2
-                    if climbing and scenes.get("/scene/references") and scenes.get("/scene/bodies"):
+                    if climbing and scenes.get("/scene/references") and scenes.get("/scene/static"):
                         break
                     assert time.monotonic() < deadline, f"uav1 did not climb in the live view: z={up[-1:]}"
         finally:
@@ -252,27 +264,177 @@ def test_decoded_poses_match_truth_while_a_vehicle_takes_off(sim):
     zs = [p[2] for _, p in tfs["uav1"]]
     assert min(zs) < 0.1 and max(zs) > 1.2  # the comparison covered the motion
 
-    # SceneUpdates decoded with the advertised schema: safety discs under the vehicles, the
-    # reference where the daemon's state put it, the frame-locked body model with its arrow
-    last_tf = {b: dict(rows) for b, rows in tfs.items()}
-    checked = 0
-    for scene in scenes["/scene/safety"]:
-        for ident, pts in entity_positions(scene).items():
-            body = ident.split("/")[0]
-            t_s = stamp(scene["entities"][0])
-            if t_s in last_tf[body]:
-                assert pts[0] == pytest.approx(last_tf[body][t_s], abs=1e-9)
-                checked += 1
-    assert checked > 10
+    # the level frames: the vehicle's position, no attitude (the safety discs stay horizontal)
+    assert set(tfs) == {"uav1", "uav1/level", "uav2", "uav2/level", "target"}
+    for body in ("uav1", "uav2"):
+        assert tfs[f"{body}/level"] == tfs[body]
+    assert all(r.get("w") == 1.0 and not (r.get("x") or r.get("y") or r.get("z")) for r in level_rot)
+
+    # SceneUpdates decoded with the advertised schema: the reference where the daemon's state
+    # put it; the frame-locked body model with its arrow, the safety disc of diameter c on the
+    # level frame, the target's body, route and the formation circle
     refs = [entity_positions(s).get("uav1/reference") for s in scenes["/scene/references"]]
     assert refs[-1][0] == pytest.approx(REFERENCE)
-    bodies = {e["id"]: e for s in scenes["/scene/bodies"] for e in s["entities"]}
-    assert bodies["uav1/body"]["frame_id"] == "uav1" and bodies["uav1/body"].get("frame_locked")
-    assert bodies["uav1/body"]["arrows"] and bodies["target/body"]["frame_id"] == "target"
+    static = {e["id"]: e for s in scenes["/scene/static"] for e in s["entities"]}
+    assert {"uav1/body", "uav2/body", "uav1/safety", "uav2/safety", "target/body", "formation/circle"} <= set(
+        static
+    )
+    assert static["uav1/body"]["frame_id"] == "uav1" and static["uav1/body"].get("frame_locked")
+    assert static["uav1/body"]["arrows"] and static["target/body"]["frame_id"] == "target"
+    disc = static["uav2/safety"]
+    assert disc["frame_id"] == "uav2/level" and disc.get("frame_locked")
+    size = disc["cylinders"][0]["size"]
+    assert (size["x"], size["y"]) == pytest.approx((live.DEFAULT_SAFETY_DISTANCE_M,) * 2)
+    route = [(p.get("x", 0.0), p.get("y", 0.0)) for p in static["target/path"]["lines"][0]["points"]]
+    closed = [*TARGET["waypoints_m"], TARGET["waypoints_m"][0]]  # a loop: back to the start
+    assert route == pytest.approx([tuple(w[:2]) for w in closed])
     assert metrics[-1]["mission_state"] == "track"
     assert metrics[-1]["reference_error_m"] == pytest.approx(
         float(np.linalg.norm(np.array(tfs["uav1"][-1][1]) - REFERENCE)), abs=0.2
     )
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_flightd_sim_live_hands_the_fleet_settings_to_the_simulator(tmp_path):
+    from sim.scenario.runner import Ports, live_sim_args, write_configs
+    from sim.scenario.scenario import load_scenario
+
+    sc = load_scenario(None)
+    sc.fleet = json.loads(json.dumps(sc.fleet))  # a copy: the defaults stay as they are
+    sc.fleet.setdefault("formation", {})["target_distance_m"] = 1.25
+    sc.fleet.setdefault("planner", {})["safety_distance_m"] = 0.8
+    files = write_configs(sc, str(tmp_path), Ports.allocate(len(sc.vehicles)))
+    args = live_sim_args(files, 9123, "127.0.0.1")
+    opts = dict(zip(args[1::2], args[2::2], strict=False))
+    assert args[0] == "--live" and opts["--live-port"] == "9123" and opts["--live-host"] == "127.0.0.1"
+    assert float(opts["--live-target-distance-m"]) == 1.25
+    assert float(opts["--live-safety-distance-m"]) == 0.8
+    # the simulator's own parser takes them
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    live.add_arguments(ap)
+    got = live.settings_from_args(ap.parse_args(args))
+    assert (got.port, got.target_distance_m, got.safety_distance_m) == (9123, 1.25, 0.8)
+
+
+def test_flightd_sim_refuses_a_bad_live_port_before_starting_anything(tmp_path, capsys):
+    from sim.scenario.runner import main
+
+    assert main(["--out", str(tmp_path / "run"), "--live", "--live-port", "70000"]) == 2
+    err = capsys.readouterr().err
+    assert "--live-port" in err and "70000" in err
+
+
+@pytest.mark.fullstack
+def test_flightd_sim_live_serves_the_mission_as_it_flies(tmp_path):
+    """``flightd sim --live``: a client connects during the default two-vehicle mission, sees
+    the channels with their schemas, decodes FrameTransforms and SceneUpdates, and every decoded
+    vehicle position agrees with the run's truth.csv (the simulator's truth, 50 Hz, interpolated
+    at the transform's stamp) within 5 cm; the scene is drawn with the fleet's own settings."""
+    from flightd.config import load_vehicle_config
+    from sim.scenario.runner import read_truth
+
+    lport = free_tcp_port()
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "flightd.cli", "sim", "--out", str(out), "--duration", "3"),
+            *("--live", "--live-port", str(lport)),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    lines: list[str] = []
+    pump = threading.Thread(
+        target=lambda: lines.extend(line.rstrip("\n") for line in proc.stdout), daemon=True
+    )
+    pump.start()
+    url = f"ws://127.0.0.1:{lport}"
+    tfs: dict[str, list[tuple[float, tuple]]] = {}
+    scenes: dict[str, list[dict]] = {}
+    states: set[str] = set()
+
+    async def watch() -> dict:
+        async with LiveClient(url) as c:
+            check_channels(c.channels, 2)
+            await c.subscribe(["/tf", "/scene/static", "/scene/references", "/uav1/metrics", "/uav2/metrics"])
+            deadline = time.monotonic() + 240.0
+            async for topic, _ns, payload in c.messages():
+                msg = c.decode(topic, payload)
+                if topic == "/tf":
+                    for child, t_s, p, _rot in transforms(msg):
+                        tfs.setdefault(child, []).append((t_s, p))
+                elif topic.endswith("/metrics"):
+                    states.add(msg["mission_state"])
+                else:
+                    scenes.setdefault(topic, []).append(msg)
+                # watched until both fly the formation: tracking, high, references drawn
+                high = all(tfs.get(b) and tfs[b][-1][1][2] > 1.0 for b in ("uav1", "uav2"))
+                if (
+                    high
+                    and "track" in states
+                    and scenes.get("/scene/references")
+                    and scenes.get("/scene/static")
+                ):
+                    return c.channels
+                assert time.monotonic() < deadline, f"mission not seen tracking; states {states}"
+                assert proc.poll() is None, "\n".join(lines[-40:])
+
+    try:
+        wait_until(
+            lambda: (
+                any(line.startswith(f"[flightd sim] live view: {url}") for line in lines)
+                or proc.poll() is not None
+            ),
+            120.0,
+            interval_s=0.05,
+            message="flightd sim never printed the live view's address",
+        )
+        assert proc.poll() is None, "\n".join(lines[-40:])
+        asyncio.run(watch())
+        rc = proc.wait(300.0)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()  # the runner stops its own children on SIGTERM
+            proc.wait(120.0)
+        pump.join(5.0)
+    assert rc == 0, "\n".join(lines[-40:])
+
+    # every decoded position is the simulator's truth at its stamp, through the takeoff too
+    table, epoch = read_truth(str(out / "truth.csv"))
+    assert epoch is not None
+    for body in ("uav1", "uav2"):
+        t, p, _q = table.bodies[body]
+        rows = tfs[body]
+        assert len(rows) > 50, body
+        worst = 0.0
+        for stamp_s, pos in rows:
+            ts = stamp_s - epoch
+            assert t[0] <= ts <= t[-1], f"{body}: a live pose at t={ts:.3f} s outside truth.csv"
+            want = np.array([np.interp(ts, t, p[:, k]) for k in range(3)])
+            worst = max(worst, float(np.linalg.norm(np.array(pos) - want)))
+        assert worst < 0.05, f"{body}: live pose differs from truth.csv by {worst:.3f} m"
+        zs = [pos[2] for _, pos in rows]
+        assert min(zs) < 0.1 and max(zs) > 1.0, body  # seen on the ground and in the air
+        assert tfs[f"{body}/level"] == rows
+
+    # drawn with the fleet's settings, as the daemons load them from the run folder
+    cfg = load_vehicle_config(str(out / "uav1.yaml"))
+    static = {e["id"]: e for s in scenes["/scene/static"] for e in s["entities"]}
+    size = static["uav1/safety"]["cylinders"][0]["size"]
+    assert (size["x"], size["y"]) == pytest.approx((cfg.planner.safety_distance_m,) * 2)
+    circle = static["formation/circle"]["lines"][0]["points"]
+    radii = [math.hypot(q.get("x", 0.0), q.get("y", 0.0)) for q in circle]
+    assert radii == pytest.approx([cfg.formation.target_distance_m] * len(radii))
+    refs = {e["id"] for s in scenes["/scene/references"] for e in s["entities"]}
+    assert refs == {"uav1/reference", "uav2/reference"}
 
 
 def test_the_shipped_layout_plots_only_fields_the_view_publishes():
@@ -293,5 +455,5 @@ def test_the_shipped_layout_plots_only_fields_the_view_publishes():
         )
         assert field in allowed, path
     shown = set(layout["configById"]["3D!live"]["topics"])
-    assert shown == {"/scene/bodies", "/scene/references", "/scene/safety", "/scene/trails", "/scene/target"}
+    assert shown == {"/scene/static", "/scene/references", "/scene/trails"}
     assert layout["configById"]["3D!live"]["followTf"] == "world"

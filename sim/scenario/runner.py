@@ -1,10 +1,13 @@
-"""``flightd sim [SCENARIO.yaml] [--out DIR] [--duration S]``: a whole simulated mission.
+"""``flightd sim [SCENARIO.yaml] [--out DIR] [--duration S] [--live [--live-port P]]``: a whole
+simulated mission.
 
 Starts the simulator and one ``flightd run`` process per vehicle (the same command and config
 format systemd uses), all on loopback: Zenoh in peer mode with explicit endpoints (no router),
 MAVLink over UDP. Takes off, surrounds, lands, stops every process, then writes metrics and
-figures into the run folder. Exit status: 0 passed, 1 not passed (or the mission failed to run),
-2 bad scenario file.
+figures into the run folder. With ``--live`` the simulator also serves the mission to the Foxglove
+app as it flies (:mod:`sim.live`, drawn with the fleet's own formation radius and safety
+distance). Exit status: 0 passed, 1 not passed (or the mission failed to run), 2 bad scenario
+file.
 """
 
 from __future__ import annotations
@@ -274,9 +277,11 @@ def fly(
     *,
     stop_event: threading.Event,
     progress: Progress | None = None,
+    sim_args: list[str] | None = None,
 ) -> tuple[MissionTimes, list[Proc], dict]:
     """Run the processes and the mission; returns the marks, the processes and exit info.
-    ``progress``: where the status line and the messages go (default: stdout)."""
+    ``progress``: where the status line and the messages go (default: stdout). ``sim_args``:
+    extra ``flightd-sim`` options (the live view's, :func:`live_sim_args`)."""
     progress = progress if progress is not None else Progress()
     print_fn = progress.message
     py = sys.executable
@@ -285,7 +290,10 @@ def fly(
     procs: list[Proc] = []
     info: dict = {"error": None, "exit_codes": {}}
     sim = spawn_logged(
-        "sim", [py, "-m", "sim.cli", "--config", files.sim_yaml], files.out_dir, capture_stdout=True
+        "sim",
+        [py, "-m", "sim.cli", "--config", files.sim_yaml, *(sim_args or [])],
+        files.out_dir,
+        capture_stdout=True,
     )
     procs.append(sim)
     watch = None
@@ -293,6 +301,10 @@ def fly(
         _wait(lambda: any(line.startswith("READY") for line in sim.lines), 60.0, "the simulator", procs)
         # the simulator's clock starts just before it reports READY: the fallback epoch of truth.csv
         info["sim_ready_wall_s"] = time.time()
+        for line in sim.lines:
+            if line.startswith("live view: "):
+                info["live_url"] = line.split()[2]
+                print_fn(f"[flightd sim] {line}")
         for vid, path in zip(ids, files.vehicle_yamls, strict=True):
             procs.append(
                 spawn_logged(f"uav{vid}", [py, "-m", "flightd.cli", "run", "--config", path], files.out_dir)
@@ -588,6 +600,25 @@ def summary_table(m: dict) -> str:
     return "\n".join(lines)
 
 
+def live_sim_args(files: RunFiles, port: int, host: str) -> list[str]:
+    """The ``flightd-sim`` options that serve the live view on ``host:port`` and draw the fleet's
+    formation radius and safety distance (as the daemons will load them from ``files``)."""
+    from flightd.config import load_vehicle_config
+
+    cfg = load_vehicle_config(files.vehicle_yamls[0])
+    return [
+        "--live",
+        "--live-port",
+        str(port),
+        "--live-host",
+        host,
+        "--live-target-distance-m",
+        repr(float(cfg.formation.target_distance_m)),
+        "--live-safety-distance-m",
+        repr(float(cfg.planner.safety_distance_m)),
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="flightd sim", description=__doc__.split("\n\n")[0])
     ap.add_argument(
@@ -595,6 +626,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--out", help="output folder (default: runs/<name>-<timestamp>)")
     ap.add_argument("--duration", type=float, help="seconds in formation before landing (overrides the file)")
+    ap.add_argument(
+        "--live",
+        action="store_true",
+        help="serve the mission to the Foxglove app as it flies (docs/live-view.md)",
+    )
+    ap.add_argument(
+        "--live-port", type=int, default=8765, help="the live view's WebSocket port (default 8765)"
+    )
+    ap.add_argument(
+        "--live-host", default="127.0.0.1", help="address the live view listens on (default 127.0.0.1)"
+    )
     args = ap.parse_args(argv)
     try:
         sc = load_scenario(args.scenario)
@@ -610,6 +652,11 @@ def main(argv: list[str] | None = None) -> int:
         probs = validate_generated(files)
         if probs:
             raise ConfigError(probs)
+        sim_args: list[str] = []
+        if args.live:
+            if not 1 <= args.live_port <= 65535:
+                raise ConfigError([("--live-port", "", f"must be a port in 1..65535, got {args.live_port}")])
+            sim_args = live_sim_args(files, args.live_port, args.live_host)
     except ConfigError as e:
         for f, k, why in e.problems:
             print(f"{f}: {k}: {why}" if k else f"{f}: {why}", file=sys.stderr)
@@ -617,7 +664,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # free when allocated; taken since (a leftover of a killed run that restarted?): refuse,
         # naming the holder, and each daemon checks its own ports again when it starts
-        check_free(ports.listed())
+        check_free(ports.listed() + ([("tcp", args.live_port)] if args.live else []))
     except PortInUse as e:
         print(f"[flightd sim] refusing to start: {e}", file=sys.stderr)
         return 1
@@ -629,7 +676,7 @@ def main(argv: list[str] | None = None) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        times, _procs, info = fly(sc, files, ports, stop_event=stop)
+        times, _procs, info = fly(sc, files, ports, stop_event=stop, sim_args=sim_args)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
