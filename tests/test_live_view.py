@@ -130,6 +130,150 @@ def transforms(msg: dict) -> list[tuple[str, float, tuple, dict]]:
     return out
 
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_flightd_sim_live_hands_the_fleet_settings_to_the_simulator(tmp_path):
+    from sim.scenario.runner import Ports, live_sim_args, write_configs
+    from sim.scenario.scenario import load_scenario
+
+    sc = load_scenario(None)
+    sc.fleet = json.loads(json.dumps(sc.fleet))  # a copy: the defaults stay as they are
+    sc.fleet.setdefault("formation", {})["target_distance_m"] = 1.25
+    sc.fleet.setdefault("planner", {})["safety_distance_m"] = 0.8
+    files = write_configs(sc, str(tmp_path), Ports.allocate(len(sc.vehicles)))
+    args = live_sim_args(files, 9123, "127.0.0.1")
+    opts = dict(zip(args[1::2], args[2::2], strict=False))
+    assert args[0] == "--live" and opts["--live-port"] == "9123" and opts["--live-host"] == "127.0.0.1"
+    assert float(opts["--live-target-distance-m"]) == 1.25
+    assert float(opts["--live-safety-distance-m"]) == 0.8
+    # the simulator's own parser takes them
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    live.add_arguments(ap)
+    got = live.settings_from_args(ap.parse_args(args))
+    assert (got.port, got.target_distance_m, got.safety_distance_m) == (9123, 1.25, 0.8)
+
+
+def test_flightd_sim_refuses_a_bad_live_port_before_starting_anything(tmp_path, capsys):
+    from sim.scenario.runner import main
+
+    assert main(["--out", str(tmp_path / "run"), "--live", "--live-port", "70000"]) == 2
+    err = capsys.readouterr().err
+    assert "--live-port" in err and "70000" in err
+
+
+# before the tests of the module's simulator fixture: it would keep running through this one
+@pytest.mark.fullstack
+def test_flightd_sim_live_serves_the_mission_as_it_flies(tmp_path):
+    """``flightd sim --live``: a client connects during the default two-vehicle mission, sees
+    the channels with their schemas, decodes FrameTransforms and SceneUpdates, and every decoded
+    vehicle position agrees with the run's truth.csv (the simulator's truth, 50 Hz, interpolated
+    at the transform's stamp) within 5 cm; the scene is drawn with the fleet's own settings."""
+    from flightd.config import load_vehicle_config
+    from sim.scenario.runner import read_truth
+
+    lport = free_tcp_port()
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "flightd.cli", "sim", "--out", str(out), "--duration", "3"),
+            *("--live", "--live-port", str(lport)),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    lines: list[str] = []
+    pump = threading.Thread(
+        target=lambda: lines.extend(line.rstrip("\n") for line in proc.stdout), daemon=True
+    )
+    pump.start()
+    url = f"ws://127.0.0.1:{lport}"
+    tfs: dict[str, list[tuple[float, tuple]]] = {}
+    scenes: dict[str, list[dict]] = {}
+    states: set[str] = set()
+
+    async def watch() -> dict:
+        async with LiveClient(url) as c:
+            check_channels(c.channels, 2)
+            await c.subscribe(["/tf", "/scene/static", "/scene/references", "/uav1/metrics", "/uav2/metrics"])
+            deadline = time.monotonic() + 240.0
+            async for topic, _ns, payload in c.messages():
+                msg = c.decode(topic, payload)
+                if topic == "/tf":
+                    for child, t_s, p, _rot in transforms(msg):
+                        tfs.setdefault(child, []).append((t_s, p))
+                elif topic.endswith("/metrics"):
+                    states.add(msg["mission_state"])
+                else:
+                    scenes.setdefault(topic, []).append(msg)
+                # watched until both fly the formation: tracking, high, references drawn
+                high = all(tfs.get(b) and tfs[b][-1][1][2] > 1.0 for b in ("uav1", "uav2"))
+                if (
+                    high
+                    and "track" in states
+                    and scenes.get("/scene/references")
+                    and scenes.get("/scene/static")
+                ):
+                    return c.channels
+                assert time.monotonic() < deadline, f"mission not seen tracking; states {states}"
+                assert proc.poll() is None, "\n".join(lines[-40:])
+
+    try:
+        wait_until(
+            lambda: (
+                any(line.startswith(f"[flightd sim] live view: {url}") for line in lines)
+                or proc.poll() is not None
+            ),
+            120.0,
+            interval_s=0.05,
+            message="flightd sim never printed the live view's address",
+        )
+        assert proc.poll() is None, "\n".join(lines[-40:])
+        asyncio.run(watch())
+        rc = proc.wait(300.0)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()  # the runner stops its own children on SIGTERM
+            proc.wait(120.0)
+        pump.join(5.0)
+    assert rc == 0, "\n".join(lines[-40:])
+
+    # every decoded position is the simulator's truth at its stamp, through the takeoff too
+    table, epoch = read_truth(str(out / "truth.csv"))
+    assert epoch is not None
+    for body in ("uav1", "uav2"):
+        t, p, _q = table.bodies[body]
+        rows = tfs[body]
+        assert len(rows) > 50, body
+        worst = 0.0
+        for stamp_s, pos in rows:
+            ts = stamp_s - epoch
+            assert t[0] <= ts <= t[-1], f"{body}: a live pose at t={ts:.3f} s outside truth.csv"
+            want = np.array([np.interp(ts, t, p[:, k]) for k in range(3)])
+            worst = max(worst, float(np.linalg.norm(np.array(pos) - want)))
+        assert worst < 0.05, f"{body}: live pose differs from truth.csv by {worst:.3f} m"
+        zs = [pos[2] for _, pos in rows]
+        assert min(zs) < 0.1 and max(zs) > 1.0, body  # seen on the ground and in the air
+        assert tfs[f"{body}/level"] == rows
+
+    # drawn with the fleet's settings, as the daemons load them from the run folder
+    cfg = load_vehicle_config(str(out / "uav1.yaml"))
+    static = {e["id"]: e for s in scenes["/scene/static"] for e in s["entities"]}
+    size = static["uav1/safety"]["cylinders"][0]["size"]
+    assert (size["x"], size["y"]) == pytest.approx((cfg.planner.safety_distance_m,) * 2)
+    circle = static["formation/circle"]["lines"][0]["points"]
+    radii = [math.hypot(q.get("x", 0.0), q.get("y", 0.0)) for q in circle]
+    assert radii == pytest.approx([cfg.formation.target_distance_m] * len(radii))
+    refs = {e["id"] for s in scenes["/scene/references"] for e in s["entities"]}
+    assert refs == {"uav1/reference", "uav2/reference"}
+
+
 @pytest.mark.fullstack
 def test_channels_are_advertised_with_their_schemas(sim):
     async def run():
@@ -292,149 +436,6 @@ def test_decoded_poses_match_truth_while_a_vehicle_takes_off(sim):
     assert metrics[-1]["reference_error_m"] == pytest.approx(
         float(np.linalg.norm(np.array(tfs["uav1"][-1][1]) - REFERENCE)), abs=0.2
     )
-
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def test_flightd_sim_live_hands_the_fleet_settings_to_the_simulator(tmp_path):
-    from sim.scenario.runner import Ports, live_sim_args, write_configs
-    from sim.scenario.scenario import load_scenario
-
-    sc = load_scenario(None)
-    sc.fleet = json.loads(json.dumps(sc.fleet))  # a copy: the defaults stay as they are
-    sc.fleet.setdefault("formation", {})["target_distance_m"] = 1.25
-    sc.fleet.setdefault("planner", {})["safety_distance_m"] = 0.8
-    files = write_configs(sc, str(tmp_path), Ports.allocate(len(sc.vehicles)))
-    args = live_sim_args(files, 9123, "127.0.0.1")
-    opts = dict(zip(args[1::2], args[2::2], strict=False))
-    assert args[0] == "--live" and opts["--live-port"] == "9123" and opts["--live-host"] == "127.0.0.1"
-    assert float(opts["--live-target-distance-m"]) == 1.25
-    assert float(opts["--live-safety-distance-m"]) == 0.8
-    # the simulator's own parser takes them
-    import argparse
-
-    ap = argparse.ArgumentParser()
-    live.add_arguments(ap)
-    got = live.settings_from_args(ap.parse_args(args))
-    assert (got.port, got.target_distance_m, got.safety_distance_m) == (9123, 1.25, 0.8)
-
-
-def test_flightd_sim_refuses_a_bad_live_port_before_starting_anything(tmp_path, capsys):
-    from sim.scenario.runner import main
-
-    assert main(["--out", str(tmp_path / "run"), "--live", "--live-port", "70000"]) == 2
-    err = capsys.readouterr().err
-    assert "--live-port" in err and "70000" in err
-
-
-@pytest.mark.fullstack
-def test_flightd_sim_live_serves_the_mission_as_it_flies(tmp_path):
-    """``flightd sim --live``: a client connects during the default two-vehicle mission, sees
-    the channels with their schemas, decodes FrameTransforms and SceneUpdates, and every decoded
-    vehicle position agrees with the run's truth.csv (the simulator's truth, 50 Hz, interpolated
-    at the transform's stamp) within 5 cm; the scene is drawn with the fleet's own settings."""
-    from flightd.config import load_vehicle_config
-    from sim.scenario.runner import read_truth
-
-    lport = free_tcp_port()
-    out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [
-            *(sys.executable, "-m", "flightd.cli", "sim", "--out", str(out), "--duration", "3"),
-            *("--live", "--live-port", str(lport)),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        cwd=ROOT,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )
-    lines: list[str] = []
-    pump = threading.Thread(
-        target=lambda: lines.extend(line.rstrip("\n") for line in proc.stdout), daemon=True
-    )
-    pump.start()
-    url = f"ws://127.0.0.1:{lport}"
-    tfs: dict[str, list[tuple[float, tuple]]] = {}
-    scenes: dict[str, list[dict]] = {}
-    states: set[str] = set()
-
-    async def watch() -> dict:
-        async with LiveClient(url) as c:
-            check_channels(c.channels, 2)
-            await c.subscribe(["/tf", "/scene/static", "/scene/references", "/uav1/metrics", "/uav2/metrics"])
-            deadline = time.monotonic() + 240.0
-            async for topic, _ns, payload in c.messages():
-                msg = c.decode(topic, payload)
-                if topic == "/tf":
-                    for child, t_s, p, _rot in transforms(msg):
-                        tfs.setdefault(child, []).append((t_s, p))
-                elif topic.endswith("/metrics"):
-                    states.add(msg["mission_state"])
-                else:
-                    scenes.setdefault(topic, []).append(msg)
-                # watched until both fly the formation: tracking, high, references drawn
-                high = all(tfs.get(b) and tfs[b][-1][1][2] > 1.0 for b in ("uav1", "uav2"))
-                if (
-                    high
-                    and "track" in states
-                    and scenes.get("/scene/references")
-                    and scenes.get("/scene/static")
-                ):
-                    return c.channels
-                assert time.monotonic() < deadline, f"mission not seen tracking; states {states}"
-                assert proc.poll() is None, "\n".join(lines[-40:])
-
-    try:
-        wait_until(
-            lambda: (
-                any(line.startswith(f"[flightd sim] live view: {url}") for line in lines)
-                or proc.poll() is not None
-            ),
-            120.0,
-            interval_s=0.05,
-            message="flightd sim never printed the live view's address",
-        )
-        assert proc.poll() is None, "\n".join(lines[-40:])
-        asyncio.run(watch())
-        rc = proc.wait(300.0)
-    finally:
-        if proc.poll() is None:
-            proc.terminate()  # the runner stops its own children on SIGTERM
-            proc.wait(120.0)
-        pump.join(5.0)
-    assert rc == 0, "\n".join(lines[-40:])
-
-    # every decoded position is the simulator's truth at its stamp, through the takeoff too
-    table, epoch = read_truth(str(out / "truth.csv"))
-    assert epoch is not None
-    for body in ("uav1", "uav2"):
-        t, p, _q = table.bodies[body]
-        rows = tfs[body]
-        assert len(rows) > 50, body
-        worst = 0.0
-        for stamp_s, pos in rows:
-            ts = stamp_s - epoch
-            assert t[0] <= ts <= t[-1], f"{body}: a live pose at t={ts:.3f} s outside truth.csv"
-            want = np.array([np.interp(ts, t, p[:, k]) for k in range(3)])
-            worst = max(worst, float(np.linalg.norm(np.array(pos) - want)))
-        assert worst < 0.05, f"{body}: live pose differs from truth.csv by {worst:.3f} m"
-        zs = [pos[2] for _, pos in rows]
-        assert min(zs) < 0.1 and max(zs) > 1.0, body  # seen on the ground and in the air
-        assert tfs[f"{body}/level"] == rows
-
-    # drawn with the fleet's settings, as the daemons load them from the run folder
-    cfg = load_vehicle_config(str(out / "uav1.yaml"))
-    static = {e["id"]: e for s in scenes["/scene/static"] for e in s["entities"]}
-    size = static["uav1/safety"]["cylinders"][0]["size"]
-    assert (size["x"], size["y"]) == pytest.approx((cfg.planner.safety_distance_m,) * 2)
-    circle = static["formation/circle"]["lines"][0]["points"]
-    radii = [math.hypot(q.get("x", 0.0), q.get("y", 0.0)) for q in circle]
-    assert radii == pytest.approx([cfg.formation.target_distance_m] * len(radii))
-    refs = {e["id"] for s in scenes["/scene/references"] for e in s["entities"]}
-    assert refs == {"uav1/reference", "uav2/reference"}
 
 
 def test_the_shipped_layout_plots_only_fields_the_view_publishes():
