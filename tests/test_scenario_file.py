@@ -118,3 +118,13 @@ def test_flightd_sim_names_the_scenario_file_for_a_bad_target_key(tmp_path):
     assert r.returncode == 2, r.stderr
     assert f"{bad}: target.colour: " in r.stderr
     assert "sim.yaml" not in r.stderr
+
+
+def test_the_default_scenario_is_a_fresh_copy_each_time():
+    from sim.scenario.scenario import load_scenario
+
+    a = load_scenario(None)
+    a.fleet["formation"]["target_distance_m"] = 9.0
+    b = load_scenario(None)
+    assert b.fleet["formation"]["target_distance_m"] == 1.5
+    assert len(b.vehicles) == 2

@@ -20,6 +20,7 @@ so that their errors name the scenario file and the key path inside it.
 
 from __future__ import annotations
 
+import copy
 import difflib
 import math
 import os
@@ -266,7 +267,8 @@ def _target_key_path(target: dict, msg: str) -> tuple[str, str]:
 def load_scenario(path: str | None) -> Scenario:
     """Read a scenario file (``None``: the built-in default). Raises ConfigError."""
     if path is None:
-        return parse_scenario(DEFAULT_SCENARIO, "<default scenario>")
+        # a copy: the Scenario keeps references to its sections, which callers may change
+        return parse_scenario(copy.deepcopy(DEFAULT_SCENARIO), "<default scenario>")
     try:
         with open(path, encoding="utf-8") as f:
             raw = yaml.safe_load(f)
