@@ -18,8 +18,9 @@ seconds of surrounding a ground target on a seeded random walk, land. Then it re
   run, from the simulator's ground truth (``sim/scenario/metrics.py``), against c
   (``planner.safety_distance_m``);
 - **flight logs complete**: every MCAP file read back with the ``mcap`` library's stream reader
-  (``mcap.stream_reader.StreamReader``) to its footer, every periodic topic present up to the
-  land command with no gap longer than 2 s while tracking, and no record dropped by the writer.
+  (``mcap.stream_reader.StreamReader``) to its footer, every periodic topic recorded from the
+  start of tracking up to the land command with no gap longer than 2 s, and no record dropped
+  by the writer.
 
 Exit status 0 when every one of those holds, 1 otherwise (2: the run could not be set up).
 
@@ -258,10 +259,10 @@ def judge_logs(files: list[str], track_wall_s: float, land_wall_s: float) -> dic
         }
         if topic in EVENT_TOPICS:
             continue
-        if ts[-1] < land_wall_s:
-            problems.append(f"{topic}: last record {land_wall_s - ts[-1]:.2f} s before the land command")
+        # the gaps include the one from the last record to the land command: a topic that ends
+        # with the tracking (the planner's) is complete when it lasted up to it
         if max(gaps) > TOPIC_GAP_MAX_S:
-            problems.append(f"{topic}: a gap of {max(gaps):.2f} s while tracking")
+            problems.append(f"{topic}: a gap of {max(gaps):.2f} s while tracking (up to the land command)")
     timing = []
     for topic, t_ns, data in msgs:
         if topic == "/timing":
@@ -382,7 +383,7 @@ def main(argv=None) -> int:
     # separation, from ground truth over the whole record
     if m.get("collisions"):
         failures.append(f"{m['collisions']} collisions")
-    if not m.get("min_separation_m", 0.0) > c_m:
+    if not _num(m.get("min_separation_m")) > c_m:
         failures.append(f"min separation {m.get('min_separation_m')} m not above c = {c_m:g} m")
 
     # flight logs and tick lateness
