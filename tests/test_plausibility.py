@@ -367,6 +367,7 @@ def _peer_state(vehicle_id: int, stamp_s: float, p) -> bytes:
             velocity_m_s=[0.0, 0.0, 0.0],
             q=list(Q1),
             in_air=True,
+            healthy=True,  # an unhealthy peer's motion is not judged (its placeholder position)
         )
     )
 
