@@ -11,7 +11,7 @@ setup(
         Extension(
             "flightd.planning._pso_c",
             sources=["flightd/planning/_pso_c.c"],
-            extra_compile_args=["-O2"],
+            extra_compile_args=["-O3"],  # -O3: the cost loops over particles vectorise
             optional=True,
         )
     ]

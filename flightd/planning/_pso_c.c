@@ -3,15 +3,20 @@
  *
  * The same global-best PSO and the same structured cost as the NumPy code in pso.py, written as
  * plain loops: at 40 particles x 30 iterations NumPy spends its time in per-call overhead, not in
- * arithmetic. The random factors are drawn by the caller's numpy Generator and passed in, so both
- * implementations consume the RNG identically; results agree to rounding (sums are accumulated in
- * a different order than NumPy's dot). No NumPy headers: arrays arrive through the buffer protocol.
+ * arithmetic. The random factors come from the counter-based stream of pso.py (:func:`stream`:
+ * factors 2i and 2i + 1 are the high and low 32-bit halves of splitmix64(key + (i + 1) * golden
+ * gamma), times 2^-32), computed here as they are used; the NumPy kernel computes the same values
+ * as an array, so both consume the caller's Generator identically (one 64-bit key per call) and
+ * agree to rounding (sums are accumulated in a different order than NumPy's dot). Particles are
+ * stored as separate east and north arrays, so the cost loop over particles vectorises. No NumPy
+ * headers: arrays arrive through the buffer protocol.
  *
- * minimize(centres, d, wb, wa, rand, seeds, h_max, particles, iterations, inertia, c1, c2)
+ * minimize(centres, d, wb, wa, key, seeds, h_max, particles, iterations, inertia, c1, c2)
  *   centres: float64 (m, 2)  [east, north] per row         d, wb: float64 (mb,)   wa: float64 (m,)
- *   rand:    float64 ((2*it + 2) * 2p): r1 (it, 2p), r2 (it, 2p), u_x (2p), u_v (2p)
- *   seeds:   float64 (s, 2) warm-start particles (s <= p)
- * returns (h_east, h_north, cost_without_const)
+ *   key:     unsigned 64-bit int; the stream holds r1 (it, 2p), r2 (it, 2p), u_x (2p), u_v (2p)
+ *   seeds:   sequence of complex (east + 1j north) warm-start particles (the first p are used)
+ * returns (h as complex, cost_without_const)
+ * The module's API constant (2) names this signature and stream.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -34,29 +39,54 @@ static int get_buf(PyObject *obj, Py_buffer *view, Py_ssize_t n, const char *wha
     return 0;
 }
 
+#define SM_GAMMA 0x9E3779B97F4A7C15ULL
+
+/* splitmix64 of word i of the stream of key; its two halves are factors 2i and 2i + 1 */
+static inline unsigned long long stream_word(unsigned long long key, unsigned long long i) {
+    unsigned long long z = key + (i + 1ULL) * SM_GAMMA;
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
+    return z ^ (z >> 31);
+}
+
+static inline double hi_u(unsigned long long z) { return (double)(z >> 32) * 0x1.0p-32; }
+static inline double lo_u(unsigned long long z) { return (double)(z & 0xFFFFFFFFULL) * 0x1.0p-32; }
+
 static inline double clampd(double v, double lo, double hi) { return v < lo ? lo : (v > hi ? hi : v); }
 
-static inline double cost_at(double x, double y, const double *c, const double *d, const double *wb,
-                             const double *wa, Py_ssize_t m, Py_ssize_t mb) {
-    double s = 0.0;
+/* f[i] = cost of particle (px[i], py[i]) without the constant; rows outer, particles inner (the
+ * inner loops vectorise), each particle's sum in row order */
+static void cost_all(const double *restrict px, const double *restrict py, double *restrict f, Py_ssize_t p,
+                     const double *c, const double *d, const double *wb, const double *wa, Py_ssize_t m,
+                     Py_ssize_t mb) {
+    for (Py_ssize_t i = 0; i < p; i++) f[i] = 0.0;
     for (Py_ssize_t k = 0; k < m; k++) {
-        double dx = c[2 * k] - x, dy = c[2 * k + 1] - y;
-        double dist = sqrt(dx * dx + dy * dy); /* not hypot: slower, and metres never overflow */
-        s += wa[k] * dist;
-        if (k < mb) s += wb[k] * fabs(dist - d[k]);
+        const double cx = c[2 * k], cy = c[2 * k + 1], a = wa[k];
+        if (k < mb) {
+            const double b = wb[k], dk = d[k];
+            for (Py_ssize_t i = 0; i < p; i++) {
+                double dx = cx - px[i], dy = cy - py[i];
+                double dist = sqrt(dx * dx + dy * dy); /* not hypot: slower, and metres never overflow */
+                f[i] = (f[i] + a * dist) + b * fabs(dist - dk);
+            }
+        } else {
+            for (Py_ssize_t i = 0; i < p; i++) {
+                double dx = cx - px[i], dy = cy - py[i];
+                f[i] += a * sqrt(dx * dx + dy * dy);
+            }
+        }
     }
-    return s;
 }
 
 static PyObject *minimize(PyObject *self, PyObject *args) {
-    PyObject *oc, *od, *owb, *owa, *orand, *oseeds;
+    PyObject *oc, *od, *owb, *owa, *oseeds;
+    unsigned long long key;
     double h, w, c1, c2;
     Py_ssize_t p, it;
-    if (!PyArg_ParseTuple(args, "OOOOOOdnnddd", &oc, &od, &owb, &owa, &orand, &oseeds, &h, &p, &it, &w, &c1,
-                          &c2))
+    if (!PyArg_ParseTuple(args, "OOOOKOdnnddd", &oc, &od, &owb, &owa, &key, &oseeds, &h, &p, &it, &w, &c1, &c2))
         return NULL;
     if (p < 2 || it < 1) return PyErr_Format(PyExc_ValueError, "need >= 2 particles and >= 1 iteration");
-    Py_buffer bc, bd, bwb, bwa, br, bs;
+    Py_buffer bc, bd, bwb, bwa;
     if (get_buf(oc, &bc, -1, "centres") < 0) return NULL;
     Py_ssize_t m = bc.len / 16;
     if (get_buf(od, &bd, -1, "d") < 0) goto fail_c;
@@ -67,80 +97,99 @@ static PyObject *minimize(PyObject *self, PyObject *args) {
     }
     if (get_buf(owb, &bwb, mb, "wb") < 0) goto fail_d;
     if (get_buf(owa, &bwa, m, "wa") < 0) goto fail_wb;
-    if (get_buf(orand, &br, (2 * it + 2) * 2 * p, "rand") < 0) goto fail_wa;
-    if (get_buf(oseeds, &bs, -1, "seeds") < 0) goto fail_r;
 
-    const double *c = bc.buf, *d = bd.buf, *wb = bwb.buf, *wa = bwa.buf, *rnd = br.buf, *sd = bs.buf;
-    Py_ssize_t ns = bs.len / 16, tp = 2 * p;
-    double *mem = malloc(sizeof(double) * (3 * tp + p));
+    const double *c = bc.buf, *d = bd.buf, *wb = bwb.buf, *wa = bwa.buf;
+    double *mem = malloc(sizeof(double) * 10 * p);
     if (!mem) {
         PyErr_NoMemory();
-        goto fail_s;
+        goto fail_wa;
     }
-    double *xa = mem, *xb = mem + tp, *pb = mem + 2 * tp, *pbc = mem + 3 * tp; /* pbc: p costs */
-    const double *r1 = rnd, *r2 = rnd + it * tp, *ux = rnd + 2 * it * tp, *uv = rnd + (2 * it + 1) * tp;
+    /* rows A and B (x_a, x_b of pso.py: current and previous, roles alternate), personal bests,
+     * costs, the warm-start particles */
+    double *ax = mem, *ay = mem + p, *bx = mem + 2 * p, *by = mem + 3 * p, *px = mem + 4 * p, *py = mem + 5 * p;
+    double *pbc = mem + 6 * p, *f = mem + 7 * p, *sd = mem + 8 * p;
+    PyObject *seq = PySequence_Fast(oseeds, "seeds must be a sequence of complex numbers");
+    if (!seq) goto fail_mem;
+    Py_ssize_t ns = PySequence_Fast_GET_SIZE(seq);
+    if (ns > p) ns = p;
+    for (Py_ssize_t i = 0; i < ns; i++) {
+        Py_complex z = PyComplex_AsCComplex(PySequence_Fast_GET_ITEM(seq, i));
+        if (z.real == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(seq);
+            goto fail_mem;
+        }
+        sd[2 * i] = z.real;
+        sd[2 * i + 1] = z.imag;
+    }
+    Py_DECREF(seq);
+    /* word offsets of r1 (it, p), r2 (it, p), u_x (p), u_v (p) in the stream */
+    const unsigned long long w1 = 0, w2 = (unsigned long long)(it * p), wx = 2ULL * it * p, wv = wx + p;
     double gx, gy, gcost;
 
     Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t j = 0; j < tp; j++) {
-        xa[j] = ux[j] * (2.0 * h) - h;
-        xb[j] = (uv[j] - 0.5) * -h + xa[j];
+    for (Py_ssize_t i = 0; i < p; i++) {
+        unsigned long long zx = stream_word(key, wx + i), zv = stream_word(key, wv + i);
+        ax[i] = hi_u(zx) * (2.0 * h) - h;
+        ay[i] = lo_u(zx) * (2.0 * h) - h;
+        bx[i] = (hi_u(zv) - 0.5) * -h + ax[i];
+        by[i] = (lo_u(zv) - 0.5) * -h + ay[i];
     }
-    for (Py_ssize_t i = 0; i < ns && i < p; i++) {
-        double zx = clampd(sd[2 * i], -h, h), zy = clampd(sd[2 * i + 1], -h, h);
-        xa[2 * i] = xb[2 * i] = zx;
-        xa[2 * i + 1] = xb[2 * i + 1] = zy;
+    for (Py_ssize_t i = 0; i < ns; i++) {
+        ax[i] = bx[i] = clampd(sd[2 * i], -h, h);
+        ay[i] = by[i] = clampd(sd[2 * i + 1], -h, h);
     }
+    cost_all(ax, ay, pbc, p, c, d, wb, wa, m, mb);
     Py_ssize_t gi = 0;
     for (Py_ssize_t i = 0; i < p; i++) {
-        pb[2 * i] = xa[2 * i];
-        pb[2 * i + 1] = xa[2 * i + 1];
-        pbc[i] = cost_at(xa[2 * i], xa[2 * i + 1], c, d, wb, wa, m, mb);
+        px[i] = ax[i];
+        py[i] = ay[i];
         if (pbc[i] < pbc[gi]) gi = i;
     }
     gcost = pbc[gi];
-    gx = pb[2 * gi];
-    gy = pb[2 * gi + 1];
+    gx = px[gi];
+    gy = py[gi];
     for (Py_ssize_t k = 0; k < it; k++) {
         /* even k: x_a is current, the new x goes into x_b; odd k: the other way round */
-        double *xn = (k & 1) ? xa : xb;
-        const double *ra = r1 + k * tp, *rb = r2 + k * tp;
-        for (Py_ssize_t j = 0; j < tp; j++) {
-            double k2 = ra[j] * c1, k3 = rb[j] * c2, phi = (1.0 + w) - (k2 + k3);
-            double ka = (k & 1) ? -w : phi, kb = (k & 1) ? phi : -w;
-            double g = (j & 1) ? gy : gx;
-            xn[j] = clampd((ka * xa[j] + k2 * pb[j]) + (kb * xb[j] + k3 * g), -h, h);
+        double *nx = (k & 1) ? ax : bx, *ny = (k & 1) ? ay : by;
+        const unsigned long long k1 = w1 + (unsigned long long)(k * p), k2w = w2 + (unsigned long long)(k * p);
+        for (Py_ssize_t i = 0; i < p; i++) {
+            unsigned long long z1 = stream_word(key, k1 + i), z2 = stream_word(key, k2w + i);
+            double k2x = hi_u(z1) * c1, k2y = lo_u(z1) * c1, k3x = hi_u(z2) * c2, k3y = lo_u(z2) * c2;
+            double phx = (1.0 + w) - (k2x + k3x), phy = (1.0 + w) - (k2y + k3y);
+            double kax = (k & 1) ? -w : phx, kbx = (k & 1) ? phx : -w;
+            double kay = (k & 1) ? -w : phy, kby = (k & 1) ? phy : -w;
+            double vx = (kax * ax[i] + k2x * px[i]) + (kbx * bx[i] + k3x * gx);
+            double vy = (kay * ay[i] + k2y * py[i]) + (kby * by[i] + k3y * gy);
+            nx[i] = clampd(vx, -h, h);
+            ny[i] = clampd(vy, -h, h);
         }
+        cost_all(nx, ny, f, p, c, d, wb, wa, m, mb);
         Py_ssize_t bi = -1;
         for (Py_ssize_t i = 0; i < p; i++) {
-            double f = cost_at(xn[2 * i], xn[2 * i + 1], c, d, wb, wa, m, mb);
-            if (f < pbc[i]) {
-                pbc[i] = f;
-                pb[2 * i] = xn[2 * i];
-                pb[2 * i + 1] = xn[2 * i + 1];
+            if (f[i] < pbc[i]) {
+                pbc[i] = f[i];
+                px[i] = nx[i];
+                py[i] = ny[i];
             }
             if (bi < 0 || pbc[i] < pbc[bi]) bi = i;
         }
         if (pbc[bi] < gcost) {
             gcost = pbc[bi];
-            gx = pb[2 * bi];
-            gy = pb[2 * bi + 1];
+            gx = px[bi];
+            gy = py[bi];
         }
     }
     Py_END_ALLOW_THREADS
     free(mem);
-    PyBuffer_Release(&bs);
-    PyBuffer_Release(&br);
     PyBuffer_Release(&bwa);
     PyBuffer_Release(&bwb);
     PyBuffer_Release(&bd);
     PyBuffer_Release(&bc);
-    return Py_BuildValue("ddd", gx, gy, gcost);
+    Py_complex hz = {gx, gy};
+    return Py_BuildValue("Dd", &hz, gcost);
 
-fail_s:
-    PyBuffer_Release(&bs);
-fail_r:
-    PyBuffer_Release(&br);
+fail_mem:
+    free(mem);
 fail_wa:
     PyBuffer_Release(&bwa);
 fail_wb:
@@ -160,4 +209,12 @@ static PyMethodDef methods[] = {
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_pso_c", "Compiled PSO kernel for flightd.", -1,
                                     methods};
 
-PyMODINIT_FUNC PyInit__pso_c(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__pso_c(void) {
+    PyObject *mod = PyModule_Create(&module);
+    /* pso.py uses only a kernel of its own API (a stale build of an older source is skipped) */
+    if (mod && PyModule_AddIntConstant(mod, "API", 2) < 0) {
+        Py_DECREF(mod);
+        return NULL;
+    }
+    return mod;
+}

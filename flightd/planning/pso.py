@@ -20,15 +20,21 @@ velocity array: with ``v_k = x_k - x_{k-1}`` the update is the second-order recu
 clip, so a particle stopped by the box wall loses its outward velocity (absorbing wall). The
 NumPy code is written for a small swarm called 20 times a second, where NumPy's per-call overhead,
 not arithmetic, dominates: buffers are preallocated, every ufunc writes in place (positional
-``out``), the random factors of all iterations are drawn in one call, distances are complex
+``out``), the random factors of all iterations are computed in one pass, distances are complex
 ``abs`` of a real (vectorised) subtraction, the update is one stacked multiply over
-``[x_a, x_b, pbest, gbest]`` and two adds. Seeded ``numpy.random.Generator``.
+``[x_a, x_b, pbest, gbest]`` and two adds.
+
+Random factors: each call draws one 64-bit key from the seeded ``numpy.random.Generator`` and
+expands it into a counter-based stream: word ``i`` = splitmix64(key + (i + 1) γ) (γ the 64-bit
+golden ratio), whose two 32-bit halves are factors 2i and 2i + 1 (:func:`stream`), laid out as
+r1 (it, 2p), r2 (it, 2p), the initial positions (2p) and velocities (2p). The stream is a
+plain function of the key, so the compiled kernel computes each factor where it uses it instead
+of reading a drawn array, and both kernels see the same numbers.
 
 Even so each iteration is a dozen NumPy calls whose fixed overhead dominates (timings:
 benchmarks/RESULTS.md), so an optional C kernel (``_pso_c.c``, built by setup.py when a
-compiler is present) runs the same loops; it takes the random factors drawn here, so both
-kernels consume the RNG identically and agree to rounding.
-``SwarmSolver(kernel="numpy")`` forces the reference.
+compiler is present) runs the same loops on the same stream; both kernels consume the RNG
+identically and agree to rounding. ``SwarmSolver(kernel="numpy")`` forces the reference.
 """
 
 from __future__ import annotations
@@ -45,9 +51,44 @@ try:  # the optional compiled kernel (setup.py); the NumPy kernel below is the r
     from flightd.planning import _pso_c
 except ImportError:  # pragma: no cover - depends on the install having had a C compiler
     _pso_c = None
+#: the kernel signature and random stream this module calls; a build of another source is not used
+C_API = 2
+if _pso_c is not None and getattr(_pso_c, "API", None) != C_API:  # pragma: no cover - stale build
+    _pso_c = None
 
 #: which kernels this install has
 KERNELS = ("c", "numpy") if _pso_c is not None else ("numpy",)
+
+_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S32 = (np.uint64(k) for k in (30, 27, 31, 32))
+_LO32 = np.uint64(0xFFFFFFFF)
+
+
+def stream(key: int, n: int, out: np.ndarray | None = None) -> np.ndarray:
+    """Factors 0..n-1 of the counter-based stream of ``key`` (uint64), each in [0, 1); (n,) float64.
+
+    Word i = splitmix64(key + (i + 1) γ); factors 2i and 2i + 1 are its high and low 32-bit
+    halves times 2⁻³². Exactly what ``_pso_c.c`` computes (uint64 arithmetic wraps modulo 2⁶⁴ in
+    both); 32 bits of resolution are ample for the swarm's random factors.
+    """
+    words = (n + 1) // 2
+    z = np.arange(1, words + 1, dtype=np.uint64)
+    z *= _GAMMA
+    z += np.uint64(key)
+    z ^= z >> _S30
+    z *= _MIX1
+    z ^= z >> _S27
+    z *= _MIX2
+    z ^= z >> _S31
+    halves = np.empty((words, 2), dtype=np.uint64)
+    np.right_shift(z, _S32, out=halves[:, 0])
+    np.bitwise_and(z, _LO32, out=halves[:, 1])
+    if out is None:
+        out = np.empty(n)
+    np.multiply(halves.reshape(-1)[:n], 2.0**-32, out=out)
+    return out
 
 
 @dataclass
@@ -76,6 +117,23 @@ class DistanceCost:
                 f"DistanceCost shapes disagree: {m} centres, {mb} distances, "
                 f"{self.wb.size} residual weights, {self.wa.size} distance weights"
             )
+
+    @classmethod
+    def from_rows(cls, centres: list, d_m: list, wb: list, wa: list, const: float = 0.0) -> DistanceCost:
+        """The cost from Python lists (complex centres, floats), with the same shape checks."""
+        m, mb = len(centres), len(d_m)
+        if len(wb) != mb or len(wa) != m or mb > m or m == 0:
+            raise ValueError(
+                f"DistanceCost shapes disagree: {m} centres, {mb} distances, "
+                f"{len(wb)} residual weights, {len(wa)} distance weights"
+            )
+        obj = cls.__new__(cls)
+        obj.centres = np.array(centres, dtype=np.complex128)
+        obj.d_m = np.array(d_m, dtype=float)
+        obj.wb = np.array(wb, dtype=float)
+        obj.wa = np.array(wa, dtype=float)
+        obj.const = const
+        return obj
 
     @property
     def rows(self) -> int:
@@ -147,6 +205,7 @@ class SwarmSolver:
             )
         self.settings = s
         self.rng = rng
+        self._raw = rng.bit_generator.random_raw  # one uint64 key per call
         p, it = s.particles, s.iterations
         self._p = p
         two_p = 2 * p
@@ -193,26 +252,23 @@ class SwarmSolver:
         box, at rest). All other particles start uniformly in the box with random velocities.
         """
         s = self.settings
+        key = self._raw()
         if self.kernel == "c":
-            self.rng.random(out=self._rand)
-            seed_xy = np.array([complex(z) for z in list(seeds)[: self._p]], dtype=np.complex128).view(
-                np.float64
-            )
-            hx, hy, best = _pso_c.minimize(
+            h, best = _pso_c.minimize(
                 cost.centres.view(np.float64),
                 cost.d_m,
                 cost.wb,
                 cost.wa,
-                self._rand,
-                seed_xy,
-                float(h_max_m),
+                key,
+                seeds if type(seeds) is list or type(seeds) is tuple else list(seeds),
+                h_max_m,
                 self._p,
                 s.iterations,
                 s.inertia,
                 s.cognitive,
                 s.social,
             )
-            return complex(hx, hy), best + cost.const
+            return h, best + cost.const
         b = self._buffers(cost)
         m = cost.rows
         b.ctc[:] = cost.centres[:, None]
@@ -223,7 +279,7 @@ class SwarmSolver:
         lo.fill(-h_max_m)
         hi.fill(h_max_m)
 
-        self.rng.random(out=self._rand)
+        stream(int(key), self._rand.size, out=self._rand)
         k = self._k
         # even iterations: x_a is current, x_b previous -> new x into x_b; odd: the other way
         np.multiply(self._r1, s.cognitive, out=k[:, 2])

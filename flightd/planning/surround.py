@@ -213,8 +213,9 @@ class PlanOutput:
 
 def _xy(value, what: str) -> complex:
     """Finite ENU (x, y[, z]) as complex x + 1j y; ValueError naming ``what`` otherwise."""
-    if isinstance(value, np.ndarray) and value.ndim != 1:
-        value = value.reshape(-1)
+    if type(value) is np.ndarray:
+        # Python floats: indexing an array element by element costs more than converting it
+        value = value.tolist() if value.ndim == 1 else value.reshape(-1).tolist()
     try:
         n = len(value)
     except TypeError as exc:
@@ -245,6 +246,10 @@ class SurroundPlanner:
         self._settings = SwarmSettings(
             params.particles, params.iterations, params.inertia, params.cognitive, params.social
         )
+        # per-step constants of the cost (params is frozen)
+        self._h_max = params.h_max_m
+        self._hinge0 = collision_hinge_m(params)
+        self._reach0 = self._hinge0 + math.sqrt(2.0) * self._h_max + 1e-9
         self.reset()
 
     def reset(self) -> None:
@@ -277,27 +282,46 @@ class SurroundPlanner:
         ``spacing_m``, ``n``, ``target`` (complex, after feed-forward), ``ff`` (complex target
         step), ``own`` and ``base`` (complex).
         """
-        prm = self.params
         pi = _xy(own_p_m, "own position")
         pb = pi if base_p_m is None else _xy(base_p_m, "base position")
+        pt, peer_xy, obs, own_v, ff = self._inputs(target_p_m, peers, obstacles_xy, target_v_m_s, own_v_m_s)
+        return self._cost(pi, pb, pt, peer_xy, obs, own_v, ff)
+
+    def _inputs(self, target_p_m, peers, obstacles_xy, target_v_m_s, own_v_m_s):
+        """Validated inputs other than the own position: target, peers, obstacles, own velocity
+        (complex ENU; None when not given) and the target's feed-forward step (complex)."""
         pt = _xy(target_p_m, "target position")
         if not isinstance(peers, Mapping):
             raise ValueError(f"peers must map vehicle id to position (got {type(peers).__name__})")
         peer_xy: dict[int, complex] = {}
+        own_id = self.vehicle_id
         for pid, pos in peers.items():
-            if isinstance(pid, bool) or not isinstance(pid, (int, np.integer)):
+            if type(pid) is not int and (isinstance(pid, bool) or not isinstance(pid, (int, np.integer))):
                 raise ValueError(f"peer id {pid!r} is not an integer")
-            if int(pid) == self.vehicle_id:
+            if int(pid) == own_id:
                 raise ValueError(f"peer id {pid} is this vehicle's own id")
             peer_xy[int(pid)] = _xy(pos, f"position of peer {pid}")
-        obs = [_xy(o, f"obstacle {k}") for k, o in enumerate(obstacles_xy)]
+        obs = [_xy(o, f"obstacle {k}") for k, o in enumerate(obstacles_xy)] if obstacles_xy else []
         own_v = None if own_v_m_s is None else _xy(own_v_m_s, "own velocity")
         ff = 0j
         if target_v_m_s is not None:
             vt = _xy(target_v_m_s, "target velocity")
-            if prm.target_feedforward:
-                ff = vt * prm.period_s
+            if self.params.target_feedforward:
+                ff = vt * self.params.period_s
+        return pt, peer_xy, obs, own_v, ff
 
+    def _cost(
+        self,
+        pi: complex,
+        pb: complex,
+        pt: complex,
+        peer_xy: dict[int, complex],
+        obs: list[complex],
+        own_v: complex | None,
+        ff: complex,
+    ) -> tuple[DistanceCost, dict]:
+        """:meth:`build_cost` on validated inputs (complex ENU xy, see :meth:`_inputs`)."""
+        prm = self.params
         n = 1 + len(peer_xy)
         r = prm.target_distance_m
         c, gamma = prm.safety_distance_m, prm.gamma
@@ -352,7 +376,7 @@ class SurroundPlanner:
             # motion plus circling (plus a margin of half the target step for corrections) fits
             # the box; without this the vehicle whose circling adds to the target's motion
             # falls behind and the spacing oscillates (docs/planner.md).
-            cap = max(0.0, prm.h_max_m - 1.5 * abs(ff))
+            cap = max(0.0, self._h_max - 1.5 * abs(ff))
             omega_i = math.copysign(min(abs(omega_i), cap), omega_i)
         tangent = 1j * rel_b / d_b if d_b > 1e-6 else 0j  # counter-clockwise unit tangent at the base
         eta = omega_i * tangent
@@ -391,15 +415,20 @@ class SurroundPlanner:
         # known, the hinge distance grows by collision_lookahead_s times the speed towards that
         # vehicle, so that a vehicle flying at another starts to part before its momentum
         # carries it inside c (docs/planner.md); the vehicle's measured momentum sets it.
-        for q in list(peer_xy.values()) + obs:
+        hinge0, look, reach0 = self._hinge0, prm.collision_lookahead_s, self._reach0
+        box_reach = math.sqrt(2.0) * self._h_max
+        for q in (*peer_xy.values(), *obs):
             towards = 0.0
             if own_v is not None:
                 to_q = q - pi
                 dq = abs(to_q)
                 if dq > 1e-9:
                     towards = (own_v.real * to_q.real + own_v.imag * to_q.imag) / dq
-            guard = collision_hinge_m(prm, towards)
-            reach = guard + math.sqrt(2.0) * prm.h_max_m + 1e-9
+            if towards > 0.0:
+                guard = hinge0 + look * towards  # collision_hinge_m(prm, towards)
+                reach = guard + box_reach + 1e-9
+            else:
+                guard, reach = hinge0, reach0
             if abs(q - pb) - reach > 0:
                 continue
             d_now = min(abs(q - pi), abs(q - pb))
@@ -414,17 +443,17 @@ class SurroundPlanner:
             # inside its square box (plan() also projects the result onto it).
             k_disc = 1e3
             centres.append(0j)
-            d_list.append(prm.h_max_m)
+            d_list.append(self._h_max)
             wb.append(0.5 * k_disc)
             wa_b.append(0.5 * k_disc)
-            const -= 0.5 * k_disc * prm.h_max_m
+            const -= 0.5 * k_disc * self._h_max
         wa = list(wa_b)
         if slot is not None:
             centres.append(slot + shift)
             wa.append(prm.spacing_weight)
         centres.append(eta)  # tie-break λ‖h - η‖
         wa.append(prm.tie_break)
-        cost = DistanceCost(np.array(centres), np.array(d_list), np.array(wb), np.array(wa), const)
+        cost = DistanceCost.from_rows(centres, d_list, wb, wa, const)
         info = {
             "eta": eta,
             "omega_step_m": omega_i,
@@ -457,12 +486,12 @@ class SurroundPlanner:
         """
         prm = self.params
         own = _xy(own_p_m, "own position")
-        trim_before = self._radial_trim
+        # every input is validated before any state changes: a rejected call leaves no trace
+        tgt, peer_xy, obs, own_v, ff = self._inputs(target_p_m, peers, obstacles_xy, target_v_m_s, own_v_m_s)
         if prm.reference_leash_m > 0 and prm.radial_trim_gain > 0:
             # Integral trim of the reference radius on the measured distance error near the
             # circle: eq. 5 lags a circular reference outwards (no acceleration feed-forward;
             # docs/planner.md#radial-trim), the trim moves the reference in by as much.
-            tgt = _xy(target_p_m, "target position")
             e = abs(own - tgt) - prm.target_distance_m
             if abs(e) < 0.2:
                 trim = self._radial_trim + prm.radial_trim_gain * e
@@ -473,26 +502,15 @@ class SurroundPlanner:
             d = self._ref - own
             dist = abs(d)
             base = self._ref if dist <= prm.reference_leash_m else own + d * (prm.reference_leash_m / dist)
-        try:
-            cost, info = self.build_cost(
-                own_p_m,
-                target_p_m,
-                peers,
-                obstacles_xy,
-                target_v_m_s,
-                base_p_m=(base.real, base.imag),
-                own_v_m_s=own_v_m_s,
-            )
-        except ValueError:
-            self._radial_trim = trim_before  # a rejected call leaves no trace
-            raise
+        cost, info = self._cost(own, base, tgt, peer_xy, obs, own_v, ff)
         eta, ff = info["eta"], info["ff"]
         seeds = [eta + ff, 0j]
         if self._last_h is not None:
             seeds.insert(0, self._last_h)
-        h, value = self._solver.minimize(cost, prm.h_max_m, seeds)
-        if prm.speed_bound == "disc" and abs(h) > prm.h_max_m:
-            h *= prm.h_max_m / abs(h)
+        h_max = self._h_max
+        h, value = self._solver.minimize(cost, h_max, seeds)
+        if prm.speed_bound == "disc" and abs(h) > h_max:
+            h *= h_max / abs(h)
             value = float(cost.values(np.array([h]))[0])
         self._last_h = h
         pd = info["base"] + h
