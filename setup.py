@@ -1,7 +1,8 @@
-"""Build hook for the optional compiled PSO kernel; everything else is in pyproject.toml.
+"""Build hook for the optional compiled kernels; everything else is in pyproject.toml.
 
-``optional=True``: where no C compiler is available the install still succeeds and the planner
-falls back to its pure-NumPy kernel (same results, about 10x slower per planning step).
+``optional=True``: where no C compiler is available the install still succeeds; the planner
+falls back to its pure-NumPy PSO kernel and the lockstep simulator to its Python inner step
+(same results, slower).
 """
 
 from setuptools import Extension, setup
@@ -13,6 +14,12 @@ setup(
             sources=["flightd/planning/_pso_c.c"],
             extra_compile_args=["-O3"],  # -O3: the cost loops over particles vectorise
             optional=True,
-        )
+        ),
+        Extension(
+            "sim._inner_c",
+            sources=["sim/_inner_c.c"],
+            extra_compile_args=["-O3"],
+            optional=True,
+        ),
     ]
 )

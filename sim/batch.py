@@ -20,6 +20,15 @@ from flightd.numeric import ufunc_clip
 from sim.airframe import Airframe
 from sim.dynamics import RigidBodyState, rk4_inplace
 
+try:  # the optional compiled inner step (setup.py); ScalarInnerLoop is the reference
+    from sim import _inner_c
+except ImportError:  # pragma: no cover - depends on the install having had a C compiler
+    _inner_c = None
+if _inner_c is not None and getattr(_inner_c, "API", None) != 1:  # pragma: no cover - stale build
+    _inner_c = None
+#: whether :class:`CompiledInnerLoop` is available in this install
+COMPILED_INNER = _inner_c is not None
+
 _clip = ufunc_clip()
 
 
@@ -401,3 +410,54 @@ class ScalarInnerLoop:
             self.rk4(s, float(thrust_n[i]), tau, dt_s, ext[i] if ext is not None else (0.0, 0.0, 0.0))
         x[...] = np.array(cols).T
         return tau_all
+
+
+class CompiledInnerLoop:
+    """:class:`ScalarInnerLoop`'s step (eq. 16 then eq. 1 RK4, same arithmetic in the same
+    order) in the compiled ``sim/_inner_c.c``, for all vehicles over many physics steps per call.
+
+    State ``xs`` (n, 13) per vehicle (``xs.T`` is the (13, n) layout of the other classes, as a
+    view); ``ext`` (n, 3) external force [N, ENU]; ``tau`` (n, 3) the torque of the last step.
+    Raises RuntimeError when the extension is not built (:data:`COMPILED_INNER`).
+    """
+
+    def __init__(self, gains: AttitudeGains, af: Airframe, n: int, ground_z_m: float = 0.0):
+        from flightd.control.attitude import AttitudeController
+
+        if _inner_c is None:
+            raise RuntimeError("the compiled inner step (sim/_inner_c.c) is not built in this install")
+        ctrl = AttitudeController(gains, af.inertia_kg_m2)  # validates gains and inertia
+        g = ctrl.gains
+        self.n = int(n)
+        airframe = [af.mass_kg, af.gravity_m_s2, af.max_thrust_n, *af._tau_max, *af._j]
+        eq16 = [*ctrl._krkc, *ctrl._kc, *ctrl._kd, *ctrl._jkr, g.d_xy, g.d_z, g.c_xy, g.c_z]
+        self.consts = np.array(
+            [*airframe, *eq16, ground_z_m],
+            dtype=float,
+        )
+        if self.consts.size != _inner_c.CONSTS:  # pragma: no cover - source and build disagree
+            raise RuntimeError(
+                f"compiled inner step expects {_inner_c.CONSTS} constants, got {self.consts.size}"
+            )
+        self.xs = np.zeros((self.n, 13))
+        self.qd = np.zeros((self.n, 4))
+        self.qd[:, 0] = 1.0
+        self.tau = np.zeros((self.n, 3))
+        self.ext = np.zeros((self.n, 3))
+
+    def set_reference(self, q_d: np.ndarray) -> None:
+        """q_d (4, n) desired attitudes (FLU→ENU)."""
+        self.qd[...] = np.asarray(q_d, dtype=float).reshape(4, self.n).T
+
+    def run(self, thrust_n: np.ndarray, steps: int, dt_s: float) -> None:
+        """``steps`` physics steps of ``dt_s`` with thrust (n,) [N], q_d and ext held."""
+        _inner_c.eq16_rk4(
+            self.xs,
+            self.qd,
+            np.ascontiguousarray(thrust_n, dtype=float),
+            self.ext,
+            self.consts,
+            steps,
+            dt_s,
+            self.tau,
+        )

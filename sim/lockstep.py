@@ -25,7 +25,13 @@ from flightd.control.position import PositionController, PositionGains, attitude
 from flightd.geometry import quaternion as quat
 from flightd.planning.surround import PlannerParams, SurroundPlanner
 from sim.airframe import DEFAULT_AIRFRAME, Airframe
-from sim.batch import BatchAttitudeController, BatchDynamics, ScalarInnerLoop
+from sim.batch import (
+    COMPILED_INNER,
+    BatchAttitudeController,
+    BatchDynamics,
+    CompiledInnerLoop,
+    ScalarInnerLoop,
+)
 from sim.disturbances import DisturbanceSchedule
 from sim.target import StaticTarget
 
@@ -62,8 +68,10 @@ class LockstepConfig:
     # round with the yaw and the thrust points the wrong way, so a vehicle starting far off its
     # heading flies away (benchmarks/RESULTS.md). PX4 and ArduPilot prioritise tilt over yaw.
     max_yaw_error_rad: float | None = 0.5
-    # 1 kHz inner loop: "vector" (sim.batch NumPy classes, arrays (13, n)), "scalar" (plain
-    # Python floats per vehicle, faster for a few vehicles), "auto": scalar up to 4 vehicles
+    # 1 kHz inner loop: "compiled" (sim/_inner_c.c, every vehicle over the steps between two
+    # events in one call), "vector" (sim.batch NumPy classes, arrays (13, n)), "scalar" (plain
+    # Python floats per vehicle, the reference); "auto": compiled when built, else scalar up to
+    # 4 vehicles and vector above. All compute the same (tests: tests/test_lockstep_formation.py).
     inner_loop: str = "auto"
 
 
@@ -185,19 +193,30 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
     rec_every = _ratio(cfg.physics_hz, cfg.record_hz, "record_hz")
     steps = round(cfg.duration_s * cfg.physics_hz)
 
-    if cfg.inner_loop not in ("auto", "vector", "scalar"):
-        raise ValueError(f"inner_loop must be 'auto', 'vector' or 'scalar' (got {cfg.inner_loop!r})")
-    scalar = cfg.inner_loop == "scalar" or (cfg.inner_loop == "auto" and n <= 4)
+    if cfg.inner_loop not in ("auto", "compiled", "vector", "scalar"):
+        raise ValueError(
+            f"inner_loop must be 'auto', 'compiled', 'vector' or 'scalar' (got {cfg.inner_loop!r})"
+        )
+    if cfg.inner_loop == "compiled" and not COMPILED_INNER:
+        raise ValueError("inner_loop 'compiled': the compiled inner step is not built in this install")
+    compiled = cfg.inner_loop == "compiled" or (cfg.inner_loop == "auto" and COMPILED_INNER)
+    scalar = not compiled and (cfg.inner_loop == "scalar" or (cfg.inner_loop == "auto" and n <= 4))
     planners = [SurroundPlanner(prm, vid) for vid in ids]
     pos_ctrl = PositionController(cfg.position_gains, af.mass_kg, gravity_m_s2=af.gravity_m_s2)
-    if scalar:
+    if compiled:
+        inner_c = CompiledInnerLoop(cfg.attitude_gains, af, n, cfg.ground_z_m)
+        att = inner_c
+    elif scalar:
         inner = ScalarInnerLoop(cfg.attitude_gains, af, n, cfg.ground_z_m)
         att = inner
     else:
         att = BatchAttitudeController(cfg.attitude_gains, af.inertia_kg_m2, n)
         dyn = BatchDynamics(af, n, cfg.ground_z_m)
 
-    x = dyn.x if not scalar else np.zeros((13, n))
+    if compiled:
+        x = inner_c.xs.T  # (13, n) view of the compiled loop's state
+    else:
+        x = dyn.x if not scalar else np.zeros((13, n))
     x[0:3] = start.T
     for i in range(n):
         x[6:10, i] = quat.from_yaw(float(yaw0[i]))
@@ -245,7 +264,13 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
     thrust_l = thrust.tolist()
     tau_l = [(0.0, 0.0, 0.0)] * n
     ext_l = None
-    for k in range(steps + 1):
+    # compiled: the physics steps where something else happens (a tick, a push, a gust change);
+    # the inner loop runs through the steps between them in one call
+    event_steps = _event_steps(steps, (plan_every, ctrl_every, rec_every), dist, gust_times, dt)
+    next_event = 0
+    k = -1
+    while k < steps:
+        k += 1
         t = k * dt
         due = k % plan_every == 0 or k % ctrl_every == 0 or k % rec_every == 0
         if scalar and due:
@@ -322,7 +347,15 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
                 g = dist.gust_force_n(t, ids)
                 ext = g.T.copy() if np.any(g) else None
                 ext_l = g.tolist() if np.any(g) else None
-        if scalar:
+        if compiled:
+            while event_steps[next_event] <= k:
+                next_event += 1
+            run_to = event_steps[next_event]
+            inner_c.ext[...] = 0.0 if ext is None else ext.T
+            inner_c.run(thrust, run_to - k, dt)
+            tau = inner_c.tau.T
+            k = run_to - 1
+        elif scalar:
             torque, rk4 = inner.torque, inner.rk4
             for i, s in enumerate(cols):
                 tq = torque(i, s[6:10], s[10:13])
@@ -333,3 +366,27 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
             dyn.step(x, thrust, tau, dt, ext)
 
     return LockstepResult(vehicle_ids=np.array(ids), planner=prm, **rec)
+
+
+def _event_steps(steps: int, every: Sequence[int], dist, gust_times: Sequence[float], dt: float) -> list[int]:
+    """Sorted physics-step indices at which the loop must stop (ticks, pushes, gust changes),
+    ending with ``steps``. Pushes and gusts use the same tests as the loop (``t <= push < t + dt``,
+    ``change <= t`` with ``t = k dt``)."""
+    out = {steps}
+    for e in every:
+        out.update(range(0, steps, e))
+    if dist:
+        for push in dist.pushes:
+            k = max(0, int(push.t_s / dt) - 2)
+            while k < steps and not (k * dt <= push.t_s < k * dt + dt):
+                if k * dt > push.t_s:
+                    break
+                k += 1
+            if k < steps and k * dt <= push.t_s < k * dt + dt:
+                out.add(k)
+        for g in gust_times:
+            k = max(0, int(g / dt) - 2)
+            while k < steps and not g <= k * dt:
+                k += 1
+            out.add(min(k, steps))
+    return sorted(out)

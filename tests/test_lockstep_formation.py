@@ -16,7 +16,15 @@ from flightd.control.attitude import AttitudeController, AttitudeGains
 from flightd.geometry import quaternion as quat
 from flightd.planning.surround import PlannerParams
 from sim.airframe import DEFAULT_AIRFRAME
-from sim.batch import BatchAttitudeController, BatchDynamics, ScalarInnerLoop, pack_states, unpack_state
+from sim.batch import (
+    COMPILED_INNER,
+    BatchAttitudeController,
+    BatchDynamics,
+    CompiledInnerLoop,
+    ScalarInnerLoop,
+    pack_states,
+    unpack_state,
+)
 from sim.disturbances import DisturbanceSchedule, Gust, Push
 from sim.dynamics import RigidBodyState, step
 from sim.lockstep import LockstepConfig, run_lockstep
@@ -130,8 +138,8 @@ def test_scalar_inner_loop_matches_reference(seed):
         assert np.abs(ref.as_vector() - x[:, i]).max() < 1e-9
 
 
-def test_scalar_and_vector_lockstep_agree():
-    # the two inner loops give the same closed-loop run, pushes and gusts included
+def test_scalar_vector_and_compiled_lockstep_agree():
+    # the inner loops give the same closed-loop run, pushes and gusts included
     sched = DisturbanceSchedule(
         [
             Push(1.0, 1, displacement_m=(0.4, 0.0, 0.0)),
@@ -148,12 +156,39 @@ def test_scalar_and_vector_lockstep_agree():
                 inner_loop=m,
             )
         )
-        for m in ("vector", "scalar")
+        for m in ("vector", "scalar") + (("compiled",) if COMPILED_INNER else ())
     ]
-    for name in ("p_m", "v_m_s", "q", "p_d_m", "force_n", "torque_nm"):
-        assert np.abs(getattr(runs[0], name) - getattr(runs[1], name)).max() < 1e-9, name
+    for other in runs[1:]:
+        for name in ("p_m", "v_m_s", "q", "p_d_m", "force_n", "torque_nm"):
+            assert np.abs(getattr(runs[0], name) - getattr(other, name)).max() < 1e-9, name
     with pytest.raises(ValueError, match="inner_loop"):
         run_lockstep(LockstepConfig(start_p_m=np.zeros((1, 2)), duration_s=1.0, inner_loop="gpu"))
+
+
+@pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
+@pytest.mark.parametrize("seed", range(3))
+def test_compiled_inner_loop_matches_scalar(seed):
+    # several steps from random states (some on the ground), thrusts beyond the limits, a force
+    rng = np.random.default_rng(300 + seed)
+    af = DEFAULT_AIRFRAME
+    n = 6
+    gains = AttitudeGains()
+    scalar = ScalarInnerLoop(gains, af, n)
+    comp = CompiledInnerLoop(gains, af, n)
+    states = _random_states(rng, n, ground_frac=0.4)
+    q_d = np.array([quat.normalize(rng.normal(size=4)) for _ in range(n)]).T
+    scalar.set_reference(q_d)
+    comp.set_reference(q_d)
+    thrust = rng.uniform(-5.0, 30.0, n)
+    ext = rng.normal(size=(3, n))
+    x = pack_states(states)
+    comp.xs[...] = x.T
+    comp.ext[...] = ext.T
+    for _ in range(7):
+        tau = scalar.step(x, thrust, 0.001, ext)
+    comp.run(thrust, 7, 0.001)
+    assert np.abs(comp.xs.T - x).max() < 1e-12
+    assert np.abs(comp.tau.T - tau).max() < 1e-12
 
 
 # ---- helpers -------------------------------------------------------------------------------------
