@@ -279,9 +279,9 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
         if k % plan_every == 0 or k % ctrl_every == 0:
             tp, tv, _ = target.pose_at(t)
         if k % plan_every == 0 and k < steps:
-            pos_xy = x[0:2].T.copy()
+            pos_xy = x[0:2].T.tolist()  # plain floats: the planner reads them one by one
             tv_in = tv if cfg.feed_target_velocity else None
-            vel_xy = x[3:5].T.copy() if cfg.feed_own_velocity else None
+            vel_xy = x[3:5].T.tolist() if cfg.feed_own_velocity else None
             for i in range(n):
                 peers = {ids[j]: pos_xy[j] for j in range(n) if j != i}
                 own_v = vel_xy[i] if vel_xy is not None else None

@@ -24,6 +24,7 @@ All positions ENU metres, velocities m/s, angles rad. Pure numpy; see docs/plann
 
 from __future__ import annotations
 
+import cmath
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -334,7 +335,7 @@ class SurroundPlanner:
         ring: tuple[int, ...] = ()
         spacing = 0.0
         if n >= 2:
-            bearing = {pid: math.atan2((q - pt).imag, (q - pt).real) for pid, q in peer_xy.items()}
+            bearing = {pid: cmath.phase(q - pt) for pid, q in peer_xy.items()}  # atan2(y, x)
             order = sorted([(slot_angle, self.vehicle_id)] + [(b, pid) for pid, b in bearing.items()])
             ids = [pid for _, pid in order]
             k = ids.index(self.vehicle_id)
@@ -417,7 +418,11 @@ class SurroundPlanner:
         # carries it inside c (docs/planner.md); the vehicle's measured momentum sets it.
         hinge0, look, reach0 = self._hinge0, prm.collision_lookahead_s, self._reach0
         box_reach = math.sqrt(2.0) * self._h_max
+        # no closing speed exceeds |own_v|: a vehicle beyond that reach is out of reach for sure
+        far = reach0 + look * abs(own_v) + 1e-6 if own_v is not None else reach0
         for q in (*peer_xy.values(), *obs):
+            if abs(q - pb) > far:
+                continue
             towards = 0.0
             if own_v is not None:
                 to_q = q - pi

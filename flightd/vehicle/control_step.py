@@ -10,7 +10,8 @@ Phases (what the reference is):
 - ``idle``: on the ground before take-off / after touchdown: level, idle thrust, current yaw.
 - ``takeoff``: xy held where the take-off began, z ramped from the ground up to z_d at
   ``takeoff_rate_m_s`` (reference velocity = the ramp's rate), thrust from the controller.
-- ``track``: the planner's ``p_d``, ``v_d`` and yaw (target locking); a stale plan or a lost
+- ``track``: the planner's ``p_d`` and ``v_d``, the yaw facing the target from the measured
+  position (target locking, the plan's yaw is not used); a stale plan or a lost
   target becomes a hold at the position where it happened, facing the target's last position.
 - ``hold``: a fixed point, zero reference velocity, facing the target's last position.
 - ``land``: xy held, z ramped down at ``landing_rate_m_s`` to below the ground; once within
@@ -228,7 +229,10 @@ class ControlStep:
         elif self.phase == TRACK:
             fresh_plan = plan is not None and now_s - plan.t_s <= self.plan_timeout_s
             if fresh_plan and target_fresh:
-                p_d, v_d, yaw = plan.p_d_m, plan.v_d_m_s, plan.yaw_rad
+                # Target locking from where the vehicle is: the plan's yaw faces the target from
+                # p_d, and a vehicle held off its reference (a steady wind, a push) would then
+                # look past the target by the angle its offset subtends.
+                p_d, v_d, yaw = plan.p_d_m, plan.v_d_m_s, face
             else:
                 # Hold where this started, facing where the target was last seen.
                 if not self._holding_in_track:
