@@ -17,7 +17,14 @@
  *   ext:    float64 (n, 3) external force [N, ENU]
  *   consts: float64 (CONSTS,) see the C_* indices below (airframe, gains, ground height)
  *   tau:    float64 (n, 3) written: the torque of the last step (eq. 16 before saturation) [N m]
- * The module's API constant names this signature.
+ *
+ * px4_plant(x, q_d, thrust_norm, ext, consts, steps, dt, tau)
+ *   PX4's own inner loop (sim/inner/px4.py), the mixer, the motors and the rotor drag
+ *   (sim/actuators.py) and the RK4 step, as sim/plant.py InnerLoopPlant.step is called by
+ *   sim.vehicle.SimVehicle (external force not felt on the ground). x: float64 (n, PX4_STATE),
+ *   the 13 rigid-body values then the S_* plant states below; thrust_norm (n,) 0..1; consts
+ *   (PX4_CONSTS,) the P_* values below; tau (n, 3) written: the motors' torque [N m, FLU].
+ * The module's API constant names these signatures.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -114,8 +121,9 @@ static void torque(const double *k, const double *q, const double *w, const doub
     tau[2] = wx * jy * wy - wy * jx * wx - k[C_JKR2] * oz;
 }
 
-/* sim.dynamics.rk4_inplace without its return values (touchdown speed: not used in lockstep) */
-static void rk4(const double *k, double *s, double thrust, const double *tau, double dt, const double *ext) {
+/* sim.dynamics.rk4_inplace without the touchdown speed (not used in lockstep); returns on_ground */
+static int rk4(const double *k, double *s, double thrust, const double *tau, double dt, const double *ext,
+               double ground) {
     double t = fmin_py(fmax_py(thrust, 0.0), k[C_TMAX]);
     double mx = k[C_TAUX], my = k[C_TAUY], mz = k[C_TAUZ];
     double tx = fmin_py(fmax_py(tau[0], -mx), mx);
@@ -125,7 +133,6 @@ static void rk4(const double *k, double *s, double thrust, const double *tau, do
     double a = t / m;
     double fx = ext[0] / m, fy = ext[1] / m, fz = ext[2] / m - k[C_G];
     double jx = k[C_JX], jy = k[C_JY], jz = k[C_JZ];
-    double ground = k[C_GROUND];
     double p0 = s[0], p1 = s[1], p2 = s[2], v0 = s[3], v1 = s[4], v2 = s[5];
     double q0 = s[6], q1 = s[7], q2 = s[8], q3 = s[9], w0 = s[10], w1 = s[11], w2 = s[12];
     double h = 0.5 * dt;
@@ -201,10 +208,11 @@ static void rk4(const double *k, double *s, double thrust, const double *tau, do
     s[0] = p0, s[1] = p1, s[2] = p2, s[3] = v0, s[4] = v1, s[5] = v2;
     s[6] = q0 / qn, s[7] = q1 / qn, s[8] = q2 / qn, s[9] = q3 / qn;
     s[10] = w0, s[11] = w1, s[12] = w2;
-    if (s[2] > ground) return;
+    if (s[2] > ground) return 0;
     s[2] = ground;
     s[3] = s[4] = s[5] = 0.0;
     s[10] = s[11] = s[12] = 0.0;
+    return 1;
 }
 
 static PyObject *eq16_rk4(PyObject *self, PyObject *args) {
@@ -231,7 +239,7 @@ static PyObject *eq16_rk4(PyObject *self, PyObject *args) {
         for (Py_ssize_t i = 0; i < n; i++) {
             double *s = x + 13 * i;
             torque(k, s + 6, s + 10, qd + 4 * i, tau + 3 * i);
-            rk4(k, s, th[i], tau + 3 * i, dt, ext + 3 * i);
+            rk4(k, s, th[i], tau + 3 * i, dt, ext + 3 * i, k[C_GROUND]);
         }
     }
     Py_END_ALLOW_THREADS
@@ -255,8 +263,269 @@ f_x:
     return NULL;
 }
 
+/* ---- PX4's own inner loop, mixer, motors and drag: sim/inner/px4.py (Px4InnerLoop),
+ * sim/actuators.py and sim/plant.py (InnerLoopPlant.step as sim.vehicle.SimVehicle calls it),
+ * the same arithmetic in the same order. The first 9 constants are laid out as C_MASS..C_JZ,
+ * so rk4() reads them from either table. */
+
+enum {
+    P_MASS, P_G, P_TMAX, P_TAUX, P_TAUY, P_TAUZ, P_JX, P_JY, P_JZ, P_DRAG0, P_DRAG1, P_DRAG2,
+    P_MOTOR_TAU, P_CURVE_TRUE, P_SCALE, P_SAG, P_GROUND,
+    P_YAW_W, P_GAIN0, P_GAIN1, P_GAIN2, P_RMAX0, P_RMAX1, P_RMAX2,
+    P_KP0, P_KP1, P_KP2, P_KI0, P_KI1, P_KI2, P_KD0, P_KD1, P_KD2, P_KFF0, P_KFF1, P_KFF2,
+    P_ILIM0, P_ILIM1, P_ILIM2, P_GYRO_HZ, P_DGYRO_HZ, P_MIX_R, P_MIX_P, P_MIX_Y, P_CURVE_AP, P_IFACTOR,
+    PCONSTS
+};
+
+/* per-vehicle plant state after the 13 rigid-body values */
+enum {
+    S_RF = 13,       /* low-passed gyro (3) */
+    S_HAS_PREV = 16, /* 1 once the gyro filter holds a sample */
+    S_DF = 17,       /* low-passed rate derivative (3) */
+    S_INT = 20,      /* rate integrator (3) */
+    S_MOT = 23,      /* motor thrust fractions (4) */
+    S_RUN = 27,      /* motor run time [s] */
+    S_SATP = 28,     /* the mixer cut positive torque last step, per axis (3) */
+    S_SATN = 31,     /* ... negative (3) */
+    S_GROUND = 34,   /* on the ground after the last step */
+    S_RUNNING = 35,  /* the inner loop ran last step */
+    SLEN = 36
+};
+
+static const double SX[4] = {-1.0, 1.0, 1.0, -1.0};
+static const double SY[4] = {-1.0, 1.0, -1.0, 1.0};
+static const double SZ[4] = {-1.0, -1.0, 1.0, 1.0};
+
+static inline void qmul(const double *a, const double *b, double *o) {
+    double aw = a[0], ax = a[1], ay = a[2], az = a[3], bw = b[0], bx = b[1], by = b[2], bz = b[3];
+    o[0] = aw * bw - ax * bx - ay * by - az * bz;
+    o[1] = aw * bx + ax * bw + ay * bz - az * by;
+    o[2] = aw * by - ax * bz + ay * bw + az * bx;
+    o[3] = aw * bz + ax * by - ay * bx + az * bw;
+}
+
+static inline void zaxis(const double *q, double *z) {
+    double w = q[0], x = q[1], y = q[2], zz = q[3];
+    z[0] = 2.0 * (x * zz + w * y);
+    z[1] = 2.0 * (y * zz - w * x);
+    z[2] = 1.0 - 2.0 * (x * x + y * y);
+}
+
+static inline double clamp1(double x) { return fmin_py(1.0, fmax_py(-1.0, x)); }
+
+/* Px4AttitudeControl.update */
+static void px4_att(const double *k, const double *q, const double *q_d, double *rate_sp) {
+    double za[3], zb[3];
+    zaxis(q, za);
+    zaxis(q_d, zb);
+    double c = za[0] * zb[0] + za[1] * zb[1] + za[2] * zb[2];
+    double x = za[1] * zb[2] - za[2] * zb[1];
+    double y = za[2] * zb[0] - za[0] * zb[2];
+    double z = za[0] * zb[1] - za[1] * zb[0];
+    double w = 1.0 + c;
+    double n = sqrt(w * w + x * x + y * y + z * z);
+    double qd_red[4];
+    int none = n < 1e-9;
+    double red[4] = {0.0, 0.0, 0.0, 0.0};
+    if (!none) {
+        red[0] = w / n, red[1] = x / n, red[2] = y / n, red[3] = z / n;
+    }
+    if (none || fabs(red[1]) > 1.0 - 1e-5 || fabs(red[2]) > 1.0 - 1e-5)
+        memcpy(qd_red, q_d, sizeof qd_red);
+    else
+        qmul(red, q, qd_red);
+    double qi[4] = {qd_red[0], -qd_red[1], -qd_red[2], -qd_red[3]}, dyaw[4];
+    qmul(qi, q_d, dyaw);
+    if (dyaw[0] < 0.0) {
+        dyaw[0] = -dyaw[0], dyaw[1] = -dyaw[1], dyaw[2] = -dyaw[2], dyaw[3] = -dyaw[3];
+    }
+    double c0 = clamp1(dyaw[0]), c3 = clamp1(dyaw[3]), yw = k[P_YAW_W];
+    double ys[4] = {cos(yw * acos(c0)), 0.0, 0.0, sin(yw * asin(c3))}, qd[4], qe[4];
+    qmul(qd_red, ys, qd);
+    double qc[4] = {q[0], -q[1], -q[2], -q[3]};
+    qmul(qc, qd, qe);
+    double sgn = qe[0] >= 0.0 ? 2.0 : -2.0;
+    for (int i = 0; i < 3; i++) {
+        double r = sgn * qe[i + 1] * k[P_GAIN0 + i];
+        double lim = k[P_RMAX0 + i];
+        rate_sp[i] = fmin_py(lim, fmax_py(-lim, r));
+    }
+}
+
+static inline double lowpass_alpha(double cutoff_hz, double dt) {
+    if (cutoff_hz <= 0.0) return 1.0;
+    double rc = 1.0 / (2.0 * M_PI * cutoff_hz);
+    return dt / (rc + dt);
+}
+
+/* Px4RateControl.update on the state row s */
+static void px4_rate(const double *k, double *s, const double *w, const double *sp, double dt, int landed,
+                     double a_g, double a_d, double *u) {
+    int has_prev = s[S_HAS_PREV] != 0.0;
+    double rf[3];
+    for (int i = 0; i < 3; i++) rf[i] = has_prev ? s[S_RF + i] + a_g * (w[i] - s[S_RF + i]) : w[i];
+    for (int i = 0; i < 3; i++) {
+        double d_raw = (!has_prev || dt <= 0.0) ? 0.0 : (rf[i] - s[S_RF + i]) / dt;
+        s[S_DF + i] += a_d * (d_raw - s[S_DF + i]);
+        double e = sp[i] - rf[i];
+        double ff = k[P_KFF0 + i] * sp[i];
+        u[i] = k[P_KP0 + i] * e + s[S_INT + i] - k[P_KD0 + i] * s[S_DF + i] + ff;
+        if (!landed && dt > 0.0) {
+            if (s[S_SATP + i] != 0.0) e = fmin_py(e, 0.0);
+            if (s[S_SATN + i] != 0.0) e = fmax_py(e, 0.0);
+            double f = e / k[P_IFACTOR];
+            f = fmax_py(0.0, 1.0 - f * f);
+            double v = s[S_INT + i] + f * k[P_KI0 + i] * e * dt;
+            if (isfinite(v)) {
+                double lim = k[P_ILIM0 + i];
+                s[S_INT + i] = fmin_py(lim, fmax_py(-lim, v));
+            }
+        }
+    }
+    for (int i = 0; i < 3; i++) s[S_RF + i] = rf[i];
+    s[S_HAS_PREV] = 1.0;
+}
+
+/* sim.actuators.mix; saturation flags into the state row */
+static void mix4(const double *k, double thrust, const double *u, double *f, double *s) {
+    double kr = k[P_MIX_R], kp = k[P_MIX_P], ky = k[P_MIX_Y];
+    double ux = u[0], uy = u[1], uz = u[2];
+    double t = fmin_py(fmax_py(thrust, 0.0), 1.0);
+    double rp[4], hi, lo;
+    for (int i = 0; i < 4; i++) rp[i] = kr * SX[i] * ux + kp * SY[i] * uy;
+    hi = rp[0], lo = rp[0];
+    for (int i = 1; i < 4; i++) {
+        if (rp[i] > hi) hi = rp[i];
+        if (rp[i] < lo) lo = rp[i];
+    }
+    if (t + hi > 1.0) t = fmax_py(0.0, 1.0 - hi);
+    double scale_rp = 1.0;
+    if (t + hi > 1.0 + 1e-9 && hi > 0.0) scale_rp = fmin_py(scale_rp, (1.0 - t) / hi);
+    if (t + lo < -1e-9 && lo < 0.0) scale_rp = fmin_py(scale_rp, t / -lo);
+    double yaw[4], scale_y = 1.0;
+    for (int i = 0; i < 4; i++) {
+        f[i] = t + scale_rp * rp[i];
+        yaw[i] = ky * SZ[i] * uz;
+    }
+    for (int i = 0; i < 4; i++) {
+        double y = yaw[i];
+        if (y > 0.0 && f[i] + y > 1.0)
+            scale_y = fmin_py(scale_y, fmax_py(0.0, 1.0 - f[i]) / y);
+        else if (y < 0.0 && f[i] + y < 0.0)
+            scale_y = fmin_py(scale_y, fmax_py(0.0, f[i]) / -y);
+    }
+    for (int i = 0; i < 4; i++) f[i] = fmin_py(1.0, fmax_py(0.0, f[i] + scale_y * yaw[i]));
+    int cut_rp = scale_rp < 1.0 - 1e-9, cut_y = scale_y < 1.0 - 1e-9;
+    s[S_SATP + 0] = cut_rp && ux > 0.0, s[S_SATP + 1] = cut_rp && uy > 0.0, s[S_SATP + 2] = cut_y && uz > 0.0;
+    s[S_SATN + 0] = cut_rp && ux < 0.0, s[S_SATN + 1] = cut_rp && uy < 0.0, s[S_SATN + 2] = cut_y && uz < 0.0;
+}
+
+static inline double curve_inverse(double t, double fac) {
+    if (t <= 0.0) return 0.0;
+    if (fac <= 1e-6) return fmin_py(t, 1.0);
+    double b = 1.0 - fac;
+    return fmin_py(1.0, (-b + sqrt(b * b + 4.0 * fac * t)) / (2.0 * fac));
+}
+
+/* one InnerLoopPlant step of vehicle row s (SimVehicle's view: thrust_norm, ext zero on the ground) */
+static void px4_plant_step(const double *k, double *s, const double *q_d, double thrust_norm, const double *ext_in,
+                           double dt, double a_g, double a_d, double a_m, double *tau_out) {
+    double q[4] = {s[6], s[7], s[8], s[9]}, w[3] = {s[10], s[11], s[12]}, v[3] = {s[3], s[4], s[5]};
+    int on_ground = s[S_GROUND] != 0.0;
+    if (s[S_RUNNING] == 0.0) { /* Px4InnerLoop.reset: the rate controller forgets */
+        for (int i = 0; i < 3; i++) s[S_INT + i] = s[S_RF + i] = s[S_DF + i] = 0.0;
+        s[S_HAS_PREV] = 0.0;
+        s[S_RUNNING] = 1.0;
+    }
+    double sp[3], u[3], f[4];
+    px4_att(k, q, q_d, sp);
+    px4_rate(k, s, w, sp, dt, on_ground, a_g, a_d, u);
+    mix4(k, thrust_norm, u, f, s);
+    /* QuadMotors.step */
+    double *g = s + S_MOT, fac = k[P_CURVE_TRUE];
+    s[S_RUN] += dt;
+    double sag = k[P_SAG] * s[S_RUN] / 60.0;
+    double scale = k[P_SCALE] * fmax_py(0.0, 1.0 - sag);
+    for (int i = 0; i < 4; i++) {
+        double cmd = curve_inverse(f[i], k[P_CURVE_AP]);
+        double c = fmin_py(1.0, fmax_py(0.0, cmd));
+        g[i] += a_m * (scale * (fac * c * c + (1.0 - fac) * c) - g[i]);
+    }
+    double thrust_n = 0.25 * k[P_TMAX] * (g[0] + g[1] + g[2] + g[3]);
+    double tau[3];
+    tau[0] = 0.5 * k[P_TAUX] * (SX[0] * g[0] + SX[1] * g[1] + SX[2] * g[2] + SX[3] * g[3]);
+    tau[1] = 0.5 * k[P_TAUY] * (SY[0] * g[0] + SY[1] * g[1] + SY[2] * g[2] + SY[3] * g[3]);
+    tau[2] = 0.5 * k[P_TAUZ] * (SZ[0] * g[0] + SZ[1] * g[1] + SZ[2] * g[2] + SZ[3] * g[3]);
+    /* rotor_drag_force_n on the state at the start of the step */
+    double dx = 0.0, dy = 0.0, dz = 0.0, d0 = k[P_DRAG0], d1 = k[P_DRAG1], d2 = k[P_DRAG2];
+    if (!(d0 == 0.0 && d1 == 0.0 && d2 == 0.0)) {
+        double qw = q[0], x = q[1], y = q[2], z = q[3];
+        double r00 = 1 - 2 * (y * y + z * z), r01 = 2 * (x * y - qw * z), r02 = 2 * (x * z + qw * y);
+        double r10 = 2 * (x * y + qw * z), r11 = 1 - 2 * (x * x + z * z), r12 = 2 * (y * z - qw * x);
+        double r20 = 2 * (x * z - qw * y), r21 = 2 * (y * z + qw * x), r22 = 1 - 2 * (x * x + y * y);
+        double bx = d0 * (r00 * v[0] + r10 * v[1] + r20 * v[2]);
+        double by = d1 * (r01 * v[0] + r11 * v[1] + r21 * v[2]);
+        double bz = d2 * (r02 * v[0] + r12 * v[1] + r22 * v[2]);
+        dx = -(r00 * bx + r01 * by + r02 * bz);
+        dy = -(r10 * bx + r11 * by + r12 * bz);
+        dz = -(r20 * bx + r21 * by + r22 * bz);
+    }
+    double e0 = on_ground ? 0.0 : ext_in[0], e1 = on_ground ? 0.0 : ext_in[1], e2 = on_ground ? 0.0 : ext_in[2];
+    double ext[3] = {e0 + dx, e1 + dy, e2 + dz};
+    s[S_GROUND] = rk4(k, s, thrust_n, tau, dt, ext, k[P_GROUND]);
+    tau_out[0] = tau[0], tau_out[1] = tau[1], tau_out[2] = tau[2];
+}
+
+static PyObject *px4_plant(PyObject *self, PyObject *args) {
+    PyObject *ox, *oq, *ot, *oe, *ok, *otau;
+    Py_ssize_t steps;
+    double dt;
+    if (!PyArg_ParseTuple(args, "OOOOOndO", &ox, &oq, &ot, &oe, &ok, &steps, &dt, &otau)) return NULL;
+    Py_buffer bt;
+    if (PyObject_GetBuffer(ot, &bt, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
+    Py_ssize_t n = bt.len / 8;
+    PyBuffer_Release(&bt);
+    if (n < 1 || steps < 0 || !(dt > 0.0))
+        return PyErr_Format(PyExc_ValueError, "need >= 1 vehicle, >= 0 steps and dt > 0");
+    Py_buffer bx, bq, be, bk, btau;
+    if (get_buf(ox, &bx, SLEN * n, 1, "x") < 0) return NULL;
+    if (get_buf(oq, &bq, 4 * n, 0, "q_d") < 0) goto f_x;
+    if (get_buf(ot, &bt, n, 0, "thrust_norm") < 0) goto f_q;
+    if (get_buf(oe, &be, 3 * n, 0, "ext") < 0) goto f_t;
+    if (get_buf(ok, &bk, PCONSTS, 0, "consts") < 0) goto f_e;
+    if (get_buf(otau, &btau, 3 * n, 1, "tau") < 0) goto f_k;
+    double *x = bx.buf, *tau = btau.buf;
+    const double *qd = bq.buf, *th = bt.buf, *ext = be.buf, *k = bk.buf;
+    Py_BEGIN_ALLOW_THREADS
+    double a_g = lowpass_alpha(k[P_GYRO_HZ], dt), a_d = lowpass_alpha(k[P_DGYRO_HZ], dt);
+    double a_m = k[P_MOTOR_TAU] <= 0.0 ? 1.0 : 1.0 - exp(-dt / k[P_MOTOR_TAU]);
+    for (Py_ssize_t step = 0; step < steps; step++)
+        for (Py_ssize_t i = 0; i < n; i++)
+            px4_plant_step(k, x + SLEN * i, qd + 4 * i, th[i], ext + 3 * i, dt, a_g, a_d, a_m, tau + 3 * i);
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&btau);
+    PyBuffer_Release(&bk);
+    PyBuffer_Release(&be);
+    PyBuffer_Release(&bt);
+    PyBuffer_Release(&bq);
+    PyBuffer_Release(&bx);
+    Py_RETURN_NONE;
+f_k:
+    PyBuffer_Release(&bk);
+f_e:
+    PyBuffer_Release(&be);
+f_t:
+    PyBuffer_Release(&bt);
+f_q:
+    PyBuffer_Release(&bq);
+f_x:
+    PyBuffer_Release(&bx);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"eq16_rk4", eq16_rk4, METH_VARARGS, "Eq. 16 then RK4 of eq. 1 for n vehicles over steps (see sim/lockstep.py)."},
+    {"px4_plant", px4_plant, METH_VARARGS, "PX4's inner loop, mixer, motors, drag and RK4 for n vehicles over steps."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -264,7 +533,8 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_inner_c", "Compiled
 
 PyMODINIT_FUNC PyInit__inner_c(void) {
     PyObject *mod = PyModule_Create(&module);
-    if (mod && (PyModule_AddIntConstant(mod, "API", 1) < 0 || PyModule_AddIntConstant(mod, "CONSTS", CONSTS) < 0)) {
+    if (mod && (PyModule_AddIntConstant(mod, "API", 1) < 0 || PyModule_AddIntConstant(mod, "CONSTS", CONSTS) < 0 ||
+                PyModule_AddIntConstant(mod, "PX4_CONSTS", PCONSTS) < 0 || PyModule_AddIntConstant(mod, "PX4_STATE", SLEN) < 0)) {
         Py_DECREF(mod);
         return NULL;
     }

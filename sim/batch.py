@@ -461,3 +461,67 @@ class CompiledInnerLoop:
             dt_s,
             self.tau,
         )
+
+
+class CompiledPx4Plant:
+    """PX4's own inner loop (:class:`sim.inner.px4.Px4InnerLoop`), the mixer, the lagging motors,
+    rotor drag and the rigid body (:class:`sim.plant.InnerLoopPlant` as
+    :class:`sim.vehicle.SimVehicle` steps it) in ``sim/_inner_c.c``, for all vehicles over many
+    physics steps per call; the same arithmetic in the same order.
+
+    State ``x`` (n, PX4_STATE): the 13 rigid-body values (``x[:, :13].T`` is the (13, n) layout),
+    then the rate controller's filters and integrator, the motors and the mixer's saturation
+    flags. Commands: ``qd`` (n, 4) desired attitudes, ``thrust_norm`` (n,) 0..1 collective (the
+    autopilot's linearised command), ``ext`` (n, 3) external force [N, ENU] (not felt on the
+    ground, as in SimVehicle). ``tau`` (n, 3) the motors' torque of the last step [N m, FLU].
+    Raises RuntimeError when the extension is not built.
+    """
+
+    def __init__(self, af: Airframe, n: int, params=None, ground_z_m: float = 0.0):
+        from sim.actuators import MIX_FACTORS
+        from sim.inner.px4 import _I_FACTOR_RATE_RAD_S, Px4InnerLoop
+
+        if _inner_c is None:
+            raise RuntimeError("the compiled inner step (sim/_inner_c.c) is not built in this install")
+        inner = Px4InnerLoop(params)
+        att, rate = inner.att, inner.rate
+        self.n = int(n)
+        airframe = [af.mass_kg, af.gravity_m_s2, af.max_thrust_n, *af._tau_max, *af._j]
+        airframe += [float(v) for v in af.rotor_drag_n_s_m]
+        airframe += [af.motor_time_constant_s, af.thrust_curve_fac, af.thrust_scale, af.thrust_sag_per_min]
+        px4 = [att.yaw_w, *att.gain, *att.rate_max_rad_s, *rate.kp, *rate.ki, *rate.kd, *rate.kff]
+        px4 += [*rate.int_lim, rate.gyro_cutoff_hz, rate.dgyro_cutoff_hz, *MIX_FACTORS["px4"]]
+        px4 += [af.thrust_curve_fac, _I_FACTOR_RATE_RAD_S]
+        self.consts = np.array([*airframe, float(ground_z_m), *px4], dtype=float)
+        if self.consts.size != _inner_c.PX4_CONSTS:  # pragma: no cover - source and build disagree
+            raise RuntimeError(
+                f"compiled PX4 plant expects {_inner_c.PX4_CONSTS} constants, got {self.consts.size}"
+            )
+        self.x = np.zeros((self.n, _inner_c.PX4_STATE))
+        self.x[:, 6] = 1.0
+        self.qd = np.zeros((self.n, 4))
+        self.qd[:, 0] = 1.0
+        self.tau = np.zeros((self.n, 3))
+        self.ext = np.zeros((self.n, 3))
+
+    @property
+    def on_ground(self) -> np.ndarray:
+        """(n,) bool: on the ground after the last step."""
+        return self.x[:, 34] != 0.0
+
+    def set_reference(self, q_d: np.ndarray) -> None:
+        """q_d (4, n) desired attitudes (FLU→ENU)."""
+        self.qd[...] = np.asarray(q_d, dtype=float).reshape(4, self.n).T
+
+    def run(self, thrust_norm: np.ndarray, steps: int, dt_s: float) -> None:
+        """``steps`` physics steps of ``dt_s`` with thrust_norm (n,), q_d and ext held."""
+        _inner_c.px4_plant(
+            self.x,
+            self.qd,
+            np.ascontiguousarray(thrust_norm, dtype=float),
+            self.ext,
+            self.consts,
+            steps,
+            dt_s,
+            self.tau,
+        )

@@ -30,6 +30,7 @@ from sim.batch import (
     BatchAttitudeController,
     BatchDynamics,
     CompiledInnerLoop,
+    CompiledPx4Plant,
     ScalarInnerLoop,
 )
 from sim.disturbances import DisturbanceSchedule
@@ -72,7 +73,11 @@ class LockstepConfig:
     # events in one call), "vector" (sim.batch NumPy classes, arrays (13, n)), "scalar" (plain
     # Python floats per vehicle, the reference); "auto": compiled when built, else scalar up to
     # 4 vehicles and vector above. All compute the same (tests: tests/test_lockstep_formation.py).
+    # "px4": not eq. 16 but PX4's own inner loop, mixer, lagging motors and rotor drag of the
+    # airframe (sim.inner.px4, sim.plant; compiled, sim.batch.CompiledPx4Plant), flown with the
+    # collective thrust |F_u| / max_thrust_n; torque_nm then records the motors' torque.
     inner_loop: str = "auto"
+    px4_params: dict | None = None  # PX4 parameters of the "px4" inner loop (defaults: PX4's)
 
 
 @dataclass
@@ -193,17 +198,23 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
     rec_every = _ratio(cfg.physics_hz, cfg.record_hz, "record_hz")
     steps = round(cfg.duration_s * cfg.physics_hz)
 
-    if cfg.inner_loop not in ("auto", "compiled", "vector", "scalar"):
+    if cfg.inner_loop not in ("auto", "compiled", "vector", "scalar", "px4"):
         raise ValueError(
-            f"inner_loop must be 'auto', 'compiled', 'vector' or 'scalar' (got {cfg.inner_loop!r})"
+            f"inner_loop must be 'auto', 'compiled', 'vector', 'scalar' or 'px4' (got {cfg.inner_loop!r})"
         )
-    if cfg.inner_loop == "compiled" and not COMPILED_INNER:
-        raise ValueError("inner_loop 'compiled': the compiled inner step is not built in this install")
-    compiled = cfg.inner_loop == "compiled" or (cfg.inner_loop == "auto" and COMPILED_INNER)
+    if cfg.inner_loop in ("compiled", "px4") and not COMPILED_INNER:
+        raise ValueError(
+            f"inner_loop {cfg.inner_loop!r}: the compiled inner step is not built in this install"
+        )
+    px4 = cfg.inner_loop == "px4"
+    compiled = px4 or cfg.inner_loop == "compiled" or (cfg.inner_loop == "auto" and COMPILED_INNER)
     scalar = not compiled and (cfg.inner_loop == "scalar" or (cfg.inner_loop == "auto" and n <= 4))
     planners = [SurroundPlanner(prm, vid) for vid in ids]
     pos_ctrl = PositionController(cfg.position_gains, af.mass_kg, gravity_m_s2=af.gravity_m_s2)
-    if compiled:
+    if px4:
+        inner_c = CompiledPx4Plant(af, n, cfg.px4_params, cfg.ground_z_m)
+        att = inner_c
+    elif compiled:
         inner_c = CompiledInnerLoop(cfg.attitude_gains, af, n, cfg.ground_z_m)
         att = inner_c
     elif scalar:
@@ -213,11 +224,15 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
         att = BatchAttitudeController(cfg.attitude_gains, af.inertia_kg_m2, n)
         dyn = BatchDynamics(af, n, cfg.ground_z_m)
 
-    if compiled:
+    if px4:
+        x = inner_c.x[:, :13].T  # (13, n) view of the compiled plant's rigid-body state
+    elif compiled:
         x = inner_c.xs.T  # (13, n) view of the compiled loop's state
     else:
         x = dyn.x if not scalar else np.zeros((13, n))
     x[0:3] = start.T
+    if px4:
+        inner_c.x[:, 34] = start[:, 2] <= cfg.ground_z_m  # starting on the ground
     for i in range(n):
         x[6:10, i] = quat.from_yaw(float(yaw0[i]))
 
@@ -352,7 +367,7 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
                 next_event += 1
             run_to = event_steps[next_event]
             inner_c.ext[...] = 0.0 if ext is None else ext.T
-            inner_c.run(thrust, run_to - k, dt)
+            inner_c.run(thrust / af.max_thrust_n if px4 else thrust, run_to - k, dt)
             tau = inner_c.tau.T
             k = run_to - 1
         elif scalar:

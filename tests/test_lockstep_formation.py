@@ -163,6 +163,9 @@ def test_scalar_vector_and_compiled_lockstep_agree():
             assert np.abs(getattr(runs[0], name) - getattr(other, name)).max() < 1e-9, name
     with pytest.raises(ValueError, match="inner_loop"):
         run_lockstep(LockstepConfig(start_p_m=np.zeros((1, 2)), duration_s=1.0, inner_loop="gpu"))
+    if not COMPILED_INNER:
+        with pytest.raises(ValueError, match="not built"):
+            run_lockstep(LockstepConfig(start_p_m=np.zeros((1, 2)), duration_s=1.0, inner_loop="px4"))
 
 
 @pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
@@ -251,6 +254,26 @@ def test_two_vehicles_settle_opposite_and_circle_ccw(two_static):
     assert np.abs(two_static.p_m[sl][:, :, 2] - P.altitude_m).max() < 0.05
     # separation is the paper's 3 m (Fig. 13)
     assert np.abs(two_static.min_separation_m()[sl] - 2 * P.target_distance_m).max() < 0.2
+
+
+@pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
+def test_two_vehicles_settle_on_px4s_own_inner_loop():
+    # the same start as two_static, flown by PX4's inner loop, mixer, lagging motors and drag
+    # of the 1 kg preset instead of eq. 16
+    from sim.airframe import PRESETS
+
+    res = run_lockstep(
+        LockstepConfig(
+            start_p_m=np.array([[2.5, 0.5], [-1.0, -2.0]]),
+            duration_s=30.0,
+            airframe=PRESETS["default-1kg"],
+            inner_loop="px4",
+        )
+    )
+    _assert_settled_formation(res, 20.0)
+    sl = res.window(20.0)
+    assert np.abs(res.p_m[sl][:, :, 2] - P.altitude_m).max() < 0.05
+    assert np.abs(res.min_separation_m()[sl] - 2 * P.target_distance_m).max() < 0.2
 
 
 def test_two_vehicles_controller_bounds_hold(two_static):
@@ -404,3 +427,42 @@ def test_gust_is_felt_and_rejected(gust_run):
     assert err[during][:, 1].max() < 0.05  # the other vehicle is not disturbed
     _assert_never_closer_than_c_again(res)
     _assert_settled_formation(res, 18.0)
+
+
+@pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
+@pytest.mark.parametrize("seed", range(3))
+def test_compiled_px4_plant_matches_the_reference_plant(seed):
+    # InnerLoopPlant stepped as SimVehicle steps it (thrust as a fraction, no external force on
+    # the ground), against the compiled plant, over steps with changing commands and a force
+    from sim.airframe import PRESETS
+    from sim.batch import CompiledPx4Plant
+    from sim.plant import InnerLoopPlant
+
+    rng = np.random.default_rng(400 + seed)
+    af = PRESETS["default-1kg"]
+    n = 4
+    comp = CompiledPx4Plant(af, n)
+    plants = [InnerLoopPlant(af, "px4") for _ in range(n)]
+    states = _random_states(rng, n, ground_frac=0.3)
+    on_ground = [bool(s.p_m[2] <= 0.0) for s in states]
+    comp.x[:, :13] = pack_states(states).T
+    comp.x[:, 34] = on_ground
+    dt = 0.002
+    for block in range(6):
+        q_d = np.array([quat.normalize(rng.normal(size=4) * [4, 1, 1, 1]) for _ in range(n)]).T
+        thrust = rng.uniform(-0.1, 1.1, n)
+        ext = rng.normal(size=(n, 3))
+        comp.set_reference(q_d)
+        comp.ext[...] = ext
+        comp.run(thrust, 25, dt)
+        moved = np.abs(comp.x[:, 3:6]).max()
+        for i in range(n):
+            for _ in range(25):
+                e = (0.0, 0.0, 0.0) if on_ground[i] else tuple(ext[i])
+                info = plants[i].step(states[i], q_d[:, i], float(thrust[i]), dt, e, on_ground[i])
+                on_ground[i] = info.on_ground
+        x = pack_states(states)
+        assert np.abs(comp.x[:, :13].T - x).max() < 1e-9, block
+        assert np.abs(comp.tau - np.array([p.torque_nm for p in plants])).max() < 1e-9
+        assert comp.on_ground.tolist() == on_ground
+        assert moved > 0.01  # the vehicles do fly (not all resting on the ground)
