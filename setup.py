@@ -12,13 +12,15 @@ setup(
         Extension(
             "flightd.planning._pso_c",
             sources=["flightd/planning/_pso_c.c"],
-            extra_compile_args=["-O3"],  # -O3: the cost loops over particles vectorise
+            # -O3 vectorises the cost loops over the particles; -fno-math-errno lets sqrt stay an
+            # instruction there (the same IEEE result; errno is never read)
+            extra_compile_args=["-O3", "-fno-math-errno"],
             optional=True,
         ),
         Extension(
             "sim._inner_c",
             sources=["sim/_inner_c.c"],
-            extra_compile_args=["-O3"],
+            extra_compile_args=["-O3", "-fno-math-errno"],
             optional=True,
         ),
     ]

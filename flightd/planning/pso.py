@@ -120,7 +120,8 @@ class DistanceCost:
 
     @classmethod
     def from_rows(cls, centres: list, d_m: list, wb: list, wa: list, const: float = 0.0) -> DistanceCost:
-        """The cost from Python lists (complex centres, floats), with the same shape checks."""
+        """The cost from Python lists (complex centres, floats), with the same shape checks.
+        ``d_m``, ``wb`` and ``wa`` become views of one array."""
         m, mb = len(centres), len(d_m)
         if len(wb) != mb or len(wa) != m or mb > m or m == 0:
             raise ValueError(
@@ -129,9 +130,8 @@ class DistanceCost:
             )
         obj = cls.__new__(cls)
         obj.centres = np.array(centres, dtype=np.complex128)
-        obj.d_m = np.array(d_m, dtype=float)
-        obj.wb = np.array(wb, dtype=float)
-        obj.wa = np.array(wa, dtype=float)
+        w = np.array(d_m + wb + wa, dtype=float)  # one conversion; the three are views of it
+        obj.d_m, obj.wb, obj.wa = w[:mb], w[mb : 2 * mb], w[2 * mb :]
         obj.const = const
         return obj
 

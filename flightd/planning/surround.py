@@ -522,15 +522,31 @@ class SurroundPlanner:
         self._ref = pd
         yaw = target_yaw_rad((pd.real, pd.imag), (info["target"].real, info["target"].imag), self._last_yaw)
         self._last_yaw = yaw
+        period = prm.period_s
+        # one array, four disjoint views (one NumPy conversion instead of four)
+        out = np.array(
+            [
+                pd.real,
+                pd.imag,
+                prm.altitude_m,
+                h.real / period,
+                h.imag / period,
+                0.0,
+                h.real,
+                h.imag,
+                eta.real,
+                eta.imag,
+            ]
+        )
         return PlanOutput(
-            p_d_m=np.array([pd.real, pd.imag, prm.altitude_m]),
-            v_d_m_s=np.array([h.real / prm.period_s, h.imag / prm.period_s, 0.0]),
+            p_d_m=out[0:3],
+            v_d_m_s=out[3:6],
             yaw_rad=yaw,
             omega_step_m=float(info["omega_step_m"]),
             cost=float(value),
             slot_angle_rad=float(info["slot_angle_rad"]),
-            h_m=np.array([h.real, h.imag]),
-            eta_m=np.array([eta.real, eta.imag]),
+            h_m=out[6:8],
+            eta_m=out[8:10],
             n_vehicles=int(info["n"]),
             ring_neighbours=tuple(info["ring"]),
             spacing_m=float(info["spacing_m"]),
