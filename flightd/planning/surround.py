@@ -233,6 +233,18 @@ def _xy(value, what: str) -> complex:
     return complex(x, y)
 
 
+def _many_xy(values) -> list[complex] | None:
+    """:func:`_xy` of many positions at once (one NumPy conversion), bit for bit the same; None
+    when any of them is not a finite 2- or 3-vector (the caller then names the bad one)."""
+    try:
+        a = np.array(list(values), dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if a.ndim != 2 or a.shape[1] not in (2, 3) or not np.isfinite(a).all():
+        return None
+    return np.ascontiguousarray(a[:, :2]).view(np.complex128).ravel().tolist()
+
+
 class SurroundPlanner:
     """Eqs. 21–25 for vehicle ``vehicle_id``. Keeps a warm start and a seeded RNG between calls."""
 
@@ -296,12 +308,17 @@ class SurroundPlanner:
             raise ValueError(f"peers must map vehicle id to position (got {type(peers).__name__})")
         peer_xy: dict[int, complex] = {}
         own_id = self.vehicle_id
-        for pid, pos in peers.items():
+        for pid in peers:
             if type(pid) is not int and (isinstance(pid, bool) or not isinstance(pid, (int, np.integer))):
                 raise ValueError(f"peer id {pid!r} is not an integer")
             if int(pid) == own_id:
                 raise ValueError(f"peer id {pid} is this vehicle's own id")
-            peer_xy[int(pid)] = _xy(pos, f"position of peer {pid}")
+        xy = _many_xy(peers.values()) if len(peers) >= 6 else None
+        if xy is not None:
+            peer_xy = {int(pid): z for pid, z in zip(peers, xy, strict=True)}
+        else:
+            for pid, pos in peers.items():
+                peer_xy[int(pid)] = _xy(pos, f"position of peer {pid}")
         obs = [_xy(o, f"obstacle {k}") for k, o in enumerate(obstacles_xy)] if obstacles_xy else []
         own_v = None if own_v_m_s is None else _xy(own_v_m_s, "own velocity")
         ff = 0j
