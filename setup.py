@@ -1,7 +1,8 @@
-"""Build hook for the optional compiled PSO kernel; everything else is in pyproject.toml.
+"""Build hook for the optional compiled kernels; everything else is in pyproject.toml.
 
-``optional=True``: where no C compiler is available the install still succeeds and the planner
-falls back to its pure-NumPy kernel (same results, about 10x slower per planning step).
+``optional=True``: where no C compiler is available the install still succeeds; the planner
+falls back to its pure-NumPy PSO kernel and the lockstep simulator to its Python inner step
+(same results, slower).
 """
 
 from setuptools import Extension, setup
@@ -11,8 +12,16 @@ setup(
         Extension(
             "flightd.planning._pso_c",
             sources=["flightd/planning/_pso_c.c"],
-            extra_compile_args=["-O2"],
+            # -O3 vectorises the cost loops over the particles; -fno-math-errno lets sqrt stay an
+            # instruction there (the same IEEE result; errno is never read)
+            extra_compile_args=["-O3", "-fno-math-errno"],
             optional=True,
-        )
+        ),
+        Extension(
+            "sim._inner_c",
+            sources=["sim/_inner_c.c"],
+            extra_compile_args=["-O3", "-fno-math-errno"],
+            optional=True,
+        ),
     ]
 )

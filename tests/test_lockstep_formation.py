@@ -16,7 +16,15 @@ from flightd.control.attitude import AttitudeController, AttitudeGains
 from flightd.geometry import quaternion as quat
 from flightd.planning.surround import PlannerParams
 from sim.airframe import DEFAULT_AIRFRAME
-from sim.batch import BatchAttitudeController, BatchDynamics, ScalarInnerLoop, pack_states, unpack_state
+from sim.batch import (
+    COMPILED_INNER,
+    BatchAttitudeController,
+    BatchDynamics,
+    CompiledInnerLoop,
+    ScalarInnerLoop,
+    pack_states,
+    unpack_state,
+)
 from sim.disturbances import DisturbanceSchedule, Gust, Push
 from sim.dynamics import RigidBodyState, step
 from sim.lockstep import LockstepConfig, run_lockstep
@@ -130,8 +138,8 @@ def test_scalar_inner_loop_matches_reference(seed):
         assert np.abs(ref.as_vector() - x[:, i]).max() < 1e-9
 
 
-def test_scalar_and_vector_lockstep_agree():
-    # the two inner loops give the same closed-loop run, pushes and gusts included
+def test_scalar_vector_and_compiled_lockstep_agree():
+    # the inner loops give the same closed-loop run, pushes and gusts included
     sched = DisturbanceSchedule(
         [
             Push(1.0, 1, displacement_m=(0.4, 0.0, 0.0)),
@@ -148,12 +156,42 @@ def test_scalar_and_vector_lockstep_agree():
                 inner_loop=m,
             )
         )
-        for m in ("vector", "scalar")
+        for m in ("vector", "scalar") + (("compiled",) if COMPILED_INNER else ())
     ]
-    for name in ("p_m", "v_m_s", "q", "p_d_m", "force_n", "torque_nm"):
-        assert np.abs(getattr(runs[0], name) - getattr(runs[1], name)).max() < 1e-9, name
+    for other in runs[1:]:
+        for name in ("p_m", "v_m_s", "q", "p_d_m", "force_n", "torque_nm"):
+            assert np.abs(getattr(runs[0], name) - getattr(other, name)).max() < 1e-9, name
     with pytest.raises(ValueError, match="inner_loop"):
         run_lockstep(LockstepConfig(start_p_m=np.zeros((1, 2)), duration_s=1.0, inner_loop="gpu"))
+    if not COMPILED_INNER:
+        with pytest.raises(ValueError, match="not built"):
+            run_lockstep(LockstepConfig(start_p_m=np.zeros((1, 2)), duration_s=1.0, inner_loop="px4"))
+
+
+@pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
+@pytest.mark.parametrize("seed", range(3))
+def test_compiled_inner_loop_matches_scalar(seed):
+    # several steps from random states (some on the ground), thrusts beyond the limits, a force
+    rng = np.random.default_rng(300 + seed)
+    af = DEFAULT_AIRFRAME
+    n = 6
+    gains = AttitudeGains()
+    scalar = ScalarInnerLoop(gains, af, n)
+    comp = CompiledInnerLoop(gains, af, n)
+    states = _random_states(rng, n, ground_frac=0.4)
+    q_d = np.array([quat.normalize(rng.normal(size=4)) for _ in range(n)]).T
+    scalar.set_reference(q_d)
+    comp.set_reference(q_d)
+    thrust = rng.uniform(-5.0, 30.0, n)
+    ext = rng.normal(size=(3, n))
+    x = pack_states(states)
+    comp.xs[...] = x.T
+    comp.ext[...] = ext.T
+    for _ in range(7):
+        tau = scalar.step(x, thrust, 0.001, ext)
+    comp.run(thrust, 7, 0.001)
+    assert np.abs(comp.xs.T - x).max() < 1e-12
+    assert np.abs(comp.tau.T - tau).max() < 1e-12
 
 
 # ---- helpers -------------------------------------------------------------------------------------
@@ -216,6 +254,26 @@ def test_two_vehicles_settle_opposite_and_circle_ccw(two_static):
     assert np.abs(two_static.p_m[sl][:, :, 2] - P.altitude_m).max() < 0.05
     # separation is the paper's 3 m (Fig. 13)
     assert np.abs(two_static.min_separation_m()[sl] - 2 * P.target_distance_m).max() < 0.2
+
+
+@pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
+def test_two_vehicles_settle_on_px4s_own_inner_loop():
+    # the same start as two_static, flown by PX4's inner loop, mixer, lagging motors and drag
+    # of the 1 kg preset instead of eq. 16
+    from sim.airframe import PRESETS
+
+    res = run_lockstep(
+        LockstepConfig(
+            start_p_m=np.array([[2.5, 0.5], [-1.0, -2.0]]),
+            duration_s=30.0,
+            airframe=PRESETS["default-1kg"],
+            inner_loop="px4",
+        )
+    )
+    _assert_settled_formation(res, 20.0)
+    sl = res.window(20.0)
+    assert np.abs(res.p_m[sl][:, :, 2] - P.altitude_m).max() < 0.05
+    assert np.abs(res.min_separation_m()[sl] - 2 * P.target_distance_m).max() < 0.2
 
 
 def test_two_vehicles_controller_bounds_hold(two_static):
@@ -369,3 +427,42 @@ def test_gust_is_felt_and_rejected(gust_run):
     assert err[during][:, 1].max() < 0.05  # the other vehicle is not disturbed
     _assert_never_closer_than_c_again(res)
     _assert_settled_formation(res, 18.0)
+
+
+@pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
+@pytest.mark.parametrize("seed", range(3))
+def test_compiled_px4_plant_matches_the_reference_plant(seed):
+    # InnerLoopPlant stepped as SimVehicle steps it (thrust as a fraction, no external force on
+    # the ground), against the compiled plant, over steps with changing commands and a force
+    from sim.airframe import PRESETS
+    from sim.batch import CompiledPx4Plant
+    from sim.plant import InnerLoopPlant
+
+    rng = np.random.default_rng(400 + seed)
+    af = PRESETS["default-1kg"]
+    n = 4
+    comp = CompiledPx4Plant(af, n)
+    plants = [InnerLoopPlant(af, "px4") for _ in range(n)]
+    states = _random_states(rng, n, ground_frac=0.3)
+    on_ground = [bool(s.p_m[2] <= 0.0) for s in states]
+    comp.x[:, :13] = pack_states(states).T
+    comp.x[:, 34] = on_ground
+    dt = 0.002
+    for block in range(6):
+        q_d = np.array([quat.normalize(rng.normal(size=4) * [4, 1, 1, 1]) for _ in range(n)]).T
+        thrust = rng.uniform(-0.1, 1.1, n)
+        ext = rng.normal(size=(n, 3))
+        comp.set_reference(q_d)
+        comp.ext[...] = ext
+        comp.run(thrust, 25, dt)
+        moved = np.abs(comp.x[:, 3:6]).max()
+        for i in range(n):
+            for _ in range(25):
+                e = (0.0, 0.0, 0.0) if on_ground[i] else tuple(ext[i])
+                info = plants[i].step(states[i], q_d[:, i], float(thrust[i]), dt, e, on_ground[i])
+                on_ground[i] = info.on_ground
+        x = pack_states(states)
+        assert np.abs(comp.x[:, :13].T - x).max() < 1e-9, block
+        assert np.abs(comp.tau - np.array([p.torque_nm for p in plants])).max() < 1e-9
+        assert comp.on_ground.tolist() == on_ground
+        assert moved > 0.01  # the vehicles do fly (not all resting on the ground)
