@@ -11,14 +11,24 @@ vehicle, real MAVSDK and Zenoh on loopback), then reports per daemon:
 - compute time of one control tick (p99) in ms,
 - how regular the own-mocap stream was where each daemon received it (interval deviation p99),
   and with ``--trigger mocap`` the lock (window hits and misses, phase error percentiles),
-- resident memory (max VmRSS over the run) in MB and CPU use in % of one core.
+- resident memory (max VmRSS over the run) in MB and CPU use in % of one core, in total and
+  per thread group with its wake-ups per second (user + system time and voluntary context
+  switches of each task in ``/proc/<pid>/task`` over the tracking window, grouped by the
+  kernel's thread name: the daemon names its Python threads, ``flightd-control`` and so on;
+  Zenoh's are ``rx-*``, ``tx-*``, ``net-*``, ``acc-*``; MAVSDK's native threads keep the
+  process name ``python``; the main thread runs the event loop), so the profile is repeatable.
+
+With ``--py-spy DIR`` the first daemon is sampled by py-spy (``record --native --threads``,
+idle frames off) over the tracking window, its collapsed stacks in ``DIR/stacks.txt``
+(``pip install py-spy``). py-spy stops the process for each sample: take the timing figures
+from a run without it.
 
 Timing covers the flight from the end of take-off to the exit (tracking and landing); each
 daemon prints it at exit as one JSON log line, which this script parses.
 
     python benchmarks/bench_daemon.py [--vehicles 4] [--track-s 40] [--mocap-hz 120]
         [--trigger timer|mocap] [--window-ms 1.5] [--hold-ms 1.0] [--rt-priority P]
-        [--sim-rt-priority S] [--out DIR]
+        [--sim-rt-priority S] [--out DIR] [--py-spy DIR] [--py-spy-rate HZ]
 
 ``--rt-priority P`` runs each daemon at SCHED_FIFO (control.realtime_priority) and the
 simulator, which stands for a mocap system and autopilots on their own hardware, at P + 10.
@@ -33,6 +43,8 @@ import json
 import math
 import os
 import re
+import shutil
+import subprocess
 import sys
 import time
 
@@ -62,6 +74,54 @@ def cpu_s(pid: int) -> float:
         return math.nan
 
 
+def thread_cpu_s(pid: int) -> dict[int, tuple[str, float, int]]:
+    """tid -> (thread name, user + system CPU seconds, voluntary context switches) of every
+    thread of ``pid`` (from ``/proc/<pid>/task``); a thread that ended meanwhile is left out.
+    A voluntary switch is the thread going to sleep (a wait, a poll, a lock): one per wake-up."""
+    out: dict[int, tuple[str, float, int]] = {}
+    tck = os.sysconf("SC_CLK_TCK")
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                raw = f.read()
+            with open(f"/proc/{pid}/task/{tid}/status") as f:
+                vol = next(int(ln.split()[1]) for ln in f if ln.startswith("voluntary_ctxt_switches"))
+            name = raw[raw.index("(") + 1 : raw.rindex(")")]
+            fields = raw.rsplit(")", 1)[1].split()
+            out[int(tid)] = (name, (int(fields[11]) + int(fields[12])) / tck, vol)
+        except (OSError, ValueError, IndexError, StopIteration):
+            continue
+    return out
+
+
+def thread_group(name: str) -> str:
+    """A thread name with its instance number dropped (``rx-3`` -> ``rx-*``), so that the
+    threads of one pool add up."""
+    return re.sub(r"[-_:]?\d+$", "-*", name) if re.search(r"\d+$", name) else name
+
+
+def thread_table(before: dict, after: dict, elapsed_s: float, pid: int) -> dict[str, dict]:
+    """Per thread group over ``elapsed_s``: ``cpu_pct`` (% of one core), ``wakeups_hz``
+    (voluntary context switches per second) and ``threads``; threads born during the window
+    count from zero. The main thread (tid == pid) runs the event loop."""
+    groups: dict[str, dict] = {}
+    for tid, (name, t1, v1) in after.items():
+        _, t0, v0 = before.get(tid, (name, 0.0, 0))
+        g = "main (event loop)" if tid == pid else thread_group(name)
+        row = groups.setdefault(g, {"cpu_pct": 0.0, "wakeups_hz": 0.0, "threads": 0})
+        row["cpu_pct"] += 100.0 * (t1 - t0) / elapsed_s
+        row["wakeups_hz"] += (v1 - v0) / elapsed_s
+        row["threads"] += 1
+    for row in groups.values():
+        row["cpu_pct"] = round(row["cpu_pct"], 2)
+        row["wakeups_hz"] = round(row["wakeups_hz"], 1)
+    return dict(sorted(groups.items(), key=lambda kv: -kv[1]["cpu_pct"]))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--vehicles", type=int, default=4)
@@ -78,6 +138,13 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--window-ms", type=float, default=1.5, help="control.mocap_window_ms (trigger mocap)")
     ap.add_argument("--hold-ms", type=float, default=1.0, help="control.mocap_hold_ms (trigger mocap)")
+    ap.add_argument(
+        "--py-spy",
+        default=None,
+        metavar="DIR",
+        help="sample the first daemon with py-spy (--native, idle frames off) while tracking",
+    )
+    ap.add_argument("--py-spy-rate", type=int, default=100, help="py-spy samples per second")
     args = ap.parse_args(argv)
     n = args.vehicles
     sim_prio = args.sim_rt_priority
@@ -108,7 +175,14 @@ def main(argv=None) -> int:
         for sid in stack.sysids:
             stack.wait_mission(sid, "track", 180)
         pids = {sid: d.popen.pid for sid, d in stack.daemons.items()}
+        spy = None
+        if args.py_spy:
+            spy = start_py_spy(args.py_spy, pids[stack.sysids[0]], args.track_s, args.py_spy_rate)
         cpu0 = {sid: cpu_s(pid) for sid, pid in pids.items()}
+        th0 = {sid: thread_cpu_s(pid) for sid, pid in pids.items()}
+        sim_pid = stack.sim.popen.pid if stack.sim is not None else None
+        sim_cpu0 = cpu_s(sim_pid) if sim_pid else math.nan
+        load0 = os.getloadavg()
         t0 = time.monotonic()
         rss = {sid: 0.0 for sid in pids}
         while time.monotonic() - t0 < args.track_s:
@@ -117,6 +191,11 @@ def main(argv=None) -> int:
             time.sleep(0.5)
         elapsed = time.monotonic() - t0
         cpu = {sid: 100.0 * (cpu_s(pid) - cpu0[sid]) / elapsed for sid, pid in pids.items()}
+        threads = {sid: thread_table(th0[sid], thread_cpu_s(pid), elapsed, pid) for sid, pid in pids.items()}
+        sim_cpu = 100.0 * (cpu_s(sim_pid) - sim_cpu0) / elapsed if sim_pid else math.nan
+        load1 = os.getloadavg()
+        if spy is not None:
+            finish_py_spy(spy)
         sim_loop = (stack.sim_status() or {}).get("loop", {})
         for sid in stack.sysids:
             stack.stop_daemon(sid, timeout_s=90)
@@ -126,6 +205,7 @@ def main(argv=None) -> int:
             results[sid] = {
                 "rss_max_mb": round(rss[sid], 1),
                 "cpu_pct": round(cpu[sid], 1),
+                "cpu_threads": threads[sid],
                 **timing,
                 "exit": d.popen.returncode,
             }
@@ -142,11 +222,16 @@ def main(argv=None) -> int:
         "trigger": args.trigger,
         "track_s": args.track_s,
         "cores": os.cpu_count(),
+        "load_avg_start": [round(x, 2) for x in load0],
+        "load_avg_end": [round(x, 2) for x in load1],
+        "sim_cpu_pct": round(sim_cpu, 1),
         "per_daemon": results,
         "worst": {
             "jitter_p99_ms": max((r.get("jitter_p99_ms") or math.nan) for r in results.values()),
             "latency_p99_ms": max((r.get("latency_p99_ms") or math.nan) for r in results.values()),
             "rss_max_mb": max(r["rss_max_mb"] for r in results.values()),
+            "cpu_pct": max(r["cpu_pct"] for r in results.values()),
+            "data_age_p99_ms": max((r.get("data_age_p99_ms") or math.nan) for r in results.values()),
             "mocap_interval_dev_p99_ms": max(
                 (r.get("mocap_interval_dev_p99_ms") or math.nan) for r in results.values()
             ),
@@ -171,9 +256,55 @@ def main(argv=None) -> int:
         f"{w['rss_max_mb']:.1f}",
     ]
     print("| " + " | ".join(row) + " |")
+    print_thread_table(results)
     with open(os.path.join(out, "bench.json"), "w") as f:
         json.dump(summary, f, indent=2)
     return 0
+
+
+def print_thread_table(results: dict) -> None:
+    """CPU per thread group (% of one core) and wake-ups per second, one column per daemon."""
+    sids = sorted(results)
+    total: dict[str, float] = {}
+    for sid in sids:
+        for g, row in results[sid].get("cpu_threads", {}).items():
+            total[g] = total.get(g, 0.0) + row["cpu_pct"]
+    print("\n| thread (count) | " + " | ".join(f"uav{sid} CPU % / wake-ups/s" for sid in sids) + " |")
+    print("|---|" + "---|" * len(sids))
+    for g in sorted(total, key=lambda g: -total[g]):
+        rows = [results[sid].get("cpu_threads", {}).get(g) for sid in sids]
+        count = max((r["threads"] for r in rows if r), default=0)
+        cells = [f"{r['cpu_pct']:.2f} / {r['wakeups_hz']:.0f}" if r else "—" for r in rows]
+        print(f"| {g} ({count}) | " + " | ".join(cells) + " |")
+    print("| **process** | " + " | ".join(f"**{results[sid]['cpu_pct']:.1f}**" for sid in sids) + " |")
+
+
+def start_py_spy(out_dir: str, pid: int, duration_s: float, rate_hz: int):
+    """py-spy sampling ``pid`` (native frames, idle frames off, every thread) for
+    ``duration_s``; writes ``stacks.txt`` (collapsed stacks, one per line with its count)."""
+    exe = shutil.which("py-spy")
+    if exe is None:
+        raise SystemExit("--py-spy: py-spy is not installed (pip install py-spy)")
+    os.makedirs(out_dir, exist_ok=True)
+    common = ["--pid", str(pid), "--duration", str(int(duration_s)), "--rate", str(rate_hz)]
+    common += ["--native", "--threads"]
+    return [
+        subprocess.Popen(
+            [exe, "record", *common, "--format", fmt, "--output", os.path.join(out_dir, name)],
+            stdout=subprocess.DEVNULL,
+            stderr=open(os.path.join(out_dir, name + ".log"), "w"),
+        )
+        for fmt, name in (("raw", "stacks.txt"),)
+    ]
+
+
+def finish_py_spy(procs) -> None:
+    for p in procs:
+        try:
+            p.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            p.terminate()
+            p.wait(timeout=10)
 
 
 if __name__ == "__main__":

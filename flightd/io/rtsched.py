@@ -112,3 +112,27 @@ def fifo_priority(tid: int = 0) -> int:
     if os.sched_getscheduler(tid) != os.SCHED_FIFO:
         return 0
     return os.sched_getparam(tid).sched_priority
+
+
+def name_os_threads(process_name: str | None = None) -> list[str]:
+    """Give every Python thread of this process that still carries the process's name in the
+    kernel (``/proc/self/task/N/comm``, what ``top -H``, ``ps -L`` and ``/proc`` readers show)
+    its Python name, cut to the kernel's 15 characters; returns the names set. Threads started
+    by native libraries keep theirs. Where /proc is unavailable nothing happens."""
+    import threading
+
+    names = thread_names()
+    base = process_name if process_name is not None else names.get(os.getpid(), "")
+    done = []
+    for t in threading.enumerate():
+        tid = t.native_id
+        if tid is None or tid == os.getpid() or names.get(tid) != base:
+            continue
+        name = t.name[:15]
+        try:
+            with open(f"/proc/self/task/{tid}/comm", "w") as f:
+                f.write(name)
+        except OSError:  # exited meanwhile, or no /proc
+            continue
+        done.append(name)
+    return done

@@ -118,7 +118,7 @@ class Daemon:
             gate=self.gate,
             inputs=self.inputs,
             status=self._status,
-            every_second=(self.inputs.boost_zenoh_threads,),
+            every_second=(self.inputs.boost_zenoh_threads, _name_threads),
         )
         self.planner_loop: PlannerLoop | None = None
         self.link = AutopilotLink(cfg.mavlink_url, self.vid, cfg.autopilot, cfg.ardupilot.guided_mode)
@@ -398,6 +398,15 @@ class Daemon:
         # the second signal: leave now, whatever the state (a dead control thread stays an error)
         if not self.control_died:
             self.exit_code = 0
+
+
+def _name_threads() -> None:
+    """The kernel names of the daemon's Python threads (``flightd-control``, ...) so that
+    ``/proc``, ``top -H`` and the benchmark's CPU per thread tell them apart."""
+    try:
+        rtsched.name_os_threads()
+    except Exception:  # diagnostics only: never a reason to stop publishing
+        pass
 
 
 class _NotingPublisher:
