@@ -556,7 +556,7 @@ def test_peer_states_id_mismatch_impostor_echo_and_a_start_up_placeholder(tmp_pa
     inp.on_peer_state(k1, state(1, 100.16, (0, 0, 1)), 5.16)
     # our own state, echoed back: ignored, not counted
     mine = state(1, 100.2, (0, 0, 1))
-    inp.note_published(mine)
+    inp.note_published(100.2)
     inp.on_peer_state(k1, mine, 5.2)
     drops = inp.drops.snapshot()
     assert drops[f"{k2}:too_fast"] == 1 and drops[f"{k2}:id_mismatch"] == 1, drops

@@ -379,6 +379,10 @@ def _bool(what: str, name: str, v: Any) -> bool:
 def _vector(what: str, name: str, v: Any, n: int) -> np.ndarray:
     if not isinstance(v, list) or len(v) != n:
         raise DecodeError(f"{what}: field {name!r} must be a list of {n} numbers, got {_tname(v)}")
+    # Fast path, the usual payload (plain finite floats); anything else takes the per-element
+    # path, which names the bad element.
+    if all(type(x) is float for x in v) and math.isfinite(sum(v)):
+        return np.array(v)
     return np.array([_float(what, f"{name}[{i}]", x) for i, x in enumerate(v)])
 
 
@@ -425,6 +429,8 @@ _COMMAND_FIELDS = frozenset({"command", "seq", "stamp_s", "sender"})
 def _ids(what: str, name: str, v: Any) -> tuple[int, ...]:
     if not isinstance(v, list):
         raise DecodeError(f"{what}: field {name!r} must be a list of vehicle ids, got {_tname(v)}")
+    if all(type(x) is int and 1 <= x <= 255 for x in v):
+        return tuple(v)
     return tuple(_int(what, f"{name}[{i}]", x, 1, 255) for i, x in enumerate(v))
 
 

@@ -119,6 +119,7 @@ class Daemon:
             inputs=self.inputs,
             status=self._status,
             every_second=(self.inputs.boost_zenoh_threads, _name_threads),
+            on_publish=self.inputs.note_published,
         )
         self.planner_loop: PlannerLoop | None = None
         self.link = AutopilotLink(cfg.mavlink_url, self.vid, cfg.autopilot, cfg.ardupilot.guided_mode)
@@ -356,7 +357,7 @@ class Daemon:
         ]
         for t in threads:
             t.start()
-        state_pub = _NotingPublisher(self.bus.publisher(wire.state_key(self.vid), realtime=True), inp)
+        state_pub = self.bus.publisher(wire.state_key(self.vid), realtime=True)
         tasks = [asyncio.create_task(self.publisher.run(state_pub, self.stop_event), name="publisher")]
         if self.planner_loop is not None:
             tasks.append(asyncio.create_task(self.planner_loop.run(self.stop_event), name="planner"))
@@ -407,21 +408,6 @@ def _name_threads() -> None:
         rtsched.name_os_threads()
     except Exception:  # diagnostics only: never a reason to stop publishing
         pass
-
-
-class _NotingPublisher:
-    """The state publisher, telling the inputs each state it sends (its echo is not an impostor)."""
-
-    def __init__(self, publisher, inputs: Inputs):
-        self._pub = publisher
-        self._inputs = inputs
-
-    def put(self, payload: bytes) -> None:
-        self._inputs.note_published(payload)
-        self._pub.put(payload)
-
-    def __getattr__(self, name):
-        return getattr(self._pub, name)
 
 
 class _SupervisorPort:

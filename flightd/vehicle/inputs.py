@@ -226,12 +226,10 @@ class Inputs:
                 key=f"peer{vid}",
             )
 
-    def note_published(self, payload: bytes) -> None:
-        """Our own state message is going out: its echo on our key is not an impostor."""
-        try:
-            self.peer_gate.published(wire.decode_state(payload).stamp_s)
-        except Exception:  # our own encoder's output: cannot fail, and must not stop publishing
-            pass
+    def note_published(self, stamp_s: float) -> None:
+        """Our own state message stamped ``stamp_s`` is going out: its echo on our key is not an
+        impostor."""
+        self.peer_gate.published(stamp_s)
 
     def on_peer_alive(self, key: str, alive: bool) -> None:
         try:

@@ -261,7 +261,7 @@ class StatePublisher:
     ``last_setpoint``, ``target_lost``, ``timing_summary()``, ``mocap_summary()``), ``gate`` (``commanding``,
     ``tripped``), ``inputs`` (``drops``, ``peers``) and ``status()`` (a :class:`Status`).
     ``every_second``: callables run about once a second (housekeeping such as Zenoh's thread
-    priorities).
+    priorities); ``on_publish(stamp_s)``: told the stamp of each state just before it goes out.
     """
 
     def __init__(
@@ -274,6 +274,7 @@ class StatePublisher:
         inputs,
         status: Callable[[], Status],
         every_second: tuple[Callable[[], None], ...] = (),
+        on_publish: Callable[[float], None] | None = None,
     ):
         self.cfg = cfg
         self.vid = cfg.vehicle_id
@@ -283,6 +284,7 @@ class StatePublisher:
         self._inputs = inputs
         self._status = status
         self._every_second = every_second
+        self._on_publish = on_publish
 
     def state_message(self, now: float) -> wire.VehicleState:
         """The vehicle's state at monotonic ``now``."""
@@ -373,7 +375,10 @@ class StatePublisher:
             try:
                 self.recorder.drain_setpoints()
                 msg = self.state_message(t0)
-                publisher.put(wire.encode_state(msg))
+                payload = wire.encode_state(msg)
+                if self._on_publish is not None:
+                    self._on_publish(msg.stamp_s)  # before the put: its echo may come back at once
+                publisher.put(payload)
                 n += 1
                 if n % per_second == 1 % per_second:
                     for hook in self._every_second:
