@@ -364,6 +364,8 @@ def _name_problem(s: str) -> str:
         return f"{len(s)} characters, more than {MAX_NAME_CHARS}"
     if not _is_unicode(s):
         return "not valid Unicode (a lone surrogate escape)"
+    if s.isprintable():
+        return ""
     bad = sorted({c for c in s if not c.isprintable()})
     if bad:
         return f"contains control or non-printable characters {bad!r}"
@@ -376,14 +378,15 @@ def _bool(what: str, name: str, v: Any) -> bool:
     return v
 
 
-def _vector(what: str, name: str, v: Any, n: int) -> np.ndarray:
+def _floats(what: str, name: str, v: Any, n: int) -> list[float]:
+    """``v`` checked to be a list of ``n`` finite numbers, as floats."""
     if not isinstance(v, list) or len(v) != n:
         raise DecodeError(f"{what}: field {name!r} must be a list of {n} numbers, got {_tname(v)}")
     # Fast path, the usual payload (plain finite floats); anything else takes the per-element
     # path, which names the bad element.
     if all(type(x) is float for x in v) and math.isfinite(sum(v)):
-        return np.array(v)
-    return np.array([_float(what, f"{name}[{i}]", x) for i, x in enumerate(v)])
+        return v
+    return [_float(what, f"{name}[{i}]", x) for i, x in enumerate(v)]
 
 
 def _short(v: Any, limit: int = 40) -> str:
@@ -444,9 +447,10 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
     """
     w = "VehicleState"
     o = _load(w, payload, _STATE_FIELDS, _STATE_OPTIONAL)
-    q = _vector(w, "q", o["q"], 4)
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > 1e-2:
+    # Lists here: VehicleState makes its (read-only) arrays once.
+    q = _floats(w, "q", o["q"], 4)
+    norm = math.sqrt(sum(x * x for x in q))
+    if not abs(norm - 1.0) <= 1e-2:
         raise DecodeError(f"{w}: field 'q' norm {norm:.6g} is not 1")
     drops_raw = o["drops"]
     if not isinstance(drops_raw, dict):
@@ -456,10 +460,10 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
         vehicle_id=_int(w, "vehicle_id", o["vehicle_id"], 1, 255),
         stamp_s=_float(w, "stamp_s", o["stamp_s"]),
         mission_state=_name(w, "mission_state", o["mission_state"]),
-        position_m=_vector(w, "position_m", o["position_m"], 3),
-        velocity_m_s=_vector(w, "velocity_m_s", o["velocity_m_s"], 3),
-        q=q / norm,
-        reference_m=None if o["reference_m"] is None else _vector(w, "reference_m", o["reference_m"], 3),
+        position_m=_floats(w, "position_m", o["position_m"], 3),
+        velocity_m_s=_floats(w, "velocity_m_s", o["velocity_m_s"], 3),
+        q=[x / norm for x in q],
+        reference_m=None if o["reference_m"] is None else _floats(w, "reference_m", o["reference_m"], 3),
         yaw_ref_rad=None if o["yaw_ref_rad"] is None else _float(w, "yaw_ref_rad", o["yaw_ref_rad"]),
         flight_mode=_name(w, "flight_mode", o["flight_mode"]),
         armed=_bool(w, "armed", o["armed"]),
