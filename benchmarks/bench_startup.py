@@ -15,7 +15,13 @@ Medians (and min / max) of the wall times, and for ``check`` and ``pass`` the me
 (user + system, from ``os.wait4``), which load from other jobs inflates less than wall time.
 Targets (issue #15): run -> wait_mocap < 1.5 s, check on two files < 0.5 s.
 
-    python benchmarks/bench_startup.py [--reps 7] [--no-run] [--out DIR] [FILE ...]
+    python benchmarks/bench_startup.py [--reps 7] [--no-run] [--pyc DIR] [--out DIR] [FILE ...]
+
+Python compiles every module it imports unless it finds the cached bytecode; an environment
+with ``PYTHONDONTWRITEBYTECODE`` set (some CI and container images) never writes that cache, so
+every start compiles flightd's modules again. ``--pyc DIR`` runs the children with the cache
+on, kept under DIR (``PYTHONPYCACHEPREFIX``), as a deployed daemon runs (pip byte-compiles what
+it installs); the first, warming run writes it. The script prints which case it measured.
 
 It starts the simulator: run it under the full-stack lock, alone on the machine.
 """
@@ -60,10 +66,14 @@ def machine() -> str:
     return f"nproc {os.cpu_count()}, {cpu}, Python {platform.python_version()}, load average {load}"
 
 
+#: the children's environment (``--pyc`` changes it)
+ENV = dict(os.environ)
+
+
 def timed(argv: list[str]) -> tuple[float, float, int]:
     """Run ``argv`` to its end: (wall s, CPU s user + system, exit status)."""
     t0 = time.perf_counter()
-    p = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
     _, status, ru = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
     p.returncode = os.waitstatus_to_exitcode(status)
@@ -73,7 +83,7 @@ def timed(argv: list[str]) -> tuple[float, float, int]:
 def run_once(cfg_path: str, out_dir: str, k: int, timeout_s: float = 30.0) -> dict[str, float]:
     """Start one ``flightd run``; s from spawn to each milestone (NaN when not seen)."""
     log_path = os.path.join(out_dir, f"run{k}.log")
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = dict(ENV, PYTHONUNBUFFERED="1")
     env.pop("NOTIFY_SOCKET", None)
     argv = [sys.executable, "-m", "flightd.cli", "run", "--config", cfg_path]
     seen: dict[str, float] = {}
@@ -113,9 +123,17 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--no-run", action="store_true", help="only check and pass (no simulator)")
     ap.add_argument("--out", default=os.path.join(REPO, "runs", "bench-startup"))
+    ap.add_argument("--pyc", metavar="DIR", help="bytecode cache on, under DIR (PYTHONPYCACHEPREFIX)")
     args = ap.parse_args(argv)
+    if args.pyc:
+        ENV.pop("PYTHONDONTWRITEBYTECODE", None)
+        ENV["PYTHONPYCACHEPREFIX"] = os.path.abspath(args.pyc)
+    cache = "off (PYTHONDONTWRITEBYTECODE)" if ENV.get("PYTHONDONTWRITEBYTECODE") else "on"
+    if args.pyc:
+        cache += f", under {ENV['PYTHONPYCACHEPREFIX']}"
     print(machine())
-    results: dict = {"machine": machine(), "reps": args.reps}
+    print(f"bytecode cache: {cache}")
+    results: dict = {"machine": machine(), "reps": args.reps, "bytecode_cache": cache}
     # warm the page cache once so every run below starts alike
     timed([sys.executable, "-m", "flightd.cli", "check", *args.files])
 
