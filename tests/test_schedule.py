@@ -158,3 +158,33 @@ def test_smallest_configurable_window_is_accepted():
     s = MocapLockedSchedule(P, 0.0002)
     assert s.max_correction_s == pytest.approx(0.0002)
     assert MocapLockedSchedule(P).max_correction_s == pytest.approx(0.00025)
+
+
+def test_after_tick_slot_is_just_past_a_tick_and_never_in_the_arrival_window():
+    s = MocapLockedSchedule(P, 0.0015, hold_s=0.001)
+    arrivals = 0.0032 + P * np.arange(200)
+    s.start(0.0)
+    fly(s, arrivals, 150)
+    assert s.locked
+    margin, slack = 0.0015, 0.25 * P
+    for t in np.linspace(1.0, 1.05, 37):
+        slot = s.after_tick_slot_s(t, margin, slack)
+        assert t - slack <= slot < t - slack + P + 1e-12
+        # a slot sits margin past a tick's earliest firing: after the tick, away from the next
+        # sample's window (which opens window_s before the next expected arrival)
+        phase = (slot - (s.due_s + s.hold_s + margin)) % P
+        assert min(phase, P - phase) < 1e-9
+        next_open = slot - (s.hold_s + margin) + P - s.window_s
+        assert next_open - slot > 0.005
+    # work due every 4 periods lands on the same phase: its own period stays 4 periods
+    t, slots = 2.0, []
+    for _ in range(10):
+        t = s.after_tick_slot_s(t, margin, slack)
+        slots.append(t)
+        t += 4 * P
+    assert np.allclose(np.diff(slots), 4 * P)
+
+
+def test_after_tick_slot_before_start_is_an_error():
+    with pytest.raises(RuntimeError):
+        MocapLockedSchedule(P, 0.0015).after_tick_slot_s(0.0, 0.001)

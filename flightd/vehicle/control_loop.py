@@ -40,6 +40,8 @@ FORWARD_EARLY_S = 0.002
 TARGET_RECORD_EVERY = 4
 #: s, autopilot telemetry older than this is not used to cross-check mocap
 TELEMETRY_MAX_AGE_S = 0.5
+#: s past a tick's earliest firing where the event loop's periodic work goes (see quiet_slot_s)
+QUIET_MARGIN_S = 0.0015
 
 
 class ControlLoop:
@@ -160,6 +162,24 @@ class ControlLoop:
             "target_broken": self.target_health.break_detail,
             "fault": self.mocap_fault,
         }
+
+    def quiet_slot_s(self, t_s: float) -> float:
+        """When to run periodic work of the process that is due at monotonic ``t_s`` (any
+        thread; the state publisher and the planner ask).
+
+        Phase-locked and locked: the nearest instant just after a tick (``QUIET_MARGIN_S`` past
+        its earliest firing), no earlier than a quarter period before ``t_s``. Work there holds
+        the GIL while neither a mocap sample nor the tick needs it; at a random phase it makes
+        a sample that arrives meanwhile wait for it (and, when that thread is preempted by
+        another process's real-time threads, for them too), and a late sample misses its tick.
+        Otherwise ``t_s``."""
+        sched = self.schedule
+        try:
+            if sched is None or not sched.locked:
+                return t_s
+            return sched.after_tick_slot_s(t_s, QUIET_MARGIN_S, 0.25 * self.period_s)
+        except (RuntimeError, TypeError):  # the control thread is replacing the schedule's state
+            return t_s
 
     def reset_timing(self) -> None:
         """Start a new timing record (the flight proper, from the end of take-off)."""

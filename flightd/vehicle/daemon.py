@@ -267,9 +267,10 @@ class Daemon:
             self.notifier.ready(f"vehicle {self.vid}: connected")
         return True
 
-    async def _supervise(self) -> None:
-        """Connect, then step the supervisor (flightd/vehicle/supervisor.py) until it exits."""
-        if not await self._connect():
+    async def _supervise(self, connecting: asyncio.Task) -> None:
+        """Once ``connecting`` (:meth:`_connect`) succeeded, step the supervisor
+        (flightd/vehicle/supervisor.py) until it exits."""
+        if not await connecting:
             return
         runner = mx.MissionRunner(_SupervisorPort(self), mx.supervisor_params(self.cfg))
         await runner.run()
@@ -312,6 +313,11 @@ class Daemon:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         except Exception:
             pass
+        # The flight log first (it records the connection's errors), then the autopilot: finding
+        # it waits for its heartbeat (1 Hz on PX4 and ArduPilot), and the rest of the start-up
+        # (Zenoh, the planner, the threads) runs meanwhile.
+        self.recorder.open()
+        connecting = asyncio.create_task(self._connect(), name="connect")
         zcfg = zenoh_config(
             c.zenoh.mode,
             c.zenoh.listen,
@@ -324,7 +330,6 @@ class Daemon:
             extra_json5={"transport/link/tx/lease": str(PEER_LEASE_MS)},
         )
         self.bus = await self.loop.run_in_executor(None, Bus.open, zcfg)
-        self.recorder.open()
         planner, leash = make_planner(c)
         if planner is not None:
             self.planner_loop = PlannerLoop(
@@ -361,7 +366,7 @@ class Daemon:
         tasks = [asyncio.create_task(self.publisher.run(state_pub, self.stop_event), name="publisher")]
         if self.planner_loop is not None:
             tasks.append(asyncio.create_task(self.planner_loop.run(self.stop_event), name="planner"))
-        sup = asyncio.create_task(self._supervise(), name="supervisor")
+        sup = asyncio.create_task(self._supervise(connecting), name="supervisor")
         stopper = asyncio.create_task(self._wait_stop(), name="stop")
         try:
             await asyncio.wait([sup, stopper], return_when=asyncio.FIRST_COMPLETED)
@@ -379,9 +384,9 @@ class Daemon:
                 json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in summary.items()}),
             )
             self.stop_event.set()
-            for t in [*tasks, sup, stopper]:
+            for t in [*tasks, connecting, sup, stopper]:
                 t.cancel()
-            await asyncio.gather(*tasks, sup, stopper, return_exceptions=True)
+            await asyncio.gather(*tasks, connecting, sup, stopper, return_exceptions=True)
             for t in threads:
                 t.join(timeout=2.0)
             self.gate.stop()

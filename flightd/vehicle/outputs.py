@@ -411,4 +411,7 @@ class StatePublisher:
                         self.record_scene(t0, 2.5 * scene_every / rate_hz)
             except Exception as exc:
                 log.exception("state publish failed: %s", exc)
-            await asyncio.sleep(max(0.0, period - (time.monotonic() - t0)))
+            # just after a control tick (see ControlLoop.quiet_slot_s), not at a random phase
+            quiet = getattr(self._control, "quiet_slot_s", None)
+            wake_s = t0 + period if quiet is None else quiet(t0 + period)
+            await asyncio.sleep(max(0.0, wake_s - time.monotonic()))

@@ -95,7 +95,9 @@ class PlannerLoop:
                         await loop.run_in_executor(ex, self.plan_once, t0)
                     except Exception as exc:
                         self._error(f"planner failed: {type(exc).__name__}: {exc}")
-                await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+                # just after a control tick (see ControlLoop.quiet_slot_s): a constant offset
+                # from the deadlines, so the steps stay one period apart
+                await asyncio.sleep(max(0.0, self._control.quiet_slot_s(next_t) - time.monotonic()))
         finally:
             ex.shutdown(wait=False)
 
