@@ -97,6 +97,29 @@ def test_pub_sub_delivers_to_the_loop_thread(zenoh_buses):
     asyncio.run(main())
 
 
+def test_direct_subscription_runs_on_zenohs_receiving_thread_in_order(zenoh_buses):
+    a, b = zenoh_buses(2)
+    _connected(a, b, "d/warm")
+    python_threads = {t.native_id for t in threading.enumerate()}
+    got: list[tuple[bytes, int, str]] = []
+    b.subscribe_direct(
+        "d/x", lambda s: got.append((s.payload.to_bytes(), threading.get_native_id(), str(s.key_expr)))
+    )
+    pub = a.publisher("d/x")
+    wait_until(lambda: pub.put(b"w") and got, 10.0, message="first direct sample")
+    got.clear()
+    for i in range(50):
+        pub.put(str(i).encode())
+    wait_until(lambda: len([p for p, _, _ in got if p.isdigit()]) == 50, 10.0, message="50 samples")
+    assert [int(p) for p, _, _ in got if p.isdigit()] == list(range(50))
+    assert {k for _, _, k in got} == {"d/x"}
+    # no Python thread of the binding in between: a thread that Zenoh started (not one that
+    # existed before, and not one of the binding's callback threads, which are Python threads)
+    tids = {tid for _, tid, _ in got}
+    assert not tids & python_threads
+    assert not tids & {t.native_id for t in threading.enumerate() if "pyo3" in t.name}
+
+
 def test_latest_value_coalescing_when_loop_is_busy(zenoh_buses):
     a, b = zenoh_buses(2)
     _connected(a, b, "t/warm")

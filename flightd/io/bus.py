@@ -311,6 +311,20 @@ class Bus:
         self._owned.append(sub)
         return sub
 
+    def subscribe_direct(self, key_expr: str, on_sample: Callable[[zenoh.Sample], None]) -> Any:
+        """Subscribe with ``on_sample(sample)`` run on Zenoh's own receiving thread (``rx-N``).
+
+        The binding otherwise hands every sample to a Python thread of its own per subscriber
+        (a channel, a wake-up and a thread that runs at whatever priority it inherited) before
+        the callback runs. For a latency-critical stream whose callback only stores the sample
+        and wakes its reader, running it where the sample is read saves that hop. The callback
+        must be quick and never block: the link waits for it."""
+        sub = self.session.declare_subscriber(
+            key_expr, zenoh.handlers.Callback(on_sample, None, indirect=False)
+        )
+        self._owned.append(sub)
+        return sub
+
     def declare_liveliness(self, key: str) -> zenoh.LivelinessToken:
         """Declare a liveliness token; it disappears for others when undeclared or the session dies."""
         token = self.session.liveliness().declare_token(key)

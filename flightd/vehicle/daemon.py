@@ -344,10 +344,11 @@ class Daemon:
             )
         inp = self.inputs
         self.bus.declare_liveliness(wire.alive_key(self.vid))
-        # Own mocap and the target's go straight from Zenoh's thread to the control thread (no
-        # event-loop hop, no wake-ups of the loop at the mocap rate).
-        self.bus.session.declare_subscriber(c.mocap_self_key, inp.own_mocap.slot.on_sample)
-        self.bus.session.declare_subscriber(c.mocap_target_key, inp.target_mocap.slot.on_sample)
+        # Own mocap and the target's go straight from Zenoh's receiving thread (real-time, one
+        # above the control thread) to the control thread: no event-loop hop, no wake-ups of
+        # the loop at the mocap rate, and no callback thread of the binding in between.
+        self.bus.subscribe_direct(c.mocap_self_key, inp.own_mocap.slot.on_sample)
+        self.bus.subscribe_direct(c.mocap_target_key, inp.target_mocap.slot.on_sample)
         for p in c.peers:
             self.bus.subscribe_latest(wire.state_key(p), inp.on_peer_state)
         # our own key too: a state there that we did not publish is an impostor (counted)
