@@ -118,7 +118,8 @@ class Daemon:
             gate=self.gate,
             inputs=self.inputs,
             status=self._status,
-            every_second=(self.inputs.boost_zenoh_threads,),
+            every_second=(self.inputs.boost_zenoh_threads, _name_threads),
+            on_publish=self.inputs.note_published,
         )
         self.planner_loop: PlannerLoop | None = None
         self.link = AutopilotLink(cfg.mavlink_url, self.vid, cfg.autopilot, cfg.ardupilot.guided_mode)
@@ -266,9 +267,10 @@ class Daemon:
             self.notifier.ready(f"vehicle {self.vid}: connected")
         return True
 
-    async def _supervise(self) -> None:
-        """Connect, then step the supervisor (flightd/vehicle/supervisor.py) until it exits."""
-        if not await self._connect():
+    async def _supervise(self, connecting: asyncio.Task) -> None:
+        """Once ``connecting`` (:meth:`_connect`) succeeded, step the supervisor
+        (flightd/vehicle/supervisor.py) until it exits."""
+        if not await connecting:
             return
         runner = mx.MissionRunner(_SupervisorPort(self), mx.supervisor_params(self.cfg))
         await runner.run()
@@ -311,6 +313,11 @@ class Daemon:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         except Exception:
             pass
+        # The flight log first (it records the connection's errors), then the autopilot: finding
+        # it waits for its heartbeat (1 Hz on PX4 and ArduPilot), and the rest of the start-up
+        # (Zenoh, the planner, the threads) runs meanwhile.
+        self.recorder.open()
+        connecting = asyncio.create_task(self._connect(), name="connect")
         zcfg = zenoh_config(
             c.zenoh.mode,
             c.zenoh.listen,
@@ -323,7 +330,6 @@ class Daemon:
             extra_json5={"transport/link/tx/lease": str(PEER_LEASE_MS)},
         )
         self.bus = await self.loop.run_in_executor(None, Bus.open, zcfg)
-        self.recorder.open()
         planner, leash = make_planner(c)
         if planner is not None:
             self.planner_loop = PlannerLoop(
@@ -338,10 +344,11 @@ class Daemon:
             )
         inp = self.inputs
         self.bus.declare_liveliness(wire.alive_key(self.vid))
-        # Own mocap and the target's go straight from Zenoh's thread to the control thread (no
-        # event-loop hop, no wake-ups of the loop at the mocap rate).
-        self.bus.session.declare_subscriber(c.mocap_self_key, inp.own_mocap.slot.on_sample)
-        self.bus.session.declare_subscriber(c.mocap_target_key, inp.target_mocap.slot.on_sample)
+        # Own mocap and the target's go straight from Zenoh's receiving thread (real-time, one
+        # above the control thread) to the control thread: no event-loop hop, no wake-ups of
+        # the loop at the mocap rate, and no callback thread of the binding in between.
+        self.bus.subscribe_direct(c.mocap_self_key, inp.own_mocap.slot.on_sample)
+        self.bus.subscribe_direct(c.mocap_target_key, inp.target_mocap.slot.on_sample)
         for p in c.peers:
             self.bus.subscribe_latest(wire.state_key(p), inp.on_peer_state)
         # our own key too: a state there that we did not publish is an impostor (counted)
@@ -356,11 +363,11 @@ class Daemon:
         ]
         for t in threads:
             t.start()
-        state_pub = _NotingPublisher(self.bus.publisher(wire.state_key(self.vid), realtime=True), inp)
+        state_pub = self.bus.publisher(wire.state_key(self.vid), realtime=True)
         tasks = [asyncio.create_task(self.publisher.run(state_pub, self.stop_event), name="publisher")]
         if self.planner_loop is not None:
             tasks.append(asyncio.create_task(self.planner_loop.run(self.stop_event), name="planner"))
-        sup = asyncio.create_task(self._supervise(), name="supervisor")
+        sup = asyncio.create_task(self._supervise(connecting), name="supervisor")
         stopper = asyncio.create_task(self._wait_stop(), name="stop")
         try:
             await asyncio.wait([sup, stopper], return_when=asyncio.FIRST_COMPLETED)
@@ -378,9 +385,9 @@ class Daemon:
                 json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in summary.items()}),
             )
             self.stop_event.set()
-            for t in [*tasks, sup, stopper]:
+            for t in [*tasks, connecting, sup, stopper]:
                 t.cancel()
-            await asyncio.gather(*tasks, sup, stopper, return_exceptions=True)
+            await asyncio.gather(*tasks, connecting, sup, stopper, return_exceptions=True)
             for t in threads:
                 t.join(timeout=2.0)
             self.gate.stop()
@@ -400,19 +407,13 @@ class Daemon:
             self.exit_code = 0
 
 
-class _NotingPublisher:
-    """The state publisher, telling the inputs each state it sends (its echo is not an impostor)."""
-
-    def __init__(self, publisher, inputs: Inputs):
-        self._pub = publisher
-        self._inputs = inputs
-
-    def put(self, payload: bytes) -> None:
-        self._inputs.note_published(payload)
-        self._pub.put(payload)
-
-    def __getattr__(self, name):
-        return getattr(self._pub, name)
+def _name_threads() -> None:
+    """The kernel names of the daemon's Python threads (``flightd-control``, ...) so that
+    ``/proc``, ``top -H`` and the benchmark's CPU per thread tell them apart."""
+    try:
+        rtsched.name_os_threads()
+    except Exception:  # diagnostics only: never a reason to stop publishing
+        pass
 
 
 class _SupervisorPort:
