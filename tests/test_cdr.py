@@ -42,9 +42,18 @@ WORLD_VECTOR = bytes.fromhex(
 
 # frame_id "map": len 4, body offset 16 is already 8-aligned -> no padding.
 MAP_VECTOR = bytes.fromhex(
-    "00010000" "ffffffff" "00000000" "04000000" "6d617000"
-    "0000000000000000" "0000000000000000" "0000000000000000"
-    "000000000000f03f" "0000000000000000" "0000000000000000" "0000000000000000"
+    "00010000"
+    "ffffffff"
+    "00000000"
+    "04000000"
+    "6d617000"
+    "0000000000000000"
+    "0000000000000000"
+    "0000000000000000"
+    "000000000000f03f"
+    "0000000000000000"
+    "0000000000000000"
+    "0000000000000000"
 )
 
 
@@ -132,8 +141,10 @@ def test_round_trip_property(sec, nsec, fid, pos, q):
         assert decode_pose_stamped(again).frame_id == fid
 
 
-@pytest.mark.parametrize("stamp_s, expected", [(1.5, (1, 500_000_000)), (-0.25, (-1, 750_000_000)),
-                                               (2.9999999999, (3, 0)), (0.0, (0, 0))])
+@pytest.mark.parametrize(
+    "stamp_s, expected",
+    [(1.5, (1, 500_000_000)), (-0.25, (-1, 750_000_000)), (2.9999999999, (3, 0)), (0.0, (0, 0))],
+)
 def test_split_stamp(stamp_s, expected):
     assert split_stamp(stamp_s) == expected
 

@@ -173,9 +173,21 @@ def test_reference_speed_bounded_in_every_direction():
 def test_line_start_keeps_the_safety_distance_in_full_stack(tmp_path):
     out = str(tmp_path / "line")
     r = subprocess.run(
-        [sys.executable, "-m", "flightd.cli", "sim", os.path.join(ROOT, "configs", "four-drones-line.yaml"),
-         "--out", out, "--duration", "15"],
-        capture_output=True, text=True, timeout=300, cwd=ROOT,
+        [
+            sys.executable,
+            "-m",
+            "flightd.cli",
+            "sim",
+            os.path.join(ROOT, "configs", "four-drones-line.yaml"),
+            "--out",
+            out,
+            "--duration",
+            "15",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
     )
     path = os.path.join(out, "metrics.json")
     assert os.path.exists(path), f"no metrics.json\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"

@@ -310,7 +310,7 @@ def test_symmetric_circling_from_any_start_kinematic(n, seed):
         for j in range(i):
             sep = d[:, i, j]
             above = np.nonzero(sep > 1.0)[0]
-            assert above.size and sep[above[0]:].min() >= 1.0
+            assert above.size and sep[above[0] :].min() >= 1.0
 
 
 def test_paper_form_needs_the_tie_break():

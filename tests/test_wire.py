@@ -76,9 +76,25 @@ def test_state_wire_fields_are_exactly_the_schema():
     d = json.loads(encode_state(make_state()))
     assert d["v"] == 1
     assert set(d) == {
-        "v", "vehicle_id", "stamp_s", "mission_state", "position_m", "velocity_m_s", "q",
-        "reference_m", "yaw_ref_rad", "flight_mode", "armed", "in_air", "healthy", "last_error",
-        "drops", "formation_slot", "target_lost", "peers_active", "peers_avoided",
+        "v",
+        "vehicle_id",
+        "stamp_s",
+        "mission_state",
+        "position_m",
+        "velocity_m_s",
+        "q",
+        "reference_m",
+        "yaw_ref_rad",
+        "flight_mode",
+        "armed",
+        "in_air",
+        "healthy",
+        "last_error",
+        "drops",
+        "formation_slot",
+        "target_lost",
+        "peers_active",
+        "peers_avoided",
     }
 
 
@@ -171,7 +187,7 @@ def test_state_rejects_overflowing_number():
 def test_rejects_oversized_garbage_and_structure():
     assert "more than" in _state_err(b" " * (MAX_PAYLOAD_BYTES + 1))
     assert "not UTF-8" in _state_err(b"\xff\xfe{}")
-    assert "not valid JSON" in _state_err(b"{\"v\": 1,")
+    assert "not valid JSON" in _state_err(b'{"v": 1,')
     assert "must be a JSON object, got list" in _state_err(b"[1, 2]")
     assert "duplicate field 'v'" in _state_err(b'{"v": 1, "v": 1}')
     assert "not valid JSON" in _state_err(b"[" * 60000)  # deep nesting: RecursionError handled
