@@ -56,11 +56,12 @@ def state_seeds() -> list[bytes]:
         target_lost=False,
         peers_active=(1, 2),
         peers_avoided=(4,),
+        step_m=[0.05, -0.02],
     )
     bare = wire.VehicleState(1, 0.0, "ready", [0, 0, 0], [0, 0, 0], [1, 0, 0, 0])
     seeds = [wire.encode_state(full), wire.encode_state(bare)]
     d = json.loads(seeds[1])
-    for k in ("target_lost", "peers_active", "peers_avoided"):
+    for k in ("target_lost", "peers_active", "peers_avoided", "step_m"):
         d.pop(k)
     seeds.append(json.dumps(d).encode())  # an older sender without the optional fields
     return seeds
@@ -291,6 +292,7 @@ _STATE_OPTIONAL_SPEC = {
     "target_lost": lambda v: type(v) is bool,
     "peers_active": lambda v: type(v) is list and all(_is_int(x, 1, 255) for x in v),
     "peers_avoided": lambda v: type(v) is list and all(_is_int(x, 1, 255) for x in v),
+    "step_m": lambda v: v is None or _is_vec(v, 2),
 }
 _COMMAND_SPEC = {
     "command": lambda v: v in ("start", "land", "hold", "abort"),
@@ -346,6 +348,8 @@ def same_state(s: wire.VehicleState, o: dict) -> bool:
         and s.target_lost == o.get("target_lost", False)
         and s.peers_active == tuple(sorted(o.get("peers_active", [])))
         and s.peers_avoided == tuple(sorted(o.get("peers_avoided", [])))
+        and (s.step_m is None) == (o.get("step_m") is None)
+        and (s.step_m is None or s.step_m.tolist() == [float(x) for x in o["step_m"]])
     )
 
 

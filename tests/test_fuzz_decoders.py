@@ -371,6 +371,7 @@ def test_state_and_command_byte_mutations():
 names = st.text(st.characters(codec="utf-8").filter(str.isprintable), max_size=64)
 finite = st.floats(-1e12, 1e12)
 vec3 = st.tuples(finite, finite, finite)
+vec2 = st.tuples(finite, finite)
 ids = st.lists(st.integers(1, 255), max_size=5, unique=True).map(tuple)
 
 
@@ -399,6 +400,7 @@ def states(draw) -> wire.VehicleState:
         target_lost=draw(st.booleans()),
         peers_active=draw(ids),
         peers_avoided=draw(ids),
+        step_m=draw(st.none() | vec2),
     )
 
 

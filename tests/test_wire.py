@@ -95,6 +95,7 @@ def test_state_wire_fields_are_exactly_the_schema():
         "target_lost",
         "peers_active",
         "peers_avoided",
+        "step_m",
     }
 
 
@@ -109,6 +110,38 @@ def test_state_health_fields_round_trip_and_are_optional_on_the_wire():
         del old[k]
     d = decode_state(json.dumps(old).encode())
     assert d.target_lost is False and d.peers_active == () and d.peers_avoided == ()
+
+
+def test_state_step_round_trips_and_is_optional_on_the_wire():
+    s = make_state(step_m=[0.04, -0.0125])
+    assert s.step_m.shape == (2,) and not s.step_m.flags.writeable
+    b = encode_state(s)
+    assert b'"step_m":[0.04,-0.0125]' in b
+    assert decode_state(b).step_m.tolist() == [0.04, -0.0125]
+    # no plan: null on the wire, None decoded
+    assert json.loads(encode_state(make_state()))["step_m"] is None
+    assert decode_state(encode_state(make_state())).step_m is None
+    # a sender that predates the field still decodes
+    old = state_dict()
+    del old["step_m"]
+    assert decode_state(json.dumps(old).encode()).step_m is None
+    with pytest.raises(ValueError):
+        make_state(step_m=[1.0, 2.0, 3.0])  # h* is horizontal: (2,)
+
+
+@pytest.mark.parametrize("token", ["NaN", "Infinity", "-Infinity", "1e999"])
+def test_state_rejects_non_finite_step(token):
+    text = json.dumps(state_dict(step_m=[0.1, 0.2])).replace(
+        '"step_m": [0.1, 0.2]', f'"step_m": [0.1, {token}]'
+    )
+    assert token in text
+    why = _state_err(text.encode())
+    assert "non-finite" in why or "'step_m[1]' is not finite" in why
+
+
+def test_encode_state_rejects_non_finite_step():
+    with pytest.raises(ValueError, match="non-finite"):
+        encode_state(make_state(step_m=[math.inf, 0.0]))
 
 
 def test_state_accepts_integer_for_float():
@@ -154,6 +187,13 @@ def _state_err(d: dict | bytes) -> str:
         ("peers_active", 3, "'peers_active' must be a list of vehicle ids"),
         ("peers_active", [1, "2"], "'peers_active[1]' must be an integer"),
         ("peers_avoided", [0], "'peers_avoided[0]' = 0 out of range"),
+        ("step_m", [0.1, 0.2, 0.0], "'step_m' must be a list of 2 numbers, got list of 3"),
+        ("step_m", [0.1], "'step_m' must be a list of 2"),
+        ("step_m", 0.1, "'step_m' must be a list of 2 numbers, got float"),
+        ("step_m", {"x": 0.1}, "'step_m' must be a list of 2"),
+        ("step_m", [0.1, "0.2"], "'step_m[1]' must be a number"),
+        ("step_m", [True, 0.2], "'step_m[0]' must be a number"),
+        ("step_m", [None, 0.2], "'step_m[0]' must be a number, got null"),
         ("v", 2, "unsupported schema version 2"),
         ("v", True, "unsupported schema version"),
     ],

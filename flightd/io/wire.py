@@ -143,7 +143,10 @@ class VehicleState:
     ``target_lost``: the target's mocap is stale (the vehicle holds, facing its last position).
     ``peers_active``: peer ids the planner forms the formation with; ``peers_avoided``: lost
     peers whose last known position is still kept at the safety distance. Both sorted.
-    These three are optional on the wire (absent: false, empty), so older senders still decode.
+    ``step_m``: shape (2,) ENU horizontal, the planner's chosen step h* of its newest fresh plan
+    (``p_d = base + h*``, metres per planning step), or None when the vehicle follows no plan.
+    These four are optional on the wire (absent: false, empty, null), so older senders still
+    decode.
     """
 
     vehicle_id: int
@@ -164,12 +167,15 @@ class VehicleState:
     target_lost: bool = False
     peers_active: tuple[int, ...] = ()
     peers_avoided: tuple[int, ...] = ()
+    step_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         for name, n in (("position_m", 3), ("velocity_m_s", 3), ("q", 4)):
             object.__setattr__(self, name, _ro_array(getattr(self, name), n))
         if self.reference_m is not None:
             object.__setattr__(self, "reference_m", _ro_array(self.reference_m, 3))
+        if self.step_m is not None:
+            object.__setattr__(self, "step_m", _ro_array(self.step_m, 2))
         object.__setattr__(self, "drops", dict(self.drops))
         for name in ("peers_active", "peers_avoided"):
             object.__setattr__(self, name, tuple(sorted(int(v) for v in getattr(self, name))))
@@ -230,6 +236,7 @@ def encode_state(s: VehicleState) -> bytes:
             "target_lost": bool(s.target_lost),
             "peers_active": list(s.peers_active),
             "peers_avoided": list(s.peers_avoided),
+            "step_m": _vec(s.step_m),
         }
     )
 
@@ -424,8 +431,8 @@ _STATE_FIELDS = frozenset(
         "formation_slot",
     }
 )
-#: added after v1 shipped: absent means false / empty
-_STATE_OPTIONAL = frozenset({"target_lost", "peers_active", "peers_avoided"})
+#: added after v1 shipped: absent means false / empty / null
+_STATE_OPTIONAL = frozenset({"target_lost", "peers_active", "peers_avoided", "step_m"})
 _COMMAND_FIELDS = frozenset({"command", "seq", "stamp_s", "sender"})
 
 
@@ -442,7 +449,8 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
 
     Beyond types, it checks: ``vehicle_id`` in 1..255, ``q`` within 1e-2 of unit norm (returned
     renormalised), ``drops`` values integers >= 0, ``formation_slot`` in 0..254,
-    ``mission_state`` and ``flight_mode`` names (see :func:`_name_problem`). Whether the id
+    ``mission_state`` and ``flight_mode`` names (see :func:`_name_problem`), ``step_m`` null or
+    2 finite numbers. Whether the id
     matches the key it came on is the caller's check (:func:`flightd.io.plausibility.peer_state_problem`).
     """
     w = "VehicleState"
@@ -456,6 +464,7 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
     if not isinstance(drops_raw, dict):
         raise DecodeError(f"{w}: field 'drops' must be an object of counters, got {_tname(drops_raw)}")
     drops = {_str(w, "drops key", k): _int(w, f"drops[{_short(k)}]", v, 0) for k, v in drops_raw.items()}
+    step = o.get("step_m")
     return VehicleState(
         vehicle_id=_int(w, "vehicle_id", o["vehicle_id"], 1, 255),
         stamp_s=_float(w, "stamp_s", o["stamp_s"]),
@@ -477,6 +486,7 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
         target_lost=_bool(w, "target_lost", o.get("target_lost", False)),
         peers_active=_ids(w, "peers_active", o.get("peers_active", [])),
         peers_avoided=_ids(w, "peers_avoided", o.get("peers_avoided", [])),
+        step_m=None if step is None else _floats(w, "step_m", step, 2),
     )
 
 

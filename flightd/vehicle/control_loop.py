@@ -144,6 +144,11 @@ class ControlLoop:
         """The planner's newest reference."""
         self._plan = plan
 
+    @property
+    def plan(self) -> Plan | None:
+        """The planner's newest plan (any thread: one read gives one whole, immutable plan)."""
+        return self._plan
+
     def request_stall(self, seconds: float) -> None:
         """Test hook: sleep ``seconds`` after the next tick (``debug.allow_stall``)."""
         self._stall_request_s = float(seconds)

@@ -106,12 +106,14 @@ class Setpoint:
 
 @dataclass(frozen=True)
 class Plan:
-    """Planner output handed to the control thread. ``t_s``: monotonic time it was made."""
+    """Planner output handed to the control thread. ``t_s``: monotonic time it was made.
+    ``step_m``: (2,) ENU, the planner's step h* (``p_d = base + h*``), or None when not known."""
 
     p_d_m: np.ndarray
     v_d_m_s: np.ndarray
     yaw_rad: float
     t_s: float
+    step_m: np.ndarray | None = None
 
 
 def yaw_of(q) -> float:

@@ -258,8 +258,9 @@ class StatePublisher:
     flight-log drain, at ``state.publish_rate_hz`` on the event loop.
 
     Reads (never writes) the other parts: ``control`` (the control loop: ``self_track``,
-    ``last_setpoint``, ``target_lost``, ``timing_summary()``, ``mocap_summary()``), ``gate`` (``commanding``,
-    ``tripped``), ``inputs`` (``drops``, ``peers``) and ``status()`` (a :class:`Status`).
+    ``last_setpoint``, ``plan``, ``step.plan_timeout_s``, ``target_lost``, ``timing_summary()``,
+    ``mocap_summary()``), ``gate`` (``commanding``, ``tripped``), ``inputs`` (``drops``,
+    ``peers``) and ``status()`` (a :class:`Status`).
     ``every_second``: callables run about once a second (housekeeping such as Zenoh's thread
     priorities); ``on_publish(stamp_s)``: told the stamp of each state just before it goes out.
     """
@@ -295,6 +296,11 @@ class StatePublisher:
         status = self._status()
         tel = status.telemetry
         sp = self._control.last_setpoint if self._gate.commanding else None
+        # One read of the plan: h* and its time stamp come from the same plan.
+        plan = self._control.plan
+        step = None
+        if sp is not None and plan is not None and now - plan.t_s <= self._control.step.plan_timeout_s:
+            step = plan.step_m
         peers = self._inputs.peers
         active = peers.active(now)
         healthy = (
@@ -323,6 +329,7 @@ class StatePublisher:
             target_lost=bool(self._control.target_lost),
             peers_active=tuple(active),
             peers_avoided=tuple(peers.avoided(now)),
+            step_m=step,
         )
 
     def record_pose(self, msg: wire.VehicleState) -> None:

@@ -138,10 +138,17 @@ class PlannerLoop:
         dt = time.perf_counter() - t0
         p_d = np.asarray(out.p_d_m, dtype=float)
         v_d = np.asarray(out.v_d_m_s, dtype=float)
-        if not (np.all(np.isfinite(p_d)) and np.all(np.isfinite(v_d)) and math.isfinite(out.yaw_rad)):
+        step = np.array(out.h_m, dtype=float).reshape(2)  # own copy: out's arrays share a buffer
+        if not (
+            np.all(np.isfinite(p_d))
+            and np.all(np.isfinite(v_d))
+            and np.all(np.isfinite(step))
+            and math.isfinite(out.yaw_rad)
+        ):
             self._error("planner produced a non-finite reference: ignored")
             return
-        self.plan = Plan(p_d, v_d, float(out.yaw_rad), time.monotonic())
+        step.setflags(write=False)
+        self.plan = Plan(p_d, v_d, float(out.yaw_rad), time.monotonic(), step_m=step)
         self._control.set_plan(self.plan)
         self._log(
             "/planner",
