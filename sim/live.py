@@ -11,10 +11,11 @@ FrameTransforms message on ``/tf`` with every frame (``world`` -> ``uav<sysid>``
 pose; ``world`` -> ``uav<sysid>/level``, its position without its attitude; ``world`` ->
 ``target``); SceneUpdates for the body models (arms and a front arrow), the safety-distance
 discs, the target, its route and the formation circle (all locked to their frames, so they move
-with ``/tf`` and are re-sent only for clients that join late), the daemons' references p_d and
-the trails; JSON scalar channels per vehicle and for the fleet, for plots. Each stream has its
-rate: ``rate_hz`` for ``/tf``; :data:`SCALAR_HZ` for the references and the scalars;
-:data:`SLOW_HZ` for the trails; :data:`STATIC_HZ` for the frame-locked scene.
+with ``/tf`` and are re-sent only for clients that join late), the daemons' references p_d,
+their planners' steps h* (arrows, with the references) and the trails; JSON scalar channels
+per vehicle and for the fleet, for plots. Each stream has its rate: ``rate_hz`` for ``/tf``;
+:data:`SCALAR_HZ` for the references, the steps and the scalars; :data:`SLOW_HZ` for the
+trails; :data:`STATIC_HZ` for the frame-locked scene.
 
 The simulator does not know the daemons' formation settings: the circle radius and the safety
 distance come from the command line (``flightd sim --live`` passes the fleet's); the circle is
@@ -56,6 +57,11 @@ DEFAULT_ALTITUDE_M = 1.5
 ARM_LENGTH_M = 0.25
 #: a reference older than this is no longer drawn [s]
 REFERENCE_STALE_S = 1.0
+#: a step h* shorter than this is not drawn (no direction to show) [m]
+STEP_MIN_M = 1e-4
+#: the step arrow's head: at most this long [m], and at most this fraction of the arrow
+STEP_HEAD_M = 0.05
+STEP_HEAD_FRACTION = 0.4
 CIRCLE_POINTS = 72
 
 _COLOURS = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
@@ -391,20 +397,28 @@ class LiveView:
             }
             if refs:
                 self._altitude_m = sum(r[2] for r in refs.values()) / len(refs)
-            self._publish_references(m, ts, log_ns, poses, refs)
+            steps = {vid: tuple(st.step_m.tolist()) for vid, st in fresh.items() if st.step_m is not None}
+            self._publish_references(m, ts, log_ns, poses, refs, steps)
             self._publish_scalars(t_s, log_ns, poses, fresh, refs, tgt_p)
         if slow:
             self._publish_trails(m, ts, log_ns)
         if static:
             self._publish_static(m, ts, log_ns, tgt_p)
 
-    def _publish_references(self, m, ts, log_ns: int, poses, refs) -> None:
-        """p_d as a sphere and a line from the vehicle to it, in ``world``."""
+    def _publish_references(self, m, ts, log_ns: int, poses, refs, steps) -> None:
+        """p_d as a sphere and a line from the vehicle to it, and h* as an arrow from p_d (from
+        the vehicle while no reference is heard), in ``world``. ``refs``: id -> (3,) ENU;
+        ``steps``: id -> (2,) ENU h*."""
         if not self.scene_refs.has_sinks():
             return
         ents = []
         for tr, p, _q in poses:
             r = refs.get(tr.sysid)
+            h = steps.get(tr.sysid)
+            if h is not None:
+                arrow = self._step_arrow(m, ts, tr, p if r is None else r, h)
+                if arrow is not None:
+                    ents.append(arrow)
             if r is None:
                 continue  # the last one drawn expires with its lifetime
             c = self._colour(m, tr.colour, 0.9)
@@ -432,6 +446,32 @@ class LiveView:
             )
         if ents:
             self.scene_refs.log(m.SceneUpdate(entities=ents), log_time=log_ns)
+
+    def _step_arrow(self, m, ts, tr: _Track, origin, h):
+        """``uavN/step``: h* (2,) ENU as a horizontal arrow of length |h*| starting at ``origin``
+        (3,) ENU; None when h* is too short to have a direction."""
+        length = math.hypot(h[0], h[1])
+        if length < STEP_MIN_M:
+            return None
+        half = 0.5 * math.atan2(h[1], h[0])  # the arrow points along its +x: a yaw about z
+        head = min(STEP_HEAD_M, STEP_HEAD_FRACTION * length)
+        return self._entity(
+            m,
+            ts,
+            "world",
+            f"{tr.frame}/step",
+            lifetime_s=REFERENCE_STALE_S,
+            arrows=[
+                m.ArrowPrimitive(
+                    pose=self._pose(m, origin, (math.cos(half), 0.0, 0.0, math.sin(half))),
+                    shaft_length=length - head,
+                    shaft_diameter=0.3 * min(0.05, head),
+                    head_length=head,
+                    head_diameter=0.8 * head,
+                    color=self._colour(m, tr.colour, 1.0),
+                )
+            ],
+        )
 
     def _publish_scalars(self, t_s: float, log_ns: int, poses, fresh, refs, tgt_p) -> None:
         bearings = np.array([math.atan2(p[1] - tgt_p[1], p[0] - tgt_p[0]) for _, p, _ in poses])

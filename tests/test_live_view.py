@@ -42,6 +42,7 @@ TARGET = {
     "loop": True,
 }
 REFERENCE = [0.5, -0.25, 1.25]
+STEP = [0.06, 0.08]  # h*: 0.1 m at 53.13 deg from east
 
 
 @pytest.fixture(scope="module")
@@ -219,6 +220,8 @@ def test_flightd_sim_live_serves_the_mission_as_it_flies(tmp_path):
                     and "track" in states
                     and scenes.get("/scene/references")
                     and scenes.get("/scene/static")
+                    and {"uav1/step", "uav2/step"}
+                    <= {e["id"] for m in scenes["/scene/references"] for e in m["entities"]}
                 ):
                     return c.channels
                 assert time.monotonic() < deadline, f"mission not seen tracking; states {states}"
@@ -271,7 +274,21 @@ def test_flightd_sim_live_serves_the_mission_as_it_flies(tmp_path):
     radii = [math.hypot(q.get("x", 0.0), q.get("y", 0.0)) for q in circle]
     assert radii == pytest.approx([cfg.formation.target_distance_m] * len(radii))
     refs = {e["id"] for s in scenes["/scene/references"] for e in s["entities"]}
-    assert refs == {"uav1/reference", "uav2/reference"}
+    assert refs == {"uav1/reference", "uav2/reference", "uav1/step", "uav2/step"}
+    # the daemons' h* as published: horizontal arrows from their references, at most one
+    # planning step of the planner's speed bound long
+    h_max = cfg.planner.max_speed_m_s / cfg.planner.rate_hz
+    arrows = [
+        e["arrows"][0]
+        for s in scenes["/scene/references"]
+        for e in s["entities"]
+        if e["id"].endswith("/step")
+    ]
+    assert arrows
+    for a in arrows:
+        rot = a["pose"]["orientation"]
+        assert not (rot.get("x") or rot.get("y"))
+        assert 0.0 < a.get("shaft_length", 0.0) + a.get("head_length", 0.0) <= math.sqrt(2.0) * h_max + 1e-9
 
 
 @pytest.mark.fullstack
@@ -355,6 +372,7 @@ def test_decoded_poses_match_truth_while_a_vehicle_takes_off(sim):
                     velocity_m_s=[0.0, 0.0, 0.0],
                     q=[1.0, 0.0, 0.0, 0.0],
                     reference_m=REFERENCE,
+                    step_m=STEP,
                 )
                 pub.put(wire.encode_state(st))
                 await asyncio.sleep(0.05)
@@ -419,6 +437,20 @@ def test_decoded_poses_match_truth_while_a_vehicle_takes_off(sim):
     # level frame, the target's body, route and the formation circle
     refs = [entity_positions(s).get("uav1/reference") for s in scenes["/scene/references"]]
     assert refs[-1][0] == pytest.approx(REFERENCE)
+    # h* as an arrow from the reference, along the step, as long as the step
+    step = {e["id"]: e for e in scenes["/scene/references"][-1]["entities"]}["uav1/step"]
+    assert step["frame_id"] == "world" and "uav2/step" not in {
+        e["id"] for e in scenes["/scene/references"][-1]["entities"]
+    }
+    arrow = step["arrows"][0]
+    pos = arrow["pose"]["position"]
+    assert [pos.get(k, 0.0) for k in "xyz"] == pytest.approx(REFERENCE)
+    rot = arrow["pose"]["orientation"]
+    yaw = 2.0 * math.atan2(rot.get("z", 0.0), rot.get("w", 0.0))
+    assert yaw == pytest.approx(math.atan2(STEP[1], STEP[0]))
+    assert not (rot.get("x") or rot.get("y"))
+    length = arrow.get("shaft_length", 0.0) + arrow.get("head_length", 0.0)
+    assert length == pytest.approx(math.hypot(*STEP))
     static = {e["id"]: e for s in scenes["/scene/static"] for e in s["entities"]}
     assert {"uav1/body", "uav2/body", "uav1/safety", "uav2/safety", "target/body", "formation/circle"} <= set(
         static
