@@ -20,9 +20,10 @@ from typing import ClassVar
 
 from pymavlink.dialects.v20 import common as mav
 
-from sim.autopilot.base import GUIDANCE_HZ, Autopilot, ModeSpec, _finite
+from sim.autopilot.base import Autopilot, ModeSpec
+from sim.autopilot.guidance import GUIDANCE_HZ
 from sim.autopilot.params import ARDUPILOT_PARAMS
-from sim.position_control import AutopilotPositionControl, own_position_controller
+from sim.autopilot.setpoints import finite
 
 _NUMBERS = {
     "STABILIZE": 0,
@@ -68,6 +69,8 @@ class ArduPilotAutopilot(Autopilot):
     }
     ARM_PREFIX = "Arm"
     FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255
+    HOVER_THRUST_PARAM = "MOT_THST_HOVER"
+    VISION_DELAY_PARAM = "VISO_DELAY_MS"
 
     def __init__(self, *a, **kw):
         self._guided_sub = "pos"
@@ -75,26 +78,11 @@ class ArduPilotAutopilot(Autopilot):
         self._climb_thrust_n = 0.0
         super().__init__(*a, **kw)
 
-    def _init_params(self, vehicle) -> None:
-        spec = self.PARAM_TABLE["MOT_THST_HOVER"]
-        self.params["MOT_THST_HOVER"] = min(
-            spec.max_value, max(spec.min_value, round(vehicle.af.hover_thrust_norm, 4))
-        )
-        # the vision estimate reads its fusion delay from the parameter table at each sample
-        vehicle.estimator.bind_delay(self.params, "VISO_DELAY_MS", 1e-3)
-        # the own position modes learn the missing thrust (sim/position_control.py)
-        vehicle.pos_ctrl = AutopilotPositionControl(
-            own_position_controller(vehicle.pos_ctrl),
-            clock=lambda: self.t_s,
-            frozen=lambda: self.landed or not self.armed,
-            k_i=lambda: self.params["SIM_Z_ACC_I"],
-        )
-
     def custom_mode(self) -> int:
         return _NUMBERS[self.mode]
 
     def decode_mode(self, base_mode, main, sub):
-        if not _finite(main):
+        if not finite(main):
             return None
         return _BY_NUMBER.get(int(main))
 
@@ -160,7 +148,7 @@ class ArduPilotAutopilot(Autopilot):
         if not self.armed or self.mode != "GUIDED":
             return mav.MAV_RESULT_DENIED, "needs GUIDED and armed"
         alt = (
-            float(param7) if _finite(param7) and param7 > 0 else float(self.params["PILOT_TKOFF_ALT"]) / 100.0
+            float(param7) if finite(param7) and param7 > 0 else float(self.params["PILOT_TKOFF_ALT"]) / 100.0
         )
         if alt <= 0:
             alt = 2.5

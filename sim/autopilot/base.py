@@ -1,13 +1,23 @@
-"""What both simulated autopilots share: the MAVLink command/param/telemetry machinery, arming
-with pre-arm checks, land and crash detection, auto-disarm, the vision estimate input, and
-the guidance laws of the modes (hold, takeoff, land, return, level-and-hold, attitude).
+"""The simulated autopilot both flavours share: its state (modes, arming, setpoints, parameters)
+and the per-tick order that ties the pieces together. Runs on the simulator's real-time thread:
+:meth:`Autopilot.control`, :meth:`Autopilot.after_step` and :meth:`Autopilot.emit_telemetry`
+inside ``World.step``, :meth:`Autopilot.handle` from ``World.poll_io`` between ticks.
+
+The jobs live in modules of their own, composed here:
+
+- :mod:`sim.autopilot.commands`: COMMAND_LONG/INT and SET_MODE dispatch;
+- :mod:`sim.autopilot.param_protocol`: the parameter protocol;
+- :mod:`sim.autopilot.telemetry`: the stream schedule and the message builders;
+- :mod:`sim.autopilot.setpoints`: offboard setpoints and vision poses parsed into ENU/FLU;
+- :mod:`sim.autopilot.guidance`: the guidance laws of the modes (pure);
+- :mod:`sim.autopilot.contact`: ground contact and crash detection (pure);
+- :mod:`sim.autopilot.arming`: pre-arm checks and auto-disarm (pure).
 
 Flavours (:mod:`sim.autopilot.px4`, :mod:`sim.autopilot.ardupilot`) name their modes, encode
 them on the wire, and add their own rules (offboard entry and loss, thrust semantics).
 
 Frames: the vehicle lives in ENU/FLU; every MAVLink field is NED/FRD and goes through
-:mod:`flightd.geometry.frames`. Local NED positions share the world origin (the mocap frame)
-for every vehicle. Times are simulation seconds (``t_s``), advanced by the world's tick.
+:mod:`flightd.geometry.frames`. Times are simulation seconds (``t_s``), advanced by the world's tick.
 """
 
 from __future__ import annotations
@@ -21,94 +31,44 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 from flightd.control.attitude import limit_yaw_error
-from flightd.control.position import attitude_reference
 from flightd.geometry import frames
-from flightd.geometry import quaternion as quat
-from sim.autopilot.params import THRUST_CURVE_PARAM, ParamSpec, decode_wire, encode_wire, params_for
-from sim.vehicle import SimVehicle, tilt_rad, yaw_enu_rad
+from sim.autopilot import commands, telemetry
+from sim.autopilot.arming import FORCE_MAGIC, auto_disarm_reason, prearm_failure
+from sim.autopilot.commands import HANDLERS
+from sim.autopilot.contact import DEFAULT_CRASH_SPEED_M_S, LandDetector, crash_reason
+from sim.autopilot.guidance import GUIDANCE_HZ, IDLE, MAX_YAW_ERROR_RAD, BodyRateReference, Command, Guidance
+from sim.autopilot.param_protocol import ParamServer
+from sim.autopilot.params import THRUST_CURVE_PARAM, ParamSpec, params_for
+from sim.autopilot.setpoints import (
+    AttitudeSetpoint,
+    PositionSetpoint,
+    Rejected,
+    finite,
+    parse_attitude_target,
+    parse_odometry,
+    parse_position_target,
+    parse_vision,
+)
+from sim.position_control import AutopilotPositionControl, own_position_controller
+from sim.vehicle import SimVehicle, yaw_enu_rad
 
-FORCE_MAGIC = 21196
-EARTH_RADIUS_M = 6378137.0
+__all__ = [
+    "FORCE_MAGIC",
+    "GUIDANCE_HZ",
+    "HANDLERS",
+    "MAX_YAW_ERROR_RAD",
+    "SEV_CRITICAL",
+    "AttitudeSetpoint",
+    "Autopilot",
+    "ModeSpec",
+    "PositionSetpoint",
+    "finite",
+]
 
 SEV_CRITICAL = mav.MAV_SEVERITY_CRITICAL
 SEV_WARNING = mav.MAV_SEVERITY_WARNING
 SEV_NOTICE = mav.MAV_SEVERITY_NOTICE
 SEV_INFO = mav.MAV_SEVERITY_INFO
-
-#: ground contact this long means landed [s]
-LANDED_AFTER_S = 0.3
-#: a tilt above this refuses arming [deg]
-MAX_ARM_TILT_DEG = 30.0
-#: crash when the tilt exceeds this below NEAR_GROUND_M [deg]
-CRASH_TILT_DEG = 90.0
-NEAR_GROUND_M = 0.3
-#: guidance (eq. 5) rate in position-controlled modes [Hz]
-GUIDANCE_HZ = 100.0
-#: tilt before yaw: the heading flown is kept within this of the current one [rad]
-MAX_YAW_ERROR_RAD = 0.5
-
-STREAM_IDS = {
-    "HEARTBEAT": mav.MAVLINK_MSG_ID_HEARTBEAT,
-    "SYS_STATUS": mav.MAVLINK_MSG_ID_SYS_STATUS,
-    "EXTENDED_SYS_STATE": mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-    "LOCAL_POSITION_NED": mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-    "ATTITUDE_QUATERNION": mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-    "ATTITUDE": mav.MAVLINK_MSG_ID_ATTITUDE,
-    "GLOBAL_POSITION_INT": mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-    "HOME_POSITION": mav.MAVLINK_MSG_ID_HOME_POSITION,
-}
-_ID_TO_STREAM = {v: k for k, v in STREAM_IDS.items()}
-#: the commands ``refuse.silent`` leaves unanswered: the ones that change what the vehicle does
-_SILENCED = frozenset(
-    {
-        mav.MAV_CMD_COMPONENT_ARM_DISARM,
-        mav.MAV_CMD_DO_SET_MODE,
-        mav.MAV_CMD_NAV_TAKEOFF,
-        mav.MAV_CMD_NAV_LAND,
-        mav.MAV_CMD_NAV_RETURN_TO_LAUNCH,
-    }
-)
-_ONE_SHOT = {mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, *STREAM_IDS.values()}
-
-_SENSORS = (
-    mav.MAV_SYS_STATUS_SENSOR_3D_GYRO
-    | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-    | mav.MAV_SYS_STATUS_SENSOR_3D_MAG
-    | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-    | mav.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-    | mav.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-    | mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-    | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-    | mav.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-    | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    | mav.MAV_SYS_STATUS_AHRS
-    | mav.MAV_SYS_STATUS_SENSOR_BATTERY
-)
-#: setpoints beyond these are garbage, not commands: refused and counted as invalid. A body
-#: rate above a MEMS gyro's full scale (2000 deg/s), a speed no quadrotor reaches, a position
-#: (or vision estimate) further from the origin than any mocap arena.
-MAX_BODY_RATE_RAD_S = 35.0
-MAX_TARGET_SPEED_M_S = 100.0
-MAX_POSITION_M = 1e5
-#: MAVLink messages the autopilot acts on, and the method that handles each; every other
-#: well-formed message is counted as ``unhandled`` (a name-built dispatch would let a message
-#: type reach any method whose name happens to match)
-HANDLERS = {
-    "SET_ATTITUDE_TARGET": "on_set_attitude_target",
-    "SET_POSITION_TARGET_LOCAL_NED": "on_set_position_target_local_ned",
-    "VISION_POSITION_ESTIMATE": "on_vision_position_estimate",
-    "ODOMETRY": "on_odometry",
-    "SET_MODE": "on_set_mode",
-    "COMMAND_LONG": "on_command_long",
-    "COMMAND_INT": "on_command_int",
-    "PARAM_REQUEST_LIST": "on_param_request_list",
-    "PARAM_REQUEST_READ": "on_param_request_read",
-    "PARAM_SET": "on_param_set",
-}
-#: MAV_FRAME ids of NED-aligned local frames (LOCAL_NED 1, MOCAP_NED 14, VISION_NED 16,
-#: ESTIM_NED 18, LOCAL_FRD 20); several are deprecated and missing from newer dialects
-_ODOMETRY_NED_FRAMES = frozenset({1, 14, 16, 18, 20})
-_POSITION_SENSORS = mav.MAV_SYS_STATUS_SENSOR_GPS | mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
 
 
 @dataclass(frozen=True)
@@ -122,40 +82,6 @@ class ModeSpec:
     name: str
     kind: str
     needs_position: bool
-
-
-@dataclass
-class AttitudeSetpoint:
-    """The last valid SET_ATTITUDE_TARGET, already in ENU/FLU.
-
-    ``q_d`` None in body-rate mode; ``omega_flu_rad_s`` None in attitude mode; ``thrust`` is the
-    raw 0..1 value (its meaning is the flavour's).
-    """
-
-    t_s: float
-    q_d: np.ndarray | None
-    omega_flu_rad_s: np.ndarray | None
-    thrust: float
-
-
-@dataclass
-class PositionSetpoint:
-    """The last valid SET_POSITION_TARGET_LOCAL_NED, in ENU: position and/or velocity, optional yaw."""
-
-    t_s: float
-    p_d_m: np.ndarray | None
-    v_d_m_s: np.ndarray | None
-    yaw_enu_rad: float | None
-
-
-def _text(s: object) -> str:
-    if isinstance(s, bytes | bytearray):
-        s = s.decode("ascii", "replace")
-    return str(s).split("\x00", 1)[0]
-
-
-def _finite(*xs) -> bool:
-    return all(isinstance(x, int | float) and math.isfinite(x) for x in xs)
 
 
 class Autopilot:
@@ -177,6 +103,9 @@ class Autopilot:
     ARM_PREFIX = "Arming denied"
     FLIGHT_SW_VERSION = 0
     PARAM_TABLE: ClassVar[dict[str, ParamSpec]] = {}
+    #: the flavour's parameters for the reported hover thrust and the vision fusion delay [ms]
+    HOVER_THRUST_PARAM = ""
+    VISION_DELAY_PARAM = ""
 
     def __init__(
         self,
@@ -201,18 +130,25 @@ class Autopilot:
         self._init_params(vehicle)
         for n, val in (params or {}).items():
             self.params[n] = self.PARAM_TABLE[n].check(val)
-        self._param_names = list(self.PARAM_TABLE)
+        self.param_server = ParamServer(
+            self.PARAM_TABLE,
+            self.params,
+            bytewise=self.BYTEWISE_PARAMS,
+            send=self.send,
+            on_stored=self._on_param_stored,
+            on_rejected=self._on_param_rejected,
+        )
         self._configure_plant()
+        self.guide = Guidance(vehicle)
+        self._rate_ref = BodyRateReference()
         self.home_lla = tuple(float(x) for x in home_lla)
         self.home_enu_m = vehicle.state.p_m.copy()
         self.mode = self.BOOT_MODE
         self.armed = False
         self.crashed = False
-        self.landed = vehicle.on_ground
+        self.contact = LandDetector.starting(vehicle.on_ground)
         self.took_off = False
         self._armed_at_s = 0.0
-        self._contact_s = LANDED_AFTER_S if vehicle.on_ground else 0.0
-        self._air_s = 0.0
         self._landed_since_s = 0.0
         self.sp: AttitudeSetpoint | None = None
         self.pos_sp: PositionSetpoint | None = None
@@ -224,8 +160,7 @@ class Autopilot:
         self._mode_t0_s = 0.0
         self._mode_z0_m = 0.0
         self._takeoff_alt_m = 2.5
-        self._rate_q_d: np.ndarray | None = None
-        self._guid_cache: tuple[np.ndarray | None, float] = (None, 0.0)
+        self._guid_cache: Command = IDLE
         self._guid_next_s = 0.0
         self._warned: set[str] = set()
         self._att_cache_t_s = -1.0
@@ -256,19 +191,25 @@ class Autopilot:
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=64)
         #: command id -> count of commands answered UNSUPPORTED (what clients ask for that we lack)
         self.unsupported_commands: dict[int, int] = {}
-        self._interval_s: dict[str, float | None] = {}
-        self._default_interval_s: dict[str, float | None] = {}
-        for name in STREAM_IDS:
-            hz = (telemetry_hz or {}).get(name, 0.0)
-            iv = 1.0 / hz if hz and hz > 0 else None
-            self._default_interval_s[name] = iv
-            self._interval_s[name] = iv
-        self._next_due_s = {name: 0.0 for name in STREAM_IDS}
-        self._next_any_due_s = 0.0
+        self.telemetry = telemetry.TelemetrySchedule(telemetry_hz)
 
     # ----- flavour hooks ----------------------------------------------------------------
     def _init_params(self, vehicle: SimVehicle) -> None:
-        """Adjust parameter defaults to the airframe (e.g. the reported hover thrust)."""
+        """Report the airframe's hover thrust, bind the vision fusion delay to its parameter, and
+        give the own position modes the integrator that learns a mis-set hover thrust
+        (:mod:`sim.position_control`)."""
+        spec = self.PARAM_TABLE[self.HOVER_THRUST_PARAM]
+        self.params[spec.name] = min(
+            spec.max_value, max(spec.min_value, round(vehicle.af.hover_thrust_norm, 4))
+        )
+        # the vision estimate reads its fusion delay from the parameter table at each sample
+        vehicle.estimator.bind_delay(self.params, self.VISION_DELAY_PARAM, 1e-3)
+        vehicle.pos_ctrl = AutopilotPositionControl(
+            own_position_controller(vehicle.pos_ctrl),
+            clock=lambda: self.t_s,
+            frozen=lambda: self.landed or not self.armed,
+            k_i=lambda: self.params["SIM_Z_ACC_I"],
+        )
 
     def custom_mode(self) -> int:
         raise NotImplementedError
@@ -277,19 +218,26 @@ class Autopilot:
         """DO_SET_MODE / SET_MODE fields → a mode name, None if not one of ours."""
         raise NotImplementedError
 
+    def split_custom_mode(self, base_mode: int, custom_mode: int) -> tuple[float, float, float]:
+        """SET_MODE's (base_mode, custom_mode) as DO_SET_MODE's (base, main, sub)."""
+        return float(base_mode), float(custom_mode), 0.0
+
     def entry_refusal(self, mode: str) -> str | None:
         """Flavour rules for entering ``mode`` (None = allowed)."""
+        return None
+
+    def flavour_prearm_failure(self) -> str | None:
         return None
 
     def attitude_thrust_n(self, sp: AttitudeSetpoint, q_d: np.ndarray) -> float:
         """The collective thrust [N] a SET_ATTITUDE_TARGET thrust means for this flavour."""
         return min(1.0, max(0.0, sp.thrust)) * self.v.af.max_thrust_n
 
-    def flavour_guidance(self, kind: str) -> tuple[np.ndarray | None, float] | None:
+    def flavour_guidance(self, kind: str) -> Command | None:
         """Guidance of flavour-specific kinds ('offboard', 'guided'); None → base handles it."""
         return None
 
-    def fast_command(self, dt_s: float) -> tuple[np.ndarray | None, float] | None:
+    def fast_command(self, dt_s: float) -> Command | None:
         """An attitude-setpoint command flown this tick, or None to use :meth:`guidance`."""
         return None
 
@@ -299,17 +247,42 @@ class Autopilot:
     def on_takeoff_command(self, param7: float) -> tuple[int, str | None]:
         raise NotImplementedError
 
+    def on_takeoff_complete(self) -> None:
+        """PX4 switches to HOLD, ArduPilot holds in GUIDED."""
+
+    def takeoff_speed_m_s(self) -> float:
+        return 1.5
+
+    def land_speed_m_s(self) -> float:
+        return 0.7
+
     def auto_disarm_delay_s(self) -> tuple[float, float]:
         """(after landing, armed without takeoff) delays [s]; <= 0 disables."""
         return (-1.0, -1.0)
+
+    def on_setpoint(self) -> None:
+        """Flavour hook on every valid offboard setpoint."""
+
+    def on_mode_entered(self) -> None:
+        """Flavour hook after a mode (re-)entry."""
+
+    def on_landed(self) -> None:
+        """Flavour hook on touchdown."""
+
+    def on_param_changed(self, name: str) -> None:
+        """Flavour hook after a PARAM_SET was stored."""
 
     # ----- small helpers ----------------------------------------------------------------
     @property
     def spec(self) -> ModeSpec:
         return self.MODES[self.mode]
 
+    @property
+    def landed(self) -> bool:
+        return self.contact.landed
+
     def time_boot_ms(self) -> int:
-        return int(self.t_s * 1000.0) & 0xFFFFFFFF
+        return telemetry.time_boot_ms(self.t_s)
 
     def send(self, msg) -> None:
         self._send(msg)
@@ -324,11 +297,7 @@ class Autopilot:
             self.statustext(severity, text)
 
     def ack(self, command: int, result: int, requester: tuple[int, int] = (0, 0)) -> None:
-        if result == mav.MAV_RESULT_DENIED or result == mav.MAV_RESULT_TEMPORARILY_REJECTED:
-            self.counters["commands_denied"] += 1
-        elif result == mav.MAV_RESULT_UNSUPPORTED:
-            self.counters["commands_unsupported"] += 1
-        self.send(mav.MAVLink_command_ack_message(command, result, 0, 0, requester[0], requester[1]))
+        commands.ack(self, command, result, requester)
 
     def position_ok(self) -> bool:
         return self.v.estimator.valid
@@ -355,19 +324,10 @@ class Autopilot:
     # ----- arming -----------------------------------------------------------------------
     def prearm_failure(self) -> str | None:
         """Why arming would be refused now (None = armable)."""
-        if self.crashed:
-            return "crash detected, vehicle stays down"
-        if not self.position_ok():
-            return "no position estimate"
-        if not self.landed:
-            return "not landed"
-        tilt = self.v.tilt_deg
-        if tilt > MAX_ARM_TILT_DEG:
-            return f"tilted {tilt:.0f} deg > {MAX_ARM_TILT_DEG:.0f} deg"
-        return self.flavour_prearm_failure()
-
-    def flavour_prearm_failure(self) -> str | None:
-        return None
+        reason = prearm_failure(
+            crashed=self.crashed, position_ok=self.position_ok(), landed=self.landed, tilt_deg=self.v.tilt_deg
+        )
+        return reason or self.flavour_prearm_failure()
 
     def arm(self, force: bool = False) -> tuple[bool, str | None]:
         if self.armed:
@@ -425,59 +385,37 @@ class Autopilot:
         self._hold_yaw_rad = yaw_enu_rad(s.q)
         self._mode_t0_s = self.t_s
         self._mode_z0_m = float(p[2])
-        self._rate_q_d = None
+        self._rate_ref.reset()
         self._guid_next_s = self.t_s
         self.on_mode_entered()
 
-    def on_mode_entered(self) -> None:
-        """Flavour hook after a mode (re-)entry."""
-
-    # ----- guidance laws (ENU) ----------------------------------------------------------
-    def _force_to_command(self, force_n: np.ndarray, yaw_rad: float) -> tuple[np.ndarray, float]:
-        q_d = attitude_reference(force_n, yaw_rad)
-        return q_d, min(float(np.linalg.norm(force_n)), self.v.af.max_thrust_n)
-
+    # ----- what each mode flies (the laws: sim.autopilot.guidance) ---------------------
     def level_q(self) -> np.ndarray:
-        return quat.from_yaw(yaw_enu_rad(self.v.state.q))
+        return self.guide.level_q()
 
     def climb_rate_thrust_n(self, climb_m_s: float, q_d: np.ndarray) -> float:
-        """Thrust [N] that drives the vertical speed to ``climb_m_s`` (eq. 5's z channel on the
-        AHRS/baro vertical speed), divided by cos(tilt of q_d) so the lift is what is needed."""
-        s = self.v.state
-        f = self.v.pos_ctrl.force(s.p_m, s.v_m_s, s.p_m, np.array([s.v_m_s[0], s.v_m_s[1], climb_m_s]))
-        c = max(0.5, math.cos(tilt_rad(q_d)))
-        return min(max(f[2] / c, 0.0), self.v.af.max_thrust_n)
+        return self.guide.climb_rate_thrust_n(climb_m_s, q_d)
 
-    def hold_command(self, p_d: np.ndarray, v_d: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-        est = self.v.estimator
-        f = self.v.pos_ctrl.force(est.p_m, est.v_m_s, p_d, np.zeros(3) if v_d is None else v_d)
-        return self._force_to_command(f, self._hold_yaw_rad)
+    def hold_command(self, p_d: np.ndarray, v_d: np.ndarray | None = None) -> Command:
+        return self.guide.hold(p_d, self._hold_yaw_rad, v_d)
 
-    def no_position_descent(self) -> tuple[np.ndarray, float]:
-        """Without a position estimate a position mode cannot hold: level and sink at 0.5 m/s."""
+    def no_position_descent(self) -> Command:
+        """Without a position estimate a position mode cannot hold: level and sink slowly."""
         self.warn_once("nopos-descent", SEV_CRITICAL, "No position estimate: descending level")
-        q_d = self.level_q()
-        return q_d, self.climb_rate_thrust_n(-0.5, q_d)
+        return self.guide.level_descent()
 
-    def guidance(self) -> tuple[np.ndarray | None, float]:
+    def guidance(self) -> Command:
         """Desired attitude and thrust [N] of the current mode; (None, 0) = motors idle."""
         kind = self.spec.kind
         out = self.flavour_guidance(kind)
         if out is not None:
             return out
-        if kind in ("manual",):
-            if self.landed:
-                return None, 0.0
-            q_d = self.level_q()
-            return q_d, self.climb_rate_thrust_n(0.0, q_d)
+        if kind == "manual":
+            return IDLE if self.landed else self.guide.level_hold()
         if self.spec.needs_position and not self.position_ok():
-            if self.landed:
-                return None, 0.0
-            return self.no_position_descent()
+            return IDLE if self.landed else self.no_position_descent()
         if kind == "position":
-            if self.landed:
-                return None, 0.0
-            return self.hold_command(self._hold_p_m)
+            return IDLE if self.landed else self.hold_command(self._hold_p_m)
         if kind == "takeoff":
             return self.takeoff_command()
         if kind == "land":
@@ -486,71 +424,62 @@ class Autopilot:
             return self.rtl_command()
         if kind == "offboard" and self.sp_kind == "position" and self.pos_sp is not None:
             return self.offboard_position_command()
-        return None, 0.0
+        return IDLE
 
-    def takeoff_speed_m_s(self) -> float:
-        return 1.5
-
-    def land_speed_m_s(self) -> float:
-        return 0.7
-
-    def takeoff_command(self) -> tuple[np.ndarray, float]:
-        target_z = self.home_enu_m[2] + self._takeoff_alt_m
-        speed = self.takeoff_speed_m_s()
-        z_ref = min(target_z, self._mode_z0_m + speed * (self.t_s - self._mode_t0_s))
-        v_z = speed if z_ref < target_z else 0.0
-        p_d = np.array([self._hold_p_m[0], self._hold_p_m[1], z_ref])
-        if self.v.estimator.p_m[2] >= target_z - 0.1:
+    def takeoff_command(self) -> Command:
+        cmd, done = self.guide.takeoff(
+            self._hold_p_m,
+            self._mode_z0_m,
+            self.home_enu_m[2] + self._takeoff_alt_m,
+            self.t_s - self._mode_t0_s,
+            self.takeoff_speed_m_s(),
+            self._hold_yaw_rad,
+        )
+        if done:
             self.on_takeoff_complete()
-        return self.hold_command(p_d, np.array([0.0, 0.0, v_z]))
+        return cmd
 
-    def on_takeoff_complete(self) -> None:
-        """Flavour hook: PX4 switches to HOLD, ArduPilot holds in GUIDED."""
-
-    def land_command(self) -> tuple[np.ndarray | None, float]:
+    def land_command(self) -> Command:
         if self.landed:
-            return None, 0.0
+            return IDLE
         if not self.position_ok():
             return self.no_position_descent()
-        est = self.v.estimator
-        p_d = np.array([self._hold_p_m[0], self._hold_p_m[1], est.p_m[2]])
-        return self.hold_command(p_d, np.array([0.0, 0.0, -self.land_speed_m_s()]))
+        return self.guide.land(self._hold_p_m, self.land_speed_m_s(), self._hold_yaw_rad)
 
-    def rtl_command(self) -> tuple[np.ndarray | None, float]:
-        est = self.v.estimator
+    def rtl_command(self) -> Command:
         if self.landed and not self.armed:
-            return None, 0.0
-        if math.hypot(est.p_m[0] - self.home_enu_m[0], est.p_m[1] - self.home_enu_m[1]) < 0.3:
+            return IDLE
+        if self.guide.over_home(self.home_enu_m):
             self.set_mode(self.LAND_MODE, "return: over home")
             return self.land_command()
-        p_d = np.array(
-            [self.home_enu_m[0], self.home_enu_m[1], max(self._mode_z0_m, self.home_enu_m[2] + 2.0)]
-        )
-        return self.hold_command(p_d)
+        return self.guide.return_home(self.home_enu_m, self._mode_z0_m, self._hold_yaw_rad)
 
-    def rates_q_d(self, sp: AttitudeSetpoint, dt_s: float) -> np.ndarray:
-        """Body-rate setpoints: integrate a reference attitude at the commanded rates and let
-        eq. 16 track it; re-anchored on the vehicle when it falls more than 0.5 rad behind."""
-        q = self.v.state.q
-        if self._rate_q_d is None or quat.angle_between(self._rate_q_d, q) > 0.5:
-            self._rate_q_d = q.copy()
-        self._rate_q_d = quat.normalize(
-            quat.multiply(self._rate_q_d, quat.exp(0.5 * dt_s * sp.omega_flu_rad_s))
-        )
-        return self._rate_q_d
+    def offboard_position_command(self) -> Command:
+        """Eq. 5 on the estimate towards the last position/velocity target."""
+        if not self.position_ok():
+            return IDLE if self.landed else self.no_position_descent()
+        sp = self.pos_sp
+        est = self.v.estimator
+        p_d = sp.p_d_m if sp.p_d_m is not None else est.p_m
+        v_d = sp.v_d_m_s if sp.v_d_m_s is not None else np.zeros(3)
+        yaw = self._hold_yaw_rad if sp.yaw_enu_rad is None else sp.yaw_enu_rad
+        return self.guide.hold(p_d, yaw, v_d)
 
-    def attitude_command(self, dt_s: float) -> tuple[np.ndarray, float]:
+    def attitude_command(self, dt_s: float) -> Command:
+        """The last attitude setpoint; body rates flown as an integrated reference attitude."""
         sp = self.sp
-        q_d = sp.q_d if sp.q_d is not None else self.rates_q_d(sp, dt_s)
+        q_d = sp.q_d
+        if q_d is None:
+            q_d = self._rate_ref.step(self.v.state.q, sp.omega_flu_rad_s, dt_s)
         return q_d, self.attitude_thrust_n(sp, q_d)
 
     # ----- per tick -----------------------------------------------------------------------
-    def control(self, t_s: float, dt_s: float) -> tuple[np.ndarray | None, float]:
+    def control(self, t_s: float, dt_s: float) -> Command:
         """What the inner loop flies during the next physics step (ENU/FLU q_d, thrust [N])."""
         self.t_s = t_s
         self.v.estimator.update(t_s, self.v.state)
         if not self.armed or self.crashed:
-            return None, 0.0
+            return IDLE
         # attitude targets are flown at physics rate; position guidance is decimated
         cmd = self.fast_command(dt_s)
         if cmd is None:
@@ -569,43 +498,31 @@ class Autopilot:
         """Landing and crash detection, auto-disarm and failsafes after a physics step."""
         self.t_s = t_s
         info = self.v.last_info
-        s = self.v.state
-        if info.touchdown and info.touchdown_speed_m_s > float(self.params.get("SIM_CRASH_SPD", 3.0)):
-            self.crash(f"touchdown at {info.touchdown_speed_m_s:.1f} m/s")
-        elif s.p_m[2] < NEAR_GROUND_M and math.degrees(tilt_rad(s.q)) > CRASH_TILT_DEG:
-            self.crash(f"tilt {math.degrees(tilt_rad(s.q)):.0f} deg near ground")
-        if info.on_ground:
-            self._contact_s += dt_s
-            self._air_s = 0.0
-        else:
-            self._air_s += dt_s
-            self._contact_s = 0.0
-        was_landed = self.landed
-        if self._contact_s >= LANDED_AFTER_S:
-            self.landed = True
-        elif self._air_s > 0.05:
-            self.landed = False
-        if self.landed and not was_landed:
+        why = crash_reason(
+            info, self.v.state, float(self.params.get("SIM_CRASH_SPD", DEFAULT_CRASH_SPEED_M_S))
+        )
+        if why:
+            self.crash(why)
+        if self.contact.update(info.on_ground, dt_s):
             self._landed_since_s = t_s
             self.on_landed()
         if not self.landed and self.armed:
             self.took_off = True
         if self.armed:
-            after_land, preflight = self.auto_disarm_delay_s()
-            if self.landed:
-                if self.took_off and after_land > 0 and t_s - self._landed_since_s >= after_land:
-                    self.disarm("after landing")
-                    self.took_off = False
-                elif (
-                    not self.took_off
-                    and preflight > 0
-                    and t_s - max(self._armed_at_s, self._landed_since_s) >= preflight
-                ):
-                    self.disarm("no takeoff")
+            after_land_s, preflight_s = self.auto_disarm_delay_s()
+            reason = auto_disarm_reason(
+                t_s=t_s,
+                landed=self.landed,
+                took_off=self.took_off,
+                armed_at_s=self._armed_at_s,
+                landed_since_s=self._landed_since_s,
+                after_land_s=after_land_s,
+                preflight_s=preflight_s,
+            )
+            if reason:
+                self.disarm(reason)
+                self.took_off = False
         self.flavour_failsafes()
-
-    def on_landed(self) -> None:
-        """Flavour hook on touchdown."""
 
     def landed_state(self) -> int:
         if self.landed:
@@ -617,74 +534,43 @@ class Autopilot:
             return mav.MAV_LANDED_STATE_LANDING
         return mav.MAV_LANDED_STATE_IN_AIR
 
-    # ----- telemetry --------------------------------------------------------------------
+    # ----- telemetry (builders: sim.autopilot.telemetry) --------------------------------
     def emit_telemetry(self, t_s: float) -> None:
-        if t_s + 1e-9 < self._next_any_due_s:
-            return  # the common case at 500 Hz: nothing due this tick
-        for name, iv in self._interval_s.items():
-            if iv is None:
-                continue
-            due = self._next_due_s[name]
-            if t_s + 1e-9 >= due:
-                # keep the long-run rate exact; after a stall restart instead of bursting
-                self._next_due_s[name] = due + iv if t_s - due < iv else t_s + iv
-                self.send_stream(name)
-        self._update_next_any_due()
+        for name in self.telemetry.due(t_s):
+            msg = self.message_by_id(telemetry.STREAM_IDS[name])
+            if msg is not None:
+                self.send(msg)
 
-    def _update_next_any_due(self) -> None:
-        dues = [self._next_due_s[n] for n, iv in self._interval_s.items() if iv is not None]
-        self._next_any_due_s = min(dues) if dues else math.inf
-
-    def send_stream(self, name: str) -> None:
-        builder = getattr(self, "msg_" + name.lower())
-        msg = builder()
-        if msg is not None:
-            self.send(msg)
+    def message_by_id(self, msg_id: int):
+        """The message ``msg_id`` as of now (a stream of ours or AUTOPILOT_VERSION), else None."""
+        if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self.msg_autopilot_version()
+        name = telemetry.ID_TO_STREAM.get(msg_id)
+        return getattr(self, "msg_" + name.lower())() if name else None
 
     def msg_heartbeat(self):
-        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.armed:
-            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
-        if self.crashed:
-            status = mav.MAV_STATE_EMERGENCY
-        elif self.armed:
-            status = mav.MAV_STATE_ACTIVE
-        else:
-            status = mav.MAV_STATE_STANDBY
-        return mav.MAVLink_heartbeat_message(
-            mav.MAV_TYPE_QUADROTOR, self.MAV_AUTOPILOT, base, self.custom_mode(), status, 3
+        return telemetry.heartbeat(
+            self.MAV_AUTOPILOT, self.custom_mode(), armed=self.armed, crashed=self.crashed
         )
 
     def msg_sys_status(self):
-        present = _SENSORS | mav.MAV_SYS_STATUS_PREARM_CHECK | _POSITION_SENSORS
-        pos_bit = (
-            mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
-            if self.v.estimator.source == "vision"
-            else mav.MAV_SYS_STATUS_SENSOR_GPS
+        return telemetry.sys_status(
+            vision=self.v.estimator.source == "vision",
+            position_ok=self.position_ok(),
+            prearm_ok=self.prearm_failure() is None,
+            crashed=self.crashed,
         )
-        enabled = _SENSORS | mav.MAV_SYS_STATUS_PREARM_CHECK | pos_bit
-        health = _SENSORS
-        if self.position_ok():
-            health |= pos_bit
-        if self.prearm_failure() is None:
-            health |= mav.MAV_SYS_STATUS_PREARM_CHECK
-        if self.crashed:
-            health &= ~mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-        return mav.MAVLink_sys_status_message(present, enabled, health, 150, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
 
     def msg_extended_sys_state(self):
-        return mav.MAVLink_extended_sys_state_message(mav.MAV_VTOL_STATE_UNDEFINED, self.landed_state())
+        return telemetry.extended_sys_state(self.landed_state())
 
     def msg_local_position_ned(self):
         est = self.v.estimator
-        if not est.valid:
-            return None
-        p = frames.enu_to_ned(est.p_m)
-        vel = frames.enu_to_ned(est.v_m_s)
-        return mav.MAVLink_local_position_ned_message(self.time_boot_ms(), *map(float, p), *map(float, vel))
+        return telemetry.local_position_ned(self.t_s, est.p_m, est.v_m_s) if est.valid else None
 
     def _attitude_ned(self) -> tuple[list[float], list[float]]:
-        """(q NED/FRD, body rates FRD) of this tick, computed once for every message that needs them."""
+        """(q NED/FRD, body rates FRD [rad/s]) as the AHRS reports them this tick, sampled once
+        for every message that carries them."""
         if self._att_cache_t_s != self.t_s:
             self._att_cache_t_s = self.t_s
             self._att_cache = (
@@ -693,69 +579,31 @@ class Autopilot:
             )
         return self._att_cache
 
-    def _q_ned_frd(self) -> np.ndarray:
-        return np.array(self._attitude_ned()[0])
-
     def msg_attitude_quaternion(self):
-        q, w = self._attitude_ned()
-        return mav.MAVLink_attitude_quaternion_message(self.time_boot_ms(), *q, *w)
+        return telemetry.attitude_quaternion(self.t_s, *self._attitude_ned())
 
     def msg_attitude(self):
-        q, w = self._attitude_ned()
-        roll, pitch, yaw = quat.to_euler_zyx(q)
-        return mav.MAVLink_attitude_message(self.time_boot_ms(), roll, pitch, yaw, *w)
-
-    def _lla(self, p_enu_m: np.ndarray) -> tuple[int, int, int]:
-        lat0, lon0, alt0 = self.home_lla
-        lat = lat0 + math.degrees(p_enu_m[1] / EARTH_RADIUS_M)
-        lon = lon0 + math.degrees(p_enu_m[0] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
-        return round(lat * 1e7), round(lon * 1e7), round((alt0 + p_enu_m[2]) * 1000.0)
+        return telemetry.attitude(self.t_s, *self._attitude_ned())
 
     def msg_global_position_int(self):
         est = self.v.estimator
         if not est.valid:
             return None
-        lat, lon, alt = self._lla(est.p_m)
-        vel = frames.enu_to_ned(est.v_m_s)
-        _, _, yaw = quat.to_euler_zyx(self._q_ned_frd())
-        hdg = round(math.degrees(yaw) % 360.0 * 100.0) % 36000
-        rel = round((est.p_m[2] - self.home_enu_m[2]) * 1000.0)
-        vcm = [int(max(-32767, min(32767, round(x * 100.0)))) for x in vel]
-        return mav.MAVLink_global_position_int_message(self.time_boot_ms(), lat, lon, alt, rel, *vcm, hdg)
+        q_ned = self._attitude_ned()[0]
+        return telemetry.global_position_int(
+            self.t_s, self.home_lla, self.home_enu_m, est.p_m, est.v_m_s, q_ned
+        )
 
     def msg_home_position(self):
-        lat, lon, alt = self._lla(self.home_enu_m)
-        h = frames.enu_to_ned(self.home_enu_m)
-        return mav.MAVLink_home_position_message(
-            lat, lon, alt, *map(float, h), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.t_s * 1e6)
-        )
+        return telemetry.home_position(self.t_s, self.home_lla, self.home_enu_m)
 
     def send_home_position(self) -> None:
         self.send(self.msg_home_position())
 
     def msg_autopilot_version(self):
-        caps = (
-            mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-            | mav.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-            | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-            | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-            | mav.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
-            | (
-                mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                if self.BYTEWISE_PARAMS
-                else mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
-            )
+        return telemetry.autopilot_version(
+            bytewise_params=self.BYTEWISE_PARAMS, flight_sw_version=self.FLIGHT_SW_VERSION, sysid=self.sysid
         )
-        zeros8 = [0] * 8
-        return mav.MAVLink_autopilot_version_message(
-            caps, self.FLIGHT_SW_VERSION, 0, 0, 0, zeros8, zeros8, zeros8, 0, 0, 0x53494D0000 + self.sysid
-        )
-
-    def message_by_id(self, msg_id: int):
-        if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return self.msg_autopilot_version()
-        name = _ID_TO_STREAM.get(msg_id)
-        return getattr(self, "msg_" + name.lower())() if name else None
 
     # ----- MAVLink input ----------------------------------------------------------------
     def _for_us(self, msg) -> bool:
@@ -774,334 +622,91 @@ class Autopilot:
             return
         getattr(self, name)(msg)
 
+    def _rejected(self, r: Rejected) -> None:
+        self.counters[r.counter] += 1
+        self.warn_once(r.key, SEV_WARNING, r.text)
+
     def on_set_attitude_target(self, m) -> None:
         if not self._for_us(m):
             return
-        mask = int(m.type_mask)
-        ignore_att = bool(mask & mav.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
-        rate_bits = (
-            mav.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
-            | mav.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-            | mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
-        )
-        ignore_thrust = bool(mask & mav.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE)
-        q_raw = [float(x) for x in m.q]
-        rates = [m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate]
-        used = ([] if ignore_att else q_raw) + ([] if ignore_thrust else [m.thrust])
-        if ignore_att:
-            used += [r for i, r in enumerate(rates) if not mask & (1 << i)]
-        if not all(math.isfinite(x) for x in used):
-            self.counters["nan_setpoints"] += 1
-            self.warn_once("nan-sp", SEV_WARNING, "Ignoring non-finite attitude setpoint(s)")
-            return
-        if ignore_thrust:
-            thrust = self.sp.thrust if self.sp is not None else None
-        else:
-            thrust = float(m.thrust)
-        if (
-            thrust is None
-            or not (-1e-6 <= thrust <= 1.0 + 1e-6)
-            or (ignore_att and (mask & rate_bits) == rate_bits)
-            or (
-                ignore_att
-                and any(abs(r) > MAX_BODY_RATE_RAD_S for i, r in enumerate(rates) if not mask & (1 << i))
-            )
-        ):
-            self.counters["invalid_setpoints"] += 1
-            self.warn_once("bad-sp", SEV_WARNING, "Ignoring invalid attitude setpoint(s)")
-            return
-        q_d = None
-        omega = None
-        if not ignore_att:
-            n = math.sqrt(sum(x * x for x in q_raw))
-            if not 0.9 < n < 1.1:
-                self.counters["invalid_setpoints"] += 1
-                self.warn_once("bad-q", SEV_WARNING, "Ignoring non-unit setpoint quaternion(s)")
-                return
-            q_d = frames.attitude_ned_frd_to_enu_flu(np.array(q_raw) / n)
-        else:
-            r = [0.0 if mask & (1 << i) else float(rates[i]) for i in range(3)]
-            omega = frames.frd_to_flu(np.array(r))
+        sp = parse_attitude_target(m, self.t_s, self.sp.thrust if self.sp is not None else None)
+        if isinstance(sp, Rejected):
+            return self._rejected(sp)
         self.counters["setpoints"] += 1
         self._sp_times.append(self.t_s)
-        self.sp = AttitudeSetpoint(self.t_s, q_d, omega, min(1.0, max(0.0, thrust)))
+        self.sp = sp
         self.sp_kind = "attitude"
         self.on_setpoint()
 
     def on_set_position_target_local_ned(self, m) -> None:
-        """Position and/or velocity targets (LOCAL_NED, all three axes of a group or none);
-        accelerations are ignored; yaw used unless masked."""
         if not self._for_us(m):
             return
-        mask = int(m.type_mask)
-        pos_bits, vel_bits = mask & 0x7, (mask >> 3) & 0x7
-        use_pos, use_vel, use_yaw = pos_bits == 0, vel_bits == 0, not mask & 1024
-        if (
-            m.coordinate_frame != mav.MAV_FRAME_LOCAL_NED
-            or pos_bits not in (0, 7)
-            or vel_bits not in (0, 7)
-            or not (use_pos or use_vel)
-        ):
-            self.counters["invalid_setpoints"] += 1
-            self.warn_once("bad-pos-sp", SEV_WARNING, "Ignoring unsupported position setpoint(s)")
-            return
-        used = ([m.x, m.y, m.z] if use_pos else []) + ([m.vx, m.vy, m.vz] if use_vel else [])
-        used += [m.yaw] if use_yaw else []
-        if not all(math.isfinite(x) for x in used):
-            self.counters["nan_setpoints"] += 1
-            self.warn_once("nan-sp", SEV_WARNING, "Ignoring non-finite setpoint(s)")
-            return
-        if (use_pos and max(abs(m.x), abs(m.y), abs(m.z)) > MAX_POSITION_M) or (
-            use_vel and math.sqrt(m.vx * m.vx + m.vy * m.vy + m.vz * m.vz) > MAX_TARGET_SPEED_M_S
-        ):
-            self.counters["invalid_setpoints"] += 1
-            self.warn_once("range-pos-sp", SEV_WARNING, "Ignoring out-of-range position setpoint(s)")
-            return
-        p_d = frames.ned_to_enu(np.array([m.x, m.y, m.z])) if use_pos else None
-        v_d = frames.ned_to_enu(np.array([m.vx, m.vy, m.vz])) if use_vel else None
-        yaw = frames.yaw_ned_to_enu(float(m.yaw)) if use_yaw else None
+        sp = parse_position_target(m, self.t_s)
+        if isinstance(sp, Rejected):
+            return self._rejected(sp)
         self.counters["setpoints"] += 1
         self._sp_times.append(self.t_s)
-        self.pos_sp = PositionSetpoint(self.t_s, p_d, v_d, yaw)
+        self.pos_sp = sp
         self.sp_kind = "position"
         self.on_setpoint()
 
-    def offboard_position_command(self) -> tuple[np.ndarray | None, float]:
-        """Eq. 5 on the estimate towards the last position/velocity target."""
-        if not self.position_ok():
-            return (None, 0.0) if self.landed else self.no_position_descent()
-        sp = self.pos_sp
-        est = self.v.estimator
-        p_d = sp.p_d_m if sp.p_d_m is not None else est.p_m
-        v_d = sp.v_d_m_s if sp.v_d_m_s is not None else np.zeros(3)
-        f = self.v.pos_ctrl.force(est.p_m, est.v_m_s, p_d, v_d)
-        return self._force_to_command(f, self._hold_yaw_rad if sp.yaw_enu_rad is None else sp.yaw_enu_rad)
-
-    def on_setpoint(self) -> None:
-        """Flavour hook on every valid attitude setpoint."""
-
-    def _vision(self, x: float, y: float, z: float) -> None:
-        if not _finite(x, y, z) or max(abs(x), abs(y), abs(z)) > MAX_POSITION_M:
-            self.counters["vision_rejected"] += 1
-            self.warn_once("bad-vision", SEV_WARNING, "Ignoring invalid vision position")
-            return
+    def _vision(self, p: np.ndarray | Rejected) -> None:
+        if isinstance(p, Rejected):
+            return self._rejected(p)
         self.counters["vision"] += 1
         if self.v.estimator.source == "vision":
-            self.v.estimator.on_vision(self.t_s, frames.ned_to_enu(np.array([x, y, z])))
+            self.v.estimator.on_vision(self.t_s, p)
 
     def on_vision_position_estimate(self, m) -> None:
-        self._vision(m.x, m.y, m.z)
+        self._vision(parse_vision(m.x, m.y, m.z))
 
     def on_odometry(self, m) -> None:
-        if m.frame_id not in _ODOMETRY_NED_FRAMES:
-            self.counters["vision_rejected"] += 1
-            self.warn_once("odom-frame", SEV_WARNING, f"ODOMETRY frame {m.frame_id} unsupported, want NED")
-            return
-        self._vision(m.x, m.y, m.z)
+        self._vision(parse_odometry(m))
 
     def on_set_mode(self, m) -> None:
         if m.target_system not in (0, self.sysid):
             self.counters["not_for_us"] += 1
             return
-        self.counters["mode_requests"] += 1
-        if self.refuse["silent"]:
-            self.counters["commands_unanswered"] += 1
-            return
-        self._do_set_mode(
-            mav.MAV_CMD_DO_SET_MODE, *self.split_custom_mode(m.base_mode, m.custom_mode), (0, 0), ack=False
-        )
-
-    def split_custom_mode(self, base_mode: int, custom_mode: int) -> tuple[float, float, float]:
-        return float(base_mode), float(custom_mode), 0.0
+        commands.on_set_mode_message(self, m)
 
     def on_command_long(self, m) -> None:
         if not self._for_us(m):
             return
-        self._command(
-            m.command,
-            [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7],
-            (m.get_srcSystem(), m.get_srcComponent()),
-        )
+        p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+        commands.on_command(self, m.command, p, (m.get_srcSystem(), m.get_srcComponent()))
 
     def on_command_int(self, m) -> None:
         if not self._for_us(m):
             return
-        self._command(
-            m.command,
-            [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z],
-            (m.get_srcSystem(), m.get_srcComponent()),
-        )
+        p = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
+        commands.on_command(self, m.command, p, (m.get_srcSystem(), m.get_srcComponent()))
 
-    def _command(self, cmd: int, p: list, who: tuple[int, int]) -> None:
-        self.counters["commands"] += 1
-        c = mav
-        if cmd == c.MAV_CMD_COMPONENT_ARM_DISARM and _finite(p[0]) and p[0] == 1.0:
-            self.counters["arm_requests"] += 1
-        if cmd == c.MAV_CMD_DO_SET_MODE:
-            self.counters["mode_requests"] += 1
-        if self.refuse["silent"] and cmd in _SILENCED:
-            self.counters["commands_unanswered"] += 1
-            return None
-        if cmd == c.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = _finite(p[1]) and round(p[1]) == FORCE_MAGIC
-            if not _finite(p[0]) or p[0] not in (0.0, 1.0):
-                self.counters["bad_fields"] += 1
-                self.statustext(SEV_WARNING, f"Arm/disarm: invalid param1 {p[0]}"[:50])
-                return self.ack(cmd, c.MAV_RESULT_DENIED, who)
-            if p[0] == 1.0:
-                ok, why = (False, "refused (test hook)") if self.refuse["arm"] else self.arm(force)
-                if not ok:
-                    self.statustext(SEV_CRITICAL, f"{self.ARM_PREFIX}: {why}"[:50])
-            else:
-                ok, why = self.disarm("by external command", force)
-                if not ok:
-                    self.statustext(SEV_CRITICAL, f"Disarming denied: {why}"[:50])
-            return self.ack(cmd, c.MAV_RESULT_ACCEPTED if ok else c.MAV_RESULT_DENIED, who)
-        if cmd == c.MAV_CMD_DO_SET_MODE:
-            return self._do_set_mode(cmd, p[0], p[1], p[2], who)
-        if cmd == c.MAV_CMD_NAV_TAKEOFF:
-            result, why = self.on_takeoff_command(p[6])
-            if why:
-                self.statustext(SEV_CRITICAL, f"Takeoff denied: {why}"[:50])
-            return self.ack(cmd, result, who)
-        if cmd == c.MAV_CMD_NAV_LAND:
-            ok, why = self.set_mode(self.LAND_MODE, "land command")
-            if not ok:
-                self.statustext(SEV_CRITICAL, f"Land denied: {why}"[:50])
-            return self.ack(cmd, c.MAV_RESULT_ACCEPTED if ok else c.MAV_RESULT_DENIED, who)
-        if cmd == c.MAV_CMD_NAV_RETURN_TO_LAUNCH and "RTL" in self.MODES:
-            ok, why = self.set_mode("RTL", "return command")
-            if not ok:
-                self.statustext(SEV_CRITICAL, f"Return denied: {why}"[:50])
-            return self.ack(cmd, c.MAV_RESULT_ACCEPTED if ok else c.MAV_RESULT_DENIED, who)
-        if cmd == c.MAV_CMD_DO_FLIGHTTERMINATION:
-            if _finite(p[0]) and p[0] >= 0.5:
-                self.armed = False
-                self.statustext(SEV_CRITICAL, "Flight termination: motors off")
-            return self.ack(cmd, c.MAV_RESULT_ACCEPTED, who)
-        if cmd == c.MAV_CMD_SET_MESSAGE_INTERVAL:
-            return self.ack(cmd, self._set_interval(p[0], p[1]), who)
-        if cmd == c.MAV_CMD_GET_MESSAGE_INTERVAL:
-            if not _finite(p[0]) or int(p[0]) not in _ID_TO_STREAM:
-                return self.ack(cmd, c.MAV_RESULT_UNSUPPORTED, who)
-            iv = self._interval_s[_ID_TO_STREAM[int(p[0])]]
-            self.ack(cmd, c.MAV_RESULT_ACCEPTED, who)
-            return self.send(
-                mav.MAVLink_message_interval_message(int(p[0]), -1 if iv is None else int(iv * 1e6))
-            )
-        if cmd == c.MAV_CMD_REQUEST_MESSAGE:
-            msg = self.message_by_id(int(p[0])) if _finite(p[0]) and 0 <= p[0] < 2**24 else None
-            if msg is None:
-                return self.ack(cmd, c.MAV_RESULT_UNSUPPORTED, who)
-            self.ack(cmd, c.MAV_RESULT_ACCEPTED, who)
-            return self.send(msg)
-        if cmd == c.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self.ack(cmd, c.MAV_RESULT_ACCEPTED, who)
-            return self.send(self.msg_autopilot_version())
-        if cmd == c.MAV_CMD_GET_HOME_POSITION:
-            self.ack(cmd, c.MAV_RESULT_ACCEPTED, who)
-            return self.send_home_position()
-        self.unsupported_commands[cmd] = self.unsupported_commands.get(cmd, 0) + 1
-        return self.ack(cmd, c.MAV_RESULT_UNSUPPORTED, who)
-
-    def _do_set_mode(self, cmd: int, base: float, main: float, sub: float, who, ack: bool = True) -> None:
-        if not _finite(base, main) or (sub is not None and not _finite(sub)):
-            self.counters["bad_fields"] += 1
-            if ack:
-                self.ack(cmd, mav.MAV_RESULT_DENIED, who)
-            return
-        name = None
-        if int(base) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            name = self.decode_mode(base, main, sub)
-        if name is None:
-            self.counters["bad_fields"] += 1
-            self.statustext(SEV_WARNING, f"Unsupported mode {base:g}/{main:g}/{sub:g}"[:50])
-            if ack:
-                self.ack(cmd, mav.MAV_RESULT_UNSUPPORTED, who)
-            return
-        if self.refuse["offboard"] and name in (self.resolve_mode_name("OFFBOARD"), "GUIDED_NOGPS"):
-            ok, why = False, "refused (test hook)"
-        else:
-            ok, why = self.set_mode(name, "command")
-        if not ok:
-            self.statustext(SEV_CRITICAL, f"Mode {name} denied: {why}"[:50])
-        if ack:
-            self.ack(cmd, mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_DENIED, who)
-
-    def _set_interval(self, msg_id: float, interval_us: float) -> int:
-        if not _finite(msg_id, interval_us) or int(msg_id) not in _ID_TO_STREAM:
-            return mav.MAV_RESULT_UNSUPPORTED
-        name = _ID_TO_STREAM[int(msg_id)]
-        if interval_us == 0:
-            self._interval_s[name] = self._default_interval_s[name]
-        elif interval_us < 0:
-            if name == "HEARTBEAT":
-                return mav.MAV_RESULT_DENIED
-            self._interval_s[name] = None
-        elif interval_us < 1000:
-            # faster than 1 kHz is more than the physics produces
-            return mav.MAV_RESULT_DENIED
-        else:
-            self._interval_s[name] = interval_us * 1e-6
-        self._next_due_s[name] = self.t_s
-        self._update_next_any_due()
-        return mav.MAV_RESULT_ACCEPTED
-
-    # ----- parameters ------------------------------------------------------------------
-    def _param_value_msg(self, name: str):
-        spec = self.PARAM_TABLE[name]
-        wire = encode_wire(spec, self.params[name], self.BYTEWISE_PARAMS)
-        return mav.MAVLink_param_value_message(
-            name.encode(), wire, spec.param_type, len(self._param_names), self._param_names.index(name)
-        )
-
+    # ----- parameters (protocol: sim.autopilot.param_protocol) --------------------------
     def on_param_request_list(self, m) -> None:
-        if not self._for_us(m):
-            return
-        for name in self._param_names:
-            self.send(self._param_value_msg(name))
+        if self._for_us(m):
+            self.param_server.on_request_list(m)
 
     def on_param_request_read(self, m) -> None:
-        if not self._for_us(m):
-            return
-        name = _text(m.param_id)
-        if m.param_index >= 0:
-            if m.param_index < len(self._param_names):
-                name = self._param_names[m.param_index]
-            else:
-                return
-        if name in self.PARAM_TABLE:
-            self.send(self._param_value_msg(name))
+        if self._for_us(m):
+            self.param_server.on_request_read(m)
 
     def on_param_set(self, m) -> None:
-        if not self._for_us(m):
-            return
-        name = _text(m.param_id)
-        spec = self.PARAM_TABLE.get(name)
-        if spec is None:
-            self.counters["bad_fields"] += 1
-            self.statustext(SEV_WARNING, f"Unknown parameter {name!r}"[:50])
-            return
-        try:
-            value = spec.check(decode_wire(m.param_type, m.param_value, self.BYTEWISE_PARAMS))
-        except ValueError as e:
-            self.counters["bad_fields"] += 1
-            self.statustext(SEV_WARNING, f"Param rejected: {e}"[:50])
-        else:
-            self.params[name] = value
-            self._configure_plant()
-            self.on_param_changed(name)
-        # echo the stored value either way, so the client sees what is in force
-        self.send(self._param_value_msg(name))
+        if self._for_us(m):
+            self.param_server.on_set(m)
+
+    def _on_param_stored(self, name: str) -> None:
+        self._configure_plant()
+        self.on_param_changed(name)
+
+    def _on_param_rejected(self, reason: str) -> None:
+        self.counters["bad_fields"] += 1
+        self.statustext(SEV_WARNING, reason[:50])
 
     def _configure_plant(self) -> None:
         """Hand the parameters to the vehicle's own inner loop, if it has one."""
         plant = self.v.plant
         if plant is not None:
             plant.configure(self.params, self.params.get(THRUST_CURVE_PARAM[plant.name]))
-
-    def on_param_changed(self, name: str) -> None:
-        """Flavour hook after a PARAM_SET was stored."""
 
     # ----- external control (pilot takeover, world) ------------------------------------
     def status(self) -> dict:

@@ -21,9 +21,9 @@ from typing import ClassVar
 
 from pymavlink.dialects.v20 import common as mav
 
-from sim.autopilot.base import SEV_CRITICAL, Autopilot, ModeSpec, _finite
+from sim.autopilot.base import SEV_CRITICAL, Autopilot, ModeSpec
 from sim.autopilot.params import PX4_PARAMS
-from sim.position_control import AutopilotPositionControl, own_position_controller
+from sim.autopilot.setpoints import finite
 
 # (main, sub) of PX4's custom modes
 _WIRE = {
@@ -70,28 +70,15 @@ class Px4Autopilot(Autopilot):
     }
     ARM_PREFIX = "Arming denied"
     FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
-
-    def _init_params(self, vehicle) -> None:
-        spec = self.PARAM_TABLE["MPC_THR_HOVER"]
-        self.params["MPC_THR_HOVER"] = min(
-            spec.max_value, max(spec.min_value, round(vehicle.af.hover_thrust_norm, 4))
-        )
-        # the vision estimate reads its fusion delay from the parameter table at each sample
-        vehicle.estimator.bind_delay(self.params, "EKF2_EV_DELAY", 1e-3)
-        # the own position modes learn the missing thrust (sim/position_control.py)
-        vehicle.pos_ctrl = AutopilotPositionControl(
-            own_position_controller(vehicle.pos_ctrl),
-            clock=lambda: self.t_s,
-            frozen=lambda: self.landed or not self.armed,
-            k_i=lambda: self.params["SIM_Z_ACC_I"],
-        )
+    HOVER_THRUST_PARAM = "MPC_THR_HOVER"
+    VISION_DELAY_PARAM = "EKF2_EV_DELAY"
 
     def custom_mode(self) -> int:
         main, sub = _WIRE[self.mode]
         return (main << 16) | (sub << 24)
 
     def decode_mode(self, base_mode, main, sub):
-        if not _finite(main, sub if sub is not None else 0.0):
+        if not finite(main, sub if sub is not None else 0.0):
             return None
         return _BY_WIRE.get((int(main), int(sub or 0)))
 
@@ -142,7 +129,7 @@ class Px4Autopilot(Autopilot):
         if not self.armed:
             return mav.MAV_RESULT_DENIED, "disarmed"
         alt = float(self.params["MIS_TAKEOFF_ALT"])
-        if _finite(param7) and not math.isnan(param7):
+        if finite(param7) and not math.isnan(param7):
             rel = float(param7) - self.home_lla[2]
             if 0.5 <= rel <= 500.0:
                 alt = rel
