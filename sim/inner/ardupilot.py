@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 
+from sim.inner.chain import InnerLoopChain
 from sim.inner.px4 import _arc, _lowpass_alpha, _qmul, _zaxis, merged
 
 ARDUPILOT_INNER_DEFAULTS: dict[str, float] = {
@@ -176,10 +177,14 @@ class ArduPilotAttitudeControl:
         self.input_tc_s = max(0.01, p["ATC_INPUT_TC"])
         self.ff_enabled = p["ATC_RATE_FF_ENAB"] >= 0.5
 
-    def reset(self, q) -> None:
-        """Put the target on the vehicle's attitude ``q`` (arming, motors off)."""
-        self.target_q = tuple(q)
+    def reset(self, q=None) -> None:
+        """Put the target on the vehicle's attitude ``q`` (arming, motors off); without ``q`` the
+        next commanded attitude becomes the target."""
+        self.target_q = None if q is None else tuple(q)
         self.target_rate = [0.0, 0.0, 0.0]
+
+    def rate_setpoint(self, q, q_d, omega_rad_s, dt_s: float) -> tuple[float, float, float]:
+        return self.update(q, q_d, omega_rad_s, dt_s)
 
     def _shape(self, q_d, dt_s: float) -> None:
         if self.target_q is None:
@@ -309,28 +314,10 @@ class ArduPilotRateControl:
         return out[0], out[1], out[2]
 
 
-class ArduPilotInnerLoop:
-    """Input shaping, angle P, rate PIDs: ArduCopter's chain, ``torque_norm(q, ω, q_d, dt)``."""
+class ArduPilotInnerLoop(InnerLoopChain):
+    """Input shaping, angle P, rate PIDs: ArduCopter's chain (:class:`sim.inner.chain.InnerLoopChain`)."""
 
     name = "ardupilot"
 
     def __init__(self, params=None):
-        self.att = ArduPilotAttitudeControl(params)
-        self.rate = ArduPilotRateControl(params)
-        self.rate_sp_rad_s = (0.0, 0.0, 0.0)
-
-    def configure(self, params) -> None:
-        self.att.configure(params)
-        self.rate.configure(params)
-
-    def reset(self, q=None) -> None:
-        self.rate.reset()
-        if q is not None:
-            self.att.reset(q)
-        else:
-            self.att.target_q = None
-            self.att.target_rate = [0.0, 0.0, 0.0]
-
-    def torque_norm(self, q, omega_rad_s, q_d, dt_s: float, landed: bool, sat_pos, sat_neg):
-        self.rate_sp_rad_s = self.att.update(q, q_d, omega_rad_s, dt_s)
-        return self.rate.update(omega_rad_s, self.rate_sp_rad_s, dt_s, landed, sat_pos, sat_neg)
+        super().__init__(ArduPilotAttitudeControl(params), ArduPilotRateControl(params))

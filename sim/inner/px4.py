@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import math
 
+from sim.inner.chain import InnerLoopChain
+
 #: PX4 defaults of the modelled parameters (v1.14/v1.15 parameter files)
 PX4_INNER_DEFAULTS: dict[str, float] = {
     "MC_ROLL_P": 6.5,
@@ -122,6 +124,13 @@ class Px4AttitudeControl:
         self.rate_max_rad_s = tuple(
             math.radians(p[k]) for k in ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")
         )
+
+    def reset(self, q=None) -> None:
+        """Nothing to forget: the P law keeps no state."""
+
+    def rate_setpoint(self, q, q_d, omega_rad_s, dt_s: float) -> tuple[float, float, float]:
+        """:meth:`update`; the measured rate and the step are not used."""
+        return self.update(q, q_d)
 
     def update(self, q, q_d) -> tuple[float, float, float]:
         """Rate setpoint [rad/s, body FLU] for attitude ``q`` towards ``q_d`` (4-sequences, wxyz)."""
@@ -235,24 +244,10 @@ class Px4RateControl:
         return out[0], out[1], out[2]
 
 
-class Px4InnerLoop:
-    """Attitude P then rate PID, PX4's chain: ``torque_norm(q, ω, q_d, dt)``."""
+class Px4InnerLoop(InnerLoopChain):
+    """Attitude P then rate PID, PX4's chain (:class:`sim.inner.chain.InnerLoopChain`)."""
 
     name = "px4"
 
     def __init__(self, params=None):
-        self.att = Px4AttitudeControl(params)
-        self.rate = Px4RateControl(params)
-        self.rate_sp_rad_s = (0.0, 0.0, 0.0)
-
-    def configure(self, params) -> None:
-        self.att.configure(params)
-        self.rate.configure(params)
-
-    def reset(self, q=None) -> None:
-        self.rate.reset()
-
-    def torque_norm(self, q, omega_rad_s, q_d, dt_s: float, landed: bool, sat_pos, sat_neg):
-        """Normalised torque (3 floats, FLU) flying attitude ``q_d`` from ``q``, ``omega_rad_s``."""
-        self.rate_sp_rad_s = self.att.update(q, q_d)
-        return self.rate.update(omega_rad_s, self.rate_sp_rad_s, dt_s, landed, sat_pos, sat_neg)
+        super().__init__(Px4AttitudeControl(params), Px4RateControl(params))
