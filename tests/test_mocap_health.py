@@ -381,18 +381,18 @@ def test_loop_a_spike_in_flight_is_dropped_and_counted(tmp_path):
     assert lp.trips == [] and lp.drops.snapshot() == {"mocap/uav1/pose": 1, "mocap/uav1/pose:too_fast": 1}
 
 
-def test_loop_frozen_in_flight_trips_unless_the_autopilot_is_still_too(tmp_path):
+def test_loop_frozen_in_flight_trips_whatever_the_autopilot_reports(tmp_path):
     moving = lambda t: tuple(quat.from_euler_zyx_wxyz(0.01 * math.sin(9 * t), 0.0, 0.0))  # noqa: E731
     frozen = hover(1.0)
     lp = Loop(tmp_path)
     lp.run(0.0, 1.0, attitude=moving)
     lp.run(1.0, 1.5, pose=lambda t: frozen, attitude=moving)
     assert len(lp.trips) == 1 and "frozen" in lp.trips[0] and "bit-identical" in lp.trips[0]
-    # a vehicle whose own IMU attitude is bit-identical too is still (a noiseless source)
+    # an autopilot attitude bit-identical too makes no exception: a real IMU is never still
     lp = Loop(tmp_path)
     lp.run(0.0, 1.0, attitude=moving)
     lp.run(1.0, 2.0, pose=lambda t: frozen, attitude=lambda t: Q1)
-    assert lp.trips == []
+    assert len(lp.trips) == 1 and "frozen" in lp.trips[0] and "bit-identical" in lp.trips[0]
     # on the ground a still pose is nothing
     lp = Loop(tmp_path, in_air=False)
     lp.run(0.0, 2.0, pose=lambda t: frozen)

@@ -5,6 +5,7 @@ estimate, and pilot takeover (DO_SET_MODE from another client, Zenoh command key
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -199,7 +200,8 @@ def test_second_client_arms_and_reads_telemetry(primary, second):
     aq = b.wait_msg("ATTITUDE_QUATERNION", 3.0)
     assert math.sqrt(aq.q1**2 + aq.q2**2 + aq.q3**2 + aq.q4**2) == pytest.approx(1.0, abs=1e-6)
     att = b.wait_msg("ATTITUDE", 3.0)
-    assert abs(att.roll) < 1e-6 and abs(att.pitch) < 1e-6 and abs(att.yaw) < 1e-6  # facing north
+    # facing north, level; the AHRS noise is a small fraction of a degree
+    assert abs(att.roll) < 0.01 and abs(att.pitch) < 0.01 and abs(att.yaw) < 0.01
     ess = b.wait_msg("EXTENDED_SYS_STATE", 3.0)
     assert ess.landed_state == mav.MAV_LANDED_STATE_ON_GROUND
     ss = b.wait_msg("SYS_STATUS", 3.0)
@@ -214,6 +216,21 @@ def test_second_client_arms_and_reads_telemetry(primary, second):
     assert b.wait(lambda c: c.armed(), 3.0, "armed")
     assert b.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
     a.wait(lambda c: not c.armed(), 3.0, "disarmed")
+
+
+def test_attitude_telemetry_of_a_vehicle_at_rest_is_never_bit_identical(second):
+    """A real IMU never holds still to the last bit: consecutive ATTITUDE_QUATERNION messages of
+    a vehicle standing on the ground differ, by noise a small fraction of a degree."""
+    b = second(0)
+    samples = []
+    for _ in range(30):
+        m = b.wait_msg("ATTITUDE_QUATERNION", 3.0)
+        samples.append((m.q1, m.q2, m.q3, m.q4, m.rollspeed, m.pitchspeed, m.yawspeed))
+    assert all(x != y for x, y in itertools.pairwise(samples)), "two messages bit-identical"
+    tilt_rad = [2.0 * math.hypot(s[1], s[2]) for s in samples]
+    rates = [abs(r) for s in samples for r in s[4:]]
+    assert max(tilt_rad) < math.radians(0.5) and max(rates) < 0.05
+    assert max(tilt_rad) > 0.0 and max(rates) > 0.0
 
 
 def test_message_intervals_and_requested_messages(second):

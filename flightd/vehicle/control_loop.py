@@ -126,7 +126,6 @@ class ControlLoop:
         #: ``mocap_fault`` includes a re-established track that a ``start`` may accept
         self.mocap_accept_needed = False
         self._own_code = ""
-        self._att_at_change: tuple | None = None
         self._crosscheck_fault = ""
         self._pending_accept = ""
         self._accept_request = False
@@ -251,21 +250,6 @@ class ControlLoop:
         link = self.link
         return link is not None and bool(link.telemetry.in_air) and not self.step.touchdown
 
-    def _attitude_still(self, now: float) -> bool:
-        """The autopilot's own attitude is bit-identical too since the own pose last changed:
-        then the vehicle is still (a noiseless source; a real IMU is never still), and the
-        identical pose is not judged frozen. False without fresh attitude telemetry."""
-        link = self.link
-        att = None if link is None else link.telemetry.attitude
-        if att is None or now - att[1] > TELEMETRY_MAX_AGE_S or self._att_at_change is None:
-            return False
-        return att[0] == self._att_at_change
-
-    def _note_pose_change(self, now: float) -> None:
-        link = self.link
-        att = None if link is None else link.telemetry.attitude
-        self._att_at_change = None if att is None or now - att[1] > TELEMETRY_MAX_AGE_S else att[0]
-
     def _poll_self_mocap(self) -> float | None:
         """Take the newest self sample into the track; returns its arrival time when it was new."""
         self._tick_arrival_s = None
@@ -275,10 +259,7 @@ class ControlLoop:
             return None
         stamp_s, p, q, recv_s = got
         h = self.own_health
-        judge = self._airborne() and not self._attitude_still(recv_s)
-        code = h.admit(stamp_s, p, q, recv_s, airborne=judge)
-        if not code and h.frozen_for_s == 0.0:
-            self._note_pose_change(recv_s)
+        code = h.admit(stamp_s, p, q, recv_s, airborne=self._airborne())
         if code:
             self._own_code = code
             self._drops.count(self._own.key, h.detail, code)

@@ -8,6 +8,7 @@ The jobs live in modules of their own, composed here:
 - :mod:`sim.autopilot.commands`: COMMAND_LONG/INT and SET_MODE dispatch;
 - :mod:`sim.autopilot.param_protocol`: the parameter protocol;
 - :mod:`sim.autopilot.telemetry`: the stream schedule and the message builders;
+- :mod:`sim.autopilot.attitude_sensor`: the gyro/AHRS noise the attitude telemetry carries;
 - :mod:`sim.autopilot.setpoints`: offboard setpoints and vision poses parsed into ENU/FLU;
 - :mod:`sim.autopilot.guidance`: the guidance laws of the modes (pure);
 - :mod:`sim.autopilot.contact`: ground contact and crash detection (pure);
@@ -34,6 +35,7 @@ from flightd.control.attitude import limit_yaw_error
 from flightd.geometry import frames
 from sim.autopilot import commands, telemetry
 from sim.autopilot.arming import FORCE_MAGIC, auto_disarm_reason, prearm_failure
+from sim.autopilot.attitude_sensor import AttitudeSensor
 from sim.autopilot.commands import HANDLERS
 from sim.autopilot.contact import DEFAULT_CRASH_SPEED_M_S, LandDetector, crash_reason
 from sim.autopilot.guidance import GUIDANCE_HZ, IDLE, MAX_YAW_ERROR_RAD, BodyRateReference, Command, Guidance
@@ -116,6 +118,7 @@ class Autopilot:
         params: dict | None = None,
         telemetry_hz: dict | None = None,
         home_lla=(47.397742, 8.545594, 488.0),
+        attitude_sensor: AttitudeSensor | None = None,
     ):
         self.v = vehicle
         self.sysid = sysid
@@ -163,6 +166,8 @@ class Autopilot:
         self._guid_cache: Command = IDLE
         self._guid_next_s = 0.0
         self._warned: set[str] = set()
+        #: what the attitude telemetry reports (noise by default, seeded per vehicle)
+        self.attitude_sensor = attitude_sensor if attitude_sensor is not None else AttitudeSensor(seed=sysid)
         self._att_cache_t_s = -1.0
         self._att_cache: tuple[list[float], list[float]] = ([1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
         self.counters = {
@@ -573,9 +578,10 @@ class Autopilot:
         for every message that carries them."""
         if self._att_cache_t_s != self.t_s:
             self._att_cache_t_s = self.t_s
+            q, omega = self.attitude_sensor.sample(self.v.state.q, self.v.state.omega_rad_s)
             self._att_cache = (
-                frames.attitude_enu_flu_to_ned_frd(self.v.state.q).tolist(),
-                frames.flu_to_frd(self.v.state.omega_rad_s).tolist(),
+                frames.attitude_enu_flu_to_ned_frd(q).tolist(),
+                frames.flu_to_frd(omega).tolist(),
             )
         return self._att_cache
 
