@@ -56,9 +56,10 @@ class VehicleConfig:
     mavlink_port: int = PX4_FIRST_PORT
     mavlink_local_port: int = PX4_FIRST_LOCAL_PORT
     estimate: str = "truth"
-    #: the inner loop flown: "paper" (eq. 16, instant linear thrust) or the flavour's own
-    #: ("px4" / "ardupilot": its attitude and rate controllers, mixer, lagging motors, drag)
-    inner_loop: str = "paper"
+    #: the inner loop flown: the flavour's own ("px4" / "ardupilot": its attitude and rate
+    #: controllers, mixer, lagging motors, drag; the default of a configured vehicle) or "paper"
+    #: (eq. 16, instant linear thrust, for the paper's own experiments)
+    inner_loop: str = "px4"
     airframe: Airframe = PRESETS["paper"]
     params: dict[str, float] = field(default_factory=dict)
     telemetry_hz: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_TELEMETRY_HZ))
@@ -406,7 +407,9 @@ def _vehicle(c: _Checker, raw: Any, i: int, defaults: dict | None = None) -> Veh
         c.bad(f"{p}.mavlink_local_port", f"must differ from mavlink_port ({v.mavlink_port})")
     v.estimate = c.choice(d, "estimate", f"{p}.estimate", "truth", ESTIMATES)
 
-    v.inner_loop = c.choice(d, "inner_loop", f"{p}.inner_loop", "paper", INNER_LOOPS)
+    if d.get("inner_loop") == "own":
+        d = {**d, "inner_loop": v.flavour}
+    v.inner_loop = c.choice(d, "inner_loop", f"{p}.inner_loop", v.flavour, INNER_LOOPS)
     if v.inner_loop not in ("paper", v.flavour):
         c.bad(
             f"{p}.inner_loop",

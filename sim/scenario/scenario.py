@@ -32,6 +32,9 @@ import yaml
 from flightd.errors import ConfigError
 from sim.scenario.metrics import Criteria
 
+#: the mocap preset of a mission whose ``sim.mocap`` names none (sim.config MOCAP_PRESETS)
+MISSION_MOCAP_PRESET = "realistic"
+
 DEFAULT_SCENARIO: dict[str, Any] = {
     "name": "default",
     "description": "Two drones, 3 m apart, surround a ground vehicle driving a square path (paper Fig. 13).",
@@ -203,6 +206,10 @@ def parse_scenario(raw: Any, source: str) -> Scenario:
         if k in sections["fleet"]:
             bad(f"fleet.{k}", "is set per vehicle by the scenario runner")
     _check_world(sections["target"], sections["disturbances"], bad)
+    mocap = sections["sim"].get("mocap")
+    if mocap is None or (isinstance(mocap, dict) and "preset" not in mocap):
+        # a mission flies a rig's mocap (latency, jitter, noise, drops) unless it says otherwise
+        sections["sim"] = {**sections["sim"], "mocap": {"preset": MISSION_MOCAP_PRESET, **(mocap or {})}}
     if probs:
         raise ConfigError(probs)
     return Scenario(
