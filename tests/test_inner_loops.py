@@ -233,19 +233,25 @@ def test_config_inner_loop_and_preset():
                     "airframe": {"preset": "micro-250g", "thrust_scale": 0.87},
                 },
                 {"flavour": "ardupilot", "inner_loop": "ardupilot", "params": {"ATC_ANG_RLL_P": 6.0}},
+                {"flavour": "px4", "inner_loop": "paper"},
                 {"flavour": "px4"},
+                {"flavour": "ardupilot"},
+                {"flavour": "ardupilot", "inner_loop": "own"},
             ]
         }
     )
-    v0, v1, v2 = cfg.vehicles
+    v0, v1, v2, v3, v4, v5 = cfg.vehicles
     assert v0.inner_loop == "px4" and v0.airframe.mass_kg == 0.25 and v0.airframe.thrust_scale == 0.87
     assert v1.params["ATC_ANG_RLL_P"] == 6.0
     assert v2.inner_loop == "paper" and v2.airframe.max_torque_nm.tolist() == [0.5, 0.5, 0.3]
+    # without a choice a vehicle flies its flavour's own inner loop
+    assert (v3.inner_loop, v4.inner_loop, v5.inner_loop) == ("px4", "ardupilot", "ardupilot")
     with pytest.raises(ConfigError) as e:
         parse_config({"vehicles": [{"flavour": "px4", "inner_loop": "ardupilot"}]})
     assert "vehicles[0].inner_loop" in str(e.value)
     with pytest.raises(ConfigError) as e:
-        parse_config({"vehicles": [{"flavour": "px4", "params": {"MC_ROLL_P": 5.0}}]})
+        # the paper loop has no PX4 gains to set
+        parse_config({"vehicles": [{"flavour": "px4", "inner_loop": "paper", "params": {"MC_ROLL_P": 5.0}}]})
     assert "vehicles[0].params.MC_ROLL_P" in str(e.value)
     with pytest.raises(ConfigError) as e:
         parse_config({"vehicles": [{"airframe": {"preset": "brick", "thrust_scale": 3.0}}]})

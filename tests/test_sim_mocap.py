@@ -219,6 +219,8 @@ def test_batched_and_scalar_physics_fly_the_same():
             {
                 "vehicles": [{"start_enu_m": [2.0 * i, 0.0, 0.0]} for i in range(3)]
                 + [{"flavour": "ardupilot", "airframe": {"mass_kg": 1.2}}],
+                # eq. 16 batches through sim.batch (the own loops: tests/test_batch_plant.py)
+                "vehicle_defaults": {"inner_loop": "paper"},
                 "zenoh": {"enabled": False},
                 "disturbances": [
                     {"kind": "gust", "t_start_s": 2.0, "duration_s": 1.0, "force_n": [0.5, 0, 0]}

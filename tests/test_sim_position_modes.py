@@ -77,7 +77,12 @@ def test_the_integrator_is_not_wound_up_by_a_take_off_ramp():
     zs = {}
     for k_i in (0.0, 2.0):
         w = World(
-            parse_config({"vehicles": [{"params": {"SIM_Z_ACC_I": k_i}}], "zenoh": {"enabled": False}}),
+            parse_config(
+                {
+                    "vehicles": [{"inner_loop": "paper", "params": {"SIM_Z_ACC_I": k_i}}],
+                    "zenoh": {"enabled": False},
+                }
+            ),
             network=False,
         )
         _take_off(w)
