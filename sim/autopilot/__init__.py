@@ -1,4 +1,5 @@
-"""Simulated autopilots that MAVSDK takes for PX4 or ArduPilot. :func:`make_autopilot` picks one."""
+"""Simulated autopilots that MAVSDK takes for PX4 or ArduPilot. :func:`make_autopilot` picks one;
+the world builds them on its constructing thread, they run on its real-time thread."""
 
 from __future__ import annotations
 

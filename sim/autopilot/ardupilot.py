@@ -1,4 +1,5 @@
-"""The ArduPilot (Copter) flavour: autopilot type 3, custom mode = the Copter mode number.
+"""The ArduPilot (Copter) flavour: autopilot type 3, custom mode = the Copter mode number. Runs
+on the simulator's real-time thread, as the :class:`sim.autopilot.base.Autopilot` it extends.
 
 Rules modelled after ArduCopter 4.x:
 

@@ -1,4 +1,5 @@
 """Parameter tables of the simulated autopilots: the parameters the model honours, with units.
+Pure data and wire encodings, used from whichever thread builds or runs an autopilot.
 
 Each flavour exposes only parameters it actually uses; PARAM_SET of any other name is refused
 (PARAM_VALUE is not echoed, as a real autopilot does for an unknown name). Values are checked

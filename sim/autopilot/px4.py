@@ -1,4 +1,5 @@
-"""The PX4 flavour: autopilot type 12, custom modes ``main << 16 | sub << 24``.
+"""The PX4 flavour: autopilot type 12, custom modes ``main << 16 | sub << 24``. Runs on the
+simulator's real-time thread, as the :class:`sim.autopilot.base.Autopilot` it extends.
 
 Rules modelled after PX4 (v1.14/1.15 behaviour):
 
