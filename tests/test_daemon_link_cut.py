@@ -1,8 +1,14 @@
 """The MAVLink link between daemon and autopilot cut for 1 s and for 10 s, in full stack.
 
 A UDP relay in this test stands between the simulator's vehicle and the daemon's MAVSDK port
-and can drop everything in both directions. The autopilot is configured with a 2 s offboard-loss
+and can drop everything in both directions. The autopilot is configured with a 1.5 s offboard-loss
 timeout and the land action (``COM_OF_LOSS_T``, ``COM_OBL_RC_ACT = 4``).
+
+Until that timeout runs out the autopilot flies the last attitude setpoint that reached it, as
+PX4 does: the vehicle accelerates at the tilt it was commanded at the moment of the cut. Each cut
+is therefore made once the vehicle flies steadily in the formation (slow, and nearly level for a
+second), which is the case the bound below is about; what a cut during a manoeuvre costs, and
+why, is in docs/fault-tests.md.
 
 - 1 s: the daemon reports the loss (``last_error``, the published state unhealthy, setpoints not
   counted as sent), then the link back; the autopilot stayed in offboard and the flight goes on.
@@ -27,7 +33,18 @@ from sim.scenario.stack import Stack
 
 pytestmark = pytest.mark.fullstack
 
-OF_LOSS_S = 2.0
+#: the autopilot's offboard-loss timeout [s]: above the 1 s cut with margin, and below PX4's
+#: default plus a second (the drift while the last setpoint is flown grows with its square)
+OF_LOSS_S = 1.5
+#: steady: slower than this [m/s] (the formation circles at about 0.3 m/s) ...
+STEADY_SPEED_M_S = 0.5
+#: ... and tilted less than this [deg] (the circle needs well under 1 deg) ...
+STEADY_TILT_DEG = 2.0
+#: ... continuously for this long [s]
+STEADY_FOR_S = 1.0
+#: the long cut: how far [m] the vehicle may get from the spot it was cut at, in the air or
+#: landed (it lands where it stopped braking, not back at that spot)
+MAX_DRIFT_M = 1.5
 
 
 class Relay:
@@ -115,28 +132,41 @@ def _cut(s: Stack, relay: Relay, seconds: float, origin) -> dict:
     return seen
 
 
-def _settled(s: Stack) -> bool:
-    """Tracking and slower than 0.5 m/s (the formation circles at about 0.3 m/s): until its
-    offboard-loss timeout the autopilot flies the last attitude setpoint, so a cut while
-    converging carries the vehicle on at that tilt."""
-    st = s.state(1)
-    return st.mission_state == "track" and math.hypot(*st.velocity_m_s[:2]) < 0.5
+def _wait_steady(s: Stack, timeout_s: float, what: str) -> dict:
+    """Wait until the vehicle tracks, slower than STEADY_SPEED_M_S and tilted less than
+    STEADY_TILT_DEG, continuously for STEADY_FOR_S; returns the simulator's vehicle then.
+
+    Slow alone is not steady: the speed passes through zero where the vehicle turns round, the
+    moment the daemon commands its largest tilt (and the start of ``track`` is such a moment).
+    The simulator's tilt is the vehicle's true one, which follows the commanded tilt closely."""
+    deadline = time.monotonic() + timeout_s
+    since = None
+    while time.monotonic() < deadline:
+        st, v = s.state(1), s.sim_vehicle(1)
+        ok = (
+            st is not None
+            and v is not None
+            and st.mission_state == "track"
+            and math.hypot(*st.velocity_m_s[:2]) < STEADY_SPEED_M_S
+            and v["tilt_deg"] < STEADY_TILT_DEG
+        )
+        now = time.monotonic()
+        if not ok:
+            since = None
+        elif since is None:
+            since = now
+        elif now - since >= STEADY_FOR_S:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"not {what} within {timeout_s:g} s: state {s.state(1)}, vehicle {s.sim_vehicle(1)}")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="open: during the 10 s cut the vehicle travels about 12 m before it lands (the 1 s "
-    "cut and every report pass); not yet known whether the held attitude setpoint or the "
-    "simulator's LAND is to blame",
-)
 def test_link_cut_for_1_s_then_for_10_s(cut_stack):
     s, relay = cut_stack
     s.wait_mission(1, "ready", 90)
     s.command("start", 1)
     s.wait_mission(1, "track", 60)
-    s.wait(lambda: _settled(s), 30, "steady in the formation")
-    v = s.sim_vehicle(1)
+    v = _wait_steady(s, 30, "steady in the formation")
     failsafes = v["counters"]["failsafes"]
 
     # 1 s: inside the autopilot's offboard-loss timeout
@@ -151,12 +181,11 @@ def test_link_cut_for_1_s_then_for_10_s(cut_stack):
     assert seen["max_dist_m"] < 1.0, seen
 
     # 10 s: the autopilot's offboard-loss failsafe lands it; the daemon must not take it back
-    s.wait(lambda: _settled(s), 30, "steady again before the long cut")
-    origin = s.sim_vehicle(1)["p_enu_m"]
+    origin = _wait_steady(s, 30, "steady again before the long cut")["p_enu_m"]
     seen = _cut(s, relay, 10.0, origin)
     assert seen["lost_reported"] and seen["unhealthy"], seen
     assert "LAND" in seen["modes"], seen
-    assert seen["max_dist_m"] < 1.5, seen
+    assert seen["max_dist_m"] < MAX_DRIFT_M, seen
     assert s.sim_vehicle(1)["counters"]["failsafes"] > failsafes
     s.wait_mission(1, "passive", 10)
     text = s.daemons[1].text()
@@ -166,5 +195,5 @@ def test_link_cut_for_1_s_then_for_10_s(cut_stack):
     s.wait_mission(1, ("landed", "preflight", "ready"), 60)
     v = s.sim_vehicle(1)
     assert not v["armed"] and v["landed"] and not v["crashed"]
-    assert math.dist(v["p_enu_m"][:2], origin[:2]) < 1.0
+    assert math.dist(v["p_enu_m"][:2], origin[:2]) < MAX_DRIFT_M, (v, origin)
     assert s.sim_vehicle(1)["mode"] != "OFFBOARD"

@@ -513,8 +513,31 @@ class Autopilot:
         if not self.position_ok():
             return self.no_position_descent()
         est = self.v.estimator
-        p_d = np.array([self._hold_p_m[0], self._hold_p_m[1], est.p_m[2]])
+        x_m, y_m = self.land_point_xy_m()
+        p_d = np.array([x_m, y_m, est.p_m[2]])
         return self.hold_command(p_d, np.array([0.0, 0.0, -self.land_speed_m_s()]))
+
+    def land_point_xy_m(self) -> tuple[float, float]:
+        """Where LAND puts the vehicle down, ENU x, y [m]: the point at which it stops when it
+        brakes from its velocity at mode entry, at the horizontal acceleration bound of the
+        position controller (k_t a_xy), found once per entry of the mode.
+
+        Both real autopilots land a multicopter that has a position estimate at its braking
+        stop point, not back at the point where LAND began: PX4's Land mode pre-projects the
+        stop point from the velocity, MPC_ACC_HOR and MPC_JERK_AUTO, ArduCopter's LAND starts
+        its loiter target at the stopping point (docs/fault-tests.md).
+        """
+        entry = getattr(self, "_land_point_entry", None)
+        if entry is None or entry[0] != self._mode_t0_s:
+            est = self.v.estimator
+            vx, vy = float(est.v_m_s[0]), float(est.v_m_s[1])
+            g = self.v.pos_ctrl.gains
+            a_m_s2 = float(max(g.k_t[0], g.k_t[1])) * float(g.a_xy)
+            k = math.hypot(vx, vy) / (2.0 * a_m_s2) if a_m_s2 > 0 else 0.0
+            # the point where LAND began (the mode's hold point) plus the braking distance v²/2a
+            entry = (self._mode_t0_s, float(self._hold_p_m[0]) + k * vx, float(self._hold_p_m[1]) + k * vy)
+            self._land_point_entry = entry
+        return entry[1], entry[2]
 
     def rtl_command(self) -> tuple[np.ndarray | None, float]:
         est = self.v.estimator
