@@ -107,6 +107,27 @@ def test_land_with_surplus_thrust_lands_and_disarms(flavour):
     assert ap.landed and not ap.armed and not ap.crashed
 
 
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_land_entered_at_speed_puts_down_at_the_braking_stop_point(flavour):
+    """LAND entered at 2 m/s: the vehicle brakes and lands where braking at the position
+    controller's acceleration bound stops it (v²/2a ahead), as PX4 and ArduCopter land at the
+    stop point; not back where LAND began."""
+    w = _world(flavour, 1.0)
+    _take_off(w)
+    _run(w, 10.0)
+    wv = w.vehicles[0]
+    ap, veh = wv.autopilot, wv.vehicle
+    veh.push(impulse_n_s=[2.0 * veh.af.mass_kg, 0.0, 0.0])
+    w.step()
+    x0_m, v0_m_s = float(veh.state.p_m[0]), float(veh.state.v_m_s[0])
+    assert ap.set_mode(ap.LAND_MODE)[0]
+    _run(w, 15.0)
+    g = veh.pos_ctrl.gains
+    stop_x_m = x0_m + v0_m_s * v0_m_s / (2.0 * g.k_t[0] * g.a_xy)
+    assert ap.landed and not ap.crashed
+    assert veh.state.p_m[0] == pytest.approx(stop_x_m, abs=0.25), (x0_m, v0_m_s, veh.state.p_m)
+
+
 def _controller(t: list[float], frozen: list[bool]) -> AutopilotPositionControl:
     inner = PositionController(PositionGains(), 1.0, max_thrust_n=20.0)
     return AutopilotPositionControl(inner, clock=lambda: t[0], frozen=lambda: frozen[0], k_i=lambda: 2.0)
