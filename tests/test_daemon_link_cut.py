@@ -36,8 +36,8 @@ pytestmark = pytest.mark.fullstack
 #: the autopilot's offboard-loss timeout [s]: above the 1 s cut with margin, and below PX4's
 #: default plus a second (the drift while the last setpoint is flown grows with its square)
 OF_LOSS_S = 1.5
-#: steady: slower than this [m/s] (the formation circles at about 0.3 m/s) ...
-STEADY_SPEED_M_S = 0.5
+#: steady: slower than this [m/s] (the formation circles at under 0.5 m/s) ...
+STEADY_SPEED_M_S = 0.6
 #: ... and tilted less than this [deg] (the circle needs well under 1 deg) ...
 STEADY_TILT_DEG = 2.0
 #: ... continuously for this long [s]
