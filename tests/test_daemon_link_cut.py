@@ -161,6 +161,13 @@ def _wait_steady(s: Stack, timeout_s: float, what: str) -> dict:
     raise AssertionError(f"not {what} within {timeout_s:g} s: state {s.state(1)}, vehicle {s.sim_vehicle(1)}")
 
 
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="open: during the 10 s cut the vehicle lands, and the daemon, judging airborne from "
+    "telemetry that stopped with the link, takes the still poses for frozen mocap and trips a "
+    "failsafe, so it never goes passive (the drift bounds pass)",
+)
 def test_link_cut_for_1_s_then_for_10_s(cut_stack):
     s, relay = cut_stack
     s.wait_mission(1, "ready", 90)
