@@ -103,6 +103,23 @@ class Telemetry:
     velocity: tuple[tuple[float, float, float], float] | None = None
     #: any message from the autopilot (heartbeat, attitude, state), the link's liveness
     link_s: float | None = None
+    #: the first message after a silence longer than LINK_TIMEOUT_S (None: never silent)
+    link_back_s: float | None = None
+    #: the last ``in_air`` report
+    in_air_s: float | None = None
+
+    def seen(self, now_s: float) -> None:
+        """A message from the autopilot arrived at ``now_s`` (monotonic)."""
+        if self.link_s is not None and now_s - self.link_s > LINK_TIMEOUT_S:
+            self.link_back_s = now_s
+        self.link_s = now_s
+
+    def in_air_current(self) -> bool:
+        """``in_air`` was reported since the link last came back: an older report may predate
+        what the autopilot did meanwhile (its offboard-loss failsafe may have landed it)."""
+        if self.in_air_s is None:
+            return False
+        return self.link_back_s is None or self.in_air_s >= self.link_back_s
 
     def offboard(self, autopilot: str) -> bool:
         return self.custom_mode is not None and is_offboard_mode(autopilot, self.custom_mode)
@@ -188,11 +205,14 @@ class AutopilotLink:
 
     def _on_armed(self, v, _ud=None):
         self.telemetry.armed = bool(v)
-        self.telemetry.link_s = time.monotonic()
+        self.telemetry.seen(time.monotonic())
 
     def _on_in_air(self, v, _ud=None):
-        self.telemetry.in_air = bool(v)
-        self.telemetry.link_s = time.monotonic()
+        tel = self.telemetry
+        tel.in_air = bool(v)
+        now = time.monotonic()
+        tel.seen(now)
+        tel.in_air_s = now
 
     def _on_landed(self, v, _ud=None):
         self.telemetry.landed_state = getattr(v, "name", str(v))
@@ -202,7 +222,7 @@ class AutopilotLink:
 
     def _on_attitude(self, q, _ud=None):
         # the 50 Hz attitude stream is the link's liveness too, whatever it carries
-        self.telemetry.link_s = time.monotonic()
+        self.telemetry.seen(time.monotonic())
         try:
             q_ned = (float(q.w), float(q.x), float(q.y), float(q.z))
         except (AttributeError, TypeError, ValueError):
@@ -235,7 +255,8 @@ class AutopilotLink:
             tel.mode_changed_s = time.monotonic()
         tel.custom_mode = mode
         tel.flight_mode = mode_name(self.autopilot, mode)
-        tel.heartbeat_s = tel.link_s = time.monotonic()
+        tel.heartbeat_s = now = time.monotonic()
+        tel.seen(now)
 
     # -- setpoint path (synchronous, no executor) ------------------------------------------------
 

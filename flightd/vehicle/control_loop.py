@@ -275,6 +275,15 @@ class ControlLoop:
         link = self.link
         return link is not None and bool(link.telemetry.in_air) and not self.step.touchdown
 
+    def _judge_frozen(self) -> bool:
+        """Whether a still own pose may be judged frozen: in the air by telemetry that is still
+        current. With the autopilot link lost the last ``in_air`` says nothing of now (its
+        offboard-loss failsafe may have landed the vehicle meanwhile, and a vehicle at rest on
+        a quiet mocap system can give identical poses), and the daemon cannot act then anyway;
+        once it is back, ``in_air`` must be heard again before it counts."""
+        link = self.link
+        return self._airborne() and not link.link_lost() and link.telemetry.in_air_current()
+
     def _poll_self_mocap(self) -> float | None:
         """Take the newest self sample into the track; returns its arrival time when it was new."""
         self._tick_arrival_s = None
@@ -284,7 +293,7 @@ class ControlLoop:
             return None
         stamp_s, p, q, recv_s = got
         h = self.own_health
-        code = h.admit(stamp_s, p, q, recv_s, airborne=self._airborne())
+        code = h.admit(stamp_s, p, q, recv_s, airborne=self._judge_frozen())
         if code:
             self._own_code = code
             self._drops.count(self._own.key, h.detail, code)
@@ -372,7 +381,7 @@ class ControlLoop:
             if gate.commanding:
                 gate.trip(text)
             self._say("own_frozen", text)
-        elif not (airborne and h.frozen_for_s >= saf.mocap_frozen_s):
+        elif not (self._judge_frozen() and h.frozen_for_s >= saf.mocap_frozen_s):
             self._say("own_frozen", "")
         # latency
         late_s = h.latency.extra_s

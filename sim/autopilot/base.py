@@ -38,7 +38,15 @@ from sim.autopilot.arming import FORCE_MAGIC, auto_disarm_reason, prearm_failure
 from sim.autopilot.attitude_sensor import AttitudeSensor
 from sim.autopilot.commands import HANDLERS
 from sim.autopilot.contact import DEFAULT_CRASH_SPEED_M_S, LandDetector, crash_reason
-from sim.autopilot.guidance import GUIDANCE_HZ, IDLE, MAX_YAW_ERROR_RAD, BodyRateReference, Command, Guidance
+from sim.autopilot.guidance import (
+    GUIDANCE_HZ,
+    IDLE,
+    MAX_YAW_ERROR_RAD,
+    BodyRateReference,
+    Command,
+    Guidance,
+    stop_point_m,
+)
 from sim.autopilot.param_protocol import ParamServer
 from sim.autopilot.params import THRUST_CURVE_PARAM, ParamSpec, params_for
 from sim.autopilot.setpoints import (
@@ -162,6 +170,8 @@ class Autopilot:
         self._hold_yaw_rad = yaw_enu_rad(vehicle.state.q)
         self._mode_t0_s = 0.0
         self._mode_z0_m = 0.0
+        #: (mode entry time [s], where LAND puts down [m, ENU]): found once per entry
+        self._land_point: tuple[float, np.ndarray] | None = None
         self._takeoff_alt_m = 2.5
         self._guid_cache: Command = IDLE
         self._guid_next_s = 0.0
@@ -449,7 +459,23 @@ class Autopilot:
             return IDLE
         if not self.position_ok():
             return self.no_position_descent()
-        return self.guide.land(self._hold_p_m, self.land_speed_m_s(), self._hold_yaw_rad)
+        return self.guide.land(self.land_point_m(), self.land_speed_m_s(), self._hold_yaw_rad)
+
+    def land_point_m(self) -> np.ndarray:
+        """Where LAND puts the vehicle down [m, ENU, shape (3,); z unused]: the point at which it
+        stops when it brakes from its velocity at mode entry at the horizontal acceleration
+        bound of its position controller (k_t a_xy), found once per entry of the mode.
+
+        Both real autopilots land a multicopter that has a position estimate at its braking stop
+        point, not back where LAND began: PX4's Land mode projects the stop point from the
+        velocity and its horizontal acceleration limit, ArduCopter's LAND starts its loiter
+        target at the stopping point (docs/fault-tests.md)."""
+        if self._land_point is None or self._land_point[0] != self._mode_t0_s:
+            g = self.v.pos_ctrl.gains
+            a_m_s2 = float(max(g.k_t[0], g.k_t[1])) * float(g.a_xy)
+            p = stop_point_m(self._hold_p_m, self.v.estimator.v_m_s, a_m_s2)
+            self._land_point = (self._mode_t0_s, p)
+        return self._land_point[1]
 
     def rtl_command(self) -> Command:
         if self.landed and not self.armed:

@@ -36,6 +36,18 @@ Command = tuple[np.ndarray | None, float]
 IDLE: Command = (None, 0.0)
 
 
+def stop_point_m(p_m: np.ndarray, v_m_s: np.ndarray, a_m_s2: float) -> np.ndarray:
+    """Where a vehicle at ``p_m`` moving horizontally at ``v_m_s`` (ENU, shape (3,)) comes to
+    rest braking at ``a_m_s2`` [m/s²] along its velocity: ``p + v |v| / (2 a)`` in x, y; z kept."""
+    out = np.array(p_m, dtype=float)
+    vx, vy = float(v_m_s[0]), float(v_m_s[1])
+    if a_m_s2 > 0 and math.isfinite(vx) and math.isfinite(vy):
+        k = math.hypot(vx, vy) / (2.0 * a_m_s2)
+        out[0] += k * vx
+        out[1] += k * vy
+    return out
+
+
 class Guidance:
     """The laws of one vehicle's modes. Reads ``vehicle.state`` (truth: AHRS attitude and baro
     climb), ``vehicle.estimator`` (position and velocity), ``vehicle.pos_ctrl`` (eq. 5, looked
