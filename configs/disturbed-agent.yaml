@@ -1,6 +1,7 @@
 # Paper 6.3 — disturbed agent.
 # Two drones surround a static target; drone 1 is displaced three times as if pulled by hand
-# (a: dragged 1 m aside, b and c: pulled 1.2 m and 1.5 m towards its neighbour). The planner's
+# (a: dragged 1 m aside, b and c: pulled 1.2 m and 1.5 m towards its neighbour), each drag
+# taking 1 s (a real vehicle moves; moved at once it would be a mocap jump, and fail safe). The planner's
 # collision weight a_ij keeps them apart; the separation dips but never below c = 1 m, and the
 # pair recovers the 3 m formation after each push. Pass: as static-target, evaluated after the
 # last recovery; min separation over the whole flight > c; no collision.
@@ -17,11 +18,11 @@ fleet:
 target: {kind: static, position_m: [0.0, 0.0, 0.0]}
 disturbances:              # simulator time; the formation is up by ~20 s
   # a: dragged 1 m against its direction of circling (radially out, roughly)
-  - {kind: push, t_s: 30, vehicle_id: 1, displacement_m: [0.0, -1.0, 0.0]}
+  - {kind: push, t_s: 30, vehicle_id: 1, displacement_m: [0.0, -1.0, 0.0], duration_s: 1.0}
   # b: pulled 1.2 m towards its neighbour
-  - {kind: push, t_s: 45, vehicle_id: 1, towards_vehicle_id: 2, distance_m: 1.2}
+  - {kind: push, t_s: 45, vehicle_id: 1, towards_vehicle_id: 2, distance_m: 1.2, duration_s: 1.0}
   # c: pushed 1.5 m towards its neighbour (separation 3 m -> 1.5 m)
-  - {kind: push, t_s: 60, vehicle_id: 1, towards_vehicle_id: 2, distance_m: 1.5}
+  - {kind: push, t_s: 60, vehicle_id: 1, towards_vehicle_id: 2, distance_m: 1.5, duration_s: 1.0}
 criteria:
   target_distance_rms_max_m: 0.15
   spacing_tol_deg: 10

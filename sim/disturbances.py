@@ -2,8 +2,14 @@
 
 A :class:`Push` acts once, at ``t_s``, on one vehicle: a displacement (the vehicle is moved by
 ``displacement_m``, ENU metres, velocity kept) and/or an impulse (its velocity changes by
-``impulse_n_s / mass``, ENU N s). A :class:`Gust` is a constant ENU force [N] on one vehicle
-(or on all when ``vehicle_id`` is None) during ``[t_start_s, t_start_s + duration_s)``.
+``impulse_n_s / mass``, ENU N s). With ``duration_s`` > 0 the displacement is a drag, as by a
+hand: over ``[t_s, t_s + duration_s)`` the vehicle's horizontal velocity is the hand's, which
+starts and ends at rest (:func:`drag_speed_factor`), so the vehicle covers the displacement
+in that time and a mocap system sees it move, never jump. Only the full-stack simulator drags;
+the lockstep simulators move the vehicle at ``t_s`` at once.
+
+A :class:`Gust` is a constant ENU force [N] on one vehicle (or on all when ``vehicle_id`` is
+None) during ``[t_start_s, t_start_s + duration_s)``.
 """
 
 from __future__ import annotations
@@ -49,9 +55,15 @@ class Push:
     impulse_n_s: np.ndarray | None = None
     towards_vehicle_id: int | None = None
     distance_m: float | None = None
+    #: 0: the displacement at once; > 0 [s]: dragged over this long (full-stack simulator)
+    duration_s: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "t_s", _finite(self.t_s, "push t_s"))
+        dur = _finite(self.duration_s, "push duration_s")
+        if not 0.0 <= dur <= 10.0:
+            raise ValueError(f"push duration_s must be in [0, 10] s (got {dur:g})")
+        object.__setattr__(self, "duration_s", dur)
         object.__setattr__(self, "vehicle_id", _vehicle(self.vehicle_id, "push vehicle_id", False))
         towards = self.towards_vehicle_id is not None or self.distance_m is not None
         if self.displacement_m is None and self.impulse_n_s is None and not towards:
@@ -103,6 +115,15 @@ class Gust:
         return self.t_start_s <= t_s < self.t_start_s + self.duration_s
 
 
+def drag_speed_factor(tau: float) -> float:
+    """The hand's speed during a drag, per unit of displacement and of 1 / duration, at the
+    drag's fraction of time ``tau``: ``1 - cos(2 pi tau)`` on [0, 1] (0 outside), which starts
+    and ends at rest and integrates to 1 over the drag (peak 2: twice the mean speed)."""
+    if not 0.0 <= tau < 1.0:
+        return 0.0
+    return 1.0 - math.cos(2.0 * math.pi * tau)
+
+
 class DisturbanceSchedule:
     """Pushes and gusts, queried per time step.
 
@@ -128,6 +149,17 @@ class DisturbanceSchedule:
 
     def pushes_between(self, t0_s: float, t1_s: float) -> list[Push]:
         return [p for p in self.pushes if t0_s <= p.t_s < t1_s]
+
+    def drags_at(self, t_s: float, dt_s: float) -> list[tuple[Push, float]]:
+        """The drags (pushes with a duration and a displacement) that hold a vehicle during the
+        step starting at ``t_s``, each with :func:`drag_speed_factor` there; a drag is listed
+        once more in the step after its end, with factor 0: the hand lets go at rest."""
+        out = []
+        for p in self.pushes:
+            if p.duration_s > 0 and (p.displacement_m is not None or p.distance_m is not None):
+                if p.t_s <= t_s < p.t_s + p.duration_s + dt_s:
+                    out.append((p, drag_speed_factor((t_s - p.t_s) / p.duration_s)))
+        return out
 
     def gust_force_n(self, t_s: float, vehicle_ids: Sequence[int]) -> np.ndarray:
         out = np.zeros((len(vehicle_ids), 3))
@@ -159,6 +191,7 @@ _PUSH_KEYS = {
     "impulse_n_s",
     "towards_vehicle_id",
     "distance_m",
+    "duration_s",
 }
 _GUST_KEYS = {"kind", "t_start_s", "duration_s", "force_n", "vehicle_id"}
 
@@ -199,6 +232,7 @@ def disturbances_from_config(items: Sequence[Mapping]) -> DisturbanceSchedule:
                         d.get("impulse_n_s"),
                         d.get("towards_vehicle_id"),
                         d.get("distance_m"),
+                        d.get("duration_s", 0.0),
                     )
                 )
             else:

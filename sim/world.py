@@ -108,6 +108,8 @@ class World:
         self.network = network
         self.target = make_target(cfg.target)
         self.disturbances = make_disturbances(cfg.disturbances)
+        #: a drag's displacement [m, ENU], fixed when it starts, by ``id`` of its push
+        self._drag_m: dict[int, np.ndarray] = {}
         self.vehicles: list[WorldVehicle] = []
         for vc in cfg.vehicles:
             v = SimVehicle(
@@ -332,11 +334,29 @@ class World:
             return
         for push in d.pushes_between(t0_s, t1_s):
             wv = self.by_sysid.get(push.vehicle_id)
-            if wv is not None:
-                wv.vehicle.push(push.displacement_m, push.impulse_n_s)
+            if wv is None:
+                continue
+            if push.duration_s > 0:
+                # a drag: its displacement, fixed now, is covered by the steps below
+                wv.vehicle.push(None, push.impulse_n_s)
                 other = self.by_sysid.get(push.towards_vehicle_id)
+                disp = push.displacement_m
                 if other is not None:
-                    wv.vehicle.push(push.displacement_towards(wv.vehicle.state.p_m, other.vehicle.state.p_m))
+                    disp = push.displacement_towards(wv.vehicle.state.p_m, other.vehicle.state.p_m)
+                self._drag_m[id(push)] = np.zeros(3) if disp is None else np.asarray(disp, dtype=float)
+                continue
+            wv.vehicle.push(push.displacement_m, push.impulse_n_s)
+            other = self.by_sysid.get(push.towards_vehicle_id)
+            if other is not None:
+                wv.vehicle.push(push.displacement_towards(wv.vehicle.state.p_m, other.vehicle.state.p_m))
+        for push, factor in d.drags_at(t0_s, t1_s - t0_s):
+            wv = self.by_sysid.get(push.vehicle_id)
+            disp = self._drag_m.get(id(push))
+            if wv is None or disp is None:
+                continue
+            # the hand holds the vehicle: its horizontal velocity is the hand's for this step
+            # (the vertical is its own), so the estimate and the IMU see the motion mocap sees
+            wv.vehicle.state.v_m_s[:2] = disp[:2] * (factor / push.duration_s)
         for wv in self.vehicles:
             wv.vehicle.ext_force_n = np.asarray(d.force_at(t1_s, wv.cfg.sysid), dtype=float)
 
