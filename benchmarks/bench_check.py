@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import subprocess
 import sys
+
+from _host import machine
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_FILES = ["configs/vehicle-sim-1.yaml", "configs/vehicle-sim-2.yaml"]
@@ -26,22 +27,6 @@ PYDANTIC = (
     "    rate_hz: float = Field(100.0, ge=20, le=500)\n"
     "A(rate_hz=50)\n"
 )
-
-
-def machine() -> str:
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return (
-        f"nproc {os.cpu_count()}, CPU {cpu}, Python {platform.python_version()}, "
-        f"load average {os.getloadavg()[0]:.2f}"
-    )
 
 
 def run(argv: list[str], reps: int) -> tuple[list[float], list[float], float]:

@@ -13,12 +13,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import os
-import platform
 import statistics
 import sys
 import time
 
+import _host
 import numpy as np
 
 from flightd.planning.pso import DistanceCost, SwarmSettings, SwarmSolver
@@ -26,19 +25,7 @@ from flightd.planning.surround import PlannerParams, SurroundPlanner
 
 
 def machine() -> str:
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return (
-        f"nproc {os.cpu_count()}, CPU {cpu}, Python {platform.python_version()}, numpy {np.__version__}, "
-        f"load average {os.getloadavg()[0]:.2f}"
-    )
+    return _host.machine(f"numpy {np.__version__}")
 
 
 def scenario(params: PlannerParams):

@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import re
 import signal
 import statistics
@@ -42,6 +41,8 @@ import time
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from _host import machine  # noqa: E402
+
 DEFAULT_FILES = ["configs/vehicle-sim-1.yaml", "configs/vehicle-sim-2.yaml"]
 #: (name, regex) of the daemon's log lines timed on the way to wait_mocap, in their order
 MILESTONES = (
@@ -50,20 +51,6 @@ MILESTONES = (
     ("MAVSDK connecting", r"connecting to "),
     ("wait_mocap", r"mission connect -> wait_mocap"),
 )
-
-
-def machine() -> str:
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
-    return f"nproc {os.cpu_count()}, {cpu}, Python {platform.python_version()}, load average {load}"
 
 
 #: the children's environment (``--pyc`` changes it)

@@ -44,6 +44,8 @@ import time
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from _host import rss_mb as _rss_mb  # noqa: E402
+
 from flightd.errors import ConfigError  # noqa: E402
 from flightd.io.portholders import PortInUse, check_free  # noqa: E402
 from sim.scenario import runner  # noqa: E402
@@ -123,17 +125,6 @@ def _cmdline(pid: int) -> list[str]:
             return [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
     except OSError:
         return []
-
-
-def _rss_mb(pid: int) -> float:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return math.nan
 
 
 def _process_name(argv: list[str]) -> str | None:
