@@ -463,7 +463,7 @@ def test_decoded_poses_match_truth_while_a_vehicle_takes_off(sim):
     assert (size["x"], size["y"]) == pytest.approx((live.DEFAULT_SAFETY_DISTANCE_M,) * 2)
     route = [(p.get("x", 0.0), p.get("y", 0.0)) for p in static["target/path"]["lines"][0]["points"]]
     closed = [*TARGET["waypoints_m"], TARGET["waypoints_m"][0]]  # a loop: back to the start
-    assert route == pytest.approx([tuple(w[:2]) for w in closed])
+    assert [c for pt in route for c in pt] == pytest.approx([c for w in closed for c in w[:2]])
     assert metrics[-1]["mission_state"] == "track"
     assert metrics[-1]["reference_error_m"] == pytest.approx(
         float(np.linalg.norm(np.array(tfs["uav1"][-1][1]) - REFERENCE)), abs=0.2

@@ -296,7 +296,7 @@ class _Link:
     def __init__(self, in_air: bool):
         from flightd.io.autopilot import Telemetry
 
-        self.telemetry = Telemetry(in_air=in_air)
+        self.telemetry = Telemetry(in_air=in_air, in_air_s=0.0)  # as reported, link never lost
 
 
 class Loop:

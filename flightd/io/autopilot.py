@@ -114,6 +114,11 @@ class Telemetry:
             self.link_back_s = now_s
         self.link_s = now_s
 
+    def lost(self, now_s: float) -> bool:
+        """Nothing came from the autopilot for LINK_TIMEOUT_S (False before the first message:
+        not connected is not lost)."""
+        return self.link_s is not None and now_s - self.link_s > LINK_TIMEOUT_S
+
     def in_air_current(self) -> bool:
         """``in_air`` was reported since the link last came back: an older report may predate
         what the autopilot did meanwhile (its offboard-loss failsafe may have landed it)."""
@@ -199,9 +204,7 @@ class AutopilotLink:
     def link_lost(self, now_s: float | None = None) -> bool:
         """Nothing came from the autopilot for LINK_TIMEOUT_S (False before the first message:
         not connected is not lost)."""
-        if self.telemetry.link_s is None:
-            return False
-        return self.link_age_s(time.monotonic() if now_s is None else now_s) > LINK_TIMEOUT_S
+        return self.telemetry.lost(time.monotonic() if now_s is None else now_s)
 
     def _on_armed(self, v, _ud=None):
         self.telemetry.armed = bool(v)

@@ -20,7 +20,7 @@ import os
 
 #: The scheduling system calls this module makes (each ``os.<name>`` wraps the call of the same name);
 #: systemd/flightd@.service must allow every one of them (tests/test_systemd_unit.py checks it).
-SYSCALLS_USED = ("sched_setscheduler", "sched_getscheduler", "sched_getparam")
+SYSCALLS_USED = ("sched_setscheduler", "sched_getscheduler", "sched_getparam", "getpid")
 
 #: name prefixes (``/proc/self/task/N/comm``) of the Zenoh runtime's threads
 ZENOH_THREAD_PREFIXES = ("rx-", "tx-", "net-", "app-", "acc-")

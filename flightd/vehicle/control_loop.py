@@ -281,8 +281,8 @@ class ControlLoop:
         offboard-loss failsafe may have landed the vehicle meanwhile, and a vehicle at rest on
         a quiet mocap system can give identical poses), and the daemon cannot act then anyway;
         once it is back, ``in_air`` must be heard again before it counts."""
-        link = self.link
-        return self._airborne() and not link.link_lost() and link.telemetry.in_air_current()
+        tel = self.link.telemetry
+        return self._airborne() and not tel.lost(time.monotonic()) and tel.in_air_current()
 
     def _poll_self_mocap(self) -> float | None:
         """Take the newest self sample into the track; returns its arrival time when it was new."""
