@@ -5,6 +5,7 @@ autopilot; and the simulator's scheduled mocap faults (sim.mocap), frame by fram
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -362,6 +363,26 @@ class Loop:
             recv = self.cl._poll_self_mocap()
             self.cl._poll_target_mocap()
             self.cl._judge_mocap(t + delay_s, recv)
+
+
+def test_loop_frozen_is_not_judged_without_a_link_or_on_a_stale_in_air(tmp_path):
+    """Before the autopilot is connected, and after a link loss until ``in_air`` is heard
+    again, a still pose is not judged frozen (the vehicle may have been landed meanwhile)."""
+    frozen = hover(1.0)
+    lp = Loop(tmp_path)
+    lp.cl.link = None  # mocap may come before the autopilot does
+    lp.run(0.0, 1.0, pose=lambda t: frozen)
+    assert lp.trips == []
+    lp = Loop(tmp_path)
+    tel = lp.cl.link.telemetry
+    tel.seen(0.0)
+    tel.seen(5.0)  # a silence of 5 s: the link came back, in_air not reported since
+    lp.run(0.0, 1.0, pose=lambda t: frozen)
+    assert lp.trips == [] and not tel.in_air_current()
+    tel.in_air_s = tel.link_back_s + 0.01  # in_air heard again: in the air
+    tel.link_s = time.monotonic()  # and the link alive now (the loop asks the monotonic clock)
+    lp.run(1.0, 1.5, pose=lambda t: frozen)
+    assert len(lp.trips) == 1 and "frozen" in lp.trips[0]
 
 
 def test_loop_a_jump_in_flight_trips_the_failsafe(tmp_path):

@@ -281,8 +281,10 @@ class ControlLoop:
         offboard-loss failsafe may have landed the vehicle meanwhile, and a vehicle at rest on
         a quiet mocap system can give identical poses), and the daemon cannot act then anyway;
         once it is back, ``in_air`` must be heard again before it counts."""
+        if not self._airborne():  # also False without a link
+            return False
         tel = self.link.telemetry
-        return self._airborne() and not tel.lost(time.monotonic()) and tel.in_air_current()
+        return not tel.lost(time.monotonic()) and tel.in_air_current()
 
     def _poll_self_mocap(self) -> float | None:
         """Take the newest self sample into the track; returns its arrival time when it was new."""
