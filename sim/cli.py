@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -146,15 +147,36 @@ def main(argv: list[str] | None = None) -> int:
         loop.run(stop)
     except Exception:
         logging.getLogger("sim").exception("simulator loop failed")
+        _leave_realtime()
         if live is not None:
             live.close()
         world.close()
         return EXIT_RUNTIME
+    _leave_realtime()
     if live is not None:
         live.close()
     world.close()
     print(f"STOPPED {loop.stats()}", file=out, flush=True)
     return 0
+
+
+def _leave_realtime() -> None:
+    """Every thread of this process back to the normal policy before the shutdown: closing is
+    not time-critical, and at SCHED_FIFO a library thread that spins while its session closes
+    would starve the closing thread at its own priority (FIFO does not share time among
+    equals)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return
+    for tid in tids:
+        try:
+            if os.sched_getscheduler(int(tid)) == os.SCHED_FIFO:
+                os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+        except OSError:  # the thread ended meanwhile, or the call is refused: nothing to undo
+            continue
 
 
 class SimProcess:
