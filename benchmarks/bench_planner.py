@@ -15,6 +15,7 @@ import dataclasses
 import logging
 import statistics
 import sys
+import tempfile
 import time
 
 import _host
@@ -60,6 +61,10 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=300)
     args = ap.parse_args()
     logging.getLogger("pyswarms").setLevel(logging.ERROR)
+    # pyswarms' reporter opens report.log in the working directory for every optimiser it
+    # builds: keep that out of the caller's directory (removed when the benchmark ends)
+    scratch = tempfile.TemporaryDirectory(prefix="bench_planner-")
+    os.chdir(scratch.name)
     try:
         import pyswarms
         from pyswarms.single import GlobalBestPSO
