@@ -44,6 +44,7 @@ import time
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from _host import cpu_model  # noqa: E402
 from _host import rss_mb as _rss_mb  # noqa: E402
 
 from flightd.errors import ConfigError  # noqa: E402
@@ -404,7 +405,7 @@ def main(argv=None) -> int:
         "tracking_s": round(t_land - t_track, 1),
         "machine": {
             "cores": os.cpu_count(),
-            "cpu": _cpu_model(),
+            "cpu": cpu_model(),
             "python": platform.python_version(),
             "load_before": [round(x, 2) for x in load_before],
             "load_tracking_mean": round(load_mean, 2),
@@ -440,17 +441,6 @@ def main(argv=None) -> int:
         print(f"[soak] uav{vid}: {j['messages']} log records, jitter p99 per minute (ms): {mins}")
     print("[soak] " + ("passed" if not failures else "NOT passed:\n  " + "\n  ".join(failures)))
     return 0 if not failures else 1
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "?"
 
 
 if __name__ == "__main__":

@@ -269,6 +269,14 @@ class SimVehicle:
                 s.v_m_s += j / self.af.mass_kg
 
 
+def _bind_states(x: np.ndarray, vehicles) -> None:
+    """Copy each vehicle's state into column k of the batch state ``x`` (13, n) and make its
+    ``state`` views into that column, so the batch steps it in place."""
+    for k, v in enumerate(vehicles):
+        x[:, k] = v.state.as_vector()
+        v.state = RigidBodyState(p_m=x[0:3, k], v_m_s=x[3:6, k], q=x[6:10, k], omega_rad_s=x[10:13, k])
+
+
 def _airframe_key(af: Airframe) -> tuple:
     return (af.mass_kg, tuple(af.inertia_kg_m2), af.max_thrust_n, tuple(af.max_torque_nm), af.gravity_m_s2)
 
@@ -301,9 +309,7 @@ class BatchPhysics:
         self.dyn = BatchDynamics(af, n)
         self.att = BatchAttitudeController(gains, af.inertia_kg_m2, n)
         x = self.dyn.x
-        for k, v in enumerate(vehicles):
-            x[:, k] = v.state.as_vector()
-            v.state = RigidBodyState(p_m=x[0:3, k], v_m_s=x[3:6, k], q=x[6:10, k], omega_rad_s=x[10:13, k])
+        _bind_states(x, vehicles)
         self._q_d = np.zeros((4, n))
         self._q_d[0] = 1.0
         self._thrust = np.zeros(n)
@@ -376,9 +382,7 @@ class BatchPlantPhysics:
         self.vehicles = vehicles
         self.plant = BatchPlant(vehicles[0].af, [v.plant for v in vehicles])
         x = self.plant.x
-        for k, v in enumerate(vehicles):
-            x[:, k] = v.state.as_vector()
-            v.state = RigidBodyState(p_m=x[0:3, k], v_m_s=x[3:6, k], q=x[6:10, k], omega_rad_s=x[10:13, k])
+        _bind_states(x, vehicles)
         self._q_d = np.zeros((4, n))
         self._q_d[0] = 1.0
         self._thrust = np.zeros(n)
