@@ -14,8 +14,14 @@ Three kinds of call, kept apart on purpose (docs/platform.md#calls-threads-and-s
 Telemetry (armed, in air, landed state, health, flight mode, attitude, velocity) arrives by
 callbacks on MAVSDK's threads and is kept as latest values only (no queues: a slow reader must
 never read stale data).
-The flight mode is taken from the autopilot's HEARTBEAT ``custom_mode`` so that PX4 and
-ArduPilot (whose GUIDED_NOGPS MAVSDK does not name) are handled the same way.
+The flight mode and the armed flag are taken from the autopilot's HEARTBEAT (``custom_mode``,
+``base_mode``) so that PX4 and ArduPilot (whose GUIDED_NOGPS MAVSDK does not name) are handled
+the same way, and so that both change together with ``heartbeat_s``.
+
+At discovery the daemon asks for the HEARTBEAT and EXTENDED_SYS_STATE at once
+(MAV_CMD_REQUEST_MESSAGE) instead of waiting for their next periodic send: MAVSDK finds the
+autopilot by its first heartbeat but subscriptions made afterwards only see the next one, sent
+a second later. An autopilot that does not answer the request costs nothing but that wait.
 
 Frames: everything given to this module is ENU/FLU (see :mod:`flightd.geometry.frames`); the
 conversion to NED/FRD happens here, with that module.
@@ -40,6 +46,14 @@ log = logging.getLogger("flightd.autopilot")
 #: s, no message from the autopilot for this long: the link counts as lost. Attitude streams at
 #: tens of Hz and the heartbeat at 1 Hz, so a healthy link never stays silent this long.
 LINK_TIMEOUT_S = 0.5
+
+#: MAVLink ids asked for at discovery: what the daemon needs before it judges armed / in air
+MSG_ID_HEARTBEAT = 0
+MSG_ID_EXTENDED_SYS_STATE = 245
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_DO_SET_MODE = 176
+#: HEARTBEAT base_mode bit: motors armed
+MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 # PX4 custom_mode = main << 16 | sub << 24
 PX4_MAIN_OFFBOARD = 6
@@ -187,14 +201,32 @@ class AutopilotLink:
         self._mocap = Mocap(raw)
         self._direct = MavlinkDirect(raw)
         t = self._telemetry_plugin
-        t.subscribe_armed(self._on_armed)
         t.subscribe_in_air(self._on_in_air)
         t.subscribe_landed_state(self._on_landed)
         t.subscribe_health(self._on_health)
         t.subscribe_attitude_quaternion(self._on_attitude)
         t.subscribe_velocity_ned(self._on_velocity)
         self._direct.subscribe_message("HEARTBEAT", self._on_heartbeat)
+        for msg_id in (MSG_ID_HEARTBEAT, MSG_ID_EXTENDED_SYS_STATE):
+            self.request_message(msg_id)
         return True
+
+    def request_message(self, msg_id: int) -> None:
+        """MAV_CMD_REQUEST_MESSAGE for ``msg_id``, not waiting for the acknowledgement (the
+        message itself is the answer; without it the periodic one comes later)."""
+        try:
+            self._direct.send_message(self._command_long(MAV_CMD_REQUEST_MESSAGE, float(msg_id)))
+        except Exception as exc:  # MavlinkDirectError: the periodic message still comes
+            log.debug("request for MAVLink message %d not sent: %s", msg_id, exc)
+
+    def _command_long(self, command: int, *params: float):
+        """A COMMAND_LONG to the autopilot (component 1) with ``params`` (the rest 0)."""
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        fields = {"target_system": self.sysid, "target_component": 1, "command": command, "confirmation": 0}
+        for k in range(7):
+            fields[f"param{k + 1}"] = float(params[k]) if k < len(params) else 0.0
+        return MavlinkMessage("COMMAND_LONG", self.sysid, 191, self.sysid, 1, json.dumps(fields))
 
     def link_age_s(self, now_s: float) -> float:
         """s since the last message from the autopilot (inf: none yet)."""
@@ -205,10 +237,6 @@ class AutopilotLink:
         """Nothing came from the autopilot for LINK_TIMEOUT_S (False before the first message:
         not connected is not lost)."""
         return self.telemetry.lost(time.monotonic() if now_s is None else now_s)
-
-    def _on_armed(self, v, _ud=None):
-        self.telemetry.armed = bool(v)
-        self.telemetry.seen(time.monotonic())
 
     def _on_in_air(self, v, _ud=None):
         tel = self.telemetry
@@ -251,9 +279,11 @@ class AutopilotLink:
         try:
             fields = json.loads(msg.fields_json)
             mode = int(fields["custom_mode"])
+            base_mode = int(fields["base_mode"])
         except (ValueError, KeyError, TypeError):
             return
         tel = self.telemetry
+        tel.armed = bool(base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         if mode != tel.custom_mode:
             tel.mode_changed_s = time.monotonic()
         tel.custom_mode = mode
@@ -331,23 +361,7 @@ class AutopilotLink:
 
     def _set_mode_sync(self, custom_mode: int) -> None:
         """DO_SET_MODE through MavlinkDirect (MAVSDK never asks for GUIDED_NOGPS itself)."""
-        from mavsdk.plugins.mavlink_direct import MavlinkMessage
-
-        fields = {
-            "target_system": self.sysid,
-            "target_component": 1,
-            "command": 176,
-            "confirmation": 0,
-            "param1": 1.0,
-            "param2": float(custom_mode),
-            "param3": 0.0,
-            "param4": 0.0,
-            "param5": 0.0,
-            "param6": 0.0,
-            "param7": 0.0,
-        }
-        msg = MavlinkMessage("COMMAND_LONG", self.sysid, 191, self.sysid, 1, json.dumps(fields))
-        ack = self._direct.send_command(msg)
+        ack = self._direct.send_command(self._command_long(MAV_CMD_DO_SET_MODE, 1.0, float(custom_mode)))
         result = json.loads(ack.fields_json or "{}").get("result", -1)
         if result != 0:
             raise AutopilotError(f"set mode {custom_mode} refused (MAV_RESULT {result})")
