@@ -23,6 +23,12 @@ EXIT_CONFIG = 2
 EXIT_RUNTIME = 3
 
 
+#: s from a stop request (SIGINT, SIGTERM) to the process's end at most: the clean shutdown
+#: closes the endpoints in well under a second; past this, every thread's stack is printed and
+#: the process exits (flightd.io.exit_bound)
+SHUTDOWN_BOUND_S = 10.0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="flightd-sim",
@@ -57,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{cfg.source}: OK ({len(cfg.vehicles)} vehicles)")
         return 0
 
-    from flightd.io import rtsched
+    from flightd.io import exit_bound, rtsched
     from sim.realtime import RealtimeLoop
     from sim.world import World
 
@@ -80,6 +86,9 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
 
     def on_signal(signum, frame):
+        if not stop.is_set():
+            # a stop must end the process: a parent that died (PR_SET_PDEATHSIG) cannot follow up
+            exit_bound.arm(SHUTDOWN_BOUND_S, "flightd-sim")
         stop.set()
 
     signal.signal(signal.SIGINT, on_signal)
