@@ -6,6 +6,9 @@ callbacks *you* pass to :meth:`Bus.subscribe_latest` and :meth:`Bus.subscribe_li
 the event loop thread (the loop that was running when you subscribed, or the one you pass). With
 ``loop=None`` outside a running loop, nothing is scheduled and you poll
 :meth:`LatestSubscription.latest` / :meth:`LatestSubscription.take` from any thread.
+:meth:`Bus.subscribe_direct` and :meth:`Bus.subscribe_queued` run on Zenoh's receiving thread
+itself: the first calls yours there, the second queues the samples for a reader that drains
+them (:class:`SampleQueue`) when it needs them.
 
 QoS: every publisher uses congestion control DROP (a slow link loses samples instead of stalling
 the sender: BLOCK can stall for seconds and close the transport). Realtime streams (mocap
@@ -16,6 +19,7 @@ INTERACTIVE_HIGH.
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import logging
 import threading
@@ -211,6 +215,52 @@ class LatestSubscription:
         self._sub = None
 
 
+class SampleQueue:
+    """Samples of one or more subscriptions (:meth:`Bus.subscribe_queued`), queued in arrival
+    order for a reader that takes them when it needs them, instead of one hand-off to the
+    event loop (a wake-up) per sample.
+
+    Zenoh's receiving thread appends ``(key, payload, recv_monotonic_s)``; :meth:`drain` runs
+    ``on_sample`` for each, oldest first, on the caller's thread. At most ``maxlen`` wait:
+    beyond that the oldest go (counted in :attr:`overwritten`). Drain from one thread only.
+    """
+
+    def __init__(self, on_sample: SampleCallback, maxlen: int = 1024):
+        self._on_sample = on_sample
+        self._items: collections.deque[tuple[str, bytes, float]] = collections.deque(maxlen=maxlen)
+        self._maxlen = maxlen
+        self.received = 0
+        self.overwritten = 0
+
+    # --- Zenoh thread ---
+    def _on_zenoh(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        t = time.monotonic()
+        try:
+            item = (str(sample.key_expr), sample.payload.to_bytes(), t)
+        except Exception:  # a sample without a readable payload: nothing to hand over
+            return
+        self.received += 1
+        if len(self._items) == self._maxlen:
+            self.overwritten += 1
+        self._items.append(item)  # atomic: no lock between Zenoh's thread and the reader
+
+    # --- the reader's thread ---
+    def drain(self) -> int:
+        """Run ``on_sample`` for every sample queued now, oldest first; returns how many."""
+        items = self._items
+        n = 0
+        for _ in range(len(items)):
+            key, payload, t = items.popleft()
+            n += 1
+            try:
+                self._on_sample(key, payload, t)
+            except Exception:
+                log.exception("subscriber callback for %s raised", key)
+        return n
+
+
 class LivelinessSubscription:
     """Reports liveliness tokens appearing (alive=True) and disappearing (alive=False)."""
 
@@ -321,6 +371,16 @@ class Bus:
         must be quick and never block: the link waits for it."""
         sub = self.session.declare_subscriber(
             key_expr, zenoh.handlers.Callback(on_sample, None, indirect=False)
+        )
+        self._owned.append(sub)
+        return sub
+
+    def subscribe_queued(self, key_expr: str, into: SampleQueue) -> Any:
+        """Subscribe to ``key_expr`` with its samples appended to ``into`` on Zenoh's receiving
+        thread (no callback thread of the binding, no event-loop hand-off); the reader takes
+        them with :meth:`SampleQueue.drain`. Several subscriptions may share one queue."""
+        sub = self.session.declare_subscriber(
+            key_expr, zenoh.handlers.Callback(into._on_zenoh, None, indirect=False)
         )
         self._owned.append(sub)
         return sub

@@ -27,12 +27,12 @@ scalars become JSON lists / numbers, non-finite floats become ``null`` (JSON has
 
 from __future__ import annotations
 
+import collections
 import io
 import json
 import logging
 import math
 import os
-import queue
 import struct
 import threading
 import time
@@ -134,6 +134,12 @@ def schema_for(topic: str) -> tuple[str, bytes]:
 
 _STOP = object()
 
+#: s, the longest a record waits in the queue before the writer wakes for it: the writer takes
+#: what queued meanwhile in one wake-up instead of one wake-up per record
+BATCH_PERIOD_S = 0.05
+#: records that wake the writer at once, before the batch period is over
+BATCH_RECORDS = 256
+
 
 def _default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
@@ -178,8 +184,10 @@ class FlightLog:
     :attr:`write_error`) or when ``msg`` cannot be encoded. A daemon thread owns the file: it
     creates it (never overwriting one), writes the header, the records and a closed chunk plus
     an fsync at least every ``flush_period_s``, so the constructor does no I/O at all and a
-    disk that blocks stalls only that thread. :meth:`close` drains the queue, writes the index
-    and a ``flightlog`` metadata record with the counters, and fsyncs.
+    disk that blocks stalls only that thread. The writer takes the queue in batches: it wakes
+    every ``batch_period_s`` (at most ``flush_period_s``), or sooner once :data:`BATCH_RECORDS`
+    records (half the queue, if that is less) wait, not once per record. :meth:`close` drains
+    the queue, writes the index and a ``flightlog`` metadata record with the counters, and fsyncs.
 
     After a write error the file ends at its last whole record (:func:`read_messages` reads it)
     and every record from then on is dropped and counted; the writer does not retry. ``opener``:
@@ -193,6 +201,7 @@ class FlightLog:
         *,
         queue_size: int = 20_000,
         flush_period_s: float = 0.5,
+        batch_period_s: float = BATCH_PERIOD_S,
         chunk_size: int = 64 * 1024,
         compression: CompressionType = CompressionType.ZSTD,
         metadata: Mapping[str, str] | None = None,
@@ -200,7 +209,13 @@ class FlightLog:
     ):
         self.path = Path(path)
         self.flush_period_s = float(flush_period_s)
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self.batch_period_s = min(float(batch_period_s), self.flush_period_s)
+        # A plain deque, not a queue.Queue: its put would wake the writer for every record.
+        self._queue: collections.deque[Any] = collections.deque()
+        self._queue_size = int(queue_size)
+        self._wake_at = max(1, min(BATCH_RECORDS, self._queue_size // 2))
+        #: set to wake the writer before its batch period ends (many records, close)
+        self._wake = threading.Event()
         self._lock = threading.Lock()
         #: records not written, in total and per topic (``dropped_queue_full`` + ``dropped_write_error``)
         self.dropped = 0
@@ -252,11 +267,14 @@ class FlightLog:
                     "flight log: cannot encode a %s message (further errors not logged): %s", topic, e
                 )
             return False
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
+        q = self._queue
+        n = len(q)
+        if n >= self._queue_size:
             self._count_drop(topic, full=True)
             return False
+        q.append(item)  # deque.append is atomic: no lock, and no wake-up of the writer
+        if n + 1 >= self._wake_at:
+            self._wake.set()
         return True
 
     def counters(self) -> dict[str, int]:
@@ -278,13 +296,8 @@ class FlightLog:
             return
         self._closed = True
         deadline = time.monotonic() + timeout_s
-        while True:  # the queue may be full: wait for room for the stop marker
-            try:
-                self._queue.put(_STOP, timeout=0.1)
-                break
-            except queue.Full:
-                if time.monotonic() > deadline or not self._thread.is_alive():
-                    break
+        self._queue.append(_STOP)  # the marker goes in even when the queue is full
+        self._wake.set()
         self._thread.join(max(0.0, deadline - time.monotonic()))
         if self._thread.is_alive():
             log.error("flight log writer did not finish within %.1f s; %s has no index", timeout_s, self.path)
@@ -367,48 +380,52 @@ class FlightLog:
                 except OSError:  # the buffered tail cannot be written either
                     pass
 
+    def _take_batch(self) -> list[Any]:
+        """Everything queued now, oldest first (writer thread)."""
+        q = self._queue
+        out = []
+        for _ in range(len(q)):
+            out.append(q.popleft())  # only this thread takes; callers only append
+        return out
+
     def _write_until_stop(self) -> None:
+        """Write batches until the stop marker: wake every ``batch_period_s`` (sooner when
+        :data:`BATCH_RECORDS` wait or :meth:`close` asks), write what queued, and close the
+        chunk and fsync every ``flush_period_s`` when anything was written."""
         next_flush = time.monotonic() + self.flush_period_s
         dirty = False
         while True:
-            timeout = max(0.0, next_flush - time.monotonic())
-            try:
-                item = self._queue.get(timeout=timeout)
-            except queue.Empty:
-                if self._closed:  # close() gave up waiting for room for the marker
-                    break
-                item = None
-            if item is _STOP:
-                break
-            if item is not None:
+            now = time.monotonic()
+            self._wake.wait(max(0.0, min(self.batch_period_s, next_flush - now)))
+            self._wake.clear()
+            stop = False
+            for item in self._take_batch():
+                if item is _STOP:
+                    stop = True
+                    continue  # anything behind the marker raced in before close(): keep it
                 self._add(item)
                 dirty = True
+            if stop:
+                break
             if time.monotonic() >= next_flush:
                 if dirty:
                     self._sync()
                     dirty = False
                 next_flush = time.monotonic() + self.flush_period_s
-        # anything queued after the stop marker raced in (log() after close is refused)
-        while True:
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                break
+        # a record that raced close() in behind the marker (log() after close is refused)
+        for item in self._take_batch():
             if item is not _STOP:
                 self._add(item)
 
     def _drop_until_stop(self) -> None:
         """After a write error: take what is queued and count it as dropped, until :meth:`close`."""
         while True:
-            try:
-                item = self._queue.get(timeout=0.1)
-            except queue.Empty:
-                if self._closed:
+            self._wake.wait(self.batch_period_s)
+            self._wake.clear()
+            for item in self._take_batch():
+                if item is _STOP:
                     return
-                continue
-            if item is _STOP:
-                return
-            self._count_drop(item[0], full=False)
+                self._count_drop(item[0], full=False)
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"

@@ -30,6 +30,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 
 from flightd.config import VehicleConfig
 from flightd.io import rtsched, wire
@@ -60,6 +61,27 @@ def base_priority(control_priority: int) -> int:
     return max(1, int(control_priority) - 10)
 
 
+class StopEvent(threading.Event):
+    """The daemon's stop: a :class:`threading.Event` that also runs hooks when it is set (any
+    thread), so that whoever waits for it is woken by the stop rather than polling it."""
+
+    def __init__(self):
+        super().__init__()
+        self._hooks: list[Callable[[], None]] = []
+
+    def on_set(self, hook: Callable[[], None]) -> None:
+        """Run ``hook()`` (quick, any thread) whenever :meth:`set` is called."""
+        self._hooks.append(hook)
+
+    def set(self) -> None:
+        super().set()
+        for hook in list(self._hooks):
+            try:
+                hook()
+            except Exception:  # a hook must not keep the stop from the others
+                log.debug("stop hook failed", exc_info=True)
+
+
 class Daemon:
     """One vehicle. ``run()`` returns the process exit status."""
 
@@ -72,7 +94,7 @@ class Daemon:
         self.last_error = ""
         self.exit_code = 0
         self.control_died = False
-        self.stop_event = threading.Event()
+        self.stop_event = StopEvent()
         #: set once the autopilot is connected (the control loop forwards mocap from then on)
         self.link_up = threading.Event()
         self.loop: asyncio.AbstractEventLoop | None = None
@@ -91,6 +113,7 @@ class Daemon:
             on_trip=self._on_trip,
             log_event=lambda rec: self.recorder.log("/events", rec),
         )
+        self.stop_event.on_set(self.gate.wake)  # the safety thread may sleep until a deadline
         self.inputs = Inputs(
             cfg,
             on_command=self.handle_command,
@@ -302,7 +325,7 @@ class Daemon:
     # main
 
     async def run(self) -> int:
-        from flightd.io.bus import Bus, zenoh_config
+        from flightd.io.bus import Bus, SampleQueue, zenoh_config
 
         c = self.cfg
         self.loop = asyncio.get_running_loop()
@@ -341,6 +364,7 @@ class Daemon:
                 mission_state=lambda: self.mission.state,
                 error=self.error,
                 log_record=self.recorder.log,
+                take_peer_states=self.inputs.take_peer_states,
             )
         inp = self.inputs
         self.bus.declare_liveliness(wire.alive_key(self.vid))
@@ -349,10 +373,13 @@ class Daemon:
         # the loop at the mocap rate, and no callback thread of the binding in between.
         self.bus.subscribe_direct(c.mocap_self_key, inp.own_mocap.slot.on_sample)
         self.bus.subscribe_direct(c.mocap_target_key, inp.target_mocap.slot.on_sample)
+        # Peer states wait in one queue on Zenoh's thread until a reader of the peer table (the
+        # state publisher, the planner, the supervisor) takes them: no wake-up of the loop each.
+        inp.peer_queue = SampleQueue(inp.on_peer_state)
         for p in c.peers:
-            self.bus.subscribe_latest(wire.state_key(p), inp.on_peer_state)
+            self.bus.subscribe_queued(wire.state_key(p), inp.peer_queue)
         # our own key too: a state there that we did not publish is an impostor (counted)
-        self.bus.subscribe_latest(wire.state_key(self.vid), inp.on_peer_state)
+        self.bus.subscribe_queued(wire.state_key(self.vid), inp.peer_queue)
         self.bus.subscribe_liveliness(wire.alive_key_expr(), inp.on_peer_alive, history=True)
         self.bus.subscribe_latest(wire.command_key(self.vid), inp.on_command)
         self.bus.subscribe_latest(wire.command_key(wire.ALL_VEHICLES), inp.on_command)
@@ -400,8 +427,18 @@ class Daemon:
         return self.exit_code
 
     async def _wait_stop(self) -> None:
-        while not self.stop_event.is_set():
-            await asyncio.sleep(0.05)
+        stopped = asyncio.Event()
+        loop = asyncio.get_running_loop()
+
+        def wake() -> None:
+            try:
+                loop.call_soon_threadsafe(stopped.set)
+            except RuntimeError:  # the loop is closed: nobody waits any more
+                pass
+
+        self.stop_event.on_set(wake)
+        if not self.stop_event.is_set():
+            await stopped.wait()
         # the second signal: leave now, whatever the state (a dead control thread stays an error)
         if not self.control_died:
             self.exit_code = 0
@@ -470,6 +507,7 @@ class _SupervisorPort:
         return self.d.control_died
 
     def peer_lost(self, now_s: float) -> bool:
+        self.d.inputs.take_peer_states()
         return bool(self.d.inputs.peers.avoided(now_s))
 
     def shutdown_requested(self) -> bool:

@@ -26,6 +26,13 @@ from flightd.vehicle.safety import LoopWatchdog, setpoint_problem
 
 log = logging.getLogger("flightd.daemon")
 
+#: s, the longest the safety thread sleeps while nothing can stall (not commanding): a
+#: backstop only, since opening the gate and stopping the daemon wake it at once
+IDLE_WAIT_S = 0.5
+#: s past the watchdog's deadline where the safety thread looks: the watchdog counts a gap as a
+#: stall only once it exceeds the budget, so a look exactly at the deadline would find none
+DEADLINE_MARGIN_S = 0.0002
+
 
 def raise_to_priority(priority: int, vehicle_id: int, thread: str) -> None:
     """SCHED_FIFO ``priority`` for the calling thread only (nothing when ``priority`` <= 0)."""
@@ -75,6 +82,8 @@ class Gate:
         self.watchdog = LoopWatchdog(cfg.safety.loop_budget_s)
         #: ``(reason, action, monotonic time of the trip)`` per failsafe, for the safety thread
         self.failsafe_queue: queue.Queue = queue.Queue()
+        #: set when the safety thread must look now (a failsafe queued, the gate opened, a stop)
+        self._attention = threading.Event()
         self.failsafe_reason = ""
 
     # -- state (reads are lock-free: one bool each) ---------------------------------------------
@@ -94,9 +103,17 @@ class Gate:
     def start(self) -> bool:
         """Open the gate, unless a failsafe is tripped. Returns whether it is open."""
         with self.send_lock:
+            opened = not self._commanding and not self._tripped
             if not self._tripped:
                 self._commanding = True
-            return self._commanding
+            commanding = self._commanding
+        if opened:
+            self.wake()  # the safety thread sleeps without a deadline while the gate is shut
+        return commanding
+
+    def wake(self) -> None:
+        """Have the safety thread look again now (the gate opened, the daemon stops; any thread)."""
+        self._attention.set()
 
     def stop(self) -> None:
         """Close the gate: no setpoint of ours leaves after this returns."""
@@ -121,6 +138,7 @@ class Gate:
         self.failsafe_reason = reason
         log.error("vehicle %d FAILSAFE (%s): %s", self.vid, action, reason)
         self.failsafe_queue.put((reason, action, time.monotonic()))
+        self._attention.set()
         self._on_trip(reason)
 
     # -- the setpoint path (control thread) -------------------------------------------------
@@ -132,6 +150,8 @@ class Gate:
         their CPU) and woken only after it, so neither may take the late tick for health."""
         last_s = self.watchdog.last_beat_s
         self.watchdog.beat(now_s)
+        if last_s is None:
+            self._attention.set()  # the first beat: the safety thread has a deadline from now on
         if last_s is not None and self._commanding and now_s - last_s > self._budget_s:
             gap = now_s - last_s
             self.trip(f"control loop stalled: no tick for {gap:.3f} s (budget {self._budget_s:g} s)")
@@ -158,21 +178,45 @@ class Gate:
 
     # -- safety thread ----------------------------------------------------------------------
 
+    def _safety_wait_s(self, now_s: float) -> float:
+        """How long the safety thread may sleep at monotonic ``now_s``: until the instant at
+        which the loop, if it beats no more, first counts as stalled (just past the last beat
+        plus the budget), or :data:`IDLE_WAIT_S` while nothing is watched. A tick that beats
+        meanwhile moves the deadline on; the thread finds the new one when it wakes."""
+        last_s = self.watchdog.last_beat_s
+        if not self._commanding or last_s is None:
+            return IDLE_WAIT_S
+        return min(IDLE_WAIT_S, max(0.0, last_s + self._budget_s - now_s) + DEADLINE_MARGIN_S)
+
     def run_safety(self) -> None:
-        """Body of the safety thread: the loop watchdog, and the failsafes' blocking MAVSDK calls."""
+        """Body of the safety thread: the loop watchdog, and the failsafes' blocking MAVSDK calls.
+
+        It sleeps until the watchdog's next deadline (:meth:`_safety_wait_s`) or a failsafe,
+        not on a fixed poll: a stall is seen as soon as the budget is exceeded."""
         raise_to_priority(self._priority, self.vid, "safety")  # not behind what it watches
         while not self._stop_event.is_set():
             now = time.monotonic()
             if self._commanding and self.watchdog.stalled(now):
                 gap = self.watchdog.gap_s(now)
                 self.trip(f"control loop stalled: no tick for {gap:.3f} s (budget {self._budget_s:g} s)")
-            try:
-                reason, action, t_trip = self.failsafe_queue.get(timeout=0.01)
-            except queue.Empty:
-                continue
-            done = self.link.failsafe_sync(action) if self._link_up.is_set() else "not connected"
-            dt = time.monotonic() - t_trip
-            log.error("vehicle %d failsafe carried out in %.3f s: %s", self.vid, dt, done)
-            self._log_event(
-                {"event": "failsafe_done", "reason": reason, "action": action, "done": done, "latency_s": dt}
-            )
+            # Clear, then look: a failsafe queued in between is found by the look, one queued
+            # after it sets the flag again and ends the next wait at once.
+            self._attention.wait(self._safety_wait_s(time.monotonic()))
+            self._attention.clear()
+            while True:
+                try:
+                    reason, action, t_trip = self.failsafe_queue.get_nowait()
+                except queue.Empty:
+                    break
+                done = self.link.failsafe_sync(action) if self._link_up.is_set() else "not connected"
+                dt = time.monotonic() - t_trip
+                log.error("vehicle %d failsafe carried out in %.3f s: %s", self.vid, dt, done)
+                self._log_event(
+                    {
+                        "event": "failsafe_done",
+                        "reason": reason,
+                        "action": action,
+                        "done": done,
+                        "latency_s": dt,
+                    }
+                )

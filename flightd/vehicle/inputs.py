@@ -3,8 +3,10 @@
 Threads: :meth:`LatestSlot.on_sample` runs on Zenoh's callback thread (own and target mocap go
 straight from there to the control thread, no hop through the event loop);
 :meth:`MocapInput.take` runs on the control thread; the :class:`Inputs` handlers
-(``on_peer_state``, ``on_peer_alive``, ``on_command``, ``on_debug``) run on the event loop,
-where :class:`~flightd.io.bus.Bus` delivers them.
+(``on_peer_state``, ``on_peer_alive``, ``on_command``, ``on_debug``) run on the event loop:
+the Bus delivers commands and liveliness there, and peer states wait in a queue that each
+reader of the peer table drains first (:meth:`Inputs.take_peer_states`), so they cost no
+wake-up of the loop of their own.
 
 Nothing here decides anything: a decoded command goes to the callback the daemon gives (the
 supervisor's command inbox), a stall request to the control loop's, a peer's state into the
@@ -180,8 +182,19 @@ class Inputs:
         self._seen_cmds: deque = deque(maxlen=SEEN_COMMANDS)
         self._zenoh_rt_tids: set[int] = set()
         self._zenoh_rt_refused = False
+        #: the peer states' :class:`~flightd.io.bus.SampleQueue` (the daemon attaches it)
+        self.peer_queue = None
 
     # -- handlers (event loop) ----------------------------------------------------------------
+
+    def take_peer_states(self) -> None:
+        """Apply the peer states queued since the last call, oldest first (event loop). Every
+        reader of :attr:`peers` calls this right before it reads, so it sees each state that
+        has arrived by then; the peer table keeps each state's arrival time on Zenoh's thread,
+        so the timeouts count from the arrival, not from here."""
+        q = self.peer_queue
+        if q is not None:
+            q.drain()
 
     def on_peer_state(self, key: str, payload: bytes, recv_s: float) -> None:
         """A state on a peer's key, or on our own (an impostor unless it is our own echo)."""

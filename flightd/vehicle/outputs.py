@@ -380,6 +380,9 @@ class StatePublisher:
         while not stop_event.is_set():
             t0 = time.monotonic()
             try:
+                take = getattr(self._inputs, "take_peer_states", None)
+                if take is not None:
+                    take()  # the peer states that arrived since the last reader, before reading
                 self.recorder.drain_setpoints()
                 msg = self.state_message(t0)
                 payload = wire.encode_state(msg)

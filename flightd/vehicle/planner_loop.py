@@ -48,7 +48,8 @@ class PlannerLoop:
     ``planner``, ``leash``: from :func:`make_planner`; ``control``: the control loop (its
     ``self_track`` and ``target_track`` are read, ``set_plan`` takes the result); ``peers``:
     the peer table; ``mission_state()``: the mission's state; ``error(text)``: report a problem;
-    ``log_record(topic, record)``: the flight log.
+    ``log_record(topic, record)``: the flight log; ``take_peer_states()``: applies the peer
+    states queued since the last reader (called before each step reads the table).
     """
 
     def __init__(
@@ -62,6 +63,7 @@ class PlannerLoop:
         mission_state: Callable[[], str],
         error: Callable[[str], None],
         log_record: Callable[[str, dict], None],
+        take_peer_states: Callable[[], None] | None = None,
     ):
         self.cfg = cfg
         self._planner = planner
@@ -71,6 +73,7 @@ class PlannerLoop:
         self._mission_state = mission_state
         self._error = error
         self._log = log_record
+        self._take_peer_states = take_peer_states
         #: the last reference made (the next step may plan from it)
         self.plan: Plan | None = None
 
@@ -88,6 +91,8 @@ class PlannerLoop:
                 next_t += period
                 if t0 - next_t > period:
                     next_t = t0 + period  # fell a whole step behind (a stall): resume, no burst
+                if self._take_peer_states is not None:
+                    self._take_peer_states()  # the states that arrived meanwhile, before reading
                 for ev in self._peers.refresh(t0):
                     self._error(ev)
                 if self._mission_state() in PLANNING_STATES:
