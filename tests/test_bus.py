@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from flightd.io.bus import Bus, zenoh_config
+from flightd.io.bus import Bus, SampleQueue, zenoh_config
 from tests.helpers import async_wait_until, free_tcp_port, wait_until, zenoh_peer_config
 
 REPO = Path(__file__).resolve().parent.parent
@@ -118,6 +118,39 @@ def test_direct_subscription_runs_on_zenohs_receiving_thread_in_order(zenoh_buse
     tids = {tid for _, tid, _ in got}
     assert not tids & python_threads
     assert not tids & {t.native_id for t in threading.enumerate() if "pyo3" in t.name}
+
+
+def test_queued_subscriptions_keep_every_sample_in_order_until_drained(zenoh_buses):
+    a, b = zenoh_buses(2)
+    _connected(a, b, "q/warm")
+    got: list[tuple[str, bytes, float, int]] = []
+    q = SampleQueue(lambda k, p, t: got.append((k, p, t, threading.get_ident())), maxlen=100)
+    b.subscribe_queued("q/a", q)
+    b.subscribe_queued("q/b", q)  # two keys into one queue, in arrival order
+    pa, pb = a.publisher("q/a"), a.publisher("q/b")
+    wait_until(lambda: pa.put(b"w") and q.received, 10.0, message="first queued sample")
+    q.drain()
+    got.clear()
+    base = q.received
+    t0 = time.monotonic()
+    for i in range(40):
+        (pa if i % 2 == 0 else pb).put(str(i).encode())
+    wait_until(lambda: q.received >= base + 40, 10.0, message="40 queued samples")
+    assert got == []  # nothing runs until the reader drains
+    assert q.drain() >= 40
+    numbers = [(k, int(p)) for k, p, _, _ in got if p.isdigit()]
+    assert numbers == [("q/a" if i % 2 == 0 else "q/b", i) for i in range(40)]
+    assert {tid for *_, tid in got} == {threading.get_ident()}  # on the draining thread
+    assert all(t0 <= t <= time.monotonic() for _, _, t, _ in got)  # stamped at arrival
+    assert q.drain() == 0 and q.overwritten == 0
+    # a reader that falls behind loses the oldest, counted
+    got.clear()
+    base = q.received
+    for i in range(150):
+        pa.put(str(1000 + i).encode())
+    wait_until(lambda: q.received >= base + 150, 10.0, message="150 more")
+    assert q.drain() == 100 and q.overwritten == 50
+    assert [int(p) for _, p, _, _ in got] == list(range(1050, 1150))
 
 
 def test_latest_value_coalescing_when_loop_is_busy(zenoh_buses):

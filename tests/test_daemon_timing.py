@@ -46,3 +46,24 @@ def test_mocap_delay_is_the_spread_above_the_fastest_recent_sample():
         t.mocap_offsets_s.append(offset + 0.0002)
     s = t.summary(0.01)
     assert s["mocap_delay_p99_ms"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_percentiles_match_numpys_and_the_ring_keeps_the_newest():
+    import numpy as np
+
+    from flightd.vehicle.timing import Ring, percentiles
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 10, 6000):
+        vals = rng.normal(size=n)
+        for qs in ((1, 50, 99), (0, 100), (99.9,)):
+            assert np.allclose(percentiles(vals, qs), np.percentile(vals, qs), rtol=0, atol=1e-12)
+    assert all(math.isnan(v) for v in percentiles(np.zeros(0), (50, 99)))
+    r = Ring(4)
+    assert len(r) == 0 and r.values().size == 0
+    for i in range(3):
+        r.append(float(i))
+    assert r.values().tolist() == [0.0, 1.0, 2.0] and len(r) == 3
+    for i in range(3, 10):
+        r.append(float(i))
+    assert r.values().tolist() == [6.0, 7.0, 8.0, 9.0] and len(r) == 4

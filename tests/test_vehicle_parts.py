@@ -283,6 +283,50 @@ def test_gate_closed_sends_nothing_and_a_trip_keeps_it_closed(base_cfg):
     assert g.start() and g.commanding
 
 
+def test_safety_thread_sees_a_stall_past_the_budget_and_carries_out_the_failsafe(base_cfg):
+    """The safety thread sleeps until the watchdog's deadline instead of polling: a loop that
+    beats is left alone, one that stops beating is tripped once the budget is exceeded (never
+    before), the failsafe is carried out on that thread, and a stop ends it at once."""
+    import time
+
+    from tests.helpers import wait_until
+
+    trips: list = []
+    events: list = []
+    stop = threading.Event()
+    g = Gate(
+        base_cfg,
+        link=None,
+        link_up=threading.Event(),
+        stop_event=stop,
+        on_trip=trips.append,
+        log_event=events.append,
+    )
+    budget_s = base_cfg.safety.loop_budget_s
+    safety = threading.Thread(target=g.run_safety, daemon=True)
+    safety.start()
+    try:
+        assert g.start()
+        t_end = time.monotonic() + 4 * budget_s
+        while time.monotonic() < t_end:  # a healthy loop: beats well inside the budget
+            g.watchdog.beat(time.monotonic())
+            time.sleep(budget_s / 10)
+        assert trips == [] and g.commanding
+        last_s = g.watchdog.last_beat_s
+        wait_until(lambda: trips, 10.0, message="stall tripped")
+        assert len(trips) == 1 and trips[0].startswith("control loop stalled: no tick for")
+        gap_s = float(trips[0].split("no tick for ")[1].split(" s")[0])
+        assert gap_s >= budget_s  # not before the budget is exceeded (the text rounds to ms)
+        assert g.tripped and not g.commanding and g.watchdog.last_beat_s == last_s
+        wait_until(lambda: events, 10.0, message="failsafe carried out")
+        assert events[0]["event"] == "failsafe_done" and events[0]["done"] == "not connected"
+    finally:
+        stop.set()
+        g.wake()
+        safety.join(10.0)
+    assert not safety.is_alive()
+
+
 # ---------------------------------------------------------------------------------------------
 # inputs
 

@@ -28,6 +28,7 @@ from flightd.io import plausibility as pl
 from flightd.io import rtsched, wire
 from flightd.io.cdr import decode_pose_values
 from flightd.vehicle.state import PeerTable
+from flightd.vehicle.timing import Ring
 
 log = logging.getLogger("flightd.daemon")
 
@@ -87,7 +88,7 @@ class LatestSlot:
         #: arrival (monotonic s) of the newest sample received, taken or not; -inf before any
         self.newest_arrival_s = -math.inf
         #: recent arrival intervals (s): how regular the stream is where the daemon sees it
-        self.intervals_s: deque[float] = deque(maxlen=6000)
+        self.intervals_s = Ring(6000)
 
     def on_sample(self, sample) -> None:
         t = time.monotonic()

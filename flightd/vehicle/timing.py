@@ -2,13 +2,14 @@
 
 Threads: the control thread appends to a :class:`Timing` (one deque append per record); the
 event loop reads it through :func:`loop_summary` (the state publisher's ``/timing`` record and
-the exit log line). Pure bookkeeping, no I/O.
+the exit log line). Pure bookkeeping, no I/O. The samples are kept in :class:`Ring` arrays
+and summarised with partial sorts (:func:`percentiles`), so the once-a-second summary does
+not convert every sample kept.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
 
@@ -17,41 +18,91 @@ import numpy as np
 MOCAP_OFFSET_WINDOW = 1000
 
 
+def percentiles(vals, qs: tuple[float, ...]) -> list[float]:
+    """Percentiles ``qs`` (0..100) of the 1-D array ``vals``, linear interpolation between the
+    two nearest ranks (numpy's default method), NaN when empty. One partial sort for all of
+    them, instead of one full pass of :func:`numpy.percentile` each."""
+    n = int(vals.size)
+    if not n:
+        return [math.nan] * len(qs)
+    pos = [q / 100.0 * (n - 1) for q in qs]
+    ranks = sorted({r for p in pos for r in (math.floor(p), min(n - 1, math.floor(p) + 1))})
+    part = np.partition(vals, ranks)
+    out = []
+    for p in pos:
+        lo = math.floor(p)
+        a, b = float(part[lo]), float(part[min(n - 1, lo + 1)])
+        out.append(a + (b - a) * (p - lo))
+    return out
+
+
+class Ring:
+    """The last ``n`` floats appended, in a preallocated array: :meth:`append` from one thread
+    (the control thread, Zenoh's), :meth:`values` from any. The reader gets an array without
+    converting thousands of Python floats, which a deque would cost it on every summary."""
+
+    def __init__(self, n: int):
+        self._a = np.zeros(int(n), dtype=float)
+        self._n = int(n)
+        self._count = 0
+
+    def append(self, v: float) -> None:
+        i = self._count
+        self._a[i % self._n] = v
+        self._count = i + 1
+
+    def __len__(self) -> int:
+        return min(self._count, self._n)
+
+    def values(self) -> np.ndarray:
+        """A copy of what is kept (oldest first once the ring has wrapped)."""
+        count = self._count
+        if count <= self._n:
+            return self._a[:count].copy()
+        i = count % self._n
+        return np.concatenate((self._a[i:], self._a[:i]))
+
+
+def _values(samples) -> np.ndarray:
+    """An array of ``samples``: a :class:`Ring`, or any sequence of floats (a deque)."""
+    if isinstance(samples, Ring):
+        return samples.values()
+    return np.array(tuple(samples), dtype=float)
+
+
 class Timing:
     """Rolling control-loop timing (s): tick period, mocap-arrival-to-setpoint latency, data
     age, compute time, and the spread of the own mocap stream's arrival delay."""
 
     def __init__(self, n: int = 6000):
-        self.periods_s: deque[float] = deque(maxlen=n)
-        self.latencies_s: deque[float] = deque(maxlen=n)
+        self.periods_s = Ring(n)
+        self.latencies_s = Ring(n)
         #: per setpoint sent: age of the newest own sample it was computed from (a tick without
         #: a new sample reuses the previous one, so this counts what the latency leaves out)
-        self.data_age_s: deque[float] = deque(maxlen=n)
-        self.compute_s: deque[float] = deque(maxlen=n)
+        self.data_age_s = Ring(n)
+        self.compute_s = Ring(n)
         #: per own sample a tick took: arrival (our monotonic clock) minus its mocap stamp. The
         #: two clocks differ by an unknown offset, so only the spread is meaningful: how much
         #: later than the fastest recent sample each one arrived (the mocap host's jitter, the
         #: transport and this machine's scheduling).
-        self.mocap_offsets_s: deque[float] = deque(maxlen=min(n, MOCAP_OFFSET_WINDOW))
+        self.mocap_offsets_s = Ring(min(n, MOCAP_OFFSET_WINDOW))
         self.overruns = 0
 
     @staticmethod
     def _pcts(vals: np.ndarray, qs: tuple[float, ...]) -> list[float]:
         """Percentiles ``qs`` of ``vals`` in ms (NaN when empty)."""
-        if not vals.size:
-            return [math.nan] * len(qs)
-        return (1e3 * np.percentile(vals, qs)).tolist()
+        return [1e3 * v for v in percentiles(vals, qs)]
 
     def summary(self, period_s: float) -> dict:
         """Percentiles in ms of everything recorded; ``period_s`` the nominal control period."""
-        # Snapshots first (one C call each): the control thread appends while we read. Then
-        # arrays, not Python loops: this runs on the event loop holding the GIL, which a mocap
-        # sample arriving on Zenoh's thread then waits for.
-        periods = np.array(tuple(self.periods_s), dtype=float)
-        lats = np.array(tuple(self.latencies_s), dtype=float)
-        ages = np.array(tuple(self.data_age_s), dtype=float)
-        comp = np.array(tuple(self.compute_s), dtype=float)
-        offsets = np.array(tuple(self.mocap_offsets_s), dtype=float)
+        # Copies of the rings first: the control thread appends while we read. Then arrays and
+        # partial sorts, not Python loops: this runs on the event loop holding the GIL, which a
+        # mocap sample arriving on Zenoh's thread then waits for.
+        periods = self.periods_s.values()
+        lats = self.latencies_s.values()
+        ages = self.data_age_s.values()
+        comp = self.compute_s.values()
+        offsets = self.mocap_offsets_s.values()
         delay50, delay99 = self._pcts(offsets - offsets.min() if offsets.size else offsets, (50, 99))
         jit = np.abs(periods - period_s)
         jit50, jit99 = self._pcts(jit, (50, 99))
@@ -80,15 +131,15 @@ def loop_summary(timing: Timing, period_s: float, intervals_s, schedule=None) ->
     (:class:`~flightd.vehicle.schedule.MocapLockedSchedule`), the lock: window hits and misses
     and where the taken samples arrived relative to the expected arrival (ms)."""
     out = timing.summary(period_s)
-    iv = tuple(intervals_s)
-    if iv:
-        med = float(np.median(iv))
+    iv = _values(intervals_s)
+    if iv.size:
+        (med,) = percentiles(iv, (50,))
         out["mocap_interval_median_ms"] = 1e3 * med
-        out["mocap_interval_dev_p99_ms"] = 1e3 * float(np.percentile(np.abs(np.subtract(iv, med)), 99))
+        out["mocap_interval_dev_p99_ms"] = 1e3 * percentiles(np.abs(iv - med), (99,))[0]
     if schedule is not None:
         out.update(mocap_locked=schedule.locked, window_hits=schedule.hits, window_misses=schedule.misses)
-        errs = tuple(schedule.errors_s)
-        if errs:
-            p1, p50, p99 = np.percentile(errs, [1, 50, 99])
+        errs = _values(schedule.errors_s)
+        if errs.size:
+            p1, p50, p99 = percentiles(errs, (1, 50, 99))
             out.update(phase_error_p1_ms=1e3 * p1, phase_error_p50_ms=1e3 * p50, phase_error_p99_ms=1e3 * p99)
     return out
