@@ -22,6 +22,7 @@ cleared it no setpoint of ours leaves again.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import os
@@ -54,6 +55,11 @@ PEER_LEASE_MS = 1500
 
 #: CPython GIL switch interval of a daemon process (s); see run_daemon
 GIL_SWITCH_INTERVAL_S = 0.0005
+
+#: allocations (net, of container objects) between two young-generation collections; CPython's
+#: default is 700. Fewer collections of the young objects the tick and the decoders make; the
+#: older generations keep CPython's ratios.
+GC_GEN0_THRESHOLD = 5000
 
 
 def base_priority(control_priority: int) -> int:
@@ -176,9 +182,14 @@ class Daemon:
     # bookkeeping
 
     def timing_summary(self) -> dict:
-        """The control loop's timing (see :func:`flightd.vehicle.timing.loop_summary`) and the
-        flight log's written / dropped records (:meth:`FlightRecorder.counters`)."""
-        return {**self.control_loop.timing_summary(), **self.recorder.counters()}
+        """The control loop's timing (see :func:`flightd.vehicle.timing.loop_summary`), the
+        flight log's written / dropped records (:meth:`FlightRecorder.counters`) and the garbage
+        collections of each generation so far (``gc_collections``)."""
+        return {
+            **self.control_loop.timing_summary(),
+            **self.recorder.counters(),
+            "gc_collections": [st["collections"] for st in gc.get_stats()],
+        }
 
     def error(self, text: str) -> None:
         self.last_error = text
@@ -390,6 +401,7 @@ class Daemon:
         ]
         for t in threads:
             t.start()
+        _settle_garbage_collector()
         state_pub = self.bus.publisher(wire.state_key(self.vid), realtime=True)
         tasks = [asyncio.create_task(self.publisher.run(state_pub, self.stop_event), name="publisher")]
         if self.planner_loop is not None:
@@ -442,6 +454,17 @@ class Daemon:
         # the second signal: leave now, whatever the state (a dead control thread stays an error)
         if not self.control_died:
             self.exit_code = 0
+
+
+def _settle_garbage_collector() -> None:
+    """After start-up: collect once, then move everything alive (modules, the config, Zenoh,
+    MAVSDK, numpy) out of the collector's sight (:func:`gc.freeze`), so a full collection does
+    not walk all of it while the control thread waits for the GIL, and collect the young
+    generation less often (:data:`GC_GEN0_THRESHOLD`)."""
+    gc.collect()
+    gc.freeze()
+    _, gen1, gen2 = gc.get_threshold()
+    gc.set_threshold(GC_GEN0_THRESHOLD, gen1, gen2)
 
 
 def _name_threads() -> None:
