@@ -331,6 +331,42 @@ def test_safety_thread_sees_a_stall_past_the_budget_and_carries_out_the_failsafe
 # inputs
 
 
+def test_own_echo_is_known_by_its_bytes_and_an_impostor_still_counted(base_cfg):
+    """A state on our own key that is byte for byte one we published is our echo (ignored,
+    not counted as a drop); one we did not publish, even with one of our stamps, is an impostor."""
+    inp = Inputs(
+        base_cfg,
+        on_command=lambda c: None,
+        on_stall=lambda s: None,
+        log_record=lambda topic, rec: None,
+        log_every=lambda *a, **k: None,
+    )
+    vid = base_cfg.vehicle_id
+    key = wire.state_key(vid)
+
+    def state(stamp_s, x_m):
+        return wire.encode_state(
+            wire.VehicleState(
+                vehicle_id=vid,
+                stamp_s=stamp_s,
+                mission_state="track",
+                position_m=[x_m, 0.0, 1.0],
+                velocity_m_s=[0.0, 0.0, 0.0],
+                q=[1.0, 0.0, 0.0, 0.0],
+            )
+        )
+
+    mine = state(100.0, 0.0)
+    inp.note_published(100.0, mine)
+    inp.on_peer_state(key, mine, 5.0)
+    assert inp.drops.snapshot() == {} and inp.peer_gate.rejected["own_echo"] == 1
+    # the same stamp with other contents: not our bytes, so decoded, and the stamp says echo
+    inp.on_peer_state(key, state(100.0, 0.5), 5.01)
+    assert inp.drops.snapshot() == {} and inp.peer_gate.rejected["own_echo"] == 2
+    inp.on_peer_state(key, state(101.0, 0.0), 5.02)  # never published: an impostor
+    assert inp.drops.snapshot() == {key: 1, f"{key}:impostor": 1}
+
+
 def test_inputs_deliver_each_command_once_and_drop_garbage(base_cfg):
     got: list[str] = []
     stalls: list[float] = []

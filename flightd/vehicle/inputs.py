@@ -34,6 +34,9 @@ log = logging.getLogger("flightd.daemon")
 
 DEBUG_KEY_FMT = "flightd/{vid}/debug"
 
+#: own published states remembered to recognise their echo (the gate's stamp window)
+OWN_ECHO_WINDOW = 64
+
 #: commands remembered for de-duplication (``flightd ctl`` sends each one a few times)
 SEEN_COMMANDS = 256
 
@@ -174,8 +177,12 @@ class Inputs:
             max_stamp_lead_s=m.max_stamp_lead_s,
             bridge_s=m.jump_bridge_s,
             replay_window=m.replay_window,
+            own_window=OWN_ECHO_WINDOW,
         )
         self._peer_jump_since: dict[int, float] = {}
+        self._own_state_key = wire.state_key(self.vid)
+        #: the encoded states we published lately (as many as the gate remembers stamps of)
+        self._own_payloads: deque[bytes] = deque(maxlen=OWN_ECHO_WINDOW)
         self._on_command = on_command
         self._on_stall = on_stall
         self._log = log_record
@@ -199,6 +206,12 @@ class Inputs:
 
     def on_peer_state(self, key: str, payload: bytes, recv_s: float) -> None:
         """A state on a peer's key, or on our own (an impostor unless it is our own echo)."""
+        if key == self._own_state_key and payload in self._own_payloads:
+            # Byte for byte a state we published, so its stamp is one of ours: the gate would
+            # call it our echo. Said without decoding it.
+            self.peer_gate.rejected[pl.OWN_ECHO] += 1
+            self.peer_gate.detail = ""
+            return
         try:
             vid = wire.vehicle_id_from_key(key)
             st = wire.decode_state(payload)
@@ -240,10 +253,12 @@ class Inputs:
                 key=f"peer{vid}",
             )
 
-    def note_published(self, stamp_s: float) -> None:
-        """Our own state message stamped ``stamp_s`` is going out: its echo on our key is not an
-        impostor."""
+    def note_published(self, stamp_s: float, payload: bytes | None = None) -> None:
+        """Our own state message stamped ``stamp_s`` (encoded: ``payload``) is going out: its
+        echo on our key is not an impostor."""
         self.peer_gate.published(stamp_s)
+        if payload is not None:
+            self._own_payloads.append(bytes(payload))
 
     def on_peer_alive(self, key: str, alive: bool) -> None:
         try:

@@ -262,7 +262,8 @@ class StatePublisher:
     ``mocap_summary()``), ``gate`` (``commanding``, ``tripped``), ``inputs`` (``drops``,
     ``peers``) and ``status()`` (a :class:`Status`).
     ``every_second``: callables run about once a second (housekeeping such as Zenoh's thread
-    priorities); ``on_publish(stamp_s)``: told the stamp of each state just before it goes out.
+    priorities); ``on_publish(stamp_s, payload)``: told the stamp and the encoded bytes of each
+    state just before it goes out.
     """
 
     def __init__(
@@ -275,7 +276,7 @@ class StatePublisher:
         inputs,
         status: Callable[[], Status],
         every_second: tuple[Callable[[], None], ...] = (),
-        on_publish: Callable[[float], None] | None = None,
+        on_publish: Callable[[float, bytes], None] | None = None,
     ):
         self.cfg = cfg
         self.vid = cfg.vehicle_id
@@ -387,7 +388,7 @@ class StatePublisher:
                 msg = self.state_message(t0)
                 payload = wire.encode_state(msg)
                 if self._on_publish is not None:
-                    self._on_publish(msg.stamp_s)  # before the put: its echo may come back at once
+                    self._on_publish(msg.stamp_s, payload)  # before the put: its echo may come back at once
                 publisher.put(payload)
                 n += 1
                 if n % per_second == 1 % per_second:
