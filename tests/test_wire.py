@@ -153,7 +153,21 @@ def _state_err(d: dict | bytes) -> str:
     payload = d if isinstance(d, bytes) else json.dumps(d).encode()
     with pytest.raises(DecodeError) as ei:
         decode_state(payload)
+    with pytest.raises(DecodeError) as ep:
+        wire.decode_peer_state(payload)
+    assert str(ep.value) == str(ei.value)  # the peer path checks every field the same way
     return str(ei.value)
+
+
+def test_peer_state_fields_are_the_decoded_states():
+    s = make_state()
+    payload = encode_state(s)
+    full, peer = decode_state(payload), wire.decode_peer_state(payload)
+    assert peer.vehicle_id == full.vehicle_id and peer.stamp_s == full.stamp_s
+    assert peer.mission_state == full.mission_state
+    assert peer.in_air == full.in_air and peer.healthy == full.healthy
+    assert peer.position_m == full.position_m.tolist() and peer.q == full.q.tolist()
+    assert all(type(x) is float for x in (*peer.position_m, *peer.q))
 
 
 @pytest.mark.parametrize(
@@ -287,11 +301,15 @@ json_values = st.recursive(
 @settings(max_examples=300, deadline=None)
 @given(st.sampled_from(sorted(json.loads(encode_state(make_state())))), json_values)
 def test_any_field_replaced_by_any_json_is_decoded_validly_or_rejected(field, value):
+    payload = json.dumps(state_dict(**{field: value})).encode()
     try:
-        s = decode_state(json.dumps(state_dict(**{field: value})).encode())
+        s = decode_state(payload)
     except DecodeError as e:
         assert field in str(e) or "v" == field
+        with pytest.raises(DecodeError):
+            wire.decode_peer_state(payload)
         return
+    assert wire.decode_peer_state(payload).position_m == s.position_m.tolist()
     assert np.all(np.isfinite(s.position_m)) and abs(np.linalg.norm(s.q) - 1) < 1e-9
 
 

@@ -27,7 +27,7 @@ import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -277,6 +277,10 @@ def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict:
     return d
 
 
+#: one decoder for every payload (``json.loads`` with arguments builds a new one per call)
+_DECODER = json.JSONDecoder(parse_constant=_reject_constant, object_pairs_hook=_no_duplicates)
+
+
 def _load(
     what: str,
     payload: bytes | bytearray | memoryview,
@@ -291,7 +295,7 @@ def _load(
     except UnicodeDecodeError as e:
         raise DecodeError(f"{what}: payload is not UTF-8 ({e.reason} at byte {e.start})") from None
     try:
-        obj = json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_no_duplicates)
+        obj = _DECODER.decode(text)
     except DecodeError as e:
         raise DecodeError(f"{what}: {e}") from None
     except (ValueError, RecursionError) as e:
@@ -444,15 +448,22 @@ def _ids(what: str, name: str, v: Any) -> tuple[int, ...]:
     return tuple(_int(what, f"{name}[{i}]", x, 1, 255) for i, x in enumerate(v))
 
 
-def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
-    """Parse a :class:`VehicleState`; raises DecodeError naming the bad field.
+class PeerStateFields(NamedTuple):
+    """What the peer table and its plausibility gate take of a :class:`VehicleState`, as plain
+    values: ``position_m`` 3 floats ENU, ``q`` 4 floats ``[w, x, y, z]`` (renormalised)."""
 
-    Beyond types, it checks: ``vehicle_id`` in 1..255, ``q`` within 1e-2 of unit norm (returned
-    renormalised), ``drops`` values integers >= 0, ``formation_slot`` in 0..254,
-    ``mission_state`` and ``flight_mode`` names (see :func:`_name_problem`), ``step_m`` null or
-    2 finite numbers. Whether the id
-    matches the key it came on is the caller's check (:func:`flightd.io.plausibility.peer_state_problem`).
-    """
+    vehicle_id: int
+    stamp_s: float
+    mission_state: str
+    position_m: list[float]
+    q: list[float]
+    in_air: bool
+    healthy: bool
+
+
+def _state_values(payload: bytes | bytearray | memoryview) -> dict:
+    """The fields of a :class:`VehicleState` payload, every one checked (see
+    :func:`decode_state`), vectors as lists of floats."""
     w = "VehicleState"
     o = _load(w, payload, _STATE_FIELDS, _STATE_OPTIONAL)
     # Lists here: VehicleState makes its (read-only) arrays once.
@@ -465,7 +476,7 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
         raise DecodeError(f"{w}: field 'drops' must be an object of counters, got {_tname(drops_raw)}")
     drops = {_str(w, "drops key", k): _int(w, f"drops[{_short(k)}]", v, 0) for k, v in drops_raw.items()}
     step = o.get("step_m")
-    return VehicleState(
+    return dict(
         vehicle_id=_int(w, "vehicle_id", o["vehicle_id"], 1, 255),
         stamp_s=_float(w, "stamp_s", o["stamp_s"]),
         mission_state=_name(w, "mission_state", o["mission_state"]),
@@ -487,6 +498,28 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
         peers_active=_ids(w, "peers_active", o.get("peers_active", [])),
         peers_avoided=_ids(w, "peers_avoided", o.get("peers_avoided", [])),
         step_m=None if step is None else _floats(w, "step_m", step, 2),
+    )
+
+
+def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
+    """Parse a :class:`VehicleState`; raises DecodeError naming the bad field.
+
+    Beyond types, it checks: ``vehicle_id`` in 1..255, ``q`` within 1e-2 of unit norm (returned
+    renormalised), ``drops`` values integers >= 0, ``formation_slot`` in 0..254,
+    ``mission_state`` and ``flight_mode`` names (see :func:`_name_problem`), ``step_m`` null or
+    2 finite numbers. Whether the id
+    matches the key it came on is the caller's check (:func:`flightd.io.plausibility.peer_state_problem`).
+    """
+    return VehicleState(**_state_values(payload))
+
+
+def decode_peer_state(payload: bytes | bytearray | memoryview) -> PeerStateFields:
+    """Check a :class:`VehicleState` payload exactly as :func:`decode_state` does (the same
+    DecodeError for the same bad field) and return only what a receiving vehicle's peer table
+    takes (:class:`PeerStateFields`), without building the message's arrays."""
+    v = _state_values(payload)
+    return PeerStateFields(
+        v["vehicle_id"], v["stamp_s"], v["mission_state"], v["position_m"], v["q"], v["in_air"], v["healthy"]
     )
 
 

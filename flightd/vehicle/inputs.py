@@ -214,12 +214,12 @@ class Inputs:
             return
         try:
             vid = wire.vehicle_id_from_key(key)
-            st = wire.decode_state(payload)
+            st = wire.decode_peer_state(payload)
         except Exception as exc:
             self.drops.count(key, str(exc), "decode")
             return
         gate = self.peer_gate
-        why = gate.check(vid, st.vehicle_id, st.stamp_s, st.position_m.tolist(), st.q.tolist(), recv_s)
+        why = gate.check(vid, st.vehicle_id, st.stamp_s, st.position_m, st.q, recv_s)
         if not st.healthy and vid in gate.gates:
             # An unhealthy peer's position is no measurement (before its first mocap it says the
             # origin): its motion is not judged, and its next healthy state starts a new track.
@@ -246,7 +246,7 @@ class Inputs:
                 3,
                 {
                     "vehicle_id": vid,
-                    "position_m": st.position_m.tolist(),
+                    "position_m": list(st.position_m),
                     "in_air": st.in_air,
                     "mission_state": st.mission_state,
                 },
