@@ -3,7 +3,8 @@ control loop.
 
 Threads: :meth:`PlannerLoop.run` is a task on the event loop (it also applies the lost-peer
 rules there); each planning step (:meth:`PlannerLoop.plan_once`) runs on the planner's own
-worker thread (``flightd-planner``), so a slow step never blocks the event loop. The reference
+worker thread (``flightd-planner``), so a slow step never blocks the event loop, and the task
+does not wait for it (it only starts the next one when the previous one is done). The reference
 reaches the control thread through :meth:`~flightd.vehicle.control_loop.ControlLoop.set_plan`.
 """
 
@@ -80,11 +81,11 @@ class PlannerLoop:
     async def run(self, stop_event) -> None:
         """Plan until ``stop_event`` (a :class:`threading.Event`) is set."""
         period = 1.0 / self.cfg.planner.rate_hz
-        loop = asyncio.get_running_loop()
         ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flightd-planner")
         # Absolute deadlines: the planner advances the circle by circling_rate * period per step
         # (eq. 23), so a loop that slips a little per step circles slow.
         next_t = time.monotonic()
+        step = None
         try:
             while not stop_event.is_set():
                 t0 = time.monotonic()
@@ -95,16 +96,23 @@ class PlannerLoop:
                     self._take_peer_states()  # the states that arrived meanwhile, before reading
                 for ev in self._peers.refresh(t0):
                     self._error(ev)
-                if self._mission_state() in PLANNING_STATES:
-                    try:
-                        await loop.run_in_executor(ex, self.plan_once, t0)
-                    except Exception as exc:
-                        self._error(f"planner failed: {type(exc).__name__}: {exc}")
+                if self._mission_state() in PLANNING_STATES and (step is None or step.done()):
+                    # Handed to the planner's thread, not awaited: its end would wake the loop
+                    # once more per step for nothing. A step still running at the next slot
+                    # (a stall) is not queued behind: that slot plans nothing.
+                    step = ex.submit(self.plan_once, t0)
+                    step.add_done_callback(self._report_failure)
                 # just after a control tick (see ControlLoop.quiet_slot_s): a constant offset
                 # from the deadlines, so the steps stay one period apart
                 await asyncio.sleep(max(0.0, self._control.quiet_slot_s(next_t) - time.monotonic()))
         finally:
             ex.shutdown(wait=False)
+
+    def _report_failure(self, step) -> None:
+        """A planning step ended (on the planner's thread): report it if it raised."""
+        exc = None if step.cancelled() else step.exception()
+        if exc is not None:
+            self._error(f"planner failed: {type(exc).__name__}: {exc}")
 
     def plan_once(self, now: float) -> None:
         """One planning step at monotonic ``now`` (planner thread)."""
