@@ -425,3 +425,23 @@ def test_state_message_reads_one_sample_of_the_track(tmp_path):
     x = float(msg.position_m[0])
     assert float(msg.velocity_m_s[0]) == x
     np.testing.assert_allclose(msg.q, quat.from_yaw(0.1 * x), atol=1e-12)
+
+
+def test_stop_event_runs_its_hooks_on_every_set_and_a_failing_hook_stops_no_other():
+    from flightd.vehicle.daemon import StopEvent
+
+    ev = StopEvent()
+    calls: list[str] = []
+
+    def broken():
+        calls.append("broken")
+        raise RuntimeError("hook failed")
+
+    ev.on_set(broken)
+    ev.on_set(lambda: calls.append("second"))
+    assert not ev.is_set() and calls == []
+    ev.set()
+    assert ev.is_set() and calls == ["broken", "second"]
+    ev.set()  # a second stop (the second signal) wakes the waiters again
+    assert calls == ["broken", "second", "broken", "second"]
+    assert ev.wait(0.0)  # still a threading.Event for the threads that wait on it
