@@ -283,8 +283,88 @@ def test_gate_closed_sends_nothing_and_a_trip_keeps_it_closed(base_cfg):
     assert g.start() and g.commanding
 
 
+def test_safety_thread_sees_a_stall_past_the_budget_and_carries_out_the_failsafe(base_cfg):
+    """The safety thread sleeps until the watchdog's deadline instead of polling: a loop that
+    beats is left alone, one that stops beating is tripped once the budget is exceeded (never
+    before), the failsafe is carried out on that thread, and a stop ends it at once."""
+    import time
+
+    from tests.helpers import wait_until
+
+    trips: list = []
+    events: list = []
+    stop = threading.Event()
+    g = Gate(
+        base_cfg,
+        link=None,
+        link_up=threading.Event(),
+        stop_event=stop,
+        on_trip=trips.append,
+        log_event=events.append,
+    )
+    budget_s = base_cfg.safety.loop_budget_s
+    safety = threading.Thread(target=g.run_safety, daemon=True)
+    safety.start()
+    try:
+        assert g.start()
+        t_end = time.monotonic() + 4 * budget_s
+        while time.monotonic() < t_end:  # a healthy loop: beats well inside the budget
+            g.watchdog.beat(time.monotonic())
+            time.sleep(budget_s / 10)
+        assert trips == [] and g.commanding
+        last_s = g.watchdog.last_beat_s
+        wait_until(lambda: trips, 10.0, message="stall tripped")
+        assert len(trips) == 1 and trips[0].startswith("control loop stalled: no tick for")
+        gap_s = float(trips[0].split("no tick for ")[1].split(" s")[0])
+        assert gap_s >= budget_s  # not before the budget is exceeded (the text rounds to ms)
+        assert g.tripped and not g.commanding and g.watchdog.last_beat_s == last_s
+        wait_until(lambda: events, 10.0, message="failsafe carried out")
+        assert events[0]["event"] == "failsafe_done" and events[0]["done"] == "not connected"
+    finally:
+        stop.set()
+        g.wake()
+        safety.join(10.0)
+    assert not safety.is_alive()
+
+
 # ---------------------------------------------------------------------------------------------
 # inputs
+
+
+def test_own_echo_is_known_by_its_bytes_and_an_impostor_still_counted(base_cfg):
+    """A state on our own key that is byte for byte one we published is our echo (ignored,
+    not counted as a drop); one we did not publish, even with one of our stamps, is an impostor."""
+    inp = Inputs(
+        base_cfg,
+        on_command=lambda c: None,
+        on_stall=lambda s: None,
+        log_record=lambda topic, rec: None,
+        log_every=lambda *a, **k: None,
+    )
+    vid = base_cfg.vehicle_id
+    key = wire.state_key(vid)
+
+    def state(stamp_s, x_m):
+        return wire.encode_state(
+            wire.VehicleState(
+                vehicle_id=vid,
+                stamp_s=stamp_s,
+                mission_state="track",
+                position_m=[x_m, 0.0, 1.0],
+                velocity_m_s=[0.0, 0.0, 0.0],
+                q=[1.0, 0.0, 0.0, 0.0],
+            )
+        )
+
+    mine = state(100.0, 0.0)
+    inp.note_published(100.0, mine)
+    inp.on_peer_state(key, mine, 5.0)
+    assert inp.drops.snapshot() == {} and inp.peer_gate.rejected["own_echo"] == 1
+    # the same stamp with other contents: not our bytes, so decoded, and the stamp says echo
+    inp.on_peer_state(key, state(100.0, 0.5), 5.01)
+    assert inp.drops.snapshot() == {} and inp.peer_gate.rejected["own_echo"] == 2
+    inp.on_peer_state(key, state(101.0, 0.0), 5.02)  # never published: an impostor
+    assert inp.drops.snapshot() == {key: 1, f"{key}:impostor": 1}
 
 
 def test_inputs_deliver_each_command_once_and_drop_garbage(base_cfg):
@@ -345,3 +425,23 @@ def test_state_message_reads_one_sample_of_the_track(tmp_path):
     x = float(msg.position_m[0])
     assert float(msg.velocity_m_s[0]) == x
     np.testing.assert_allclose(msg.q, quat.from_yaw(0.1 * x), atol=1e-12)
+
+
+def test_stop_event_runs_its_hooks_on_every_set_and_a_failing_hook_stops_no_other():
+    from flightd.vehicle.daemon import StopEvent
+
+    ev = StopEvent()
+    calls: list[str] = []
+
+    def broken():
+        calls.append("broken")
+        raise RuntimeError("hook failed")
+
+    ev.on_set(broken)
+    ev.on_set(lambda: calls.append("second"))
+    assert not ev.is_set() and calls == []
+    ev.set()
+    assert ev.is_set() and calls == ["broken", "second"]
+    ev.set()  # a second stop (the second signal) wakes the waiters again
+    assert calls == ["broken", "second", "broken", "second"]
+    assert ev.wait(0.0)  # still a threading.Event for the threads that wait on it

@@ -22,6 +22,7 @@ cleared it no setpoint of ours leaves again.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import os
@@ -30,6 +31,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 
 from flightd.config import VehicleConfig
 from flightd.io import rtsched, wire
@@ -54,10 +56,36 @@ PEER_LEASE_MS = 1500
 #: CPython GIL switch interval of a daemon process (s); see run_daemon
 GIL_SWITCH_INTERVAL_S = 0.0005
 
+#: allocations (net, of container objects) between two young-generation collections; CPython's
+#: default is 700. Fewer collections of the young objects the tick and the decoders make; the
+#: older generations keep CPython's ratios.
+GC_GEN0_THRESHOLD = 5000
+
 
 def base_priority(control_priority: int) -> int:
     """SCHED_FIFO priority of the daemon's other threads under ``control.realtime_priority``."""
     return max(1, int(control_priority) - 10)
+
+
+class StopEvent(threading.Event):
+    """The daemon's stop: a :class:`threading.Event` that also runs hooks when it is set (any
+    thread), so that whoever waits for it is woken by the stop rather than polling it."""
+
+    def __init__(self):
+        super().__init__()
+        self._hooks: list[Callable[[], None]] = []
+
+    def on_set(self, hook: Callable[[], None]) -> None:
+        """Run ``hook()`` (quick, any thread) whenever :meth:`set` is called."""
+        self._hooks.append(hook)
+
+    def set(self) -> None:
+        super().set()
+        for hook in list(self._hooks):
+            try:
+                hook()
+            except Exception:  # a hook must not keep the stop from the others
+                log.debug("stop hook failed", exc_info=True)
 
 
 class Daemon:
@@ -72,7 +100,7 @@ class Daemon:
         self.last_error = ""
         self.exit_code = 0
         self.control_died = False
-        self.stop_event = threading.Event()
+        self.stop_event = StopEvent()
         #: set once the autopilot is connected (the control loop forwards mocap from then on)
         self.link_up = threading.Event()
         self.loop: asyncio.AbstractEventLoop | None = None
@@ -91,6 +119,7 @@ class Daemon:
             on_trip=self._on_trip,
             log_event=lambda rec: self.recorder.log("/events", rec),
         )
+        self.stop_event.on_set(self.gate.wake)  # the safety thread may sleep until a deadline
         self.inputs = Inputs(
             cfg,
             on_command=self.handle_command,
@@ -153,9 +182,14 @@ class Daemon:
     # bookkeeping
 
     def timing_summary(self) -> dict:
-        """The control loop's timing (see :func:`flightd.vehicle.timing.loop_summary`) and the
-        flight log's written / dropped records (:meth:`FlightRecorder.counters`)."""
-        return {**self.control_loop.timing_summary(), **self.recorder.counters()}
+        """The control loop's timing (see :func:`flightd.vehicle.timing.loop_summary`), the
+        flight log's written / dropped records (:meth:`FlightRecorder.counters`) and the garbage
+        collections of each generation so far (``gc_collections``)."""
+        return {
+            **self.control_loop.timing_summary(),
+            **self.recorder.counters(),
+            "gc_collections": [st["collections"] for st in gc.get_stats()],
+        }
 
     def error(self, text: str) -> None:
         self.last_error = text
@@ -302,7 +336,7 @@ class Daemon:
     # main
 
     async def run(self) -> int:
-        from flightd.io.bus import Bus, zenoh_config
+        from flightd.io.bus import Bus, SampleQueue, zenoh_config
 
         c = self.cfg
         self.loop = asyncio.get_running_loop()
@@ -341,6 +375,7 @@ class Daemon:
                 mission_state=lambda: self.mission.state,
                 error=self.error,
                 log_record=self.recorder.log,
+                take_peer_states=self.inputs.take_peer_states,
             )
         inp = self.inputs
         self.bus.declare_liveliness(wire.alive_key(self.vid))
@@ -349,10 +384,13 @@ class Daemon:
         # the loop at the mocap rate, and no callback thread of the binding in between.
         self.bus.subscribe_direct(c.mocap_self_key, inp.own_mocap.slot.on_sample)
         self.bus.subscribe_direct(c.mocap_target_key, inp.target_mocap.slot.on_sample)
+        # Peer states wait in one queue on Zenoh's thread until a reader of the peer table (the
+        # state publisher, the planner, the supervisor) takes them: no wake-up of the loop each.
+        inp.peer_queue = SampleQueue(inp.on_peer_state)
         for p in c.peers:
-            self.bus.subscribe_latest(wire.state_key(p), inp.on_peer_state)
+            self.bus.subscribe_queued(wire.state_key(p), inp.peer_queue)
         # our own key too: a state there that we did not publish is an impostor (counted)
-        self.bus.subscribe_latest(wire.state_key(self.vid), inp.on_peer_state)
+        self.bus.subscribe_queued(wire.state_key(self.vid), inp.peer_queue)
         self.bus.subscribe_liveliness(wire.alive_key_expr(), inp.on_peer_alive, history=True)
         self.bus.subscribe_latest(wire.command_key(self.vid), inp.on_command)
         self.bus.subscribe_latest(wire.command_key(wire.ALL_VEHICLES), inp.on_command)
@@ -363,6 +401,7 @@ class Daemon:
         ]
         for t in threads:
             t.start()
+        _settle_garbage_collector()
         state_pub = self.bus.publisher(wire.state_key(self.vid), realtime=True)
         tasks = [asyncio.create_task(self.publisher.run(state_pub, self.stop_event), name="publisher")]
         if self.planner_loop is not None:
@@ -400,11 +439,32 @@ class Daemon:
         return self.exit_code
 
     async def _wait_stop(self) -> None:
-        while not self.stop_event.is_set():
-            await asyncio.sleep(0.05)
+        stopped = asyncio.Event()
+        loop = asyncio.get_running_loop()
+
+        def wake() -> None:
+            try:
+                loop.call_soon_threadsafe(stopped.set)
+            except RuntimeError:  # the loop is closed: nobody waits any more
+                pass
+
+        self.stop_event.on_set(wake)
+        if not self.stop_event.is_set():
+            await stopped.wait()
         # the second signal: leave now, whatever the state (a dead control thread stays an error)
         if not self.control_died:
             self.exit_code = 0
+
+
+def _settle_garbage_collector() -> None:
+    """After start-up: collect once, then move everything alive (modules, the config, Zenoh,
+    MAVSDK, numpy) out of the collector's sight (:func:`gc.freeze`), so a full collection does
+    not walk all of it while the control thread waits for the GIL, and collect the young
+    generation less often (:data:`GC_GEN0_THRESHOLD`)."""
+    gc.collect()
+    gc.freeze()
+    _, gen1, gen2 = gc.get_threshold()
+    gc.set_threshold(GC_GEN0_THRESHOLD, gen1, gen2)
 
 
 def _name_threads() -> None:
@@ -470,6 +530,7 @@ class _SupervisorPort:
         return self.d.control_died
 
     def peer_lost(self, now_s: float) -> bool:
+        self.d.inputs.take_peer_states()
         return bool(self.d.inputs.peers.avoided(now_s))
 
     def shutdown_requested(self) -> bool:

@@ -3,8 +3,10 @@
 Threads: :meth:`LatestSlot.on_sample` runs on Zenoh's callback thread (own and target mocap go
 straight from there to the control thread, no hop through the event loop);
 :meth:`MocapInput.take` runs on the control thread; the :class:`Inputs` handlers
-(``on_peer_state``, ``on_peer_alive``, ``on_command``, ``on_debug``) run on the event loop,
-where :class:`~flightd.io.bus.Bus` delivers them.
+(``on_peer_state``, ``on_peer_alive``, ``on_command``, ``on_debug``) run on the event loop:
+the Bus delivers commands and liveliness there, and peer states wait in a queue that each
+reader of the peer table drains first (:meth:`Inputs.take_peer_states`), so they cost no
+wake-up of the loop of their own.
 
 Nothing here decides anything: a decoded command goes to the callback the daemon gives (the
 supervisor's command inbox), a stall request to the control loop's, a peer's state into the
@@ -26,10 +28,14 @@ from flightd.io import plausibility as pl
 from flightd.io import rtsched, wire
 from flightd.io.cdr import decode_pose_values
 from flightd.vehicle.state import PeerTable
+from flightd.vehicle.timing import Ring
 
 log = logging.getLogger("flightd.daemon")
 
 DEBUG_KEY_FMT = "flightd/{vid}/debug"
+
+#: own published states remembered to recognise their echo (the gate's stamp window)
+OWN_ECHO_WINDOW = 64
 
 #: commands remembered for de-duplication (``flightd ctl`` sends each one a few times)
 SEEN_COMMANDS = 256
@@ -85,7 +91,7 @@ class LatestSlot:
         #: arrival (monotonic s) of the newest sample received, taken or not; -inf before any
         self.newest_arrival_s = -math.inf
         #: recent arrival intervals (s): how regular the stream is where the daemon sees it
-        self.intervals_s: deque[float] = deque(maxlen=6000)
+        self.intervals_s = Ring(6000)
 
     def on_sample(self, sample) -> None:
         t = time.monotonic()
@@ -171,8 +177,12 @@ class Inputs:
             max_stamp_lead_s=m.max_stamp_lead_s,
             bridge_s=m.jump_bridge_s,
             replay_window=m.replay_window,
+            own_window=OWN_ECHO_WINDOW,
         )
         self._peer_jump_since: dict[int, float] = {}
+        self._own_state_key = wire.state_key(self.vid)
+        #: the encoded states we published lately (as many as the gate remembers stamps of)
+        self._own_payloads: deque[bytes] = deque(maxlen=OWN_ECHO_WINDOW)
         self._on_command = on_command
         self._on_stall = on_stall
         self._log = log_record
@@ -180,19 +190,36 @@ class Inputs:
         self._seen_cmds: deque = deque(maxlen=SEEN_COMMANDS)
         self._zenoh_rt_tids: set[int] = set()
         self._zenoh_rt_refused = False
+        #: the peer states' :class:`~flightd.io.bus.SampleQueue` (the daemon attaches it)
+        self.peer_queue = None
 
     # -- handlers (event loop) ----------------------------------------------------------------
 
+    def take_peer_states(self) -> None:
+        """Apply the peer states queued since the last call, oldest first (event loop). Every
+        reader of :attr:`peers` calls this right before it reads, so it sees each state that
+        has arrived by then; the peer table keeps each state's arrival time on Zenoh's thread,
+        so the timeouts count from the arrival, not from here."""
+        q = self.peer_queue
+        if q is not None:
+            q.drain()
+
     def on_peer_state(self, key: str, payload: bytes, recv_s: float) -> None:
         """A state on a peer's key, or on our own (an impostor unless it is our own echo)."""
+        if key == self._own_state_key and payload in self._own_payloads:
+            # Byte for byte a state we published, so its stamp is one of ours: the gate would
+            # call it our echo. Said without decoding it.
+            self.peer_gate.rejected[pl.OWN_ECHO] += 1
+            self.peer_gate.detail = ""
+            return
         try:
             vid = wire.vehicle_id_from_key(key)
-            st = wire.decode_state(payload)
+            st = wire.decode_peer_state(payload)
         except Exception as exc:
             self.drops.count(key, str(exc), "decode")
             return
         gate = self.peer_gate
-        why = gate.check(vid, st.vehicle_id, st.stamp_s, st.position_m.tolist(), st.q.tolist(), recv_s)
+        why = gate.check(vid, st.vehicle_id, st.stamp_s, st.position_m, st.q, recv_s)
         if not st.healthy and vid in gate.gates:
             # An unhealthy peer's position is no measurement (before its first mocap it says the
             # origin): its motion is not judged, and its next healthy state starts a new track.
@@ -219,17 +246,19 @@ class Inputs:
                 3,
                 {
                     "vehicle_id": vid,
-                    "position_m": st.position_m.tolist(),
+                    "position_m": list(st.position_m),
                     "in_air": st.in_air,
                     "mission_state": st.mission_state,
                 },
                 key=f"peer{vid}",
             )
 
-    def note_published(self, stamp_s: float) -> None:
-        """Our own state message stamped ``stamp_s`` is going out: its echo on our key is not an
-        impostor."""
+    def note_published(self, stamp_s: float, payload: bytes | None = None) -> None:
+        """Our own state message stamped ``stamp_s`` (encoded: ``payload``) is going out: its
+        echo on our key is not an impostor."""
         self.peer_gate.published(stamp_s)
+        if payload is not None:
+            self._own_payloads.append(bytes(payload))
 
     def on_peer_alive(self, key: str, alive: bool) -> None:
         try:
