@@ -732,6 +732,17 @@ KEYS: tuple[Key, ...] = (
         hi=80.0,
     ),
     Key(
+        "safety.link_loss_drift_max_m",
+        "float",
+        5.0,
+        "m",
+        "worst-case drift allowed while the autopilot still flies the last setpoint after the link is "
+        "cut: 1/2 g tan(max_tilt_deg) T^2 + v_max T with T its offboard-loss timeout (COM_OF_LOSS_T / "
+        "GUID_TIMEOUT); more, or an unsafe loss action, refuses arming (pre-flight check)",
+        **_POS,
+        hi=100.0,
+    ),
+    Key(
         "safety.failsafe",
         "str",
         "land",

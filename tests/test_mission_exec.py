@@ -9,6 +9,9 @@ from __future__ import annotations
 import asyncio
 import time
 
+import pytest
+
+from flightd.control import link_loss
 from flightd.io.autopilot import AutopilotError
 from flightd.vehicle import mission as ms
 from flightd.vehicle import mission_exec as mx
@@ -18,7 +21,7 @@ from flightd.vehicle import supervisor as sv
 class Port:
     """A vehicle on the ground that arms when told; records every call in order."""
 
-    def __init__(self, refuse_arm: int = 0):
+    def __init__(self, refuse_arm: int = 0, link_loss_refusal: Exception | None = None):
         self.calls: list[tuple] = []
         self.state = ms.CONNECT
         self.armed = False
@@ -26,6 +29,7 @@ class Port:
         self.commands: list[str] = []
         self.shutdown = False
         self.errors: list[str] = []
+        self.link_loss_refusal = link_loss_refusal
 
     # reads
     def connected(self):
@@ -112,6 +116,12 @@ class Port:
     async def stop_offboard(self):
         await asyncio.sleep(10)  # never answers in these tests
 
+    async def read_offboard_loss(self):
+        self.calls.append(("read_offboard_loss",))
+        if self.link_loss_refusal is not None:
+            raise self.link_loss_refusal
+        return "COM_OF_LOSS_T = 1 s: drift up to 4.4 m <= 5 m, then land mode"
+
     def enter(self, state, reason):
         self.calls.append(("enter", state, reason))
         self.state = state
@@ -158,6 +168,43 @@ def test_arm_refused_retried_then_armed_and_shutdown_exits():
         await asyncio.wait_for(task, 5.0)  # warm-up on the ground: disarm, landed, exit
         assert port.state == ms.SHUTDOWN and not port.armed
         assert ("disarm",) in port.calls
+
+    asyncio.run(go())
+
+
+LONG_T = "offboard-loss check: COM_OF_LOSS_T = 30 s lets the vehicle drift up to 3000.0 m"
+
+
+@pytest.mark.parametrize(
+    ("refusal", "reason"),
+    [
+        (link_loss.LinkLossUnsafe(LONG_T, "COM_OF_LOSS_T", 30.0, 3000.0, 5.0), LONG_T),
+        (
+            AutopilotError("COM_OF_LOSS_T could not be read: NO_SYSTEM"),
+            "offboard-loss check: COM_OF_LOSS_T could not be read: NO_SYSTEM",
+        ),
+    ],
+)
+def test_an_offboard_loss_refusal_keeps_the_mission_on_the_ground(refusal, reason):
+    """The check refuses: the reason is reported as a pre-flight problem, ``start`` is refused
+    and nothing is armed; the check is read again after ``link_loss_recheck_s``."""
+
+    async def go():
+        port = Port(link_loss_refusal=refusal)
+        params = sv.SupervisorParams(preflight_report_s=0.05, link_loss_recheck_s=0.2)
+        runner = mx.MissionRunner(port, params, period_s=0.01)
+        task = await _run_until(runner, lambda: any(reason in e for e in port.errors))
+        assert port.state == ms.PREFLIGHT, (port.calls, port.errors)
+        assert f"pre-flight: {reason}" in port.errors
+        port.commands.append("start")
+        await asyncio.wait_for(_poll(lambda: any("start ignored" in e for e in port.errors)), 5.0)
+        await asyncio.wait_for(_poll(lambda: port.calls.count(("read_offboard_loss",)) >= 2), 5.0)
+        assert ("arm",) not in port.calls and port.state == ms.PREFLIGHT
+        # fixed on the autopilot: the next read passes and the vehicle becomes ready
+        port.link_loss_refusal = None
+        await asyncio.wait_for(_poll(lambda: port.state == ms.READY), 5.0)
+        port.shutdown = True
+        await asyncio.wait_for(task, 5.0)
 
     asyncio.run(go())
 

@@ -43,7 +43,8 @@ def _pending(kind, seq, age_s=0.5):
 def calm(state: str) -> tuple[sv.State, sv.Inputs]:
     """A state entered 0.5 s ago and a sample under which it stays and does nothing (LANDED
     always moves on to PREFLIGHT: its calm step does that)."""
-    s = sv.State(mission=state, entered_s=NOW - 0.5, seq=10)
+    # the offboard-loss check passed 0.5 s ago (its re-read is not due)
+    s = sv.State(mission=state, entered_s=NOW - 0.5, seq=10, link_loss="", link_loss_read_s=NOW - 0.5)
     kw: dict = {}
     if state == ms.CONNECT:
         kw = {}
@@ -214,7 +215,7 @@ EXPECTED: dict[str, dict[str, tuple[str, str]]] = {
         "control died": _FS_TRIP,
     },
     ms.LANDED: {
-        **{c: (ms.PREFLIGHT, "enter") for c in CASES},
+        **{c: (ms.PREFLIGHT, "read_link_loss enter") for c in CASES},
         **_GROUND,
     },
     ms.FAILSAFE: {"start": _ERR, "land": _ERR, "hold": _ERR, "shutdown": (ms.SHUTDOWN, "enter")},
@@ -238,7 +239,8 @@ def test_calm_sample_is_calm(state):
     s, i = calm(state)
     s2, acts = sv.step(s, i, P)
     if state == ms.LANDED:
-        assert s2.mission == ms.PREFLIGHT and [a.kind for a in acts] == [sv.ENTER]
+        assert s2.mission == ms.PREFLIGHT and [a.kind for a in acts] == [sv.READ_LINK_LOSS, sv.ENTER]
+        assert s2.link_loss is None  # the next flight waits for a fresh offboard-loss check
     else:
         assert s2.mission == state and acts == (), acts
 
@@ -356,6 +358,11 @@ class Run:
     def kinds(self, acts) -> list[str]:
         return [a.kind for a in acts]
 
+    def pass_link_loss(self) -> tuple[sv.Action, ...]:
+        """Answer the outstanding offboard-loss read: the check passes."""
+        (q,) = [q for q in self.s.pending if q.kind == sv.READ_LINK_LOSS]
+        return self.step(results=(sv.Result(q.seq, q.kind, True),))
+
 
 def _ready_run(**kw) -> Run:
     return Run(sv.State(mission=ms.READY, entered_s=NOW - 1.0), **{**GOOD, **kw})
@@ -383,7 +390,8 @@ def test_arm_refused_is_retried_after_the_back_off_then_disarmed():
     r.step()
     assert r.s.mission == ms.LANDED
     r.step()
-    r.step()
+    assert r.s.mission == ms.PREFLIGHT
+    r.pass_link_loss()
     assert r.s.mission == ms.READY
 
 
@@ -449,8 +457,8 @@ def test_land_during_offboard_confirmation_leaves_nothing_for_the_next_flight():
     r.inputs.update(armed=False, offboard_plugin_active=False)
     r.step(results=tuple(sv.Result(q, k, True) for k, q in seqs.items()))
     assert r.s.mission == ms.LANDED
-    for _ in range(3):
-        r.step()
+    r.step()
+    r.pass_link_loss()
     assert r.s.mission == ms.READY
     # the next flight, with no command in between, goes all the way up
     acts = r.step(command="start")
@@ -556,7 +564,7 @@ def test_autostart_starts_once():
 
 
 def test_preflight_problems_reported_once_each():
-    s = sv.State(mission=ms.PREFLIGHT, entered_s=NOW - 3.0)
+    s = sv.State(mission=ms.PREFLIGHT, entered_s=NOW - 3.0, link_loss_read_s=NOW)
     i = sv.Inputs(now_s=NOW, **{**GOOD, "armable": False})
     s, acts = sv.step(s, i, P)
     assert [a.text for a in acts] == ["pre-flight: autopilot not armable (pre-arm checks)"]
@@ -628,3 +636,98 @@ def test_table_markdown_lists_every_state():
     md = sv.table_markdown()
     for state in ms.STATES:
         assert f"## `{state}`" in md
+
+
+# ---------------------------------------------------------------------------------------------
+# the offboard-loss check (docs/fault-tests.md#checked-before-flight)
+
+TOO_FAR = (
+    "offboard-loss check: COM_OF_LOSS_T = 30 s lets the vehicle drift up to 3118.3 m before the "
+    "autopilot acts (tilt 35 deg, speed 1 m/s), more than safety.link_loss_drift_max_m = 5 m"
+)
+
+
+def _link_loss_read(acts) -> sv.Action:
+    (a,) = [a for a in acts if a.kind == sv.READ_LINK_LOSS]
+    return a
+
+
+def test_entering_preflight_reads_the_offboard_loss_parameters_and_waits_for_the_answer():
+    s, i = calm(ms.FORWARD_MOCAP)
+    s, acts = sv.step(s, replace(i, poses_forwarded=100), P)
+    assert s.mission == ms.PREFLIGHT and [a.kind for a in acts] == [sv.READ_LINK_LOSS, sv.ENTER]
+    assert s.link_loss is None and s.pending_kind(sv.READ_LINK_LOSS)
+    read = _link_loss_read(acts)
+    # every other check passes, but not without the answer
+    s, acts = sv.step(s, replace(i, now_s=NOW + 0.04, poses_forwarded=100), P)
+    assert s.mission == ms.PREFLIGHT and acts == ()
+    assert "reading the autopilot's parameters" in sv.preflight_problems(
+        replace(i, poses_forwarded=100), P, s
+    )
+    s, acts = sv.step(
+        s, replace(i, now_s=NOW + 0.08, results=(sv.Result(read.seq, sv.READ_LINK_LOSS, True),)), P
+    )
+    assert s.mission == ms.READY and [a.kind for a in acts] == [sv.ENTER] and s.link_loss == ""
+
+
+def test_an_offboard_loss_refusal_is_a_preflight_problem_reported_once_and_read_again():
+    s = replace(calm(ms.PREFLIGHT)[0], link_loss=None, pending=_pending(sv.READ_LINK_LOSS, 9))
+    i = sv.Inputs(now_s=NOW, **GOOD)
+    s, acts = sv.step(s, replace(i, results=(sv.Result(9, sv.READ_LINK_LOSS, False, TOO_FAR),)), P)
+    # the answer itself is no error (the report below is): and the checks fail with it
+    assert s.mission == ms.PREFLIGHT and acts == () and s.link_loss == TOO_FAR
+    t = NOW + P.preflight_report_s
+    s, acts = sv.step(s, replace(i, now_s=t), P)
+    assert [(a.kind, a.text) for a in acts] == [(sv.ERROR, f"pre-flight: {TOO_FAR}")]
+    s, acts = sv.step(s, replace(i, now_s=t + 0.04, command="start"), P)
+    assert s.mission == ms.PREFLIGHT and [a.kind for a in acts] == [sv.ERROR]
+    assert "pre-flight checks fail" in acts[0].text
+    # read again after link_loss_recheck_s; the refusal stands (not reported again) meanwhile
+    s, acts = sv.step(s, replace(i, now_s=s.link_loss_read_s + P.link_loss_recheck_s), P)
+    read = _link_loss_read(acts)
+    assert [a.kind for a in acts] == [sv.READ_LINK_LOSS] and s.link_loss == TOO_FAR
+    s, acts = sv.step(s, replace(i, now_s=s.link_loss_read_s + 0.04), P)
+    assert acts == () and s.mission == ms.PREFLIGHT
+    # fixed on the autopilot: the next answer passes and the vehicle is ready
+    s, acts = sv.step(
+        s,
+        replace(i, now_s=s.link_loss_read_s + 0.08, results=(sv.Result(read.seq, sv.READ_LINK_LOSS, True),)),
+        P,
+    )
+    assert s.mission == ms.READY
+
+
+def test_a_refusal_while_ready_fails_the_checks_with_its_reason():
+    s, i = calm(ms.READY)
+    s, acts = sv.step(s, replace(i, now_s=NOW + P.link_loss_recheck_s), P)
+    read = _link_loss_read(acts)
+    assert s.mission == ms.READY and [a.kind for a in acts] == [sv.READ_LINK_LOSS]
+    t = NOW + P.link_loss_recheck_s + 0.04
+    s, acts = sv.step(
+        s, replace(i, now_s=t, results=(sv.Result(read.seq, sv.READ_LINK_LOSS, False, TOO_FAR),)), P
+    )
+    assert s.mission == ms.PREFLIGHT and acts[-1].kind == sv.ENTER and TOO_FAR in acts[-1].text
+
+
+def test_start_beats_the_recheck_in_ready():
+    s, i = calm(ms.READY)
+    s, acts = sv.step(s, replace(i, now_s=NOW + P.link_loss_recheck_s, command="start"), P)
+    assert s.mission == ms.ARM and sv.READ_LINK_LOSS not in [a.kind for a in acts]
+
+
+def test_an_unanswered_offboard_loss_read_refuses_with_its_own_reason():
+    s = replace(calm(ms.PREFLIGHT)[0], link_loss=None, pending=_pending(sv.READ_LINK_LOSS, 9, age_s=0.0))
+    i = sv.Inputs(now_s=NOW + P.command_timeout_s + 0.01, **GOOD)
+    s, acts = sv.step(s, i, P)
+    assert (
+        s.link_loss == f"offboard-loss check: the parameters did not arrive within {P.command_timeout_s:g} s"
+    )
+    # reported once, as a pre-flight problem like every other (not as a refused command)
+    assert [a.text for a in acts if a.kind == sv.ERROR] == [f"pre-flight: {s.link_loss}"]
+    assert s.mission == ms.PREFLIGHT
+
+
+def test_the_initial_state_has_no_offboard_loss_verdict():
+    s = sv.State.initial(NOW, P)
+    assert s.link_loss is None
+    assert "offboard-loss check" in sv.preflight_problems(sv.Inputs(now_s=NOW, **GOOD), P, s)

@@ -6,8 +6,9 @@ Three kinds of call, kept apart on purpose (docs/platform.md#calls-threads-and-s
   synchronous call, straight into libmavsdk (microseconds), from whichever thread runs the
   control loop. Never through an executor: MAVSDK's asyncio wrappers send every call through
   the shared default thread pool, which slow commands can hold for seconds.
-- **Commands** (arm, offboard start/stop, land, hold, disarm, mode): ``await``-able through the
-  ``mavsdk.asyncio`` plugins, for the mission supervisor.
+- **Commands** (arm, offboard start/stop, land, hold, disarm, mode) and **parameter reads**
+  (:meth:`AutopilotLink.read_params`, the pre-flight offboard-loss check): ``await``-able
+  through the ``mavsdk.asyncio`` plugins, for the mission supervisor.
 - **Failsafe commands** (:meth:`failsafe_sync`): the same commands as blocking synchronous calls,
   for the safety thread, which must work while the event loop or the pool is busy.
 
@@ -151,6 +152,7 @@ class AutopilotLink:
         self._telemetry_plugin = None
         self._mocap = None
         self._direct = None
+        self._param = None
         self._lock = threading.Lock()
         #: setpoints handed to MAVSDK while the link was up (they may arrive)
         self.setpoints_sent = 0
@@ -168,6 +170,7 @@ class AutopilotLink:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.asyncio.plugins.param import ParamAsync
         from mavsdk.plugins.mavlink_direct import MavlinkDirect
         from mavsdk.plugins.mocap import Mocap
         from mavsdk.plugins.telemetry import Telemetry as SyncTelemetry
@@ -183,6 +186,7 @@ class AutopilotLink:
         raw = system._system
         self._offboard = OffboardAsync(system)
         self._action = ActionAsync(system)
+        self._param = ParamAsync(system)
         self._telemetry_plugin = SyncTelemetry(raw)
         self._mocap = Mocap(raw)
         self._direct = MavlinkDirect(raw)
@@ -322,6 +326,25 @@ class AutopilotLink:
 
     async def stop_offboard(self) -> None:
         await self._call("offboard stop", self._offboard.stop)
+
+    async def read_params(self, specs, timeout_s: float = 10.0) -> dict[str, float | int]:
+        """Read autopilot parameters over MAVSDK's param plugin: ``specs`` is a sequence of
+        ``(name, "float" | "int")``; returns name -> value. Raises :class:`AutopilotError` naming
+        the parameter that could not be read (unknown, wrong type, no answer within
+        ``timeout_s``)."""
+        if self._param is None:
+            raise AutopilotError("parameter read: not connected")
+        out: dict[str, float | int] = {}
+        for name, kind in specs:
+            get = self._param.get_param_int if kind == "int" else self._param.get_param_float
+            try:
+                value = await asyncio.wait_for(get(name), timeout_s)
+            except TimeoutError:
+                raise AutopilotError(f"{name} could not be read: no answer within {timeout_s:g} s") from None
+            except Exception as exc:  # MAVSDK's ParamError names the result (NOT_FOUND, WRONG_TYPE, ...)
+                raise AutopilotError(f"{name} could not be read: {exc}") from exc
+            out[name] = int(value) if kind == "int" else float(value)
+        return out
 
     async def _call(self, what: str, fn) -> None:
         try:

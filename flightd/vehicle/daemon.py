@@ -521,6 +521,9 @@ class _SupervisorPort:
     async def stop_offboard(self) -> None:
         await self.d.link.stop_offboard()
 
+    async def read_offboard_loss(self) -> str:
+        return await mx.read_offboard_loss(self.d.link, self.d.cfg)
+
     # -- outputs
     def enter(self, state: str, reason: str) -> None:
         m = self.d.mission

@@ -29,7 +29,10 @@ the commanding gate
 the control thread
     ``set_phase(phase, ground_z_m)``, ``accept_mocap()``.
 the autopilot link (coroutines; raising means refused)
-    ``arm()``, ``disarm()``, ``start_offboard()``, ``stop_offboard()``.
+    ``arm()``, ``disarm()``, ``start_offboard()``, ``stop_offboard()``;
+    ``read_offboard_loss()`` → the passing check's summary, raising
+    :class:`~flightd.control.link_loss.LinkLossUnsafe` (or :class:`AutopilotError` when the
+    parameters cannot be read) when it refuses (:func:`read_offboard_loss` does it for the daemon).
 outputs
     ``enter(state, reason)`` (the mission record: log, publish, flight log), ``error(text)``,
     ``rotate_flight_log()`` (non-blocking).
@@ -45,6 +48,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
+from flightd.control import link_loss
 from flightd.io.autopilot import LINK_TIMEOUT_S, AutopilotError
 from flightd.vehicle import supervisor as sv
 
@@ -100,6 +104,7 @@ class MissionPort(Protocol):
     async def disarm(self) -> None: ...
     async def start_offboard(self) -> None: ...
     async def stop_offboard(self) -> None: ...
+    async def read_offboard_loss(self) -> str: ...
 
     def enter(self, state: str, reason: str) -> None: ...
     def error(self, text: str) -> None: ...
@@ -124,6 +129,28 @@ def supervisor_params(cfg) -> sv.SupervisorParams:
         failsafe_action=cfg.safety.failsafe,
         link_timeout_s=LINK_TIMEOUT_S,
     )
+
+
+def link_loss_bounds(cfg) -> link_loss.Bounds:
+    """The offboard-loss check's bounds from a validated :class:`flightd.config.VehicleConfig`:
+    the tilt bound ``safety.max_tilt_deg``, the speed bound (``planner.max_speed_m_s`` plus the
+    controller's cruise speed ``k_b b_xy / k_a``) and ``safety.link_loss_drift_max_m``."""
+    return link_loss.Bounds(
+        tilt_max_deg=cfg.safety.max_tilt_deg,
+        speed_max_m_s=link_loss.speed_bound_m_s(
+            cfg.planner.max_speed_m_s, cfg.control.gains.cruise_speed_xy_m_s
+        ),
+        drift_max_m=cfg.safety.link_loss_drift_max_m,
+    )
+
+
+async def read_offboard_loss(link, cfg) -> str:
+    """Read the offboard-loss parameters of ``cfg.autopilot`` over ``link``
+    (:class:`flightd.io.autopilot.AutopilotLink`) and check them
+    (:func:`flightd.control.link_loss.check_offboard_loss`): the summary when they pass; raises
+    :class:`~flightd.control.link_loss.LinkLossUnsafe` or :class:`AutopilotError` otherwise."""
+    values = await link.read_params(link_loss.PARAMS[cfg.autopilot])
+    return link_loss.check_offboard_loss(cfg.autopilot, values, link_loss_bounds(cfg))
 
 
 def sample_inputs(port: MissionPort, now_s: float, results: tuple[sv.Result, ...] = ()) -> sv.Inputs:
@@ -247,23 +274,33 @@ class MissionRunner:
             raise ValueError(f"unknown action kind {k!r}")
 
     def _launch(self, a: sv.Action) -> None:
-        fn = {
-            sv.ARM: self.port.arm,
-            sv.DISARM: self.port.disarm,
-            sv.START_OFFBOARD: self.port.start_offboard,
-            sv.STOP_OFFBOARD: self.port.stop_offboard,
-        }[a.kind]
+        fn = getattr(
+            self.port,
+            {
+                sv.ARM: "arm",
+                sv.DISARM: "disarm",
+                sv.START_OFFBOARD: "start_offboard",
+                sv.STOP_OFFBOARD: "stop_offboard",
+                sv.READ_LINK_LOSS: "read_offboard_loss",
+            }[a.kind],
+        )
 
         async def call() -> None:
             try:
-                await fn()
+                summary = await fn()
                 result = sv.Result(a.seq, a.kind, True)
+                if a.kind == sv.READ_LINK_LOSS:
+                    log.info("offboard-loss check passed: %s", summary)
             except asyncio.CancelledError:
                 raise
-            except AutopilotError as exc:  # its text says what failed and why
+            except link_loss.LinkLossUnsafe as exc:  # names the parameter, its value and the drift
                 result = sv.Result(a.seq, a.kind, False, str(exc))
+            except AutopilotError as exc:  # its text says what failed and why
+                detail = f"offboard-loss check: {exc}" if a.kind == sv.READ_LINK_LOSS else str(exc)
+                result = sv.Result(a.seq, a.kind, False, detail)
             except Exception as exc:  # MAVSDK's own errors count as refusals too
-                result = sv.Result(a.seq, a.kind, False, f"{a.kind} failed: {type(exc).__name__}: {exc}")
+                what = "offboard-loss check" if a.kind == sv.READ_LINK_LOSS else f"{a.kind} failed"
+                result = sv.Result(a.seq, a.kind, False, f"{what}: {type(exc).__name__}: {exc}")
             self._results.append(result)
 
         task = asyncio.get_running_loop().create_task(call(), name=f"mission-{a.kind}-{a.seq}")

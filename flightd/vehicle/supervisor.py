@@ -54,9 +54,12 @@ ERROR = "error"  #: report ``text`` (``last_error``, log, flight log)
 ROTATE_LOG = "rotate_flight_log"  #: start a new flight log file (one per flight)
 ACCEPT_MOCAP = "accept_mocap"  #: the operator accepts the own mocap track re-established after a jump
 EXIT = "exit"  #: the supervisor is done: the daemon exits
+#: read the autopilot's offboard-loss parameters and check them against the drift bound (async;
+#: the Result's ``detail`` says why it refuses, docs/fault-tests.md#checked-before-flight)
+READ_LINK_LOSS = "read_link_loss"
 
 #: action kinds that are MAVSDK commands: answered later by a Result
-ASYNC_KINDS = frozenset({ARM, DISARM, START_OFFBOARD, STOP_OFFBOARD})
+ASYNC_KINDS = frozenset({ARM, DISARM, START_OFFBOARD, STOP_OFFBOARD, READ_LINK_LOSS})
 
 #: states in which the vehicle is armed or being armed
 ARMED_OR_ARMING = frozenset(ms.COMMANDING | {ms.ARM})
@@ -135,6 +138,11 @@ class SupervisorParams:
     link_timeout_s: float = _param(
         0.5,
         "s, nothing from the autopilot this long: the link is lost (``flightd.io.autopilot.LINK_TIMEOUT_S``)",
+    )
+    link_loss_recheck_s: float = _param(
+        5.0,
+        "s, in ``preflight`` and ``ready``: the offboard-loss parameters are read and checked again "
+        "this often (a fix made on the autopilot is seen without a restart)",
     )
     preflight_report_s: float = _param(
         2.0, "s, in ``preflight`` before failed checks are reported (each new text once)"
@@ -290,10 +298,16 @@ class State:
     exited: bool = False
     #: when the autopilot link went silent (None: not lost); kept across states
     link_lost_since_s: float | None = None
+    #: the offboard-loss check (docs/fault-tests.md#checked-before-flight): "" passed, the
+    #: refusal's reason, or None while the first answer since entering ``preflight`` is out;
+    #: kept across states until the next check answers
+    link_loss: str | None = ""
+    #: when the offboard-loss parameters were last asked for
+    link_loss_read_s: float = -math.inf
 
     @classmethod
     def initial(cls, now_s: float, params: SupervisorParams) -> State:
-        return cls(entered_s=now_s, autostart_pending=params.autostart)
+        return cls(entered_s=now_s, autostart_pending=params.autostart, link_loss=None)
 
     def outcome(self, kind: str) -> str | None:
         """This state's answer to ``kind``: "" done, a reason when refused, None if none yet."""
@@ -332,8 +346,16 @@ def target_fresh(i: Inputs, p: SupervisorParams) -> bool:
     return i.target_age_s <= p.target_timeout_s
 
 
-def preflight_problems(i: Inputs, p: SupervisorParams) -> str:
-    """The failed pre-flight checks, joined by '; ' ('' when all pass)."""
+def link_loss_problem(s: State) -> str:
+    """What the offboard-loss check says against flying ('' when it passed)."""
+    if s.link_loss is None:
+        return "offboard-loss check: reading the autopilot's parameters"
+    return s.link_loss
+
+
+def preflight_problems(i: Inputs, p: SupervisorParams, s: State | None = None) -> str:
+    """The failed pre-flight checks, joined by '; ' ('' when all pass); with ``s`` the
+    offboard-loss check's verdict too."""
     out = []
     if not own_fresh(i, p):
         out.append("mocap of self stale")
@@ -351,6 +373,8 @@ def preflight_problems(i: Inputs, p: SupervisorParams) -> str:
         out.append("vehicle reports in air")
     if not i.armable:
         out.append("autopilot not armable (pre-arm checks)")
+    if s is not None and (ll := link_loss_problem(s)):
+        out.append(ll)
     return "; ".join(out)
 
 
@@ -416,11 +440,11 @@ def _t_forwarded(s, i, p):
 
 
 def _t_checks_fail(s, i, p):
-    return preflight_problems(i, p) or None
+    return preflight_problems(i, p, s) or None
 
 
 def _t_checks_report(s, i, p):
-    problems = preflight_problems(i, p)
+    problems = preflight_problems(i, p, s)
     if problems and _in_state_s(s, i) > p.preflight_report_s and problems != s.reported:
         return problems
     return None
@@ -548,6 +572,12 @@ def _t_link_back(s, i, p):
     return None
 
 
+def _t_link_loss_recheck(s, i, p):
+    if s.pending_kind(READ_LINK_LOSS) or i.now_s - s.link_loss_read_s < p.link_loss_recheck_s:
+        return None
+    return "offboard-loss parameters read again"
+
+
 def _t_exit_due(s, i, p):
     return "exit" if not s.exited and i.now_s >= s.exit_at_s and not s.pending else None
 
@@ -591,7 +621,7 @@ TRIGGERS: dict[str, tuple[str, Pred]] = {
     "poses forwarded": ("`forward_poses_needed` poses forwarded (or forwarding off)", _t_forwarded),
     "checks pass": (
         "every pre-flight check passes",
-        lambda s, i, p: "pre-flight checks passed" if not preflight_problems(i, p) else None,
+        lambda s, i, p: "pre-flight checks passed" if not preflight_problems(i, p, s) else None,
     ),
     "checks fail": ("a pre-flight check fails", _t_checks_fail),
     "checks fail (report)": (
@@ -644,6 +674,10 @@ TRIGGERS: dict[str, tuple[str, Pred]] = {
     "on the ground": ("disarmed and not in air for `on_ground_settle_s`", _t_on_ground),
     "landed": ("always (the next step)", lambda s, i, p: "landed, checking again"),
     "exit due": ("the exit time has come and no command is outstanding", _t_exit_due),
+    "offboard-loss recheck due": (
+        "no offboard-loss read outstanding and `link_loss_recheck_s` since the last",
+        _t_link_loss_recheck,
+    ),
     "link lost": ("connected, and nothing from the autopilot for `link_timeout_s`", _t_link_lost),
     "link back": ("after a loss: messages again, and a heartbeat newer than the loss", _t_link_back),
 }
@@ -876,7 +910,12 @@ TABLE: dict[str, tuple[Rule, ...]] = {
         _SHUTDOWN_GROUND,
         _DIED_GROUND,
         _r("mocap lost", ms.WAIT_MOCAP, "", ""),
-        _r("poses forwarded", ms.PREFLIGHT, "", "the estimator has a pose"),
+        _r(
+            "poses forwarded",
+            ms.PREFLIGHT,
+            "=link_loss_pending read_link_loss",
+            "the estimator has a pose; read and check the offboard-loss parameters",
+        ),
         *_ground_commands(ms.FORWARD_MOCAP),
         *_ground_ignored("mocap lost"),
     ),
@@ -897,6 +936,7 @@ TABLE: dict[str, tuple[Rule, ...]] = {
         _refuse("land", "on the ground"),
         _refuse("hold", _NOT_FLYING),
         _refuse("abort", "nothing to abort"),
+        _r("offboard-loss recheck due", None, "read_link_loss", "read and check them again"),
         *_ground_ignored("mocap lost"),
     ),
     ms.READY: (
@@ -920,6 +960,12 @@ TABLE: dict[str, tuple[Rule, ...]] = {
         _refuse("land", "on the ground"),
         _refuse("hold", _NOT_FLYING),
         _refuse("abort", "nothing to abort"),
+        _r(
+            "offboard-loss recheck due",
+            None,
+            "read_link_loss",
+            "read and check them again (a refusal makes `checks fail`)",
+        ),
         *_ground_ignored("mocap lost", "target lost"),
     ),
     ms.ARM: (
@@ -1095,7 +1141,12 @@ TABLE: dict[str, tuple[Rule, ...]] = {
         _SHUTDOWN_GROUND,
         _DIED_GROUND,
         *_ground_commands(ms.LANDED),
-        _r("landed", ms.PREFLIGHT, "", "check again for the next flight"),
+        _r(
+            "landed",
+            ms.PREFLIGHT,
+            "=link_loss_pending read_link_loss",
+            "check again for the next flight, the offboard-loss parameters too",
+        ),
         *_ground_ignored(),
     ),
     ms.FAILSAFE: (
@@ -1185,11 +1236,16 @@ def _bookkeep(s: State, i: Inputs, p: SupervisorParams) -> tuple[State, list[Act
     out: list[Action] = []
     pending = list(s.pending)
     outcomes = list(s.outcomes)
+    link_loss = s.link_loss
     for r in i.results:
         match = next((q for q in pending if q.seq == r.seq and q.kind == r.kind), None)
         if match is None:
             continue  # the answer to a command that already timed out: it was reported then
         pending.remove(match)
+        if r.kind == READ_LINK_LOSS:
+            # a verdict, not a command: the pre-flight checks report it
+            link_loss = "" if r.ok else (r.detail or "offboard-loss check refused")
+            continue
         outcomes = [o for o in outcomes if o[0] != r.kind]
         outcomes.append((r.kind, "" if r.ok else (r.detail or f"{r.kind} refused")))
         if not r.ok:
@@ -1198,13 +1254,21 @@ def _bookkeep(s: State, i: Inputs, p: SupervisorParams) -> tuple[State, list[Act
         if i.now_s - q.since_s > p.command_timeout_s:
             pending.remove(q)
             text = f"{q.kind}: no answer within {p.command_timeout_s:g} s"
+            if q.kind == READ_LINK_LOSS:
+                link_loss = (
+                    f"offboard-loss check: the parameters did not arrive within {p.command_timeout_s:g} s"
+                )
+                continue
             outcomes = [o for o in outcomes if o[0] != q.kind]
             outcomes.append((q.kind, text))
             out.append(Action(ERROR, text=text))
     shutdown_s = s.shutdown_s
     if i.shutdown_requested and shutdown_s is None:
         shutdown_s = i.now_s
-    return replace(s, pending=tuple(pending), outcomes=tuple(outcomes), shutdown_s=shutdown_s), out
+    s = replace(
+        s, pending=tuple(pending), outcomes=tuple(outcomes), shutdown_s=shutdown_s, link_loss=link_loss
+    )
+    return s, out
 
 
 def _enter(s: State, new: str, reason: str, now_s: float) -> State:
@@ -1232,6 +1296,8 @@ def _async(s: State, kind: str, now_s: float, out: list[Action]) -> State:
         s = replace(s, attempts=s.attempts + 1, retry_at_s=-math.inf)
     if kind == DISARM:
         s = replace(s, last_disarm_s=now_s)
+    if kind == READ_LINK_LOSS:
+        s = replace(s, link_loss_read_s=now_s)
     return s
 
 
@@ -1257,7 +1323,7 @@ def _apply(
             out.append(
                 Action(TRIP_FAILSAFE, text=reason, failsafe=p.failsafe_action if how == "configured" else how)
             )
-        elif spec in (ARM, DISARM, START_OFFBOARD, STOP_OFFBOARD):
+        elif spec in (ARM, DISARM, START_OFFBOARD, STOP_OFFBOARD, READ_LINK_LOSS):
             s = _async(s, spec, i.now_s, out)
         elif spec == "stop_offboard?":
             if i.offboard_plugin_active or i.offboard_mode:
@@ -1299,6 +1365,8 @@ def _apply(
             s = replace(s, link_lost_since_s=i.now_s - i.link_age_s)
         elif spec == "=link_back":
             s = replace(s, link_lost_since_s=None)
+        elif spec == "=link_loss_pending":
+            s = replace(s, link_loss=None)
         else:  # pragma: no cover - the table test checks every spec
             raise ValueError(f"unknown action spec {spec!r} in {old.mission}/{rule.on}")
     if rule.to is not None and rule.to != old.mission:
@@ -1402,7 +1470,10 @@ def table_markdown() -> str:
         "Actions: `phase:P` sets the control phase; `failsafe:A` trips the failsafe with the",
         "autopilot action A (`safety.failsafe`: the configured one); `stop_offboard?` stops",
         "offboard only when our offboard plugin is active or the mode is ours; `release_control`",
-        "stops sending and drops the offboard plugin without a mode command (passive).",
+        "stops sending and drops the offboard plugin without a mode command (passive);",
+        "`read_link_loss` reads the autopilot's offboard-loss parameters and checks the drift they",
+        "allow (`safety.link_loss_drift_max_m`, docs/fault-tests.md): a refusal is a pre-flight",
+        "problem until a later read passes.",
         "",
         "Flight order:",
         "",
@@ -1460,6 +1531,7 @@ __all__ = [
     "SupervisorParams",
     "allowed_transitions",
     "first_rule",
+    "link_loss_problem",
     "preflight_problems",
     "step",
     "table_markdown",
