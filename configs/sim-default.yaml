@@ -20,7 +20,7 @@ vehicles:                # vehicle i gets sysid i+1, sends to 127.0.0.1:14540+i,
     start_enu_m: [3.0, 0.0, 0.0]
     params:
       GUID_OPTIONS: 8            # bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate
-      GUID_TIMEOUT: 3.0
+      GUID_TIMEOUT: 1.0          # default 3 s; 1 s passes the daemon's offboard-loss check (docs/fault-tests.md)
     # airframe: {mass_kg: 1.0, max_thrust_n: 20.0, inertia_kg_m2: [0.01, 0.01, 0.02], max_torque_nm: [0.5, 0.5, 0.3]}
     # telemetry_hz: {LOCAL_POSITION_NED: 30, ATTITUDE_QUATERNION: 50, ATTITUDE: 50}
 

@@ -246,8 +246,19 @@ def test_e_systemd_notify_ready_status_watchdog(tmp_path):
 @pytest.mark.parametrize(
     "variant, params, ap_cfg, mode",
     [
-        ("climb-rate", {}, {"guided_mode": "guided_nogps", "guid_options_thrust": False}, "GUIDED_NOGPS"),
-        ("thrust", {"GUID_OPTIONS": 8}, {"guided_mode": "guided", "guid_options_thrust": True}, "GUIDED"),
+        # GUID_TIMEOUT 1 s: ArduPilot's 3 s fails the pre-flight offboard-loss check
+        (
+            "climb-rate",
+            {"GUID_TIMEOUT": 1.0},
+            {"guided_mode": "guided_nogps", "guid_options_thrust": False},
+            "GUIDED_NOGPS",
+        ),
+        (
+            "thrust",
+            {"GUID_OPTIONS": 8, "GUID_TIMEOUT": 1.0},
+            {"guided_mode": "guided", "guid_options_thrust": True},
+            "GUIDED",
+        ),
     ],
 )
 def test_f_ardupilot_guided_thrust_semantics(tmp_path, variant, params, ap_cfg, mode):
