@@ -98,7 +98,10 @@ def cut_stack(tmp_path):
         "start_enu_m": [1.5, 0.0, 0.0],
         "params": {"COM_OF_LOSS_T": OF_LOSS_S, "COM_OBL_RC_ACT": 4},
     }
-    s = Stack(str(tmp_path / "cut"), [veh], vehicle_cfg={"mission": {"autostart": False}})
+    # a timeout longer than the 1 s cut lets the worst case reach 9.2 m (35 deg, 1 m/s): the
+    # pre-flight offboard-loss check is told to allow it, as a user choosing this timeout would
+    vc = {"mission": {"autostart": False}, "safety": {"link_loss_drift_max_m": 10.0}}
+    s = Stack(str(tmp_path / "cut"), [veh], vehicle_cfg=vc)
     relay = Relay(s.mav_ports[0])
     with open(s.sim_yaml) as f:
         sim = yaml.safe_load(f)
