@@ -642,7 +642,7 @@ def test_table_markdown_lists_every_state():
 # the offboard-loss check (docs/fault-tests.md#checked-before-flight)
 
 TOO_FAR = (
-    "offboard-loss check: COM_OF_LOSS_T = 30 s lets the vehicle drift up to 3118.3 m before the "
+    "offboard-loss check: COM_OF_LOSS_T = 30 s lets the vehicle drift up to 3120.0 m before the "
     "autopilot acts (tilt 35 deg, speed 1 m/s), more than safety.link_loss_drift_max_m = 5 m"
 )
 
