@@ -1,11 +1,13 @@
 """Benchmark: lockstep closed loop speed (1 kHz physics and eq. 16, 100 Hz eq. 5, 20 Hz planning).
 
-Run: ``python benchmarks/bench_lockstep.py [--vehicles 2 8 32] [--sim-s S] [--inner-loops auto px4]``.
+Run: ``python benchmarks/bench_lockstep.py [--vehicles 2 8 32] [--sim-s S]
+[--inner-loops auto px4 ardupilot]``.
 For each formation size and inner loop the vehicles start on their circle (radius chosen so
 that ring neighbours are at least 1.5 m apart) and the run is timed end to end; the real-time
 factor is simulated seconds per wall-clock second. Inner loops (``LockstepConfig.inner_loop``):
-``auto`` is the paper's eq. 16 (compiled when built), ``px4`` PX4's own inner loop with the
-mixer, lagging motors and rotor drag. A second table times the 1 kHz inner step alone.
+``auto`` is the paper's eq. 16 (compiled when built), ``px4`` / ``ardupilot`` PX4's /
+ArduCopter's own inner loop with the mixer, lagging motors and rotor drag; each own loop's cost
+is the share of eq. 16's speed it loses. A second table times the 1 kHz inner step alone.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from sim.batch import (
     COMPILED_INNER,
     BatchAttitudeController,
     BatchDynamics,
+    CompiledArduPilotPlant,
     CompiledInnerLoop,
     CompiledPx4Plant,
 )
@@ -60,14 +63,20 @@ def inner_step_us(n: int, steps: int = 3000) -> float:
     return (time.perf_counter() - t0) / steps * 1e6
 
 
-def compiled_step_us(n: int, px4: bool, steps: int = 3000) -> float:
-    """One physics step of all vehicles in the compiled loop (eq. 16 or PX4's plant), hovering."""
+def compiled_step_us(n: int, inner: str, steps: int = 3000) -> float:
+    """One physics step of all vehicles in the compiled loop ('eq16', 'px4' or 'ardupilot'), hovering."""
     af = DEFAULT_AIRFRAME
-    loop = CompiledPx4Plant(af, n) if px4 else CompiledInnerLoop(AttitudeGains(), af, n)
-    x = loop.x if px4 else loop.xs
+    own = inner != "eq16"
+    if inner == "px4":
+        loop = CompiledPx4Plant(af, n)
+    elif inner == "ardupilot":
+        loop = CompiledArduPilotPlant(af, n)
+    else:
+        loop = CompiledInnerLoop(AttitudeGains(), af, n)
+    x = loop.x if own else loop.xs
     x[:, 2] = 1.5
     x[:, 6] = 1.0
-    thrust = np.full(n, af.hover_thrust_norm if px4 else af.mass_kg * af.gravity_m_s2)
+    thrust = np.full(n, af.hover_thrust_norm if own else af.mass_kg * af.gravity_m_s2)
     t0 = time.perf_counter()
     loop.run(thrust, steps, 0.001)
     return (time.perf_counter() - t0) / steps * 1e6
@@ -78,12 +87,16 @@ def main() -> int:
     ap.add_argument("--vehicles", type=int, nargs="+", default=[2, 8, 32])
     ap.add_argument("--sim-s", type=float, default=None, help="simulated seconds (default 20 / 10 / 4 s)")
     ap.add_argument(
-        "--inner-loops", nargs="+", default=["auto", "px4"], help="LockstepConfig.inner_loop values"
+        "--inner-loops",
+        nargs="+",
+        default=["auto", "px4", "ardupilot"],
+        help="LockstepConfig.inner_loop values",
     )
     args = ap.parse_args()
     print(machine())
     head = ("vehicles", "inner", "sim s", "wall s", "x real time", "min sep m", "radius m")
-    print(" ".join(f"{h:>{w}s}" for h, w in zip(head, (8, 8, 6, 7, 11, 9, 8), strict=True)))
+    print(" ".join(f"{h:>{w}s}" for h, w in zip(head, (8, 9, 6, 7, 11, 9, 8), strict=True)))
+    speed: dict[tuple[int, str], float] = {}
     for n in args.vehicles:
         prm, start, yaw = formation(n)
         sim_s = args.sim_s or (20.0 if n <= 2 else 10.0 if n <= 8 else 4.0)
@@ -94,16 +107,23 @@ def main() -> int:
             t0 = time.perf_counter()
             res = run_lockstep(cfg)
             wall = time.perf_counter() - t0
+            speed[n, il] = sim_s / wall
             print(
-                f"{n:8d} {il:>8s} {sim_s:6.1f} {wall:7.2f} {sim_s / wall:11.1f} "
+                f"{n:8d} {il:>9s} {sim_s:6.1f} {wall:7.2f} {sim_s / wall:11.1f} "
                 f"{res.min_separation_m().min():9.2f} {prm.target_distance_m:8.2f}"
             )
+    if "auto" in args.inner_loops:
+        for (n, il), x in speed.items():
+            if il in ("px4", "ardupilot"):
+                cost = 1.0 - x / speed[n, "auto"]
+                print(f"{n:8d} vehicles: {il} costs {100.0 * cost:5.1f} % of eq. 16's speed (target <= 30 %)")
     print("1 kHz inner step of all vehicles (inner loop + RK4 eq. 1):")
     for n in args.vehicles:
         line = f"{n:8d} vehicles {inner_step_us(n):8.1f} us per step (NumPy eq. 16)"
         if COMPILED_INNER:
-            eq16, px4 = compiled_step_us(n, False), compiled_step_us(n, True)
+            eq16, px4, ap = (compiled_step_us(n, k) for k in ("eq16", "px4", "ardupilot"))
             line += f", {eq16:6.2f} (compiled eq. 16), {px4:6.2f} (compiled PX4)"
+            line += f", {ap:6.2f} (compiled ArduPilot)"
         print(line)
     return 0
 

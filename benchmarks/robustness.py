@@ -212,6 +212,11 @@ def table(cells: list[dict], scenarios, variants) -> str:
     return "\n".join(lines)
 
 
+#: ``flightd`` as its console script runs it, from this interpreter (the package has no __main__)
+_FLIGHTD_CLI = "import sys; from flightd.cli import main; sys.exit(main())"
+_METRICS = ("target_distance_rms_m", "min_separation_m", "settle_time_s", "circling_rate_rad_s")
+
+
 def run_full_stack_row(variant: str, scenarios, out_root: str) -> list[dict]:
     cells = []
     for name in scenarios:
@@ -224,9 +229,14 @@ def run_full_stack_row(variant: str, scenarios, out_root: str) -> list[dict]:
                 yaml.safe_dump(raw, fh)
             out = os.path.join(out_root, f"{name}-{variant.replace(' ', '_').replace('%', 'pc')}")
             t0 = time.perf_counter()
-            rc = subprocess.call([sys.executable, "-m", "flightd", "sim", path, "--out", out], cwd=REPO)
-            with open(os.path.join(out, "metrics.json"), encoding="utf-8") as fh:
-                m = json.load(fh)
+            rc = subprocess.call([sys.executable, "-c", _FLIGHTD_CLI, "sim", path, "--out", out], cwd=REPO)
+            try:
+                with open(os.path.join(out, "metrics.json"), encoding="utf-8") as fh:
+                    m = json.load(fh)
+            except (OSError, ValueError) as exc:
+                m = {k: None for k in _METRICS}
+                m["passed"] = False
+                m["failures"] = [f"flightd sim exited {rc} without metrics ({exc})"]
         cells.append(
             {
                 "scenario": name,

@@ -24,7 +24,13 @@
  *   sim.vehicle.SimVehicle (external force not felt on the ground). x: float64 (n, PX4_STATE),
  *   the 13 rigid-body values then the S_* plant states below; thrust_norm (n,) 0..1; consts
  *   (PX4_CONSTS,) the P_* values below; tau (n, 3) written: the motors' torque [N m, FLU].
- * The module's API constant names these signatures.
+ *
+ * ardupilot_plant(x, q_d, thrust_norm, ext, consts, steps, dt, tau)
+ *   The same with ArduCopter's own inner loop (sim/inner/ardupilot.py) and ArduPilot's mixer
+ *   factors. x: float64 (n, AP_STATE), the 13 rigid-body values then the R_* states below;
+ *   consts (AP_CONSTS,) the A_* values below.
+ * The module's API constant names these signatures; PX4_GROUND / AP_GROUND are the columns of x
+ * that say "on the ground after the last step".
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -283,13 +289,19 @@ enum {
     S_HAS_PREV = 16, /* 1 once the gyro filter holds a sample */
     S_DF = 17,       /* low-passed rate derivative (3) */
     S_INT = 20,      /* rate integrator (3) */
-    S_MOT = 23,      /* motor thrust fractions (4) */
-    S_RUN = 27,      /* motor run time [s] */
-    S_SATP = 28,     /* the mixer cut positive torque last step, per axis (3) */
-    S_SATN = 31,     /* ... negative (3) */
-    S_GROUND = 34,   /* on the ground after the last step */
-    S_RUNNING = 35,  /* the inner loop ran last step */
+    S_TAIL = 23,     /* the mixer's, motors' and ground's state, T_* below */
     SLEN = 36
+};
+
+/* the plant state both inner loops share, from a flavour's tail offset on */
+enum {
+    T_MOT = 0,      /* motor thrust fractions (4) */
+    T_RUN = 4,      /* motor run time [s] */
+    T_SATP = 5,     /* the mixer cut positive torque last step, per axis (3) */
+    T_SATN = 8,     /* ... negative (3) */
+    T_GROUND = 11,  /* on the ground after the last step */
+    T_RUNNING = 12, /* the inner loop ran last step */
+    TLEN = 13
 };
 
 static const double SX[4] = {-1.0, 1.0, 1.0, -1.0};
@@ -371,8 +383,8 @@ static void px4_rate(const double *k, double *s, const double *w, const double *
         double ff = k[P_KFF0 + i] * sp[i];
         u[i] = k[P_KP0 + i] * e + s[S_INT + i] - k[P_KD0 + i] * s[S_DF + i] + ff;
         if (!landed && dt > 0.0) {
-            if (s[S_SATP + i] != 0.0) e = fmin_py(e, 0.0);
-            if (s[S_SATN + i] != 0.0) e = fmax_py(e, 0.0);
+            if (s[S_TAIL + T_SATP + i] != 0.0) e = fmin_py(e, 0.0);
+            if (s[S_TAIL + T_SATN + i] != 0.0) e = fmax_py(e, 0.0);
             double f = e / k[P_IFACTOR];
             f = fmax_py(0.0, 1.0 - f * f);
             double v = s[S_INT + i] + f * k[P_KI0 + i] * e * dt;
@@ -386,9 +398,9 @@ static void px4_rate(const double *k, double *s, const double *w, const double *
     s[S_HAS_PREV] = 1.0;
 }
 
-/* sim.actuators.mix; saturation flags into the state row */
-static void mix4(const double *k, double thrust, const double *u, double *f, double *s) {
-    double kr = k[P_MIX_R], kp = k[P_MIX_P], ky = k[P_MIX_Y];
+/* sim.actuators.mix with the flavour's factors mixf (roll, pitch, yaw); saturation flags into tail t */
+static void mix4(const double *mixf, double thrust, const double *u, double *f, double *t_st) {
+    double kr = mixf[0], kp = mixf[1], ky = mixf[2];
     double ux = u[0], uy = u[1], uz = u[2];
     double t = fmin_py(fmax_py(thrust, 0.0), 1.0);
     double rp[4], hi, lo;
@@ -416,8 +428,9 @@ static void mix4(const double *k, double thrust, const double *u, double *f, dou
     }
     for (int i = 0; i < 4; i++) f[i] = fmin_py(1.0, fmax_py(0.0, f[i] + scale_y * yaw[i]));
     int cut_rp = scale_rp < 1.0 - 1e-9, cut_y = scale_y < 1.0 - 1e-9;
-    s[S_SATP + 0] = cut_rp && ux > 0.0, s[S_SATP + 1] = cut_rp && uy > 0.0, s[S_SATP + 2] = cut_y && uz > 0.0;
-    s[S_SATN + 0] = cut_rp && ux < 0.0, s[S_SATN + 1] = cut_rp && uy < 0.0, s[S_SATN + 2] = cut_y && uz < 0.0;
+    double *sp = t_st + T_SATP, *sn = t_st + T_SATN;
+    sp[0] = cut_rp && ux > 0.0, sp[1] = cut_rp && uy > 0.0, sp[2] = cut_y && uz > 0.0;
+    sn[0] = cut_rp && ux < 0.0, sn[1] = cut_rp && uy < 0.0, sn[2] = cut_y && uz < 0.0;
 }
 
 static inline double curve_inverse(double t, double fac) {
@@ -427,27 +440,21 @@ static inline double curve_inverse(double t, double fac) {
     return fmin_py(1.0, (-b + sqrt(b * b + 4.0 * fac * t)) / (2.0 * fac));
 }
 
-/* one InnerLoopPlant step of vehicle row s (SimVehicle's view: thrust_norm, ext zero on the ground) */
-static void px4_plant_step(const double *k, double *s, const double *q_d, double thrust_norm, const double *ext_in,
-                           double dt, double a_g, double a_d, double a_m, double *tau_out) {
-    double q[4] = {s[6], s[7], s[8], s[9]}, w[3] = {s[10], s[11], s[12]}, v[3] = {s[3], s[4], s[5]};
-    int on_ground = s[S_GROUND] != 0.0;
-    if (s[S_RUNNING] == 0.0) { /* Px4InnerLoop.reset: the rate controller forgets */
-        for (int i = 0; i < 3; i++) s[S_INT + i] = s[S_RF + i] = s[S_DF + i] = 0.0;
-        s[S_HAS_PREV] = 0.0;
-        s[S_RUNNING] = 1.0;
-    }
-    double sp[3], u[3], f[4];
-    px4_att(k, q, q_d, sp);
-    px4_rate(k, s, w, sp, dt, on_ground, a_g, a_d, u);
-    mix4(k, thrust_norm, u, f, s);
+/* InnerLoopPlant.step after the inner loop's torques u: mixer (mixf: roll, pitch, yaw factors,
+ * then the autopilot's thrust-curve parameter), motors, drag, RK4; q, v the state at the start
+ * of the step; tail t_st the T_* block of vehicle row s */
+static void plant_tail(const double *k, double *s, double *t_st, const double *mixf, double thrust_norm,
+                       const double *u, const double *q, const double *v, int on_ground, const double *ext_in,
+                       double dt, double a_m, double *tau_out) {
+    double f[4];
+    mix4(mixf, thrust_norm, u, f, t_st);
     /* QuadMotors.step */
-    double *g = s + S_MOT, fac = k[P_CURVE_TRUE];
-    s[S_RUN] += dt;
-    double sag = k[P_SAG] * s[S_RUN] / 60.0;
+    double *g = t_st + T_MOT, fac = k[P_CURVE_TRUE];
+    t_st[T_RUN] += dt;
+    double sag = k[P_SAG] * t_st[T_RUN] / 60.0;
     double scale = k[P_SCALE] * fmax_py(0.0, 1.0 - sag);
     for (int i = 0; i < 4; i++) {
-        double cmd = curve_inverse(f[i], k[P_CURVE_AP]);
+        double cmd = curve_inverse(f[i], mixf[3]);
         double c = fmin_py(1.0, fmax_py(0.0, cmd));
         g[i] += a_m * (scale * (fac * c * c + (1.0 - fac) * c) - g[i]);
     }
@@ -472,14 +479,250 @@ static void px4_plant_step(const double *k, double *s, const double *q_d, double
     }
     double e0 = on_ground ? 0.0 : ext_in[0], e1 = on_ground ? 0.0 : ext_in[1], e2 = on_ground ? 0.0 : ext_in[2];
     double ext[3] = {e0 + dx, e1 + dy, e2 + dz};
-    s[S_GROUND] = rk4(k, s, thrust_n, tau, dt, ext, k[P_GROUND]);
+    t_st[T_GROUND] = rk4(k, s, thrust_n, tau, dt, ext, k[P_GROUND]);
     tau_out[0] = tau[0], tau_out[1] = tau[1], tau_out[2] = tau[2];
 }
 
-static PyObject *px4_plant(PyObject *self, PyObject *args) {
+/* one InnerLoopPlant step of vehicle row s (SimVehicle's view: thrust_norm, ext zero on the ground) */
+static void px4_plant_step(const double *k, double *s, const double *q_d, double thrust_norm, const double *ext_in,
+                           double dt, double a_g, double a_d, double a_m, double *tau_out) {
+    double q[4] = {s[6], s[7], s[8], s[9]}, w[3] = {s[10], s[11], s[12]}, v[3] = {s[3], s[4], s[5]};
+    double *t_st = s + S_TAIL;
+    int on_ground = t_st[T_GROUND] != 0.0;
+    if (t_st[T_RUNNING] == 0.0) { /* Px4InnerLoop.reset: the rate controller forgets */
+        for (int i = 0; i < 3; i++) s[S_INT + i] = s[S_RF + i] = s[S_DF + i] = 0.0;
+        s[S_HAS_PREV] = 0.0;
+        t_st[T_RUNNING] = 1.0;
+    }
+    double sp[3], u[3];
+    px4_att(k, q, q_d, sp);
+    px4_rate(k, s, w, sp, dt, on_ground, a_g, a_d, u);
+    double mixf[4] = {k[P_MIX_R], k[P_MIX_P], k[P_MIX_Y], k[P_CURVE_AP]};
+    plant_tail(k, s, t_st, mixf, thrust_norm, u, q, v, on_ground, ext_in, dt, a_m, tau_out);
+}
+
+/* ---- ArduCopter's own inner loop: sim/inner/ardupilot.py (ArduPilotInnerLoop: input shaping,
+ * angle P, AC_PID rate loops), then the same mixer (ArduPilot's factors), motors, drag and RK4,
+ * the same arithmetic in the same order. The first 17 constants are the P_MASS..P_GROUND of
+ * the PX4 table. */
+
+enum {
+    A_INPUT_TC = P_GROUND + 1, A_FF_ENAB, A_ANG_P0, A_ANG_P1, A_ANG_P2, A_ACC0, A_ACC1, A_ACC2,
+    A_RMAX0, A_RMAX1, A_RMAX2, A_ACC_RP_MIN, A_ACC_RP_MAX, A_ACC_Y_MIN, A_ACC_Y_MAX, A_THRUST_ERR,
+    A_KP0, A_KP1, A_KP2, A_KI0, A_KI1, A_KI2, A_KD0, A_KD1, A_KD2, A_KFF0, A_KFF1, A_KFF2,
+    A_IMAX0, A_IMAX1, A_IMAX2, A_FLTT0, A_FLTT1, A_FLTT2, A_FLTE0, A_FLTE1, A_FLTE2,
+    A_FLTD0, A_FLTD1, A_FLTD2, A_MIX_R, A_MIX_P, A_MIX_Y, A_CURVE_AP, ACONSTS
+};
+
+/* per-vehicle state: the 13 rigid-body values, the shared tail, then the inner loop's */
+enum {
+    R_TAIL = 13,               /* T_* block */
+    R_TQ = R_TAIL + TLEN,      /* attitude target (4) */
+    R_TR = R_TQ + 4,           /* the target's rate [rad/s, its frame] (3) */
+    R_INT = R_TR + 3,          /* rate integrators (3) */
+    R_TF = R_INT + 3,          /* low-passed rate target (3) */
+    R_EF = R_TF + 3,           /* low-passed rate error (3) */
+    R_EP = R_EF + 3,           /* last step's filtered error (3) */
+    R_DF = R_EP + 3,           /* low-passed derivative (3) */
+    R_HAS_PREV = R_DF + 3,     /* 1 once the rate filters hold a sample */
+    ALEN
+};
+
+/* sim.inner.ardupilot.sqrt_controller */
+static double sqrt_ctrl(double error, double p, double accel_max, double dt) {
+    double rate;
+    if (accel_max <= 0.0) {
+        rate = error * p;
+    } else if (p == 0.0) {
+        rate = copysign(sqrt(2.0 * accel_max * fabs(error)), error);
+    } else {
+        double linear = accel_max / (p * p);
+        if (error > linear)
+            rate = sqrt(2.0 * accel_max * (error - linear / 2.0));
+        else if (error < -linear)
+            rate = -sqrt(2.0 * accel_max * (-error - linear / 2.0));
+        else
+            rate = error * p;
+    }
+    if (dt > 0.0) {
+        double cap = fabs(error) / dt;
+        rate = fmin_py(cap, fmax_py(-cap, rate));
+    }
+    return rate;
+}
+
+/* _to_rotvec */
+static void to_rotvec(const double *q, double *v) {
+    double w = q[0], x = q[1], y = q[2], z = q[3];
+    if (w < 0.0) w = -w, x = -x, y = -y, z = -z;
+    double s = sqrt(x * x + y * y + z * z);
+    if (s < 1e-12) {
+        v[0] = 2.0 * x, v[1] = 2.0 * y, v[2] = 2.0 * z;
+        return;
+    }
+    double a = 2.0 * atan2(s, w) / s;
+    v[0] = a * x, v[1] = a * y, v[2] = a * z;
+}
+
+/* _from_rotvec */
+static void from_rotvec(const double *v, double *q) {
+    double a = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    if (a < 1e-12) {
+        q[0] = 1.0, q[1] = 0.5 * v[0], q[2] = 0.5 * v[1], q[3] = 0.5 * v[2];
+        return;
+    }
+    double s = sin(0.5 * a) / a;
+    q[0] = cos(0.5 * a), q[1] = s * v[0], q[2] = s * v[1], q[3] = s * v[2];
+}
+
+static inline void conj4(const double *q, double *o) { o[0] = q[0], o[1] = -q[1], o[2] = -q[2], o[3] = -q[3]; }
+
+/* thrust_heading_error(target, q): err (3), returns the tilt error angle */
+static double thrust_heading_error(const double *target, const double *q, double *err) {
+    double za[3], zb[3], red[4], qc[4], t1[4], qtb[4], tilt[3], rq[4], rqc[4], rest[4];
+    zaxis(q, za);
+    zaxis(target, zb);
+    double c = za[0] * zb[0] + za[1] * zb[1] + za[2] * zb[2];
+    double x = za[1] * zb[2] - za[2] * zb[1];
+    double y = za[2] * zb[0] - za[0] * zb[2];
+    double z = za[0] * zb[1] - za[1] * zb[0];
+    double w = 1.0 + c;
+    double n = sqrt(w * w + x * x + y * y + z * z);
+    if (n < 1e-9)
+        red[0] = 0.0, red[1] = 1.0, red[2] = 0.0, red[3] = 0.0;
+    else
+        red[0] = w / n, red[1] = x / n, red[2] = y / n, red[3] = z / n;
+    conj4(q, qc);
+    qmul(qc, red, t1);
+    qmul(t1, q, qtb);
+    to_rotvec(qtb, tilt);
+    qmul(red, q, rq);
+    conj4(rq, rqc);
+    qmul(rqc, target, rest);
+    if (rest[0] < 0.0) rest[0] = -rest[0], rest[1] = -rest[1], rest[2] = -rest[2], rest[3] = -rest[3];
+    err[0] = tilt[0], err[1] = tilt[1], err[2] = 2.0 * atan2(rest[3], rest[0]);
+    return sqrt(tilt[0] * tilt[0] + tilt[1] * tilt[1]);
+}
+
+/* ArduPilotAttitudeControl.update (with _shape) on the state row s */
+static void ap_att(const double *k, double *s, const double *q, const double *q_d, const double *w, double dt,
+                   double *out) {
+    double *tq = s + R_TQ, *tr = s + R_TR;
+    if (k[A_FF_ENAB] == 0.0) {
+        memcpy(tq, q_d, 4 * sizeof(double));
+        tr[0] = tr[1] = tr[2] = 0.0;
+    } else {
+        double tc[4], e4[4], err[3], dq[4], nq[4], rv[3];
+        conj4(tq, tc);
+        qmul(tc, q_d, e4);
+        to_rotvec(e4, err);
+        for (int i = 0; i < 3; i++) {
+            double a = k[A_ACC0 + i];
+            double want = sqrt_ctrl(err[i], 1.0 / k[A_INPUT_TC], a, dt);
+            double rm = k[A_RMAX0 + i];
+            if (rm > 0.0) want = fmin_py(rm, fmax_py(-rm, want));
+            if (a > 0.0) {
+                double step = a * dt, cur = tr[i];
+                want = fmin_py(cur + step, fmax_py(cur - step, want));
+            }
+            tr[i] = want;
+        }
+        for (int i = 0; i < 3; i++) rv[i] = tr[i] * dt;
+        from_rotvec(rv, dq);
+        qmul(tq, dq, nq);
+        double nn = sqrt(nq[0] * nq[0] + nq[1] * nq[1] + nq[2] * nq[2] + nq[3] * nq[3]);
+        tq[0] = nq[0] / nn, tq[1] = nq[1] / nn, tq[2] = nq[2] / nn, tq[3] = nq[3] / nn;
+    }
+    double err[3];
+    double tilt_err = thrust_heading_error(tq, q, err);
+    for (int i = 0; i < 3; i++) {
+        double a = k[A_ACC0 + i] / 2.0;
+        if (i < 2)
+            a = fmin_py(k[A_ACC_RP_MAX], fmax_py(k[A_ACC_RP_MIN], a));
+        else
+            a = fmin_py(k[A_ACC_Y_MAX], fmax_py(k[A_ACC_Y_MIN], a));
+        out[i] = sqrt_ctrl(err[i], k[A_ANG_P0 + i], a, dt);
+        double rm = k[A_RMAX0 + i];
+        if (rm > 0.0) out[i] = fmin_py(rm, fmax_py(-rm, out[i]));
+    }
+    /* feed-forward of the target's rate, rotated from the target frame into the body (_rotate) */
+    double qc[4], r[4];
+    conj4(q, qc);
+    qmul(qc, tq, r);
+    double rw = r[0], rx = r[1], ry = r[2], rz = r[3];
+    double t0 = 2.0 * (ry * tr[2] - rz * tr[1]);
+    double t1 = 2.0 * (rz * tr[0] - rx * tr[2]);
+    double t2 = 2.0 * (rx * tr[1] - ry * tr[0]);
+    double ff0 = tr[0] + rw * t0 + (ry * t2 - rz * t1);
+    double ff1 = tr[1] + rw * t1 + (rz * t0 - rx * t2);
+    double ff2 = tr[2] + rw * t2 + (rx * t1 - ry * t0);
+    double te = k[A_THRUST_ERR];
+    out[0] += ff0;
+    out[1] += ff1;
+    if (tilt_err > 2.0 * te) {
+        out[2] = w[2];
+    } else if (tilt_err > te) {
+        double kk = 1.0 - (tilt_err - te) / te;
+        out[2] = w[2] * (1.0 - kk) + (out[2] + ff2) * kk;
+    } else {
+        out[2] += ff2;
+    }
+}
+
+/* ArduPilotRateControl.update on the state row s; a: the filters' alphas (t, e, d per axis) */
+static void ap_rate(const double *k, double *s, const double *w, const double *target, double dt, int landed,
+                    const double *a_t, const double *a_e, const double *a_d, double *u) {
+    int first = s[R_HAS_PREV] == 0.0;
+    const double *satp = s + R_TAIL + T_SATP, *satn = s + R_TAIL + T_SATN;
+    if (first)
+        for (int i = 0; i < 3; i++) s[R_TF + i] = target[i];
+    for (int i = 0; i < 3; i++) {
+        double tf = s[R_TF + i] + a_t[i] * (target[i] - s[R_TF + i]);
+        s[R_TF + i] = tf;
+        double e_raw = tf - w[i];
+        double ef = first ? e_raw : s[R_EF + i] + a_e[i] * (e_raw - s[R_EF + i]);
+        s[R_EF + i] = ef;
+        if (!first && dt > 0.0) s[R_DF + i] += a_d[i] * ((ef - s[R_EP + i]) / dt - s[R_DF + i]);
+        if (!landed && dt > 0.0) {
+            int limited = (satp[i] != 0.0 && ef > 0.0) || (satn[i] != 0.0 && ef < 0.0);
+            if (!limited) {
+                double m = k[A_IMAX0 + i];
+                s[R_INT + i] = fmin_py(m, fmax_py(-m, s[R_INT + i] + ef * k[A_KI0 + i] * dt));
+            }
+        }
+        u[i] = k[A_KP0 + i] * ef + s[R_INT + i] + k[A_KD0 + i] * s[R_DF + i] + k[A_KFF0 + i] * tf;
+        s[R_EP + i] = ef;
+    }
+    s[R_HAS_PREV] = 1.0;
+}
+
+static void ap_plant_step(const double *k, double *s, const double *q_d, double thrust_norm, const double *ext_in,
+                          double dt, const double *a_t, const double *a_e, const double *a_d, double a_m,
+                          double *tau_out) {
+    double q[4] = {s[6], s[7], s[8], s[9]}, w[3] = {s[10], s[11], s[12]}, v[3] = {s[3], s[4], s[5]};
+    double *t_st = s + R_TAIL;
+    int on_ground = t_st[T_GROUND] != 0.0;
+    if (t_st[T_RUNNING] == 0.0) { /* ArduPilotInnerLoop.reset(q): filters forget, target on q */
+        for (int i = 0; i < 3; i++) s[R_INT + i] = s[R_EF + i] = s[R_DF + i] = s[R_TR + i] = 0.0;
+        s[R_HAS_PREV] = 0.0;
+        memcpy(s + R_TQ, q, sizeof q);
+        t_st[T_RUNNING] = 1.0;
+    }
+    double sp[3], u[3];
+    ap_att(k, s, q, q_d, w, dt, sp);
+    ap_rate(k, s, w, sp, dt, on_ground, a_t, a_e, a_d, u);
+    double mixf[4] = {k[A_MIX_R], k[A_MIX_P], k[A_MIX_Y], k[A_CURVE_AP]};
+    plant_tail(k, s, t_st, mixf, thrust_norm, u, q, v, on_ground, ext_in, dt, a_m, tau_out);
+}
+
+enum { FLAVOUR_PX4, FLAVOUR_AP };
+
+/* px4_plant / ardupilot_plant: parse, check, run the steps with the GIL released */
+static PyObject *own_plant(PyObject *args, int flavour) {
     PyObject *ox, *oq, *ot, *oe, *ok, *otau;
     Py_ssize_t steps;
     double dt;
+    Py_ssize_t slen = flavour == FLAVOUR_PX4 ? SLEN : ALEN, nk = flavour == FLAVOUR_PX4 ? PCONSTS : ACONSTS;
     if (!PyArg_ParseTuple(args, "OOOOOndO", &ox, &oq, &ot, &oe, &ok, &steps, &dt, &otau)) return NULL;
     Py_buffer bt;
     if (PyObject_GetBuffer(ot, &bt, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
@@ -488,20 +731,32 @@ static PyObject *px4_plant(PyObject *self, PyObject *args) {
     if (n < 1 || steps < 0 || !(dt > 0.0))
         return PyErr_Format(PyExc_ValueError, "need >= 1 vehicle, >= 0 steps and dt > 0");
     Py_buffer bx, bq, be, bk, btau;
-    if (get_buf(ox, &bx, SLEN * n, 1, "x") < 0) return NULL;
+    if (get_buf(ox, &bx, slen * n, 1, "x") < 0) return NULL;
     if (get_buf(oq, &bq, 4 * n, 0, "q_d") < 0) goto f_x;
     if (get_buf(ot, &bt, n, 0, "thrust_norm") < 0) goto f_q;
     if (get_buf(oe, &be, 3 * n, 0, "ext") < 0) goto f_t;
-    if (get_buf(ok, &bk, PCONSTS, 0, "consts") < 0) goto f_e;
+    if (get_buf(ok, &bk, nk, 0, "consts") < 0) goto f_e;
     if (get_buf(otau, &btau, 3 * n, 1, "tau") < 0) goto f_k;
     double *x = bx.buf, *tau = btau.buf;
     const double *qd = bq.buf, *th = bt.buf, *ext = be.buf, *k = bk.buf;
     Py_BEGIN_ALLOW_THREADS
-    double a_g = lowpass_alpha(k[P_GYRO_HZ], dt), a_d = lowpass_alpha(k[P_DGYRO_HZ], dt);
     double a_m = k[P_MOTOR_TAU] <= 0.0 ? 1.0 : 1.0 - exp(-dt / k[P_MOTOR_TAU]);
-    for (Py_ssize_t step = 0; step < steps; step++)
-        for (Py_ssize_t i = 0; i < n; i++)
-            px4_plant_step(k, x + SLEN * i, qd + 4 * i, th[i], ext + 3 * i, dt, a_g, a_d, a_m, tau + 3 * i);
+    if (flavour == FLAVOUR_PX4) {
+        double a_g = lowpass_alpha(k[P_GYRO_HZ], dt), a_d = lowpass_alpha(k[P_DGYRO_HZ], dt);
+        for (Py_ssize_t step = 0; step < steps; step++)
+            for (Py_ssize_t i = 0; i < n; i++)
+                px4_plant_step(k, x + SLEN * i, qd + 4 * i, th[i], ext + 3 * i, dt, a_g, a_d, a_m, tau + 3 * i);
+    } else {
+        double a_t[3], a_e[3], a_d[3];
+        for (int i = 0; i < 3; i++) {
+            a_t[i] = lowpass_alpha(k[A_FLTT0 + i], dt);
+            a_e[i] = lowpass_alpha(k[A_FLTE0 + i], dt);
+            a_d[i] = lowpass_alpha(k[A_FLTD0 + i], dt);
+        }
+        for (Py_ssize_t step = 0; step < steps; step++)
+            for (Py_ssize_t i = 0; i < n; i++)
+                ap_plant_step(k, x + ALEN * i, qd + 4 * i, th[i], ext + 3 * i, dt, a_t, a_e, a_d, a_m, tau + 3 * i);
+    }
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&btau);
     PyBuffer_Release(&bk);
@@ -523,9 +778,15 @@ f_x:
     return NULL;
 }
 
+static PyObject *px4_plant(PyObject *self, PyObject *args) { return own_plant(args, FLAVOUR_PX4); }
+
+static PyObject *ardupilot_plant(PyObject *self, PyObject *args) { return own_plant(args, FLAVOUR_AP); }
+
 static PyMethodDef methods[] = {
     {"eq16_rk4", eq16_rk4, METH_VARARGS, "Eq. 16 then RK4 of eq. 1 for n vehicles over steps (see sim/lockstep.py)."},
     {"px4_plant", px4_plant, METH_VARARGS, "PX4's inner loop, mixer, motors, drag and RK4 for n vehicles over steps."},
+    {"ardupilot_plant", ardupilot_plant, METH_VARARGS,
+     "ArduCopter's inner loop, mixer, motors, drag and RK4 for n vehicles over steps."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -533,8 +794,11 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_inner_c", "Compiled
 
 PyMODINIT_FUNC PyInit__inner_c(void) {
     PyObject *mod = PyModule_Create(&module);
-    if (mod && (PyModule_AddIntConstant(mod, "API", 1) < 0 || PyModule_AddIntConstant(mod, "CONSTS", CONSTS) < 0 ||
-                PyModule_AddIntConstant(mod, "PX4_CONSTS", PCONSTS) < 0 || PyModule_AddIntConstant(mod, "PX4_STATE", SLEN) < 0)) {
+    if (mod && (PyModule_AddIntConstant(mod, "API", 2) < 0 || PyModule_AddIntConstant(mod, "CONSTS", CONSTS) < 0 ||
+                PyModule_AddIntConstant(mod, "PX4_CONSTS", PCONSTS) < 0 || PyModule_AddIntConstant(mod, "PX4_STATE", SLEN) < 0 ||
+                PyModule_AddIntConstant(mod, "PX4_GROUND", S_TAIL + T_GROUND) < 0 ||
+                PyModule_AddIntConstant(mod, "AP_CONSTS", ACONSTS) < 0 || PyModule_AddIntConstant(mod, "AP_STATE", ALEN) < 0 ||
+                PyModule_AddIntConstant(mod, "AP_GROUND", R_TAIL + T_GROUND) < 0)) {
         Py_DECREF(mod);
         return NULL;
     }

@@ -24,7 +24,7 @@ try:  # the optional compiled inner step (setup.py); ScalarInnerLoop is the refe
     from sim import _inner_c
 except ImportError:  # pragma: no cover - depends on the install having had a C compiler
     _inner_c = None
-if _inner_c is not None and getattr(_inner_c, "API", None) != 1:  # pragma: no cover - stale build
+if _inner_c is not None and getattr(_inner_c, "API", None) != 2:  # pragma: no cover - stale build
     _inner_c = None
 #: whether :class:`CompiledInnerLoop` is available in this install
 COMPILED_INNER = _inner_c is not None
@@ -463,18 +463,56 @@ class CompiledInnerLoop:
         )
 
 
-class CompiledPx4Plant:
+class _CompiledOwnPlant:
+    """What :class:`CompiledPx4Plant` and :class:`CompiledArduPilotPlant` share: state ``x``
+    (n, state width) whose first 13 columns are the rigid body (``x[:, :13].T`` is the (13, n)
+    layout), commands ``qd`` (n, 4) desired attitudes, ``thrust_norm`` (n,) 0..1 collective (the
+    autopilot's linearised command), ``ext`` (n, 3) external force [N, ENU] (not felt on the
+    ground, as in SimVehicle), ``tau`` (n, 3) the motors' torque of the last step [N m, FLU]."""
+
+    #: the column of ``x`` that is 1 while the vehicle is on the ground
+    ground_column: int
+
+    def _alloc(self, n: int, width: int) -> None:
+        self.n = int(n)
+        self.x = np.zeros((self.n, width))
+        self.x[:, 6] = 1.0
+        self.qd = np.zeros((self.n, 4))
+        self.qd[:, 0] = 1.0
+        self.tau = np.zeros((self.n, 3))
+        self.ext = np.zeros((self.n, 3))
+
+    @property
+    def on_ground(self) -> np.ndarray:
+        """(n,) bool: on the ground after the last step."""
+        return self.x[:, self.ground_column] != 0.0
+
+    def set_reference(self, q_d: np.ndarray) -> None:
+        """q_d (4, n) desired attitudes (FLU→ENU)."""
+        self.qd[...] = np.asarray(q_d, dtype=float).reshape(4, self.n).T
+
+    def _check(self, expected: int, what: str) -> None:
+        if self.consts.size != expected:  # pragma: no cover - source and build disagree
+            raise RuntimeError(f"compiled {what} expects {expected} constants, got {self.consts.size}")
+
+
+def _airframe_consts(af: Airframe, ground_z_m: float) -> list[float]:
+    """The P_MASS..P_GROUND constants of sim/_inner_c.c (both own plants start with them)."""
+    out = [af.mass_kg, af.gravity_m_s2, af.max_thrust_n, *af._tau_max, *af._j]
+    out += [float(v) for v in af.rotor_drag_n_s_m]
+    out += [af.motor_time_constant_s, af.thrust_curve_fac, af.thrust_scale, af.thrust_sag_per_min]
+    return [*out, float(ground_z_m)]
+
+
+class CompiledPx4Plant(_CompiledOwnPlant):
     """PX4's own inner loop (:class:`sim.inner.px4.Px4InnerLoop`), the mixer, the lagging motors,
     rotor drag and the rigid body (:class:`sim.plant.InnerLoopPlant` as
     :class:`sim.vehicle.SimVehicle` steps it) in ``sim/_inner_c.c``, for all vehicles over many
     physics steps per call; the same arithmetic in the same order.
 
-    State ``x`` (n, PX4_STATE): the 13 rigid-body values (``x[:, :13].T`` is the (13, n) layout),
-    then the rate controller's filters and integrator, the motors and the mixer's saturation
-    flags. Commands: ``qd`` (n, 4) desired attitudes, ``thrust_norm`` (n,) 0..1 collective (the
-    autopilot's linearised command), ``ext`` (n, 3) external force [N, ENU] (not felt on the
-    ground, as in SimVehicle). ``tau`` (n, 3) the motors' torque of the last step [N m, FLU].
-    Raises RuntimeError when the extension is not built.
+    State ``x`` (n, PX4_STATE): the 13 rigid-body values, then the rate controller's filters and
+    integrator, the motors and the mixer's saturation flags; the rest as
+    :class:`_CompiledOwnPlant`. Raises RuntimeError when the extension is not built.
     """
 
     def __init__(self, af: Airframe, n: int, params=None, ground_z_m: float = 0.0):
@@ -485,37 +523,61 @@ class CompiledPx4Plant:
             raise RuntimeError("the compiled inner step (sim/_inner_c.c) is not built in this install")
         inner = Px4InnerLoop(params)
         att, rate = inner.att, inner.rate
-        self.n = int(n)
-        airframe = [af.mass_kg, af.gravity_m_s2, af.max_thrust_n, *af._tau_max, *af._j]
-        airframe += [float(v) for v in af.rotor_drag_n_s_m]
-        airframe += [af.motor_time_constant_s, af.thrust_curve_fac, af.thrust_scale, af.thrust_sag_per_min]
         px4 = [att.yaw_w, *att.gain, *att.rate_max_rad_s, *rate.kp, *rate.ki, *rate.kd, *rate.kff]
         px4 += [*rate.int_lim, rate.gyro_cutoff_hz, rate.dgyro_cutoff_hz, *MIX_FACTORS["px4"]]
         px4 += [af.thrust_curve_fac, _I_FACTOR_RATE_RAD_S]
-        self.consts = np.array([*airframe, float(ground_z_m), *px4], dtype=float)
-        if self.consts.size != _inner_c.PX4_CONSTS:  # pragma: no cover - source and build disagree
-            raise RuntimeError(
-                f"compiled PX4 plant expects {_inner_c.PX4_CONSTS} constants, got {self.consts.size}"
-            )
-        self.x = np.zeros((self.n, _inner_c.PX4_STATE))
-        self.x[:, 6] = 1.0
-        self.qd = np.zeros((self.n, 4))
-        self.qd[:, 0] = 1.0
-        self.tau = np.zeros((self.n, 3))
-        self.ext = np.zeros((self.n, 3))
-
-    @property
-    def on_ground(self) -> np.ndarray:
-        """(n,) bool: on the ground after the last step."""
-        return self.x[:, 34] != 0.0
-
-    def set_reference(self, q_d: np.ndarray) -> None:
-        """q_d (4, n) desired attitudes (FLU→ENU)."""
-        self.qd[...] = np.asarray(q_d, dtype=float).reshape(4, self.n).T
+        self.consts = np.array([*_airframe_consts(af, ground_z_m), *px4], dtype=float)
+        self._check(_inner_c.PX4_CONSTS, "PX4 plant")
+        self.ground_column = _inner_c.PX4_GROUND
+        self._alloc(n, _inner_c.PX4_STATE)
 
     def run(self, thrust_norm: np.ndarray, steps: int, dt_s: float) -> None:
         """``steps`` physics steps of ``dt_s`` with thrust_norm (n,), q_d and ext held."""
         _inner_c.px4_plant(
+            self.x,
+            self.qd,
+            np.ascontiguousarray(thrust_norm, dtype=float),
+            self.ext,
+            self.consts,
+            steps,
+            dt_s,
+            self.tau,
+        )
+
+
+class CompiledArduPilotPlant(_CompiledOwnPlant):
+    """ArduCopter's own inner loop (:class:`sim.inner.ardupilot.ArduPilotInnerLoop`: input
+    shaping, angle P, AC_PID rate loops), ArduPilot's mixer factors, the lagging motors, rotor
+    drag and the rigid body (:class:`sim.plant.InnerLoopPlant` with ``inner_loop="ardupilot"``
+    as :class:`sim.vehicle.SimVehicle` steps it) in ``sim/_inner_c.c``, for all vehicles over many
+    physics steps per call; the same arithmetic in the same order.
+
+    State ``x`` (n, AP_STATE): the 13 rigid-body values, then the mixer's, motors' and ground
+    state, then the attitude target, its rate, the rate loops' integrators and filters; the rest
+    as :class:`_CompiledOwnPlant`. ``params``: ArduPilot parameter names (defaults: Copter's).
+    Raises RuntimeError when the extension is not built.
+    """
+
+    def __init__(self, af: Airframe, n: int, params=None, ground_z_m: float = 0.0):
+        from sim.actuators import MIX_FACTORS
+        from sim.inner import ardupilot as ap
+
+        if _inner_c is None:
+            raise RuntimeError("the compiled inner step (sim/_inner_c.c) is not built in this install")
+        inner = ap.ArduPilotInnerLoop(params)
+        att, rate = inner.att, inner.rate
+        k = [att.input_tc_s, 1.0 if att.ff_enabled else 0.0, *att.ang_p, *att.accel_max, *att.rate_max]
+        k += [ap._ACCEL_RP_MIN, ap._ACCEL_RP_MAX, ap._ACCEL_Y_MIN, ap._ACCEL_Y_MAX, ap._THRUST_ERROR_RAD]
+        k += [*rate.kp, *rate.ki, *rate.kd, *rate.kff, *rate.imax, *rate.fltt, *rate.flte, *rate.fltd]
+        k += [*MIX_FACTORS["ardupilot"], af.thrust_curve_fac]
+        self.consts = np.array([*_airframe_consts(af, ground_z_m), *k], dtype=float)
+        self._check(_inner_c.AP_CONSTS, "ArduPilot plant")
+        self.ground_column = _inner_c.AP_GROUND
+        self._alloc(n, _inner_c.AP_STATE)
+
+    def run(self, thrust_norm: np.ndarray, steps: int, dt_s: float) -> None:
+        """``steps`` physics steps of ``dt_s`` with thrust_norm (n,), q_d and ext held."""
+        _inner_c.ardupilot_plant(
             self.x,
             self.qd,
             np.ascontiguousarray(thrust_norm, dtype=float),

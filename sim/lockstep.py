@@ -29,6 +29,7 @@ from sim.batch import (
     COMPILED_INNER,
     BatchAttitudeController,
     BatchDynamics,
+    CompiledArduPilotPlant,
     CompiledInnerLoop,
     CompiledPx4Plant,
     ScalarInnerLoop,
@@ -73,11 +74,13 @@ class LockstepConfig:
     # events in one call), "vector" (sim.batch NumPy classes, arrays (13, n)), "scalar" (plain
     # Python floats per vehicle, the reference); "auto": compiled when built, else scalar up to
     # 4 vehicles and vector above. All compute the same (tests: tests/test_lockstep_formation.py).
-    # "px4": not eq. 16 but PX4's own inner loop, mixer, lagging motors and rotor drag of the
-    # airframe (sim.inner.px4, sim.plant; compiled, sim.batch.CompiledPx4Plant), flown with the
+    # "px4" / "ardupilot": not eq. 16 but PX4's / ArduCopter's own inner loop, mixer, lagging
+    # motors and rotor drag of the airframe (sim.inner.px4 / sim.inner.ardupilot, sim.plant;
+    # compiled only, sim.batch.CompiledPx4Plant / CompiledArduPilotPlant), flown with the
     # collective thrust |F_u| / max_thrust_n; torque_nm then records the motors' torque.
     inner_loop: str = "auto"
     px4_params: dict | None = None  # PX4 parameters of the "px4" inner loop (defaults: PX4's)
+    ardupilot_params: dict | None = None  # ArduPilot parameters of "ardupilot" (defaults: Copter's)
 
 
 @dataclass
@@ -198,21 +201,25 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
     rec_every = _ratio(cfg.physics_hz, cfg.record_hz, "record_hz")
     steps = round(cfg.duration_s * cfg.physics_hz)
 
-    if cfg.inner_loop not in ("auto", "compiled", "vector", "scalar", "px4"):
+    if cfg.inner_loop not in ("auto", "compiled", "vector", "scalar", "px4", "ardupilot"):
         raise ValueError(
-            f"inner_loop must be 'auto', 'compiled', 'vector', 'scalar' or 'px4' (got {cfg.inner_loop!r})"
+            "inner_loop must be 'auto', 'compiled', 'vector', 'scalar', 'px4' or 'ardupilot' "
+            f"(got {cfg.inner_loop!r})"
         )
-    if cfg.inner_loop in ("compiled", "px4") and not COMPILED_INNER:
+    if cfg.inner_loop in ("compiled", "px4", "ardupilot") and not COMPILED_INNER:
         raise ValueError(
             f"inner_loop {cfg.inner_loop!r}: the compiled inner step is not built in this install"
         )
-    px4 = cfg.inner_loop == "px4"
-    compiled = px4 or cfg.inner_loop == "compiled" or (cfg.inner_loop == "auto" and COMPILED_INNER)
+    own = cfg.inner_loop in ("px4", "ardupilot")  # an autopilot's own loop: thrust as a fraction
+    compiled = own or cfg.inner_loop == "compiled" or (cfg.inner_loop == "auto" and COMPILED_INNER)
     scalar = not compiled and (cfg.inner_loop == "scalar" or (cfg.inner_loop == "auto" and n <= 4))
     planners = [SurroundPlanner(prm, vid) for vid in ids]
     pos_ctrl = PositionController(cfg.position_gains, af.mass_kg, gravity_m_s2=af.gravity_m_s2)
-    if px4:
+    if cfg.inner_loop == "px4":
         inner_c = CompiledPx4Plant(af, n, cfg.px4_params, cfg.ground_z_m)
+        att = inner_c
+    elif cfg.inner_loop == "ardupilot":
+        inner_c = CompiledArduPilotPlant(af, n, cfg.ardupilot_params, cfg.ground_z_m)
         att = inner_c
     elif compiled:
         inner_c = CompiledInnerLoop(cfg.attitude_gains, af, n, cfg.ground_z_m)
@@ -224,15 +231,15 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
         att = BatchAttitudeController(cfg.attitude_gains, af.inertia_kg_m2, n)
         dyn = BatchDynamics(af, n, cfg.ground_z_m)
 
-    if px4:
+    if own:
         x = inner_c.x[:, :13].T  # (13, n) view of the compiled plant's rigid-body state
     elif compiled:
         x = inner_c.xs.T  # (13, n) view of the compiled loop's state
     else:
         x = dyn.x if not scalar else np.zeros((13, n))
     x[0:3] = start.T
-    if px4:
-        inner_c.x[:, 34] = start[:, 2] <= cfg.ground_z_m  # starting on the ground
+    if own:
+        inner_c.x[:, inner_c.ground_column] = start[:, 2] <= cfg.ground_z_m  # starting on the ground
     for i in range(n):
         x[6:10, i] = quat.from_yaw(float(yaw0[i]))
 
@@ -367,7 +374,7 @@ def run_lockstep(cfg: LockstepConfig) -> LockstepResult:
                 next_event += 1
             run_to = event_steps[next_event]
             inner_c.ext[...] = 0.0 if ext is None else ext.T
-            inner_c.run(thrust / af.max_thrust_n if px4 else thrust, run_to - k, dt)
+            inner_c.run(thrust / af.max_thrust_n if own else thrust, run_to - k, dt)
             tau = inner_c.tau.T
             k = run_to - 1
         elif scalar:

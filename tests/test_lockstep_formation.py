@@ -164,8 +164,9 @@ def test_scalar_vector_and_compiled_lockstep_agree():
     with pytest.raises(ValueError, match="inner_loop"):
         run_lockstep(LockstepConfig(start_p_m=np.zeros((1, 2)), duration_s=1.0, inner_loop="gpu"))
     if not COMPILED_INNER:
-        with pytest.raises(ValueError, match="not built"):
-            run_lockstep(LockstepConfig(start_p_m=np.zeros((1, 2)), duration_s=1.0, inner_loop="px4"))
+        for own in ("px4", "ardupilot"):
+            with pytest.raises(ValueError, match="not built"):
+                run_lockstep(LockstepConfig(start_p_m=np.zeros((1, 2)), duration_s=1.0, inner_loop=own))
 
 
 @pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
@@ -257,9 +258,10 @@ def test_two_vehicles_settle_opposite_and_circle_ccw(two_static):
 
 
 @pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
-def test_two_vehicles_settle_on_px4s_own_inner_loop():
-    # the same start as two_static, flown by PX4's inner loop, mixer, lagging motors and drag
-    # of the 1 kg preset instead of eq. 16
+@pytest.mark.parametrize("own", ["px4", "ardupilot"])
+def test_two_vehicles_settle_on_an_autopilots_own_inner_loop(own):
+    # the same start as two_static, flown by PX4's / ArduCopter's inner loop, mixer, lagging
+    # motors and drag of the 1 kg preset instead of eq. 16
     from sim.airframe import PRESETS
 
     res = run_lockstep(
@@ -267,9 +269,10 @@ def test_two_vehicles_settle_on_px4s_own_inner_loop():
             start_p_m=np.array([[2.5, 0.5], [-1.0, -2.0]]),
             duration_s=30.0,
             airframe=PRESETS["default-1kg"],
-            inner_loop="px4",
+            inner_loop=own,
         )
     )
+    assert np.abs(res.torque_nm).max() > 0.0  # torque_nm records the motors' torque
     _assert_settled_formation(res, 20.0)
     sl = res.window(20.0)
     assert np.abs(res.p_m[sl][:, :, 2] - P.altitude_m).max() < 0.05
@@ -427,6 +430,86 @@ def test_gust_is_felt_and_rejected(gust_run):
     assert err[during][:, 1].max() < 0.05  # the other vehicle is not disturbed
     _assert_never_closer_than_c_again(res)
     _assert_settled_formation(res, 18.0)
+
+
+#: parameter sets of the ArduPilot parity test: Copter's defaults, other gains and filters with
+#: rate limits, input shaping off, no acceleration limits with a rate feed-forward
+_AP_PARAM_SETS = {
+    "defaults": {},
+    "gains-limits": {
+        "ATC_ANG_RLL_P": 7.0,
+        "ATC_ANG_YAW_P": 2.0,
+        "ATC_RATE_R_MAX": 120.0,
+        "ATC_RATE_P_MAX": 90.0,
+        "ATC_RATE_Y_MAX": 45.0,
+        "ATC_INPUT_TC": 0.3,
+        "ATC_RAT_RLL_FLTE": 15.0,
+        "ATC_RAT_PIT_FLTT": 0.0,
+        "ATC_RAT_YAW_FLTD": 5.0,
+        "ATC_RAT_YAW_D": 0.002,
+        "ATC_RAT_PIT_IMAX": 0.1,
+    },
+    "no-shaping": {"ATC_RATE_FF_ENAB": 0.0, "ATC_RAT_PIT_I": 0.5},
+    "no-accel-limits": {
+        "ATC_ACCEL_R_MAX": 0.0,
+        "ATC_ACCEL_P_MAX": 0.0,
+        "ATC_ACCEL_Y_MAX": 0.0,
+        "ATC_RAT_RLL_FF": 0.05,
+        "ATC_RAT_YAW_FF": 0.02,
+    },
+}
+
+
+@pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
+@pytest.mark.parametrize("preset", ["default-1kg", "micro-250g"])
+@pytest.mark.parametrize("pset", sorted(_AP_PARAM_SETS))
+def test_compiled_ardupilot_plant_matches_the_reference_plant(pset, preset):
+    # ArduCopter's chain in InnerLoopPlant as SimVehicle steps it, against the compiled plant:
+    # 1200 steps of random attitude commands (tilts past the 30 and 60 deg yaw fade-out), thrusts
+    # beyond 0..1 (mixer saturation, anti-windup), external forces, some vehicles on the ground
+    from sim.airframe import PRESETS
+    from sim.batch import CompiledArduPilotPlant
+    from sim.plant import InnerLoopPlant
+
+    params = _AP_PARAM_SETS[pset]
+    rng = np.random.default_rng(500 + 10 * sorted(_AP_PARAM_SETS).index(pset) + len(preset))
+    af = PRESETS[preset]
+    n = 4
+    comp = CompiledArduPilotPlant(af, n, params)
+    plants = [InnerLoopPlant(af, "ardupilot", params) for _ in range(n)]
+    states = _random_states(rng, n, ground_frac=0.3)
+    on_ground = [bool(s.p_m[2] <= 0.0) for s in states]
+    comp.x[:, :13] = pack_states(states).T
+    comp.x[:, comp.ground_column] = on_ground
+    dt = 0.001
+    moved = 0.0
+    for block in range(48):
+        if block % 3 == 0:  # now and then a small step from the current attitude, else a big one
+            q_d = np.array([quat.normalize(s.q + rng.normal(size=4) * 0.05) for s in states]).T
+        else:
+            q_d = np.array([quat.normalize(rng.normal(size=4) * [3, 1, 1, 1]) for _ in range(n)]).T
+        thrust = rng.uniform(-0.1, 1.1, n)
+        ext = rng.normal(size=(n, 3))
+        comp.set_reference(q_d)
+        comp.ext[...] = ext
+        comp.run(thrust, 25, dt)
+        moved = max(moved, np.abs(comp.x[:, 3:6]).max())
+        for i in range(n):
+            for _ in range(25):
+                e = (0.0, 0.0, 0.0) if on_ground[i] else tuple(ext[i])
+                info = plants[i].step(states[i], q_d[:, i], float(thrust[i]), dt, e, on_ground[i])
+                on_ground[i] = info.on_ground
+        x = pack_states(states)
+        assert np.abs(comp.x[:, :13].T - x).max() < 1e-9, block
+        assert np.abs(comp.tau - np.array([p.torque_nm for p in plants])).max() < 1e-9, block
+        assert comp.on_ground.tolist() == on_ground, block
+    # the inner loops' own states agree too (the attitude target and the rate integrators)
+    ref_tq = np.array([p.inner.att.target_q for p in plants])
+    ref_int = np.array([p.inner.rate.integral for p in plants])
+    tq = comp.x[:, 26:30]
+    assert np.abs(np.where((tq * ref_tq).sum(axis=1, keepdims=True) < 0, -tq, tq) - ref_tq).max() < 1e-9
+    assert np.abs(comp.x[:, 33:36] - ref_int).max() < 1e-9
+    assert moved > 0.01  # the vehicles do fly (not all resting on the ground)
 
 
 @pytest.mark.skipif(not COMPILED_INNER, reason="the compiled inner step was not built (no C compiler)")
