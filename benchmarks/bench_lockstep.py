@@ -92,6 +92,9 @@ def main() -> int:
         default=["auto", "px4", "ardupilot"],
         help="LockstepConfig.inner_loop values",
     )
+    ap.add_argument(
+        "--repeat", type=int, default=1, help="runs per case, interleaved; the fastest is reported"
+    )
     args = ap.parse_args()
     print(machine())
     head = ("vehicles", "inner", "sim s", "wall s", "x real time", "min sep m", "radius m")
@@ -100,17 +103,23 @@ def main() -> int:
     for n in args.vehicles:
         prm, start, yaw = formation(n)
         sim_s = args.sim_s or (20.0 if n <= 2 else 10.0 if n <= 8 else 4.0)
-        for il in args.inner_loops:  # interleaved per size, so that load hits both alike
-            cfg = LockstepConfig(
-                start_p_m=start, duration_s=sim_s, planner=prm, start_yaw_rad=yaw, inner_loop=il
-            )
-            t0 = time.perf_counter()
-            res = run_lockstep(cfg)
-            wall = time.perf_counter() - t0
+        walls: dict[str, float] = {}
+        min_sep: dict[str, float] = {}
+        for _ in range(max(1, args.repeat)):
+            for il in args.inner_loops:  # interleaved per size, so that load hits all alike
+                cfg = LockstepConfig(
+                    start_p_m=start, duration_s=sim_s, planner=prm, start_yaw_rad=yaw, inner_loop=il
+                )
+                t0 = time.perf_counter()
+                res = run_lockstep(cfg)
+                walls[il] = min(walls.get(il, math.inf), time.perf_counter() - t0)
+                min_sep[il] = float(res.min_separation_m().min())
+        for il in args.inner_loops:
+            wall = walls[il]
             speed[n, il] = sim_s / wall
             print(
                 f"{n:8d} {il:>9s} {sim_s:6.1f} {wall:7.2f} {sim_s / wall:11.1f} "
-                f"{res.min_separation_m().min():9.2f} {prm.target_distance_m:8.2f}"
+                f"{min_sep[il]:9.2f} {prm.target_distance_m:8.2f}"
             )
     if "auto" in args.inner_loops:
         for (n, il), x in speed.items():
