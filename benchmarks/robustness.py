@@ -57,6 +57,8 @@ BASE_MOCAP = {"latency_s": 0.010, "position_noise_std_m": 0.001}
 #: rotor drag per kg the gust force is derived from when the airframe has none, N/(m/s)/kg
 GUST_DRAG_PER_KG = 0.3
 GUST_WIND_M_S = 2.0
+#: a cell that uses this share of any criterion's limit is listed with its closest criterion
+NEAR_FRACTION = 0.7
 
 
 def _variant(name: str) -> dict:
@@ -167,15 +169,57 @@ def run_cell(name: str, variant: str, duration_s: float | None = None) -> dict:
         "scenario": name,
         "variant": variant,
         "passed": bool(m["passed"]),
-        "target_distance_rms_m": m["target_distance_rms_m"],
-        "min_separation_m": m["min_separation_m"],
-        "settle_time_s": m["settle_time_s"],
-        "circling_rate_rad_s": m["circling_rate_rad_s"],
-        "altitude_error_max_m": m.get("altitude_error_max_m"),
+        **{k: m.get(k) for k in _METRICS},
         "failures": m["failures"],
         "hover_estimates": [v.hover_thrust_norm for v in res.vehicles],
         "wall_s": time.perf_counter() - t0,
     }
+
+
+#: what a cell keeps of the scenario's metrics (sim/scenario/metrics.py)
+_METRICS = (
+    "target_distance_rms_m",
+    "min_separation_m",
+    "settle_time_s",
+    "circling_rate_rad_s",
+    "circling_rate_cmd_rad_s",
+    "spacing_error_max_deg",
+    "max_heading_error_deg",
+    "altitude_error_max_m",
+    "criteria",
+)
+
+
+def closest_criterion(c: dict) -> tuple[str, float] | None:
+    """The criterion a cell came closest to (or went furthest past): ``(text, used)`` with
+    ``used`` the share of the limit taken (> 1: failed), or None without metrics. Upper limits:
+    value / limit; the safety distance: safety distance / min separation."""
+    k = c.get("criteria")
+    if not k or c.get("target_distance_rms_m") is None:
+        return None
+    out = []
+
+    def upper(name, key, limit_key, unit):
+        v, lim = c.get(key), k.get(limit_key)
+        if v is not None and lim:
+            out.append((f"{name} {v:.3g} {unit} of {lim:g}", v / lim))
+
+    upper("target-distance RMS", "target_distance_rms_m", "target_distance_rms_max_m", "m")
+    upper("spacing error", "spacing_error_max_deg", "spacing_tol_deg", "deg")
+    upper("heading error", "max_heading_error_deg", "heading_error_max_deg", "deg")
+    upper("settle time", "settle_time_s", "max_settle_time_s", "s")
+    upper("altitude error", "altitude_error_max_m", "altitude_error_max_m", "m")
+    tol, cmd, rate = (
+        k.get("circling_rate_tol_frac"),
+        c.get("circling_rate_cmd_rad_s"),
+        c.get("circling_rate_rad_s"),
+    )
+    if tol and cmd and rate is not None:
+        out.append((f"circling rate {rate:.3f} rad/s vs {cmd:g}", abs(rate - cmd) / (tol * abs(cmd))))
+    sep, safe = c.get("min_separation_m"), k.get("safety_distance_m")
+    if sep and safe:
+        out.append((f"min separation {sep:.2f} m vs safety distance {safe:g}", safe / sep))
+    return max(out, key=lambda t: t[1]) if out else None
 
 
 def _f(x, fmt="{:.3f}"):
@@ -209,12 +253,18 @@ def table(cells: list[dict], scenarios, variants) -> str:
     fails = [c for c in cells if not c["passed"]]
     for c in fails:
         lines.append(f"- {c['scenario']} × {c['variant']}: " + "; ".join(c["failures"]))
+    near = [(c, closest_criterion(c)) for c in cells]
+    near = [(c, m) for c, m in near if m is not None and m[1] >= NEAR_FRACTION]
+    if near:
+        lines.append("")
+        lines.append(f"Closest criterion where a cell used {100 * NEAR_FRACTION:.0f} % of a limit or more:")
+        for c, (text, used) in near:
+            lines.append(f"- {c['scenario']} × {c['variant']}: {text} ({100 * used:.0f} %)")
     return "\n".join(lines)
 
 
 #: ``flightd`` as its console script runs it, from this interpreter (the package has no __main__)
 _FLIGHTD_CLI = "import sys; from flightd.cli import main; sys.exit(main())"
-_METRICS = ("target_distance_rms_m", "min_separation_m", "settle_time_s", "circling_rate_rad_s")
 
 
 def run_full_stack_row(variant: str, scenarios, out_root: str) -> list[dict]:
@@ -234,7 +284,7 @@ def run_full_stack_row(variant: str, scenarios, out_root: str) -> list[dict]:
                 with open(os.path.join(out, "metrics.json"), encoding="utf-8") as fh:
                     m = json.load(fh)
             except (OSError, ValueError) as exc:
-                m = {k: None for k in _METRICS}
+                m = dict.fromkeys(_METRICS)
                 m["passed"] = False
                 m["failures"] = [f"flightd sim exited {rc} without metrics ({exc})"]
         cells.append(
@@ -242,10 +292,7 @@ def run_full_stack_row(variant: str, scenarios, out_root: str) -> list[dict]:
                 "scenario": name,
                 "variant": variant,
                 "passed": rc == 0 and bool(m["passed"]),
-                "target_distance_rms_m": m["target_distance_rms_m"],
-                "min_separation_m": m["min_separation_m"],
-                "settle_time_s": m["settle_time_s"],
-                "circling_rate_rad_s": m["circling_rate_rad_s"],
+                **{k: m.get(k) for k in _METRICS},
                 "failures": m.get("failures", []),
                 "wall_s": time.perf_counter() - t0,
             }
