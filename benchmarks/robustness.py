@@ -193,7 +193,9 @@ _METRICS = (
 def closest_criterion(c: dict) -> tuple[str, float] | None:
     """The criterion a cell came closest to (or went furthest past): ``(text, used)`` with
     ``used`` the share of the limit taken (> 1: failed), or None without metrics. Upper limits:
-    value / limit; the safety distance: safety distance / min separation."""
+    value / limit; the safety distance: safety distance / min separation. The spacing criterion
+    counts only where it is tighter than the settle tolerance (the metrics are taken from the
+    sample after which the formation stays settled)."""
     k = c.get("criteria")
     if not k or c.get("target_distance_rms_m") is None:
         return None
@@ -205,7 +207,9 @@ def closest_criterion(c: dict) -> tuple[str, float] | None:
             out.append((f"{name} {v:.3g} {unit} of {lim:g}", v / lim))
 
     upper("target-distance RMS", "target_distance_rms_m", "target_distance_rms_max_m", "m")
-    upper("spacing error", "spacing_error_max_deg", "spacing_tol_deg", "deg")
+    if (k.get("spacing_tol_deg") or 0.0) < (k.get("settle_spacing_tol_deg") or 0.0):
+        # otherwise settling (spacing within its tolerance from then on) already implies it
+        upper("spacing error", "spacing_error_max_deg", "spacing_tol_deg", "deg")
     upper("heading error", "max_heading_error_deg", "heading_error_max_deg", "deg")
     upper("settle time", "settle_time_s", "max_settle_time_s", "s")
     upper("altitude error", "altitude_error_max_m", "altitude_error_max_m", "m")
