@@ -160,3 +160,18 @@ def test_euler_ned_round_trip(r, p, y):
     r2, p2, y2 = frames.attitude_to_euler_ned_deg(q)
     q2 = frames.euler_ned_deg_to_attitude(r2, p2, y2)
     assert quat.angle_between(q, q2) < 1e-6
+
+
+@settings(derandomize=True, max_examples=100, deadline=None)
+@given(st.lists(st.floats(allow_nan=False), min_size=3, max_size=4))
+def test_as_floats_gives_the_same_floats_for_every_kind_of_vector(v):
+    """Tuples, lists, float and int arrays: the same tuple of Python floats; text is refused."""
+    want = tuple(float(x) for x in v)
+    for form in (tuple(v), list(v), np.array(v)):
+        got = quat.as_floats(form)
+        assert got == want and all(type(x) is float for x in got)
+    ints = quat.as_floats(np.array([1, 2, 3]))
+    assert ints == (1.0, 2.0, 3.0) and all(type(x) is float for x in ints)
+    for text in ("123", b"123", bytearray(b"123")):
+        with pytest.raises(TypeError):
+            quat.as_floats(text)

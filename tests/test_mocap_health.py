@@ -289,7 +289,7 @@ class _Input:
 
 
 class _Recorder:
-    def log_every(self, *a, **k):
+    def log(self, *a, **k):
         pass
 
 

@@ -504,3 +504,17 @@ def test_a_daemon_refuses_and_counts_impossible_data_arriving_over_zenoh(tmp_pat
         if proc is not None:
             stop_proc(proc, 20.0)
         bus.close()
+
+
+def test_finite_check_is_exact_on_overflow_and_at_every_position():
+    """The gate checks finiteness with one sum first: values whose sum overflows are still
+    finite (judged on), and a NaN or an infinity anywhere is refused as non-finite."""
+    g = pl.PoseGate(5.0, (-1e308, -1e308, -1e308), (1e308, 1e308, 1e308))
+    assert g.check(1e308, (1e308, 1e308, 0.0), Q1, 1e308) == ""  # the sum is inf, every value finite
+    good = [1.0, 0.0, 0.0, 1.0, *Q1, 0.0]
+    for i in range(len(good)):
+        for bad in (math.nan, math.inf, -math.inf):
+            v = list(good)
+            v[i] = bad
+            g = gate()
+            assert g.check(v[0], v[1:4], v[4:8], v[8]) == pl.REJECT_NON_FINITE, (i, bad)

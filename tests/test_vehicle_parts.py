@@ -445,3 +445,17 @@ def test_stop_event_runs_its_hooks_on_every_set_and_a_failing_hook_stops_no_othe
     ev.set()  # a second stop (the second signal) wakes the waiters again
     assert calls == ["broken", "second", "broken", "second"]
     assert ev.wait(0.0)  # still a threading.Event for the threads that wait on it
+
+
+def test_track_refuses_a_non_finite_value_anywhere_and_takes_an_overflowing_sum():
+    """The track's finiteness check sums first and checks element by element only when the
+    sum is not finite: a NaN or an infinity anywhere is refused, huge finite values are not."""
+    q1 = (1.0, 0.0, 0.0, 0.0)
+    for i in range(7):
+        for bad in (math.nan, math.inf, -math.inf):
+            v = [0.0, 0.0, 1.0, *q1]
+            v[i] = bad
+            tr = MocapTrack()
+            assert not tr.update(1.0, v[:3], v[3:], 1.0) and tr.last_reject == "non-finite or malformed pose"
+    tr = MocapTrack()
+    assert tr.update(1.0, (1e308, 1e308, 0.0), q1, 1.0) and tr.snapshot[0] == (1e308, 1e308, 0.0)

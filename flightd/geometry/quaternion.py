@@ -61,11 +61,14 @@ def as_floats(v) -> tuple[float, ...]:
     """A vector or quaternion (array or sequence of numbers) as a tuple of floats, the input of
     the ``*_wxyz`` / ``*_xyz`` forms; TypeError / ValueError for anything else (a string or
     bytes is not a vector)."""
+    # map(float, ...) rather than a generator: the tick converts several vectors each time
+    if type(v) is tuple:
+        return tuple(map(float, v))
     if isinstance(v, np.ndarray):
-        return tuple(float(x) for x in v.tolist())
+        return tuple(map(float, v.tolist()))
     if isinstance(v, str | bytes | bytearray):
         raise TypeError(f"not a vector: {type(v).__name__}")
-    return tuple(float(x) for x in v)
+    return tuple(map(float, v))
 
 
 def _cross(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float) -> tuple[float, float, float]:

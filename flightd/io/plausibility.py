@@ -65,7 +65,7 @@ PEER_REASONS = (REJECT_ID_MISMATCH, REJECT_IMPOSTOR, OWN_ECHO, *POSE_REASONS)
 
 def _floats(v: Sequence[float], n: int) -> tuple[float, ...] | None:
     try:
-        t = tuple(float(x) for x in v)
+        t = tuple(map(float, v))
     except (TypeError, ValueError):
         return None
     return t if len(t) == n else None
@@ -184,15 +184,21 @@ class PoseGate:
             stamp_s, recv_s = float(stamp_s), float(recv_s)
         except (TypeError, ValueError):
             return self._refuse(REJECT_NON_FINITE, "stamp is not a number")
-        if not all(map(math.isfinite, (stamp_s, recv_s, *p, *qq))):
+        x, y, z = p
+        qw, qx, qy, qz = qq
+        # One sum is finite when every term is (a NaN or an infinity anywhere makes it NaN or
+        # infinite); only a sum that is not, or a finite overflow, needs the element check.
+        if not math.isfinite(stamp_s + recv_s + x + y + z + qw + qx + qy + qz) and not all(
+            map(math.isfinite, (stamp_s, recv_s, *p, *qq))
+        ):
             return self._refuse(
                 REJECT_NON_FINITE, f"non-finite number in stamp {stamp_s!r}, position {p!r} or q {qq!r}"
             )
-        norm = math.sqrt(sum(x * x for x in qq))
+        norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if abs(norm - 1.0) > self.quat_norm_tol:
             return self._refuse(REJECT_QUATERNION, f"quaternion norm {norm:.6g} is not 1")
         lo, hi = self.arena_min_m, self.arena_max_m
-        if not all(a <= x <= b for a, x, b in zip(lo, p, hi, strict=True)):
+        if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]):
             return self._refuse(
                 REJECT_OUTSIDE_ARENA,
                 f"position {[round(x, 3) for x in p]} m outside the arena {list(lo)} .. {list(hi)} m",
@@ -217,7 +223,8 @@ class PoseGate:
                     REJECT_AHEAD,
                     f"stamp advanced {dt:.3f} s in {recv_s - self._last_recv_s:.3f} s of receive time",
                 )
-            dist = math.sqrt((p[0] - last[1]) ** 2 + (p[1] - last[2]) ** 2 + (p[2] - last[3]) ** 2)
+            dx, dy, dz = x - last[1], y - last[2], z - last[3]
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
             if self._jumped and dt > self.bridge_s:
                 return self._refuse(
                     REJECT_JUMP,

@@ -49,7 +49,7 @@ class ControlLoop:
 
     ``own_mocap``, ``target_mocap``: the Zenoh inputs of the two bodies; ``drops``: where bad
     samples are counted; ``gate``: the commanding gate; ``recorder``: the flight log
-    (``record_setpoint``, ``log_every``); ``link_up``: set once the autopilot is connected;
+    (``record_setpoint``, ``log``); ``link_up``: set once the autopilot is connected;
     ``stop_event``: the daemon stops; ``notifier``: systemd's (or None); ``on_death(why)``: the
     loop died of an exception (called on this thread); ``report(text)``: a mocap fault or
     warning for the state's ``last_error``, the log and the flight log (called on this thread,
@@ -132,6 +132,7 @@ class ControlLoop:
         self._pending_accept = ""
         self._accept_request = False
         self._reported: dict[str, str] = {}
+        self._target_records = 0
 
     # -- interface (any thread) -------------------------------------------------------------
 
@@ -321,9 +322,11 @@ class ControlLoop:
             return
         tr = self.target_track
         if tr.update(stamp_s, p, q, recv_s):
-            self._recorder.log_every(
-                "/mocap/target", TARGET_RECORD_EVERY, {"stamp_s": stamp_s, "position_m": list(p)}
-            )
+            # decimated here, so the record of a sample not logged is never built
+            n = self._target_records
+            self._target_records = n + 1
+            if n % TARGET_RECORD_EVERY == 0:
+                self._recorder.log("/mocap/target", {"stamp_s": stamp_s, "position_m": list(p)})
         elif tr.last_reject != "repeat":
             self._drops.count(self._target.key, tr.last_reject, "track")
 

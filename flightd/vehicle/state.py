@@ -29,6 +29,12 @@ MAX_SPEED_M_S = 20.0
 RESYNC_AFTER = 30
 
 
+def _all_finite(v: tuple[float, ...]) -> bool:
+    """Every float of ``v`` is finite. A sum with a NaN or an infinity in it is not finite, so
+    only a sum that is not (or a finite overflow) needs the element check."""
+    return math.isfinite(sum(v)) or all(map(math.isfinite, v))
+
+
 class MocapTrack:
     """Latest pose of one mocap body with freshness and a filtered velocity.
 
@@ -86,7 +92,7 @@ class MocapTrack:
             qa = as_floats(q)
         except (TypeError, ValueError):
             p = qa = ()
-        if len(p) != 3 or len(qa) != 4 or not all(map(math.isfinite, p + qa)):
+        if len(p) != 3 or len(qa) != 4 or not _all_finite(p + qa):
             self.last_reject = "non-finite or malformed pose"
             return False
         if not math.isfinite(stamp_s):
