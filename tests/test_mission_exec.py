@@ -252,3 +252,70 @@ def test_exit_cancels_commands_still_outstanding():
         assert not runner._tasks
 
     asyncio.run(go())
+
+
+def _publisher(rate_hz: float = 100.0):
+    """A state publisher used only for its periodic-job slot (nothing is published)."""
+    from types import SimpleNamespace
+
+    from flightd.vehicle.outputs import StatePublisher
+
+    cfg = SimpleNamespace(vehicle_id=1, state_publish_rate_hz=rate_hz)
+    return StatePublisher(cfg, None, control=None, gate=None, inputs=None, status=lambda: None)
+
+
+async def _drive(pub, until, timeout_s=5.0) -> None:
+    """Call the publisher's jobs once per period (what its loop does in every slot)."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while not until() and asyncio.get_running_loop().time() < deadline:
+        pub._run_jobs()
+        await asyncio.sleep(pub.period_s)
+
+
+def test_steps_in_the_state_publishers_slot_run_the_same_mission_and_end_with_it():
+    """With ``add_job`` the runner takes one step per slot of the publisher (no wake-up of its
+    own): the mission goes the same way, an exit ends run() and drops the job."""
+
+    async def go():
+        port = Port()
+        pub = _publisher()
+        runner = mx.MissionRunner(port, sv.SupervisorParams(), period_s=pub.period_s)
+        task = asyncio.create_task(runner.run(pub.add_job))
+        await _drive(pub, lambda: port.state == ms.READY)
+        assert port.state == ms.READY and len(pub._jobs) == 1, (port.calls, port.errors)
+        port.commands.append("start")
+        await _drive(pub, lambda: port.state == ms.WARMUP)
+        assert port.state == ms.WARMUP and ("start_commanding",) in port.calls
+        port.shutdown = True
+        await _drive(pub, task.done)
+        await asyncio.wait_for(task, 1.0)
+        assert port.state == ms.SHUTDOWN and not port.armed and pub._jobs == []
+
+    asyncio.run(go())
+
+
+def test_a_step_that_raises_in_the_slot_ends_run_with_it_and_a_cancel_drops_the_job():
+    class Broken(Port):
+        def telemetry(self):
+            raise RuntimeError("telemetry gone")
+
+    async def go():
+        pub = _publisher()
+        runner = mx.MissionRunner(Broken(), sv.SupervisorParams(), period_s=pub.period_s)
+        task = asyncio.create_task(runner.run(pub.add_job))
+        await _drive(pub, task.done)
+        with pytest.raises(RuntimeError, match="telemetry gone"):
+            await task
+        assert pub._jobs == []
+        # cancelled (the daemon stops): the job is dropped at the next slot, no step runs
+        port = Port()
+        runner = mx.MissionRunner(port, sv.SupervisorParams(), period_s=pub.period_s)
+        task = asyncio.create_task(runner.run(pub.add_job))
+        await _drive(pub, lambda: port.calls)
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        n = len(port.calls)
+        pub._run_jobs()
+        assert pub._jobs == [] and len(port.calls) == n
+
+    asyncio.run(go())

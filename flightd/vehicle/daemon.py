@@ -25,6 +25,7 @@ import asyncio
 import gc
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -307,7 +308,13 @@ class Daemon:
         if not await connecting:
             return
         runner = mx.MissionRunner(_SupervisorPort(self), mx.supervisor_params(self.cfg))
-        await runner.run()
+        pub = self.publisher
+        if math.isclose(pub.period_s, runner.period_s, rel_tol=1e-9):
+            # the same period: its steps ride on the state publisher's wake-ups (in the quiet
+            # slot after a tick), not on wake-ups of their own
+            await runner.run(pub.add_job)
+        else:
+            await runner.run()
 
     # ------------------------------------------------------------------------------------------
     # main

@@ -210,22 +210,56 @@ class MissionRunner:
         self._results: list[sv.Result] = []
         self._tasks: set[asyncio.Task] = set()
 
-    async def run(self) -> None:
-        """Step until the supervisor says exit. MAVSDK tasks still running then are cancelled."""
+    def step(self, now_s: float) -> bool:
+        """One supervisor step at monotonic ``now_s``: sample the inputs once, step, carry out the
+        actions. True when the supervisor said exit."""
+        results, self._results = tuple(self._results), []
+        inputs = sample_inputs(self.port, now_s, results)
+        self.state, actions = sv.step(self.state, inputs, self.params)
+        return self.execute(actions)
+
+    async def run(self, add_job: Callable[[Callable[[], bool]], None] | None = None) -> None:
+        """Step until the supervisor says exit. MAVSDK tasks still running then are cancelled.
+
+        Without ``add_job`` the runner wakes once per :attr:`period_s` on its own. With it, the
+        steps run in another periodic job of the event loop with the same period (the state
+        publisher's, :meth:`~flightd.vehicle.outputs.StatePublisher.add_job`): ``add_job(job)``
+        registers ``job()``, which that loop calls once per period and drops once it returns
+        False. One wake-up then serves both; each step still samples its inputs once and acts
+        on what it decided before the next step. A step that raises ends this coroutine with
+        that exception, as it does without ``add_job``."""
         try:
-            while True:
-                now = self._clock()
-                results, self._results = tuple(self._results), []
-                inputs = sample_inputs(self.port, now, results)
-                self.state, actions = sv.step(self.state, inputs, self.params)
-                if self.execute(actions):
-                    return
-                await asyncio.sleep(max(0.0, self.period_s - (self._clock() - now)))
+            if add_job is None:
+                while True:
+                    now = self._clock()
+                    if self.step(now):
+                        return
+                    await asyncio.sleep(max(0.0, self.period_s - (self._clock() - now)))
+            else:
+                await self._run_as_job(add_job)
         finally:
             for t in list(self._tasks):
                 t.cancel()
             if self._tasks:
                 await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    async def _run_as_job(self, add_job: Callable[[Callable[[], bool]], None]) -> None:
+        done: asyncio.Future = asyncio.get_running_loop().create_future()
+
+        def job() -> bool:
+            if done.done():  # this coroutine was cancelled: drop the job
+                return False
+            try:
+                if self.step(self._clock()):
+                    done.set_result(None)
+                    return False
+            except BaseException as exc:  # the caller of run() gets it, as without add_job
+                done.set_exception(exc)
+                return False
+            return True
+
+        add_job(job)
+        await done
 
     def execute(self, actions: tuple[sv.Action, ...]) -> bool:
         """Carry out ``actions`` in order; True when one of them is EXIT (done after the rest).

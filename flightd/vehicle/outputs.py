@@ -287,6 +287,27 @@ class StatePublisher:
         self._status = status
         self._every_second = every_second
         self._on_publish = on_publish
+        #: the publishing period, s (other periodic work of the same period may join it: add_job)
+        self.period_s = 1.0 / cfg.state_publish_rate_hz
+        self._jobs: list[Callable[[], bool]] = []
+
+    def add_job(self, job: Callable[[], bool]) -> None:
+        """Run ``job()`` on the event loop in every publishing slot from the next one on, after
+        the peer states are taken and before the state is read (so the state shows what the
+        job did); it is dropped once it returns False. A job handles its own errors: one that
+        raises is logged and dropped. Periodic work of the publishing period joins this slot
+        instead of waking the loop on its own (the mission supervisor's steps)."""
+        self._jobs.append(job)
+
+    def _run_jobs(self) -> None:
+        for job in tuple(self._jobs):
+            try:
+                keep = job()
+            except Exception:
+                log.exception("periodic job %r failed: dropped", job)
+                keep = False
+            if not keep:
+                self._jobs.remove(job)
 
     def state_message(self, now: float) -> wire.VehicleState:
         """The vehicle's state at monotonic ``now``."""
@@ -373,7 +394,7 @@ class StatePublisher:
         """Publish until ``stop_event`` (a :class:`threading.Event`) is set. ``publisher``: a
         Zenoh publisher on the state key."""
         rate_hz = self.cfg.state_publish_rate_hz
-        period = 1.0 / rate_hz
+        period = self.period_s
         per_second = max(1, int(rate_hz))
         pose_every = max(1, round(rate_hz / FOXGLOVE_POSE_HZ))
         scene_every = max(1, round(rate_hz / FOXGLOVE_SCENE_HZ))
@@ -384,6 +405,11 @@ class StatePublisher:
                 take = getattr(self._inputs, "take_peer_states", None)
                 if take is not None:
                     take()  # the peer states that arrived since the last reader, before reading
+            except Exception as exc:
+                log.exception("taking peer states failed: %s", exc)
+            if self._jobs:
+                self._run_jobs()
+            try:
                 self.recorder.drain_setpoints()
                 msg = self.state_message(t0)
                 payload = wire.encode_state(msg)
