@@ -6,6 +6,8 @@ A scenario is one YAML document::
     duration_s: 60          # time in formation (after every vehicle reached `track`) before landing
     vehicles:               # one entry per drone; sysid = position in the list + 1
       - {autopilot: px4, start_m: [-2.5, 0.0, 0.0], yaw_deg: 0}
+        # also: estimate (vision, the default: the autopilot fuses the forwarded mocap; or
+        # truth), params (autopilot parameters by name)
     fleet: {...}            # flightd settings shared by every vehicle (the fleet file; see docs/daemon.md)
     target: {...}           # the ground vehicle (sim.target.target_from_config)
     disturbances: [...]     # pushes and gusts (sim.disturbances.disturbances_from_config)
@@ -84,7 +86,8 @@ class ScenarioVehicle:
     autopilot: str = "px4"
     start_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_deg: float = 0.0
-    estimate: str = "truth"
+    #: the autopilot's navigation estimate: fused from the forwarded mocap, as on a mocap rig
+    estimate: str = "vision"
     params: dict = field(default_factory=dict)
 
 
@@ -154,7 +157,7 @@ def parse_scenario(raw: Any, source: str) -> Scenario:
             bad(f"{p}.yaw_deg", f"must be a number (ENU heading, 0 = east), got {yaw!r}")
         else:
             sv.yaw_deg = float(yaw)
-        sv.estimate = v.get("estimate", "truth")
+        sv.estimate = v.get("estimate", ScenarioVehicle.estimate)
         if sv.estimate not in ("truth", "vision"):
             bad(f"{p}.estimate", f"must be truth or vision, got {sv.estimate!r}")
         sv.params = v.get("params", {}) or {}
