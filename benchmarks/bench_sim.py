@@ -33,10 +33,17 @@ from sim.cli import SimProcess
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _free_ports(kind: int, n: int) -> list[int]:
+    """``n`` different ``kind`` ports on 127.0.0.1 that were free a moment ago (the kernel may
+    hand out a just-closed port again, so each is checked against the others)."""
+    ports: list[int] = []
+    while len(ports) < n:
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in ports:
+            ports.append(port)
+    return ports
 
 
 def cpu_s(pid: int) -> float:
@@ -98,8 +105,8 @@ class Drain(threading.Thread):
 
 
 def run_one(n: int, duration_s: float, fly: bool, workdir: Path, inner_loop: str = "paper") -> dict:
-    remote = [_free_port(socket.SOCK_DGRAM) for _ in range(n)]
-    local = [_free_port(socket.SOCK_DGRAM) for _ in range(n)]
+    udp = _free_ports(socket.SOCK_DGRAM, 2 * n)
+    remote, local = udp[:n], udp[n:]
     plant = {} if inner_loop == "paper" else {"inner_loop": "px4", "airframe": {"preset": "default-1kg"}}
     cfg = {
         "vehicles": [
@@ -111,7 +118,7 @@ def run_one(n: int, duration_s: float, fly: bool, workdir: Path, inner_loop: str
             }
             for i in range(n)
         ],
-        "zenoh": {"listen": [f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"]},
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{_free_ports(socket.SOCK_STREAM, 1)[0]}"]},
         "status": {"print_period_s": 2.0},
     }
     drain = Drain(remote)
