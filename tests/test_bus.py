@@ -133,12 +133,20 @@ def test_queued_subscriptions_keep_every_sample_in_order_until_drained(zenoh_bus
     got.clear()
     base = q.received
     t0 = time.monotonic()
+    # one sample in flight at a time: the publishers drop under congestion (the daemon's QoS),
+    # and what is tested here is the queue, not Zenoh's transport. A warm-up sample still in
+    # flight may count as received here; it comes before sample 0 (one publisher keeps order),
+    # so the drains below go on until every numbered sample is in.
     for i in range(40):
         (pa if i % 2 == 0 else pb).put(str(i).encode())
-    wait_until(lambda: q.received >= base + 40, 10.0, message="40 queued samples")
+        wait_until(lambda n=base + i + 1: q.received >= n, 10.0, message=f"queued sample {i}")
     assert got == []  # nothing runs until the reader drains
-    assert q.drain() >= 40
-    numbers = [(k, int(p)) for k, p, _, _ in got if p.isdigit()]
+
+    def numbered():
+        return [(k, int(p)) for k, p, _, _ in got if p.isdigit()]
+
+    wait_until(lambda: q.drain() >= 0 and len(numbered()) >= 40, 10.0, message="all 40 drained")
+    numbers = numbered()
     assert numbers == [("q/a" if i % 2 == 0 else "q/b", i) for i in range(40)]
     assert {tid for *_, tid in got} == {threading.get_ident()}  # on the draining thread
     assert all(t0 <= t <= time.monotonic() for _, _, t, _ in got)  # stamped at arrival
@@ -148,7 +156,7 @@ def test_queued_subscriptions_keep_every_sample_in_order_until_drained(zenoh_bus
     base = q.received
     for i in range(150):
         pa.put(str(1000 + i).encode())
-    wait_until(lambda: q.received >= base + 150, 10.0, message="150 more")
+        wait_until(lambda n=base + i + 1: q.received >= n, 10.0, message=f"sample {1000 + i}")
     assert q.drain() == 100 and q.overwritten == 50
     assert [int(p) for _, p, _, _ in got] == list(range(1050, 1150))
 
