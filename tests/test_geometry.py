@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from flightd.geometry import frames
@@ -69,6 +69,7 @@ def test_euler_hand_checked():
 
 
 @given(st.tuples(finite, finite, finite).map(np.array).filter(lambda v: np.linalg.norm(v) > 1e-3))
+@example(np.array([0.0, 1e-5, -89.0]))  # nearly opposite to a: 1 + a·b cancels
 def test_shortest_arc_maps_a_onto_b(v):
     b = v / np.linalg.norm(v)
     a = np.array([0.0, 0.0, 1.0])

@@ -235,8 +235,13 @@ def shortest_arc_wxyz(a, b) -> tuple[float, float, float, float]:
         n = math.sqrt(px * px + py * py + pz * pz)
         return (0.0, px / n, py / n, pz / n)
     # the same quaternion as [sqrt((1+c)/2), axis sqrt((1-c)/2)], computed as the normalised
-    # [1 + c, a × b]: sqrt(1 - c) loses half the digits for nearly parallel vectors
-    w = 1.0 + c
+    # [1 + c, a × b]: sqrt(1 - c) loses half the digits for nearly parallel vectors. For nearly
+    # opposite ones 1 + c cancels; |a + b|² / 2 is the same number (unit vectors) without that.
+    if c < 0.0:
+        u0, u1, u2 = a0 + b0, a1 + b1, a2 + b2
+        w = 0.5 * (u0 * u0 + u1 * u1 + u2 * u2)
+    else:
+        w = 1.0 + c
     n = math.sqrt(w * w + s * s)
     return (w / n, x / n, y / n, z / n)
 
