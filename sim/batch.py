@@ -491,6 +491,12 @@ class _CompiledOwnPlant:
         """q_d (4, n) desired attitudes (FLU→ENU)."""
         self.qd[...] = np.asarray(q_d, dtype=float).reshape(4, self.n).T
 
+    def run(self, thrust_norm: np.ndarray, steps: int, dt_s: float) -> None:
+        """``steps`` physics steps of ``dt_s`` with thrust_norm (n,), q_d and ext held (the
+        flavour's compiled step, ``self._step``, set by the subclass)."""
+        thrust = np.ascontiguousarray(thrust_norm, dtype=float)
+        self._step(self.x, self.qd, thrust, self.ext, self.consts, steps, dt_s, self.tau)
+
     def _check(self, expected: int, what: str) -> None:
         if self.consts.size != expected:  # pragma: no cover - source and build disagree
             raise RuntimeError(f"compiled {what} expects {expected} constants, got {self.consts.size}")
@@ -529,20 +535,8 @@ class CompiledPx4Plant(_CompiledOwnPlant):
         self.consts = np.array([*_airframe_consts(af, ground_z_m), *px4], dtype=float)
         self._check(_inner_c.PX4_CONSTS, "PX4 plant")
         self.ground_column = _inner_c.PX4_GROUND
+        self._step = _inner_c.px4_plant
         self._alloc(n, _inner_c.PX4_STATE)
-
-    def run(self, thrust_norm: np.ndarray, steps: int, dt_s: float) -> None:
-        """``steps`` physics steps of ``dt_s`` with thrust_norm (n,), q_d and ext held."""
-        _inner_c.px4_plant(
-            self.x,
-            self.qd,
-            np.ascontiguousarray(thrust_norm, dtype=float),
-            self.ext,
-            self.consts,
-            steps,
-            dt_s,
-            self.tau,
-        )
 
 
 class CompiledArduPilotPlant(_CompiledOwnPlant):
@@ -573,17 +567,5 @@ class CompiledArduPilotPlant(_CompiledOwnPlant):
         self.consts = np.array([*_airframe_consts(af, ground_z_m), *k], dtype=float)
         self._check(_inner_c.AP_CONSTS, "ArduPilot plant")
         self.ground_column = _inner_c.AP_GROUND
+        self._step = _inner_c.ardupilot_plant
         self._alloc(n, _inner_c.AP_STATE)
-
-    def run(self, thrust_norm: np.ndarray, steps: int, dt_s: float) -> None:
-        """``steps`` physics steps of ``dt_s`` with thrust_norm (n,), q_d and ext held."""
-        _inner_c.ardupilot_plant(
-            self.x,
-            self.qd,
-            np.ascontiguousarray(thrust_norm, dtype=float),
-            self.ext,
-            self.consts,
-            steps,
-            dt_s,
-            self.tau,
-        )
