@@ -24,6 +24,14 @@ At discovery the daemon asks for the HEARTBEAT and EXTENDED_SYS_STATE at once
 autopilot by its first heartbeat but subscriptions made afterwards only see the next one, sent
 a second later. An autopilot that does not answer the request costs nothing but that wait.
 
+Also at discovery the daemon sets the intervals of the streams it reads to the rates it needs
+(:data:`STREAM_RATES_HZ`, MAV_CMD_SET_MESSAGE_INTERVAL) and turns off on this link the streams
+nobody here reads: every message received costs libmavsdk's threads a parse and a hand-over,
+and each telemetry callback takes the GIL. The commands go out without waiting for their
+acknowledgements (those arrive on MAVSDK's threads); a refusal or no answer is logged as a
+warning and changes nothing else: the autopilot keeps its own rates, which the daemon copes
+with as before (docs/platform.md#stream-rates).
+
 Frames: everything given to this module is ENU/FLU (see :mod:`flightd.geometry.frames`); the
 conversion to NED/FRD happens here, with that module.
 """
@@ -38,23 +46,53 @@ import threading
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
 from flightd.geometry import frames
 
 log = logging.getLogger("flightd.autopilot")
 
-#: s, no message from the autopilot for this long: the link counts as lost. Attitude streams at
-#: tens of Hz and the heartbeat at 1 Hz, so a healthy link never stays silent this long.
+#: s, no message from the autopilot for this long: the link counts as lost. The attitude stream
+#: (:data:`STREAM_RATES_HZ`) sends several messages within this time and the other streams add
+#: theirs, so a healthy link never stays silent this long.
 LINK_TIMEOUT_S = 0.5
 
-#: MAVLink ids asked for at discovery: what the daemon needs before it judges armed / in air
+#: MAVLink message ids; HEARTBEAT and EXTENDED_SYS_STATE are asked for at discovery (what the
+#: daemon needs before it judges armed / in air)
 MSG_ID_HEARTBEAT = 0
 MSG_ID_EXTENDED_SYS_STATE = 245
+MSG_ID_SYS_STATUS = 1
+MSG_ID_ATTITUDE = 30
+MSG_ID_ATTITUDE_QUATERNION = 31
+MSG_ID_LOCAL_POSITION_NED = 32
+MSG_ID_GLOBAL_POSITION_INT = 33
 MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_RESULT_ACCEPTED = 0
 MAV_CMD_DO_SET_MODE = 176
 #: HEARTBEAT base_mode bit: motors armed
 MAV_MODE_FLAG_SAFETY_ARMED = 128
+
+#: Hz per MAVLink message id, asked for on this link at discovery; None turns the stream off.
+#: The attitude feeds the mocap cross-check (its tilt) and is the link's liveness: its period
+#: stays a small fraction of LINK_TIMEOUT_S, and its age a small part of the tilt the cross-check
+#: tolerates (docs/platform.md#stream-rates). GLOBAL_POSITION_INT is where MAVSDK takes
+#: ``velocity_ned`` from (the cross-check's velocity); SYS_STATUS carries the pre-arm health,
+#: EXTENDED_SYS_STATE in air and the landed state. The daemon's position is the mocap's and MAVSDK
+#: derives nothing it uses from the Euler ATTITUDE, so those two are turned off. The HEARTBEAT
+#: and HOME_POSITION keep the autopilot's rates (MAVSDK relies on both).
+STREAM_RATES_HZ: dict[int, float | None] = {
+    MSG_ID_ATTITUDE_QUATERNION: 20.0,
+    MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    MSG_ID_SYS_STATUS: 2.0,
+    MSG_ID_EXTENDED_SYS_STATE: 2.0,
+    MSG_ID_ATTITUDE: None,
+    MSG_ID_LOCAL_POSITION_NED: None,
+}
+
+
+def interval_us(rate_hz: float | None) -> int:
+    """SET_MESSAGE_INTERVAL's param2 for a rate: the period in us, -1 for off (None)."""
+    return -1 if rate_hz is None else round(1e6 / rate_hz)
+
 
 # PX4 custom_mode = main << 16 | sub << 24
 PX4_MAIN_OFFBOARD = 6
@@ -175,6 +213,9 @@ class AutopilotLink:
         self.setpoints_unconfirmed = 0
         self.setpoint_errors = 0
         self.mocap_forwarded = 0
+        #: MAVLink message id -> what the autopilot answered to its interval request: "accepted",
+        #: or why not (written on MAVSDK's threads when the answer arrives)
+        self.stream_results: dict[int, str] = {}
         self._closed = False
 
     # -- connection -----------------------------------------------------------------------------
@@ -213,7 +254,36 @@ class AutopilotLink:
         self._direct.subscribe_message("HEARTBEAT", self._on_heartbeat)
         for msg_id in (MSG_ID_HEARTBEAT, MSG_ID_EXTENDED_SYS_STATE):
             self.request_message(msg_id)
+        self.set_stream_rates(STREAM_RATES_HZ)
         return True
+
+    def set_stream_rates(self, rates_hz: dict[int, float | None]) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for each ``msg_id: Hz`` (None: off), not waiting: each
+        answer lands in :attr:`stream_results`, and a refusal or no answer is logged as a warning
+        (the autopilot then keeps streaming at its own rate; nothing else depends on it)."""
+        for msg_id, hz in rates_hz.items():
+            cmd = self._command_long(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), float(interval_us(hz)))
+            try:
+                self._direct.send_command_async(cmd, self._on_interval_ack, (msg_id, hz))
+            except Exception as exc:  # MavlinkDirectError, a destroyed plugin: the default rates stay
+                self._stream_refused(msg_id, hz, f"not sent: {exc}")
+
+    def _on_interval_ack(self, result, ack, ud):
+        msg_id, hz = ud
+        if getattr(result, "name", str(result)) != "SUCCESS":
+            return self._stream_refused(msg_id, hz, f"no answer ({getattr(result, 'name', result)})")
+        try:
+            mav_result = int(json.loads(ack.fields_json or "{}").get("result", -1))
+        except (ValueError, TypeError, AttributeError):
+            mav_result = -1
+        if mav_result != MAV_RESULT_ACCEPTED:
+            return self._stream_refused(msg_id, hz, f"refused (MAV_RESULT {mav_result})")
+        self.stream_results[msg_id] = "accepted"
+
+    def _stream_refused(self, msg_id: int, hz: float | None, why: str) -> None:
+        self.stream_results[msg_id] = why
+        want = "off" if hz is None else f"{hz:g} Hz"
+        log.warning("autopilot stream %d at %s: %s; it keeps the autopilot's own rate", msg_id, want, why)
 
     def request_message(self, msg_id: int) -> None:
         """MAV_CMD_REQUEST_MESSAGE for ``msg_id``, not waiting for the acknowledgement (the
@@ -255,27 +325,34 @@ class AutopilotLink:
     def _on_health(self, h, _ud=None):
         self.telemetry.armable = bool(getattr(h, "is_armable", False))
 
+    # The two callbacks below run at the streams' rates on MAVSDK's threads, each holding the GIL
+    # while it runs: plain floats, one clock read, no arrays.
+
     def _on_attitude(self, q, _ud=None):
-        # the 50 Hz attitude stream is the link's liveness too, whatever it carries
-        self.telemetry.seen(time.monotonic())
+        # the attitude stream is the link's liveness too, whatever it carries
+        now = time.monotonic()
+        self.telemetry.seen(now)
         try:
             q_ned = (float(q.w), float(q.x), float(q.y), float(q.z))
         except (AttributeError, TypeError, ValueError):
             return
-        if not all(map(math.isfinite, q_ned)):
+        if not math.isfinite(q_ned[0] + q_ned[1] + q_ned[2] + q_ned[3]):
             return
-        q_enu = frames.attitude_ned_frd_to_enu_flu(np.array(q_ned))
-        self.telemetry.attitude = (tuple(float(x) for x in q_enu), time.monotonic())
+        # both changes of frame are half turns, so the ENU/FLU -> NED/FRD conversion is also its
+        # inverse (flightd/geometry/frames.py)
+        self.telemetry.attitude = (frames.attitude_enu_flu_to_ned_frd_wxyz(q_ned), now)
 
     def _on_velocity(self, v, _ud=None):
+        now = time.monotonic()
+        self.telemetry.seen(now)
         try:
             v_ned = (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s))
         except (AttributeError, TypeError, ValueError):
             return
-        if not all(map(math.isfinite, v_ned)):
+        if not math.isfinite(v_ned[0] + v_ned[1] + v_ned[2]):
             return
-        v_enu = frames.ned_to_enu(np.array(v_ned))
-        self.telemetry.velocity = (tuple(float(x) for x in v_enu), time.monotonic())
+        # NED -> ENU is the same swap as ENU -> NED
+        self.telemetry.velocity = (frames.enu_to_ned_xyz(v_ned), now)
 
     def _on_heartbeat(self, msg, _ud=None):
         if msg.system_id != self.sysid or msg.component_id != 1:

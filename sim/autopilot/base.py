@@ -201,8 +201,9 @@ class Autopilot:
             "commands_unanswered": 0,
         }
         #: test hooks (the simulator's ``refuse`` command): deny arming, deny entering the
-        #: offboard mode (PX4 OFFBOARD / ArduPilot GUIDED*), or answer no arm/disarm/mode command
-        self.refuse = {"arm": False, "offboard": False, "silent": False}
+        #: offboard mode (PX4 OFFBOARD / ArduPilot GUIDED*), answer no arm/disarm/mode command,
+        #: or deny every SET_MESSAGE_INTERVAL (an autopilot that keeps its own stream rates)
+        self.refuse = {"arm": False, "offboard": False, "silent": False, "intervals": False}
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=64)
         #: command id -> count of commands answered UNSUPPORTED (what clients ask for that we lack)
         self.unsupported_commands: dict[int, int] = {}

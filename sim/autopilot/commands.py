@@ -136,6 +136,8 @@ def on_command(ap: CommandTarget, cmd: int, p: list, who: tuple[int, int]) -> No
             ap.statustext(SEV_CRITICAL, "Flight termination: motors off")
         return ack(ap, cmd, c.MAV_RESULT_ACCEPTED, who)
     if cmd == c.MAV_CMD_SET_MESSAGE_INTERVAL:
+        if ap.refuse["intervals"]:
+            return ack(ap, cmd, c.MAV_RESULT_DENIED, who)
         if not finite(p[0], p[1]):
             return ack(ap, cmd, c.MAV_RESULT_UNSUPPORTED, who)
         return ack(ap, cmd, ap.telemetry.set_interval(int(p[0]), p[1], ap.t_s), who)

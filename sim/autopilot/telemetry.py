@@ -110,7 +110,7 @@ class TelemetrySchedule:
         if name is None:
             return None
         iv = self.interval_s[name]
-        return -1 if iv is None else int(iv * 1e6)
+        return -1 if iv is None else round(iv * 1e6)
 
 
 def time_boot_ms(t_s: float) -> int:
