@@ -12,12 +12,16 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
+from flightd.geometry import frames
 from flightd.io import autopilot as ap
 from flightd.io.autopilot import STREAM_RATES_HZ, AutopilotLink, interval_us
 from sim.config import DEFAULT_TELEMETRY_HZ
@@ -38,6 +42,27 @@ def test_the_requested_rates_keep_the_link_alive_and_the_cross_check_fed():
         assert STREAM_RATES_HZ[msg_id] is not None and STREAM_RATES_HZ[msg_id] >= 1.0
     assert ap.MSG_ID_HEARTBEAT not in STREAM_RATES_HZ
     assert interval_us(None) == -1 and interval_us(20.0) == 50_000
+
+
+def test_the_plain_float_callbacks_convert_as_the_frames_module_does():
+    """Pure: the attitude and velocity callbacks (MAVSDK's fields in, NED/FRD) store what
+    :mod:`flightd.geometry.frames` gives, and drop a non-finite sample."""
+    rng = np.random.default_rng(7)
+    link = AutopilotLink("udpin://127.0.0.1:14540", 1)
+    for _ in range(200):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        link._on_attitude(SimpleNamespace(w=q[0], x=q[1], y=q[2], z=q[3]))
+        want = frames.attitude_ned_frd_to_enu_flu(q)
+        assert np.allclose(link.telemetry.attitude[0], want, atol=1e-12), (link.telemetry.attitude, want)
+        v = rng.normal(size=3)
+        link._on_velocity(SimpleNamespace(north_m_s=v[0], east_m_s=v[1], down_m_s=v[2]))
+        assert np.allclose(link.telemetry.velocity[0], frames.ned_to_enu(v), atol=1e-12)
+    kept_q, kept_v = link.telemetry.attitude, link.telemetry.velocity
+    link._on_attitude(SimpleNamespace(w=math.nan, x=0.0, y=0.0, z=0.0))
+    link._on_attitude(SimpleNamespace(w=math.inf, x=-math.inf, y=0.0, z=0.0))
+    link._on_velocity(SimpleNamespace(north_m_s=0.0, east_m_s=math.inf, down_m_s=0.0))
+    assert link.telemetry.attitude is kept_q and link.telemetry.velocity is kept_v
 
 
 class Client:
