@@ -13,7 +13,9 @@ OFFBOARD aliases), ``{"push": {"displacement_m": [e, n, u]}}`` or
 ``{"refuse": {"arm": true}}`` denies every arm request, ``{"refuse": {"offboard": true}}``
 denies entering the offboard mode by command (PX4 OFFBOARD, ArduPilot GUIDED / GUIDED_NOGPS),
 ``{"refuse": {"silent": true}}`` leaves every arm/disarm, mode, take-off, land and return
-command unanswered and not carried out (an autopilot that never answers); each key is set on
+command unanswered and not carried out (an autopilot that never answers),
+``{"refuse": {"intervals": true}}`` answers DENIED to every SET_MESSAGE_INTERVAL and keeps its
+stream rates (an autopilot that will not change them); each key is set on
 its own, ``false`` undoes it. The autopilot's counters (status) count ``arm_requests``,
 ``mode_requests`` and ``commands_unanswered``. A MAVLink client may equally send DO_SET_MODE to
 the vehicle's local port: commands from every client are obeyed.
