@@ -259,3 +259,39 @@ def test_concurrent_loggers(tmp_path):
     assert fl.dropped == 0
     topics = ("/state", "/setpoint", "/peers")
     assert {k: sorted(v) for k, v in by_topic.items()} == {t: list(range(1000)) for t in topics}
+
+
+def test_log_values_are_encoded_by_the_writer_and_counted_like_log(tmp_path):
+    """Records queued as values (the control thread's setpoints) come out as the encoder made
+    them, in order among the others; one the encoder refuses is an encode error, not a crash."""
+    path = tmp_path / "flight.mcap"
+    t0 = time.time_ns()
+
+    def enc(values):
+        if values[0] < 0:
+            raise ValueError("negative")
+        return encode_json({"i": values[0], "name": values[1]})
+
+    with FlightLog(path) as fl:
+        for i in range(300):
+            assert fl.log_values("/setpoint", t0 + i, enc, (i, "track"))
+            if i % 100 == 0:
+                assert fl.log("/events", t0 + i, {"event": "mark", "i": i})
+        assert fl.log_values("/setpoint", t0 + 400, enc, (-1, "x"))
+        assert fl.log_values("/setpoint", -5, enc, (1, "x"))  # outside MCAP's log time
+        assert fl.log_values("no-slash", t0, enc, (1, "x"))
+    assert fl.written == 303 and fl.encode_errors == 3 and fl.dropped == 0
+    got = list(read_messages(path))
+    sp = [(t, m) for topic, t, m in got if topic == "/setpoint"]
+    assert sp == [(t0 + i, {"i": i, "name": "track"}) for i in range(300)]
+    assert [m["i"] for topic, _, m in got if topic == "/events"] == [0, 100, 200]
+    assert not fl.log_values("/setpoint", t0, enc, (1, "x"))  # closed
+
+
+def test_log_values_on_a_full_disk_are_dropped_and_counted(tmp_path):
+    fl = FlightLog(tmp_path / "f.mcap", opener=lambda _p: open("/dev/full", "wb"), flush_period_s=0.05)
+    wait_until(lambda: fl.write_error is not None, 10.0, 0.01, "the writer sees the full disk")
+    for i in range(10):
+        assert not fl.log_values("/setpoint", time.time_ns(), lambda v: b"{}", (i,))
+    fl.close()
+    assert fl.counters()["dropped_write_error"] == 10 and fl.dropped_by_topic["/setpoint"] == 10

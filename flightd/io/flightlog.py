@@ -8,7 +8,8 @@ Topics (JSON schema per topic, see :data:`TOPIC_SCHEMAS` and ``docs/wire-formats
 with ``/`` are accepted with a generic object schema.
 
 Threads: :meth:`FlightLog.log` runs on any thread (the control thread, the event loop, the
-safety thread) and only encodes and enqueues; the file is created, written, flushed and closed
+safety thread) and only encodes and enqueues; :meth:`FlightLog.log_values` only enqueues (the
+writer thread encodes those records); the file is created, written, flushed and closed
 on the log's own writer thread (``flightlog:<file name>``), so no caller ever waits for a disk,
 and a full or failing disk means dropped records, counted (:meth:`FlightLog.counters`).
 
@@ -21,7 +22,8 @@ so read it with :func:`read_messages`, which scans records in order and stops cl
 
 Clock: ``t_ns`` is the MCAP log time in integer nanoseconds; flightd uses wall-clock
 ``time.time_ns()`` so that Foxglove / PlotJuggler show real dates. Message payloads are encoded
-in the caller's thread (so later mutation of arrays cannot corrupt the log); numpy arrays and
+in the caller's thread (so later mutation of arrays cannot corrupt the log), except those of
+:meth:`FlightLog.log_values`, whose values are immutable; numpy arrays and
 scalars become JSON lists / numbers, non-finite floats become ``null`` (JSON has no NaN).
 """
 
@@ -166,12 +168,16 @@ def _finite(o: Any) -> Any:
     return o
 
 
+#: one encoder for every record (``json.dumps`` with arguments builds one per call)
+_ENCODER = json.JSONEncoder(separators=(",", ":"), default=_default, allow_nan=False)
+
+
 def encode_json(msg: Mapping[str, Any]) -> bytes:
     """Compact JSON bytes of ``msg``: numpy → lists/numbers, NaN/inf → null. Raises TypeError."""
     try:
-        text = json.dumps(msg, separators=(",", ":"), default=_default, allow_nan=False)
+        text = _ENCODER.encode(msg)
     except ValueError:  # a non-finite float somewhere
-        text = json.dumps(_finite(msg), separators=(",", ":"), default=_default, allow_nan=False)
+        text = _ENCODER.encode(_finite(msg))
     return text.encode("utf-8")
 
 
@@ -259,13 +265,7 @@ class FlightLog:
                 raise ValueError(f"t_ns {t_ns!r} outside the MCAP uint64 range")
             item = (topic, t, data)
         except (TypeError, ValueError, OverflowError) as e:
-            with self._lock:
-                self.encode_errors += 1
-                first = self.encode_errors == 1
-            if first:
-                log.warning(
-                    "flight log: cannot encode a %s message (further errors not logged): %s", topic, e
-                )
+            self._encode_failed(topic, e)
             return False
         q = self._queue
         n = len(q)
@@ -276,6 +276,35 @@ class FlightLog:
         if n + 1 >= self._wake_at:
             self._wake.set()
         return True
+
+    def log_values(self, topic: str, t_ns: int, encode: Callable[[Any], bytes], values: Any) -> bool:
+        """Queue a record that the writer thread encodes, ``encode(values)`` → JSON bytes, for
+        ``topic`` at ``t_ns``: the caller only appends (for the control thread's per-tick
+        records). ``values`` must not change after the call (floats, strings, tuples of them,
+        frozen records of those); ``encode`` raises TypeError or ValueError on what it cannot
+        encode, counted in ``encode_errors`` like a record :meth:`log` refuses. Never blocks,
+        never raises; False when the record is dropped (counted) or the log is closed."""
+        if self._closed:
+            return False
+        if self.write_error is not None:
+            self._count_drop(topic, full=False)
+            return False
+        q = self._queue
+        n = len(q)
+        if n >= self._queue_size:
+            self._count_drop(topic, full=True)
+            return False
+        q.append((topic, t_ns, encode, values))
+        if n + 1 >= self._wake_at:
+            self._wake.set()
+        return True
+
+    def _encode_failed(self, topic: Any, e: BaseException) -> None:
+        with self._lock:
+            self.encode_errors += 1
+            first = self.encode_errors == 1
+        if first:
+            log.warning("flight log: cannot encode a %s message (further errors not logged): %s", topic, e)
 
     def counters(self) -> dict[str, int]:
         """``written``, ``dropped`` (of which ``dropped_queue_full``, ``dropped_write_error``)
@@ -340,8 +369,21 @@ class FlightLog:
             self._seq[topic] = 0
         return cid
 
-    def _add(self, item: tuple[str, int, bytes]) -> None:
-        topic, t_ns, data = item
+    def _add(self, item: tuple) -> None:
+        if len(item) == 3:
+            topic, t_ns, data = item
+        else:  # queued by log_values: encoded here, checked as log() checks
+            topic, t_ns, encode, values = item
+            try:
+                data = encode(values)
+                if not isinstance(topic, str) or not topic.startswith("/"):
+                    raise TypeError(f"topic must be a string starting with '/', got {topic!r}")
+                t_ns = int(t_ns)
+                if not 0 <= t_ns < 2**64:
+                    raise ValueError(f"t_ns {t_ns!r} outside the MCAP uint64 range")
+            except Exception as e:  # a caller's encoder must not take the writer down
+                self._encode_failed(topic, e)
+                return
         cid = self._channel(topic)
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
