@@ -530,5 +530,5 @@ class ControlLoop:
         if tr.received_s is not None:  # arrival of the newest own sample the setpoint used
             timing.data_age_s.append(t_sent - tr.received_s)
         self.last_setpoint = sp
-        # Encoding happens on the event loop (outputs.FlightRecorder.drain_setpoints).
+        # Encoded on the flight log's writer thread (outputs.FlightRecorder.record_setpoint).
         self._recorder.record_setpoint(time.time_ns(), sp, self.step.phase)

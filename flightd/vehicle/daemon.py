@@ -11,7 +11,8 @@ decisions and shuts down. The parts, each owning its state and its thread:
   the safety thread (``flightd-safety``): the loop watchdog and the blocking failsafe calls.
 - :mod:`flightd.vehicle.inputs`: Zenoh handlers and decoding (Zenoh's thread, the event loop).
 - :mod:`flightd.vehicle.outputs`: the state publisher and the flight log (the event loop).
-- :mod:`flightd.vehicle.planner_loop`: the planner task (the event loop and its worker thread).
+- :mod:`flightd.vehicle.planner_loop`: the planner's thread (``flightd-planner``), timed by
+  itself; it and the event loop apply the queued peer states under :attr:`Daemon.peer_lock`.
 
 Stopping commanding is always done through the gate (:meth:`~flightd.vehicle.gate.Gate.stop`,
 :meth:`~flightd.vehicle.gate.Gate.trip`), which clears it under its lock first; every setpoint
@@ -109,6 +110,10 @@ class Daemon:
         #: operator commands, de-duplicated, for the supervisor to take one per step
         self._commands: deque[str] = deque(maxlen=16)
         self.shutdown_requested = False
+        #: held by whoever applies the queued peer states or the lost-peer rules (the event loop,
+        #: the planner's thread): the peer table, its gate and their counters are one thread's at
+        #: a time
+        self.peer_lock = threading.Lock()
 
         # the parts
         self.recorder = FlightRecorder(cfg, flight_log_factory)
@@ -148,8 +153,9 @@ class Daemon:
             gate=self.gate,
             inputs=self.inputs,
             status=self._status,
-            every_second=(self.inputs.boost_zenoh_threads, _name_threads),
-            on_publish=self.inputs.note_published,
+            every_second=(_ThreadHousekeeping(self.inputs.boost_zenoh_threads),),
+            on_publish=self._note_published,
+            take_peer_states=self.take_peer_states,
         )
         self.planner_loop: PlannerLoop | None = None
         self.link = AutopilotLink(cfg.mavlink_url, self.vid, cfg.autopilot, cfg.ardupilot.guided_mode)
@@ -191,6 +197,15 @@ class Daemon:
             **self.recorder.counters(),
             "gc_collections": [st["collections"] for st in gc.get_stats()],
         }
+
+    def take_peer_states(self) -> None:
+        """Apply the peer states queued so far (any thread; under :attr:`peer_lock`)."""
+        with self.peer_lock:
+            self.inputs.take_peer_states()
+
+    def _note_published(self, stamp_s: float, payload: bytes) -> None:
+        with self.peer_lock:  # the echo check reads what this appends, on the planner's thread
+            self.inputs.note_published(stamp_s, payload)
 
     def error(self, text: str) -> None:
         self.last_error = text
@@ -383,6 +398,7 @@ class Daemon:
                 error=self.error,
                 log_record=self.recorder.log,
                 take_peer_states=self.inputs.take_peer_states,
+                peer_lock=self.peer_lock,
             )
         inp = self.inputs
         self.bus.declare_liveliness(wire.alive_key(self.vid))
@@ -412,7 +428,12 @@ class Daemon:
         state_pub = self.bus.publisher(wire.state_key(self.vid), realtime=True)
         tasks = [asyncio.create_task(self.publisher.run(state_pub, self.stop_event), name="publisher")]
         if self.planner_loop is not None:
-            tasks.append(asyncio.create_task(self.planner_loop.run(self.stop_event), name="planner"))
+            # its own thread, timed by itself: no event-loop wake-up per planner step
+            planner = threading.Thread(
+                target=self.planner_loop.run, args=(self.stop_event,), name="flightd-planner", daemon=True
+            )
+            planner.start()
+            threads.append(planner)
         sup = asyncio.create_task(self._supervise(connecting), name="supervisor")
         stopper = asyncio.create_task(self._wait_stop(), name="stop")
         try:
@@ -474,13 +495,31 @@ def _settle_garbage_collector() -> None:
     gc.set_threshold(GC_GEN0_THRESHOLD, gen1, gen2)
 
 
-def _name_threads() -> None:
-    """The kernel names of the daemon's Python threads (``flightd-control``, ...) so that
-    ``/proc``, ``top -H`` and the benchmark's CPU per thread tell them apart."""
-    try:
-        rtsched.name_os_threads()
-    except Exception:  # diagnostics only: never a reason to stop publishing
-        pass
+class _ThreadHousekeeping:
+    """The once-a-second thread housekeeping (state publisher's slot, event loop): Zenoh's
+    threads raised above the control thread (``boost()``, :meth:`Inputs.boost_zenoh_threads`)
+    and the kernel names of the daemon's Python threads (``flightd-control``, ...) so that
+    ``/proc``, ``top -H`` and the benchmark's CPU per thread tell them apart. Both read every
+    thread's name from ``/proc``; they run only when the process has a thread it did not have
+    at the last look (Zenoh and MAVSDK start threads lazily), which one directory listing tells."""
+
+    def __init__(self, boost: Callable[[], None]):
+        self._boost = boost
+        self._seen: frozenset[str] = frozenset()
+
+    def __call__(self) -> None:
+        try:
+            tids = frozenset(os.listdir("/proc/self/task"))
+        except OSError:
+            tids = None  # no /proc: nothing to boost or name
+        if tids is not None and tids <= self._seen:
+            return
+        self._seen = tids or frozenset()
+        self._boost()
+        try:
+            rtsched.name_os_threads()
+        except Exception:  # diagnostics only: never a reason to stop publishing
+            pass
 
 
 class _SupervisorPort:
@@ -537,7 +576,7 @@ class _SupervisorPort:
         return self.d.control_died
 
     def peer_lost(self, now_s: float) -> bool:
-        self.d.inputs.take_peer_states()
+        self.d.take_peer_states()
         return bool(self.d.inputs.peers.avoided(now_s))
 
     def shutdown_requested(self) -> bool:

@@ -9,18 +9,20 @@ Threads: :class:`StatePublisher` runs on the event loop (``state.publish_rate_hz
 :class:`FlightRecorder` is written from every thread (one record per call: the flight log
 encodes and enqueues it, and only its own writer thread touches the file, so a full or blocked
 disk drops records, counted in the state's ``drops`` and the ``/timing`` record, and never
-stalls a caller); the control thread only appends its setpoints to a
-queue (:meth:`FlightRecorder.record_setpoint`), which the event loop drains and encodes, so the
-tick never encodes anything. Opening, rotating and closing run on the event loop.
+stalls a caller); the control thread only appends each setpoint it sent, as it is, to the flight
+log's queue (:meth:`FlightRecorder.record_setpoint`), and the flight log's writer thread
+encodes it (:func:`encode_setpoint`), so neither the tick nor the event loop encodes them.
+Opening, rotating and closing run on the event loop.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
+import math
 import os
 import time
-from collections import deque
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -33,9 +35,6 @@ from flightd.vehicle.state import formation_slot
 
 log = logging.getLogger("flightd.daemon")
 
-#: setpoints queued for the flight log between two drains (the event loop drains at the state
-#: publisher's rate, so this is seconds of margin at the control rate)
-SETPOINT_QUEUE = 2000
 #: one ``/state`` record per this many published states
 STATE_RECORD_EVERY = 5
 #: about this rate (Hz) of ``/tf`` and ``/reference`` records (smooth enough to replay in 3D)
@@ -46,6 +45,67 @@ FOXGLOVE_SCENE_HZ = 2.0
 _TARGET_RGBA = (1.0, 0.55, 0.0, 0.9)
 _PEER_RGBA = {"active": (0.2, 0.8, 0.2, 0.9), "avoided": (0.9, 0.1, 0.1, 0.9), "stale": (0.6, 0.6, 0.6, 0.6)}
 _LABEL_RGBA = (1.0, 1.0, 1.0, 1.0)
+
+
+def setpoint_record(sp, phase: str) -> dict:
+    """The ``/setpoint`` record of setpoint ``sp`` (:class:`~flightd.vehicle.control_step.Setpoint`)
+    sent in control phase ``phase``."""
+    return {
+        "roll_deg": sp.roll_deg,
+        "pitch_deg": sp.pitch_deg,
+        "yaw_deg": sp.yaw_deg,
+        "thrust_norm": sp.thrust_norm,
+        "reference_m": list(sp.reference_m),
+        "velocity_ref_m_s": list(sp.velocity_ref_m_s),
+        "yaw_ref_rad": sp.yaw_ref_rad,
+        "force_n": list(sp.force_n),
+        "hover_thrust_norm": sp.hover_thrust_norm,
+        "hover_test_ratio": sp.hover_test_ratio,
+        "phase": phase,
+        "note": sp.note,
+    }
+
+
+_SETPOINT_JSON = (
+    '{"roll_deg":%s,"pitch_deg":%s,"yaw_deg":%s,"thrust_norm":%s,"reference_m":[%s,%s,%s],'
+    '"velocity_ref_m_s":[%s,%s,%s],"yaw_ref_rad":%s,"force_n":[%s,%s,%s],"hover_thrust_norm":%s,'
+    '"hover_test_ratio":%s,"phase":%s,"note":%s}'
+)
+_float_repr = float.__repr__
+_json_str = json.encoder.encode_basestring_ascii
+
+
+def encode_setpoint(values: tuple) -> bytes:
+    """The JSON bytes of the ``/setpoint`` record of ``values = (sp, phase)``, byte for byte
+    what :func:`flightd.io.flightlog.encode_json` makes of :func:`setpoint_record` (the flight
+    log's writer thread). Plain finite floats and strings are formatted directly (``json``
+    writes a float as its ``repr`` and a string ASCII-escaped); anything else (an integer, a
+    numpy scalar, a non-finite value) takes ``encode_json``'s own path."""
+    sp, phase = values
+    floats = (
+        sp.roll_deg,
+        sp.pitch_deg,
+        sp.yaw_deg,
+        sp.thrust_norm,
+        *sp.reference_m,
+        *sp.velocity_ref_m_s,
+        sp.yaw_ref_rad,
+        *sp.force_n,
+        sp.hover_thrust_norm,
+        sp.hover_test_ratio,
+    )
+    note = sp.note
+    if (
+        len(floats) == 16
+        and all(type(x) is float for x in floats)
+        and math.isfinite(sum(floats))
+        and type(phase) is str
+        and type(note) is str
+    ):
+        return (_SETPOINT_JSON % (*map(_float_repr, floats), _json_str(phase), _json_str(note))).encode()
+    from flightd.io.flightlog import encode_json
+
+    return encode_json(setpoint_record(sp, phase))
 
 
 def seen_scene(
@@ -110,7 +170,6 @@ class FlightRecorder:
         self._files: list = []
         self._unavailable = 0
         self._open_failed = False
-        self._sp_queue: deque = deque(maxlen=SETPOINT_QUEUE)
         self._decimate: dict[str, int] = {}
 
     @property
@@ -146,34 +205,22 @@ class FlightRecorder:
             self.log(topic, rec)
 
     def record_setpoint(self, t_ns: int, sp, phase: str) -> None:
-        """Queue a sent setpoint (control thread: an append, nothing else)."""
-        self._sp_queue.append((t_ns, sp, phase))
-
-    def drain_setpoints(self) -> None:
-        """Write the queued setpoints as ``/setpoint`` records (event loop)."""
-        q = self._sp_queue
-        while q:
-            t_ns, sp, phase = q.popleft()
-            if self._log is None:
-                continue
-            self.log_at(
-                "/setpoint",
-                t_ns,
-                {
-                    "roll_deg": sp.roll_deg,
-                    "pitch_deg": sp.pitch_deg,
-                    "yaw_deg": sp.yaw_deg,
-                    "thrust_norm": sp.thrust_norm,
-                    "reference_m": list(sp.reference_m),
-                    "velocity_ref_m_s": list(sp.velocity_ref_m_s),
-                    "yaw_ref_rad": sp.yaw_ref_rad,
-                    "force_n": list(sp.force_n),
-                    "hover_thrust_norm": sp.hover_thrust_norm,
-                    "hover_test_ratio": sp.hover_test_ratio,
-                    "phase": phase,
-                    "note": sp.note,
-                },
-            )
+        """Record a sent setpoint (control thread): appended as it is to the flight log's queue,
+        whose writer thread encodes it (:func:`encode_setpoint`)."""
+        fl = self._log
+        if fl is None:
+            return
+        if not hasattr(fl, "log_values"):  # a writer of another kind: encoded here
+            self.log_at("/setpoint", t_ns, setpoint_record(sp, phase))
+            return
+        try:
+            if not fl.log_values("/setpoint", t_ns, encode_setpoint, (sp, phase)):
+                cur = self._log
+                if cur is not None and cur is not fl:  # the file was rotated meanwhile
+                    cur.log_values("/setpoint", t_ns, encode_setpoint, (sp, phase))
+        except Exception as exc:  # the flight log must never take the vehicle down
+            self._log = None
+            log.error("flight log disabled after an error: %s", exc)
 
     def counters(self) -> dict[str, int]:
         """Flight-log records written and dropped over the whole run (every file of it; any
@@ -224,7 +271,6 @@ class FlightRecorder:
         executor, so the loop does not wait for its flush."""
         if not self.enabled:
             return
-        self.drain_setpoints()
         old = self._log
         self._flight_no += 1
         self.open()
@@ -232,10 +278,9 @@ class FlightRecorder:
             asyncio.get_running_loop().run_in_executor(None, old.close)
 
     def close(self, timing: dict) -> None:
-        """Drain, write the final ``/timing`` record and close (at exit)."""
+        """Write the final ``/timing`` record and close (at exit)."""
         if self._log is None:
             return
-        self.drain_setpoints()
         self.log("/timing", timing)
         fl, self._log = self._log, None
         try:
@@ -263,7 +308,8 @@ class StatePublisher:
     ``peers``) and ``status()`` (a :class:`Status`).
     ``every_second``: callables run about once a second (housekeeping such as Zenoh's thread
     priorities); ``on_publish(stamp_s, payload)``: told the stamp and the encoded bytes of each
-    state just before it goes out.
+    state just before it goes out; ``take_peer_states()``: applies the queued peer states before
+    each slot reads the peer table (default: ``inputs.take_peer_states``).
     """
 
     def __init__(
@@ -277,6 +323,7 @@ class StatePublisher:
         status: Callable[[], Status],
         every_second: tuple[Callable[[], None], ...] = (),
         on_publish: Callable[[float, bytes], None] | None = None,
+        take_peer_states: Callable[[], None] | None = None,
     ):
         self.cfg = cfg
         self.vid = cfg.vehicle_id
@@ -287,6 +334,7 @@ class StatePublisher:
         self._status = status
         self._every_second = every_second
         self._on_publish = on_publish
+        self._take_peer_states = take_peer_states
         #: the publishing period, s (other periodic work of the same period may join it: add_job)
         self.period_s = 1.0 / cfg.state_publish_rate_hz
         self._jobs: list[Callable[[], bool]] = []
@@ -402,7 +450,7 @@ class StatePublisher:
         while not stop_event.is_set():
             t0 = time.monotonic()
             try:
-                take = getattr(self._inputs, "take_peer_states", None)
+                take = self._take_peer_states or getattr(self._inputs, "take_peer_states", None)
                 if take is not None:
                     take()  # the peer states that arrived since the last reader, before reading
             except Exception as exc:
@@ -410,7 +458,6 @@ class StatePublisher:
             if self._jobs:
                 self._run_jobs()
             try:
-                self.recorder.drain_setpoints()
                 msg = self.state_message(t0)
                 payload = wire.encode_state(msg)
                 if self._on_publish is not None:

@@ -1,21 +1,22 @@
 """The planner loop: the PSO surround planner at ``planner.rate_hz``, its reference to the
 control loop.
 
-Threads: :meth:`PlannerLoop.run` is a task on the event loop (it also applies the lost-peer
-rules there); each planning step (:meth:`PlannerLoop.plan_once`) runs on the planner's own
-worker thread (``flightd-planner``), so a slow step never blocks the event loop, and the task
-does not wait for it (it only starts the next one when the previous one is done). The reference
-reaches the control thread through :meth:`~flightd.vehicle.control_loop.ControlLoop.set_plan`.
+Threads: :meth:`PlannerLoop.run` is the body of the planner's own thread (``flightd-planner``):
+it times itself (each step in the quiet slot after a control tick,
+:meth:`~flightd.vehicle.control_loop.ControlLoop.quiet_slot_s`), takes the peer states queued
+since the last reader and applies the lost-peer rules under the peer table's lock (shared with
+the event loop's readers), then plans (:meth:`PlannerLoop.plan_once`). The event loop is not
+woken for any of it. The reference reaches the control thread through
+:meth:`~flightd.vehicle.control_loop.ControlLoop.set_plan`.
 """
 
 from __future__ import annotations
 
-import asyncio
+import contextlib
 import logging
 import math
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -50,7 +51,9 @@ class PlannerLoop:
     ``self_track`` and ``target_track`` are read, ``set_plan`` takes the result); ``peers``:
     the peer table; ``mission_state()``: the mission's state; ``error(text)``: report a problem;
     ``log_record(topic, record)``: the flight log; ``take_peer_states()``: applies the peer
-    states queued since the last reader (called before each step reads the table).
+    states queued since the last reader (called before each step reads the table);
+    ``peer_lock``: held while this thread takes the peer states and applies the lost-peer rules
+    (every other thread that applies peer states holds it too).
     """
 
     def __init__(
@@ -65,6 +68,7 @@ class PlannerLoop:
         error: Callable[[str], None],
         log_record: Callable[[str, dict], None],
         take_peer_states: Callable[[], None] | None = None,
+        peer_lock=None,
     ):
         self.cfg = cfg
         self._planner = planner
@@ -75,44 +79,45 @@ class PlannerLoop:
         self._error = error
         self._log = log_record
         self._take_peer_states = take_peer_states
+        self._peer_lock = peer_lock if peer_lock is not None else contextlib.nullcontext()
         #: the last reference made (the next step may plan from it)
         self.plan: Plan | None = None
 
-    async def run(self, stop_event) -> None:
-        """Plan until ``stop_event`` (a :class:`threading.Event`) is set."""
+    def run(self, stop_event) -> None:
+        """Plan until ``stop_event`` (a :class:`threading.Event`) is set (the planner's thread)."""
         period = 1.0 / self.cfg.planner.rate_hz
-        ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flightd-planner")
         # Absolute deadlines: the planner advances the circle by circling_rate * period per step
         # (eq. 23), so a loop that slips a little per step circles slow.
         next_t = time.monotonic()
-        step = None
-        try:
-            while not stop_event.is_set():
-                t0 = time.monotonic()
-                next_t += period
-                if t0 - next_t > period:
-                    next_t = t0 + period  # fell a whole step behind (a stall): resume, no burst
-                if self._take_peer_states is not None:
-                    self._take_peer_states()  # the states that arrived meanwhile, before reading
-                for ev in self._peers.refresh(t0):
+        overran = False
+        while not stop_event.is_set():
+            t0 = time.monotonic()
+            next_t += period
+            if t0 - next_t > period:
+                next_t = t0 + period  # fell a whole step behind (a stall): resume, no burst
+            try:
+                with self._peer_lock:
+                    if self._take_peer_states is not None:
+                        self._take_peer_states()  # the states that arrived meanwhile, before reading
+                    events = self._peers.refresh(t0)
+                for ev in events:
                     self._error(ev)
-                if self._mission_state() in PLANNING_STATES and (step is None or step.done()):
-                    # Handed to the planner's thread, not awaited: its end would wake the loop
-                    # once more per step for nothing. A step still running at the next slot
-                    # (a stall) is not queued behind: that slot plans nothing.
-                    step = ex.submit(self.plan_once, t0)
-                    step.add_done_callback(self._report_failure)
-                # just after a control tick (see ControlLoop.quiet_slot_s): a constant offset
-                # from the deadlines, so the steps stay one period apart
-                await asyncio.sleep(max(0.0, self._control.quiet_slot_s(next_t) - time.monotonic()))
-        finally:
-            ex.shutdown(wait=False)
-
-    def _report_failure(self, step) -> None:
-        """A planning step ended (on the planner's thread): report it if it raised."""
-        exc = None if step.cancelled() else step.exception()
-        if exc is not None:
-            self._error(f"planner failed: {type(exc).__name__}: {exc}")
+            except Exception as exc:  # the planner's thread must outlive a bad peer state
+                log.exception("peer table update failed: %s", exc)
+            # A step that ran past the next slot (a stall) is not followed at once by another:
+            # that slot plans nothing, as a slot that found the step still running would.
+            stepped = not overran and self._mission_state() in PLANNING_STATES
+            if stepped:
+                try:
+                    self.plan_once(t0)
+                except Exception as exc:
+                    self._error(f"planner failed: {type(exc).__name__}: {exc}")
+            # just after a control tick (see ControlLoop.quiet_slot_s): a constant offset from the
+            # deadlines, so the steps stay one period apart
+            wait_s = self._control.quiet_slot_s(next_t) - time.monotonic()
+            overran = stepped and wait_s < 0.0
+            if wait_s > 0.0:
+                stop_event.wait(wait_s)
 
     def plan_once(self, now: float) -> None:
         """One planning step at monotonic ``now`` (planner thread)."""
