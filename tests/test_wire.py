@@ -335,3 +335,56 @@ def test_keys():
             wire.state_key(bad_vid)
     with pytest.raises(ValueError):
         wire.command_key("everyone")
+
+
+# -- the usual state's short path gives what the field-by-field checks give -------------------
+
+_ODD_VALUES = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(min_value=-(2**70), max_value=2**70),
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.floats(min_value=1e300, max_value=1e308),
+    st.text(max_size=70),
+    st.lists(st.floats(allow_nan=False, allow_infinity=False, width=32), max_size=5),
+    st.lists(st.integers(min_value=-3, max_value=300), max_size=4),
+    st.dictionaries(st.text(max_size=5), st.integers(min_value=-2, max_value=2**64), max_size=3),
+)
+_FIELDS = sorted(wire._STATE_FIELDS | wire._STATE_OPTIONAL)
+
+
+def _outcome(fn, *args):
+    try:
+        return "ok", fn(*args)
+    except DecodeError as e:
+        return "error", str(e)
+
+
+@settings(max_examples=600, deadline=None)
+@given(
+    st.lists(st.tuples(st.sampled_from(_FIELDS), _ODD_VALUES), max_size=3),
+    st.lists(st.sampled_from(sorted(wire._STATE_OPTIONAL)), max_size=4),
+)
+def test_usual_state_path_agrees_with_the_checks(changes, absent):
+    o = state_dict(target_lost=False, peers_active=[1, 3], peers_avoided=[], step_m=[0.01, -0.02])
+    for k, v in changes:
+        o[k] = v
+    for k in absent:
+        o.pop(k, None)
+    usual = wire._usual_state_values(o)
+    kind, full = _outcome(wire._checked_state_values, "VehicleState", o)
+    if usual is not None:
+        assert kind == "ok" and usual == full
+    # and through the payload: the decoders give the same value or the same error either way
+    payload = json.dumps(o).encode()
+    assert _outcome(wire._state_values, payload) == _outcome(
+        lambda p: wire._checked_state_values("VehicleState", json.loads(p)), payload
+    )
+
+
+def test_usual_state_path_takes_the_usual_states():
+    o = state_dict(target_lost=True, peers_active=[1, 3], peers_avoided=[4], step_m=[0.01, -0.02])
+    assert wire._usual_state_values(o) is not None
+    assert wire._usual_state_values(state_dict()) is not None  # an older sender's
+    for k, v in (("mission_state", "fölgen"), ("stamp_s", 5), ("drops", {"a": 2**63})):
+        assert wire._usual_state_values(state_dict(**{k: v})) is None

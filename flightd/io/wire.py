@@ -198,9 +198,13 @@ def _ro_array(v: Any, n: int) -> np.ndarray:
     return a
 
 
+#: one encoder for every message (``json.dumps`` with arguments builds a new one per call)
+_ENCODER = json.JSONEncoder(separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+
+
 def _dumps(obj: dict) -> bytes:
     try:
-        text = json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+        text = _ENCODER.encode(obj)
     except ValueError as e:
         raise ValueError(f"cannot encode {obj.get('type', 'message')}: non-finite number ({e})") from None
     data = text.encode("utf-8")
@@ -210,7 +214,11 @@ def _dumps(obj: dict) -> bytes:
 
 
 def _vec(a: np.ndarray | None) -> list[float] | None:
-    return None if a is None else [float(x) for x in a]
+    if a is None:
+        return None
+    if type(a) is np.ndarray and a.dtype == np.float64:
+        return a.tolist()  # Python floats, in one call
+    return [float(x) for x in a]
 
 
 def encode_state(s: VehicleState) -> bytes:
@@ -461,11 +469,107 @@ class PeerStateFields(NamedTuple):
     healthy: bool
 
 
+def _plain_name(v: Any) -> bool:
+    """``v`` is a name :func:`_name` accepts, said without building an error (ASCII only: any
+    other name takes the full check)."""
+    return type(v) is str and len(v) <= MAX_NAME_CHARS and v.isascii() and v.isprintable()
+
+
+def _plain_ids(v: Any) -> bool:
+    return type(v) is list and all(type(x) is int and 1 <= x <= 255 for x in v)
+
+
+def _usual_state_values(o: dict) -> dict | None:
+    """The fields of the usual :class:`VehicleState` (plain floats, ASCII names, no counter
+    beyond the 64-bit range), exactly as :func:`_state_values` gives them; None for anything
+    else, which then takes the checks field by field (and gets their error). The same rules,
+    judged in fewer steps."""
+    pos, vel, q, ref, step = o["position_m"], o["velocity_m_s"], o["q"], o["reference_m"], o.get("step_m")
+    stamp, yaw = o["stamp_s"], o["yaw_ref_rad"]
+    if not (
+        type(pos) is list
+        and len(pos) == 3
+        and type(vel) is list
+        and len(vel) == 3
+        and type(q) is list
+        and len(q) == 4
+        and (ref is None or (type(ref) is list and len(ref) == 3))
+        and (step is None or (type(step) is list and len(step) == 2))
+        and type(stamp) is float
+        and (yaw is None or type(yaw) is float)
+    ):
+        return None
+    floats = [stamp, *pos, *vel, *q]
+    if ref is not None:
+        floats += ref
+    if step is not None:
+        floats += step
+    if yaw is not None:
+        floats.append(yaw)
+    if not (all(type(x) is float for x in floats) and math.isfinite(sum(floats))):
+        return None
+    norm = math.sqrt(sum(x * x for x in q))
+    if not abs(norm - 1.0) <= 1e-2:
+        return None
+    vid, slot, drops = o["vehicle_id"], o["formation_slot"], o["drops"]
+    armed, in_air, healthy = o["armed"], o["in_air"], o["healthy"]
+    target_lost = o.get("target_lost", False)
+    active, avoided = o.get("peers_active", []), o.get("peers_avoided", [])
+    last_error = o["last_error"]
+    if not (
+        type(vid) is int
+        and 1 <= vid <= 255
+        and (slot is None or (type(slot) is int and 0 <= slot <= MAX_FORMATION_SLOT))
+        and type(armed) is bool
+        and type(in_air) is bool
+        and type(healthy) is bool
+        and type(target_lost) is bool
+        and _plain_name(o["mission_state"])
+        and _plain_name(o["flight_mode"])
+        and type(last_error) is str
+        and last_error.isascii()
+        and type(drops) is dict
+        and all(k.isascii() and type(n) is int and 0 <= n <= MAX_INT for k, n in drops.items())
+        and _plain_ids(active)
+        and _plain_ids(avoided)
+    ):
+        return None
+    return dict(
+        vehicle_id=vid,
+        stamp_s=stamp,
+        mission_state=o["mission_state"],
+        position_m=pos,
+        velocity_m_s=vel,
+        q=[x / norm for x in q],
+        reference_m=ref,
+        yaw_ref_rad=yaw,
+        flight_mode=o["flight_mode"],
+        armed=armed,
+        in_air=in_air,
+        healthy=healthy,
+        last_error=last_error,
+        drops=dict(drops),
+        formation_slot=slot,
+        target_lost=target_lost,
+        peers_active=tuple(active),
+        peers_avoided=tuple(avoided),
+        step_m=step,
+    )
+
+
 def _state_values(payload: bytes | bytearray | memoryview) -> dict:
     """The fields of a :class:`VehicleState` payload, every one checked (see
     :func:`decode_state`), vectors as lists of floats."""
     w = "VehicleState"
     o = _load(w, payload, _STATE_FIELDS, _STATE_OPTIONAL)
+    usual = _usual_state_values(o)
+    if usual is not None:
+        return usual
+    return _checked_state_values(w, o)
+
+
+def _checked_state_values(w: str, o: dict) -> dict:
+    """:func:`_state_values` field by field: the first bad field raises its DecodeError."""
     # Lists here: VehicleState makes its (read-only) arrays once.
     q = _floats(w, "q", o["q"], 4)
     norm = math.sqrt(sum(x * x for x in q))
