@@ -295,3 +295,31 @@ def test_log_values_on_a_full_disk_are_dropped_and_counted(tmp_path):
         assert not fl.log_values("/setpoint", time.time_ns(), lambda v: b"{}", (i,))
     fl.close()
     assert fl.counters()["dropped_write_error"] == 10 and fl.dropped_by_topic["/setpoint"] == 10
+
+
+def test_the_writer_wakes_in_the_slot_it_is_given(tmp_path):
+    """With ``wake_slot`` the writer asks it when to wake for each batch (on its own thread) and
+    wakes then; a slot that raises leaves the batch at its due time."""
+    asked: list[tuple[float, str]] = []
+    fail = threading.Event()
+
+    def slot(t_s):
+        asked.append((t_s, threading.current_thread().name))
+        if fail.is_set():
+            raise RuntimeError("no schedule")
+        return t_s + 0.001
+
+    fl = FlightLog(tmp_path / "f.mcap", batch_period_s=0.02, flush_period_s=0.1)
+    fl.wake_slot = slot
+    t0 = time.time_ns()
+    for i in range(20):
+        assert fl.log("/events", t0 + i, {"i": i})
+    wait_until(lambda: fl.counters()["written"] == 20, 10.0, 0.01, "the batch is written")
+    n = len(asked)
+    assert n >= 1 and all(name.startswith("flightlog:") for _, name in asked)
+    fail.set()
+    assert fl.log("/events", t0 + 20, {"i": 20})
+    wait_until(lambda: fl.counters()["written"] == 21, 10.0, 0.01, "written though the slot raised")
+    fl.close()
+    assert len(asked) > n
+    assert [m["i"] for _, _, m in read_messages(tmp_path / "f.mcap")] == list(range(21))

@@ -244,6 +244,10 @@ class FlightLog:
         self._writer: Writer | None = None
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
+        #: ``slot(t)`` → when to wake for a batch due at monotonic ``t`` (called on the writer
+        #: thread; the daemon sets the control loop's quiet slot after a tick, so the batch holds
+        #: the GIL while no mocap sample is due); None: at ``t``
+        self.wake_slot: Callable[[float], float] | None = None
         self._thread = threading.Thread(target=self._run, name=f"flightlog:{self.path.name}", daemon=True)
         self._thread.start()
 
@@ -438,7 +442,14 @@ class FlightLog:
         dirty = False
         while True:
             now = time.monotonic()
-            self._wake.wait(max(0.0, min(self.batch_period_s, next_flush - now)))
+            due = now + min(self.batch_period_s, next_flush - now)
+            slot = self.wake_slot
+            if slot is not None:
+                try:
+                    due = slot(due)
+                except Exception:  # a batch a little off the slot is still a batch
+                    pass
+            self._wake.wait(max(0.0, due - now))
             self._wake.clear()
             stop = False
             for item in self._take_batch():

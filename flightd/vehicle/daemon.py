@@ -146,6 +146,8 @@ class Daemon:
             on_death=self._on_control_death,
             report=self.error,
         )
+        # the flight log's batches, too, go in the quiet slot after a tick
+        self.recorder.wake_slot = self.control_loop.quiet_slot_s
         self.publisher = StatePublisher(
             cfg,
             self.recorder,

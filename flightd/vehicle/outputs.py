@@ -171,6 +171,8 @@ class FlightRecorder:
         self._unavailable = 0
         self._open_failed = False
         self._decimate: dict[str, int] = {}
+        #: handed to each file's writer (:attr:`flightd.io.flightlog.FlightLog.wake_slot`)
+        self.wake_slot: Callable[[float], float] | None = None
 
     @property
     def writing(self) -> bool:
@@ -258,6 +260,8 @@ class FlightRecorder:
             name += f"-{self._flight_no:02d}.mcap"
             path = os.path.join(self.log_dir, name)
             self._log = factory(path)
+            if self.wake_slot is not None and hasattr(self._log, "wake_slot"):
+                self._log.wake_slot = self.wake_slot
             self._files.append(self._log)
             self._open_failed = False
             log.info("vehicle %d: flight log %s", self.vid, path)
