@@ -188,3 +188,60 @@ def test_after_tick_slot_is_just_past_a_tick_and_never_in_the_arrival_window():
 def test_after_tick_slot_before_start_is_an_error():
     with pytest.raises(RuntimeError):
         MocapLockedSchedule(P, 0.0015).after_tick_slot_s(0.0, 0.001)
+
+
+def wakeups(sched, arrival, sleep_first):
+    """The control thread's wake-ups for one tick whose sample arrives at ``arrival`` (None:
+    none in the window), sleeping to the hold first or waiting for the sample first; and when
+    the tick fires. A sample before the window does not count (the wait waits on)."""
+    open_s, close_s = sched.window()
+    earliest = sched.earliest_s()
+    inside = arrival is not None and open_s <= arrival <= close_s
+    fire = max(earliest, arrival) if inside else close_s
+    if sleep_first:
+        n = 1 if inside and arrival <= earliest else 2
+    else:
+        n = 2 if inside and arrival < earliest else 1
+    return n, fire
+
+
+def test_sleep_first_before_any_history_as_the_loop_always_did():
+    s = MocapLockedSchedule(P, 0.0015, hold_s=0.001)
+    s.start(0.0)
+    assert s.sleep_first
+
+
+def test_sleep_first_follows_where_samples_fall_against_the_hold():
+    rng = np.random.default_rng(11)
+    for hold, spread, want in ((0.001, 2e-4, True), (-0.0015, 2e-4, False), (-0.0005, 2e-4, False)):
+        s = MocapLockedSchedule(P, 0.0015, hold_s=hold)
+        s.start(0.0, 0.0)
+        for _ in range(300):
+            arrival = s.due_s + rng.normal(0.0, spread)
+            s.after_tick(max(arrival, s.earliest_s()), arrival)
+        assert s.sleep_first is want, hold
+
+
+def test_the_order_chosen_never_costs_more_wake_ups_and_fires_at_the_same_instant():
+    """Arrivals skewed late (as a loaded machine delivers them), some lost: for each hold the
+    order the schedule picks wakes at most as often as either fixed order over the run (up to
+    the ticks it takes to learn), and the ticks fire exactly where the fixed orders fire."""
+    rng = np.random.default_rng(3)
+    n = 2000
+    base = 0.004 + P * np.arange(n)
+    for hold in (-0.0015, -0.0005, 0.0, 0.001, 0.0015):
+        arrivals = base + rng.exponential(5e-4, n).clip(0, 0.002) - 3e-4
+        lost = rng.random(n) < 0.02
+        s = MocapLockedSchedule(P, 0.0015, hold_s=hold)
+        s.start(0.0, arrivals[0])
+        total = {"chosen": 0, True: 0, False: 0}
+        for i in range(1, n):
+            arrival = None if lost[i] else float(arrivals[i])
+            n_sleep, fire = wakeups(s, arrival, True)
+            n_wait, fire_wait = wakeups(s, arrival, False)
+            assert fire == fire_wait
+            total[True] += n_sleep
+            total[False] += n_wait
+            total["chosen"] += n_sleep if s.sleep_first else n_wait
+            s.after_tick(fire, arrival if arrival is not None and arrival <= fire else None)
+        assert total["chosen"] <= min(total[True], total[False]) + 50, (hold, total)

@@ -224,15 +224,18 @@ class ControlLoop:
             if sched is not None:
                 open_s, close_s = sched.window()
                 earliest_s = sched.earliest_s()
-                now = time.monotonic()
-                if now < earliest_s:
-                    time.sleep(earliest_s - now)
-                # Clear first, then look: a sample landing in between is seen by one or the other.
-                slot.event.clear()
-                if not slot.newest_arrival_s >= open_s:
-                    wait_s = close_s - time.monotonic()
-                    if wait_s > 0:
-                        slot.event.wait(wait_s)
+                # One wake-up for the usual case, whichever it is (see sleep_first); a sample
+                # in before the hold never fires the tick early.
+                if sched.sleep_first:
+                    now = time.monotonic()
+                    if now < earliest_s:
+                        time.sleep(earliest_s - now)
+                    slot.wait_arrival(open_s, close_s)
+                else:
+                    slot.wait_arrival(open_s, close_s)
+                    now = time.monotonic()
+                    if now < earliest_s:
+                        time.sleep(earliest_s - now)
             else:
                 next_t += period
                 now = time.monotonic()

@@ -1,12 +1,12 @@
 """What comes in over Zenoh: decoding, counting bad payloads, de-duplicating commands.
 
-Threads: :meth:`LatestSlot.on_sample` runs on Zenoh's callback thread (own and target mocap go
-straight from there to the control thread, no hop through the event loop);
-:meth:`MocapInput.take` runs on the control thread; the :class:`Inputs` handlers
-(``on_peer_state``, ``on_peer_alive``, ``on_command``, ``on_debug``) run on the event loop:
-the Bus delivers commands and liveliness there, and peer states wait in a queue that each
-reader of the peer table drains first (:meth:`Inputs.take_peer_states`), so they cost no
-wake-up of the loop of their own.
+Threads: :meth:`LatestSlot.on_sample` runs on Zenoh's receiving thread (own and target mocap
+go straight from there to the control thread, no hop through the event loop);
+:meth:`LatestSlot.wait_arrival` and :meth:`MocapInput.take` run on the control thread; the
+:class:`Inputs` handlers (``on_peer_state``, ``on_peer_alive``, ``on_command``,
+``on_debug``) run on the event loop: the Bus delivers commands and liveliness there, and peer
+states wait in a queue that each reader of the peer table drains first
+(:meth:`Inputs.take_peer_states`), so they cost no wake-up of the loop of their own.
 
 Nothing here decides anything: a decoded command goes to the callback the daemon gives (the
 supervisor's command inbox), a stall request to the control loop's, a peer's state into the
@@ -76,52 +76,93 @@ class DropCounter:
 
 
 class LatestSlot:
-    """The newest payload of one Zenoh key, for a thread that polls it, plus a wake-up event.
+    """The newest sample of one Zenoh key for the control thread, and its wake-up.
 
-    ``on_sample`` runs on Zenoh's thread: it stores ``(payload, time.monotonic())`` (overwriting
-    an older one not yet taken, counted in ``overwritten``) and sets ``event``.
+    :meth:`on_sample` runs on Zenoh's receiving thread and does the least it can there: it
+    keeps the sample object with its arrival (``time.monotonic()``), replacing one not yet
+    taken (counted in ``overwritten``, a statistic), and wakes the control thread only when
+    that thread is waiting in :meth:`wait_arrival`. The payload is read and decoded where it
+    is taken (:meth:`MocapInput.take`, the control thread). ``intervals``: keep the arrival
+    intervals (``intervals_s``; the own stream's regularity is reported, the target's is not).
+
+    The hand-over needs no lock: the one-element deque's append and pop, and the waiter
+    list's pop and remove, are each one atomic operation under the GIL.
     """
 
-    def __init__(self):
-        self._lock = threading.Lock()
-        self._item: tuple[bytes, float] | None = None
-        self.event = threading.Event()
+    def __init__(self, *, intervals: bool = True):
+        self._box: deque[tuple[object, float]] = deque(maxlen=1)
+        #: holds the control thread's wake lock while it waits; emptied by whoever disarms
+        self._waiters: list[threading.Lock] = []
+        #: a binary semaphore: held except between a sample's release and the waiter's acquire
+        self._wake = threading.Lock()
+        self._wake.acquire()
         self.received = 0
         self.overwritten = 0
         #: arrival (monotonic s) of the newest sample received, taken or not; -inf before any
         self.newest_arrival_s = -math.inf
         #: recent arrival intervals (s): how regular the stream is where the daemon sees it
-        self.intervals_s = Ring(6000)
+        self.intervals_s = Ring(6000) if intervals else None
 
     def on_sample(self, sample) -> None:
+        """Zenoh's receiving thread: keep ``sample`` (a ``zenoh.Sample``, or anything with
+        ``.payload.to_bytes()``) and its arrival; wake a waiting control thread."""
         t = time.monotonic()
-        try:
-            payload = sample.payload.to_bytes()
-        except Exception:  # a sample without a readable payload: nothing to hand over
-            return
-        with self._lock:
-            if self._item is not None:
-                self.overwritten += 1
-            self._item = (payload, t)
-            self.received += 1
-            if self.newest_arrival_s > -math.inf:
-                self.intervals_s.append(t - self.newest_arrival_s)
-            self.newest_arrival_s = t
-        self.event.set()
+        box = self._box
+        if box:
+            self.overwritten += 1
+        box.append((sample, t))  # the item first: whoever sees the new arrival finds it
+        self.received += 1
+        last = self.newest_arrival_s
+        self.newest_arrival_s = t
+        iv = self.intervals_s
+        if iv is not None and last > -math.inf:
+            iv.append(t - last)
+        if self._waiters:
+            try:
+                w = self._waiters.pop()
+            except IndexError:  # the waiter disarmed itself meanwhile
+                return
+            w.release()
 
-    def take(self) -> tuple[bytes, float] | None:
-        with self._lock:
-            item, self._item = self._item, None
-        return item
+    def take(self) -> tuple[object, float] | None:
+        """``(sample, arrival_s)`` of the newest sample not yet taken, or None (one thread)."""
+        try:
+            return self._box.pop()
+        except IndexError:
+            return None
+
+    def wait_arrival(self, open_s: float, deadline_s: float) -> bool:
+        """Control thread: wait until a sample that arrived at or after monotonic ``open_s``
+        is in, or until ``deadline_s``; returns whether one is. Each wait is one lock acquire
+        with a timeout (no Python runs while it blocks, and the GIL is free); a sample that
+        arrived before ``open_s`` wakes it, and it waits on. Armed first, then looked: a
+        sample landing in between is seen by the look or releases the lock."""
+        wake = self._wake
+        while not self.newest_arrival_s >= open_s:
+            timeout_s = deadline_s - time.monotonic()
+            if timeout_s <= 0:
+                return False
+            self._waiters.append(wake)
+            if self.newest_arrival_s >= open_s or not wake.acquire(timeout=timeout_s):
+                self._disarm(wake)
+        return True
+
+    def _disarm(self, wake: threading.Lock) -> None:
+        """Take the waiter back; if :meth:`on_sample` took it meanwhile, its release is under
+        way: take that, so the lock is held again and the next wait is not woken by it."""
+        try:
+            self._waiters.remove(wake)
+        except ValueError:
+            wake.acquire()
 
 
 class MocapInput:
     """One mocap body's stream (``key``): Zenoh's thread fills :attr:`slot`, the control thread
-    takes the newest pose decoded."""
+    takes the newest pose decoded. ``intervals``: keep the stream's arrival intervals."""
 
-    def __init__(self, key: str, drops: DropCounter):
+    def __init__(self, key: str, drops: DropCounter, *, intervals: bool = True):
         self.key = key
-        self.slot = LatestSlot()
+        self.slot = LatestSlot(intervals=intervals)
         self._drops = drops
 
     def take(self) -> tuple[float, tuple, tuple, float] | None:
@@ -130,13 +171,13 @@ class MocapInput:
         item = self.slot.take()
         if item is None:
             return None
-        payload, recv_s = item
+        sample, recv_s = item
         try:
-            stamp_s, _, p, q = decode_pose_values(payload)
+            stamp_s, _, p, q = decode_pose_values(sample.payload.to_bytes())
         except DecodeError as exc:
             self._drops.count(self.key, str(exc), "decode")
             return None
-        except Exception as exc:  # anything else a hostile payload provokes
+        except Exception as exc:  # anything else a hostile payload (or no payload) provokes
             self._drops.count(self.key, f"{type(exc).__name__}: {exc}", "decode")
             return None
         return stamp_s, p, q, recv_s
@@ -163,7 +204,7 @@ class Inputs:
         self.vid = cfg.vehicle_id
         self.drops = DropCounter(self.vid)
         self.own_mocap = MocapInput(cfg.mocap_self_key, self.drops)
-        self.target_mocap = MocapInput(cfg.mocap_target_key, self.drops)
+        self.target_mocap = MocapInput(cfg.mocap_target_key, self.drops, intervals=False)
         #: filled here; the planner applies its lost-peer rules and reads it
         self.peers = PeerTable(cfg.peers, cfg.safety.peer_timeout_s, cfg.safety.peer_forget_s)
         m = cfg.mocap

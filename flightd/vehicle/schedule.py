@@ -49,7 +49,9 @@ class MocapLockedSchedule:
 
     Use: ``open_s, close_s = s.window()``; sleep until ``s.earliest_s()``; wait for a sample
     that arrives at or after ``open_s`` until ``close_s``; tick; then ``s.after_tick(t_tick_s,
-    arrival_s)`` with the arrival time of the newest sample taken (or ``None``).
+    arrival_s)`` with the arrival time of the newest sample taken (or ``None``). The sleep and
+    the wait may come in either order (:attr:`sleep_first` says which one costs fewer
+    wake-ups); either way the tick fires at ``max(earliest, arrival)``, or at ``close_s``.
     """
 
     def __init__(
@@ -85,6 +87,8 @@ class MocapLockedSchedule:
         #: whole periods skipped after a stall (the schedule keeps its phase across them)
         self.skipped_periods = 0
         self._history: deque[bool] = deque(maxlen=_LOCK_HISTORY)
+        #: per recent tick that took a sample in its window: whether it arrived before the hold
+        self._before_hold: deque[bool] = deque(maxlen=_LOCK_HISTORY)
         self._last_error_s: float | None = None
         #: recent phase errors (s) of the samples the ticks took: where arrivals fall
         self.errors_s: deque[float] = deque(maxlen=6000)
@@ -127,6 +131,19 @@ class MocapLockedSchedule:
         h = self._history
         return len(h) == h.maxlen and sum(h) >= _LOCK_FRACTION * len(h)
 
+    @property
+    def sleep_first(self) -> bool:
+        """Whether the next tick should sleep to :meth:`earliest_s` before it waits for the
+        sample (True), or wait for the sample (or the close) first and then sleep out what is
+        left of the hold (False).
+
+        Sleeping first costs one wake-up when the sample is in by the hold and two when it
+        comes later; waiting first costs one when it comes after the hold (or not at all) and
+        two when it comes before. So: sleep first unless most recent ticks that took a sample
+        in their window found it arriving after the hold (and before any history, as well)."""
+        h = self._before_hold
+        return not h or 2 * sum(h) >= len(h)
+
     def phase_error_s(self, arrival_s: float) -> float:
         """Arrival minus the expected arrival, wrapped into [-period/2, period/2)."""
         p = self.period_s
@@ -159,6 +176,7 @@ class MocapLockedSchedule:
             self._last_error_s = None
         if in_window:
             self.hits += 1
+            self._before_hold.append(arrival_s < self.due_s + self.hold_s)
         else:
             self.misses += 1
         self._history.append(in_window)
