@@ -220,6 +220,7 @@ def test_sleep_first_follows_where_samples_fall_against_the_hold():
             arrival = s.due_s + rng.normal(0.0, spread)
             s.after_tick(max(arrival, s.earliest_s()), arrival)
         assert s.sleep_first is want, hold
+        assert s._before_hold_n == sum(s._before_hold)  # the running count stays the count
 
 
 def test_the_order_chosen_never_costs_more_wake_ups_and_fires_at_the_same_instant():

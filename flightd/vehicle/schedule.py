@@ -89,6 +89,7 @@ class MocapLockedSchedule:
         self._history: deque[bool] = deque(maxlen=_LOCK_HISTORY)
         #: per recent tick that took a sample in its window: whether it arrived before the hold
         self._before_hold: deque[bool] = deque(maxlen=_LOCK_HISTORY)
+        self._before_hold_n = 0
         self._last_error_s: float | None = None
         #: recent phase errors (s) of the samples the ticks took: where arrivals fall
         self.errors_s: deque[float] = deque(maxlen=6000)
@@ -142,7 +143,7 @@ class MocapLockedSchedule:
         two when it comes before. So: sleep first unless most recent ticks that took a sample
         in their window found it arriving after the hold (and before any history, as well)."""
         h = self._before_hold
-        return not h or 2 * sum(h) >= len(h)
+        return not h or 2 * self._before_hold_n >= len(h)
 
     def phase_error_s(self, arrival_s: float) -> float:
         """Arrival minus the expected arrival, wrapped into [-period/2, period/2)."""
@@ -176,7 +177,11 @@ class MocapLockedSchedule:
             self._last_error_s = None
         if in_window:
             self.hits += 1
-            self._before_hold.append(arrival_s < self.due_s + self.hold_s)
+            h, before = self._before_hold, arrival_s < self.due_s + self.hold_s
+            if len(h) == h.maxlen:
+                self._before_hold_n -= h[0]
+            h.append(before)
+            self._before_hold_n += before
         else:
             self.misses += 1
         self._history.append(in_window)
