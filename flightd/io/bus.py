@@ -220,31 +220,31 @@ class SampleQueue:
     order for a reader that takes them when it needs them, instead of one hand-off to the
     event loop (a wake-up) per sample.
 
-    Zenoh's receiving thread appends the sample object with its arrival (monotonic s) and
-    nothing more (that thread also carries the latency-critical streams); :meth:`drain` reads
-    each one's key and payload and runs ``on_sample(key, payload, recv_monotonic_s)``, oldest
-    first, on the caller's thread (a sample whose payload cannot be read is skipped). At most
-    ``maxlen`` wait: beyond that the oldest go (counted in :attr:`overwritten`). Drain from
-    one thread only.
+    Zenoh's receiving thread appends ``(key, payload, recv_monotonic_s)``; :meth:`drain` runs
+    ``on_sample`` for each, oldest first, on the caller's thread. At most ``maxlen`` wait:
+    beyond that the oldest go (counted in :attr:`overwritten`). Drain from one thread only.
     """
 
     def __init__(self, on_sample: SampleCallback, maxlen: int = 1024):
         self._on_sample = on_sample
-        self._items: collections.deque[tuple[zenoh.Sample, float]] = collections.deque(maxlen=maxlen)
+        self._items: collections.deque[tuple[str, bytes, float]] = collections.deque(maxlen=maxlen)
         self._maxlen = maxlen
         self.received = 0
         self.overwritten = 0
 
     # --- Zenoh thread ---
     def _on_zenoh(self, sample: zenoh.Sample) -> None:
-        t = time.monotonic()
         if sample.kind != zenoh.SampleKind.PUT:
             return
+        t = time.monotonic()
+        try:
+            item = (str(sample.key_expr), sample.payload.to_bytes(), t)
+        except Exception:  # a sample without a readable payload: nothing to hand over
+            return
         self.received += 1
-        items = self._items
-        if len(items) == self._maxlen:
+        if len(self._items) == self._maxlen:
             self.overwritten += 1
-        items.append((sample, t))  # atomic: no lock between Zenoh's thread and the reader
+        self._items.append(item)  # atomic: no lock between Zenoh's thread and the reader
 
     # --- the reader's thread ---
     def drain(self) -> int:
@@ -252,11 +252,7 @@ class SampleQueue:
         items = self._items
         n = 0
         for _ in range(len(items)):
-            sample, t = items.popleft()
-            try:
-                key, payload = str(sample.key_expr), sample.payload.to_bytes()
-            except Exception:  # a sample without a readable payload: nothing to hand over
-                continue
+            key, payload, t = items.popleft()
             n += 1
             try:
                 self._on_sample(key, payload, t)
