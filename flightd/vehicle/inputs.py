@@ -85,8 +85,9 @@ class LatestSlot:
     is taken (:meth:`MocapInput.take`, the control thread). ``intervals``: keep the arrival
     intervals (``intervals_s``; the own stream's regularity is reported, the target's is not).
 
-    The hand-over needs no lock: the one-element deque's append and pop, and the waiter
-    list's pop and remove, are each one atomic operation under the GIL.
+    One sample at most is kept (a payload may share Zenoh's receive buffer: one slot holds
+    at most one of them). The hand-over needs no lock: the one-element deque's append and
+    pop, and the waiter list's pop and remove, are each one atomic operation under the GIL.
     """
 
     def __init__(self, *, intervals: bool = True):
