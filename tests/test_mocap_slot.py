@@ -193,11 +193,18 @@ def test_a_zenoh_sample_kept_past_its_callback_decodes_on_the_taker(zenoh_buses)
     b.subscribe_direct("m/uav1/pose", inp.slot.on_sample)
     pub = a.publisher("m/uav1/pose")
     wait_until(lambda: pub.put(pose_bytes(1.0, 0.0)) and inp.slot.received, 10.0, message="route")
-    inp.take()
-    n = inp.slot.received
     for i in range(20):
         pub.put(pose_bytes(2.0 + i, float(i)))
-    wait_until(lambda: inp.slot.received >= n + 20, 10.0, message="20 samples")
-    got = inp.take()
-    assert got is not None and got[0] == 21.0 and got[1] == (19.0, 0.0, 1.0)
-    assert inp.take() is None
+    seen: list[tuple] = []
+
+    def last_taken() -> bool:
+        got = inp.take()
+        if got is not None:
+            seen.append(got)
+        return bool(seen) and seen[-1][0] == 21.0
+
+    # warm-up samples may still come in after the numbered ones were sent: take until the last
+    wait_until(last_taken, 10.0, message="the last numbered sample")
+    for stamp_s, p, q, _ in seen:
+        assert p == (stamp_s - 2.0 if stamp_s >= 2.0 else 0.0, 0.0, 1.0) and q == (1.0, 0.0, 0.0, 0.0)
+    assert inp.take() is None and not inp._drops.snapshot()
