@@ -108,9 +108,12 @@ def test_direct_subscription_runs_on_zenohs_receiving_thread_in_order(zenoh_buse
     pub = a.publisher("d/x")
     wait_until(lambda: pub.put(b"w") and got, 10.0, message="first direct sample")
     got.clear()
+    # one sample in flight at a time: the publishers drop under congestion (the daemon's QoS),
+    # and what is tested here is the delivery thread and the order, not Zenoh's transport
     for i in range(50):
-        pub.put(str(i).encode())
-    wait_until(lambda: len([p for p, _, _ in got if p.isdigit()]) == 50, 10.0, message="50 samples")
+        want = str(i).encode()
+        pub.put(want)
+        wait_until(lambda w=want: any(p == w for p, _, _ in got), 10.0, message=f"sample {i}")
     assert [int(p) for p, _, _ in got if p.isdigit()] == list(range(50))
     assert {k for _, _, k in got} == {"d/x"}
     # no Python thread of the binding in between: a thread that Zenoh started (not one that
@@ -174,14 +177,18 @@ def test_latest_value_coalescing_when_loop_is_busy(zenoh_buses):
         calls.clear()
         base = sub.received
         # Block the loop (synchronously) while 40 samples of t/a and one of t/b arrive: the loop
-        # must then get only the newest t/a and the t/b, nothing stale.
+        # must then get only the newest t/a and the t/b, nothing stale. One sample in flight at
+        # a time, so that the publishers' congestion control (DROP) never drops one.
         for i in range(40):
             pa.put(f"a{i}".encode())
+            wait_until(lambda n=base + i + 1: sub.received >= n, 10.0, message=f"sample a{i}")
         pb.put(b"b0")
         wait_until(lambda: sub.received >= base + 41, 10.0, message="41 samples on the zenoh thread")
         assert calls == []
         await async_wait_until(lambda: len(calls) >= 2, 5.0)
-        await asyncio.sleep(0.05)
+        # every sample was in before the loop ran again: a few more turns deliver nothing more
+        for _ in range(5):
+            await asyncio.sleep(0)
         assert sorted(calls) == [("t/a", b"a39"), ("t/b", b"b0")]
         assert sub.overwritten >= 39
 
