@@ -27,6 +27,7 @@ def test_zenoh_config_sets_everything_explicitly(tmp_path):
     assert c.get_json("listen/endpoints") == '["tcp/127.0.0.1:7000"]'
     assert c.get_json("connect/endpoints") == '["tcp/127.0.0.1:7001"]'
     assert c.get_json("scouting/multicast/enabled") == "false"
+    assert c.get_json("transport/shared_memory/enabled") == "false"
     # default listen: none at all (not Zenoh's all-interfaces default)
     assert zenoh_config().get_json("listen/endpoints") == "[]"
     f = tmp_path / "z.json5"
@@ -121,6 +122,31 @@ def test_direct_subscription_runs_on_zenohs_receiving_thread_in_order(zenoh_buse
     tids = {tid for _, tid, _ in got}
     assert not tids & python_threads
     assert not tids & {t.native_id for t in threading.enumerate() if "pyo3" in t.name}
+
+
+def _thread_names() -> set[str]:
+    return {open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")}
+
+
+def test_a_large_payload_to_a_local_peer_maps_no_shared_memory(zenoh_buses):
+    # With Zenoh's shared memory on, the first payload over its threshold to a peer on this
+    # host maps and touches the whole pool and starts two "Watchdog ..." threads: a daemon's
+    # memory jumped by the pool's size in the middle of a flight.
+    a, b = zenoh_buses(2)
+    _connected(a, b, "m/warm")
+    got: list[int] = []
+    b.subscribe_direct("m/big", lambda s: got.append(len(s.payload.to_bytes())))
+    pub = a.publisher("m/big")
+    before = _thread_names()
+    big = b"x" * 64 * 1024
+    wait_until(lambda: pub.put(big) and got, 10.0, message="a 64 KiB sample")
+    for _ in range(5):  # a few more, one at a time
+        n = len(got)
+        pub.put(big)
+        wait_until(lambda n=n: len(got) > n, 10.0, message="the next 64 KiB sample")
+    assert set(got) == {len(big)}
+    watchdogs = {n for n in _thread_names() - before if n.startswith("Watchdog")}
+    assert not watchdogs, f"Zenoh started its shared-memory threads: {sorted(watchdogs)}"
 
 
 def test_queued_subscriptions_keep_every_sample_in_order_until_drained(zenoh_buses):
