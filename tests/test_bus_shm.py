@@ -1,0 +1,139 @@
+"""Zenoh's shared-memory transport stays off in flightd's sessions (real Zenoh, loopback TCP).
+
+With it on, the first payload above Zenoh's size threshold between two processes makes the
+sender allocate a shared-memory pool and the receiver map it resident, with a watchdog thread
+in each: that was a daemon's resident memory jumping by the pool's size
+(docs/performance.md, "Memory"). Each case runs in a fresh process, because the pool and the
+watchdog threads, once made, stay for the life of the process: a subscriber process receives
+large payloads from a publisher process, and each reports its threads and its ``/dev/shm``
+mappings.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from tests.helpers import free_tcp_port
+
+REPO = Path(__file__).resolve().parent.parent
+
+#: Larger than Zenoh's shared-memory message-size threshold, and than any flightd payload.
+BIG_PAYLOAD_BYTES = 16 * 1024
+
+CHILD = textwrap.dedent(
+    """
+    import json, os, sys, time
+    from flightd.io.bus import zenoh_config
+    import zenoh
+
+    role, port, shm, n = sys.argv[1], int(sys.argv[2]), json.loads(sys.argv[3]), int(sys.argv[4])
+    ep = f"tcp/127.0.0.1:{port}"
+    kw = {} if shm == "default" else {"shared_memory": shm}
+    if role == "sub":
+        cfg = zenoh_config(listen=[ep], **kw)
+    else:
+        cfg = zenoh_config(connect=[ep], **kw)
+    session = zenoh.open(cfg)
+    got = []
+    deadline = time.monotonic() + 20.0
+    if role == "sub":
+        sub = session.declare_subscriber("shmtest/big", lambda s: got.append(len(s.payload.to_bytes())))
+        print("ready", flush=True)
+        while len(got) < n and time.monotonic() < deadline:
+            time.sleep(0.01)
+    else:
+        pub = session.declare_publisher("shmtest/big")
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for _ in range(n):
+            pub.put(b"x" * int(sys.argv[5]))
+            time.sleep(0.02)
+        sys.stdin.readline()  # the subscriber has them all: report now, while the pool is held
+    threads = sorted(
+        open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")
+    )
+    big_shm = []
+    for line in open("/proc/self/maps"):
+        parts = line.split()
+        if len(parts) >= 6 and parts[5].startswith("/dev/shm/"):
+            lo, hi = (int(x, 16) for x in parts[0].split("-"))
+            if hi - lo >= 1 << 20:
+                big_shm.append(parts[5])
+    print(json.dumps({"received": got, "threads": threads, "big_shm": sorted(set(big_shm))}), flush=True)
+    session.close()
+    os._exit(0)  # the binding's callback threads would hold a plain exit
+    """
+)
+
+
+def _exchange(shm_sub, shm_pub, n: int = 5) -> tuple[dict, dict]:
+    """Subscriber and publisher processes with these ``shared_memory`` arguments; their reports."""
+    port = free_tcp_port()
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    common = dict(cwd=REPO, env=env, text=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    args = [str(port), json.dumps(shm_sub), str(n)]
+    sub = subprocess.Popen([sys.executable, "-c", CHILD, "sub", *args], **common)
+    pub = None
+    try:
+        assert sub.stdout.readline().strip() == "ready"
+        pub_args = [str(port), json.dumps(shm_pub), str(n), str(BIG_PAYLOAD_BYTES)]
+        pub = subprocess.Popen(
+            [sys.executable, "-c", CHILD, "pub", *pub_args], stdin=subprocess.PIPE, **common
+        )
+        sub_report = json.loads(sub.communicate(timeout=60)[0].strip().splitlines()[-1])
+        pub_report = json.loads(pub.communicate(input="\n", timeout=60)[0].strip().splitlines()[-1])
+    finally:
+        for p in (sub, pub):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    return sub_report, pub_report
+
+
+def _watchdogs(report: dict) -> list[str]:
+    return [t for t in report["threads"] if t.startswith("Watchdog")]
+
+
+def test_zenoh_config_turns_shared_memory_off_unless_asked(tmp_path):
+    from flightd.io.bus import zenoh_config
+
+    assert zenoh_config().get_json("transport/shared_memory/enabled") == "false"
+    assert zenoh_config(shared_memory=True).get_json("transport/shared_memory/enabled") == "true"
+    f = tmp_path / "z.json5"
+    f.write_text("{ transport: { shared_memory: { enabled: true } } }")
+    assert zenoh_config(config_file=str(f)).get_json("transport/shared_memory/enabled") == "false"
+    kept = zenoh_config(config_file=str(f), shared_memory=None)
+    assert kept.get_json("transport/shared_memory/enabled") == "true"
+
+
+def test_large_payloads_map_no_shared_memory_pool():
+    sub, pub = _exchange("default", "default")
+    assert sub["received"] == [BIG_PAYLOAD_BYTES] * 5
+    for report in (sub, pub):
+        assert report["big_shm"] == [] and _watchdogs(report) == [], report
+
+
+def test_one_end_off_keeps_the_link_off_shared_memory():
+    sub, pub = _exchange("default", None)  # the publisher keeps Zenoh's own setting (on)
+    assert sub["received"] == [BIG_PAYLOAD_BYTES] * 5
+    for report in (sub, pub):
+        assert report["big_shm"] == [] and _watchdogs(report) == [], report
+
+
+@pytest.mark.skipif(
+    json.loads(__import__("zenoh").Config().get_json("transport/shared_memory/enabled")) is not True,
+    reason="this Zenoh build has its shared-memory transport off by default",
+)
+def test_with_shared_memory_on_both_ends_the_pool_is_mapped():
+    """The control: Zenoh's own setting on both ends does map the pool (what the others avoid)."""
+    sub, pub = _exchange(None, None)
+    assert sub["received"] == [BIG_PAYLOAD_BYTES] * 5
+    assert sub["big_shm"] and "Watchdog Confir" in _watchdogs(sub), sub
+    assert pub["big_shm"], pub
