@@ -19,6 +19,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from tests.helpers import free_tcp_port
 
@@ -35,7 +36,7 @@ CHILD = textwrap.dedent(
 
     role, port, shm, n = sys.argv[1], int(sys.argv[2]), json.loads(sys.argv[3]), int(sys.argv[4])
     ep = f"tcp/127.0.0.1:{port}"
-    kw = {} if shm == "default" else {"shared_memory": shm}
+    kw = {} if shm == "default" else {"extra_json5": {"transport/shared_memory/enabled": "true"}}
     if role == "sub":
         cfg = zenoh_config(listen=[ep], **kw)
     else:
@@ -73,8 +74,9 @@ CHILD = textwrap.dedent(
 )
 
 
-def _exchange(shm_sub, shm_pub, n: int = 5) -> tuple[dict, dict]:
-    """Subscriber and publisher processes with these ``shared_memory`` arguments; their reports."""
+def _exchange(shm_sub: str, shm_pub: str, n: int = 5) -> tuple[dict, dict]:
+    """Subscriber and publisher processes, each with flightd's Zenoh config (``"default"``) or
+    with the shared-memory transport turned back on (``"on"``); their reports."""
     port = free_tcp_port()
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     common = dict(cwd=REPO, env=env, text=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
@@ -101,16 +103,13 @@ def _watchdogs(report: dict) -> list[str]:
     return [t for t in report["threads"] if t.startswith("Watchdog")]
 
 
-def test_zenoh_config_turns_shared_memory_off_unless_asked(tmp_path):
+def test_zenoh_config_turns_shared_memory_off_over_a_file(tmp_path):
     from flightd.io.bus import zenoh_config
 
     assert zenoh_config().get_json("transport/shared_memory/enabled") == "false"
-    assert zenoh_config(shared_memory=True).get_json("transport/shared_memory/enabled") == "true"
     f = tmp_path / "z.json5"
     f.write_text("{ transport: { shared_memory: { enabled: true } } }")
     assert zenoh_config(config_file=str(f)).get_json("transport/shared_memory/enabled") == "false"
-    kept = zenoh_config(config_file=str(f), shared_memory=None)
-    assert kept.get_json("transport/shared_memory/enabled") == "true"
 
 
 def test_large_payloads_map_no_shared_memory_pool():
@@ -121,19 +120,19 @@ def test_large_payloads_map_no_shared_memory_pool():
 
 
 def test_one_end_off_keeps_the_link_off_shared_memory():
-    sub, pub = _exchange("default", None)  # the publisher keeps Zenoh's own setting (on)
+    sub, pub = _exchange("default", "on")
     assert sub["received"] == [BIG_PAYLOAD_BYTES] * 5
     for report in (sub, pub):
         assert report["big_shm"] == [] and _watchdogs(report) == [], report
 
 
 @pytest.mark.skipif(
-    json.loads(__import__("zenoh").Config().get_json("transport/shared_memory/enabled")) is not True,
-    reason="this Zenoh build has its shared-memory transport off by default",
+    json.loads(zenoh.Config().get_json("transport/shared_memory/enabled")) is not True,
+    reason="this Zenoh build has no shared-memory transport on by default",
 )
 def test_with_shared_memory_on_both_ends_the_pool_is_mapped():
-    """The control: Zenoh's own setting on both ends does map the pool (what the others avoid)."""
-    sub, pub = _exchange(None, None)
+    """The control: turned on at both ends, the pool is mapped (what the others check is gone)."""
+    sub, pub = _exchange("on", "on")
     assert sub["received"] == [BIG_PAYLOAD_BYTES] * 5
     assert sub["big_shm"] and "Watchdog Confir" in _watchdogs(sub), sub
     assert pub["big_shm"], pub

@@ -45,7 +45,6 @@ def zenoh_config(
     multicast: bool = False,
     config_file: str | None = None,
     extra_json5: Mapping[str, str] | None = None,
-    shared_memory: bool | None = False,
 ) -> zenoh.Config:
     """Build a Zenoh config.
 
@@ -61,11 +60,8 @@ def zenoh_config(
     nowhere, as above). Without a file, ``mode=None`` means ``"peer"``. ``extra_json5``: further
     ``{key_path: json5_value_text}`` insertions applied last, e.g.
     ``{"transport/link/tx/lease": "2000"}`` (milliseconds, how fast a dead peer's liveliness
-    token disappears). ``shared_memory``: Zenoh's shared-memory transport (None keeps the file's
-    or Zenoh's setting). Off by default: flightd's payloads are small, and with it on, the first
-    payload above Zenoh's size threshold between two processes on one machine makes the sender
-    allocate a whole shared-memory pool and every receiver map it resident, with a watchdog
-    thread in each (docs/performance.md, "Memory"). Off on either end of a link is enough.
+    token disappears). Zenoh's shared-memory transport is always off (over a file's setting;
+    ``extra_json5`` may turn it back on).
     """
     if mode is not None and mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
@@ -86,8 +82,11 @@ def zenoh_config(
     if connect is not None:
         cfg.insert_json5("connect/endpoints", json.dumps(connect))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
-    if shared_memory is not None:
-        cfg.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
+    # Zenoh's shared memory is for sessions on one host. Its lazy pool is mapped and touched
+    # the first time a payload above its size threshold goes to a local peer, which adds the
+    # whole pool and two watchdog threads to the process at an unpredictable moment of the
+    # flight. A vehicle's peers are other computers, so it buys nothing here.
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     for key, value in (extra_json5 or {}).items():
         cfg.insert_json5(key, value)
     return cfg
