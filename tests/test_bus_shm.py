@@ -60,16 +60,19 @@ CHILD = textwrap.dedent(
     threads = sorted(
         open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")
     )
-    big_shm = []
+    big_shm, all_shm = [], []
     for line in open("/proc/self/maps"):
         parts = line.split()
         if len(parts) >= 6 and parts[5].startswith("/dev/shm/"):
+            all_shm.append(parts[5])
             lo, hi = (int(x, 16) for x in parts[0].split("-"))
             if hi - lo >= 1 << 20:
                 big_shm.append(parts[5])
-    print(json.dumps({"received": got, "threads": threads, "big_shm": sorted(set(big_shm))}), flush=True)
+    report = {"received": got, "threads": threads}
+    report.update(big_shm=sorted(set(big_shm)), all_shm=sorted(set(all_shm)))
+    print(json.dumps(report), flush=True)
     session.close()
-    os._exit(0)  # the binding's callback threads would hold a plain exit
+    sys.exit(0)
     """
 )
 
@@ -83,6 +86,8 @@ def _exchange(shm_sub: str, shm_pub: str, n: int = 5) -> tuple[dict, dict]:
     args = [str(port), json.dumps(shm_sub), str(n)]
     sub = subprocess.Popen([sys.executable, "-c", CHILD, "sub", *args], **common)
     pub = None
+    sub_report: dict = {}
+    pub_report: dict = {}
     try:
         assert sub.stdout.readline().strip() == "ready"
         pub_args = [str(port), json.dumps(shm_pub), str(n), str(BIG_PAYLOAD_BYTES)]
@@ -96,6 +101,10 @@ def _exchange(shm_sub: str, shm_pub: str, n: int = 5) -> tuple[dict, dict]:
             if p is not None and p.poll() is None:
                 p.kill()
                 p.wait()
+    # Zenoh leaves its segments in /dev/shm at exit; the two children only talked to each
+    # other, so every segment they mapped is theirs.
+    for name in {*sub_report.get("all_shm", ()), *pub_report.get("all_shm", ())}:
+        Path(name).unlink(missing_ok=True)
     return sub_report, pub_report
 
 
