@@ -130,8 +130,8 @@ def _thread_names() -> set[str]:
 
 def test_a_large_payload_to_a_local_peer_maps_no_shared_memory(zenoh_buses):
     # With Zenoh's shared memory on, the first payload over its threshold to a peer on this
-    # host maps and touches the whole pool and starts two "Watchdog ..." threads: a daemon's
-    # memory jumped by the pool's size in the middle of a flight.
+    # host goes through a pool that the sender creates and the receiver maps whole, and
+    # "Watchdog ..." threads start: a daemon's memory jumped by the pool's size.
     a, b = zenoh_buses(2)
     _connected(a, b, "m/warm")
     got: list[int] = []
