@@ -96,8 +96,10 @@ def test_mocap_poses_on_zenoh_at_the_configured_rate(sim):
         assert quat.angle_between(pose.q, quat.from_yaw(math.radians(yaw_deg))) < 1e-6
         assert abs(pose.stamp_s - now) < 0.5  # stamped with the wall clock, like a ROS driver
     # stamped with the capture time: the epoch is taken when the real-time loop starts, not ~0.1 s
-    # earlier when the simulator began opening its sockets
-    assert -0.002 < float(np.median(delays)) < 0.03, np.median(delays)
+    # earlier when the simulator began opening its sockets. Scheduling on a loaded machine only
+    # ever adds delay, so the least-delayed tenth of the samples shows the stamp's own offset.
+    quick = float(np.percentile(delays, 10))
+    assert -0.002 < min(delays) and quick < 0.03, (min(delays), quick, float(np.median(delays)))
     target = decode_pose_stamped(last["mocap/target/pose"])
     assert target.position_m == pytest.approx(TARGET["position_m"])
     assert quat.angle_between(target.q, quat.from_yaw(0.3)) < 1e-6
