@@ -170,3 +170,23 @@ def test_lost_peer_rules_run_on_the_planners_thread(tmp_path):
         stop.set()
         t.join(5.0)
     assert not t.is_alive()
+
+
+def test_a_planner_thread_that_dies_says_so(tmp_path):
+    cfg = _cfg(tmp_path)
+
+    class _BrokenControl(_Control):
+        def quiet_slot_s(self, t_s):
+            raise RuntimeError("no slot")
+
+    control = _BrokenControl(cfg)
+    peers = PeerTable(cfg.peers, cfg.safety.peer_timeout_s, cfg.safety.peer_forget_s)
+    errors: list[str] = []
+    state = [ms.READY]
+    loop = _loop(cfg, control, None, None, state, peers, errors)
+    stop = threading.Event()
+    t = _start(loop, stop)
+    t.join(10.0)
+    stop.set()
+    assert not t.is_alive()
+    assert errors == ["planner thread died: RuntimeError: no slot"]

@@ -84,7 +84,17 @@ class PlannerLoop:
         self.plan: Plan | None = None
 
     def run(self, stop_event) -> None:
-        """Plan until ``stop_event`` (a :class:`threading.Event`) is set (the planner's thread)."""
+        """Plan until ``stop_event`` (a :class:`threading.Event`) is set (the planner's thread).
+        A thread that dies of an unexpected exception is reported (the log and ``error``): the
+        control loop then flies on a plan that goes stale, and holds."""
+        try:
+            self._run(stop_event)
+        except BaseException as exc:  # a dead planner must never go unnoticed
+            log.critical("planner thread died", exc_info=True)
+            with contextlib.suppress(Exception):
+                self._error(f"planner thread died: {type(exc).__name__}: {exc}")
+
+    def _run(self, stop_event) -> None:
         period = 1.0 / self.cfg.planner.rate_hz
         # Absolute deadlines: the planner advances the circle by circling_rate * period per step
         # (eq. 23), so a loop that slips a little per step circles slow.
