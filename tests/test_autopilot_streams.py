@@ -5,7 +5,8 @@ nobody on the link reads (MAV_CMD_SET_MESSAGE_INTERVAL). A second MAVLink client
 the simulated autopilot's local port) reads the intervals back with MAV_CMD_GET_MESSAGE_INTERVAL
 and watches the streams themselves. An autopilot that denies every interval request (the
 simulator's ``refuse.intervals``) keeps its own rates: the link connects and keeps its telemetry,
-with a warning per refused stream, and a daemon on it flies a take-off, tracking and landing.
+with a warning per refused stream (the Euler ATTITUDE is not even asked off while its replacement
+is refused), and a daemon on it flies a take-off, tracking and landing.
 """
 
 from __future__ import annotations
@@ -190,7 +191,10 @@ def test_link_sets_the_stream_intervals_it_asks_for(tmp_path, flavour, refusing,
                 name = mav.mavlink_map[msg_id].msgname
                 got = client.interval_us(msg_id)
                 if refusing:
-                    assert results[msg_id] == "refused (MAV_RESULT 2)", results
+                    if msg_id in ap.STREAM_REPLACED_BY:  # not even asked: its replacement was refused
+                        assert results[msg_id].startswith("not asked: stream 31"), results
+                    else:
+                        assert results[msg_id] == "refused (MAV_RESULT 2)", results
                     default_hz = DEFAULT_TELEMETRY_HZ[name]
                     assert got == round(1e6 / default_hz), f"{name}: {got} us, the autopilot's own rate kept"
                 else:
@@ -205,7 +209,10 @@ def test_link_sets_the_stream_intervals_it_asks_for(tmp_path, flavour, refusing,
             refused = [w for w in warnings if "autopilot stream" in w]
             if refusing:
                 assert len(refused) == len(STREAM_RATES_HZ), warnings
-                assert all("refused (MAV_RESULT 2)" in w and "own rate" in w for w in refused), refused
+                assert all("own rate" in w for w in refused), refused
+                n_denied = sum("refused (MAV_RESULT 2)" in w for w in refused)
+                assert n_denied == len(STREAM_RATES_HZ) - len(ap.STREAM_REPLACED_BY), refused
+                # the Euler attitude stays while its replacement is refused
                 assert counts.get("ATTITUDE", 0) > 0, counts
             else:
                 assert not refused, refused
@@ -229,5 +236,7 @@ def test_a_daemon_on_an_autopilot_that_refuses_the_rates_flies_and_warns(tmp_pat
         stack.wait_mission(sysid, ("landed", "preflight", "ready"), 60)
         log_text = stack.daemons[sysid].text()
         refused = [ln for ln in log_text.splitlines() if "autopilot stream" in ln and "MAV_RESULT 2" in ln]
-        assert len(refused) >= len(STREAM_RATES_HZ), log_text[-3000:]
-        assert stack.sim_vehicle(sysid)["counters"]["commands_denied"] >= len(STREAM_RATES_HZ)
+        asked = len(STREAM_RATES_HZ) - len(ap.STREAM_REPLACED_BY)  # the rest wait for a refused one
+        assert len(refused) >= asked, log_text[-3000:]
+        assert "not asked: stream 31" in log_text, log_text[-3000:]
+        assert stack.sim_vehicle(sysid)["counters"]["commands_denied"] >= asked

@@ -89,6 +89,12 @@ STREAM_RATES_HZ: dict[int, float | None] = {
 }
 
 
+#: a stream turned off only once the autopilot has accepted the one that replaces it: MAVSDK's
+#: attitude comes from ATTITUDE_QUATERNION, and an autopilot that will not stream that at the
+#: asked rate (one that does not know it) must keep the Euler ATTITUDE it does stream
+STREAM_REPLACED_BY: dict[int, int] = {MSG_ID_ATTITUDE: MSG_ID_ATTITUDE_QUATERNION}
+
+
 def interval_us(rate_hz: float | None) -> int:
     """SET_MESSAGE_INTERVAL's param2 for a rate: the period in us, -1 for off (None)."""
     return -1 if rate_hz is None else round(1e6 / rate_hz)
@@ -216,6 +222,8 @@ class AutopilotLink:
         #: MAVLink message id -> what the autopilot answered to its interval request: "accepted",
         #: or why not (written on MAVSDK's threads when the answer arrives)
         self.stream_results: dict[int, str] = {}
+        #: streams whose request waits for the answer about their replacement
+        self._pending_rates: dict[int, float | None] = {}
         self._closed = False
 
     # -- connection -----------------------------------------------------------------------------
@@ -260,25 +268,50 @@ class AutopilotLink:
     def set_stream_rates(self, rates_hz: dict[int, float | None]) -> None:
         """MAV_CMD_SET_MESSAGE_INTERVAL for each ``msg_id: Hz`` (None: off), not waiting: each
         answer lands in :attr:`stream_results`, and a refusal or no answer is logged as a warning
-        (the autopilot then keeps streaming at its own rate; nothing else depends on it)."""
+        (the autopilot then keeps streaming at its own rate; nothing else depends on it). A
+        stream of :data:`STREAM_REPLACED_BY` is asked for only once its replacement is accepted
+        (from the answer's callback); if that is refused, it is kept, with a warning too."""
+        self._pending_rates = {m: hz for m, hz in rates_hz.items() if STREAM_REPLACED_BY.get(m) in rates_hz}
         for msg_id, hz in rates_hz.items():
-            cmd = self._command_long(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), float(interval_us(hz)))
-            try:
-                self._direct.send_command_async(cmd, self._on_interval_ack, (msg_id, hz))
-            except Exception as exc:  # MavlinkDirectError, a destroyed plugin: the default rates stay
-                self._stream_refused(msg_id, hz, f"not sent: {exc}")
+            if msg_id not in self._pending_rates:
+                self._send_interval(msg_id, hz)
+
+    def _send_interval(self, msg_id: int, hz: float | None) -> None:
+        cmd = self._command_long(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), float(interval_us(hz)))
+        try:
+            self._direct.send_command_async(cmd, self._on_interval_ack, (msg_id, hz))
+        except Exception as exc:  # MavlinkDirectError, a destroyed plugin: the default rates stay
+            self._stream_refused(msg_id, hz, f"not sent: {exc}")
+            self._answer_dependents(msg_id)
 
     def _on_interval_ack(self, result, ack, ud):
         msg_id, hz = ud
         if getattr(result, "name", str(result)) != "SUCCESS":
-            return self._stream_refused(msg_id, hz, f"no answer ({getattr(result, 'name', result)})")
-        try:
-            mav_result = int(json.loads(ack.fields_json or "{}").get("result", -1))
-        except (ValueError, TypeError, AttributeError):
-            mav_result = -1
-        if mav_result != MAV_RESULT_ACCEPTED:
-            return self._stream_refused(msg_id, hz, f"refused (MAV_RESULT {mav_result})")
-        self.stream_results[msg_id] = "accepted"
+            self._stream_refused(msg_id, hz, f"no answer ({getattr(result, 'name', result)})")
+        else:
+            try:
+                mav_result = int(json.loads(ack.fields_json or "{}").get("result", -1))
+            except (ValueError, TypeError, AttributeError):
+                mav_result = -1
+            if mav_result != MAV_RESULT_ACCEPTED:
+                self._stream_refused(msg_id, hz, f"refused (MAV_RESULT {mav_result})")
+            else:
+                self.stream_results[msg_id] = "accepted"
+        self._answer_dependents(msg_id)
+
+    def _answer_dependents(self, msg_id: int) -> None:
+        """The streams waiting for ``msg_id``'s answer: asked for now if it was accepted, else
+        kept (any thread)."""
+        for m in [m for m in list(self._pending_rates) if STREAM_REPLACED_BY.get(m) == msg_id]:
+            try:
+                m_hz = self._pending_rates.pop(m)
+            except KeyError:  # answered on another thread meanwhile
+                continue
+            if self.stream_results.get(msg_id) == "accepted":
+                self._send_interval(m, m_hz)
+            else:
+                why = f"not asked: stream {msg_id}, which replaces it, was not accepted"
+                self._stream_refused(m, m_hz, why)
 
     def _stream_refused(self, msg_id: int, hz: float | None, why: str) -> None:
         self.stream_results[msg_id] = why
