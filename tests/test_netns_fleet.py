@@ -261,13 +261,14 @@ def test_fleet_across_namespaces_cut_and_heal(fleet):
     # -- pull vehicle 3's fleet link at the switch ------------------------------------------
     t.set_fleet_link(CUT, up=False)
     survivors = everyone - {CUT}
-    # its autopilot (over the MAVLink link, which is not cut) is told to land: the daemon failed safe
+    # its autopilot (over the MAVLink link, which is not cut) is told to land: the daemon failed
+    # safe. Its failsafe stops offboard first (PX4 holds for that instant) and then lands.
     f.wait(
-        lambda: (v := w.sim_vehicle(CUT)) and v["mode"] not in ("OFFBOARD",) and v["mode"],
+        lambda: (v := w.sim_vehicle(CUT)) and v["mode"] == "LAND",
         5,
-        "vehicle 3's autopilot out of offboard",
+        "vehicle 3's autopilot commanded to land",
     )
-    assert w.sim_vehicle(CUT)["mode"] == "LAND", w.sim_vehicle(CUT)
+    assert "FAILSAFE (land)" in f.daemons[CUT].text(), f.daemons[CUT].text()[-3000:]
 
     def reformed(vid):
         s = w.state(vid)
@@ -315,7 +316,10 @@ def test_fleet_across_namespaces_cut_and_heal(fleet):
         )
         # still two slots: vehicle 3 failed safe and stays down until told to start
         assert w.state(vid)["peers_active"] == sorted(survivors - {vid})
-    assert w.state(CUT)["mission_state"] in ("landed", "preflight", "ready", "failsafe")
+    # on the ground, wherever its pre-flight checks are after the mocap came back: never started
+    ground = ("landed", "preflight", "wait_mocap", "forward_mocap", "ready", "failsafe")
+    assert w.state(CUT)["mission_state"] in ground, w.state(CUT)
+    assert not w.sim_vehicle(CUT)["armed"]
 
     # -- land the rest, stop everyone -------------------------------------------------------
     res = f.ctl("land")
