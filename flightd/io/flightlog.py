@@ -172,6 +172,17 @@ def _finite(o: Any) -> Any:
 _ENCODER = json.JSONEncoder(separators=(",", ":"), default=_default, allow_nan=False)
 
 
+def _checked_time(topic: Any, t_ns: Any) -> int:
+    """``t_ns`` as an MCAP log time (int ns); TypeError for a topic that is not a string starting
+    with ``/``, ValueError (or OverflowError) for a time outside MCAP's uint64 range."""
+    if not isinstance(topic, str) or not topic.startswith("/"):
+        raise TypeError(f"topic must be a string starting with '/', got {topic!r}")
+    t = int(t_ns)
+    if not 0 <= t < 2**64:
+        raise ValueError(f"t_ns {t_ns!r} outside the MCAP uint64 range")
+    return t
+
+
 def encode_json(msg: Mapping[str, Any]) -> bytes:
     """Compact JSON bytes of ``msg``: numpy → lists/numbers, NaN/inf → null. Raises TypeError."""
     try:
@@ -261,25 +272,11 @@ class FlightLog:
             self._count_drop(topic, full=False)
             return False
         try:
-            data = encode_json(msg)
-            if not isinstance(topic, str) or not topic.startswith("/"):
-                raise TypeError(f"topic must be a string starting with '/', got {topic!r}")
-            t = int(t_ns)
-            if not 0 <= t < 2**64:
-                raise ValueError(f"t_ns {t_ns!r} outside the MCAP uint64 range")
-            item = (topic, t, data)
+            item = (topic, _checked_time(topic, t_ns), encode_json(msg))
         except (TypeError, ValueError, OverflowError) as e:
             self._encode_failed(topic, e)
             return False
-        q = self._queue
-        n = len(q)
-        if n >= self._queue_size:
-            self._count_drop(topic, full=True)
-            return False
-        q.append(item)  # deque.append is atomic: no lock, and no wake-up of the writer
-        if n + 1 >= self._wake_at:
-            self._wake.set()
-        return True
+        return self._enqueue(topic, item)
 
     def log_values(self, topic: str, t_ns: int, encode: Callable[[Any], bytes], values: Any) -> bool:
         """Queue a record that the writer thread encodes, ``encode(values)`` → JSON bytes, for
@@ -293,12 +290,16 @@ class FlightLog:
         if self.write_error is not None:
             self._count_drop(topic, full=False)
             return False
+        return self._enqueue(topic, (topic, t_ns, encode, values))
+
+    def _enqueue(self, topic: str, item: tuple) -> bool:
+        """Append ``item`` to the writer's queue unless it is full (then counted); any thread."""
         q = self._queue
         n = len(q)
         if n >= self._queue_size:
             self._count_drop(topic, full=True)
             return False
-        q.append((topic, t_ns, encode, values))
+        q.append(item)  # deque.append is atomic: no lock, and no wake-up of the writer
         if n + 1 >= self._wake_at:
             self._wake.set()
         return True
@@ -380,11 +381,7 @@ class FlightLog:
             topic, t_ns, encode, values = item
             try:
                 data = encode(values)
-                if not isinstance(topic, str) or not topic.startswith("/"):
-                    raise TypeError(f"topic must be a string starting with '/', got {topic!r}")
-                t_ns = int(t_ns)
-                if not 0 <= t_ns < 2**64:
-                    raise ValueError(f"t_ns {t_ns!r} outside the MCAP uint64 range")
+                t_ns = _checked_time(topic, t_ns)
             except Exception as e:  # a caller's encoder must not take the writer down
                 self._encode_failed(topic, e)
                 return
