@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import platform
+import re
 
 
 def cpu_model() -> str:
@@ -39,3 +40,40 @@ def rss_mb(pid: int) -> float:
     except OSError:
         pass
     return math.nan
+
+
+def children(parent_pid: int) -> list[int]:
+    """Pids whose parent is ``parent_pid`` (a scan of /proc)."""
+    out = []
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == parent_pid:
+            out.append(int(name))
+    return out
+
+
+def cmdline(pid: int) -> list[str]:
+    """``pid``'s argv ([] when it is gone)."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
+    except OSError:
+        return []
+
+
+def process_name(argv: list[str]) -> str | None:
+    """``uav<id>`` for a daemon (its config file is ``uav<id>.yaml``), ``sim`` for the simulator."""
+    if "flightd.cli" in argv and "run" in argv:
+        for a in argv:
+            m = re.search(r"uav(\d+)\.yaml$", a)
+            if m:
+                return f"uav{m.group(1)}"
+    if "sim.cli" in argv:
+        return "sim"
+    return None

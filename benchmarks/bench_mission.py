@@ -37,7 +37,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, "benchmarks"))
 sys.path.insert(0, REPO)
 
-from _host import machine, rss_mb  # noqa: E402
+from _host import children, cmdline, machine, process_name, rss_mb  # noqa: E402
 from bench_daemon import cpu_s, print_thread_table, thread_cpu_s, thread_table  # noqa: E402
 
 #: s between two reads of /proc
@@ -46,52 +46,20 @@ SAMPLE_PERIOD_S = 0.5
 MISSION_TIMEOUT_S = 600.0
 
 
-def children(pid: int) -> list[int]:
-    """Direct children of ``pid`` (from /proc/<pid>/task/*/children)."""
-    out: list[int] = []
-    try:
-        for tid in os.listdir(f"/proc/{pid}/task"):
-            with open(f"/proc/{pid}/task/{tid}/children") as f:
-                out.extend(int(x) for x in f.read().split())
-    except OSError:
-        pass
-    return out
-
-
-def cmdline(pid: int) -> list[str]:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
-    except OSError:
-        return []
-
-
-def vehicle_of(args: list[str]) -> int | None:
-    """N for a ``flightd run --config .../uavN.yaml`` command line, else None."""
-    if "run" not in args or "--config" not in args:
-        return None
-    i = args.index("--config")
-    if i + 1 >= len(args):
-        return None
-    m = re.search(r"uav(\d+)\.yaml$", args[i + 1])
-    return int(m.group(1)) if m else None
-
-
 def sample(root: int) -> dict:
     """One read of every daemon and the simulator under ``root``: wall time, per pid the
     per-thread table, the process CPU and RSS."""
     out: dict = {"t": time.time(), "daemons": {}, "sim": None}
     for pid in children(root):
-        args = cmdline(pid)
-        v = vehicle_of(args)
-        if v is not None:
-            out["daemons"][v] = {
+        name = process_name(cmdline(pid))
+        if name is not None and name.startswith("uav"):
+            out["daemons"][int(name[3:])] = {
                 "pid": pid,
                 "cpu_s": cpu_s(pid),
                 "threads": thread_cpu_s(pid),
                 "rss_mb": rss_mb(pid),
             }
-        elif "sim.cli" in args:
+        elif name == "sim":
             out["sim"] = {"pid": pid, "cpu_s": cpu_s(pid)}
     return out
 

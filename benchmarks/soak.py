@@ -36,7 +36,6 @@ import json
 import math
 import os
 import platform
-import re
 import sys
 import threading
 import time
@@ -44,7 +43,7 @@ import time
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from _host import cpu_model  # noqa: E402
+from _host import children, cmdline, cpu_model, process_name  # noqa: E402
 from _host import rss_mb as _rss_mb  # noqa: E402
 
 from flightd.errors import ConfigError  # noqa: E402
@@ -105,41 +104,6 @@ def soak_scenario(duration_s: float, seed: int) -> dict:
 # ---- /proc ----------------------------------------------------------------------------------
 
 
-def _children(parent_pid: int) -> list[int]:
-    out = []
-    for name in os.listdir("/proc"):
-        if not name.isdigit():
-            continue
-        try:
-            with open(f"/proc/{name}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == parent_pid:
-            out.append(int(name))
-    return out
-
-
-def _cmdline(pid: int) -> list[str]:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
-    except OSError:
-        return []
-
-
-def _process_name(argv: list[str]) -> str | None:
-    """``uav<id>`` for a daemon (its config file is ``uav<id>.yaml``), ``sim`` for the simulator."""
-    if "flightd.cli" in argv and "run" in argv:
-        for a in argv:
-            m = re.search(r"uav(\d+)\.yaml$", a)
-            if m:
-                return f"uav{m.group(1)}"
-    if "sim.cli" in argv:
-        return "sim"
-    return None
-
-
 class Sampler(threading.Thread):
     """Every SAMPLE_PERIOD_S: the RSS (MB) of each child process of this one (the simulator and
     the daemons) and the load average, as ``(monotonic_s, {name: rss_mb}, load1)``."""
@@ -154,9 +118,9 @@ class Sampler(threading.Thread):
         me = os.getpid()
         while not self.stop.is_set():
             rss = {}
-            for pid in _children(me):
+            for pid in children(me):
                 if pid not in self._names:
-                    self._names[pid] = _process_name(_cmdline(pid))
+                    self._names[pid] = process_name(cmdline(pid))
                 name = self._names[pid]
                 if name is not None:
                     v = _rss_mb(pid)
