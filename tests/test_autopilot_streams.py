@@ -27,6 +27,7 @@ from flightd.io import autopilot as ap
 from flightd.io.autopilot import STREAM_RATES_HZ, AutopilotLink, interval_us
 from sim.config import DEFAULT_TELEMETRY_HZ
 from sim.scenario.stack import Stack
+from tests.helpers import async_wait_until
 
 #: s allowed for the autopilot's answers and for a stream change to show
 ANSWER_DEADLINE_S = 10.0
@@ -112,15 +113,6 @@ class Client:
         self.conn.close()
 
 
-async def _until(pred, deadline_s: float) -> bool:
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        await asyncio.sleep(0.02)
-    return pred()
-
-
 def _refuse_intervals(stack: Stack, sysid: int) -> None:
     stack.sim_command(sysid, {"refuse": {"intervals": True}})
     stack.wait(
@@ -146,14 +138,16 @@ def test_link_sets_the_stream_intervals_it_asks_for(tmp_path, flavour, refusing,
             link = AutopilotLink(url, sysid, flavour)
             try:
                 assert await link.connect(timeout_s=20.0), "no autopilot found"
-                answered = await _until(
-                    lambda: len(link.stream_results) == len(STREAM_RATES_HZ), ANSWER_DEADLINE_S
+                await async_wait_until(
+                    lambda: len(link.stream_results) == len(STREAM_RATES_HZ),
+                    ANSWER_DEADLINE_S,
+                    0.02,
+                    "an answer to every interval request",
                 )
-                assert answered, f"answers so far: {link.stream_results}"
                 tel = link.telemetry
                 # the telemetry the daemon reads keeps coming, and the link stays alive
                 t0 = time.monotonic()
-                fresh = await _until(
+                await async_wait_until(
                     lambda: (
                         tel.attitude is not None
                         and tel.attitude[1] > t0
@@ -161,8 +155,9 @@ def test_link_sets_the_stream_intervals_it_asks_for(tmp_path, flavour, refusing,
                         and tel.velocity[1] > t0
                     ),
                     ANSWER_DEADLINE_S,
+                    0.02,
+                    "fresh attitude and velocity telemetry",
                 )
-                assert fresh, f"attitude {tel.attitude}, velocity {tel.velocity}"
                 return dict(link.stream_results), link
             except BaseException:
                 await link.close()
