@@ -110,3 +110,22 @@ async def async_wait_until(
                 f"(last value {last!r})"
             )
         await asyncio.sleep(interval_s)
+
+
+def offline_vehicle_config(path, extra: dict | None = None):
+    """A loaded vehicle config for tests that fly no autopilot: vehicle 1, a MAVLink URL and a
+    Zenoh endpoint nobody uses, each section of ``extra`` merged over those (``{"log":
+    {"flight_log": False}}``). Written to ``path`` (a ``.yaml`` file), as a user's would be."""
+    import yaml
+
+    from flightd.config import load_vehicle_config
+
+    data: dict = {
+        "vehicle": {"id": 1, "mavlink_url": "udpin://127.0.0.1:14541", "hover_thrust_norm": 0.49},
+        "zenoh": {"listen": ["tcp/127.0.0.1:7451"]},
+    }
+    for k, v in (extra or {}).items():
+        data.setdefault(k, {}).update(v)
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(yaml.safe_dump(data))
+    return load_vehicle_config(str(path))

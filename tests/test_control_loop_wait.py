@@ -11,12 +11,10 @@ from __future__ import annotations
 import threading
 import time
 
-import yaml
-
-from flightd.config import load_vehicle_config
 from flightd.vehicle.control_loop import ControlLoop
 from flightd.vehicle.gate import Gate
 from flightd.vehicle.inputs import DropCounter, MocapInput
+from tests.helpers import offline_vehicle_config
 
 from .test_mocap_slot import FakeSample, pose_bytes
 
@@ -43,18 +41,13 @@ class RecordingLoop(ControlLoop):
 
 
 def test_no_tick_fires_before_the_hold_in_either_order(tmp_path):
-    path = tmp_path / "v.yaml"
-    path.write_text(
-        yaml.safe_dump(
-            {
-                "vehicle": {"id": 1, "mavlink_url": "udpin://127.0.0.1:14541", "hover_thrust_norm": 0.49},
-                "zenoh": {"listen": ["tcp/127.0.0.1:7451"]},
-                "log": {"flight_log": False},
-                "control": {"trigger": "mocap", "mocap_window_ms": 2.0, "mocap_hold_ms": 0.0},
-            }
-        )
+    cfg = offline_vehicle_config(
+        tmp_path / "v.yaml",
+        {
+            "log": {"flight_log": False},
+            "control": {"trigger": "mocap", "mocap_window_ms": 2.0, "mocap_hold_ms": 0.0},
+        },
     )
-    cfg = load_vehicle_config(str(path))
     stop = threading.Event()
     gate = Gate(
         cfg,

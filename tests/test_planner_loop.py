@@ -12,24 +12,15 @@ import time
 from types import SimpleNamespace
 
 import numpy as np
-import yaml
 
-from flightd.config import load_vehicle_config
 from flightd.vehicle import mission as ms
 from flightd.vehicle.planner_loop import PlannerLoop, make_planner
 from flightd.vehicle.state import MocapTrack, PeerTable
-from tests.helpers import wait_until
+from tests.helpers import offline_vehicle_config, wait_until
 
 
 def _cfg(tmp_path):
-    data = {
-        "vehicle": {"id": 1, "mavlink_url": "udpin://127.0.0.1:14541", "hover_thrust_norm": 0.49},
-        "zenoh": {"listen": ["tcp/127.0.0.1:7451"]},
-        "log": {"dir": str(tmp_path / "logs")},
-    }
-    p = tmp_path / "v.yaml"
-    p.write_text(yaml.safe_dump(data))
-    return load_vehicle_config(str(p))
+    return offline_vehicle_config(tmp_path / "v.yaml", {"log": {"dir": str(tmp_path / "logs")}})
 
 
 class _Control:
