@@ -48,6 +48,11 @@ def ned_to_enu(v_ned) -> np.ndarray:
     return enu_to_ned(v_ned)
 
 
+def ned_to_enu_xyz(v_ned) -> tuple[float, float, float]:
+    """:func:`ned_to_enu` of one vector (array or 3-tuple) as plain floats (the same swap)."""
+    return enu_to_ned_xyz(v_ned)
+
+
 def flu_to_frd(v_flu) -> np.ndarray:
     """Body vector (rates, torques, forces): FLU → FRD. Shape (3,) or (..., 3)."""
     v = np.asarray(v_flu, dtype=float)
@@ -68,6 +73,12 @@ def attitude_enu_flu_to_ned_frd_wxyz(q_enu_flu) -> tuple[float, float, float, fl
     """:func:`attitude_enu_flu_to_ned_frd` on plain floats (array or tuple in)."""
     q = quat.multiply_wxyz(quat.multiply_wxyz(_Q_NED_ENU_T, q_enu_flu), _Q_FLU_FRD_T)
     return (-q[0], -q[1], -q[2], -q[3]) if q[0] < 0.0 else q
+
+
+def attitude_ned_frd_to_enu_flu_wxyz(q_ned_frd) -> tuple[float, float, float, float]:
+    """:func:`attitude_ned_frd_to_enu_flu` on plain floats (array or tuple in): both changes of
+    frame are half turns, each its own inverse, so this is the same product as the other way."""
+    return attitude_enu_flu_to_ned_frd_wxyz(q_ned_frd)
 
 
 def attitude_ned_frd_to_enu_flu(q_ned_frd: np.ndarray) -> np.ndarray:

@@ -371,9 +371,7 @@ class AutopilotLink:
             return
         if not math.isfinite(q_ned[0] + q_ned[1] + q_ned[2] + q_ned[3]):
             return
-        # both changes of frame are half turns, so the ENU/FLU -> NED/FRD conversion is also its
-        # inverse (flightd/geometry/frames.py)
-        self.telemetry.attitude = (frames.attitude_enu_flu_to_ned_frd_wxyz(q_ned), now)
+        self.telemetry.attitude = (frames.attitude_ned_frd_to_enu_flu_wxyz(q_ned), now)
 
     def _on_velocity(self, v, _ud=None):
         now = time.monotonic()
@@ -384,8 +382,7 @@ class AutopilotLink:
             return
         if not math.isfinite(v_ned[0] + v_ned[1] + v_ned[2]):
             return
-        # NED -> ENU is the same swap as ENU -> NED
-        self.telemetry.velocity = (frames.enu_to_ned_xyz(v_ned), now)
+        self.telemetry.velocity = (frames.ned_to_enu_xyz(v_ned), now)
 
     def _on_heartbeat(self, msg, _ud=None):
         if msg.system_id != self.sysid or msg.component_id != 1:
