@@ -21,7 +21,9 @@ vehicle, real MAVSDK and Zenoh on loopback), then reports per daemon:
 With ``--py-spy DIR`` the first daemon is sampled by py-spy (``record --native --threads``,
 idle frames off) over the tracking window, its collapsed stacks in ``DIR/stacks.txt``
 (``pip install py-spy``). py-spy stops the process for each sample: take the timing figures
-from a run without it.
+from a run without it. With ``--perf DIR`` Linux perf samples it instead (999 Hz, no call
+graph, far lighter than py-spy): ``perf report -i DIR/perf.data --sort tid,dso,sym`` shows
+which thread spends its time in the interpreter, in which native library or in the kernel.
 
 Timing covers the flight from the end of take-off to the exit (tracking and landing); each
 daemon prints it at exit as one JSON log line, which this script parses.
@@ -29,6 +31,7 @@ daemon prints it at exit as one JSON log line, which this script parses.
     python benchmarks/bench_daemon.py [--vehicles 4] [--track-s 40] [--mocap-hz 120]
         [--trigger timer|mocap] [--window-ms 1.5] [--hold-ms 1.0] [--rt-priority P]
         [--sim-rt-priority S] [--out DIR] [--py-spy DIR] [--py-spy-rate HZ]
+        [--perf DIR]
 
 ``--rt-priority P`` runs each daemon at SCHED_FIFO (control.realtime_priority) and the
 simulator, which stands for a mocap system and autopilots on their own hardware, at P + 10.
@@ -44,6 +47,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -136,6 +140,11 @@ def main(argv=None) -> int:
         help="sample the first daemon with py-spy (--native, idle frames off) while tracking",
     )
     ap.add_argument("--py-spy-rate", type=int, default=100, help="py-spy samples per second")
+    ap.add_argument(
+        "--perf",
+        metavar="DIR",
+        help="sample the first daemon with Linux perf (no call graph) over the window: DIR/perf.data",
+    )
     args = ap.parse_args(argv)
     n = args.vehicles
     sim_prio = args.sim_rt_priority
@@ -169,6 +178,7 @@ def main(argv=None) -> int:
         spy = None
         if args.py_spy:
             spy = start_py_spy(args.py_spy, pids[stack.sysids[0]], args.track_s, args.py_spy_rate)
+        perf = start_perf(args.perf, pids[stack.sysids[0]]) if args.perf else None
         cpu0 = {sid: cpu_s(pid) for sid, pid in pids.items()}
         th0 = {sid: thread_cpu_s(pid) for sid, pid in pids.items()}
         sim_pid = stack.sim.popen.pid if stack.sim is not None else None
@@ -187,6 +197,8 @@ def main(argv=None) -> int:
         load1 = os.getloadavg()
         if spy is not None:
             finish_py_spy(spy)
+        if perf is not None:
+            finish_perf(perf)
         sim_loop = (stack.sim_status() or {}).get("loop", {})
         for sid in stack.sysids:
             stack.stop_daemon(sid, timeout_s=90)
@@ -296,6 +308,29 @@ def finish_py_spy(procs) -> None:
         except subprocess.TimeoutExpired:
             p.terminate()
             p.wait(timeout=10)
+
+
+def start_perf(out_dir: str, pid: int) -> subprocess.Popen:
+    """Linux ``perf record`` of every thread of ``pid`` at 999 samples per second, no call graph
+    (so it costs the daemon little); ``perf report -i DIR/perf.data --sort tid,dso,sym`` reads it."""
+    exe = shutil.which("perf")
+    if exe is None:
+        raise SystemExit("--perf: perf is not installed (apt install linux-perf)")
+    os.makedirs(out_dir, exist_ok=True)
+    return subprocess.Popen(
+        [exe, "record", "-F", "999", "-p", str(pid), "-o", os.path.join(out_dir, "perf.data")],
+        stdout=subprocess.DEVNULL,
+        stderr=open(os.path.join(out_dir, "perf.log"), "w"),
+    )
+
+
+def finish_perf(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGINT)  # perf writes its file and exits on SIGINT
+    try:
+        proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        proc.wait(timeout=10)
 
 
 if __name__ == "__main__":
