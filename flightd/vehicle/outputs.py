@@ -342,6 +342,12 @@ class StatePublisher:
         #: the publishing period, s (other periodic work of the same period may join it: add_job)
         self.period_s = 1.0 / cfg.state_publish_rate_hz
         self._jobs: list[Callable[[], bool]] = []
+        rate_hz = cfg.state_publish_rate_hz
+        self._per_second = max(1, int(rate_hz))
+        self._pose_every = max(1, round(rate_hz / FOXGLOVE_POSE_HZ))
+        self._scene_every = max(1, round(rate_hz / FOXGLOVE_SCENE_HZ))
+        #: slots so far
+        self._n = 0
 
     def add_job(self, job: Callable[[], bool]) -> None:
         """Run ``job()`` on the event loop in every publishing slot from the next one on, after
@@ -442,64 +448,69 @@ class StatePublisher:
             ),
         )
 
+    def slot(self, publisher) -> None:
+        """One publishing slot (event loop): the queued peer states taken, the jobs run, the
+        state built, encoded and put on ``publisher`` (a Zenoh publisher on the state key),
+        and the slot's flight-log records and housekeeping. Errors are logged, never raised."""
+        self._n = n = self._n + 1
+        t0 = time.monotonic()
+        try:
+            take = self._take_peer_states or getattr(self._inputs, "take_peer_states", None)
+            if take is not None:
+                take()  # the peer states that arrived since the last reader, before reading
+        except Exception as exc:
+            log.exception("taking peer states failed: %s", exc)
+        if self._jobs:
+            self._run_jobs()
+        try:
+            msg = self.state_message(t0)
+            payload = wire.encode_state(msg)
+            if self._on_publish is not None:
+                self._on_publish(msg.stamp_s, payload)  # before the put: its echo may come back at once
+            publisher.put(payload)
+            per_second = self._per_second
+            if n % per_second == 1 % per_second:
+                for hook in self._every_second:
+                    hook()
+            if n % STATE_RECORD_EVERY == 0:
+                self.record_state(msg, t0)
+            if n % per_second == 0:
+                self.recorder.log("/timing", {**self._control.timing_summary(), **self.recorder.counters()})
+            if self.recorder.writing:
+                if n % self._pose_every == 0:
+                    self.record_pose(msg)
+                if n % self._scene_every == 0:
+                    self.record_scene(t0, 2.5 * self._scene_every / self.cfg.state_publish_rate_hz)
+        except Exception as exc:
+            log.exception("state publish failed: %s", exc)
+
+    def record_state(self, msg: wire.VehicleState, now: float) -> None:
+        """The ``/state`` record of published state ``msg`` at monotonic ``now``."""
+        self.recorder.log(
+            "/state",
+            {
+                "mission_state": msg.mission_state,
+                "position_m": msg.position_m.tolist(),
+                "velocity_m_s": msg.velocity_m_s.tolist(),
+                "flight_mode": msg.flight_mode,
+                "armed": msg.armed,
+                "in_air": msg.in_air,
+                "drops": msg.drops,
+                "target_lost": msg.target_lost,
+                "peers": self._inputs.peers.summary(now),
+                "last_error": msg.last_error,
+                "mocap": self._control.mocap_summary(),
+            },
+        )
+
     async def run(self, publisher, stop_event) -> None:
-        """Publish until ``stop_event`` (a :class:`threading.Event`) is set. ``publisher``: a
-        Zenoh publisher on the state key."""
-        rate_hz = self.cfg.state_publish_rate_hz
+        """Publish until ``stop_event`` (a :class:`threading.Event`) is set: one :meth:`slot` per
+        period, just after a control tick. ``publisher``: a Zenoh publisher on the state key."""
         period = self.period_s
-        per_second = max(1, int(rate_hz))
-        pose_every = max(1, round(rate_hz / FOXGLOVE_POSE_HZ))
-        scene_every = max(1, round(rate_hz / FOXGLOVE_SCENE_HZ))
-        n = 0
+        quiet = getattr(self._control, "quiet_slot_s", None)
         while not stop_event.is_set():
             t0 = time.monotonic()
-            try:
-                take = self._take_peer_states or getattr(self._inputs, "take_peer_states", None)
-                if take is not None:
-                    take()  # the peer states that arrived since the last reader, before reading
-            except Exception as exc:
-                log.exception("taking peer states failed: %s", exc)
-            if self._jobs:
-                self._run_jobs()
-            try:
-                msg = self.state_message(t0)
-                payload = wire.encode_state(msg)
-                if self._on_publish is not None:
-                    self._on_publish(msg.stamp_s, payload)  # before the put: its echo may come back at once
-                publisher.put(payload)
-                n += 1
-                if n % per_second == 1 % per_second:
-                    for hook in self._every_second:
-                        hook()
-                if n % STATE_RECORD_EVERY == 0:
-                    self.recorder.log(
-                        "/state",
-                        {
-                            "mission_state": msg.mission_state,
-                            "position_m": msg.position_m.tolist(),
-                            "velocity_m_s": msg.velocity_m_s.tolist(),
-                            "flight_mode": msg.flight_mode,
-                            "armed": msg.armed,
-                            "in_air": msg.in_air,
-                            "drops": msg.drops,
-                            "target_lost": msg.target_lost,
-                            "peers": self._inputs.peers.summary(t0),
-                            "last_error": msg.last_error,
-                            "mocap": self._control.mocap_summary(),
-                        },
-                    )
-                if n % per_second == 0:
-                    self.recorder.log(
-                        "/timing", {**self._control.timing_summary(), **self.recorder.counters()}
-                    )
-                if self.recorder.writing:
-                    if n % pose_every == 0:
-                        self.record_pose(msg)
-                    if n % scene_every == 0:
-                        self.record_scene(t0, 2.5 * scene_every / rate_hz)
-            except Exception as exc:
-                log.exception("state publish failed: %s", exc)
+            self.slot(publisher)
             # just after a control tick (see ControlLoop.quiet_slot_s), not at a random phase
-            quiet = getattr(self._control, "quiet_slot_s", None)
             wake_s = t0 + period if quiet is None else quiet(t0 + period)
             await asyncio.sleep(max(0.0, wake_s - time.monotonic()))
