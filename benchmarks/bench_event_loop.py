@@ -17,7 +17,9 @@ and then each job of the state publisher's slot is timed as the daemon calls it:
 
 "warm": the job in a tight loop; "cold": the job once after touching a few MB of memory, which
 evicts the caches as the daemon's 40 ms of other work does. Figures: µs of CPU per call,
-median and p90 over ``--reps`` runs. Results: benchmarks/RESULTS.md.
+median and p90 over ``--reps`` calls, the lowest of ``--rounds`` rounds. With ``PYTHONPATH`` set
+the build found there is measured (an older build lacks the whole slot: its jobs only).
+Results: benchmarks/RESULTS.md.
 
     python benchmarks/bench_event_loop.py [--reps 2000] [--profile]
 """
@@ -36,16 +38,15 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+if not os.environ.get("PYTHONPATH"):  # else the build PYTHONPATH names (an A/B pair's "before")
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-_EVICT = bytearray(8 * 1024 * 1024)
+_EVICT = np.zeros(1024 * 1024)  # 8 MB
 
 
 def _evict() -> None:
-    """Touch 8 MB so that the next call starts with cold caches."""
-    b = _EVICT
-    for i in range(0, len(b), 64):
-        b[i] = (b[i] + 1) & 0xFF
+    """Write 8 MB so that the next call starts with cold caches."""
+    _EVICT.__iadd__(1.0)
 
 
 def build(tmp: str):
@@ -192,19 +193,33 @@ def jobs(d, runner, payloads):
         _feed(d, payloads)
         d.take_peer_states()
 
+    if hasattr(pub, "state_values"):  # this build: plain values, encoded directly
+
+        def state_out():
+            wire.encode_state_values(*pub.state_values(time.monotonic()))
+
+        msg = pub.state_values(time.monotonic())
+    else:
+
+        def state_out():
+            wire.encode_state(pub.state_message(time.monotonic()))
+
+        msg = pub.state_message(time.monotonic())
+
     def state_msg():
         pub.state_message(time.monotonic())
 
-    msg = pub.state_message(time.monotonic())
+    vs = pub.state_message(time.monotonic())
 
     def encode():
-        wire.encode_state(msg)
+        wire.encode_state(vs)
 
     def supervisor():
         runner.step(time.monotonic())
 
     def state_rec():
-        pub.record_state(msg, time.monotonic())
+        if hasattr(pub, "record_state"):
+            pub.record_state(msg, time.monotonic())
 
     def timing_rec():
         d.recorder.log("/timing", {**d.control_loop.timing_summary(), **d.recorder.counters()})
@@ -218,6 +233,7 @@ def jobs(d, runner, payloads):
     return {
         "take_peer_states": peers,
         "supervisor": supervisor,
+        "state out (built and encoded)": state_out,
         "state_message": state_msg,
         "encode_state": encode,
         "/state record": state_rec,
@@ -248,6 +264,7 @@ def _time(fn, reps: int, cold: bool, fresh) -> list[float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=2000)
+    ap.add_argument("--rounds", type=int, default=3, help="runs of every job; the lowest figures count")
     ap.add_argument("--profile", action="store_true", help="cProfile 1000 whole slots, top 30 by tottime")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -256,8 +273,6 @@ def main() -> None:
         pub = d.publisher
         pub.add_job(lambda: (runner.step(time.monotonic()), True)[1])
         slot = getattr(pub, "slot", None)
-        if slot is None:
-            raise SystemExit("this build's StatePublisher has no slot(): time the jobs only")
         null = _NullPublisher()
         fresh = _Fresh(d)
 
@@ -267,20 +282,26 @@ def main() -> None:
                 _feed(d, payloads)
                 slot(null)
 
-        js["slot (amortised, 25 per second)"] = one_second
-        res = {}
-        for name, fn in js.items():
-            reps = a.reps if "slot" not in name else max(20, a.reps // 25)
-            warm = _time(fn, reps, False, fresh)
-            cold = _time(fn, reps // 4, True, fresh)
-            div = 25 if "slot" in name else 1
-            res[name] = {
-                "warm_us_median": round(statistics.median(warm) / div, 1),
-                "warm_us_p90": round(sorted(warm)[int(0.9 * len(warm))] / div, 1),
-                "cold_us_median": round(statistics.median(cold) / div, 1),
-            }
+        if slot is not None:
+            js["slot (amortised, 25 per second)"] = one_second
+        res: dict[str, dict[str, float]] = {}
+        for _ in range(a.rounds):  # the lowest of each figure: the machine's other jobs only add
+            for name, fn in js.items():
+                whole = name.startswith("slot")
+                reps = max(20, a.reps // 25) if whole else a.reps
+                warm = _time(fn, reps, False, fresh)
+                cold = _time(fn, reps // 4, True, fresh)
+                div = 25 if whole else 1
+                got = {
+                    "warm_us_median": round(statistics.median(warm) / div, 1),
+                    "warm_us_p90": round(sorted(warm)[int(0.9 * len(warm))] / div, 1),
+                    "cold_us_median": round(statistics.median(cold) / div, 1),
+                }
+                old = res.setdefault(name, got)
+                for k, v in got.items():
+                    old[k] = min(old[k], v)
         print(json.dumps(res, indent=1))
-        if a.profile:
+        if a.profile and slot is not None:
             pr = cProfile.Profile()
             pr.enable()
             for _ in range(40):

@@ -14,6 +14,7 @@ import ast
 import dataclasses
 import math
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -459,3 +460,45 @@ def test_track_refuses_a_non_finite_value_anywhere_and_takes_an_overflowing_sum(
             assert not tr.update(1.0, v[:3], v[3:], 1.0) and tr.last_reject == "non-finite or malformed pose"
     tr = MocapTrack()
     assert tr.update(1.0, (1e308, 1e308, 0.0), q1, 1.0) and tr.snapshot[0] == (1e308, 1e308, 0.0)
+
+
+class _Capture:
+    """A publisher that keeps what is put on it."""
+
+    def __init__(self):
+        self.payloads: list[bytes] = []
+
+    def put(self, payload: bytes) -> None:
+        self.payloads.append(payload)
+
+
+def test_published_state_is_the_state_message_encoded(tmp_path):
+    """What a publishing slot sends is byte for byte :func:`wire.encode_state` of the state
+    message with the same values: tracking, commanding, with a plan and before any sample."""
+    from flightd.io import wire
+    from flightd.vehicle import control_step as cs
+    from flightd.vehicle import mission as ms
+    from flightd.vehicle.daemon import Daemon
+
+    d = Daemon(_write_cfg(tmp_path / "v.yaml"))
+    pub = d.publisher
+    out = _Capture()
+    pub.slot(out)  # no sample yet: the placeholder pose
+    first = wire.decode_state(out.payloads[-1])
+    assert first.position_m.tolist() == [0.0, 0.0, 0.0] and first.q.tolist() == [1.0, 0.0, 0.0, 0.0]
+    now = time.monotonic()
+    d.control_loop.self_track.update(now, (0.5, -0.25, 1.5), (0.5, 0.5, 0.5, 0.5), now)
+    d.control_loop.last_setpoint = cs.Setpoint(
+        1.0, -2.0, 90.0, 0.5, (0.1, 0.2, 1.5), (0.0,) * 3, 0.25, (0.0,) * 3
+    )
+    d.control_loop.set_plan(cs.Plan(np.zeros(3), np.zeros(3), 0.0, now, np.array([0.03, -0.01])))
+    d.gate.start()
+    d.mission.state = ms.TRACK
+    pub.slot(out)
+    sent = out.payloads[-1]
+    got = wire.decode_state(sent)
+    assert got.step_m.tolist() == [0.03, -0.01] and got.reference_m.tolist() == [0.1, 0.2, 1.5]
+    again = wire.VehicleState(**{**got.__dict__})
+    assert wire.encode_state(again) == sent
+    values = pub.state_values(time.monotonic())
+    assert wire.encode_state_values(*values) == wire.encode_state(wire.VehicleState(*values))

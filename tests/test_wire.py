@@ -388,3 +388,142 @@ def test_usual_state_path_takes_the_usual_states():
     assert wire._usual_state_values(state_dict()) is not None  # an older sender's
     for k, v in (("mission_state", "fölgen"), ("stamp_s", 5), ("drops", {"a": 2**63})):
         assert wire._usual_state_values(state_dict(**{k: v})) is None
+
+
+def _generic_state_json(s: VehicleState) -> bytes:
+    """What the JSON encoder itself makes of ``s`` (the wire format's definition): compact
+    separators, texts not made ASCII, no NaN."""
+    obj = {
+        "v": wire.SCHEMA_VERSION,
+        "vehicle_id": int(s.vehicle_id),
+        "stamp_s": float(s.stamp_s),
+        "mission_state": s.mission_state,
+        "position_m": [float(x) for x in s.position_m],
+        "velocity_m_s": [float(x) for x in s.velocity_m_s],
+        "q": [float(x) for x in s.q],
+        "reference_m": None if s.reference_m is None else [float(x) for x in s.reference_m],
+        "yaw_ref_rad": None if s.yaw_ref_rad is None else float(s.yaw_ref_rad),
+        "flight_mode": s.flight_mode,
+        "armed": bool(s.armed),
+        "in_air": bool(s.in_air),
+        "healthy": bool(s.healthy),
+        "last_error": s.last_error,
+        "drops": {str(k): int(v) for k, v in s.drops.items()},
+        "formation_slot": None if s.formation_slot is None else int(s.formation_slot),
+        "target_lost": bool(s.target_lost),
+        "peers_active": list(s.peers_active),
+        "peers_avoided": list(s.peers_avoided),
+        "step_m": None if s.step_m is None else [float(x) for x in s.step_m],
+    }
+    return json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
+
+
+_finite = st.floats(allow_nan=False, allow_infinity=False)
+_texts = st.text(max_size=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    pos=st.lists(_finite, min_size=3, max_size=3),
+    q=st.lists(_finite, min_size=4, max_size=4),
+    ref=st.none() | st.lists(_finite, min_size=3, max_size=3),
+    yaw=st.none() | _finite,
+    step=st.none() | st.lists(_finite, min_size=2, max_size=2),
+    texts=st.tuples(_texts, _texts, _texts),
+    flags=st.tuples(st.booleans(), st.booleans(), st.booleans(), st.booleans()),
+    drops=st.dictionaries(_texts, st.integers(0, 2**40), max_size=3),
+    slot=st.none() | st.integers(0, 254),
+    peers=st.tuples(st.sets(st.integers(1, 254), max_size=4), st.sets(st.integers(1, 254), max_size=3)),
+    vid=st.integers(1, 254) | st.sampled_from([np.int64(3)]),
+    stamp=_finite | st.sampled_from([np.float64(17.25), 5]),
+)
+def test_encode_state_is_byte_for_byte_the_json_encoders(
+    pos, q, ref, yaw, step, texts, flags, drops, slot, peers, vid, stamp
+):
+    """The state's own formatting (the usual case) and the encoder's (anything else) give the
+    same bytes as the JSON encoder on the same values, including huge finite floats, non-ASCII
+    and escaped texts, numpy scalars and ints where floats go."""
+    s = VehicleState(
+        vehicle_id=vid,
+        stamp_s=stamp,
+        mission_state=texts[0],
+        position_m=pos,
+        velocity_m_s=pos[::-1],
+        q=q,
+        reference_m=ref,
+        yaw_ref_rad=yaw,
+        flight_mode=texts[1],
+        armed=flags[0],
+        in_air=flags[1],
+        healthy=flags[2],
+        last_error=texts[2],
+        drops=drops,
+        formation_slot=slot,
+        target_lost=flags[3],
+        peers_active=tuple(peers[0]),
+        peers_avoided=tuple(peers[1]),
+        step_m=step,
+    )
+    assert encode_state(s) == _generic_state_json(s)
+    plain = wire.encode_state_values(
+        s.vehicle_id,
+        s.stamp_s,
+        s.mission_state,
+        tuple(s.position_m.tolist()),
+        s.velocity_m_s.tolist(),
+        tuple(s.q.tolist()),
+        None if ref is None else tuple(s.reference_m.tolist()),
+        s.yaw_ref_rad,
+        s.flight_mode,
+        s.armed,
+        s.in_air,
+        s.healthy,
+        s.last_error,
+        s.drops,
+        s.formation_slot,
+        s.target_lost,
+        s.peers_active,
+        s.peers_avoided,
+        None if step is None else tuple(s.step_m.tolist()),
+    )
+    assert plain == _generic_state_json(s)
+
+
+def test_encode_state_values_refuses_what_encode_state_refuses():
+    """Plain values take the same checks: a non-finite number, a wrong shape, an unsorted or
+    non-integer peer list still give the encoder's result or its error."""
+    args = dict(
+        vehicle_id=1,
+        stamp_s=1.0,
+        mission_state="track",
+        position_m=(0.0, 0.0, 1.0),
+        velocity_m_s=(0.0, 0.0, 0.0),
+        q=(1.0, 0.0, 0.0, 0.0),
+        reference_m=None,
+        yaw_ref_rad=None,
+        flight_mode="OFFBOARD",
+        armed=True,
+        in_air=True,
+        healthy=True,
+        last_error="",
+        drops={},
+        formation_slot=None,
+        target_lost=False,
+        peers_active=(3, 2),
+        peers_avoided=(),
+        step_m=None,
+    )
+    assert json.loads(wire.encode_state_values(**args))["peers_active"] == [2, 3]
+    for bad in (
+        {"position_m": (0.0, math.nan, 1.0)},
+        {"yaw_ref_rad": math.inf},
+        {"step_m": (math.inf, 0.0)},
+        {"reference_m": (0.0, 1e308 * 10, 0.0)},
+    ):
+        with pytest.raises(ValueError, match="non-finite"):
+            wire.encode_state_values(**{**args, **bad})
+    with pytest.raises(ValueError):
+        wire.encode_state_values(**{**args, "position_m": (0.0, 1.0)})
+    assert json.loads(wire.encode_state_values(**{**args, "position_m": (1e308, 1e308, 0.0)}))[
+        "position_m"
+    ] == [1e308, 1e308, 0.0]

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -223,6 +223,135 @@ def _vec(a: np.ndarray | None) -> list[float] | None:
 
 def encode_state(s: VehicleState) -> bytes:
     """Compact JSON bytes of ``s``; raises ValueError on non-finite numbers or oversize."""
+    return encode_state_values(
+        s.vehicle_id,
+        s.stamp_s,
+        s.mission_state,
+        _vec(s.position_m),
+        _vec(s.velocity_m_s),
+        _vec(s.q),
+        _vec(s.reference_m),
+        s.yaw_ref_rad,
+        s.flight_mode,
+        s.armed,
+        s.in_air,
+        s.healthy,
+        s.last_error,
+        s.drops,
+        s.formation_slot,
+        s.target_lost,
+        s.peers_active,
+        s.peers_avoided,
+        _vec(s.step_m),
+    )
+
+
+#: the state's JSON with every value in place, for :func:`encode_state_values`'s usual case
+_STATE_JSON = (
+    '{"v":%d,"vehicle_id":%s,"stamp_s":%s,"mission_state":%s,"position_m":[%s,%s,%s],'
+    '"velocity_m_s":[%s,%s,%s],"q":[%s,%s,%s,%s],"reference_m":%s,"yaw_ref_rad":%s,'
+    '"flight_mode":%s,"armed":%s,"in_air":%s,"healthy":%s,"last_error":%s,"drops":%s,'
+    '"formation_slot":%s,"target_lost":%s,"peers_active":%s,"peers_avoided":%s,"step_m":%s}'
+)
+_json_str = json.encoder.encode_basestring  # what the encoder writes a str as (not ASCII-only)
+_float_repr = float.__repr__  # what the encoder writes a finite float as
+_int_repr = int.__repr__
+_JSON_BOOL = {True: "true", False: "false"}
+
+
+def _float_list(v: Any) -> str | None:
+    """``[a,b,...]`` of a list of plain finite floats as the encoder writes it, else None."""
+    for x in v:
+        if type(x) is not float:
+            return None
+    if not math.isfinite(sum(v)):
+        return None
+    return "[" + ",".join(map(_float_repr, v)) + "]"
+
+
+def _int_list(v: Any) -> str | None:
+    for x in v:
+        if type(x) is not int:
+            return None
+    return "[" + ",".join(map(_int_repr, v)) + "]"
+
+
+def encode_state_values(
+    vehicle_id: int,
+    stamp_s: float,
+    mission_state: str,
+    position_m: Sequence[float],
+    velocity_m_s: Sequence[float],
+    q: Sequence[float],
+    reference_m: Sequence[float] | None,
+    yaw_ref_rad: float | None,
+    flight_mode: str,
+    armed: bool,
+    in_air: bool,
+    healthy: bool,
+    last_error: str,
+    drops: Mapping[str, int],
+    formation_slot: int | None,
+    target_lost: bool,
+    peers_active: Sequence[int],
+    peers_avoided: Sequence[int],
+    step_m: Sequence[float] | None,
+) -> bytes:
+    """The bytes :func:`encode_state` makes of a :class:`VehicleState` of these values, from
+    plain values (floats in lists or tuples, no arrays): what the state publisher sends.
+
+    The usual state (plain finite floats, ``str`` texts, plain ints, three positions, four
+    quaternion components, sorted peer ids) is formatted at once, byte for byte what the JSON
+    encoder writes (a float as its ``repr``, a text escaped but not made ASCII); anything else
+    is built into a :class:`VehicleState` (which checks the shapes) and goes through the encoder,
+    with the same errors as :func:`encode_state`."""
+    fast = _usual_state_json(
+        vehicle_id,
+        stamp_s,
+        mission_state,
+        position_m,
+        velocity_m_s,
+        q,
+        reference_m,
+        yaw_ref_rad,
+        flight_mode,
+        armed,
+        in_air,
+        healthy,
+        last_error,
+        drops,
+        formation_slot,
+        target_lost,
+        peers_active,
+        peers_avoided,
+        step_m,
+    )
+    if fast is not None:
+        data = fast.encode("utf-8")
+        if len(data) > MAX_PAYLOAD_BYTES:
+            raise ValueError(f"encoded message is {len(data)} bytes, more than {MAX_PAYLOAD_BYTES}")
+        return data
+    s = VehicleState(
+        vehicle_id=vehicle_id,
+        stamp_s=stamp_s,
+        mission_state=mission_state,
+        position_m=position_m,
+        velocity_m_s=velocity_m_s,
+        q=q,
+        reference_m=reference_m,
+        yaw_ref_rad=yaw_ref_rad,
+        flight_mode=flight_mode,
+        armed=armed,
+        in_air=in_air,
+        healthy=healthy,
+        last_error=last_error,
+        drops=drops,
+        formation_slot=formation_slot,
+        target_lost=target_lost,
+        peers_active=peers_active,
+        peers_avoided=peers_avoided,
+        step_m=step_m,
+    )
     return _dumps(
         {
             "v": SCHEMA_VERSION,
@@ -246,6 +375,109 @@ def encode_state(s: VehicleState) -> bytes:
             "peers_avoided": list(s.peers_avoided),
             "step_m": _vec(s.step_m),
         }
+    )
+
+
+def _usual_state_json(
+    vehicle_id,
+    stamp_s,
+    mission_state,
+    position_m,
+    velocity_m_s,
+    q,
+    reference_m,
+    yaw_ref_rad,
+    flight_mode,
+    armed,
+    in_air,
+    healthy,
+    last_error,
+    drops,
+    formation_slot,
+    target_lost,
+    peers_active,
+    peers_avoided,
+    step_m,
+) -> str | None:
+    """The state's JSON text when every value is of the usual plain kind, else None."""
+    if (
+        type(vehicle_id) is not int
+        or type(stamp_s) is not float
+        or type(mission_state) is not str
+        or type(flight_mode) is not str
+        or type(last_error) is not str
+        or type(armed) is not bool
+        or type(in_air) is not bool
+        or type(healthy) is not bool
+        or type(target_lost) is not bool
+        or len(position_m) != 3
+        or len(velocity_m_s) != 3
+        or len(q) != 4
+    ):
+        return None
+    floats = (stamp_s, *position_m, *velocity_m_s, *q)
+    for x in floats:
+        if type(x) is not float:
+            return None
+    if not math.isfinite(sum(floats)):
+        return None
+    if reference_m is None:
+        ref = "null"
+    elif len(reference_m) != 3 or (ref := _float_list(reference_m)) is None:
+        return None
+    if yaw_ref_rad is None:
+        yaw = "null"
+    elif type(yaw_ref_rad) is not float or not math.isfinite(yaw_ref_rad):
+        return None
+    else:
+        yaw = _float_repr(yaw_ref_rad)
+    if step_m is None:
+        step = "null"
+    elif len(step_m) != 2 or (step := _float_list(step_m)) is None:
+        return None
+    if formation_slot is None:
+        slot = "null"
+    elif type(formation_slot) is not int:
+        return None
+    else:
+        slot = _int_repr(formation_slot)
+    if not drops:
+        drops_json = "{}"
+    else:
+        parts = []
+        for k, v in drops.items():
+            if type(k) is not str or type(v) is not int:
+                return None
+            parts.append(_json_str(k) + ":" + _int_repr(v))
+        drops_json = "{" + ",".join(parts) + "}"
+    active = _int_list(peers_active)
+    avoided = _int_list(peers_avoided)
+    if active is None or avoided is None:
+        return None
+    if list(peers_active) != sorted(peers_active) or list(peers_avoided) != sorted(peers_avoided):
+        return None  # the message sorts them
+    b = _JSON_BOOL
+    return _STATE_JSON % (
+        SCHEMA_VERSION,
+        _int_repr(vehicle_id),
+        _float_repr(stamp_s),
+        _json_str(mission_state),
+        *map(_float_repr, position_m),
+        *map(_float_repr, velocity_m_s),
+        *map(_float_repr, q),
+        ref,
+        yaw,
+        _json_str(flight_mode),
+        b[armed],
+        b[in_air],
+        b[healthy],
+        _json_str(last_error),
+        drops_json,
+        slot,
+        b[target_lost],
+        active,
+        avoided,
+        step,
     )
 
 

@@ -293,6 +293,36 @@ class FlightRecorder:
             log.error("closing the flight log: %s", exc)
 
 
+_ZERO3 = (0.0, 0.0, 0.0)
+_Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+
+class StateValues(NamedTuple):
+    """The published state as plain values: the fields of :class:`flightd.io.wire.VehicleState`
+    in its order (positions and the quaternion as float tuples, the peer ids sorted), for
+    :func:`flightd.io.wire.encode_state_values`."""
+
+    vehicle_id: int
+    stamp_s: float
+    mission_state: str
+    position_m: tuple[float, ...]
+    velocity_m_s: tuple[float, ...]
+    q: tuple[float, ...]
+    reference_m: tuple[float, ...] | None
+    yaw_ref_rad: float | None
+    flight_mode: str
+    armed: bool
+    in_air: bool
+    healthy: bool
+    last_error: str
+    drops: dict[str, int]
+    formation_slot: int | None
+    target_lost: bool
+    peers_active: tuple[int, ...]
+    peers_avoided: tuple[int, ...]
+    step_m: tuple[float, ...] | list[float] | None
+
+
 class Status(NamedTuple):
     """What the daemon itself knows for the state message."""
 
@@ -367,8 +397,8 @@ class StatePublisher:
             if not keep:
                 self._jobs.remove(job)
 
-    def state_message(self, now: float) -> wire.VehicleState:
-        """The vehicle's state at monotonic ``now``."""
+    def state_values(self, now: float) -> StateValues:
+        """The vehicle's state at monotonic ``now``, as plain values (what :meth:`slot` sends)."""
         tr = self._control.self_track
         # One snapshot: the control thread replaces the track while this runs, and position,
         # velocity and attitude must come from the same sample.
@@ -381,38 +411,45 @@ class StatePublisher:
         step = None
         if sp is not None and plan is not None and now - plan.t_s <= self._control.step.plan_timeout_s:
             step = plan.step_m
+            if step is not None:
+                step = step.tolist() if type(step) is np.ndarray else tuple(step)
         peers = self._inputs.peers
         active = peers.active(now)
         healthy = (
             tr.fresh(now, self.cfg.safety.mocap_timeout_s) and status.connected and not self._gate.tripped
         )
         if snap is None:
-            p, q, v = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+            p, q, v = _ZERO3, _Q_IDENTITY, _ZERO3
         else:
-            p, q, v = np.array(snap[0]), np.array(snap[1]), np.array(snap[2])
-        return wire.VehicleState(
-            vehicle_id=self.vid,
-            stamp_s=time.time(),
-            mission_state=status.mission_state,
-            position_m=p,
-            velocity_m_s=v,
-            q=q,
-            reference_m=None if sp is None else sp.reference_m,
-            yaw_ref_rad=None if sp is None else sp.yaw_ref_rad,
-            flight_mode=tel.flight_mode,
-            armed=tel.armed,
-            in_air=tel.in_air,
-            healthy=bool(healthy),
-            last_error=status.last_error,
-            drops={**self._inputs.drops.snapshot(), **self.recorder.drops()},
-            formation_slot=formation_slot(self.vid, active) if status.mission_state in ms.FLYING else None,
-            target_lost=bool(self._control.target_lost),
-            peers_active=tuple(active),
-            peers_avoided=tuple(peers.avoided(now)),
-            step_m=step,
+            p, q, v = snap
+        mission_state = status.mission_state
+        return StateValues(
+            self.vid,
+            time.time(),
+            mission_state,
+            p,
+            v,
+            q,
+            None if sp is None else sp.reference_m,
+            None if sp is None else sp.yaw_ref_rad,
+            tel.flight_mode,
+            bool(tel.armed),
+            bool(tel.in_air),
+            bool(healthy),
+            status.last_error,
+            {**self._inputs.drops.snapshot(), **self.recorder.drops()},
+            formation_slot(self.vid, active) if mission_state in ms.FLYING else None,
+            bool(self._control.target_lost),
+            tuple(sorted(active)),
+            tuple(sorted(peers.avoided(now))),
+            step,
         )
 
-    def record_pose(self, msg: wire.VehicleState) -> None:
+    def state_message(self, now: float) -> wire.VehicleState:
+        """The vehicle's state at monotonic ``now`` (:meth:`state_values` as the wire's message)."""
+        return wire.VehicleState(*self.state_values(now))
+
+    def record_pose(self, msg: StateValues | wire.VehicleState) -> None:
         """``/tf`` (world → ``uav<id>``) and, while commanding, ``/reference`` of ``msg``."""
         if self._control.self_track.snapshot is None:
             return  # no pose yet: the state's placeholder is not a pose
@@ -463,8 +500,8 @@ class StatePublisher:
         if self._jobs:
             self._run_jobs()
         try:
-            msg = self.state_message(t0)
-            payload = wire.encode_state(msg)
+            msg = self.state_values(t0)
+            payload = wire.encode_state_values(*msg)
             if self._on_publish is not None:
                 self._on_publish(msg.stamp_s, payload)  # before the put: its echo may come back at once
             publisher.put(payload)
@@ -484,14 +521,14 @@ class StatePublisher:
         except Exception as exc:
             log.exception("state publish failed: %s", exc)
 
-    def record_state(self, msg: wire.VehicleState, now: float) -> None:
+    def record_state(self, msg: StateValues | wire.VehicleState, now: float) -> None:
         """The ``/state`` record of published state ``msg`` at monotonic ``now``."""
         self.recorder.log(
             "/state",
             {
                 "mission_state": msg.mission_state,
-                "position_m": msg.position_m.tolist(),
-                "velocity_m_s": msg.velocity_m_s.tolist(),
+                "position_m": [float(x) for x in msg.position_m],
+                "velocity_m_s": [float(x) for x in msg.velocity_m_s],
                 "flight_mode": msg.flight_mode,
                 "armed": msg.armed,
                 "in_air": msg.in_air,

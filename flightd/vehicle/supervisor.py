@@ -1216,6 +1216,18 @@ TABLE = {
     for state, rules in TABLE.items()
 }
 
+#: state -> the rules of :data:`TABLE` that can match, in the table's order, each with its
+#: trigger's test (the ignored ones are listed for the record only): what :func:`step` walks
+_MATCHING: dict[str, tuple[tuple[Rule, Callable], ...]] = {}
+
+
+def _matching(state: str) -> tuple[tuple[Rule, Callable], ...]:
+    """The rules of ``state`` that can match and their triggers' tests (built on first use)."""
+    rules = _MATCHING.get(state)
+    if rules is None:
+        rules = _MATCHING[state] = tuple((r, TRIGGERS[r.on][1]) for r in TABLE[state] if not r.ignored)
+    return rules
+
 
 def allowed_transitions() -> dict[str, frozenset[str]]:
     """state -> the states its rules can move to: what :data:`mission.ALLOWED` must equal. The
@@ -1234,6 +1246,8 @@ def _bookkeep(s: State, i: Inputs, p: SupervisorParams) -> tuple[State, list[Act
     """Before the rules, in every state: take in the answers to async actions (each refusal or
     time-out reported once), and note the first sight of a shutdown request."""
     out: list[Action] = []
+    if not i.results and not s.pending and (s.shutdown_s is not None or not i.shutdown_requested):
+        return s, out  # nothing to take in: the state as it is (the usual step)
     pending = list(s.pending)
     outcomes = list(s.outcomes)
     link_loss = s.link_loss
@@ -1379,10 +1393,8 @@ def step(state: State, inputs: Inputs, params: SupervisorParams) -> tuple[State,
     """One decision: the new state and the actions to carry out, in order. Deterministic."""
     s, out = _bookkeep(state, inputs, params)
     applied = None
-    for rule in TABLE[s.mission]:
-        if rule.ignored:
-            continue
-        reason = TRIGGERS[rule.on][1](s, inputs, params)
+    for rule, trigger in _matching(s.mission):
+        reason = trigger(s, inputs, params)
         if reason is None:
             continue
         s = _apply(rule, state, s, inputs, params, reason, out)
@@ -1420,8 +1432,8 @@ def _trailing_enter(out: list[Action]) -> int:
 def first_rule(state: State, inputs: Inputs, params: SupervisorParams) -> Rule | None:
     """The rule :func:`step` would apply (None: nothing happens but the bookkeeping)."""
     s, _ = _bookkeep(state, inputs, params)
-    for rule in TABLE[s.mission]:
-        if not rule.ignored and TRIGGERS[rule.on][1](s, inputs, params) is not None:
+    for rule, trigger in _matching(s.mission):
+        if trigger(s, inputs, params) is not None:
             return rule
     return None
 
