@@ -65,3 +65,68 @@ def test_state_is_known_at_once_after_discovery_and_armed_follows_the_heartbeat(
                 await link.close()
 
         asyncio.run(run())
+
+
+def test_setpoints_and_poses_arrive_with_their_values_through_the_direct_calls(tmp_path):
+    """The setpoint path's own calls into libmavsdk (``_DirectCalls``): every forwarded pose
+    reaches the simulated autopilot as a vision position it accepts, and an attitude setpoint
+    arrives with its values: in offboard the vehicle leaves the ground on the thrust sent and
+    tilts by the roll sent. After the offboard plugin is replaced (``release_offboard``) the
+    setpoints go on through the new one."""
+    from flightd.geometry import quaternion as quat
+
+    roll_deg, thrust = 12.0, 0.62
+    with Stack(str(tmp_path / "direct"), [{"flavour": "px4", "start_enu_m": [0.0, 0.0, 0.0]}]) as stack:
+        stack.start(daemons=False)
+        url = f"udpin://127.0.0.1:{stack.mav_ports[0]}"
+        sysid = stack.sysids[0]
+
+        def sim():
+            return stack.wait(lambda: stack.sim_vehicle(sysid), 10.0, "simulator status")
+
+        async def run():
+            link = AutopilotLink(url, sysid, "px4")
+            try:
+                assert await link.connect(timeout_s=30.0), "no autopilot found"
+                tel = link.telemetry
+                assert await _until(lambda: tel.heartbeat_s is not None, ANSWER_DEADLINE_S)
+                vision0 = sim()["counters"]["vision"]
+                q = quat.from_yaw_wxyz(0.3)
+                for _ in range(20):
+                    link.forward_mocap(time.time(), (0.0, 0.0, 0.0), q)
+                    await asyncio.sleep(0.02)
+                assert link.mocap_forwarded == 20
+                assert await _until(lambda: sim()["counters"]["vision"] >= vision0 + 15, ANSWER_DEADLINE_S), (
+                    sim()
+                )
+                assert sim()["counters"]["vision_rejected"] == 0
+
+                link.send_attitude(0.0, 0.0, 0.0, 0.0)  # idle on the ground: a setpoint before offboard
+                await link.arm()
+                await link.start_offboard()
+                assert await _until(lambda: sim()["mode"] == "OFFBOARD", ANSWER_DEADLINE_S), sim()
+                sent0 = sim()["counters"]["setpoints"]
+
+                def airborne_and_tilted() -> bool:
+                    v = sim()
+                    return v["p_enu_m"][2] > 0.2 and abs(v["tilt_deg"] - roll_deg) < 2.0
+
+                end = time.monotonic() + 10.0
+                while time.monotonic() < end and not airborne_and_tilted():
+                    link.send_attitude(roll_deg, 0.0, 0.0, thrust)
+                    await asyncio.sleep(0.02)
+                v = sim()
+                assert airborne_and_tilted(), v
+                assert v["counters"]["setpoints"] > sent0 and link.setpoints_sent > 0
+
+                link.release_offboard()  # a new plugin: the calls follow it
+                before = sim()["counters"]["setpoints"]
+                for _ in range(10):
+                    link.send_attitude(0.0, 0.0, 0.0, 0.5)
+                    await asyncio.sleep(0.02)
+                assert await _until(lambda: sim()["counters"]["setpoints"] > before, ANSWER_DEADLINE_S)
+                link.failsafe_sync("land")
+            finally:
+                await link.close()
+
+        asyncio.run(run())

@@ -225,6 +225,8 @@ class AutopilotLink:
         #: streams whose request waits for the answer about their replacement
         self._pending_rates: dict[int, float | None] = {}
         self._closed = False
+        #: the setpoint path's calls into libmavsdk, for the current offboard plugin
+        self._calls: _DirectCalls | None = None
 
     # -- connection -----------------------------------------------------------------------------
 
@@ -406,17 +408,19 @@ class AutopilotLink:
 
     def send_attitude(self, roll_deg: float, pitch_deg: float, yaw_deg: float, thrust_norm: float) -> None:
         """One attitude + thrust setpoint (NED Euler deg, thrust 0..1). Raises ValueError on a
-        non-finite or out-of-range value: nothing is sent then."""
-        from mavsdk.plugins.offboard import Attitude
-
-        vals = (roll_deg, pitch_deg, yaw_deg, thrust_norm)
-        if not all(math.isfinite(v) for v in vals):
-            raise ValueError(f"non-finite setpoint {vals}")
+        non-finite or out-of-range value: nothing is sent then; MAVSDK's ``OffboardError`` when
+        the plugin refuses it, as ``Offboard.set_attitude`` does."""
+        if not math.isfinite(roll_deg + pitch_deg + yaw_deg + thrust_norm):  # one test, usually
+            vals = (roll_deg, pitch_deg, yaw_deg, thrust_norm)
+            if not all(math.isfinite(v) for v in vals):  # not only a sum too large
+                raise ValueError(f"non-finite setpoint {vals}")
         if not 0.0 <= thrust_norm <= 1.0:
             raise ValueError(f"thrust {thrust_norm} outside 0..1")
-        self._offboard._plugin.set_attitude(
-            Attitude(float(roll_deg), float(pitch_deg), float(yaw_deg), float(thrust_norm))
-        )
+        plugin = self._offboard._plugin
+        calls = self._calls
+        if calls is None or calls.offboard is not plugin:  # first use, or a new plugin (release)
+            calls = self._calls = _DirectCalls(plugin, self._mocap)
+        calls.set_attitude(float(roll_deg), float(pitch_deg), float(yaw_deg), float(thrust_norm))
         if self.link_lost():
             self.setpoints_unconfirmed += 1
         else:
@@ -424,21 +428,27 @@ class AutopilotLink:
 
     def forward_mocap(self, stamp_s: float, position_enu_m, q_enu_flu) -> None:
         """Self pose (ENU position (3,), FLU→ENU ``[w, x, y, z]``; arrays or tuples) to the
-        autopilot as VISION_POSITION_ESTIMATE (NED, FRD Euler rad)."""
-        from mavsdk.plugins.mocap import AngleBody, Covariance, PositionBody, VisionPositionEstimate
-
-        ned = frames.enu_to_ned_xyz(position_enu_m)
+        autopilot as VISION_POSITION_ESTIMATE (NED, FRD Euler rad, covariance unknown). Raises
+        ValueError on a non-finite pose (nothing sent); MAVSDK's ``MocapError`` when the plugin
+        refuses it, as ``Mocap.set_vision_position_estimate`` does."""
+        x, y, z = frames.enu_to_ned_xyz(position_enu_m)
         roll_deg, pitch_deg, yaw_deg = frames.attitude_to_euler_ned_deg(q_enu_flu)
-        vals = (*ned, roll_deg, pitch_deg, yaw_deg)
-        if not all(math.isfinite(v) for v in vals):
+        vals = (x, y, z, roll_deg, pitch_deg, yaw_deg)
+        if not math.isfinite(sum(vals)) and not all(math.isfinite(v) for v in vals):
             raise ValueError("non-finite mocap pose")
-        est = VisionPositionEstimate(
-            time_usec=int(stamp_s * 1e6),
-            position_body=PositionBody(float(ned[0]), float(ned[1]), float(ned[2])),
-            angle_body=AngleBody(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg)),
-            pose_covariance=Covariance([math.nan]),
+        calls = self._calls
+        plugin = self._offboard._plugin
+        if calls is None or calls.offboard is not plugin:
+            calls = self._calls = _DirectCalls(plugin, self._mocap)
+        calls.set_vision_position(
+            int(stamp_s * 1e6),
+            float(x),
+            float(y),
+            float(z),
+            math.radians(roll_deg),
+            math.radians(pitch_deg),
+            math.radians(yaw_deg),
         )
-        self._mocap.set_vision_position_estimate(est)
         self.mocap_forwarded += 1
 
     # -- commands (asyncio) ----------------------------------------------------------------------
@@ -547,3 +557,89 @@ class AutopilotLink:
         self._closed = True
         if self._mavsdk is not None:
             self._mavsdk.destroy()
+
+
+class _DirectCalls:
+    """The setpoint path's two calls into libmavsdk, made as MAVSDK's own wrappers make them
+    (``Offboard.set_attitude``, ``Mocap.set_vision_position_estimate``: the same C function,
+    the same handle check, the same result check and error type), but through one C struct
+    each, filled in place: the wrappers build a Python object and its C struct (and the
+    covariance's array) on every call. The only code here that depends on how MAVSDK's
+    wrappers are built; ``tests/test_autopilot_link.py`` checks against the simulator that a
+    setpoint and a pose still arrive with their values.
+
+    ``offboard``: the synchronous offboard plugin (``OffboardAsync._plugin``); ``mocap``: the
+    mocap plugin (or None). Any thread; the setpoint path is one thread's (the control thread).
+    """
+
+    def __init__(self, offboard, mocap):
+        import ctypes
+
+        from mavsdk.plugins.mocap import mocap as mocap_mod
+        from mavsdk.plugins.offboard import offboard as offboard_mod
+
+        self.offboard = offboard
+        self.mocap = mocap
+        self._ob = offboard_mod
+        self._mc = mocap_mod
+        self._att = offboard_mod.AttitudeCStruct()
+        self._set_att = offboard_mod._cmavsdk_lib.mavsdk_offboard_set_attitude
+        self._att_ok = int(offboard_mod.OffboardResult.SUCCESS)
+        vpe = mocap_mod.VisionPositionEstimateCStruct()
+        # covariance unknown: one NaN, as MAVSDK documents it; the array lives as long as the struct
+        self._cov = (ctypes.c_float * 1)(math.nan)
+        vpe.pose_covariance.covariance_matrix = self._cov
+        vpe.pose_covariance.covariance_matrix_size = 1
+        vpe.reset_counter = 0
+        self._vpe = vpe
+        self._pb = vpe.position_body  # views into vpe's memory
+        self._ab = vpe.angle_body
+        self._set_vpe = mocap_mod._cmavsdk_lib.mavsdk_mocap_set_vision_position_estimate
+        self._vpe_ok = int(mocap_mod.MocapResult.SUCCESS)
+
+    def set_attitude(self, roll_deg: float, pitch_deg: float, yaw_deg: float, thrust: float) -> None:
+        """``Offboard.set_attitude(Attitude(roll_deg, pitch_deg, yaw_deg, thrust))``."""
+        c = self._att
+        c.roll_deg = roll_deg
+        c.pitch_deg = pitch_deg
+        c.yaw_deg = yaw_deg
+        c.thrust_value = thrust
+        code = self._set_att(self.offboard._require_handle(), c)
+        if code != self._att_ok:
+            ob = self._ob
+            raise ob.OffboardError(
+                ob.OffboardResult(code), "set_attitude()", ob.Attitude(roll_deg, pitch_deg, yaw_deg, thrust)
+            )
+
+    def set_vision_position(
+        self,
+        time_usec: int,
+        x_m: float,
+        y_m: float,
+        z_m: float,
+        roll_rad: float,
+        pitch_rad: float,
+        yaw_rad: float,
+    ) -> None:
+        """``Mocap.set_vision_position_estimate`` of a NED position, FRD Euler angles and an
+        unknown covariance."""
+        c = self._vpe
+        c.time_usec = time_usec
+        pb = self._pb
+        pb.x_m = x_m
+        pb.y_m = y_m
+        pb.z_m = z_m
+        ab = self._ab
+        ab.roll_rad = roll_rad
+        ab.pitch_rad = pitch_rad
+        ab.yaw_rad = yaw_rad
+        code = self._set_vpe(self.mocap._require_handle(), c)
+        if code != self._vpe_ok:
+            mc = self._mc
+            est = mc.VisionPositionEstimate(
+                time_usec,
+                mc.PositionBody(x_m, y_m, z_m),
+                mc.AngleBody(roll_rad, pitch_rad, yaw_rad),
+                mc.Covariance([math.nan]),
+            )
+            raise mc.MocapError(mc.MocapResult(code), "set_vision_position_estimate()", est)
