@@ -293,6 +293,36 @@ class FlightRecorder:
             log.error("closing the flight log: %s", exc)
 
 
+_ZERO3 = (0.0, 0.0, 0.0)
+_Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+
+class StateValues(NamedTuple):
+    """The published state as plain values: the fields of :class:`flightd.io.wire.VehicleState`
+    in its order (positions and the quaternion as float tuples, the peer ids sorted), for
+    :func:`flightd.io.wire.encode_state_values`."""
+
+    vehicle_id: int
+    stamp_s: float
+    mission_state: str
+    position_m: tuple[float, ...]
+    velocity_m_s: tuple[float, ...]
+    q: tuple[float, ...]
+    reference_m: tuple[float, ...] | None
+    yaw_ref_rad: float | None
+    flight_mode: str
+    armed: bool
+    in_air: bool
+    healthy: bool
+    last_error: str
+    drops: dict[str, int]
+    formation_slot: int | None
+    target_lost: bool
+    peers_active: tuple[int, ...]
+    peers_avoided: tuple[int, ...]
+    step_m: tuple[float, ...] | list[float] | None
+
+
 class Status(NamedTuple):
     """What the daemon itself knows for the state message."""
 
@@ -342,6 +372,12 @@ class StatePublisher:
         #: the publishing period, s (other periodic work of the same period may join it: add_job)
         self.period_s = 1.0 / cfg.state_publish_rate_hz
         self._jobs: list[Callable[[], bool]] = []
+        rate_hz = cfg.state_publish_rate_hz
+        self._per_second = max(1, int(rate_hz))
+        self._pose_every = max(1, round(rate_hz / FOXGLOVE_POSE_HZ))
+        self._scene_every = max(1, round(rate_hz / FOXGLOVE_SCENE_HZ))
+        #: slots so far
+        self._n = 0
 
     def add_job(self, job: Callable[[], bool]) -> None:
         """Run ``job()`` on the event loop in every publishing slot from the next one on, after
@@ -361,8 +397,8 @@ class StatePublisher:
             if not keep:
                 self._jobs.remove(job)
 
-    def state_message(self, now: float) -> wire.VehicleState:
-        """The vehicle's state at monotonic ``now``."""
+    def state_values(self, now: float) -> StateValues:
+        """The vehicle's state at monotonic ``now``, as plain values (what :meth:`slot` sends)."""
         tr = self._control.self_track
         # One snapshot: the control thread replaces the track while this runs, and position,
         # velocity and attitude must come from the same sample.
@@ -375,38 +411,45 @@ class StatePublisher:
         step = None
         if sp is not None and plan is not None and now - plan.t_s <= self._control.step.plan_timeout_s:
             step = plan.step_m
+            if step is not None:
+                step = step.tolist() if type(step) is np.ndarray else tuple(step)
         peers = self._inputs.peers
         active = peers.active(now)
         healthy = (
             tr.fresh(now, self.cfg.safety.mocap_timeout_s) and status.connected and not self._gate.tripped
         )
         if snap is None:
-            p, q, v = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+            p, q, v = _ZERO3, _Q_IDENTITY, _ZERO3
         else:
-            p, q, v = np.array(snap[0]), np.array(snap[1]), np.array(snap[2])
-        return wire.VehicleState(
-            vehicle_id=self.vid,
-            stamp_s=time.time(),
-            mission_state=status.mission_state,
-            position_m=p,
-            velocity_m_s=v,
-            q=q,
-            reference_m=None if sp is None else sp.reference_m,
-            yaw_ref_rad=None if sp is None else sp.yaw_ref_rad,
-            flight_mode=tel.flight_mode,
-            armed=tel.armed,
-            in_air=tel.in_air,
-            healthy=bool(healthy),
-            last_error=status.last_error,
-            drops={**self._inputs.drops.snapshot(), **self.recorder.drops()},
-            formation_slot=formation_slot(self.vid, active) if status.mission_state in ms.FLYING else None,
-            target_lost=bool(self._control.target_lost),
-            peers_active=tuple(active),
-            peers_avoided=tuple(peers.avoided(now)),
-            step_m=step,
+            p, q, v = snap
+        mission_state = status.mission_state
+        return StateValues(
+            self.vid,
+            time.time(),
+            mission_state,
+            p,
+            v,
+            q,
+            None if sp is None else sp.reference_m,
+            None if sp is None else sp.yaw_ref_rad,
+            tel.flight_mode,
+            bool(tel.armed),
+            bool(tel.in_air),
+            bool(healthy),
+            status.last_error,
+            {**self._inputs.drops.snapshot(), **self.recorder.drops()},
+            formation_slot(self.vid, active) if mission_state in ms.FLYING else None,
+            bool(self._control.target_lost),
+            tuple(sorted(active)),
+            tuple(sorted(peers.avoided(now))),
+            step,
         )
 
-    def record_pose(self, msg: wire.VehicleState) -> None:
+    def state_message(self, now: float) -> wire.VehicleState:
+        """The vehicle's state at monotonic ``now`` (:meth:`state_values` as the wire's message)."""
+        return wire.VehicleState(*self.state_values(now))
+
+    def record_pose(self, msg: StateValues | wire.VehicleState) -> None:
         """``/tf`` (world → ``uav<id>``) and, while commanding, ``/reference`` of ``msg``."""
         if self._control.self_track.snapshot is None:
             return  # no pose yet: the state's placeholder is not a pose
@@ -442,64 +485,69 @@ class StatePublisher:
             ),
         )
 
+    def slot(self, publisher) -> None:
+        """One publishing slot (event loop): the queued peer states taken, the jobs run, the
+        state built, encoded and put on ``publisher`` (a Zenoh publisher on the state key),
+        and the slot's flight-log records and housekeeping. Errors are logged, never raised."""
+        self._n = n = self._n + 1
+        t0 = time.monotonic()
+        try:
+            take = self._take_peer_states or getattr(self._inputs, "take_peer_states", None)
+            if take is not None:
+                take()  # the peer states that arrived since the last reader, before reading
+        except Exception as exc:
+            log.exception("taking peer states failed: %s", exc)
+        if self._jobs:
+            self._run_jobs()
+        try:
+            msg = self.state_values(t0)
+            payload = wire.encode_state_values(*msg)
+            if self._on_publish is not None:
+                self._on_publish(msg.stamp_s, payload)  # before the put: its echo may come back at once
+            publisher.put(payload)
+            per_second = self._per_second
+            if n % per_second == 1 % per_second:
+                for hook in self._every_second:
+                    hook()
+            if n % STATE_RECORD_EVERY == 0:
+                self.record_state(msg, t0)
+            if n % per_second == 0:
+                self.recorder.log("/timing", {**self._control.timing_summary(), **self.recorder.counters()})
+            if self.recorder.writing:
+                if n % self._pose_every == 0:
+                    self.record_pose(msg)
+                if n % self._scene_every == 0:
+                    self.record_scene(t0, 2.5 * self._scene_every / self.cfg.state_publish_rate_hz)
+        except Exception as exc:
+            log.exception("state publish failed: %s", exc)
+
+    def record_state(self, msg: StateValues | wire.VehicleState, now: float) -> None:
+        """The ``/state`` record of published state ``msg`` at monotonic ``now``."""
+        self.recorder.log(
+            "/state",
+            {
+                "mission_state": msg.mission_state,
+                "position_m": [float(x) for x in msg.position_m],
+                "velocity_m_s": [float(x) for x in msg.velocity_m_s],
+                "flight_mode": msg.flight_mode,
+                "armed": msg.armed,
+                "in_air": msg.in_air,
+                "drops": msg.drops,
+                "target_lost": msg.target_lost,
+                "peers": self._inputs.peers.summary(now),
+                "last_error": msg.last_error,
+                "mocap": self._control.mocap_summary(),
+            },
+        )
+
     async def run(self, publisher, stop_event) -> None:
-        """Publish until ``stop_event`` (a :class:`threading.Event`) is set. ``publisher``: a
-        Zenoh publisher on the state key."""
-        rate_hz = self.cfg.state_publish_rate_hz
+        """Publish until ``stop_event`` (a :class:`threading.Event`) is set: one :meth:`slot` per
+        period, just after a control tick. ``publisher``: a Zenoh publisher on the state key."""
         period = self.period_s
-        per_second = max(1, int(rate_hz))
-        pose_every = max(1, round(rate_hz / FOXGLOVE_POSE_HZ))
-        scene_every = max(1, round(rate_hz / FOXGLOVE_SCENE_HZ))
-        n = 0
+        quiet = getattr(self._control, "quiet_slot_s", None)
         while not stop_event.is_set():
             t0 = time.monotonic()
-            try:
-                take = self._take_peer_states or getattr(self._inputs, "take_peer_states", None)
-                if take is not None:
-                    take()  # the peer states that arrived since the last reader, before reading
-            except Exception as exc:
-                log.exception("taking peer states failed: %s", exc)
-            if self._jobs:
-                self._run_jobs()
-            try:
-                msg = self.state_message(t0)
-                payload = wire.encode_state(msg)
-                if self._on_publish is not None:
-                    self._on_publish(msg.stamp_s, payload)  # before the put: its echo may come back at once
-                publisher.put(payload)
-                n += 1
-                if n % per_second == 1 % per_second:
-                    for hook in self._every_second:
-                        hook()
-                if n % STATE_RECORD_EVERY == 0:
-                    self.recorder.log(
-                        "/state",
-                        {
-                            "mission_state": msg.mission_state,
-                            "position_m": msg.position_m.tolist(),
-                            "velocity_m_s": msg.velocity_m_s.tolist(),
-                            "flight_mode": msg.flight_mode,
-                            "armed": msg.armed,
-                            "in_air": msg.in_air,
-                            "drops": msg.drops,
-                            "target_lost": msg.target_lost,
-                            "peers": self._inputs.peers.summary(t0),
-                            "last_error": msg.last_error,
-                            "mocap": self._control.mocap_summary(),
-                        },
-                    )
-                if n % per_second == 0:
-                    self.recorder.log(
-                        "/timing", {**self._control.timing_summary(), **self.recorder.counters()}
-                    )
-                if self.recorder.writing:
-                    if n % pose_every == 0:
-                        self.record_pose(msg)
-                    if n % scene_every == 0:
-                        self.record_scene(t0, 2.5 * scene_every / rate_hz)
-            except Exception as exc:
-                log.exception("state publish failed: %s", exc)
+            self.slot(publisher)
             # just after a control tick (see ControlLoop.quiet_slot_s), not at a random phase
-            quiet = getattr(self._control, "quiet_slot_s", None)
             wake_s = t0 + period if quiet is None else quiet(t0 + period)
             await asyncio.sleep(max(0.0, wake_s - time.monotonic()))
