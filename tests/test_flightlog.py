@@ -323,3 +323,68 @@ def test_the_writer_wakes_in_the_slot_it_is_given(tmp_path):
     fl.close()
     assert len(asked) > n
     assert [m["i"] for _, _, m in read_messages(tmp_path / "f.mcap")] == list(range(21))
+
+
+def _two_ways(messages, chunk_size, flush_at=()):
+    """The same messages written by ``Writer.add_message`` and by the flight log's appender."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from flightd.io.flightlog import _MessageAppender
+
+    out = []
+    for fast in (False, True):
+        buf = io.BytesIO()
+        w = Writer(buf, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        w.start(profile="", library="flightd")
+        channels = [
+            w.register_channel(
+                topic=f"/t{k}",
+                message_encoding="json",
+                schema_id=w.register_schema(name=f"s{k}", encoding="jsonschema", data=b"{}"),
+            )
+            for k in range(4)
+        ]
+        app = _MessageAppender.of(w, chunk_size) if fast else None
+        assert (app is not None) == fast  # the installed mcap is the one the appender knows
+        for i, (k, t, data) in enumerate(messages):
+            if fast:
+                app.add(channels[k], t, data, i)
+            else:
+                w.add_message(channel_id=channels[k], log_time=t, data=data, publish_time=t, sequence=i)
+            if i in flush_at:
+                w.flush()
+        w.finish()
+        out.append(buf.getvalue())
+    return out
+
+
+@pytest.mark.parametrize("chunk_size", [300, 4096, 64 * 1024])
+def test_the_appender_writes_what_add_message_writes_byte_for_byte(chunk_size):
+    import random
+
+    rng = random.Random(chunk_size)
+    t = 1_800_000_000_000_000_000
+    messages = []
+    for _ in range(700):
+        t += rng.choice((-3_000_000, 0, 1, 10_000_000, 50_000_000))  # times out of order, equal too
+        data = json.dumps({"x": rng.random(), "s": "a" * rng.randrange(0, 900)}).encode()
+        messages.append((rng.randrange(4), t, data))
+    slow, fast = _two_ways(messages, chunk_size, flush_at={10, 11, 250, 251, 600})
+    assert fast == slow
+    assert len(slow) > 10_000
+
+
+def test_the_flight_log_takes_the_appender_and_its_file_reads_back(tmp_path):
+    path = tmp_path / "f.mcap"
+    with FlightLog(path, chunk_size=2048) as fl:
+        t0 = time.time_ns()
+        for i in range(300):
+            assert fl.log("/events", t0 + i, {"event": "e", "detail": str(i)})
+        wait_until(lambda: fl._append is not None, timeout_s=10.0, message="the writer takes the appender")
+    assert fl.written == 300
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary.statistics.message_count == 300 and len(summary.chunk_indexes) > 3
+    assert [m["detail"] for _, _, m in read_messages(path)] == [str(i) for i in range(300)]
