@@ -388,3 +388,64 @@ def test_usual_state_path_takes_the_usual_states():
     assert wire._usual_state_values(state_dict()) is not None  # an older sender's
     for k, v in (("mission_state", "fölgen"), ("stamp_s", 5), ("drops", {"a": 2**63})):
         assert wire._usual_state_values(state_dict(**{k: v})) is None
+
+
+def _peer_fields_checked(payload: bytes) -> wire.PeerStateFields:
+    """decode_peer_state's value the long way: every field checked one by one."""
+    v = wire._checked_state_values("VehicleState", wire._load("VehicleState", payload, wire._STATE_FIELDS,
+                                                             wire._STATE_OPTIONAL))  # fmt: skip
+    return wire.PeerStateFields(
+        v["vehicle_id"], v["stamp_s"], v["mission_state"], v["position_m"], v["q"], v["in_air"], v["healthy"]
+    )
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.lists(st.tuples(st.sampled_from(_FIELDS), _ODD_VALUES), max_size=3),
+    st.lists(st.sampled_from(sorted(wire._STATE_OPTIONAL)), max_size=4),
+    st.floats(min_value=-10, max_value=10),
+)
+def test_peer_state_short_path_agrees_with_the_checks(changes, absent, x):
+    o = state_dict(
+        position_m=[x, -x / 3, 1.5], q=[0.7, 0.0, 0.1, 0.7], peers_active=[1, 3], step_m=[0.01, -0.02]
+    )
+    for k, v in changes:
+        o[k] = v
+    for k in absent:
+        o.pop(k, None)
+    payload = json.dumps(o).encode()
+    got, want = _outcome(wire.decode_peer_state, payload), _outcome(_peer_fields_checked, payload)
+    assert got == want
+    if got[0] == "ok":  # bit for bit, and plain floats
+        assert [x.hex() for x in got[1].q] == [x.hex() for x in want[1].q]
+        assert all(type(v) is float for v in (*got[1].position_m, *got[1].q))
+
+
+_JSON_TEXTS = st.one_of(
+    st.text(max_size=40),
+    st.builds(
+        lambda lead, body, tail: lead + body + tail,
+        st.sampled_from(["", " ", "\n\t", "x"]),
+        st.sampled_from(['{"a":1}', '{"a":1,"a":2}', '{"a":{"b":1,"b":2}}', "[1,2]", '{"a":NaN}', "{", '""']),
+        st.sampled_from(["", " ", "\n", "x", "{}", ","]),
+    ),
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(_JSON_TEXTS)
+def test_the_one_call_parse_is_the_decoders(text):
+    assert _any_outcome(wire._parse, text) == _any_outcome(wire._DECODER.decode, text)
+
+
+def _any_outcome(fn, text):
+    try:
+        return "ok", fn(text)
+    except Exception as e:  # the same exception, or the same value, either way
+        return type(e).__name__, str(e)
+
+
+def test_duplicate_fields_name_the_first_repeated_key():
+    with pytest.raises(DecodeError, match="duplicate field 'b'"):
+        wire._parse('{"a":1,"b":2,"c":3,"b":4,"a":5}')
+    assert wire._parse('{"a":1,"b":{"a":2}}') == {"a": 1, "b": {"a": 2}}

@@ -277,16 +277,35 @@ def _reject_constant(name: str) -> Any:
 
 
 def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict:
-    d: dict = {}
-    for k, v in pairs:
-        if k in d:
+    d = dict(pairs)
+    if len(d) == len(pairs):
+        return d
+    seen: set = set()
+    for k, _ in pairs:  # the first key that comes twice, as a key-by-key build would find it
+        if k in seen:
             raise DecodeError(f"duplicate field {k!r}")
-        d[k] = v
-    return d
+        seen.add(k)
+    return d  # pragma: no cover - a shorter dict means a repeated key
 
 
 #: one decoder for every payload (``json.loads`` with arguments builds a new one per call)
 _DECODER = json.JSONDecoder(parse_constant=_reject_constant, object_pairs_hook=_no_duplicates)
+_SCAN = _DECODER.scan_once
+#: the fields a message may have, per (required, optional) pair of :func:`_load`
+_ALLOWED: dict[tuple[frozenset[str], frozenset[str]], frozenset[str]] = {}
+
+
+def _parse(text: str) -> Any:
+    """``_DECODER.decode(text)``: the usual payload (a value from the first character to the
+    last) in one scanner call; anything else (leading or trailing whitespace, extra data, any
+    error) through ``decode`` itself, so it gets the same result or error."""
+    try:
+        obj, end = _SCAN(text, 0)
+    except Exception:  # decode() below raises the error it should
+        return _DECODER.decode(text)
+    if end != len(text):
+        return _DECODER.decode(text)
+    return obj
 
 
 def _load(
@@ -303,7 +322,7 @@ def _load(
     except UnicodeDecodeError as e:
         raise DecodeError(f"{what}: payload is not UTF-8 ({e.reason} at byte {e.start})") from None
     try:
-        obj = _DECODER.decode(text)
+        obj = _parse(text)
     except DecodeError as e:
         raise DecodeError(f"{what}: {e}") from None
     except (ValueError, RecursionError) as e:
@@ -318,6 +337,12 @@ def _load(
         raise DecodeError(
             f"{what}: field 'v': unsupported schema version {_short(v)} (expected {SCHEMA_VERSION})"
         )
+    keys = obj.keys()
+    allowed = _ALLOWED.get((fields, optional))
+    if allowed is None:
+        allowed = _ALLOWED[(fields, optional)] = fields | optional | {"v"}
+    if keys >= fields and keys <= allowed:
+        return obj
     missing = sorted(fields - obj.keys())
     if missing:
         raise DecodeError(f"{what}: missing field(s) {missing}")
@@ -484,6 +509,39 @@ def _usual_state_values(o: dict) -> dict | None:
     beyond the 64-bit range), exactly as :func:`_state_values` gives them; None for anything
     else, which then takes the checks field by field (and gets their error). The same rules,
     judged in fewer steps."""
+    norm = _usual_state_norm(o)
+    if norm is None:
+        return None
+    q = o["q"]
+    return dict(
+        vehicle_id=o["vehicle_id"],
+        stamp_s=o["stamp_s"],
+        mission_state=o["mission_state"],
+        position_m=o["position_m"],
+        velocity_m_s=o["velocity_m_s"],
+        q=[q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm],
+        reference_m=o["reference_m"],
+        yaw_ref_rad=o["yaw_ref_rad"],
+        flight_mode=o["flight_mode"],
+        armed=o["armed"],
+        in_air=o["in_air"],
+        healthy=o["healthy"],
+        last_error=o["last_error"],
+        drops=dict(o["drops"]),
+        formation_slot=o["formation_slot"],
+        target_lost=o.get("target_lost", False),
+        peers_active=tuple(o.get("peers_active", ())),
+        peers_avoided=tuple(o.get("peers_avoided", ())),
+        step_m=o.get("step_m"),
+    )
+
+
+_JUST_FLOAT = {float}
+
+
+def _usual_state_norm(o: dict) -> float | None:
+    """The norm of ``q`` of a usual :class:`VehicleState` (see :func:`_usual_state_values`),
+    every other field of it checked; None when ``o`` is not one."""
     pos, vel, q, ref, step = o["position_m"], o["velocity_m_s"], o["q"], o["reference_m"], o.get("step_m")
     stamp, yaw = o["stamp_s"], o["yaw_ref_rad"]
     if not (
@@ -506,9 +564,9 @@ def _usual_state_values(o: dict) -> dict | None:
         floats += step
     if yaw is not None:
         floats.append(yaw)
-    if not (all(type(x) is float for x in floats) and math.isfinite(sum(floats))):
+    if not ({*map(type, floats)} == _JUST_FLOAT and math.isfinite(sum(floats))):
         return None
-    norm = math.sqrt(sum(x * x for x in q))
+    norm = _norm4(q)
     if not abs(norm - 1.0) <= 1e-2:
         return None
     vid, slot, drops = o["vehicle_id"], o["formation_slot"], o["drops"]
@@ -534,27 +592,12 @@ def _usual_state_values(o: dict) -> dict | None:
         and _plain_ids(avoided)
     ):
         return None
-    return dict(
-        vehicle_id=vid,
-        stamp_s=stamp,
-        mission_state=o["mission_state"],
-        position_m=pos,
-        velocity_m_s=vel,
-        q=[x / norm for x in q],
-        reference_m=ref,
-        yaw_ref_rad=yaw,
-        flight_mode=o["flight_mode"],
-        armed=armed,
-        in_air=in_air,
-        healthy=healthy,
-        last_error=last_error,
-        drops=dict(drops),
-        formation_slot=slot,
-        target_lost=target_lost,
-        peers_active=tuple(active),
-        peers_avoided=tuple(avoided),
-        step_m=step,
-    )
+    return norm
+
+
+def _norm4(q: list[float]) -> float:
+    """Euclidean norm of 4 floats, summed left to right (both decoding paths use this)."""
+    return math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
 
 
 def _state_values(payload: bytes | bytearray | memoryview) -> dict:
@@ -572,7 +615,7 @@ def _checked_state_values(w: str, o: dict) -> dict:
     """:func:`_state_values` field by field: the first bad field raises its DecodeError."""
     # Lists here: VehicleState makes its (read-only) arrays once.
     q = _floats(w, "q", o["q"], 4)
-    norm = math.sqrt(sum(x * x for x in q))
+    norm = _norm4(q)
     if not abs(norm - 1.0) <= 1e-2:
         raise DecodeError(f"{w}: field 'q' norm {norm:.6g} is not 1")
     drops_raw = o["drops"]
@@ -621,7 +664,20 @@ def decode_peer_state(payload: bytes | bytearray | memoryview) -> PeerStateField
     """Check a :class:`VehicleState` payload exactly as :func:`decode_state` does (the same
     DecodeError for the same bad field) and return only what a receiving vehicle's peer table
     takes (:class:`PeerStateFields`), without building the message's arrays."""
-    v = _state_values(payload)
+    o = _load("VehicleState", payload, _STATE_FIELDS, _STATE_OPTIONAL)
+    norm = _usual_state_norm(o)
+    if norm is not None:
+        q = o["q"]
+        return PeerStateFields(
+            o["vehicle_id"],
+            o["stamp_s"],
+            o["mission_state"],
+            o["position_m"],
+            [q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm],
+            o["in_air"],
+            o["healthy"],
+        )
+    v = _checked_state_values("VehicleState", o)
     return PeerStateFields(
         v["vehicle_id"], v["stamp_s"], v["mission_state"], v["position_m"], v["q"], v["in_air"], v["healthy"]
     )

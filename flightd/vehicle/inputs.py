@@ -40,6 +40,10 @@ OWN_ECHO_WINDOW = 64
 #: commands remembered for de-duplication (``flightd ctl`` sends each one a few times)
 SEEN_COMMANDS = 256
 
+#: state keys whose parsed vehicle id is remembered (the fleet's; a flood of made-up keys
+#: beyond it is parsed each time, never stored)
+KEY_VIDS = 256
+
 
 def debug_key(vehicle_id: int) -> str:
     """Test hook key: JSON ``{"command": "debug_stall", "seconds": S}``, honoured only with
@@ -222,6 +226,8 @@ class Inputs:
             own_window=OWN_ECHO_WINDOW,
         )
         self._peer_jump_since: dict[int, float] = {}
+        #: state keys seen and their vehicle ids (a key is parsed once, not per state)
+        self._key_vids: dict[str, int] = {}
         self._own_state_key = wire.state_key(self.vid)
         #: the encoded states we published lately (as many as the gate remembers stamps of)
         self._own_payloads: deque[bytes] = deque(maxlen=OWN_ECHO_WINDOW)
@@ -255,7 +261,11 @@ class Inputs:
             self.peer_gate.detail = ""
             return
         try:
-            vid = wire.vehicle_id_from_key(key)
+            vid = self._key_vids.get(key)
+            if vid is None:
+                vid = wire.vehicle_id_from_key(key)
+                if len(self._key_vids) < KEY_VIDS:
+                    self._key_vids[key] = vid
             st = wire.decode_peer_state(payload)
         except Exception as exc:
             self.drops.count(key, str(exc), "decode")

@@ -196,10 +196,13 @@ class PeerTable:
         info = self.peers.get(int(vehicle_id))
         if info is None:
             return False
-        p = np.asarray(position_m, dtype=float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
+        p = np.array(position_m, dtype=float)  # our own copy
+        if p.shape != (3,):
             return False
-        info.position_m = p.copy()
+        x, y, z = p.tolist()
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return False
+        info.position_m = p
         info.in_air = bool(in_air)
         info.mission_state = mission_state
         info.state_received_s = now_s
