@@ -12,6 +12,7 @@ import time
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from flightd.vehicle import mission as ms
 from flightd.vehicle.planner_loop import PlannerLoop, make_planner
@@ -181,3 +182,72 @@ def test_a_planner_thread_that_dies_says_so(tmp_path):
     stop.set()
     assert not t.is_alive()
     assert errors == ["planner thread died: RuntimeError: no slot"]
+
+
+def test_plan_once_gives_what_the_planner_gives_for_the_same_inputs(tmp_path):
+    """plan_once hands the tracks' floats to the planner as they are: its plan and its
+    ``/planner`` record are, bit for bit, those of a second planner (same seed) given the same
+    positions as arrays, step after step over random flights."""
+    import random
+
+    cfg = _cfg(tmp_path)
+    rng = random.Random(3)
+    seen_peers = seen_avoided = 0
+    for _flight in range(5):
+        control = _Control(cfg)
+        peers = PeerTable([2, 3, 4], cfg.safety.peer_timeout_s, cfg.safety.peer_forget_s)
+        planner, leash = make_planner(cfg)
+        reference, _ = make_planner(cfg)
+        records = []
+        loop = PlannerLoop(
+            cfg,
+            planner,
+            leash,
+            control=control,
+            peers=peers,
+            mission_state=lambda: ms.TRACK,
+            error=lambda text: pytest.fail(text),
+            log_record=lambda topic, rec, out=records: out.append((topic, rec)),
+        )
+        t_s = time.monotonic()
+        own = [rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(0.5, 2)]
+        tgt = [rng.uniform(-1, 1), rng.uniform(-1, 1), 0.0]
+        for step in range(40):
+            now = t_s + 0.05 * step
+            own = [x + rng.uniform(-0.03, 0.03) for x in own]
+            tgt = [x + rng.uniform(-0.02, 0.02) for x in tgt]
+            control.self_track.update(now, tuple(own), (1.0, 0.0, 0.0, 0.0), now)
+            control.target_track.update(now, tuple(tgt), (1.0, 0.0, 0.0, 0.0), now)
+            for vid in (2, 3, 4):
+                if rng.random() < 0.8 and not (vid == 4 and step > 15):  # 4 goes quiet
+                    p = (rng.uniform(-3, 3), rng.uniform(-3, 3), 1.5)
+                    peers.update_state(vid, p, rng.random() < 0.9, ms.TRACK, now)
+            peers.refresh(now)
+            loop.plan_once(now)
+            # the planner given what plan_once used to give it: arrays of the same floats
+            own_snap, tgt_snap = control.self_track.snapshot, control.target_track.snapshot
+            active, avoided = peers.active(now), peers.avoided(now)
+            kw = {"own_v_m_s": np.array(own_snap[2])} if leash else {}
+            want = reference.plan(
+                np.array(own_snap[0]),
+                np.array(tgt_snap[0]),
+                dict(active),
+                obstacles_xy=[p[:2] for p in avoided.values()],
+                target_v_m_s=np.array(tgt_snap[2]),
+                **kw,
+            )
+            seen_peers, seen_avoided = max(seen_peers, len(active)), max(seen_avoided, len(avoided))
+            got = control.plans[-1]
+            assert got.p_d_m.tolist() == want.p_d_m.tolist()
+            assert got.v_d_m_s.tolist() == want.v_d_m_s.tolist()
+            assert got.step_m.tolist() == want.h_m.tolist() and got.yaw_rad == want.yaw_rad
+            topic, rec = records[-1]
+            assert topic == "/planner"
+            assert rec["p_d_m"] == want.p_d_m.tolist() and rec["v_d_m_s"] == want.v_d_m_s.tolist()
+            assert rec["own_m"] == list(own_snap[0]) and rec["cost"] == want.cost
+            assert rec["own_v_m_s"] == (list(own_snap[2]) if leash else None)
+            assert rec["peers"] == sorted(active) and rec["avoided"] == sorted(avoided)
+            assert all(
+                type(x) is float for x in (*rec["p_d_m"], *rec["v_d_m_s"], *rec["own_m"], rec["yaw_rad"])
+            )
+    assert seen_peers == 3 and seen_avoided >= 1  # the flights had peers and lost ones

@@ -138,12 +138,14 @@ class PlannerLoop:
             return
         if not self._control.target_track.fresh(now, self.cfg.safety.target_timeout_s):
             return
-        tgt_p, tgt_v = np.array(tgt_snap[0]), np.array(tgt_snap[2])
+        # The tracks' plain-float tuples go to the planner as they are: it takes any sequence
+        # of floats (an array only costs a conversion there and back).
+        tgt_p, tgt_v = tgt_snap[0], tgt_snap[2]
         active = self._peers.active(now)
         avoided = self._peers.avoided(now)
         peers_xyz = {v: p for v, p in active.items()}
         obstacles = [p[:2] for p in avoided.values()]
-        own = np.array(own_snap[0])
+        own = own_snap[0]
         own_from = "measured"
         prev = self.plan
         pc = self.cfg.planner
@@ -157,33 +159,34 @@ class PlannerLoop:
         ):
             # Plan from the last reference, not from the lagging vehicle: with f = |.| the PSO
             # steps are bang-bang, and the vehicle's lag inside that loop makes a radial limit cycle.
-            own = np.array([prev.p_d_m[0], prev.p_d_m[1], own[2]])
+            own = (float(prev.p_d_m[0]), float(prev.p_d_m[1]), own[2])
             own_from = "reference"
         t0 = time.perf_counter()
-        own_v = np.array(own_snap[2]) if self._leash else None
+        own_v = own_snap[2] if self._leash else None
         kw = {"own_v_m_s": own_v} if own_v is not None else {}
         out = self._planner.plan(own, tgt_p, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt_v, **kw)
         dt = time.perf_counter() - t0
         p_d = np.asarray(out.p_d_m, dtype=float)
         v_d = np.asarray(out.v_d_m_s, dtype=float)
         step = np.array(out.h_m, dtype=float).reshape(2)  # own copy: out's arrays share a buffer
-        if not (
-            np.all(np.isfinite(p_d))
-            and np.all(np.isfinite(v_d))
-            and np.all(np.isfinite(step))
-            and math.isfinite(out.yaw_rad)
-        ):
+        yaw = float(out.yaw_rad)
+        p_d_l, v_d_l, step_l = p_d.tolist(), v_d.tolist(), step.tolist()
+        values = p_d_l + v_d_l + step_l
+        values.append(yaw)
+        # one sum is finite when every term is; only one that is not (or overflowed) needs the
+        # element check
+        if not (math.isfinite(sum(values)) or all(map(math.isfinite, values))):
             self._error("planner produced a non-finite reference: ignored")
             return
         step.setflags(write=False)
-        self.plan = Plan(p_d, v_d, float(out.yaw_rad), time.monotonic(), step_m=step)
+        self.plan = Plan(p_d, v_d, yaw, time.monotonic(), step_m=step)
         self._control.set_plan(self.plan)
         self._log(
             "/planner",
             {
-                "p_d_m": p_d.tolist(),
-                "v_d_m_s": v_d.tolist(),
-                "yaw_rad": float(out.yaw_rad),
+                "p_d_m": p_d_l,
+                "v_d_m_s": v_d_l,
+                "yaw_rad": yaw,
                 "cost": float(getattr(out, "cost", math.nan)),
                 "n": 1 + len(active),
                 "peers": sorted(active),
@@ -191,8 +194,8 @@ class PlannerLoop:
                 "plan_s": dt,
                 # what the planner was given for itself (it plans from its own reference chain
                 # when it has the leash; else the last reference was substituted above)
-                "own_m": own.tolist(),
+                "own_m": list(own),
                 "own_from": own_from,
-                "own_v_m_s": None if own_v is None else own_v.tolist(),
+                "own_v_m_s": None if own_v is None else list(own_v),
             },
         )
