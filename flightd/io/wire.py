@@ -290,9 +290,9 @@ def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict:
 
 #: one decoder for every payload (``json.loads`` with arguments builds a new one per call)
 _DECODER = json.JSONDecoder(parse_constant=_reject_constant, object_pairs_hook=_no_duplicates)
-_SCAN = _DECODER.scan_once
 #: the fields a message may have, per (required, optional) pair of :func:`_load`
 _ALLOWED: dict[tuple[frozenset[str], frozenset[str]], frozenset[str]] = {}
+_SCAN = _DECODER.scan_once
 
 
 def _parse(text: str) -> Any:
