@@ -150,6 +150,7 @@ class Replay:
             error=lambda text: print("planner error:", text, file=sys.stderr),
             log_record=self.recorder.log,
             take_peer_states=self.inputs.take_peer_states,
+            **({"log_values": self.recorder.log_values} if hasattr(self.recorder, "log_values") else {}),
         )
         self.stamp0 = time.time()
         self.t = 0.0  # flight time of the replay (s)

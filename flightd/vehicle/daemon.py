@@ -401,6 +401,7 @@ class Daemon:
                 log_record=self.recorder.log,
                 take_peer_states=self.inputs.take_peer_states,
                 peer_lock=self.peer_lock,
+                log_values=self.recorder.log_values,
             )
         inp = self.inputs
         self.bus.declare_liveliness(wire.alive_key(self.vid))

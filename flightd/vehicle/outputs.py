@@ -73,6 +73,7 @@ _SETPOINT_JSON = (
 )
 _float_repr = float.__repr__
 _json_str = json.encoder.encode_basestring_ascii
+_JUST_FLOAT = {float}
 
 
 def encode_setpoint(values: tuple) -> bytes:
@@ -97,7 +98,7 @@ def encode_setpoint(values: tuple) -> bytes:
     note = sp.note
     if (
         len(floats) == 16
-        and all(type(x) is float for x in floats)
+        and {*map(type, floats)} == _JUST_FLOAT
         and math.isfinite(sum(floats))
         and type(phase) is str
         and type(note) is str
@@ -106,6 +107,88 @@ def encode_setpoint(values: tuple) -> bytes:
     from flightd.io.flightlog import encode_json
 
     return encode_json(setpoint_record(sp, phase))
+
+
+#: the fields of a ``/planner`` record, in their order (:func:`planner_record`)
+PLANNER_FIELDS = (
+    "p_d_m",
+    "v_d_m_s",
+    "yaw_rad",
+    "cost",
+    "n",
+    "peers",
+    "avoided",
+    "plan_s",
+    "own_m",
+    "own_from",
+    "own_v_m_s",
+)
+
+
+def planner_record(values: tuple) -> dict:
+    """The ``/planner`` record of one planning step, ``values`` in the order of
+    :data:`PLANNER_FIELDS` (see :meth:`flightd.vehicle.planner_loop.PlannerLoop.plan_once`)."""
+    return dict(zip(PLANNER_FIELDS, values, strict=True))
+
+
+_PLANNER_JSON = (
+    '{"p_d_m":[%s,%s,%s],"v_d_m_s":[%s,%s,%s],"yaw_rad":%s,"cost":%s,"n":%s,"peers":[%s],'
+    '"avoided":[%s],"plan_s":%s,"own_m":[%s,%s,%s],"own_from":%s,"own_v_m_s":%s}'
+)
+_int_repr = int.__repr__
+
+
+def _plain_ints(v) -> bool:
+    return type(v) is list and all(type(x) is int for x in v)
+
+
+def encode_planner(values: tuple) -> bytes:
+    """The JSON bytes of :func:`planner_record` ``(values)``, byte for byte what
+    :func:`flightd.io.flightlog.encode_json` makes of it (the flight log's writer thread).
+    Plain finite floats, integers and strings are formatted directly; anything else (a numpy
+    value, a non-finite number, another shape) takes ``encode_json``'s own path."""
+    p_d, v_d, yaw, cost, n, peers, avoided, plan_s, own, own_from, own_v = values
+    if (
+        type(p_d) is list
+        and type(v_d) is list
+        and type(own) is list
+        and len(p_d) == len(v_d) == len(own) == 3
+        and (own_v is None or (type(own_v) is list and len(own_v) == 3))
+        and type(n) is int
+        and type(own_from) is str
+        and _plain_ints(peers)
+        and _plain_ints(avoided)
+    ):
+        floats = [*p_d, *v_d, yaw, cost, plan_s, *own]
+        if own_v is not None:
+            floats += own_v
+        if {*map(type, floats)} == _JUST_FLOAT and math.isfinite(sum(floats)):
+            r = _float_repr
+            return (
+                _PLANNER_JSON
+                % (
+                    r(p_d[0]),
+                    r(p_d[1]),
+                    r(p_d[2]),
+                    r(v_d[0]),
+                    r(v_d[1]),
+                    r(v_d[2]),
+                    r(yaw),
+                    r(cost),
+                    _int_repr(n),
+                    ",".join(map(_int_repr, peers)),
+                    ",".join(map(_int_repr, avoided)),
+                    r(plan_s),
+                    r(own[0]),
+                    r(own[1]),
+                    r(own[2]),
+                    _json_str(own_from),
+                    "null" if own_v is None else f"[{r(own_v[0])},{r(own_v[1])},{r(own_v[2])}]",
+                )
+            ).encode()
+    from flightd.io.flightlog import encode_json
+
+    return encode_json(planner_record(values))
 
 
 def seen_scene(
@@ -205,6 +288,26 @@ class FlightRecorder:
         self._decimate[k] = n + 1
         if n % every == 0:
             self.log(topic, rec)
+
+    def log_values(self, topic: str, encode: Callable[[tuple], bytes], values: tuple, record) -> None:
+        """One record on ``topic``, stamped now, that the flight log's writer thread encodes
+        (``encode(values)`` → JSON bytes, the bytes :func:`flightd.io.flightlog.encode_json`
+        makes of ``record(values)``, the record as a dict). ``values`` must not change after the
+        call (any thread)."""
+        fl = self._log
+        if fl is None:
+            if self._open_failed:
+                self._unavailable += 1
+            return
+        t_ns = time.time_ns()
+        if not hasattr(fl, "log_values"):  # a writer of another kind: encoded here
+            self.log_at(topic, t_ns, record(values))
+            return
+        try:
+            fl.log_values(topic, t_ns, encode, values)
+        except Exception as exc:  # the flight log must never take the vehicle down
+            self._log = None
+            log.error("flight log disabled after an error: %s", exc)
 
     def record_setpoint(self, t_ns: int, sp, phase: str) -> None:
         """Record a sent setpoint (control thread): appended as it is to the flight log's queue,

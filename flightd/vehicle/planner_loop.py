@@ -23,6 +23,7 @@ import numpy as np
 from flightd.config import make_planner_params
 from flightd.vehicle import mission as ms
 from flightd.vehicle.control_step import Plan
+from flightd.vehicle.outputs import encode_planner, planner_record
 
 log = logging.getLogger("flightd.daemon")
 
@@ -53,7 +54,10 @@ class PlannerLoop:
     ``log_record(topic, record)``: the flight log; ``take_peer_states()``: applies the peer
     states queued since the last reader (called before each step reads the table);
     ``peer_lock``: held while this thread takes the peer states and applies the lost-peer rules
-    (every other thread that applies peer states holds it too).
+    (every other thread that applies peer states holds it too); ``log_values(topic, encode,
+    values, record)``: the flight log's records that its writer thread encodes
+    (:meth:`~flightd.vehicle.outputs.FlightRecorder.log_values`; without it the ``/planner``
+    record goes to ``log_record`` as a dict).
     """
 
     def __init__(
@@ -69,6 +73,7 @@ class PlannerLoop:
         log_record: Callable[[str, dict], None],
         take_peer_states: Callable[[], None] | None = None,
         peer_lock=None,
+        log_values: Callable[..., None] | None = None,
     ):
         self.cfg = cfg
         self._planner = planner
@@ -78,6 +83,7 @@ class PlannerLoop:
         self._mission_state = mission_state
         self._error = error
         self._log = log_record
+        self._log_values = log_values
         self._take_peer_states = take_peer_states
         self._peer_lock = peer_lock if peer_lock is not None else contextlib.nullcontext()
         #: the last reference made (the next step may plan from it)
@@ -181,21 +187,23 @@ class PlannerLoop:
         step.setflags(write=False)
         self.plan = Plan(p_d, v_d, yaw, time.monotonic(), step_m=step)
         self._control.set_plan(self.plan)
-        self._log(
-            "/planner",
-            {
-                "p_d_m": p_d_l,
-                "v_d_m_s": v_d_l,
-                "yaw_rad": yaw,
-                "cost": float(getattr(out, "cost", math.nan)),
-                "n": 1 + len(active),
-                "peers": sorted(active),
-                "avoided": sorted(avoided),
-                "plan_s": dt,
-                # what the planner was given for itself (it plans from its own reference chain
-                # when it has the leash; else the last reference was substituted above)
-                "own_m": list(own),
-                "own_from": own_from,
-                "own_v_m_s": None if own_v is None else list(own_v),
-            },
+        # the /planner record (outputs.PLANNER_FIELDS); own_m and own_v_m_s: what the planner
+        # was given for itself (it plans from its own reference chain when it has the leash;
+        # else the last reference was substituted above). Lists made here and kept by no one.
+        values = (
+            p_d_l,
+            v_d_l,
+            yaw,
+            float(getattr(out, "cost", math.nan)),
+            1 + len(active),
+            sorted(active),
+            sorted(avoided),
+            dt,
+            list(own),
+            own_from,
+            None if own_v is None else list(own_v),
         )
+        if self._log_values is not None:
+            self._log_values("/planner", encode_planner, values, planner_record)
+        else:
+            self._log("/planner", planner_record(values))
