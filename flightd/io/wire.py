@@ -500,8 +500,12 @@ def _plain_name(v: Any) -> bool:
     return type(v) is str and len(v) <= MAX_NAME_CHARS and v.isascii() and v.isprintable()
 
 
+_JUST_INT = {int}
+
+
 def _plain_ids(v: Any) -> bool:
-    return type(v) is list and all(type(x) is int and 1 <= x <= 255 for x in v)
+    """``v`` is a list of vehicle ids (integers 1..255), said in C-level steps."""
+    return type(v) is list and (not v or ({*map(type, v)} == _JUST_INT and min(v) >= 1 and max(v) <= 255))
 
 
 def _usual_state_values(o: dict) -> dict | None:
@@ -587,7 +591,7 @@ def _usual_state_norm(o: dict) -> float | None:
         and type(last_error) is str
         and last_error.isascii()
         and type(drops) is dict
-        and all(k.isascii() and type(n) is int and 0 <= n <= MAX_INT for k, n in drops.items())
+        and (not drops or all(k.isascii() and type(n) is int and 0 <= n <= MAX_INT for k, n in drops.items()))
         and _plain_ids(active)
         and _plain_ids(avoided)
     ):
