@@ -31,7 +31,7 @@ from flightd.vehicle.control_step import HOLD, IDLE, LAND, TAKEOFF, TRACK, Contr
 from flightd.vehicle.gate import Gate
 from flightd.vehicle.inputs import Inputs
 from flightd.vehicle.safety import setpoint_problem, tilt_deg
-from flightd.vehicle.state import MocapTrack
+from flightd.vehicle.state import MocapTrack, PeerTable
 
 VEHICLE_DIR = Path(__file__).resolve().parent.parent / "flightd" / "vehicle"
 G = STANDARD_GRAVITY_M_S2
@@ -365,6 +365,47 @@ def test_own_echo_is_known_by_its_bytes_and_an_impostor_still_counted(base_cfg):
     assert inp.drops.snapshot() == {} and inp.peer_gate.rejected["own_echo"] == 2
     inp.on_peer_state(key, state(101.0, 0.0), 5.02)  # never published: an impostor
     assert inp.drops.snapshot() == {key: 1, f"{key}:impostor": 1}
+
+
+def test_peer_keys_are_parsed_once_and_bad_keys_every_time(base_cfg):
+    """A peer's state updates the table from its key's id; a bad key is dropped and counted at
+    each state and never remembered."""
+    from flightd.vehicle import inputs as inputs_mod
+
+    inp = Inputs(
+        base_cfg,
+        on_command=lambda c: None,
+        on_stall=lambda s: None,
+        log_record=lambda topic, rec: None,
+        log_every=lambda *a, **k: None,
+    )
+    peer = base_cfg.peers[0] if base_cfg.peers else 2
+    inp.peers = PeerTable([peer], 1.0, 5.0)
+
+    def state(vid, stamp_s, x_m):
+        return wire.encode_state(
+            wire.VehicleState(
+                vehicle_id=vid,
+                stamp_s=stamp_s,
+                mission_state="track",
+                position_m=[x_m, 0.0, 1.0],
+                velocity_m_s=[0.0, 0.0, 0.0],
+                q=[1.0, 0.0, 0.0, 0.0],
+                in_air=True,
+            )
+        )
+
+    key = wire.state_key(peer)
+    for k in range(3):
+        inp.on_peer_state(key, state(peer, 100.0 + 0.04 * k, 0.01 * k), 5.0 + 0.04 * k)
+    assert inp.peers.peers[peer].position_m.tolist() == [0.02, 0.0, 1.0]
+    for _ in range(2):
+        inp.on_peer_state("flightd/x/state", state(peer, 200.0, 0.0), 6.0)
+    assert inp.drops.snapshot()["flightd/x/state"] == 2
+    assert "flightd/x/state" not in inp._key_vids
+    for k in range(300):  # states on every vehicle's key: one entry per key, and bounded
+        inp.on_peer_state(f"flightd/{1 + k % 255}/state", b"{}", 7.0)
+    assert len(inp._key_vids) == 255 <= inputs_mod.KEY_VIDS
 
 
 def test_inputs_deliver_each_command_once_and_drop_garbage(base_cfg):

@@ -40,8 +40,7 @@ OWN_ECHO_WINDOW = 64
 #: commands remembered for de-duplication (``flightd ctl`` sends each one a few times)
 SEEN_COMMANDS = 256
 
-#: state keys whose parsed vehicle id is remembered (the fleet's; a flood of made-up keys
-#: beyond it is parsed each time, never stored)
+#: state keys whose parsed vehicle id is remembered (one per vehicle id at most; a guard)
 KEY_VIDS = 256
 
 
