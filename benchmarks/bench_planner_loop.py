@@ -20,7 +20,8 @@ static target with its three peers, the rates of ``configs/fleet-sim.yaml`` whil
 Each is timed "warm" (back to back) and "cold" (a sleep between calls, as the daemon's threads
 sleep between their wake-ups; with other processes running, caches are then cold): CPU time per
 call (``time.thread_time``), median of the repeats. ``--profile`` runs cProfile over one part
-instead and prints its top functions.
+instead and prints its top functions; ``--bytecodes`` counts the Python bytecodes each executes
+(``sys.settrace`` opcode events: the same on every run, whatever the machine's load).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import pstats
 import statistics
 import sys
 import tempfile
+import threading
 import time
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -344,13 +346,91 @@ def bench_writer(r: Replay, seconds: float, warm: bool) -> tuple[float, int]:
     return cpu / seconds, int((fl.written - w0) / seconds)
 
 
+class _Opcodes:
+    """Counts the Python bytecodes a call executes (``sys.settrace`` opcode events; with
+    ``threads``, also in threads started from now on, only below a frame named ``under``)."""
+
+    def __init__(self, under: str = ""):
+        self.n = 0
+        self._under = under
+
+    def _local(self, frame, event, arg):
+        if event == "opcode":
+            self.n += 1
+        return self._local
+
+    def _call(self, frame, event, arg):
+        frame.f_trace_opcodes = True
+        frame.f_trace_lines = False
+        return self._local(frame, event, arg)
+
+    def _thread_call(self, frame, event, arg):
+        f = frame
+        while f is not None and f.f_code.co_name != self._under:
+            f = f.f_back
+        return None if f is None else self._call(frame, event, arg)
+
+    def run(self, fn, *args):
+        sys.settrace(self._call)
+        try:
+            return fn(*args)
+        finally:
+            sys.settrace(None)
+
+    def watch_threads(self) -> None:
+        threading.settrace(self._thread_call)
+
+
+def bytecodes(tmp: str, n: int) -> None:
+    """Python bytecodes per peer state, per ``plan_once``, per planner slot and per flight-log
+    record on the writer thread (the same on every run: a count, not a time)."""
+    writer = _Opcodes(under="_add")
+    writer.watch_threads()  # the flight log's writer thread starts with the replay
+    r = Replay(tmp)
+    threading.settrace(None)
+    bench_planner(r, 40, 0.0)
+    for name in ("peer state in", "plan_once", "planner slot"):
+        ops, units = _Opcodes(), 0
+        for _ in range(n):
+            now = time.monotonic()
+            if name == "peer state in":
+                r.advance(1.0 / STATE_HZ, now)
+                units += len(r.queue._items)
+                ops.run(r.queue.drain)
+                continue
+            r.advance(1.0 / PLANNER_HZ, now)
+            if name == "plan_once":
+                r.queue.drain()
+                r.loop._peers.refresh(now)
+                ops.run(r.loop.plan_once, now)
+            else:
+                ops.run(r.slot, now)
+            units += 1
+        print(f"{name:18s} {ops.n / units:7.0f} bytecodes")
+    fl = r.recorder._log
+    _settle(fl)
+    w0, c0 = fl.written, writer.n
+    for _ in range(n // 2):
+        now = time.monotonic()
+        r.advance(1.0 / PLANNER_HZ, now)
+        r.slot(now)
+        writer_records(r, fl, 1.0 / PLANNER_HZ, r.t)
+        time.sleep(1.0 / PLANNER_HZ)
+    _settle(fl)
+    print(f"{'flight-log record':18s} {(writer.n - c0) / (fl.written - w0):7.0f} bytecodes (writer thread)")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per measurement")
     ap.add_argument("--profile", choices=["planner", "peers", "writer"], help="cProfile one part instead")
+    ap.add_argument("--bytecodes", action="store_true", help="count Python bytecodes per call instead")
     args = ap.parse_args()
     print(_host.machine(f"numpy {np.__version__}"))
     tmp = tempfile.TemporaryDirectory(prefix="bench_planner_loop-")
+    if args.bytecodes:
+        bytecodes(tmp.name, 100)
+        return 0
     r = Replay(tmp.name)
     n = int(args.seconds * PLANNER_HZ)
     bench_planner(r, 40, 0.0)  # warm up: the peers become active, the planner warm-starts
