@@ -20,7 +20,8 @@ static target with its three peers, the rates of ``configs/fleet-sim.yaml`` whil
 Each is timed "warm" (back to back) and "cold" (a sleep between calls, as the daemon's threads
 sleep between their wake-ups; with other processes running, caches are then cold): CPU time per
 call (``time.thread_time``), median of the repeats. ``--profile`` runs cProfile over one part
-instead and prints its top functions; ``--bytecodes`` counts the Python bytecodes each executes
+instead and prints its top functions; "alone, warm" times the peer states and ``plan_once``
+each on its own; ``--bytecodes`` counts the Python bytecodes each executes
 (``sys.settrace`` opcode events: the same on every run, whatever the machine's load).
 """
 
@@ -243,6 +244,31 @@ def _setpoint(t: float) -> Setpoint:
     )
 
 
+def bench_isolated(r: Replay, reps: int = 7) -> tuple[float, float]:
+    """Warm, each alone: CPU time per peer state drained in batches of about 48 (fewer than the
+    own echoes remembered), and the median of 100 ``plan_once`` calls with the states applied
+    before each (not timed); the best of ``reps`` repeats, in seconds."""
+    best_peer = best_plan = math.inf
+    for _ in range(reps):
+        for _ in range(12):
+            r.advance(1.0 / STATE_HZ, time.monotonic())
+        n = len(r.queue._items)
+        c0 = time.thread_time()
+        r.queue.drain()
+        best_peer = min(best_peer, (time.thread_time() - c0) / n)
+        ts = []
+        for _ in range(100):
+            now = time.monotonic()
+            r.advance(1.0 / PLANNER_HZ, now)
+            r.queue.drain()
+            r.loop._peers.refresh(now)
+            c0 = time.thread_time()
+            r.loop.plan_once(now)
+            ts.append(time.thread_time() - c0)
+        best_plan = min(best_plan, statistics.median(ts))
+    return best_peer, best_plan
+
+
 def _tf(t: float, p) -> dict:
     return {
         "timestamp": {"sec": int(t), "nsec": 5},
@@ -291,8 +317,9 @@ def writer_records(r: Replay, fl: flightlog.FlightLog, seconds: float, t0: float
     """Queue ``seconds`` of a tracking daemon's records other than ``/planner`` and ``/peers``
     (which the planner and the peer states queue themselves) on ``fl``."""
     rec = r.recorder
-    for k in range(round(seconds * 100)):
-        t = t0 + k / 100.0
+    k0 = round(t0 * 100)  # the tick count of the flight: the decimations run across calls
+    for k in range(k0, k0 + round(seconds * 100)):
+        t = k / 100.0
         t_ns = int((r.stamp0 + t) * 1e9)
         fl.log_values("/setpoint", t_ns, encode_setpoint, (_setpoint(t), "track"))
         if k % 4 == 0:
@@ -458,6 +485,8 @@ def main() -> int:
         warm = fn(r, n, 0.0)
         cold = fn(r, max(20, n // 4), cold_s)
         print(f"{name:16s} warm {_med_us(warm)}   cold {_med_us(cold)}")
+    peer_s, plan_s = bench_isolated(r)
+    print(f"{'alone, warm':16s} peer state {peer_s * 1e6:.1f} µs, plan_once {plan_s * 1e6:.1f} µs")
     w_cpu, w_rate = bench_writer(r, args.seconds / 2, warm=True)
     c_cpu, c_rate = bench_writer(r, args.seconds / 2, warm=False)
     print(
