@@ -23,6 +23,7 @@ import numpy as np
 from flightd.config import make_planner_params
 from flightd.vehicle import mission as ms
 from flightd.vehicle.control_step import Plan
+from flightd.vehicle.outputs import encode_planner, planner_record
 
 log = logging.getLogger("flightd.daemon")
 
@@ -53,7 +54,10 @@ class PlannerLoop:
     ``log_record(topic, record)``: the flight log; ``take_peer_states()``: applies the peer
     states queued since the last reader (called before each step reads the table);
     ``peer_lock``: held while this thread takes the peer states and applies the lost-peer rules
-    (every other thread that applies peer states holds it too).
+    (every other thread that applies peer states holds it too); ``log_values(topic, encode,
+    values, record)``: the flight log's records that its writer thread encodes
+    (:meth:`~flightd.vehicle.outputs.FlightRecorder.log_values`; without it the ``/planner``
+    record goes to ``log_record`` as a dict).
     """
 
     def __init__(
@@ -69,6 +73,7 @@ class PlannerLoop:
         log_record: Callable[[str, dict], None],
         take_peer_states: Callable[[], None] | None = None,
         peer_lock=None,
+        log_values: Callable[..., None] | None = None,
     ):
         self.cfg = cfg
         self._planner = planner
@@ -78,6 +83,7 @@ class PlannerLoop:
         self._mission_state = mission_state
         self._error = error
         self._log = log_record
+        self._log_values = log_values
         self._take_peer_states = take_peer_states
         self._peer_lock = peer_lock if peer_lock is not None else contextlib.nullcontext()
         #: the last reference made (the next step may plan from it)
@@ -138,12 +144,14 @@ class PlannerLoop:
             return
         if not self._control.target_track.fresh(now, self.cfg.safety.target_timeout_s):
             return
-        tgt_p, tgt_v = np.array(tgt_snap[0]), np.array(tgt_snap[2])
+        # The tracks' plain-float tuples go to the planner as they are: it takes any sequence
+        # of floats (an array only costs a conversion there and back).
+        tgt_p, tgt_v = tgt_snap[0], tgt_snap[2]
         active = self._peers.active(now)
         avoided = self._peers.avoided(now)
         peers_xyz = {v: p for v, p in active.items()}
         obstacles = [p[:2] for p in avoided.values()]
-        own = np.array(own_snap[0])
+        own = own_snap[0]
         own_from = "measured"
         prev = self.plan
         pc = self.cfg.planner
@@ -157,42 +165,45 @@ class PlannerLoop:
         ):
             # Plan from the last reference, not from the lagging vehicle: with f = |.| the PSO
             # steps are bang-bang, and the vehicle's lag inside that loop makes a radial limit cycle.
-            own = np.array([prev.p_d_m[0], prev.p_d_m[1], own[2]])
+            own = (float(prev.p_d_m[0]), float(prev.p_d_m[1]), own[2])
             own_from = "reference"
         t0 = time.perf_counter()
-        own_v = np.array(own_snap[2]) if self._leash else None
+        own_v = own_snap[2] if self._leash else None
         kw = {"own_v_m_s": own_v} if own_v is not None else {}
         out = self._planner.plan(own, tgt_p, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt_v, **kw)
         dt = time.perf_counter() - t0
         p_d = np.asarray(out.p_d_m, dtype=float)
         v_d = np.asarray(out.v_d_m_s, dtype=float)
         step = np.array(out.h_m, dtype=float).reshape(2)  # own copy: out's arrays share a buffer
-        if not (
-            np.all(np.isfinite(p_d))
-            and np.all(np.isfinite(v_d))
-            and np.all(np.isfinite(step))
-            and math.isfinite(out.yaw_rad)
-        ):
+        yaw = float(out.yaw_rad)
+        p_d_l, v_d_l, step_l = p_d.tolist(), v_d.tolist(), step.tolist()
+        values = p_d_l + v_d_l + step_l
+        values.append(yaw)
+        # one sum is finite when every term is; only one that is not (or overflowed) needs the
+        # element check
+        if not (math.isfinite(sum(values)) or all(map(math.isfinite, values))):
             self._error("planner produced a non-finite reference: ignored")
             return
         step.setflags(write=False)
-        self.plan = Plan(p_d, v_d, float(out.yaw_rad), time.monotonic(), step_m=step)
+        self.plan = Plan(p_d, v_d, yaw, time.monotonic(), step_m=step)
         self._control.set_plan(self.plan)
-        self._log(
-            "/planner",
-            {
-                "p_d_m": p_d.tolist(),
-                "v_d_m_s": v_d.tolist(),
-                "yaw_rad": float(out.yaw_rad),
-                "cost": float(getattr(out, "cost", math.nan)),
-                "n": 1 + len(active),
-                "peers": sorted(active),
-                "avoided": sorted(avoided),
-                "plan_s": dt,
-                # what the planner was given for itself (it plans from its own reference chain
-                # when it has the leash; else the last reference was substituted above)
-                "own_m": own.tolist(),
-                "own_from": own_from,
-                "own_v_m_s": None if own_v is None else own_v.tolist(),
-            },
+        # the /planner record (outputs.PLANNER_FIELDS); own_m and own_v_m_s: what the planner
+        # was given for itself (it plans from its own reference chain when it has the leash;
+        # else the last reference was substituted above). Lists made here and kept by no one.
+        values = (
+            p_d_l,
+            v_d_l,
+            yaw,
+            float(getattr(out, "cost", math.nan)),
+            1 + len(active),
+            sorted(active),
+            sorted(avoided),
+            dt,
+            list(own),
+            own_from,
+            None if own_v is None else list(own_v),
         )
+        if self._log_values is not None:
+            self._log_values("/planner", encode_planner, values, planner_record)
+        else:
+            self._log("/planner", planner_record(values))
