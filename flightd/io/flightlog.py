@@ -192,89 +192,6 @@ def encode_json(msg: Mapping[str, Any]) -> bytes:
     return text.encode("utf-8")
 
 
-#: a Message record's head: opcode, record length, channel id, sequence, log time, publish time
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
-_MESSAGE_FIXED_BYTES = 22  # channel id, sequence, log time, publish time
-
-
-class _MessageAppender:
-    """``Writer.add_message(channel_id=cid, log_time=t, data=data, publish_time=t, sequence=seq)``
-    of a chunked :class:`mcap.writer.Writer`, byte for byte and with the same statistics, chunk
-    index and chunk boundaries, in fewer bytecodes: the record is packed in one ``struct`` call
-    instead of a record object and five buffered writes with a seek back for its length.
-
-    It keeps the writer's own bookkeeping (its statistics, its chunk builder and the check that
-    closes a full chunk), which the ``mcap`` package holds in private attributes: :meth:`of`
-    returns None unless they are all there as expected, and the writer then takes
-    ``add_message``. ``tests/test_flightlog.py`` compares whole files written both ways.
-    """
-
-    __slots__ = ("_chunk", "_chunk_size", "_finalize", "_message_index", "_stats")
-
-    def __init__(self, stats, chunk, finalize, chunk_size: int, message_index):
-        self._stats = stats
-        self._chunk = chunk
-        self._finalize = finalize
-        self._chunk_size = chunk_size
-        self._message_index = message_index
-
-    @classmethod
-    def of(cls, writer: Writer, chunk_size: int) -> _MessageAppender | None:
-        """The appender of ``writer`` (made with ``chunk_size``), or None when the installed
-        ``mcap`` keeps its state otherwise than this class expects."""
-        try:
-            from mcap._chunk_builder import ChunkBuilder
-            from mcap.data_stream import RecordBuilder
-            from mcap.records import MessageIndex, Statistics
-
-            stats = writer._Writer__statistics  # type: ignore[attr-defined]
-            chunk = writer._Writer__chunk_builder  # type: ignore[attr-defined]
-            finalize = writer._Writer__maybe_finalize_chunk  # type: ignore[attr-defined]
-            size = writer._Writer__chunk_size  # type: ignore[attr-defined]
-        except (ImportError, AttributeError):
-            return None
-        if not (
-            type(stats) is Statistics
-            and type(chunk) is ChunkBuilder
-            and type(chunk.record_writer) is RecordBuilder
-            and hasattr(chunk.record_writer, "_buffer")
-            and isinstance(chunk.message_indices, dict)
-            and size == chunk_size
-            and callable(finalize)
-        ):
-            return None
-        return cls(stats, chunk, finalize, size, MessageIndex)
-
-    def add(self, cid: int, t_ns: int, data: bytes, seq: int) -> None:
-        """One message on channel ``cid`` at log (and publish) time ``t_ns``, sequence ``seq``."""
-        st = self._stats
-        if st.message_count == 0:
-            st.message_start_time = t_ns
-        elif t_ns < st.message_start_time:
-            st.message_start_time = t_ns
-        if t_ns > st.message_end_time:
-            st.message_end_time = t_ns
-        st.channel_message_counts[cid] += 1
-        st.message_count += 1
-        ch = self._chunk
-        if ch.num_messages == 0:
-            ch.message_start_time = t_ns
-        elif t_ns < ch.message_start_time:
-            ch.message_start_time = t_ns
-        if t_ns > ch.message_end_time:
-            ch.message_end_time = t_ns
-        buf = ch.record_writer._buffer  # replaced by a new one whenever a chunk closes
-        index = ch.message_indices.get(cid)
-        if index is None:
-            index = ch.message_indices[cid] = self._message_index(channel_id=cid, records=[])
-        index.records.append((t_ns, buf.tell()))
-        ch.num_messages += 1
-        buf.write(_MESSAGE_HEAD.pack(0x05, _MESSAGE_FIXED_BYTES + len(data), cid, seq, t_ns, t_ns))
-        buf.write(data)
-        if buf.tell() > self._chunk_size:
-            self._finalize()
-
-
 class FlightLog:
     """Non-blocking MCAP flight log.
 
@@ -336,8 +253,6 @@ class FlightLog:
         self._opener = opener or (lambda p: open(p, "xb"))  # never overwrite a flight
         self._file: BinaryIO | None = None
         self._writer: Writer | None = None
-        #: the writer's message path without its per-call overhead (None: ``Writer.add_message``)
-        self._append: _MessageAppender | None = None
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
         #: ``slot(t)`` → when to wake for a batch due at monotonic ``t`` (called on the writer
@@ -441,7 +356,6 @@ class FlightLog:
     def _open(self) -> None:
         self._file = self._opener(self.path)
         self._writer = Writer(self._file, chunk_size=self._chunk_size, compression=self._compression)
-        self._append = _MessageAppender.of(self._writer, self._chunk_size)
         self._writer.start(profile="", library="flightd")
         if self._metadata:
             self._writer.add_metadata("flight", {str(k): str(v) for k, v in self._metadata.items()})
@@ -471,19 +385,12 @@ class FlightLog:
             except Exception as e:  # a caller's encoder must not take the writer down
                 self._encode_failed(topic, e)
                 return
-        cid = self._channels.get(topic)
-        if cid is None:
-            cid = self._channel(topic)
+        cid = self._channel(topic)
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
-        if self._append is not None:
-            self._append.add(cid, t_ns, data, seq)
-        else:
-            self._writer.add_message(
-                channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq
-            )
-        # only this thread changes it (counters() reads it under the lock with the others)
-        self.written += 1
+        self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
+        with self._lock:
+            self.written += 1
 
     def _sync(self) -> None:
         self._writer.flush()  # closes the open chunk and writes it out
