@@ -464,6 +464,9 @@ def _semantic_checks(v: dict, probs: _Problems, warns: _Problems, origin: dict, 
                 )
             else:
                 probs.add("control.mocap_window_ms", msg, at("control.mocap_window_ms"))
+    if _ok(ctl["slice_us"]) and 0 < ctl["slice_us"] < 100:
+        msg = f"{ctl['slice_us']} us is below the kernel's shortest slice, 100 us (0: the default)"
+        probs.add("control.slice_us", msg, at("control.slice_us"))
     if _ok(ctl["rate_hz"], saf["loop_budget_s"]) and saf["loop_budget_s"] < 2.0 / ctl["rate_hz"]:
         probs.add(
             "safety.loop_budget_s",

@@ -525,6 +525,17 @@ KEYS: tuple[Key, ...] = (
         hi=99,
     ),
     Key(
+        "control.slice_us",
+        "int",
+        0,
+        "us",
+        "at normal priority (realtime_priority 0 or refused): EEVDF time slice of the control "
+        "thread and Zenoh's threads, Linux >= 6.12 (0: the kernel's default)",
+        lo=0,
+        hi=100000,
+        rule="0 or 100..100000",
+    ),
+    Key(
         "control.trigger",
         "str",
         "timer",

@@ -151,3 +151,247 @@ print(json.dumps(got))
         assert "SCHED_FIFO 4 refused" in got["refused"]
     else:
         assert got == {"early": 4, "late": 4, "main": 4}
+
+
+# ---- the EEVDF time slice (SCHED_OTHER, Linux >= 6.12) -------------------------------------------
+
+
+def _on_thread(fn):
+    """``fn()`` on a throw-away thread (scheduling attributes are per thread): its result, or
+    the exception it raised."""
+    out = []
+
+    def run():
+        try:
+            out.append(fn())
+        except BaseException as exc:  # handed to the test
+            out.append(exc)
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join()
+    return out[0]
+
+
+def _slice_unsupported() -> str | None:
+    """Why this kernel cannot take a custom slice (None: it can), found on a throw-away thread."""
+    got = _on_thread(lambda: rtsched.set_slice(700))
+    if isinstance(got, rtsched.RealtimeError):
+        return got.reason
+    if isinstance(got, BaseException):
+        raise got
+    return None
+
+
+def test_syscall_number_table():
+    # arch/x86/entry/syscalls/syscall_64.tbl and include/uapi/asm-generic/unistd.h
+    assert rtsched.syscall_number("sched_setattr", "x86_64") == 314
+    assert rtsched.syscall_number("sched_getattr", "x86_64") == 315
+    assert rtsched.syscall_number("sched_setattr", "aarch64") == 274
+    assert rtsched.syscall_number("sched_getattr", "aarch64") == 275
+    assert rtsched.syscall_number("sched_getattr", "arm64") == 275  # the other spelling of aarch64
+    with pytest.raises(rtsched.RealtimeError, match="riscv64"):
+        rtsched.syscall_number("sched_setattr", "riscv64")
+    with pytest.raises(rtsched.RealtimeError, match="sched_setparam"):
+        rtsched.syscall_number("sched_setparam", "x86_64")
+
+
+@pytest.mark.skipif(
+    os.uname().machine not in rtsched.SYSCALL_NUMBERS, reason="no numbers for this architecture"
+)
+def test_sched_getattr_by_number_agrees_with_the_kernels_other_calls():
+    """The number of this machine's sched_getattr really is that call: what it reads matches
+    sched_getscheduler and getpriority for the same thread."""
+
+    def look():
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 3)  # raising nice needs no privilege
+        attr = rtsched.get_attr()
+        return attr.sched_policy, attr.sched_nice, attr.size, os.sched_getscheduler(0)
+
+    policy, nice, size, want_policy = _on_thread(look)
+    assert (policy, nice) == (want_policy, 3)
+    assert size >= 48  # the kernel fills in the size of its struct sched_attr
+
+
+def test_a_thread_that_asks_gets_its_slice_back():
+    reason = _slice_unsupported()
+    if reason:
+        pytest.skip(f"this kernel takes no custom slice: {reason}")
+
+    def ask():
+        before = rtsched.slice_ns()
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 2)
+        got = rtsched.set_slice(350)
+        return before, got, rtsched.slice_ns(), rtsched.get_attr().sched_nice, rtsched.describe()
+
+    before, got, read_back, nice, words = _on_thread(ask)
+    assert got == read_back == 350_000
+    assert before != 350_000  # the default slice, which the call changed
+    assert nice == 2  # sched_setattr also sets the nice value: set_slice keeps the thread's
+    assert words == "SCHED_OTHER nice 2 slice 350 us"
+    assert rtsched.slice_ns() != 350_000  # the calling thread (pytest's) was not touched
+
+
+def test_an_unprivileged_process_may_ask_for_a_slice_but_not_set_anothers():
+    """No capability is needed for the own slice; another user's thread is refused (EPERM)."""
+    if os.geteuid() != 0:
+        pytest.skip("dropping to another user needs root")
+    reason = _slice_unsupported()
+    if reason:
+        pytest.skip(f"this kernel takes no custom slice: {reason}")
+    got = _run_child(
+        """
+import json, os
+from flightd.io import rtsched
+os.setgroups([]); os.setgid(65534); os.setuid(65534)  # nobody, no capabilities left
+out = {"own": rtsched.set_slice(400)}
+try:
+    rtsched.set_slice(400, 1)  # init's main thread, root's
+except rtsched.RealtimeError as exc:
+    out["other"] = exc.reason
+print(json.dumps(out))
+"""
+    )
+    assert got["own"] == 400_000
+    assert "refused by sched_setattr (Operation not permitted)" in got["other"]
+
+
+@pytest.mark.parametrize("slice_us", [0, 99, 100_001, -5])
+def test_slice_out_of_range_is_refused(slice_us):
+    with pytest.raises(ValueError, match=r"100\.\.100000 us"):
+        rtsched.set_slice(slice_us)
+
+
+def test_slice_needs_a_normal_policy():
+    if not _rt_allowed():
+        pytest.skip("SCHED_FIFO is refused here")
+
+    def fifo_then_slice():
+        rtsched.set_fifo(3)
+        try:
+            rtsched.set_slice(500)
+        except ValueError as exc:
+            return str(exc), rtsched.describe()
+        return "accepted", rtsched.describe()
+
+    msg, words = _on_thread(fifo_then_slice)
+    assert "needs SCHED_OTHER or SCHED_BATCH" in msg
+    assert words == "SCHED_FIFO 3"
+
+
+@pytest.mark.skipif(os.uname().machine != "x86_64", reason="uses x86_64's sched_yield number")
+def test_a_kernel_that_ignores_the_slice_gets_one_warning_and_the_thread_runs_on(monkeypatch, caplog):
+    """A kernel before 6.12 accepts sched_setattr and drops sched_runtime under SCHED_OTHER. Stand
+    in for it with a call that takes the same arguments, returns 0 and changes nothing
+    (sched_yield, 24 on x86_64): the read-back catches it, and the thread keeps its default."""
+    import logging
+
+    from flightd.vehicle.gate import raise_to_priority
+
+    monkeypatch.setitem(
+        rtsched.SYSCALL_NUMBERS, "x86_64", {**rtsched.SYSCALL_NUMBERS["x86_64"], "sched_setattr": 24}
+    )
+    with caplog.at_level(logging.INFO, logger="flightd.daemon"):
+        words = _on_thread(lambda: raise_to_priority(0, 7, "control", slice_us=500))
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1, caplog.text
+    msg = warnings[0].getMessage()
+    assert "vehicle 7" in msg and "control thread at the default time slice" in msg
+    assert "ignored by the kernel" in msg and "Linux >= 6.12" in msg
+    assert isinstance(words, str) and words.startswith("SCHED_OTHER")
+    assert "slice 500 us" not in words
+
+
+def test_an_architecture_without_numbers_gets_a_warning_naming_it(monkeypatch, caplog):
+    import logging
+
+    from flightd.vehicle.gate import raise_to_priority
+
+    monkeypatch.delitem(rtsched.SYSCALL_NUMBERS, os.uname().machine, raising=False)
+    with caplog.at_level(logging.WARNING, logger="flightd.daemon"):
+        words = _on_thread(lambda: raise_to_priority(0, 3, "safety", slice_us=500))
+    assert [r.levelno for r in caplog.records] == [logging.WARNING], caplog.text
+    assert f"no sched_getattr system call number known for architecture {os.uname().machine!r}" in caplog.text
+    assert words == "SCHED_OTHER"  # describe() cannot read the slice either, but says the policy
+
+
+def test_raise_to_priority_reports_what_the_thread_got():
+    from flightd.vehicle.gate import raise_to_priority
+
+    assert _on_thread(lambda: raise_to_priority(0, 1, "control")).startswith("SCHED_OTHER")
+    reason = _slice_unsupported()
+    if not reason:
+        assert _on_thread(lambda: raise_to_priority(0, 1, "control", slice_us=600)).endswith("slice 600 us")
+    if _rt_allowed():
+        assert _on_thread(lambda: raise_to_priority(6, 1, "control", slice_us=600)) == "SCHED_FIFO 6"
+
+
+def test_slice_for_zenoh_threads_of_a_real_session():
+    reason = _slice_unsupported()
+    if reason:
+        pytest.skip(f"this kernel takes no custom slice: {reason}")
+    port = free_tcp_port()
+    got = _run_child(
+        f"""
+import json, zenoh
+from flightd.io import rtsched
+others = dict(rtsched.thread_names())
+session = zenoh.open(zenoh_peer_config({port}))
+done = set()
+named = rtsched.slice_threads(450, rtsched.ZENOH_THREAD_PREFIXES, done)
+out = {{
+    "named": sorted(named),
+    "slices": sorted({{rtsched.slice_ns(t) for t in done}}),
+    "again": rtsched.slice_threads(450, rtsched.ZENOH_THREAD_PREFIXES, done),
+    "others": sorted({{rtsched.slice_ns(t) for t in others if t in rtsched.thread_names()}}),
+}}
+session.close()
+print(json.dumps(out))
+""".replace("import json, zenoh", "import json, zenoh\nfrom tests.helpers import zenoh_peer_config")
+    )
+    assert got["named"] and all(n.startswith(rtsched.ZENOH_THREAD_PREFIXES) for n in got["named"])
+    assert got["slices"] == [450_000]
+    assert not set(got["again"]) & set(got["named"])
+    assert 450_000 not in got["others"]  # the interpreter's own threads keep the default
+
+
+# ---- control.slice_us in the vehicle config ------------------------------------------------------
+
+
+def _vehicle_yaml(tmp_path, control: dict) -> str:
+    import yaml
+
+    data = {
+        "vehicle": {"id": 1, "mavlink_url": "udpin://127.0.0.1:14541", "hover_thrust_norm": 0.49},
+        "zenoh": {"listen": ["tcp/127.0.0.1:7451"], "connect": ["tcp/127.0.0.1:7447"]},
+        "control": control,
+    }
+    path = tmp_path / "v.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+@pytest.mark.parametrize("value", [0, 100, 500, 100_000])
+def test_slice_us_accepted(tmp_path, value):
+    from flightd.config import validate
+
+    cfg, problems = validate(_vehicle_yaml(tmp_path, {"slice_us": value}))
+    assert cfg is not None, problems
+    assert cfg.control.slice_us == value
+
+
+def test_slice_us_defaults_to_the_kernels_slice(tmp_path):
+    from flightd.config import validate
+
+    cfg, problems = validate(_vehicle_yaml(tmp_path, {}))
+    assert cfg is not None, problems
+    assert cfg.control.slice_us == 0
+
+
+@pytest.mark.parametrize("value", [-1, 1, 99, 100_001, 2.5, "fast", True, None])
+def test_slice_us_bad_values_name_the_key(tmp_path, value):
+    from flightd.config import validate
+
+    cfg, problems = validate(_vehicle_yaml(tmp_path, {"slice_us": value}))
+    assert cfg is None
+    assert [k for _, k, _ in problems] == ["control.slice_us"], problems

@@ -181,17 +181,66 @@ def _os_calls(path: Path) -> set[str]:
     }
 
 
+def _numbered_calls(tree: ast.Module) -> set[str]:
+    """Names ``X`` of every ``_syscall("X", ...)`` in a module: the calls it makes by number
+    through libc's ``syscall(2)``. Fails unless each names its call with a string literal and
+    the module reaches libc nowhere else (no other ``ctypes`` library handle, no other use of
+    the handle than its ``syscall`` function, and only inside ``_syscall``), so the set is
+    complete."""
+    defs = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == "_syscall"]
+    assert len(defs) == 1, "rtsched has no single _syscall helper"
+    inside = {id(n) for n in ast.walk(defs[0])}
+    libraries = {"CDLL", "cdll", "PyDLL", "pydll", "LibraryLoader", "pythonapi", "LoadLibrary"}
+    names = set()
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Attribute) and n.attr in libraries:
+            assert id(n) in inside, f"line {n.lineno}: a library handle outside _syscall"
+        if isinstance(n, ast.Name) and n.id == "_libc" and id(n) not in inside:
+            # module level: only the `_libc = None` that _syscall fills in
+            assert isinstance(n.ctx, ast.Store), f"line {n.lineno}: _libc used outside _syscall"
+        if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name) and n.value.id == "_libc":
+            assert n.attr == "syscall", f"line {n.lineno}: libc.{n.attr}"
+        if isinstance(n, ast.Attribute) and n.attr == "syscall" and id(n) not in inside:
+            raise AssertionError(f"line {n.lineno}: syscall reached outside _syscall")
+        if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id == "_syscall":
+            first = n.args[0] if n.args else None
+            assert isinstance(first, ast.Constant) and isinstance(first.value, str), (
+                f"line {n.lineno}: _syscall without a literal call name"
+            )
+            names.add(first.value)
+    return names
+
+
 def test_syscalls_used_is_what_rtsched_calls():
+    """SYSCALLS_USED is derived from the code: each ``os.X(...)`` that wraps the system call X,
+    and each call made by number through ``_syscall``; rtsched imports nothing else that
+    reaches the kernel, and its number table has exactly the numbered calls on every
+    architecture."""
     from flightd.io import rtsched
 
     tree = ast.parse(RTSCHED.read_text())
     imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom) for a in n.names}
     froms = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
-    # every system call goes through `os.X(...)`, so the list below is complete
-    assert "os" not in froms and "ctypes" not in imported, "rtsched reaches the kernel another way"
+    assert "os" not in froms and "ctypes" not in froms, "rtsched imports a call by name, unchecked"
+    assert imported <= {"annotations", "ctypes", "os", "threading"}, imported
     known = _expand("@known", _syscall_groups())
-    calls = {c for c in _os_calls(RTSCHED) if c in known}
+    numbered = _numbered_calls(tree)
+    assert numbered == {"sched_setattr", "sched_getattr"}
+    assert numbered <= known
+    for machine, table in rtsched.SYSCALL_NUMBERS.items():
+        assert set(table) == numbered, machine
+    calls = {c for c in _os_calls(RTSCHED) if c in known} | numbered
     assert calls == set(rtsched.SYSCALLS_USED)
+
+
+def test_the_derivation_sees_a_call_made_another_way(tmp_path):
+    """The checks above can fail: a libc function reached outside _syscall is caught."""
+    text = RTSCHED.read_text() + "\n\ndef nice_up():\n    return ctypes.CDLL(None).setpriority(0, 0, -5)\n"
+    with pytest.raises(AssertionError, match="library handle outside _syscall"):
+        _numbered_calls(ast.parse(text))
+    text = RTSCHED.read_text().replace('_syscall("sched_getattr"', "_syscall(NAME")
+    with pytest.raises(AssertionError, match="without a literal call name"):
+        _numbered_calls(ast.parse(text))
 
 
 def test_unit_allows_every_call_of_the_real_time_setup_and_no_other_resource_call():
@@ -201,22 +250,24 @@ def test_unit_allows_every_call_of_the_real_time_setup_and_no_other_resource_cal
     allowed = _filter_allows(_settings()["SystemCallFilter"], groups)
     refused = [c for c in rtsched.SYSCALLS_USED if not allowed(c)]
     assert not refused, f"the unit refuses {refused}: the daemon would run without SCHED_FIFO"
-    # nothing more than those: the rest of @resources (sched_setattr, setpriority, ...) stays refused
+    # nothing more than those: the rest of @resources (sched_setparam, setpriority, ...) stays refused
     resources = _expand("@resources", groups)
     assert {c for c in resources if allowed(c)} == resources & set(rtsched.SYSCALLS_USED)
-    for still_refused in ("sched_setattr", "sched_setparam", "setpriority", "sched_setaffinity", "setrlimit"):
+    for still_refused in ("sched_setparam", "setpriority", "sched_setaffinity", "setrlimit"):
         assert not allowed(still_refused), still_refused
     assert _settings()["SystemCallErrorNumber"] == ["EPERM"]
 
 
-def test_filter_expansion_sees_a_unit_that_refuses_sched_setscheduler():
-    """Without the line that adds it back, ~@resources refuses sched_setscheduler: the check
-    above can fail."""
-    lines = [ln for ln in _settings()["SystemCallFilter"] if ln.split() != ["sched_setscheduler"]]
-    assert len(lines) == len(_settings()["SystemCallFilter"]) - 1
-    allowed = _filter_allows(lines, _syscall_groups())
-    assert not allowed("sched_setscheduler")
-    assert allowed("sched_getscheduler") and allowed("read")
+@pytest.mark.parametrize("call", ["sched_setscheduler", "sched_setattr"])
+def test_filter_expansion_sees_a_unit_that_refuses_a_call(call):
+    """Without the call on the line that adds it back, ~@resources refuses it: the check above
+    can fail."""
+    lines = _settings()["SystemCallFilter"]
+    cut = [" ".join(w for w in ln.split() if w != call) for ln in lines]
+    assert cut != lines, f"no SystemCallFilter= line names {call}"
+    allowed = _filter_allows([ln for ln in cut if ln], _syscall_groups())
+    assert not allowed(call)
+    assert allowed("sched_getscheduler") and allowed("sched_getattr") and allowed("read")
 
 
 # ---- the daemon under the unit's sandbox (needs a running systemd) ------------------------------

@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable
 
 from flightd.vehicle.control_step import ControlStep, Plan, Setpoint, yaw_of
-from flightd.vehicle.gate import Gate, raise_to_priority
+from flightd.vehicle.gate import Gate
 from flightd.vehicle.inputs import DropCounter, MocapInput
 from flightd.vehicle.mocap_health import REJECT_FROZEN, BodyMonitor, CrossCheck
 from flightd.vehicle.safety import evaluate
@@ -205,7 +205,7 @@ class ControlLoop:
             self._on_death(f"control thread died: {type(exc).__name__}: {exc}")
 
     def _loop(self) -> None:
-        raise_to_priority(self.cfg.control.realtime_priority, self.vid, "control")
+        self._gate.raise_thread("control")
         period = self.period_s
         next_t = time.monotonic()
         last_tick = None

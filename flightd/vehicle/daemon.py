@@ -192,12 +192,14 @@ class Daemon:
 
     def timing_summary(self) -> dict:
         """The control loop's timing (see :func:`flightd.vehicle.timing.loop_summary`), the
-        flight log's written / dropped records (:meth:`FlightRecorder.counters`) and the garbage
-        collections of each generation so far (``gc_collections``)."""
+        flight log's written / dropped records (:meth:`FlightRecorder.counters`), the garbage
+        collections of each generation so far (``gc_collections``) and the scheduling the
+        control and safety threads got (``scheduling``, :meth:`Gate.raise_thread`)."""
         return {
             **self.control_loop.timing_summary(),
             **self.recorder.counters(),
             "gc_collections": [st["collections"] for st in gc.get_stats()],
+            "scheduling": dict(self.gate.scheduling),
         }
 
     def take_peer_states(self) -> None:

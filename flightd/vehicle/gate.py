@@ -34,15 +34,26 @@ IDLE_WAIT_S = 0.5
 DEADLINE_MARGIN_S = 0.0002
 
 
-def raise_to_priority(priority: int, vehicle_id: int, thread: str) -> None:
-    """SCHED_FIFO ``priority`` for the calling thread only (nothing when ``priority`` <= 0)."""
-    if priority <= 0:
-        return
-    try:
-        rtsched.set_fifo(priority)
-        log.info("vehicle %d: %s thread SCHED_FIFO priority %d", vehicle_id, thread, priority)
-    except (rtsched.RealtimeError, ValueError) as exc:
-        log.warning("vehicle %d: %s: %s thread at its inherited priority", vehicle_id, exc, thread)
+def raise_to_priority(priority: int, vehicle_id: int, thread: str, slice_us: int = 0) -> str:
+    """SCHED_FIFO ``priority`` for the calling thread only (nothing when ``priority`` <= 0); a
+    thread left at normal priority (``priority`` <= 0, or SCHED_FIFO refused) asks for the EEVDF
+    time slice ``slice_us`` instead (nothing when 0). A refusal is logged once, as a warning,
+    and the thread runs on as it is. Returns the scheduling the thread got, for the daemon's
+    timing report (:func:`rtsched.describe`: ``"SCHED_FIFO 20"``, ``"SCHED_OTHER slice 500 us"``)."""
+    if priority > 0:
+        try:
+            rtsched.set_fifo(priority)
+            log.info("vehicle %d: %s thread SCHED_FIFO priority %d", vehicle_id, thread, priority)
+            return f"SCHED_FIFO {priority}"
+        except (rtsched.RealtimeError, ValueError) as exc:
+            log.warning("vehicle %d: %s: %s thread at its inherited priority", vehicle_id, exc, thread)
+    if slice_us > 0:
+        try:
+            got_ns = rtsched.set_slice(slice_us)
+            log.info("vehicle %d: %s thread time slice %d us", vehicle_id, thread, got_ns // 1000)
+        except (rtsched.RealtimeError, ValueError) as exc:
+            log.warning("vehicle %d: %s: %s thread at the default time slice", vehicle_id, exc, thread)
+    return rtsched.describe()
 
 
 class Gate:
@@ -71,6 +82,9 @@ class Gate:
         self._max_tilt_deg = cfg.safety.max_tilt_deg
         self._budget_s = cfg.safety.loop_budget_s
         self._priority = cfg.control.realtime_priority
+        self._slice_us = cfg.control.slice_us
+        #: ``{thread: scheduling}`` the control and safety threads got (:func:`raise_to_priority`)
+        self.scheduling: dict[str, str] = {}
         self._link_up = link_up
         self._stop_event = stop_event
         self._on_trip = on_trip
@@ -141,6 +155,12 @@ class Gate:
         self._attention.set()
         self._on_trip(reason)
 
+    def raise_thread(self, thread: str) -> None:
+        """The calling thread (the control or safety thread, named ``thread``) at
+        ``control.realtime_priority``, or with ``control.slice_us`` at normal priority
+        (:func:`raise_to_priority`); what it got lands in :attr:`scheduling`."""
+        self.scheduling[thread] = raise_to_priority(self._priority, self.vid, thread, self._slice_us)
+
     # -- the setpoint path (control thread) -------------------------------------------------
 
     def heartbeat(self, now_s: float) -> None:
@@ -193,7 +213,7 @@ class Gate:
 
         It sleeps until the watchdog's next deadline (:meth:`_safety_wait_s`) or a failsafe,
         not on a fixed poll: a stall is seen as soon as the budget is exceeded."""
-        raise_to_priority(self._priority, self.vid, "safety")  # not behind what it watches
+        self.raise_thread("safety")  # not behind what it watches
         while not self._stop_event.is_set():
             now = time.monotonic()
             if self._commanding and self.watchdog.stalled(now):
