@@ -529,8 +529,8 @@ KEYS: tuple[Key, ...] = (
         "int",
         0,
         "us",
-        "at normal priority (realtime_priority 0 or refused): EEVDF time slice of the control "
-        "thread and Zenoh's threads, Linux >= 6.12 (0: the kernel's default)",
+        "at normal priority (realtime_priority 0 or refused): EEVDF time slice of every thread "
+        "of the daemon, Linux >= 6.12 (0: the kernel's default)",
         lo=0,
         hi=100000,
         rule="0 or 100..100000",

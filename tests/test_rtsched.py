@@ -279,80 +279,98 @@ def test_slice_needs_a_normal_policy():
     assert words == "SCHED_FIFO 3"
 
 
+_WARNING_CHILD = """
+import json, logging, os
+from flightd.io import rtsched
+from flightd.vehicle.gate import raise_to_priority, slice_whole_process
+records = []
+class Keep(logging.Handler):
+    def emit(self, record):
+        records.append([record.levelname, record.getMessage()])
+logging.getLogger("flightd.daemon").addHandler(Keep())
+logging.getLogger("flightd.daemon").setLevel(logging.INFO)
+PATCH
+took = slice_whole_process(500, 7)
+print(json.dumps({"took": took, "records": records, "control": raise_to_priority(0, 7, "control")}))
+"""
+
+
 @pytest.mark.skipif(os.uname().machine != "x86_64", reason="uses x86_64's sched_yield number")
-def test_a_kernel_that_ignores_the_slice_gets_one_warning_and_the_thread_runs_on(monkeypatch, caplog):
+def test_a_kernel_that_ignores_the_slice_gets_one_warning_and_the_daemon_runs_on():
     """A kernel before 6.12 accepts sched_setattr and drops sched_runtime under SCHED_OTHER. Stand
     in for it with a call that takes the same arguments, returns 0 and changes nothing
-    (sched_yield, 24 on x86_64): the read-back catches it, and the thread keeps its default."""
-    import logging
-
-    from flightd.vehicle.gate import raise_to_priority
-
-    monkeypatch.setitem(
-        rtsched.SYSCALL_NUMBERS, "x86_64", {**rtsched.SYSCALL_NUMBERS["x86_64"], "sched_setattr": 24}
-    )
-    with caplog.at_level(logging.INFO, logger="flightd.daemon"):
-        words = _on_thread(lambda: raise_to_priority(0, 7, "control", slice_us=500))
-    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
-    assert len(warnings) == 1, caplog.text
-    msg = warnings[0].getMessage()
-    assert "vehicle 7" in msg and "control thread at the default time slice" in msg
+    (sched_yield, 24 on x86_64): the read-back catches it, and the threads keep the default."""
+    patch = 'rtsched.SYSCALL_NUMBERS["x86_64"] = {**rtsched.SYSCALL_NUMBERS["x86_64"], "sched_setattr": 24}'
+    got = _run_child(_WARNING_CHILD.replace("PATCH", patch))
+    assert got["took"] is False
+    assert [lvl for lvl, _ in got["records"]] == ["WARNING"], got
+    msg = got["records"][0][1]
+    assert "vehicle 7" in msg and "running with the default time slice" in msg
     assert "ignored by the kernel" in msg and "Linux >= 6.12" in msg
-    assert isinstance(words, str) and words.startswith("SCHED_OTHER")
-    assert "slice 500 us" not in words
+    assert got["control"].startswith("SCHED_OTHER") and "slice 500 us" not in got["control"]
 
 
-def test_an_architecture_without_numbers_gets_a_warning_naming_it(monkeypatch, caplog):
-    import logging
+def test_an_architecture_without_numbers_gets_a_warning_naming_it():
+    machine = os.uname().machine
+    got = _run_child(_WARNING_CHILD.replace("PATCH", f"rtsched.SYSCALL_NUMBERS.pop({machine!r}, None)"))
+    assert got["took"] is False
+    assert [lvl for lvl, _ in got["records"]] == ["WARNING"], got
+    assert f"no sched_getattr system call number known for architecture {machine!r}" in got["records"][0][1]
+    assert got["control"] == "SCHED_OTHER"  # describe() cannot read the slice either, but names the policy
 
-    from flightd.vehicle.gate import raise_to_priority
 
-    monkeypatch.delitem(rtsched.SYSCALL_NUMBERS, os.uname().machine, raising=False)
-    with caplog.at_level(logging.WARNING, logger="flightd.daemon"):
-        words = _on_thread(lambda: raise_to_priority(0, 3, "safety", slice_us=500))
-    assert [r.levelno for r in caplog.records] == [logging.WARNING], caplog.text
-    assert f"no sched_getattr system call number known for architecture {os.uname().machine!r}" in caplog.text
-    assert words == "SCHED_OTHER"  # describe() cannot read the slice either, but says the policy
+def test_slice_whole_process_takes_and_says_so():
+    reason = _slice_unsupported()
+    if reason:
+        pytest.skip(f"this kernel takes no custom slice: {reason}")
+    got = _run_child(_WARNING_CHILD.replace("PATCH", ""))
+    assert got["took"] is True
+    assert got["records"] == [["INFO", "vehicle 7: time slice 500 us for the process's threads"]]
+    assert got["control"] == "SCHED_OTHER slice 500 us"
 
 
 def test_raise_to_priority_reports_what_the_thread_got():
     from flightd.vehicle.gate import raise_to_priority
 
     assert _on_thread(lambda: raise_to_priority(0, 1, "control")).startswith("SCHED_OTHER")
-    reason = _slice_unsupported()
-    if not reason:
-        assert _on_thread(lambda: raise_to_priority(0, 1, "control", slice_us=600)).endswith("slice 600 us")
     if _rt_allowed():
-        assert _on_thread(lambda: raise_to_priority(6, 1, "control", slice_us=600)) == "SCHED_FIFO 6"
+        assert _on_thread(lambda: raise_to_priority(6, 1, "control")) == "SCHED_FIFO 6"
 
 
-def test_slice_for_zenoh_threads_of_a_real_session():
+def test_slice_process_covers_earlier_and_later_threads_and_zenohs():
+    """A thread started before the call is set too, and one started after inherits the slice:
+    Zenoh's runtime threads, started by a session opened afterwards, among them."""
     reason = _slice_unsupported()
     if reason:
         pytest.skip(f"this kernel takes no custom slice: {reason}")
     port = free_tcp_port()
     got = _run_child(
         f"""
-import json, zenoh
+import json, threading, zenoh
 from flightd.io import rtsched
-others = dict(rtsched.thread_names())
+from tests.helpers import zenoh_peer_config
+ev = threading.Event()
+early = threading.Thread(target=ev.wait); early.start()
+others = rtsched.slice_process(450)
+late = threading.Thread(target=ev.wait); late.start()
 session = zenoh.open(zenoh_peer_config({port}))
-done = set()
-named = rtsched.slice_threads(450, rtsched.ZENOH_THREAD_PREFIXES, done)
+names = rtsched.thread_names()
 out = {{
-    "named": sorted(named),
-    "slices": sorted({{rtsched.slice_ns(t) for t in done}}),
-    "again": rtsched.slice_threads(450, rtsched.ZENOH_THREAD_PREFIXES, done),
-    "others": sorted({{rtsched.slice_ns(t) for t in others if t in rtsched.thread_names()}}),
+    "others": others,
+    "slices": {{n: rtsched.slice_ns(t) for t, n in names.items()}},
+    "early": rtsched.slice_ns(early.native_id),
+    "late": rtsched.slice_ns(late.native_id),
+    "main": rtsched.slice_ns(),
 }}
-session.close()
+session.close(); ev.set(); early.join(); late.join()
 print(json.dumps(out))
-""".replace("import json, zenoh", "import json, zenoh\nfrom tests.helpers import zenoh_peer_config")
+"""
     )
-    assert got["named"] and all(n.startswith(rtsched.ZENOH_THREAD_PREFIXES) for n in got["named"])
-    assert got["slices"] == [450_000]
-    assert not set(got["again"]) & set(got["named"])
-    assert 450_000 not in got["others"]  # the interpreter's own threads keep the default
+    assert got["early"] == got["late"] == got["main"] == 450_000
+    assert len(got["others"]) >= 1  # at least the early thread
+    zenoh_threads = {n: v for n, v in got["slices"].items() if n.startswith(rtsched.ZENOH_THREAD_PREFIXES)}
+    assert zenoh_threads, got["slices"]
+    assert set(zenoh_threads.values()) == {450_000}
 
 
 # ---- control.slice_us in the vehicle config ------------------------------------------------------
@@ -395,3 +413,65 @@ def test_slice_us_bad_values_name_the_key(tmp_path, value):
     cfg, problems = validate(_vehicle_yaml(tmp_path, {"slice_us": value}))
     assert cfg is None
     assert [k for _, k, _ in problems] == ["control.slice_us"], problems
+
+
+# ---- the daemon at normal priority with a slice (full stack) -------------------------------------
+
+
+@pytest.mark.fullstack
+def test_daemon_at_normal_priority_runs_its_threads_on_the_asked_slice(tmp_path):
+    """``control.slice_us`` with ``control.realtime_priority: 0``: the kernel reports the slice
+    for every thread of the daemon (control, safety, planner, Zenoh's, MAVSDK's), and the timing
+    summary at exit names what the control and safety threads got."""
+    import json
+    import re
+    import time
+
+    reason = _slice_unsupported()
+    if reason:
+        pytest.skip(f"this kernel takes no custom slice: {reason}")
+    from sim.scenario.stack import Stack
+
+    cfg = {"control": {"realtime_priority": 0, "slice_us": 450}}
+    with Stack(str(tmp_path / "run"), [{"flavour": "px4"}], vehicle_cfg=cfg) as stack:
+        stack.start()
+        proc = stack.daemons[stack.sysids[0]]
+        pid = proc.popen.pid
+
+        def slices() -> dict[str, int]:
+            out = {}
+            for t in os.listdir(f"/proc/{pid}/task"):
+                try:
+                    with open(f"/proc/{pid}/task/{t}/comm") as f:
+                        name = f.read().strip()
+                    out[f"{name}/{t}"] = rtsched.slice_ns(int(t))
+                except OSError:
+                    continue  # the thread exited meanwhile
+            return out
+
+        deadline = time.monotonic() + 90.0
+        got: dict[str, int] = {}
+        while time.monotonic() < deadline:
+            got = slices() if proc.alive() else {}
+            names = {k.split("/")[0] for k in got}
+            if {"flightd-control", "flightd-safety"} <= names and any(
+                n.startswith(rtsched.ZENOH_THREAD_PREFIXES) for n in names
+            ):
+                break
+            time.sleep(0.2)
+        assert proc.alive(), proc.text()[-3000:]
+        names = {k.split("/")[0] for k in got}
+        assert {"flightd-control", "flightd-safety", "flightd-planner"} <= names, got
+        assert any(n.startswith(rtsched.ZENOH_THREAD_PREFIXES) for n in names), got
+        # every thread: the ones started before the setting, and those started since, inheriting
+        assert set(got.values()) == {450_000}, got
+        assert stack.stop_daemon(stack.sysids[0]) == 0
+    text = proc.text()
+    m = re.findall(r"vehicle 1 timing: (\{.*\})", text)
+    assert m, text[-3000:]
+    timing = json.loads(m[-1].replace("NaN", "null"))
+    assert timing["scheduling"] == {
+        "control": "SCHED_OTHER slice 450 us",
+        "safety": "SCHED_OTHER slice 450 us",
+    }
+    assert "time slice" not in "".join(ln for ln in text.splitlines() if "WARNING" in ln)

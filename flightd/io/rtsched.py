@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import threading
 
 #: The scheduling system calls this module makes: each ``os.<name>`` wraps the call of the same
 #: name, and :func:`_syscall` makes the others by number. systemd/flightd@.service must allow
@@ -288,6 +289,25 @@ def describe(tid: int = 0) -> str:
     if attr.sched_runtime:
         parts.append(f"slice {attr.sched_runtime // 1000} us")
     return " ".join(parts)
+
+
+def slice_process(slice_us: int) -> list[str]:
+    """:func:`set_slice` for the calling thread and every other thread of this process under
+    SCHED_OTHER or SCHED_BATCH, so threads started later inherit the slice (a new thread takes
+    its creator's). Returns the names of the others set; raises :class:`RealtimeError` or
+    :class:`ValueError` as :func:`set_slice` does when the calling thread is refused."""
+    set_slice(slice_us)
+    done = []
+    me = threading.get_native_id()
+    for tid, name in thread_names().items():
+        if tid == me:
+            continue
+        try:
+            set_slice(slice_us, tid)
+        except (OSError, ValueError):  # RealtimeError included: exited meanwhile, or real-time
+            continue
+        done.append(name)
+    return done
 
 
 def fifo_priority(tid: int = 0) -> int:

@@ -43,7 +43,7 @@ from flightd.vehicle import mission as ms
 from flightd.vehicle import mission_exec as mx
 from flightd.vehicle import supervisor as sv
 from flightd.vehicle.control_loop import ControlLoop
-from flightd.vehicle.gate import Gate
+from flightd.vehicle.gate import Gate, slice_whole_process
 from flightd.vehicle.inputs import Inputs, debug_key
 from flightd.vehicle.outputs import FlightRecorder, StatePublisher, Status
 from flightd.vehicle.planner_loop import PlannerLoop, make_planner
@@ -670,6 +670,7 @@ def run_daemon(cfg: VehicleConfig) -> int:
 
     setup_logging(cfg.log_level)
     prio = cfg.control.realtime_priority
+    prio_ok = False
     if prio > 0:
         # Every thread of the process real-time, not only the control thread: they all share one
         # GIL, and a normal-priority thread holding it while preempted by other processes'
@@ -682,8 +683,11 @@ def run_daemon(cfg: VehicleConfig) -> int:
             log.info(
                 "vehicle %d: SCHED_FIFO %d for the process's threads", cfg.vehicle_id, base_priority(prio)
             )
+            prio_ok = True
         except rtsched.RealtimeError as exc:
             log.warning("vehicle %d: %s: running at normal priority", cfg.vehicle_id, exc)
+    if not prio_ok:
+        slice_whole_process(cfg.control.slice_us, cfg.vehicle_id)  # normal priority: a short slice
     # A thread waiting for the GIL gets it after at most this long (CPython's default is 5 ms).
     # The control thread and Zenoh's callback thread (own mocap) must not queue behind the event
     # loop for 5 ms: that alone is the whole latency budget.

@@ -34,26 +34,36 @@ IDLE_WAIT_S = 0.5
 DEADLINE_MARGIN_S = 0.0002
 
 
-def raise_to_priority(priority: int, vehicle_id: int, thread: str, slice_us: int = 0) -> str:
-    """SCHED_FIFO ``priority`` for the calling thread only (nothing when ``priority`` <= 0); a
-    thread left at normal priority (``priority`` <= 0, or SCHED_FIFO refused) asks for the EEVDF
-    time slice ``slice_us`` instead (nothing when 0). A refusal is logged once, as a warning,
-    and the thread runs on as it is. Returns the scheduling the thread got, for the daemon's
-    timing report (:func:`rtsched.describe`: ``"SCHED_FIFO 20"``, ``"SCHED_OTHER slice 500 us"``)."""
+def raise_to_priority(priority: int, vehicle_id: int, thread: str) -> str:
+    """SCHED_FIFO ``priority`` for the calling thread only (nothing when ``priority`` <= 0).
+
+    Returns the scheduling the thread has now, for the daemon's timing report
+    (:func:`rtsched.describe`: ``"SCHED_FIFO 20"``, ``"SCHED_OTHER slice 500 us"``)."""
     if priority > 0:
         try:
             rtsched.set_fifo(priority)
             log.info("vehicle %d: %s thread SCHED_FIFO priority %d", vehicle_id, thread, priority)
-            return f"SCHED_FIFO {priority}"
         except (rtsched.RealtimeError, ValueError) as exc:
             log.warning("vehicle %d: %s: %s thread at its inherited priority", vehicle_id, exc, thread)
-    if slice_us > 0:
-        try:
-            got_ns = rtsched.set_slice(slice_us)
-            log.info("vehicle %d: %s thread time slice %d us", vehicle_id, thread, got_ns // 1000)
-        except (rtsched.RealtimeError, ValueError) as exc:
-            log.warning("vehicle %d: %s: %s thread at the default time slice", vehicle_id, exc, thread)
     return rtsched.describe()
+
+
+def slice_whole_process(slice_us: int, vehicle_id: int) -> bool:
+    """The EEVDF time slice ``slice_us`` (``control.slice_us``) for every thread of the process
+    at normal priority, so that threads started later inherit it (:func:`rtsched.slice_process`);
+    nothing when 0. The whole process for the reason SCHED_FIFO covers it: a thread holding the
+    GIL while it waits for a CPU stalls the control thread behind it. A refusal, or a kernel
+    that ignores the slice (before Linux 6.12), is one warning; the daemon runs on with the
+    kernel's default slice. Returns whether the slice took."""
+    if slice_us <= 0:
+        return False
+    try:
+        rtsched.slice_process(slice_us)
+    except (rtsched.RealtimeError, ValueError) as exc:
+        log.warning("vehicle %d: %s: running with the default time slice", vehicle_id, exc)
+        return False
+    log.info("vehicle %d: time slice %d us for the process's threads", vehicle_id, slice_us)
+    return True
 
 
 class Gate:
@@ -82,7 +92,6 @@ class Gate:
         self._max_tilt_deg = cfg.safety.max_tilt_deg
         self._budget_s = cfg.safety.loop_budget_s
         self._priority = cfg.control.realtime_priority
-        self._slice_us = cfg.control.slice_us
         #: ``{thread: scheduling}`` the control and safety threads got (:func:`raise_to_priority`)
         self.scheduling: dict[str, str] = {}
         self._link_up = link_up
@@ -157,9 +166,10 @@ class Gate:
 
     def raise_thread(self, thread: str) -> None:
         """The calling thread (the control or safety thread, named ``thread``) at
-        ``control.realtime_priority``, or with ``control.slice_us`` at normal priority
-        (:func:`raise_to_priority`); what it got lands in :attr:`scheduling`."""
-        self.scheduling[thread] = raise_to_priority(self._priority, self.vid, thread, self._slice_us)
+        ``control.realtime_priority`` (:func:`raise_to_priority`); the scheduling it has then
+        (SCHED_FIFO, or at normal priority the slice of ``control.slice_us`` it inherited)
+        lands in :attr:`scheduling`."""
+        self.scheduling[thread] = raise_to_priority(self._priority, self.vid, thread)
 
     # -- the setpoint path (control thread) -------------------------------------------------
 
