@@ -21,7 +21,8 @@ scheduler feature PREEMPT_SHORT (on by default), may preempt a longer-slice thre
 its CPU. Older kernels accept the call and ignore the field: :func:`set_slice` reads the slice
 back with ``sched_getattr`` and raises :class:`RealtimeError` when it did not take.
 :func:`slice_process` puts every thread of a process on one slice (new threads inherit their
-creator's), for the same GIL reason as :func:`fifo_process`. glibc wraps neither call, so they go through ``syscall(2)`` with the numbers of :data:`SYSCALL_NUMBERS`.
+creator's), for the same GIL reason as :func:`fifo_process`. glibc wraps neither call, so they
+go through ``syscall(2)`` with the numbers of :data:`SYSCALL_NUMBERS`.
 """
 
 from __future__ import annotations
@@ -245,6 +246,32 @@ def slice_ns(tid: int = 0) -> int:
     """The time slice in ns the kernel reports for thread ``tid`` (0: calling) under SCHED_OTHER
     or SCHED_BATCH (the default slice unless one was asked for; 0 on kernels before 6.12)."""
     return int(get_attr(tid).sched_runtime)
+
+
+def describe(tid: int = 0) -> str:
+    """The scheduling of thread ``tid`` (0: calling) in words: ``"SCHED_FIFO 20"``, or the
+    normal policy with the nice value when not 0 and the slice where the kernel reports one
+    (Linux >= 6.12; the default slice unless one was asked for), ``"SCHED_OTHER nice -5 slice
+    1400 us"``; ``"unknown"`` where the kernel does not say."""
+    try:
+        policy = os.sched_getscheduler(tid)
+    except OSError:
+        return "unknown"
+    names = {os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR", os.SCHED_OTHER: "SCHED_OTHER"}
+    names.update({getattr(os, n): n for n in ("SCHED_BATCH", "SCHED_IDLE") if hasattr(os, n)})
+    name = names.get(policy, f"policy {policy}")
+    if policy in (os.SCHED_FIFO, os.SCHED_RR):
+        return f"{name} {os.sched_getparam(tid).sched_priority}"
+    parts = [name]
+    try:
+        attr = get_attr(tid)
+    except (OSError, RealtimeError):
+        return name
+    if attr.sched_nice:
+        parts.append(f"nice {attr.sched_nice}")
+    if attr.sched_runtime:
+        parts.append(f"slice {attr.sched_runtime // 1000} us")
+    return " ".join(parts)
 
 
 def slice_process(slice_us: int) -> list[str]:
