@@ -30,7 +30,7 @@ daemon prints it at exit as one JSON log line, which this script parses.
 
     python benchmarks/bench_daemon.py [--vehicles 4] [--track-s 40] [--mocap-hz 120]
         [--trigger timer|mocap] [--window-ms 1.5] [--hold-ms 1.0] [--rt-priority P]
-        [--sim-rt-priority S] [--out DIR] [--py-spy DIR] [--py-spy-rate HZ]
+        [--slice-us US] [--sim-rt-priority S] [--out DIR] [--py-spy DIR] [--py-spy-rate HZ]
         [--perf DIR]
 
 ``--rt-priority P`` runs each daemon at SCHED_FIFO (control.realtime_priority) and the
@@ -131,6 +131,9 @@ def main(argv=None) -> int:
         default=None,
         help="the simulator's realtime_priority (default: --rt-priority + 10, 0 when that is 0)",
     )
+    ap.add_argument(
+        "--slice-us", type=int, default=0, help="control.slice_us, time slice at normal priority (0 = off)"
+    )
     ap.add_argument("--window-ms", type=float, default=1.5, help="control.mocap_window_ms (trigger mocap)")
     ap.add_argument("--hold-ms", type=float, default=1.0, help="control.mocap_hold_ms (trigger mocap)")
     ap.add_argument(
@@ -163,6 +166,7 @@ def main(argv=None) -> int:
             "formation": {"target_distance_m": 1.5},
             "control": {
                 "realtime_priority": args.rt_priority,
+                "slice_us": args.slice_us,
                 "trigger": args.trigger,
                 "mocap_window_ms": args.window_ms,
                 "mocap_hold_ms": args.hold_ms,
@@ -218,6 +222,7 @@ def main(argv=None) -> int:
         "vehicles": n,
         "mocap_hz": args.mocap_hz,
         "rt_priority": args.rt_priority,
+        "slice_us": args.slice_us,
         "sim_rt_priority": sim_prio,
         "window_ms": args.window_ms,
         "hold_ms": args.hold_ms,
