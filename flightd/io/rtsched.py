@@ -255,7 +255,7 @@ def describe(tid: int = 0) -> str:
     1400 us"``; ``"unknown"`` where the kernel does not say."""
     try:
         policy = os.sched_getscheduler(tid)
-    except OSError:
+    except (OSError, AttributeError):  # AttributeError: a platform without the call
         return "unknown"
     names = {os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR", os.SCHED_OTHER: "SCHED_OTHER"}
     names.update({getattr(os, n): n for n in ("SCHED_BATCH", "SCHED_IDLE") if hasattr(os, n)})
