@@ -169,11 +169,16 @@ _libc = None
 
 
 def syscall_number(name: str, machine: str | None = None) -> int:
-    """The number of system call ``name`` on ``machine`` (default: this one's).
+    """The Linux number of system call ``name`` on ``machine`` (default: this one's).
 
-    Raises :class:`RealtimeError` for an architecture or call not in :data:`SYSCALL_NUMBERS`."""
-    m = machine if machine is not None else os.uname().machine
-    m = _MACHINE_ALIASES.get(m, m)
+    Raises :class:`RealtimeError` for an architecture or call not in :data:`SYSCALL_NUMBERS`, or
+    when this kernel is not Linux."""
+    if machine is None:
+        uname = os.uname()
+        if uname.sysname != "Linux":  # the numbers are Linux's; another kernel's mean other calls
+            raise RealtimeError(f"{name} is a Linux system call, this is {uname.sysname}")
+        machine = uname.machine
+    m = _MACHINE_ALIASES.get(machine, machine)
     try:
         return SYSCALL_NUMBERS[m][name]
     except KeyError:
