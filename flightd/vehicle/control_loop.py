@@ -279,19 +279,21 @@ class ControlLoop:
         link = self.link
         return link is not None and bool(link.telemetry.in_air) and not self.step.touchdown
 
-    def _judge_frozen(self) -> bool:
+    def _judge_frozen(self, airborne: bool | None = None) -> bool:
         """Whether a still own pose may be judged frozen: in the air by telemetry that is still
         current. With the autopilot link lost the last ``in_air`` says nothing of now (its
         offboard-loss failsafe may have landed the vehicle meanwhile, and a vehicle at rest on
         a quiet mocap system can give identical poses), and the daemon cannot act then anyway;
-        once it is back, ``in_air`` must be heard again before it counts."""
-        if not self._airborne():  # also False without a link
+        once it is back, ``in_air`` must be heard again before it counts. ``airborne``: this
+        tick's :meth:`_airborne`, when the caller has it already."""
+        if not (self._airborne() if airborne is None else airborne):  # also False without a link
             return False
         tel = self.link.telemetry
         return not tel.lost(time.monotonic()) and tel.in_air_current()
 
-    def _poll_self_mocap(self) -> float | None:
-        """Take the newest self sample into the track; returns its arrival time when it was new."""
+    def _poll_self_mocap(self, judge_frozen: bool | None = None) -> float | None:
+        """Take the newest self sample into the track; returns its arrival time when it was new.
+        ``judge_frozen``: this tick's :meth:`_judge_frozen`, when the caller has it already."""
         self._tick_arrival_s = None
         self._own_code = ""
         got = self._own.take()
@@ -299,7 +301,9 @@ class ControlLoop:
             return None
         stamp_s, p, q, recv_s = got
         h = self.own_health
-        code = h.admit(stamp_s, p, q, recv_s, airborne=self._judge_frozen())
+        if judge_frozen is None:
+            judge_frozen = self._judge_frozen()
+        code = h.admit(stamp_s, p, q, recv_s, airborne=judge_frozen)
         if code:
             self._own_code = code
             self._drops.count(self._own.key, h.detail, code)
@@ -344,13 +348,21 @@ class ControlLoop:
         if text:
             self._report(text)
 
-    def _judge_mocap(self, now: float, recv: float | None) -> None:
+    def _judge_mocap(
+        self, now: float, recv: float | None, airborne: bool | None = None, judge_frozen: bool | None = None
+    ) -> None:
         """The mocap fault rules of one tick (docs/mocap-faults.md): trip the failsafe while
-        commanding, else keep the pre-flight fault and report."""
+        commanding, else keep the pre-flight fault and report. ``airborne``, ``judge_frozen``:
+        this tick's :meth:`_airborne` and :meth:`_judge_frozen`, when the caller has them.
+
+        A report is cleared only where one was made (``said``): the usual tick, with nothing
+        to report, makes no call for it."""
         gate = self._gate
         saf = self.cfg.safety
         h = self.own_health
-        airborne = self._airborne()
+        if airborne is None:
+            airborne = self._airborne()
+        said = self._reported
         faults: list[str] = []
         if self._accept_request:
             self._accept_request = False
@@ -358,7 +370,7 @@ class ControlLoop:
                 self._report("mocap of self: the re-established track was accepted by start")
             self._pending_accept = ""
         # a jump or a break of the own stream
-        if h.broken:
+        if h.break_detail:  # h.broken
             what = "jumped" if h.jump_latched else "refused"
             text = f"mocap of self {what}: {h.break_detail}"
             fence, p_new = self.step.fence, h.refused_position_m
@@ -381,7 +393,7 @@ class ControlLoop:
             else:
                 faults.append(text)
             self._say("own_break", text)
-        else:
+        elif said.get("own_break"):
             self._say("own_break", "")
         # frozen in the air
         if self._own_code == REJECT_FROZEN:
@@ -389,7 +401,10 @@ class ControlLoop:
             if gate.commanding:
                 gate.trip(text)
             self._say("own_frozen", text)
-        elif not (self._judge_frozen() and h.frozen_for_s >= saf.mocap_frozen_s):
+        elif said.get("own_frozen") and not (
+            (self._judge_frozen(airborne) if judge_frozen is None else judge_frozen)
+            and h.frozen_for_s >= saf.mocap_frozen_s
+        ):
             self._say("own_frozen", "")
         # latency
         late_s = h.latency.extra_s
@@ -408,13 +423,15 @@ class ControlLoop:
                 f"warning: mocap of self late by {late_s:.3f} s over its best arrival "
                 f"(warn {saf.mocap_latency_warn_s:g} s)",
             )
-        elif late_s < 0.5 * saf.mocap_latency_warn_s and self._reported.get("own_latency"):
+        elif late_s < 0.5 * saf.mocap_latency_warn_s and said.get("own_latency"):
             self._say("own_latency", "")
             self._report(f"mocap of self on time again (late by {late_s:.3f} s)")
         # mocap against the autopilot's own measurements
-        own = self.self_track.snapshot
+        tr = self.self_track
+        own, own_recv_s = tr.snapshot, tr.received_s
         link = self.link
-        if own is None or not self.self_track.fresh(now, saf.mocap_timeout_s):
+        # tr.fresh(now, saf.mocap_timeout_s), read once
+        if own is None or own_recv_s is None or not now - own_recv_s <= saf.mocap_timeout_s:
             self._crosscheck_fault = ""
             self.crosscheck.reset()
         elif recv is not None and link is not None:
@@ -433,11 +450,11 @@ class ControlLoop:
                 f"mocap of self disagrees with the autopilot's own measurements for "
                 f"{saf.crosscheck_s:g} s or more",
             )
-        else:
+        elif said.get("own_crosscheck"):
             self._say("own_crosscheck", "")
         # the target: refused while broken (the target counts as lost: hold), re-taken when stable
         th = self.target_health
-        if th.broken:
+        if th.break_detail:  # th.broken
             text = (
                 f"mocap of target refused ({th.break_detail}): holding until a new track is "
                 f"consistent for {th.reset_stable_s:g} s"
@@ -455,12 +472,12 @@ class ControlLoop:
                 f"warning: mocap of target late by {t_late:.3f} s over its best arrival "
                 f"(warn {saf.mocap_latency_warn_s:g} s)",
             )
-        elif t_late < 0.5 * saf.mocap_latency_warn_s:
+        elif t_late < 0.5 * saf.mocap_latency_warn_s and said.get("target_latency"):
             self._say("target_latency", "")
         if self._pending_accept:
             faults.append(self._pending_accept)
         self.mocap_accept_needed = bool(self._pending_accept)
-        self.mocap_fault = "; ".join(faults)
+        self.mocap_fault = "; ".join(faults) if faults else ""
 
     def _tick(self, now: float) -> None:
         """One control tick: new mocap in, the setpoint out, then (when due) the pose forwarded
@@ -471,9 +488,13 @@ class ControlLoop:
         for MAVSDK's mocap call. It runs even when the setpoint path raised: the autopilot's
         estimator must keep its position."""
         c = self.cfg
-        recv = self._poll_self_mocap()
+        # Once per tick: telemetry and the touchdown change on other threads and later in the
+        # tick, not between the polls and the mocap rules.
+        airborne = self._airborne()
+        judge_frozen = self._judge_frozen(airborne)
+        recv = self._poll_self_mocap(judge_frozen)
         self._poll_target_mocap()
-        self._judge_mocap(now, recv)
+        self._judge_mocap(now, recv, airborne, judge_frozen)
         forward = (
             recv is not None
             and c.mocap_forward
@@ -508,10 +529,12 @@ class ControlLoop:
         if own is None:
             gate.trip("no mocap of self while commanding")
             return
-        tgt = self.target_track.snapshot
-        verdict = evaluate(
-            self_age_s=tr.age_s(now),
-            target_age_s=self.target_track.age_s(now),
+        ttr = self.target_track
+        tgt, t_recv_s = ttr.snapshot, ttr.received_s
+        own_recv_s = tr.received_s
+        verdict = evaluate(  # the ages as MocapTrack.age_s gives them
+            self_age_s=math.inf if own_recv_s is None else now - own_recv_s,
+            target_age_s=math.inf if t_recv_s is None else now - t_recv_s,
             position_m=own[0],
             mocap_timeout_s=c.safety.mocap_timeout_s,
             target_timeout_s=c.safety.target_timeout_s,
@@ -530,8 +553,8 @@ class ControlLoop:
         timing = self.timing
         if recv is not None:
             timing.latencies_s.append(t_sent - recv)
-        if tr.received_s is not None:  # arrival of the newest own sample the setpoint used
-            timing.data_age_s.append(t_sent - tr.received_s)
+        if own_recv_s is not None:  # arrival of the newest own sample the setpoint used
+            timing.data_age_s.append(t_sent - own_recv_s)
         self.last_setpoint = sp
         # Encoded on the flight log's writer thread (outputs.FlightRecorder.record_setpoint).
         self._recorder.record_setpoint(time.time_ns(), sp, self.step.phase)

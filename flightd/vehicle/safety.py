@@ -92,6 +92,11 @@ class Verdict:
     target_lost: bool = False
 
 
+# The verdicts of a healthy tick, made once: a Verdict is immutable, so every tick may share them.
+_FLY = Verdict()
+_HOLD_TARGET_LOST = Verdict(target_lost=True)
+
+
 def evaluate(
     *,
     self_age_s: float,
@@ -111,7 +116,7 @@ def evaluate(
     if position_m is None or not fence.contains(position_m):
         where = "unknown" if position_m is None else fence.violation(position_m)
         return Verdict(failsafe=f"vehicle outside the geofence ({where})")
-    return Verdict(target_lost=not target_age_s <= target_timeout_s)
+    return _FLY if target_age_s <= target_timeout_s else _HOLD_TARGET_LOST
 
 
 def tilt_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> float:
@@ -139,7 +144,7 @@ def setpoint_problem(
     is a fault (a non-finite input, a bug), and the gate trips the failsafe instead of flying it.
     """
     vals = (roll_deg, pitch_deg, yaw_deg, thrust_norm)
-    if not all(math.isfinite(v) for v in vals):
+    if not all(map(math.isfinite, vals)):
         return f"non-finite setpoint {vals}"
     if not 0.0 <= thrust_norm <= 1.0:
         return f"thrust {thrust_norm:g} outside 0..1"
