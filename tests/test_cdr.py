@@ -16,6 +16,7 @@ from flightd.io.cdr import (
     MAX_FRAME_ID_BYTES,
     Pose,
     decode_pose_stamped,
+    decode_pose_values,
     encode_pose_stamped,
     encode_raw,
     split_stamp,
@@ -201,6 +202,16 @@ def test_rejects_nanosec_out_of_range():
 def test_rejects_non_finite(bad):
     assert "position is not finite" in _err(encode_raw(0, 0, "w", (0, bad, 0), (0, 0, 0, 1)))
     assert "orientation is not finite" in _err(encode_raw(0, 0, "w", (0, 0, 0), (0, 0, bad, 1)))
+
+
+def test_huge_finite_numbers_are_finite():
+    # their sum overflows to infinity: the one-sum shortcut must fall back to the element checks
+    p = decode_pose_values(encode_raw(0, 0, "w", (1.7e308, 1.7e308, -1.7e308), (0, 0, 0, 1)))[2]
+    assert p == (1.7e308, 1.7e308, -1.7e308)
+    assert "orientation is not finite" in _err(
+        encode_raw(0, 0, "w", (1.7e308, 1.7e308, 0), (0, 0, math.nan, 1))
+    )
+    assert "position is not finite" in _err(encode_raw(0, 0, "w", (math.inf, 0, 0), (0, 0, math.nan, 1)))
 
 
 def test_quaternion_norm_tolerance():

@@ -228,10 +228,13 @@ def decode_pose_values(
                 f"PoseStamped: {n - end} trailing bytes after the message (wrong message type?)"
             )
     px, py, pz, qx, qy, qz, qw = pose_s.unpack_from(payload, pose_off)
-    if not all(map(math.isfinite, (px, py, pz))):
-        raise DecodeError(f"PoseStamped: pose.position is not finite: {(px, py, pz)!r}")
-    if not all(map(math.isfinite, (qx, qy, qz, qw))):
-        raise DecodeError(f"PoseStamped: pose.orientation is not finite: {(qx, qy, qz, qw)!r} (x,y,z,w)")
+    # One sum is finite when every term is (a NaN or an infinity anywhere makes it NaN or
+    # infinite): only a sum that is not, or a finite overflow, needs the element checks.
+    if not math.isfinite(px + py + pz + qx + qy + qz + qw):
+        if not all(map(math.isfinite, (px, py, pz))):
+            raise DecodeError(f"PoseStamped: pose.position is not finite: {(px, py, pz)!r}")
+        if not all(map(math.isfinite, (qx, qy, qz, qw))):
+            raise DecodeError(f"PoseStamped: pose.orientation is not finite: {(qx, qy, qz, qw)!r} (x,y,z,w)")
     norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     if abs(norm - 1.0) > QUAT_NORM_TOL:
         raise DecodeError(
