@@ -582,3 +582,55 @@ def test_peer_states_id_mismatch_impostor_echo_and_a_start_up_placeholder(tmp_pa
     drops = inp.drops.snapshot()
     assert drops[f"{k2}:too_fast"] == 1 and drops[f"{k2}:id_mismatch"] == 1, drops
     assert drops[f"{k1}:impostor"] == 1 and drops[k1] == 1, drops
+
+
+class _TickLoop(Loop):
+    """The same, with the polls and the rules given the tick's once-per-tick judgements as
+    ``ControlLoop._tick`` gives them."""
+
+    def run(self, t0, t1, pose=hover, offset=(0, 0, 0), delay_s=0.0, attitude=None):
+        cl = self.cl
+        for n in range(round(t0 * RATE_HZ), round(t1 * RATE_HZ)):
+            t = n / RATE_HZ
+            p = tuple(a + b for a, b in zip(pose(t), offset, strict=True))
+            self.own.items.append((1000.0 + t, p, Q1, t + delay_s))
+            self.target.items.append((1000.0 + t, (0.0, 0.0, 0.0), Q1, t))
+            if attitude is not None:
+                cl.link.telemetry.attitude = (attitude(t), t + delay_s)
+            airborne = cl._airborne()
+            judge_frozen = cl._judge_frozen(airborne)
+            recv = cl._poll_self_mocap(judge_frozen)
+            cl._poll_target_mocap()
+            cl._judge_mocap(t + delay_s, recv, airborne, judge_frozen)
+
+
+def _faults_and_recoveries(lp: Loop, tilted) -> list:
+    """Latency warned and cleared, a crosscheck disagreement that clears, a frozen pose that
+    trips: what the loop reported, tripped and kept as its pre-flight fault after each part."""
+    frozen = hover(1.0)
+    seen = []
+    for args in (
+        ((0.0, 2.0), {}),
+        ((2.0, 3.0), {"delay_s": 0.2}),
+        ((3.0, 3.5), {}),
+        ((3.5, 3.7), {"attitude": lambda t: tilted}),
+        ((3.7, 4.5), {"attitude": lambda t: Q1}),
+        ((4.5, 5.5), {"pose": lambda t: frozen}),
+        ((5.5, 6.0), {}),
+    ):
+        lp.run(*args[0], **args[1])
+        seen.append((list(lp.reports), list(lp.trips), lp.cl.mocap_fault, dict(lp.cl._reported)))
+    return seen
+
+
+def test_loop_the_ticks_once_per_tick_judgements_change_no_report(tmp_path):
+    """Reports are made and cleared, and trips happen, exactly as with every rule judging for
+    itself (the polls and the rules called without the tick's values)."""
+    tilted = tuple(quat.from_euler_zyx_wxyz(math.radians(30), 0.0, 0.0))
+    old = _faults_and_recoveries(Loop(tmp_path), tilted)
+    new = _faults_and_recoveries(_TickLoop(tmp_path), tilted)
+    assert new == old
+    reports, trips = old[-1][0], old[-1][1]
+    assert any("on time again" in r for r in reports), reports
+    assert any("frozen" in t for t in trips), trips
+    assert any(r.startswith("warning: mocap of self late") for r in reports), reports

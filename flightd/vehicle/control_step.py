@@ -324,6 +324,7 @@ class ControlStep:
             v_d = tuple(0.0 if a != b else w for a, b, w in zip(p_dc, p_d, v_d, strict=True))
             note = (note + "; " if note else "") + "reference clipped to geofence"
         f = self.ctrl.force_xyz(p, v, p_dc, v_d)
+        hover = self.hover_thrust_norm  # read once: the thrust map and the record use the same
         roll, pitch, yaw_ned = frames.attitude_to_euler_ned_deg(attitude_reference_wxyz(f, yaw_enu_rad))
         if self.climb_rate_mode:
             g = self.ctrl.gains
@@ -331,7 +332,7 @@ class ControlStep:
             vz_cmd = v_d[2] - max(-g.b_z, min(g.b_z, float(g.k_t[2] * g.k_a[2]) * e_z))
             thrust = min(1.0, max(0.0, 0.5 + 0.5 * vz_cmd / self.cfg.ardupilot.climb_rate_max_m_s))
         else:
-            thrust = thrust_norm(f, self.cfg.mass_kg, self.hover_thrust_norm, STANDARD_GRAVITY_M_S2)
+            thrust = thrust_norm(f, self.cfg.mass_kg, hover, STANDARD_GRAVITY_M_S2)
         self._last_thrust_norm = thrust
         est = self.hover_estimator
         return Setpoint(
@@ -344,7 +345,7 @@ class ControlStep:
             yaw_enu_rad,
             f,
             note,
-            self.hover_thrust_norm,
+            hover,
             0.0 if est is None else est.test_ratio,
         )
 
