@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from flightd.io import rtsched
 from flightd.io.bus import Bus, SampleQueue, zenoh_config
 from tests.helpers import async_wait_until, free_tcp_port, wait_until, zenoh_peer_config
 
@@ -125,7 +126,8 @@ def test_direct_subscription_runs_on_zenohs_receiving_thread_in_order(zenoh_buse
 
 
 def _thread_names() -> set[str]:
-    return {open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")}
+    # rtsched's reader skips a thread that exits between the listing and the read
+    return set(rtsched.thread_names().values())
 
 
 def test_a_large_payload_to_a_local_peer_maps_no_shared_memory(zenoh_buses):

@@ -57,9 +57,13 @@ CHILD = textwrap.dedent(
             pub.put(b"x" * int(sys.argv[5]))
             time.sleep(0.02)
         sys.stdin.readline()  # the subscriber has them all: report now, while the pool is held
-    threads = sorted(
-        open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")
-    )
+    threads = []
+    for t in os.listdir("/proc/self/task"):
+        try:
+            threads.append(open(f"/proc/self/task/{t}/comm").read().strip())
+        except FileNotFoundError:  # the thread exited after the listing
+            continue
+    threads.sort()
     big_shm, all_shm = [], []
     for line in open("/proc/self/maps"):
         parts = line.split()
