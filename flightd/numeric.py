@@ -1,8 +1,17 @@
-"""NumPy helpers shared by the pure core and the simulator's batched loops. No I/O."""
+"""Numeric helpers shared by the pure core, the daemon and the simulator's batched loops. No I/O."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+
+def all_finite(values) -> bool:
+    """Every number of ``values`` (a tuple or list of floats) is finite. A sum with a NaN or an
+    infinity in it is not finite, so only a sum that is not (or a finite overflow) needs the
+    element check: the usual, finite case costs one sum."""
+    return math.isfinite(sum(values)) or all(map(math.isfinite, values))
 
 
 def ufunc_clip():

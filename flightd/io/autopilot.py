@@ -47,6 +47,7 @@ import time
 from dataclasses import dataclass
 
 from flightd.geometry import frames
+from flightd.numeric import all_finite
 
 log = logging.getLogger("flightd.autopilot")
 
@@ -371,7 +372,7 @@ class AutopilotLink:
             q_ned = (float(q.w), float(q.x), float(q.y), float(q.z))
         except (AttributeError, TypeError, ValueError):
             return
-        if not math.isfinite(q_ned[0] + q_ned[1] + q_ned[2] + q_ned[3]):
+        if not all_finite(q_ned):
             return
         self.telemetry.attitude = (frames.attitude_ned_frd_to_enu_flu_wxyz(q_ned), now)
 
@@ -382,7 +383,7 @@ class AutopilotLink:
             v_ned = (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s))
         except (AttributeError, TypeError, ValueError):
             return
-        if not math.isfinite(v_ned[0] + v_ned[1] + v_ned[2]):
+        if not all_finite(v_ned):
             return
         self.telemetry.velocity = (frames.ned_to_enu_xyz(v_ned), now)
 
@@ -410,10 +411,9 @@ class AutopilotLink:
         """One attitude + thrust setpoint (NED Euler deg, thrust 0..1). Raises ValueError on a
         non-finite or out-of-range value: nothing is sent then; MAVSDK's ``OffboardError`` when
         the plugin refuses it, as ``Offboard.set_attitude`` does."""
-        if not math.isfinite(roll_deg + pitch_deg + yaw_deg + thrust_norm):  # one test, usually
-            vals = (roll_deg, pitch_deg, yaw_deg, thrust_norm)
-            if not all(math.isfinite(v) for v in vals):  # not only a sum too large
-                raise ValueError(f"non-finite setpoint {vals}")
+        vals = (roll_deg, pitch_deg, yaw_deg, thrust_norm)
+        if not all_finite(vals):
+            raise ValueError(f"non-finite setpoint {vals}")
         if not 0.0 <= thrust_norm <= 1.0:
             raise ValueError(f"thrust {thrust_norm} outside 0..1")
         plugin = self._offboard._plugin
@@ -434,7 +434,7 @@ class AutopilotLink:
         x, y, z = frames.enu_to_ned_xyz(position_enu_m)
         roll_deg, pitch_deg, yaw_deg = frames.attitude_to_euler_ned_deg(q_enu_flu)
         vals = (x, y, z, roll_deg, pitch_deg, yaw_deg)
-        if not math.isfinite(sum(vals)) and not all(math.isfinite(v) for v in vals):
+        if not all_finite(vals):
             raise ValueError("non-finite mocap pose")
         calls = self._calls
         plugin = self._offboard._plugin

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightd.errors import DecodeError
+from flightd.numeric import all_finite
 
 #: Encapsulation identifiers (first two bytes of the payload, big-endian on the wire).
 CDR_BE = b"\x00\x00"
@@ -228,9 +229,7 @@ def decode_pose_values(
                 f"PoseStamped: {n - end} trailing bytes after the message (wrong message type?)"
             )
     px, py, pz, qx, qy, qz, qw = pose_s.unpack_from(payload, pose_off)
-    # One sum is finite when every term is (a NaN or an infinity anywhere makes it NaN or
-    # infinite): only a sum that is not, or a finite overflow, needs the element checks.
-    if not math.isfinite(px + py + pz + qx + qy + qz + qw):
+    if not all_finite((px, py, pz, qx, qy, qz, qw)):  # which one, said below
         if not all(map(math.isfinite, (px, py, pz))):
             raise DecodeError(f"PoseStamped: pose.position is not finite: {(px, py, pz)!r}")
         if not all(map(math.isfinite, (qx, qy, qz, qw))):

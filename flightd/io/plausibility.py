@@ -19,6 +19,8 @@ import math
 from collections import deque
 from collections.abc import Sequence
 
+from flightd.numeric import all_finite
+
 #: a number is NaN or infinite
 REJECT_NON_FINITE = "non_finite"
 #: the quaternion is not of unit norm (within the gate's tolerance)
@@ -186,11 +188,7 @@ class PoseGate:
             return self._refuse(REJECT_NON_FINITE, "stamp is not a number")
         x, y, z = p
         qw, qx, qy, qz = qq
-        # One sum is finite when every term is (a NaN or an infinity anywhere makes it NaN or
-        # infinite); only a sum that is not, or a finite overflow, needs the element check.
-        if not math.isfinite(stamp_s + recv_s + x + y + z + qw + qx + qy + qz) and not all(
-            map(math.isfinite, (stamp_s, recv_s, *p, *qq))
-        ):
+        if not all_finite((stamp_s, recv_s, x, y, z, qw, qx, qy, qz)):
             return self._refuse(
                 REJECT_NON_FINITE, f"non-finite number in stamp {stamp_s!r}, position {p!r} or q {qq!r}"
             )

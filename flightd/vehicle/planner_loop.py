@@ -21,6 +21,7 @@ from collections.abc import Callable
 import numpy as np
 
 from flightd.config import make_planner_params
+from flightd.numeric import all_finite
 from flightd.vehicle import mission as ms
 from flightd.vehicle.control_step import Plan
 from flightd.vehicle.outputs import encode_planner, planner_record
@@ -179,9 +180,7 @@ class PlannerLoop:
         p_d_l, v_d_l, step_l = p_d.tolist(), v_d.tolist(), step.tolist()
         values = p_d_l + v_d_l + step_l
         values.append(yaw)
-        # one sum is finite when every term is; only one that is not (or overflowed) needs the
-        # element check
-        if not (math.isfinite(sum(values)) or all(map(math.isfinite, values))):
+        if not all_finite(values):
             self._error("planner produced a non-finite reference: ignored")
             return
         step.setflags(write=False)

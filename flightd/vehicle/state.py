@@ -20,6 +20,7 @@ import numpy as np
 
 from flightd.control.velocity import MAX_GAP_S  # the lag compensator restarts with it
 from flightd.geometry.quaternion import as_floats
+from flightd.numeric import all_finite
 
 #: how far a sample's stamp may run ahead of the time that passed on our clock, s
 MAX_STAMP_LEAD_S = 0.5
@@ -27,12 +28,6 @@ MAX_STAMP_LEAD_S = 0.5
 MAX_SPEED_M_S = 20.0
 #: consecutive samples with older stamps after which the track restarts from them
 RESYNC_AFTER = 30
-
-
-def _all_finite(v: tuple[float, ...]) -> bool:
-    """Every float of ``v`` is finite. A sum with a NaN or an infinity in it is not finite, so
-    only a sum that is not (or a finite overflow) needs the element check."""
-    return math.isfinite(sum(v)) or all(map(math.isfinite, v))
 
 
 class MocapTrack:
@@ -92,7 +87,7 @@ class MocapTrack:
             qa = as_floats(q)
         except (TypeError, ValueError):
             p = qa = ()
-        if len(p) != 3 or len(qa) != 4 or not _all_finite(p + qa):
+        if len(p) != 3 or len(qa) != 4 or not all_finite(p + qa):
             self.last_reject = "non-finite or malformed pose"
             return False
         if not math.isfinite(stamp_s):
