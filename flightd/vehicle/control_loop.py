@@ -353,16 +353,12 @@ class ControlLoop:
     ) -> None:
         """The mocap fault rules of one tick (docs/mocap-faults.md): trip the failsafe while
         commanding, else keep the pre-flight fault and report. ``airborne``, ``judge_frozen``:
-        this tick's :meth:`_airborne` and :meth:`_judge_frozen`, when the caller has them.
-
-        A report is cleared only where one was made (``said``): the usual tick, with nothing
-        to report, makes no call for it."""
+        this tick's :meth:`_airborne` and :meth:`_judge_frozen`, when the caller has them."""
         gate = self._gate
         saf = self.cfg.safety
         h = self.own_health
         if airborne is None:
             airborne = self._airborne()
-        said = self._reported
         faults: list[str] = []
         if self._accept_request:
             self._accept_request = False
@@ -370,7 +366,7 @@ class ControlLoop:
                 self._report("mocap of self: the re-established track was accepted by start")
             self._pending_accept = ""
         # a jump or a break of the own stream
-        if h.break_detail:  # h.broken
+        if h.broken:
             what = "jumped" if h.jump_latched else "refused"
             text = f"mocap of self {what}: {h.break_detail}"
             fence, p_new = self.step.fence, h.refused_position_m
@@ -393,7 +389,7 @@ class ControlLoop:
             else:
                 faults.append(text)
             self._say("own_break", text)
-        elif said.get("own_break"):
+        else:
             self._say("own_break", "")
         # frozen in the air
         if self._own_code == REJECT_FROZEN:
@@ -401,7 +397,7 @@ class ControlLoop:
             if gate.commanding:
                 gate.trip(text)
             self._say("own_frozen", text)
-        elif said.get("own_frozen") and not (
+        elif not (
             (self._judge_frozen(airborne) if judge_frozen is None else judge_frozen)
             and h.frozen_for_s >= saf.mocap_frozen_s
         ):
@@ -423,15 +419,13 @@ class ControlLoop:
                 f"warning: mocap of self late by {late_s:.3f} s over its best arrival "
                 f"(warn {saf.mocap_latency_warn_s:g} s)",
             )
-        elif late_s < 0.5 * saf.mocap_latency_warn_s and said.get("own_latency"):
+        elif late_s < 0.5 * saf.mocap_latency_warn_s and self._reported.get("own_latency"):
             self._say("own_latency", "")
             self._report(f"mocap of self on time again (late by {late_s:.3f} s)")
         # mocap against the autopilot's own measurements
-        tr = self.self_track
-        own, own_recv_s = tr.snapshot, tr.received_s
+        own = self.self_track.snapshot
         link = self.link
-        # tr.fresh(now, saf.mocap_timeout_s), read once
-        if own is None or own_recv_s is None or not now - own_recv_s <= saf.mocap_timeout_s:
+        if own is None or not self.self_track.fresh(now, saf.mocap_timeout_s):
             self._crosscheck_fault = ""
             self.crosscheck.reset()
         elif recv is not None and link is not None:
@@ -450,11 +444,11 @@ class ControlLoop:
                 f"mocap of self disagrees with the autopilot's own measurements for "
                 f"{saf.crosscheck_s:g} s or more",
             )
-        elif said.get("own_crosscheck"):
+        else:
             self._say("own_crosscheck", "")
         # the target: refused while broken (the target counts as lost: hold), re-taken when stable
         th = self.target_health
-        if th.break_detail:  # th.broken
+        if th.broken:
             text = (
                 f"mocap of target refused ({th.break_detail}): holding until a new track is "
                 f"consistent for {th.reset_stable_s:g} s"
@@ -472,12 +466,12 @@ class ControlLoop:
                 f"warning: mocap of target late by {t_late:.3f} s over its best arrival "
                 f"(warn {saf.mocap_latency_warn_s:g} s)",
             )
-        elif t_late < 0.5 * saf.mocap_latency_warn_s and said.get("target_latency"):
+        elif t_late < 0.5 * saf.mocap_latency_warn_s:
             self._say("target_latency", "")
         if self._pending_accept:
             faults.append(self._pending_accept)
         self.mocap_accept_needed = bool(self._pending_accept)
-        self.mocap_fault = "; ".join(faults) if faults else ""
+        self.mocap_fault = "; ".join(faults)
 
     def _tick(self, now: float) -> None:
         """One control tick: new mocap in, the setpoint out, then (when due) the pose forwarded
@@ -529,12 +523,10 @@ class ControlLoop:
         if own is None:
             gate.trip("no mocap of self while commanding")
             return
-        ttr = self.target_track
-        tgt, t_recv_s = ttr.snapshot, ttr.received_s
-        own_recv_s = tr.received_s
-        verdict = evaluate(  # the ages as MocapTrack.age_s gives them
-            self_age_s=math.inf if own_recv_s is None else now - own_recv_s,
-            target_age_s=math.inf if t_recv_s is None else now - t_recv_s,
+        tgt = self.target_track.snapshot
+        verdict = evaluate(
+            self_age_s=tr.age_s(now),
+            target_age_s=self.target_track.age_s(now),
             position_m=own[0],
             mocap_timeout_s=c.safety.mocap_timeout_s,
             target_timeout_s=c.safety.target_timeout_s,
@@ -553,8 +545,8 @@ class ControlLoop:
         timing = self.timing
         if recv is not None:
             timing.latencies_s.append(t_sent - recv)
-        if own_recv_s is not None:  # arrival of the newest own sample the setpoint used
-            timing.data_age_s.append(t_sent - own_recv_s)
+        if tr.received_s is not None:  # arrival of the newest own sample the setpoint used
+            timing.data_age_s.append(t_sent - tr.received_s)
         self.last_setpoint = sp
         # Encoded on the flight log's writer thread (outputs.FlightRecorder.record_setpoint).
         self._recorder.record_setpoint(time.time_ns(), sp, self.step.phase)
