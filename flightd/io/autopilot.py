@@ -416,15 +416,20 @@ class AutopilotLink:
             raise ValueError(f"non-finite setpoint {vals}")
         if not 0.0 <= thrust_norm <= 1.0:
             raise ValueError(f"thrust {thrust_norm} outside 0..1")
-        plugin = self._offboard._plugin
-        calls = self._calls
-        if calls is None or calls.offboard is not plugin:  # first use, or a new plugin (release)
-            calls = self._calls = _DirectCalls(plugin, self._mocap)
-        calls.set_attitude(float(roll_deg), float(pitch_deg), float(yaw_deg), float(thrust_norm))
+        self._direct().set_attitude(float(roll_deg), float(pitch_deg), float(yaw_deg), float(thrust_norm))
         if self.link_lost():
             self.setpoints_unconfirmed += 1
         else:
             self.setpoints_sent += 1
+
+    def _direct(self) -> _DirectCalls:
+        """The setpoint path's calls for the current offboard plugin (made at first use, and
+        again when :meth:`release_offboard` replaced the plugin)."""
+        plugin = self._offboard._plugin
+        calls = self._calls
+        if calls is None or calls.offboard is not plugin:
+            calls = self._calls = _DirectCalls(plugin, self._mocap)
+        return calls
 
     def forward_mocap(self, stamp_s: float, position_enu_m, q_enu_flu) -> None:
         """Self pose (ENU position (3,), FLU→ENU ``[w, x, y, z]``; arrays or tuples) to the
@@ -436,11 +441,7 @@ class AutopilotLink:
         vals = (x, y, z, roll_deg, pitch_deg, yaw_deg)
         if not all_finite(vals):
             raise ValueError("non-finite mocap pose")
-        calls = self._calls
-        plugin = self._offboard._plugin
-        if calls is None or calls.offboard is not plugin:
-            calls = self._calls = _DirectCalls(plugin, self._mocap)
-        calls.set_vision_position(
+        self._direct().set_vision_position(
             int(stamp_s * 1e6),
             float(x),
             float(y),

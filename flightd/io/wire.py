@@ -207,10 +207,7 @@ def _dumps(obj: dict) -> bytes:
         text = _ENCODER.encode(obj)
     except ValueError as e:
         raise ValueError(f"cannot encode {obj.get('type', 'message')}: non-finite number ({e})") from None
-    data = text.encode("utf-8")
-    if len(data) > MAX_PAYLOAD_BYTES:
-        raise ValueError(f"encoded message is {len(data)} bytes, more than {MAX_PAYLOAD_BYTES}")
-    return data
+    return _checked_size(text)
 
 
 def _vec(a: np.ndarray | None) -> list[float] | None:
@@ -223,7 +220,7 @@ def _vec(a: np.ndarray | None) -> list[float] | None:
 
 def encode_state(s: VehicleState) -> bytes:
     """Compact JSON bytes of ``s``; raises ValueError on non-finite numbers or oversize."""
-    return encode_state_values(
+    fast = _usual_state_json(
         s.vehicle_id,
         s.stamp_s,
         s.mission_state,
@@ -244,9 +241,10 @@ def encode_state(s: VehicleState) -> bytes:
         s.peers_avoided,
         _vec(s.step_m),
     )
+    return _checked_size(fast) if fast is not None else _encode_state_message(s)
 
 
-#: the state's JSON with every value in place, for :func:`encode_state_values`'s usual case
+#: the state's JSON with every value in place, for :func:`_usual_state_json`
 _STATE_JSON = (
     '{"v":%d,"vehicle_id":%s,"stamp_s":%s,"mission_state":%s,"position_m":[%s,%s,%s],'
     '"velocity_m_s":[%s,%s,%s],"q":[%s,%s,%s,%s],"reference_m":%s,"yaw_ref_rad":%s,'
@@ -305,53 +303,25 @@ def encode_state_values(
     encoder writes (a float as its ``repr``, a text escaped but not made ASCII); anything else
     is built into a :class:`VehicleState` (which checks the shapes) and goes through the encoder,
     with the same errors as :func:`encode_state`."""
-    fast = _usual_state_json(
-        vehicle_id,
-        stamp_s,
-        mission_state,
-        position_m,
-        velocity_m_s,
-        q,
-        reference_m,
-        yaw_ref_rad,
-        flight_mode,
-        armed,
-        in_air,
-        healthy,
-        last_error,
-        drops,
-        formation_slot,
-        target_lost,
-        peers_active,
-        peers_avoided,
-        step_m,
-    )
-    if fast is not None:
-        data = fast.encode("utf-8")
-        if len(data) > MAX_PAYLOAD_BYTES:
-            raise ValueError(f"encoded message is {len(data)} bytes, more than {MAX_PAYLOAD_BYTES}")
-        return data
-    s = VehicleState(
-        vehicle_id=vehicle_id,
-        stamp_s=stamp_s,
-        mission_state=mission_state,
-        position_m=position_m,
-        velocity_m_s=velocity_m_s,
-        q=q,
-        reference_m=reference_m,
-        yaw_ref_rad=yaw_ref_rad,
-        flight_mode=flight_mode,
-        armed=armed,
-        in_air=in_air,
-        healthy=healthy,
-        last_error=last_error,
-        drops=drops,
-        formation_slot=formation_slot,
-        target_lost=target_lost,
-        peers_active=peers_active,
-        peers_avoided=peers_avoided,
-        step_m=step_m,
-    )
+    values = (  # VehicleState's field order
+        vehicle_id, stamp_s, mission_state, position_m, velocity_m_s, q, reference_m, yaw_ref_rad,
+        flight_mode, armed, in_air, healthy, last_error, drops, formation_slot, target_lost,
+        peers_active, peers_avoided, step_m,
+    )  # fmt: skip
+    fast = _usual_state_json(*values)
+    return _checked_size(fast) if fast is not None else _encode_state_message(VehicleState(*values))
+
+
+def _checked_size(text: str) -> bytes:
+    """``text`` as UTF-8; raises ValueError when it is more than a message may be."""
+    data = text.encode("utf-8")
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise ValueError(f"encoded message is {len(data)} bytes, more than {MAX_PAYLOAD_BYTES}")
+    return data
+
+
+def _encode_state_message(s: VehicleState) -> bytes:
+    """``s`` through the JSON encoder (every value converted and checked)."""
     return _dumps(
         {
             "v": SCHEMA_VERSION,
