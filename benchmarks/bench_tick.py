@@ -62,41 +62,18 @@ class _Link:
         pass
 
 
-class _Recorder:
-    def log(self, *a, **k) -> None:
-        pass
-
-    def record_setpoint(self, *a) -> None:
-        pass
-
-
 def make_loop(workdir: Path):
     """A control loop in phase ``track``, its gate open; returns ``(loop, own, target)``."""
-    from flightd.vehicle.control_loop import ControlLoop
     from flightd.vehicle.control_step import TRACK
     from flightd.vehicle.gate import Gate
-    from flightd.vehicle.inputs import DropCounter, MocapInput
-    from tests.helpers import offline_vehicle_config
+    from tests.helpers import offline_control_loop, offline_vehicle_config
 
     cfg = offline_vehicle_config(workdir / "v.yaml", {"log": {"flight_log": False}})
     stop = threading.Event()
     gate = Gate(
         cfg, link=_Link(), link_up=threading.Event(), stop_event=stop, on_trip=lambda r: None, log_event=print
     )
-    drops = DropCounter(1)
-    own = MocapInput(cfg.mocap_self_key, drops)
-    target = MocapInput(cfg.mocap_target_key, drops, intervals=False)
-    loop = ControlLoop(
-        cfg,
-        gate=gate,
-        own_mocap=own,
-        target_mocap=target,
-        drops=drops,
-        recorder=_Recorder(),
-        link_up=threading.Event(),
-        stop_event=stop,
-        on_death=print,
-    )
+    loop, own, target = offline_control_loop(cfg, gate, stop, on_death=print)
     loop.step.begin(TRACK, 0.0, (1.5, 0.0, cfg.formation.altitude_m), 0.0, 0.0)
     gate.start()
     return loop, own, target

@@ -129,3 +129,40 @@ def offline_vehicle_config(path, extra: dict | None = None):
     with open(path, "w", encoding="utf-8") as f:
         f.write(yaml.safe_dump(data))
     return load_vehicle_config(str(path))
+
+
+class NullRecorder:
+    """A control loop's flight recorder that keeps nothing."""
+
+    def log(self, *a, **k) -> None:
+        pass
+
+    def record_setpoint(self, *a) -> None:
+        pass
+
+
+def offline_control_loop(cfg, gate, stop_event, on_death, loop_cls=None):
+    """A control loop of ``cfg`` (``loop_cls``, default ControlLoop) with no autopilot link up
+    and a recorder that keeps nothing, fed by two new mocap inputs (own, target) that share one
+    drop counter; returns ``(loop, own, target)``. Feed it through ``own.slot`` and
+    ``target.slot``."""
+    import threading
+
+    from flightd.vehicle.control_loop import ControlLoop
+    from flightd.vehicle.inputs import DropCounter, MocapInput
+
+    drops = DropCounter(1)
+    own = MocapInput(cfg.mocap_self_key, drops)
+    target = MocapInput(cfg.mocap_target_key, drops, intervals=False)
+    loop = (loop_cls or ControlLoop)(
+        cfg,
+        gate=gate,
+        own_mocap=own,
+        target_mocap=target,
+        drops=drops,
+        recorder=NullRecorder(),
+        link_up=threading.Event(),
+        stop_event=stop_event,
+        on_death=on_death,
+    )
+    return loop, own, target

@@ -13,18 +13,9 @@ import time
 
 from flightd.vehicle.control_loop import ControlLoop
 from flightd.vehicle.gate import Gate
-from flightd.vehicle.inputs import DropCounter, MocapInput
-from tests.helpers import offline_vehicle_config
+from tests.helpers import offline_control_loop, offline_vehicle_config
 
 from .test_mocap_slot import FakeSample, pose_bytes
-
-
-class _Recorder:
-    def log(self, *a, **k):
-        pass
-
-    def record_setpoint(self, *a):
-        pass
 
 
 class RecordingLoop(ControlLoop):
@@ -57,21 +48,8 @@ def test_no_tick_fires_before_the_hold_in_either_order(tmp_path):
         on_trip=lambda r: None,
         log_event=lambda r: None,
     )
-    drops = DropCounter(1)
-    own = MocapInput(cfg.mocap_self_key, drops)
-    target = MocapInput(cfg.mocap_target_key, drops, intervals=False)
     died: list[str] = []
-    cl = RecordingLoop(
-        cfg,
-        gate=gate,
-        own_mocap=own,
-        target_mocap=target,
-        drops=drops,
-        recorder=_Recorder(),
-        link_up=threading.Event(),
-        stop_event=stop,
-        on_death=died.append,
-    )
+    cl, own, _target = offline_control_loop(cfg, gate, stop, on_death=died.append, loop_cls=RecordingLoop)
 
     def feed():
         # Most samples just after the hold (the schedule learns to wait first), every fifth
