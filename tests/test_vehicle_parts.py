@@ -332,30 +332,41 @@ def test_safety_thread_sees_a_stall_past_the_budget_and_carries_out_the_failsafe
 # inputs
 
 
-def test_own_echo_is_known_by_its_bytes_and_an_impostor_still_counted(base_cfg):
-    """A state on our own key that is byte for byte one we published is our echo (ignored,
-    not counted as a drop); one we did not publish, even with one of our stamps, is an impostor."""
-    inp = Inputs(
-        base_cfg,
+def _quiet_inputs(cfg) -> Inputs:
+    """The daemon's inputs with every callback a no-op."""
+    return Inputs(
+        cfg,
         on_command=lambda c: None,
         on_stall=lambda s: None,
         log_record=lambda topic, rec: None,
         log_every=lambda *a, **k: None,
     )
+
+
+def _state_bytes(vid: int, stamp_s: float, x_m: float, **extra) -> bytes:
+    """An encoded tracking state of vehicle ``vid`` at ``(x_m, 0, 1)``, level, at rest."""
+    return wire.encode_state(
+        wire.VehicleState(
+            vehicle_id=vid,
+            stamp_s=stamp_s,
+            mission_state="track",
+            position_m=[x_m, 0.0, 1.0],
+            velocity_m_s=[0.0, 0.0, 0.0],
+            q=[1.0, 0.0, 0.0, 0.0],
+            **extra,
+        )
+    )
+
+
+def test_own_echo_is_known_by_its_bytes_and_an_impostor_still_counted(base_cfg):
+    """A state on our own key that is byte for byte one we published is our echo (ignored,
+    not counted as a drop); one we did not publish, even with one of our stamps, is an impostor."""
+    inp = _quiet_inputs(base_cfg)
     vid = base_cfg.vehicle_id
     key = wire.state_key(vid)
 
     def state(stamp_s, x_m):
-        return wire.encode_state(
-            wire.VehicleState(
-                vehicle_id=vid,
-                stamp_s=stamp_s,
-                mission_state="track",
-                position_m=[x_m, 0.0, 1.0],
-                velocity_m_s=[0.0, 0.0, 0.0],
-                q=[1.0, 0.0, 0.0, 0.0],
-            )
-        )
+        return _state_bytes(vid, stamp_s, x_m)
 
     mine = state(100.0, 0.0)
     inp.note_published(100.0, mine)
@@ -373,28 +384,12 @@ def test_peer_keys_are_parsed_once_and_bad_keys_every_time(base_cfg):
     each state and never remembered."""
     from flightd.vehicle import inputs as inputs_mod
 
-    inp = Inputs(
-        base_cfg,
-        on_command=lambda c: None,
-        on_stall=lambda s: None,
-        log_record=lambda topic, rec: None,
-        log_every=lambda *a, **k: None,
-    )
+    inp = _quiet_inputs(base_cfg)
     peer = base_cfg.peers[0] if base_cfg.peers else 2
     inp.peers = PeerTable([peer], 1.0, 5.0)
 
     def state(vid, stamp_s, x_m):
-        return wire.encode_state(
-            wire.VehicleState(
-                vehicle_id=vid,
-                stamp_s=stamp_s,
-                mission_state="track",
-                position_m=[x_m, 0.0, 1.0],
-                velocity_m_s=[0.0, 0.0, 0.0],
-                q=[1.0, 0.0, 0.0, 0.0],
-                in_air=True,
-            )
-        )
+        return _state_bytes(vid, stamp_s, x_m, in_air=True)
 
     key = wire.state_key(peer)
     for k in range(3):
