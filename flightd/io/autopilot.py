@@ -416,13 +416,15 @@ class AutopilotLink:
             raise ValueError(f"non-finite setpoint {vals}")
         if not 0.0 <= thrust_norm <= 1.0:
             raise ValueError(f"thrust {thrust_norm} outside 0..1")
-        self._direct().set_attitude(float(roll_deg), float(pitch_deg), float(yaw_deg), float(thrust_norm))
+        self._setpoint_calls().set_attitude(
+            float(roll_deg), float(pitch_deg), float(yaw_deg), float(thrust_norm)
+        )
         if self.link_lost():
             self.setpoints_unconfirmed += 1
         else:
             self.setpoints_sent += 1
 
-    def _direct(self) -> _DirectCalls:
+    def _setpoint_calls(self) -> _DirectCalls:
         """The setpoint path's calls for the current offboard plugin (made at first use, and
         again when :meth:`release_offboard` replaced the plugin)."""
         plugin = self._offboard._plugin
@@ -441,7 +443,7 @@ class AutopilotLink:
         vals = (x, y, z, roll_deg, pitch_deg, yaw_deg)
         if not all_finite(vals):
             raise ValueError("non-finite mocap pose")
-        self._direct().set_vision_position(
+        self._setpoint_calls().set_vision_position(
             int(stamp_s * 1e6),
             float(x),
             float(y),
