@@ -92,13 +92,19 @@ def test_boost_zenoh_threads_of_a_real_session():
     port = free_tcp_port()
     got = _run_child(
         f"""
-import json, os, threading, zenoh
+import json, os, threading, time, zenoh
 from flightd.io import rtsched
 from tests.helpers import zenoh_peer_config
 others = dict(rtsched.thread_names())  # before the session: none of Zenoh's
 session = zenoh.open(zenoh_peer_config({port}))
-names = rtsched.thread_names()
-zenoh_names = sorted(n for n in names.values() if n.startswith(rtsched.ZENOH_THREAD_PREFIXES))
+# a Rust thread names itself once it runs: under load it may still be unnamed when open() returns
+deadline = time.monotonic() + 20.0
+while True:
+    names = rtsched.thread_names()
+    zenoh_names = sorted(n for n in names.values() if n.startswith(rtsched.ZENOH_THREAD_PREFIXES))
+    if zenoh_names or time.monotonic() > deadline:
+        break
+    time.sleep(0.01)
 done = set()
 try:
     boosted = rtsched.boost_zenoh_threads(5, done)
