@@ -29,7 +29,7 @@ Timing covers the flight from the end of take-off to the exit (tracking and land
 daemon prints it at exit as one JSON log line, which this script parses.
 
     python benchmarks/bench_daemon.py [--vehicles 4] [--track-s 40] [--mocap-hz 120]
-        [--trigger timer|mocap] [--window-ms 1.5] [--hold-ms 1.0] [--rt-priority P]
+        [--trigger timer|mocap] [--window-ms 1.5] [--hold-ms 1.0] [--jitter-budget-ms B] [--rt-priority P]
         [--slice-us US] [--sim-rt-priority S] [--out DIR] [--py-spy DIR] [--py-spy-rate HZ]
         [--perf DIR]
 
@@ -57,7 +57,10 @@ sys.path.insert(0, REPO)
 
 from _host import rss_mb  # noqa: E402
 
+from flightd.config_keys import KEY_BY_PATH  # noqa: E402
 from sim.scenario.stack import Stack  # noqa: E402
+
+_JITTER_BUDGET_DEFAULT_MS = KEY_BY_PATH["control.mocap_jitter_budget_ms"].default
 
 
 def cpu_s(pid: int) -> float:
@@ -137,6 +140,13 @@ def main(argv=None) -> int:
     ap.add_argument("--window-ms", type=float, default=1.5, help="control.mocap_window_ms (trigger mocap)")
     ap.add_argument("--hold-ms", type=float, default=1.0, help="control.mocap_hold_ms (trigger mocap)")
     ap.add_argument(
+        "--jitter-budget-ms",
+        type=float,
+        default=_JITTER_BUDGET_DEFAULT_MS,
+        help="control.mocap_jitter_budget_ms (trigger mocap; 0 = the fixed hold; default: the "
+        "daemon's default, %(default)s)",
+    )
+    ap.add_argument(
         "--py-spy",
         default=None,
         metavar="DIR",
@@ -170,6 +180,7 @@ def main(argv=None) -> int:
                 "trigger": args.trigger,
                 "mocap_window_ms": args.window_ms,
                 "mocap_hold_ms": args.hold_ms,
+                "mocap_jitter_budget_ms": args.jitter_budget_ms,
             },
         },
     )
@@ -226,6 +237,7 @@ def main(argv=None) -> int:
         "sim_rt_priority": sim_prio,
         "window_ms": args.window_ms,
         "hold_ms": args.hold_ms,
+        "jitter_budget_ms": args.jitter_budget_ms,
         "sim_loop": sim_loop,
         "trigger": args.trigger,
         "track_s": args.track_s,

@@ -453,14 +453,22 @@ def _semantic_checks(v: dict, probs: _Problems, warns: _Problems, origin: dict, 
     if ctl["trigger"] == "mocap" and _ok(ctl["rate_hz"], ctl["mocap_window_ms"]):
         # the schedule's own rules (windows of neighbouring ticks must stay well apart)
         hold_ms = ctl["mocap_hold_ms"]
+        budget_ms = ctl["mocap_jitter_budget_ms"]
         for param, msg in mocap_window_violations(
             1.0 / ctl["rate_hz"],
             ctl["mocap_window_ms"] / 1000.0,
             None if hold_ms is _MISSING else hold_ms / 1000.0,
+            None if budget_ms is _MISSING else budget_ms / 1000.0,
         ):
             if param == "hold_s":
                 probs.add(
                     "control.mocap_hold_ms", f"{msg} (control.mocap_window_ms)", at("control.mocap_hold_ms")
+                )
+            elif param == "jitter_budget_s":
+                probs.add(
+                    "control.mocap_jitter_budget_ms",
+                    f"{msg} (control.mocap_window_ms)",
+                    at("control.mocap_jitter_budget_ms"),
                 )
             else:
                 probs.add("control.mocap_window_ms", msg, at("control.mocap_window_ms"))

@@ -567,6 +567,21 @@ KEYS: tuple[Key, ...] = (
         divisor=1000.0,
     ),
     Key(
+        "control.mocap_jitter_budget_ms",
+        "float",
+        0.3,
+        "ms",
+        "trigger mocap: the period deviation the arrivals may add; above 0 the hold follows them, "
+        "set to the 99.5 % quantile of recent phase errors less this, never above mocap_hold_ms "
+        "(0: the fixed mocap_hold_ms). The default leaves most of a 1 ms jitter p99 to the "
+        "wake-ups and the phase corrections, which add theirs at any hold",
+        lo=0.0,
+        hi=5.0,
+        rule="<= mocap_window_ms",
+        attr="control.mocap_jitter_budget_s",
+        divisor=1000.0,
+    ),
+    Key(
         "control.hover_thrust_estimator.enabled",
         "bool",
         True,
@@ -948,7 +963,7 @@ class PlannerConfig:
 @built_from_keys("control")
 class ControlConfig:
     """The ``control`` section. ``gains`` holds ``k_t`` .. ``b_z`` (eq. 5); the ``_ms`` keys
-    land in seconds (``mocap_window_s``, ``mocap_hold_s``)."""
+    land in seconds (``mocap_window_s``, ``mocap_hold_s``, ``mocap_jitter_budget_s``)."""
 
     gains: PositionGains = field(default_factory=PositionGains)
 

@@ -114,6 +114,16 @@ def test_example_configs_are_valid_together():
             "control.mocap_hold_ms",
             "must lie within the window (-1 to 1 ms)",
         ),
+        (
+            {"control": {"trigger": "mocap", "mocap_window_ms": 1.0, "mocap_jitter_budget_ms": 1.2}},
+            "control.mocap_jitter_budget_ms",
+            "at most the window (1 ms)",
+        ),
+        (
+            {"control": {"trigger": "mocap", "mocap_jitter_budget_ms": -0.1}},
+            "control.mocap_jitter_budget_ms",
+            "must be >= 0",
+        ),
         ({"vehicle": {"max_thrust_n": 5.0}}, "vehicle.max_thrust_n", "cannot lift"),
     ],
 )

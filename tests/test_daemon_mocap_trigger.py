@@ -65,6 +65,8 @@ def test_mocap_locked_loop_flies_and_takes_fresh_samples(tmp_path):
     timing = json.loads(m[-1].replace("NaN", "null"))
     assert timing["ticks"] > 100
     assert timing["window_hits"] > timing["window_misses"], timing
+    # the hold in force: the adaptive one (default budget) never leaves [-window, configured hold]
+    assert -1.5 <= timing["hold_ms"] <= 1.0, timing
     assert timing["latency_p50_ms"] < 3.0, timing
     # still a 100 Hz loop: the schedule follows the stream's phase, not its own rate
     assert timing["period_mean_ms"] == pytest.approx(10.0, abs=0.2), timing

@@ -67,3 +67,20 @@ def test_percentiles_match_numpys_and_the_ring_keeps_the_newest():
     for i in range(3, 10):
         r.append(float(i))
     assert r.values().tolist() == [6.0, 7.0, 8.0, 9.0] and len(r) == 4
+
+
+def test_the_summary_reports_the_hold_in_force():
+    """With a phase-locked schedule, ``hold_ms`` is the hold the next tick uses: the configured
+    one at start, the adaptive one once tight arrivals have brought it down."""
+    from flightd.vehicle.schedule import MocapLockedSchedule
+    from flightd.vehicle.timing import loop_summary
+
+    s = MocapLockedSchedule(0.01, 0.0015, hold_s=0.001, jitter_budget_s=0.0003)
+    s.start(0.0, 0.004)
+    assert loop_summary(Timing(), 0.01, [], s)["hold_ms"] == pytest.approx(1.0)
+    for _ in range(600):
+        arrival = s.due_s + 5e-5
+        s.after_tick(max(arrival, s.earliest_s()), arrival)
+    out = loop_summary(Timing(), 0.01, [], s)
+    assert out["hold_ms"] == pytest.approx(1e3 * s.hold_s) and out["hold_ms"] < 0.5
+    assert "hold_ms" not in loop_summary(Timing(), 0.01, [])

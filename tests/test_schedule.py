@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flightd.vehicle.schedule import MocapLockedSchedule
+from flightd.vehicle.schedule import ADAPT_MIN, MocapLockedSchedule
 
 P = 0.01  # 100 Hz control
 
@@ -246,3 +246,196 @@ def test_the_order_chosen_never_costs_more_wake_ups_and_fires_at_the_same_instan
             total["chosen"] += n_sleep if s.sleep_first else n_wait
             s.after_tick(fire, arrival if arrival is not None and arrival <= fire else None)
         assert total["chosen"] <= min(total[True], total[False]) + 50, (hold, total)
+
+
+# ---- the adaptive hold (jitter_budget_s > 0) -----------------------------------------------
+
+W, H = 0.0015, 0.001  # the default window and hold
+
+
+def stream(rng, n, kind):
+    """Made-up own-mocap arrivals at 100 Hz (s, sorted): ``tight`` a healthy wired link (most
+    within 0.1 ms of the fastest, a short tail), ``spread`` a loaded machine or a busy Wi-Fi
+    link (a tail over most of the window), ``uniform`` spread evenly over 2 ms."""
+    base = 0.004 + P * np.arange(n)
+    if kind == "tight":
+        noise = rng.exponential(1e-4, n) + rng.normal(0.0, 3e-5, n)
+    elif kind == "spread":
+        noise = rng.exponential(6e-4, n) + rng.normal(0.0, 1e-4, n)
+    else:
+        noise = rng.uniform(0.0, 0.002, n)
+    return np.sort(base + noise)
+
+
+def adaptive(budget_s=0.0003, hold_s=H, **kw):
+    return MocapLockedSchedule(P, W, hold_s=hold_s, jitter_budget_s=budget_s, **kw)
+
+
+def fly_recording_holds(sched, arrivals, ticks):
+    """:func:`fly`, recording the hold each tick used (before it moved for the next)."""
+    holds = []
+    orig = sched.after_tick
+
+    def after_tick(t, arrival):
+        holds.append(sched.hold_s)
+        orig(t, arrival)
+
+    sched.after_tick = after_tick
+    t, lat = fly(sched, arrivals, ticks)
+    return t, lat, np.array([*holds, sched.hold_s])
+
+
+def in_window_quantile(sched, q=0.995):
+    """The quantile of the in-window errors the schedule judges, the way it judges them."""
+    errs = np.array(sched._adapt_errors)
+    k = max(1, int(np.ceil((1 - q) * errs.size)))
+    return np.sort(errs)[-k]
+
+
+@pytest.mark.parametrize(
+    "kind, budget_s",
+    [("tight", 0.0003), ("tight", 0.0001), ("tight", 0.001), ("spread", 0.0003), ("uniform", 0.0003)],
+)
+def test_the_hold_settles_at_the_quantile_less_the_budget_within_its_bounds(kind, budget_s):
+    rng = np.random.default_rng(11)
+    n = 3000
+    s = adaptive(budget_s)
+    arrivals = stream(rng, n, kind)
+    s.start(0.0, arrivals[0])
+    fly(s, arrivals, n - 10)
+    assert s.adaptive and s.locked
+    want = min(H, max(-W, in_window_quantile(s) - budget_s))
+    # within one recomputation's drift of the rule, never outside [-window, configured hold]
+    assert -W <= s.hold_s <= H
+    assert s.hold_s == pytest.approx(want, abs=1e-4), (kind, s.hold_s, want)
+
+
+def test_tight_arrivals_shorten_the_hold_and_spread_ones_keep_the_configured_hold():
+    rng = np.random.default_rng(12)
+    n = 3000
+    tight, spread = adaptive(), adaptive()
+    for s, kind in ((tight, "tight"), (spread, "spread")):
+        arrivals = stream(rng, n, kind)
+        s.start(0.0, arrivals[0])
+        fly(s, arrivals, n - 10)
+    assert tight.hold_s < 0.5 * H
+    assert spread.hold_s == pytest.approx(H)
+    # the largest budget on a perfectly regular stream: the hold goes to the window's open
+    s = adaptive(W)
+    arrivals = 0.004 + P * np.arange(n)
+    s.start(0.0, arrivals[0])
+    fly(s, arrivals, n - 10)
+    assert s.hold_s == pytest.approx(-W, abs=1e-9)
+
+
+def test_the_hold_never_moves_more_than_the_slew_per_tick_and_never_leaves_its_bounds():
+    """A stream that turns from tight to spread and back, with a stall and a burst of late
+    samples in between: however the target jumps, one tick moves the hold by at most the slew."""
+    rng = np.random.default_rng(13)
+    n = 6000
+    tight, spread = stream(rng, n, "tight"), stream(rng, n, "spread")
+    arrivals = np.concatenate((tight[:2000], spread[2000:4000], tight[4000:]))
+    arrivals[3000:3020] += 0.003  # 20 late, past the window
+    arrivals = np.sort(np.delete(arrivals, np.arange(4500, 4600)))  # a 1 s stall
+    for slew in (1e-5, 2e-6):
+        s = adaptive(hold_slew_s=slew)
+        s.start(0.0, arrivals[0])
+        _, _, holds = fly_recording_holds(s, arrivals, n - 200)
+        steps = np.abs(np.diff(holds))
+        assert steps.max() <= slew + 1e-12
+        assert holds.min() >= -W and holds.max() <= H
+        assert holds.min() < 0.5 * H and holds[2500:3500].max() == pytest.approx(H)  # it did move
+
+
+def test_before_enough_history_the_hold_is_the_configured_one():
+    rng = np.random.default_rng(14)
+    s = adaptive()
+    arrivals = stream(rng, 400, "tight")
+    s.start(0.0, arrivals[0])
+    fly(s, arrivals, ADAPT_MIN - 1)
+    assert s.hold_s == H and s.hold_target_s == H
+
+
+def test_a_burst_of_late_samples_or_a_stall_does_not_yank_the_hold():
+    """Late samples are few against the history, and a stall adds none: the hold stays near
+    where the stream put it, moving by at most the slew per tick meanwhile."""
+    rng = np.random.default_rng(15)
+    n = 4000
+    arrivals = stream(rng, n, "tight")
+    arrivals[2500:2504] += 0.0012  # four late, still in the window
+    arrivals = np.sort(np.delete(arrivals, np.arange(3000, 3300)))  # a 3 s stall
+    s = adaptive()
+    s.start(0.0, arrivals[0])
+    _, _, holds = fly_recording_holds(s, arrivals, 3600)
+    settled = holds[2000:2500]
+    after = holds[2500:]
+    assert np.ptp(settled) < 1e-4
+    assert np.abs(after - settled.mean()).max() < 2e-4
+    assert s.misses >= 290  # the stream did stall
+
+
+def test_budget_zero_is_the_fixed_hold():
+    """Budget 0: the schedule is today's, tick for tick, on any stream."""
+    rng = np.random.default_rng(16)
+    for kind in ("tight", "spread", "uniform"):
+        arrivals = stream(rng, 2000, kind)
+        fixed, zero = MocapLockedSchedule(P, W, hold_s=H), adaptive(0.0)
+        assert not zero.adaptive
+        runs = []
+        for s in (fixed, zero):
+            s.start(0.0, arrivals[0])
+            runs.append(fly(s, arrivals, 1900))
+        assert np.array_equal(runs[0][0], runs[1][0]) and runs[0][1] == runs[1][1]
+        assert zero.hold_s == H
+
+
+@pytest.mark.parametrize("kind", ["tight", "spread", "uniform"])
+def test_the_arrivals_add_about_the_budget_to_the_period_deviation(kind):
+    """Period deviation p99 over a synthetic stream: at most the budget plus the bounded phase
+    corrections and the simulated wake-up, or what the fixed hold gives where it is larger;
+    and on a tight stream the latency falls by about the hold given up."""
+    rng = np.random.default_rng(17)
+    n = 4000
+    arrivals = stream(rng, n, kind)
+    res = {}
+    for budget in (0.0, 0.0003):
+        s = adaptive(budget)
+        s.start(0.0, arrivals[0])
+        t, lat = fly(s, arrivals, n - 10)
+        taken = np.array([x for x in lat[1000:] if x is not None])
+        res[budget] = (np.percentile(jitter(t[1000:]), 99), np.percentile(taken, 99), np.median(taken))
+    jit_fixed, jit = res[0.0][0], res[0.0003][0]
+    slack = 5e-5 + 2 * 0.2 * res[0.0003][1] + 1e-5  # wake-up, corrections, slew
+    assert jit <= max(0.0003 + slack, jit_fixed + 1e-5), (kind, res)
+    assert res[0.0003][1] <= res[0.0][1] + 1e-9  # never waits longer than the fixed hold
+    if kind == "tight":
+        assert res[0.0003][2] < res[0.0][2] - 0.5 * H  # the median wait given back
+        assert res[0.0003][1] < res[0.0][1] - 0.5 * H
+
+
+def test_every_instant_uses_the_hold_in_force():
+    rng = np.random.default_rng(18)
+    s = adaptive()
+    arrivals = stream(rng, 2000, "tight")
+    s.start(0.0, arrivals[0])
+    fly(s, arrivals, 1900)
+    assert s.hold_s < 0.5 * H
+    assert s.earliest_s() == s.due_s + s.hold_s
+    # the quiet slot is a whole number of periods past this hold's firing, not the configured one's
+    k = (s.after_tick_slot_s(s.due_s + 0.003, 0.001) - (s.due_s + s.hold_s + 0.001)) / P
+    assert k == pytest.approx(round(k), abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        ({"jitter_budget_s": -1e-4}, "jitter_budget_s"),
+        ({"jitter_budget_s": 0.002}, "jitter_budget_s"),
+        ({"jitter_budget_s": float("nan")}, "jitter_budget_s"),
+        ({"jitter_budget_s": 1e-4, "hold_slew_s": 0.0}, "hold_slew_s"),
+        ({"jitter_budget_s": 1e-4, "hold_slew_s": float("inf")}, "hold_slew_s"),
+    ],
+)
+def test_bad_adaptive_parameters_are_named(kw, words):
+    with pytest.raises(ValueError, match=words):
+        MocapLockedSchedule(P, W, hold_s=H, **kw)

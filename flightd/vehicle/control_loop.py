@@ -215,8 +215,12 @@ class ControlLoop:
         sched = None
         slot = self._own.slot
         if self.cfg.control.trigger == "mocap":
+            ctl = self.cfg.control
             sched = MocapLockedSchedule(
-                period, self.cfg.control.mocap_window_s, hold_s=self.cfg.control.mocap_hold_s
+                period,
+                ctl.mocap_window_s,
+                hold_s=ctl.mocap_hold_s,
+                jitter_budget_s=ctl.mocap_jitter_budget_s,
             )
             sched.start(next_t, slot.newest_arrival_s)
             self.schedule = sched

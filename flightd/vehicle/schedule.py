@@ -19,10 +19,38 @@ It locks when the mocap rate is the control rate or an integer multiple of it (1
 mocap with a 100 Hz loop); at another ratio (120 Hz mocap, 100 Hz loop) the arrivals slide
 through the window and the loop behaves like the timer, with at most ``window_s`` of extra
 period deviation. :attr:`locked` says which case holds.
+
+The hold can follow the arrivals (``jitter_budget_s > 0``): a fixed hold must be set for the
+widest spread the stream may have, and when the arrivals are tight every tick then waits for it
+after its sample is in. The adaptive hold is set from where recent samples arrived instead, so
+that only the latest few per cent of them tick after it, later by at most ``jitter_budget_s``:
+
+    target = clamp(q(errors) - jitter_budget_s, -window_s, hold_max_s)
+
+``q`` is the 99.5 % quantile of the last :data:`ADAPT_HISTORY` in-window phase errors (recomputed
+every :data:`ADAPT_EVERY` ticks with a partial selection, not a sort per tick) and
+``hold_max_s`` the configured hold, which the hold never exceeds. Why that rule: a tick fires at
+``max(hold, error)`` past the expected arrival, so two successive ticks differ by at most
+``max(error) - hold``; with the hold at ``q - jitter_budget_s``, that is at most
+``jitter_budget_s`` unless one of the two samples lies beyond ``q`` (about 1 % of the periods
+for the 99.5 % quantile), so the arrivals add at most about ``jitter_budget_s`` to the period
+deviation p99 (the wake-ups and the phase corrections add their share, as with a fixed hold),
+while a sample waits for the hold only as long as that allows. The hold moves towards the target
+by at most ``hold_slew_s`` per tick, so its own motion adds at most that much to one period,
+and a burst of late samples or a stall moves it gradually; before :data:`ADAPT_MIN` in-window
+samples it stays at the configured hold.
+
+On a jittery link (Wi-Fi, a busy network, a loaded mocap host) the quantile grows and the hold
+rises to the configured one within about a second (the slew), which is today's fixed-hold
+behaviour; an arrival spread wider than the hold then moves the ticks as it does with the fixed
+hold. It falls back once the spread has been tight for some seconds (the late samples leave the
+history). Samples outside the window do not enter the quantile: their ticks fire at the window's
+close whatever the hold.
 """
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections import deque
 
@@ -34,6 +62,16 @@ DEFAULT_MAX_CORRECTION_S = 0.00025
 _LOCK_HISTORY = 50
 #: fraction of those ticks that must find their sample inside the window
 _LOCK_FRACTION = 0.8
+#: adaptive hold: in-window phase errors kept for its quantile (ticks that took a sample)
+ADAPT_HISTORY = 1000
+#: adaptive hold: in-window samples needed before the hold leaves the configured value
+ADAPT_MIN = 200
+#: adaptive hold: ticks between two recomputations of the quantile
+ADAPT_EVERY = 50
+#: adaptive hold: the quantile of the phase errors the hold is set from (fraction)
+ADAPT_QUANTILE = 0.995
+#: adaptive hold: bound on its move per tick (s) unless given
+DEFAULT_HOLD_SLEW_S = 1e-5
 
 
 class MocapLockedSchedule:
@@ -43,7 +81,11 @@ class MocapLockedSchedule:
     after the expected arrival a sample still counts as this tick's sample (0 < window_s <=
     period_s / 4); ``hold_s`` the earliest a tick fires, relative to the expected arrival
     (-window_s <= hold_s <= window_s; default -window_s: on every arrival in the window);
-    ``gain`` the fraction of the phase error corrected per tick (0 < gain <= 1);
+    ``jitter_budget_s`` (0 <= jitter_budget_s <= window_s) how much period deviation the
+    arrivals may add: above 0 the hold follows them (see the module docstring), never above
+    ``hold_s``; 0 keeps the hold fixed at ``hold_s``; ``hold_slew_s`` the bound on the adaptive
+    hold's move per tick (default 10 µs); ``gain`` the fraction of the phase error corrected
+    per tick (0 < gain <= 1);
     ``max_correction_s`` the bound on one correction, so one late sample moves the schedule by
     little and the period by at most this much (default: 0.25 ms, or the window if smaller).
 
@@ -60,14 +102,18 @@ class MocapLockedSchedule:
         window_s: float = 0.001,
         *,
         hold_s: float | None = None,
+        jitter_budget_s: float = 0.0,
+        hold_slew_s: float = DEFAULT_HOLD_SLEW_S,
         gain: float = 0.2,
         max_correction_s: float | None = None,
     ):
         if hold_s is None:
             hold_s = -window_s
-        bad = mocap_window_violations(period_s, window_s, hold_s)
+        bad = mocap_window_violations(period_s, window_s, hold_s, jitter_budget_s)
         if bad:
             raise ValueError(bad[0][1])
+        if not (math.isfinite(hold_slew_s) and hold_slew_s > 0):
+            raise ValueError(f"hold_slew_s must be positive and finite, got {hold_slew_s}")
         if not 0 < gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {gain}")
         if max_correction_s is None:
@@ -76,7 +122,19 @@ class MocapLockedSchedule:
             raise ValueError(f"max_correction_s must be in (0, window_s], got {max_correction_s}")
         self.period_s = float(period_s)
         self.window_s = float(window_s)
+        #: the hold in force (s past the expected arrival): the configured one, or the adaptive
+        #: one moving towards :attr:`hold_target_s`; every instant the schedule gives uses it
         self.hold_s = float(hold_s)
+        #: the configured hold, the adaptive hold's upper bound (s)
+        self.hold_max_s = float(hold_s)
+        self.jitter_budget_s = float(jitter_budget_s)
+        self.hold_slew_s = float(hold_slew_s)
+        #: where the adaptive hold is heading (s); the configured hold while it is off
+        self.hold_target_s = float(hold_s)
+        self._adapt_errors: deque[float] | None = (
+            deque(maxlen=ADAPT_HISTORY) if self.jitter_budget_s > 0 else None
+        )
+        self._adapt_countdown = ADAPT_EVERY
         self.gain = float(gain)
         self.max_correction_s = float(max_correction_s)
         #: expected arrival of the sample of the next tick; None until :meth:`start`
@@ -145,6 +203,30 @@ class MocapLockedSchedule:
         h = self._before_hold
         return not h or 2 * self._before_hold_n >= len(h)
 
+    @property
+    def adaptive(self) -> bool:
+        """True when the hold follows the arrivals (``jitter_budget_s > 0``)."""
+        return self._adapt_errors is not None
+
+    def _adapt_hold(self, err_s: float | None) -> None:
+        """Take one tick's in-window phase error (``None``: none) and move the hold one step."""
+        errs = self._adapt_errors
+        if err_s is not None:
+            errs.append(err_s)
+        self._adapt_countdown -= 1
+        if self._adapt_countdown <= 0:
+            self._adapt_countdown = ADAPT_EVERY
+            n = len(errs)
+            if n >= ADAPT_MIN:
+                # the k-th largest of n is the (1 - k/n) quantile: a partial selection, no sort
+                k = max(1, math.ceil((1.0 - ADAPT_QUANTILE) * n))
+                q = heapq.nlargest(k, errs)[-1]
+                self.hold_target_s = max(-self.window_s, min(self.hold_max_s, q - self.jitter_budget_s))
+        d = self.hold_target_s - self.hold_s
+        if d:
+            slew = self.hold_slew_s
+            self.hold_s += slew if d > slew else -slew if d < -slew else d
+
     def phase_error_s(self, arrival_s: float) -> float:
         """Arrival minus the expected arrival, wrapped into [-period/2, period/2)."""
         p = self.period_s
@@ -161,6 +243,7 @@ class MocapLockedSchedule:
             raise RuntimeError("after_tick() before start()")
         correction = 0.0
         in_window = False
+        err = None
         if arrival_s is not None and math.isfinite(arrival_s):
             in_window = abs(arrival_s - self.due_s) <= self.window_s
             err = self.phase_error_s(arrival_s)
@@ -185,6 +268,8 @@ class MocapLockedSchedule:
         else:
             self.misses += 1
         self._history.append(in_window)
+        if self._adapt_errors is not None:
+            self._adapt_hold(err if in_window else None)
         self.due_s += self.period_s + correction
         # Stalled past whole periods: skip them, keeping the phase, instead of ticking in a burst.
         late = t_tick_s - (self.due_s + self.window_s)

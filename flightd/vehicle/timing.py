@@ -129,7 +129,8 @@ def loop_summary(timing: Timing, period_s: float, intervals_s, schedule=None) ->
     """:meth:`Timing.summary`, plus how regular the own-mocap stream arrived (``intervals_s``:
     recent arrival intervals, s) and, with a phase-locked ``schedule``
     (:class:`~flightd.vehicle.schedule.MocapLockedSchedule`), the lock: window hits and misses
-    and where the taken samples arrived relative to the expected arrival (ms)."""
+    and where the taken samples arrived relative to the expected arrival (ms), and the hold in
+    force at the time of the summary (``hold_ms``; it moves only with an adaptive hold)."""
     out = timing.summary(period_s)
     iv = _values(intervals_s)
     if iv.size:
@@ -137,7 +138,12 @@ def loop_summary(timing: Timing, period_s: float, intervals_s, schedule=None) ->
         out["mocap_interval_median_ms"] = 1e3 * med
         out["mocap_interval_dev_p99_ms"] = 1e3 * percentiles(np.abs(iv - med), (99,))[0]
     if schedule is not None:
-        out.update(mocap_locked=schedule.locked, window_hits=schedule.hits, window_misses=schedule.misses)
+        out.update(
+            mocap_locked=schedule.locked,
+            window_hits=schedule.hits,
+            window_misses=schedule.misses,
+            hold_ms=1e3 * schedule.hold_s,
+        )
         errs = _values(schedule.errors_s)
         if errs.size:
             p1, p50, p99 = percentiles(errs, (1, 50, 99))
