@@ -422,8 +422,13 @@ def test_every_instant_uses_the_hold_in_force():
     assert s.hold_s < 0.5 * H
     assert s.earliest_s() == s.due_s + s.hold_s
     # the quiet slot is a whole number of periods past this hold's firing, not the configured one's
-    k = (s.after_tick_slot_s(s.due_s + 0.003, 0.001) - (s.due_s + s.hold_s + 0.001)) / P
+    k = (s.after_tick_slot_s(s.due_s + 0.003, 0.002) - (s.due_s + s.hold_s + 0.002)) / P
     assert k == pytest.approx(round(k), abs=1e-6)
+    # but never inside the window, however short the hold: a late sample still arrives there
+    s.hold_s = -W
+    for t in np.linspace(s.due_s, s.due_s + P, 23):
+        phase = (s.after_tick_slot_s(t, 0.0015) - s.due_s) % P
+        assert phase == pytest.approx(W, abs=1e-9)
 
 
 @pytest.mark.parametrize(

@@ -175,12 +175,14 @@ class MocapLockedSchedule:
 
     def after_tick_slot_s(self, t_s: float, margin_s: float, slack_s: float = 0.0) -> float:
         """The first instant ``margin_s`` past a tick's earliest firing (``due + hold_s`` of
-        some period) that is no earlier than ``t_s - slack_s``: where other work of the process
-        disturbs neither the arrival of the next sample nor the tick it wakes."""
+        some period), but not before that period's window closes, that is no earlier than
+        ``t_s - slack_s``: where other work of the process disturbs neither the arrival of the
+        next sample nor the tick it wakes. (A short adaptive hold would otherwise put it inside
+        the window, where a late sample still arrives.)"""
         if self.due_s is None:
             raise RuntimeError("after_tick_slot_s() before start()")
         p = self.period_s
-        first = self.due_s + self.hold_s + margin_s
+        first = self.due_s + max(self.hold_s + margin_s, self.window_s)
         k = math.ceil((t_s - slack_s - first) / p)
         return first + k * p
 
