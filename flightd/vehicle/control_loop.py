@@ -173,7 +173,8 @@ class ControlLoop:
         thread; the state publisher and the planner ask).
 
         Phase-locked and locked: the nearest instant just after a tick (``QUIET_MARGIN_S`` past
-        its earliest firing), no earlier than a quarter period before ``t_s``. Work there holds
+        its earliest firing with the hold in force, never before the window's close), no
+        earlier than a quarter period before ``t_s``. Work there holds
         the GIL while neither a mocap sample nor the tick needs it; at a random phase it makes
         a sample that arrives meanwhile wait for it (and, when that thread is preempted by
         another process's real-time threads, for them too), and a late sample misses its tick.
