@@ -356,22 +356,54 @@ def test_before_enough_history_the_hold_is_the_configured_one():
     assert s.hold_s == H and s.hold_target_s == H
 
 
-def test_a_burst_of_late_samples_or_a_stall_does_not_yank_the_hold():
-    """Late samples are few against the history, and a stall adds none: the hold stays near
-    where the stream put it, moving by at most the slew per tick meanwhile."""
+def test_a_burst_of_late_samples_does_not_yank_the_hold():
+    """Four late samples (still in the window) are few against the history: the hold stays
+    near where the stream put it."""
     rng = np.random.default_rng(15)
-    n = 4000
+    n = 3000
     arrivals = stream(rng, n, "tight")
-    arrivals[2500:2504] += 0.0012  # four late, still in the window
-    arrivals = np.sort(np.delete(arrivals, np.arange(3000, 3300)))  # a 3 s stall
+    arrivals[2500:2504] += 0.0012
     s = adaptive()
     s.start(0.0, arrivals[0])
-    _, _, holds = fly_recording_holds(s, arrivals, 3600)
+    _, _, holds = fly_recording_holds(s, arrivals, n - 10)
     settled = holds[2000:2500]
-    after = holds[2500:]
     assert np.ptp(settled) < 1e-4
-    assert np.abs(after - settled.mean()).max() < 2e-4
+    assert np.abs(holds[2500:] - settled.mean()).max() < 2e-4
+
+
+@pytest.mark.parametrize("lost_every", [50, 100])
+def test_ticks_without_a_sample_count_at_the_close(lost_every):
+    """Lost samples: one in 100 or 50 is more than the half per cent the 99.5 % quantile
+    allows, and each such tick fires at the window's close; so the hold rises to the configured
+    one. One in 1000 is below it, and the hold stays short."""
+    rng = np.random.default_rng(19)
+    n = 4000
+    arrivals = stream(rng, n, "tight")
+    sparse = np.delete(arrivals, np.arange(500, n, 1000))
+    lossy = np.delete(arrivals, np.arange(500, n, lost_every))
+    few, many = adaptive(), adaptive()
+    for s, arr in ((few, sparse), (many, lossy)):
+        s.start(0.0, arr[0])
+        fly(s, arr, n - 100)
+    assert few.hold_s < 0.5 * H
+    assert many.hold_s == pytest.approx(H) and many.misses >= (n - 600) // lost_every
+
+
+def test_a_stall_raises_the_hold_by_the_slew_and_it_falls_back_once_the_history_turns_over():
+    """A 3 s stall: every tick in it fires at the close, so the hold goes up to the configured
+    one (by at most the slew per tick) and comes back once the stall has left the history."""
+    rng = np.random.default_rng(15)
+    n = 6000
+    arrivals = stream(rng, n, "tight")
+    arrivals = np.sort(np.delete(arrivals, np.arange(3000, 3300)))
+    s = adaptive()
+    s.start(0.0, arrivals[0])
+    _, _, holds = fly_recording_holds(s, arrivals, n - 400)
     assert s.misses >= 290  # the stream did stall
+    assert holds[2900] < 0.5 * H
+    assert holds[3000:4000].max() == pytest.approx(H)
+    assert np.abs(np.diff(holds)).max() <= s.hold_slew_s + 1e-12
+    assert holds[-1] < 0.5 * H  # 1000 ticks later the stall is out of the history
 
 
 def test_budget_zero_is_the_fixed_hold():

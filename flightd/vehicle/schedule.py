@@ -27,8 +27,9 @@ that only the latest few per cent of them tick after it, later by at most ``jitt
 
     target = clamp(q(errors) - jitter_budget_s, -window_s, hold_max_s)
 
-``q`` is the 99.5 % quantile of the last :data:`ADAPT_HISTORY` in-window phase errors (recomputed
-every :data:`ADAPT_EVERY` ticks with a partial selection, not a sort per tick) and
+``q`` is the 99.5 % quantile of the phase errors of the last :data:`ADAPT_HISTORY` ticks, a tick
+without a sample in its window counting as one at the window's close, where it fires
+(recomputed every :data:`ADAPT_EVERY` ticks with a partial selection, not a sort per tick) and
 ``hold_max_s`` the configured hold, which the hold never exceeds. Why that rule: a tick fires at
 ``max(hold, error)`` past the expected arrival, so two successive ticks differ by at most
 ``max(error) - hold``; with the hold at ``q - jitter_budget_s``, that is at most
@@ -37,15 +38,18 @@ for the 99.5 % quantile), so the arrivals add at most about ``jitter_budget_s`` 
 deviation p99 (the wake-ups and the phase corrections add their share, as with a fixed hold),
 while a sample waits for the hold only as long as that allows. The hold moves towards the target
 by at most ``hold_slew_s`` per tick, so its own motion adds at most that much to one period,
-and a burst of late samples or a stall moves it gradually; before :data:`ADAPT_MIN` in-window
-samples it stays at the configured hold.
+and a burst of late samples or a stall moves it gradually; before :data:`ADAPT_MIN` ticks of
+history it stays at the configured hold.
 
 On a jittery link (Wi-Fi, a busy network, a loaded mocap host) the quantile grows and the hold
 rises to the configured one within about a second (the slew), which is today's fixed-hold
 behaviour; an arrival spread wider than the hold then moves the ticks as it does with the fixed
 hold. It falls back once the spread has been tight for some seconds (the late samples leave the
-history). Samples outside the window do not enter the quantile: their ticks fire at the window's
-close whatever the hold.
+history). A tick whose window closes without a sample (a sample lost or later than the window,
+a stream at a rate the loop does not lock to) fires at the close, ``window_s - hold`` after its
+earliest instant: such ticks enter the quantile at ``window_s``, so that once they are more than
+about half a per cent of the ticks (enough to move the period deviation's p99) the hold rises to
+the configured one, as for late samples, instead of leaving the misses a longer jump.
 """
 
 from __future__ import annotations
@@ -62,9 +66,9 @@ DEFAULT_MAX_CORRECTION_S = 0.00025
 _LOCK_HISTORY = 50
 #: fraction of those ticks that must find their sample inside the window
 _LOCK_FRACTION = 0.8
-#: adaptive hold: in-window phase errors kept for its quantile (ticks that took a sample)
+#: adaptive hold: ticks whose phase errors are kept for its quantile (a miss counts as the close)
 ADAPT_HISTORY = 1000
-#: adaptive hold: in-window samples needed before the hold leaves the configured value
+#: adaptive hold: ticks of history needed before the hold leaves the configured value
 ADAPT_MIN = 200
 #: adaptive hold: ticks between two recomputations of the quantile
 ADAPT_EVERY = 50
@@ -210,11 +214,11 @@ class MocapLockedSchedule:
         """True when the hold follows the arrivals (``jitter_budget_s > 0``)."""
         return self._adapt_errors is not None
 
-    def _adapt_hold(self, err_s: float | None) -> None:
-        """Take one tick's in-window phase error (``None``: none) and move the hold one step."""
+    def _adapt_hold(self, err_s: float) -> None:
+        """Take one tick's phase error (s; ``window_s`` for a tick without a sample in its
+        window) and move the hold one step."""
         errs = self._adapt_errors
-        if err_s is not None:
-            errs.append(err_s)
+        errs.append(err_s)
         self._adapt_countdown -= 1
         if self._adapt_countdown <= 0:
             self._adapt_countdown = ADAPT_EVERY
@@ -271,7 +275,7 @@ class MocapLockedSchedule:
             self.misses += 1
         self._history.append(in_window)
         if self._adapt_errors is not None:
-            self._adapt_hold(err if in_window else None)
+            self._adapt_hold(err if in_window else self.window_s)
         self.due_s += self.period_s + correction
         # Stalled past whole periods: skip them, keeping the phase, instead of ticking in a burst.
         late = t_tick_s - (self.due_s + self.window_s)
