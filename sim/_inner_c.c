@@ -127,9 +127,10 @@ static void torque(const double *k, const double *q, const double *w, const doub
     tau[2] = wx * jy * wy - wy * jx * wx - k[C_JKR2] * oz;
 }
 
-/* sim.dynamics.rk4_inplace without the touchdown speed (not used in lockstep); returns on_ground */
+/* sim.dynamics.rk4_inplace; returns on_ground. touch (NULL in lockstep, which does not read it):
+ * written {touchdown, touchdown speed [m/s]} */
 static int rk4(const double *k, double *s, double thrust, const double *tau, double dt, const double *ext,
-               double ground) {
+               double ground, double *touch) {
     double t = fmin_py(fmax_py(thrust, 0.0), k[C_TMAX]);
     double mx = k[C_TAUX], my = k[C_TAUY], mz = k[C_TAUZ];
     double tx = fmin_py(fmax_py(tau[0], -mx), mx);
@@ -141,6 +142,7 @@ static int rk4(const double *k, double *s, double thrust, const double *tau, dou
     double jx = k[C_JX], jy = k[C_JY], jz = k[C_JZ];
     double p0 = s[0], p1 = s[1], p2 = s[2], v0 = s[3], v1 = s[4], v2 = s[5];
     double q0 = s[6], q1 = s[7], q2 = s[8], q3 = s[9], w0 = s[10], w1 = s[11], w2 = s[12];
+    int before = p2 <= ground + 1e-9;
     double h = 0.5 * dt;
     double jzy = jz - jy, jxz = jx - jz, jyx = jy - jx;
     /* k1 */
@@ -214,7 +216,12 @@ static int rk4(const double *k, double *s, double thrust, const double *tau, dou
     s[0] = p0, s[1] = p1, s[2] = p2, s[3] = v0, s[4] = v1, s[5] = v2;
     s[6] = q0 / qn, s[7] = q1 / qn, s[8] = q2 / qn, s[9] = q3 / qn;
     s[10] = w0, s[11] = w1, s[12] = w2;
+    if (touch) touch[0] = touch[1] = 0.0;
     if (s[2] > ground) return 0;
+    if (touch && !before) {
+        touch[0] = 1.0;
+        touch[1] = fmax_py(0.0, -s[5]);
+    }
     s[2] = ground;
     s[3] = s[4] = s[5] = 0.0;
     s[10] = s[11] = s[12] = 0.0;
@@ -245,7 +252,7 @@ static PyObject *eq16_rk4(PyObject *self, PyObject *args) {
         for (Py_ssize_t i = 0; i < n; i++) {
             double *s = x + 13 * i;
             torque(k, s + 6, s + 10, qd + 4 * i, tau + 3 * i);
-            rk4(k, s, th[i], tau + 3 * i, dt, ext + 3 * i, k[C_GROUND]);
+            rk4(k, s, th[i], tau + 3 * i, dt, ext + 3 * i, k[C_GROUND], NULL);
         }
     }
     Py_END_ALLOW_THREADS
@@ -440,30 +447,17 @@ static inline double curve_inverse(double t, double fac) {
     return fmin_py(1.0, (-b + sqrt(b * b + 4.0 * fac * t)) / (2.0 * fac));
 }
 
-/* InnerLoopPlant.step after the inner loop's torques u: mixer (mixf: roll, pitch, yaw factors,
- * then the autopilot's thrust-curve parameter), motors, drag, RK4; q, v the state at the start
- * of the step; tail t_st the T_* block of vehicle row s */
-static void plant_tail(const double *k, double *s, double *t_st, const double *mixf, double thrust_norm,
-                       const double *u, const double *q, const double *v, int on_ground, const double *ext_in,
-                       double dt, double a_m, double *tau_out) {
-    double f[4];
-    mix4(mixf, thrust_norm, u, f, t_st);
-    /* QuadMotors.step */
-    double *g = t_st + T_MOT, fac = k[P_CURVE_TRUE];
-    t_st[T_RUN] += dt;
-    double sag = k[P_SAG] * t_st[T_RUN] / 60.0;
-    double scale = k[P_SCALE] * fmax_py(0.0, 1.0 - sag);
-    for (int i = 0; i < 4; i++) {
-        double cmd = curve_inverse(f[i], mixf[3]);
-        double c = fmin_py(1.0, fmax_py(0.0, cmd));
-        g[i] += a_m * (scale * (fac * c * c + (1.0 - fac) * c) - g[i]);
-    }
+/* QuadMotors.step's outputs from the thrust fractions g, then rotor_drag_force_n on the state at
+ * the start of the step (q, v), the external force (not felt on the ground) and the RK4 step;
+ * extra (NULL in lockstep): written {touchdown, touchdown speed [m/s], collective thrust [N]} */
+static void forces_rk4(const double *k, double *s, double *t_st, const double *q, const double *v, int on_ground,
+                       const double *ext_in, double dt, double *tau_out, double *extra) {
+    double *g = t_st + T_MOT;
     double thrust_n = 0.25 * k[P_TMAX] * (g[0] + g[1] + g[2] + g[3]);
     double tau[3];
     tau[0] = 0.5 * k[P_TAUX] * (SX[0] * g[0] + SX[1] * g[1] + SX[2] * g[2] + SX[3] * g[3]);
     tau[1] = 0.5 * k[P_TAUY] * (SY[0] * g[0] + SY[1] * g[1] + SY[2] * g[2] + SY[3] * g[3]);
     tau[2] = 0.5 * k[P_TAUZ] * (SZ[0] * g[0] + SZ[1] * g[1] + SZ[2] * g[2] + SZ[3] * g[3]);
-    /* rotor_drag_force_n on the state at the start of the step */
     double dx = 0.0, dy = 0.0, dz = 0.0, d0 = k[P_DRAG0], d1 = k[P_DRAG1], d2 = k[P_DRAG2];
     if (!(d0 == 0.0 && d1 == 0.0 && d2 == 0.0)) {
         double qw = q[0], x = q[1], y = q[2], z = q[3];
@@ -479,13 +473,49 @@ static void plant_tail(const double *k, double *s, double *t_st, const double *m
     }
     double e0 = on_ground ? 0.0 : ext_in[0], e1 = on_ground ? 0.0 : ext_in[1], e2 = on_ground ? 0.0 : ext_in[2];
     double ext[3] = {e0 + dx, e1 + dy, e2 + dz};
-    t_st[T_GROUND] = rk4(k, s, thrust_n, tau, dt, ext, k[P_GROUND]);
+    t_st[T_GROUND] = rk4(k, s, thrust_n, tau, dt, ext, k[P_GROUND], extra);
     tau_out[0] = tau[0], tau_out[1] = tau[1], tau_out[2] = tau[2];
+    if (extra) extra[2] = thrust_n;
+}
+
+/* InnerLoopPlant.step after the inner loop's torques u: mixer (mixf: roll, pitch, yaw factors,
+ * then the autopilot's thrust-curve parameter), motors, drag, RK4; q, v the state at the start
+ * of the step; tail t_st the T_* block of vehicle row s */
+static void plant_tail(const double *k, double *s, double *t_st, const double *mixf, double thrust_norm,
+                       const double *u, const double *q, const double *v, int on_ground, const double *ext_in,
+                       double dt, double a_m, double *tau_out, double *extra) {
+    double f[4];
+    mix4(mixf, thrust_norm, u, f, t_st);
+    /* QuadMotors.step */
+    double *g = t_st + T_MOT, fac = k[P_CURVE_TRUE];
+    t_st[T_RUN] += dt;
+    double sag = k[P_SAG] * t_st[T_RUN] / 60.0;
+    double scale = k[P_SCALE] * fmax_py(0.0, 1.0 - sag);
+    for (int i = 0; i < 4; i++) {
+        double cmd = curve_inverse(f[i], mixf[3]);
+        double c = fmin_py(1.0, fmax_py(0.0, cmd));
+        g[i] += a_m * (scale * (fac * c * c + (1.0 - fac) * c) - g[i]);
+    }
+    forces_rk4(k, s, t_st, q, v, on_ground, ext_in, dt, tau_out, extra);
+}
+
+/* InnerLoopPlant.step with the motors off (q_d None): the inner loop stops (it is reset when it
+ * runs again), the motors spin down (QuadMotors.step without commands), drag and RK4 as above */
+static void plant_off(const double *k, double *s, double *t_st, int on_ground, const double *ext_in, double dt,
+                      double a_m, double *tau_out, double *extra) {
+    double q[4] = {s[6], s[7], s[8], s[9]}, v[3] = {s[3], s[4], s[5]};
+    double *g = t_st + T_MOT;
+    t_st[T_RUNNING] = 0.0;
+    for (int i = 0; i < 4; i++) {
+        g[i] -= a_m * g[i];
+        if (g[i] < 1e-9) g[i] = 0.0;
+    }
+    forces_rk4(k, s, t_st, q, v, on_ground, ext_in, dt, tau_out, extra);
 }
 
 /* one InnerLoopPlant step of vehicle row s (SimVehicle's view: thrust_norm, ext zero on the ground) */
 static void px4_plant_step(const double *k, double *s, const double *q_d, double thrust_norm, const double *ext_in,
-                           double dt, double a_g, double a_d, double a_m, double *tau_out) {
+                           double dt, double a_g, double a_d, double a_m, double *tau_out, double *extra) {
     double q[4] = {s[6], s[7], s[8], s[9]}, w[3] = {s[10], s[11], s[12]}, v[3] = {s[3], s[4], s[5]};
     double *t_st = s + S_TAIL;
     int on_ground = t_st[T_GROUND] != 0.0;
@@ -498,7 +528,7 @@ static void px4_plant_step(const double *k, double *s, const double *q_d, double
     px4_att(k, q, q_d, sp);
     px4_rate(k, s, w, sp, dt, on_ground, a_g, a_d, u);
     double mixf[4] = {k[P_MIX_R], k[P_MIX_P], k[P_MIX_Y], k[P_CURVE_AP]};
-    plant_tail(k, s, t_st, mixf, thrust_norm, u, q, v, on_ground, ext_in, dt, a_m, tau_out);
+    plant_tail(k, s, t_st, mixf, thrust_norm, u, q, v, on_ground, ext_in, dt, a_m, tau_out, extra);
 }
 
 /* ---- ArduCopter's own inner loop: sim/inner/ardupilot.py (ArduPilotInnerLoop: input shaping,
@@ -698,7 +728,7 @@ static void ap_rate(const double *k, double *s, const double *w, const double *t
 
 static void ap_plant_step(const double *k, double *s, const double *q_d, double thrust_norm, const double *ext_in,
                           double dt, const double *a_t, const double *a_e, const double *a_d, double a_m,
-                          double *tau_out) {
+                          double *tau_out, double *extra) {
     double q[4] = {s[6], s[7], s[8], s[9]}, w[3] = {s[10], s[11], s[12]}, v[3] = {s[3], s[4], s[5]};
     double *t_st = s + R_TAIL;
     int on_ground = t_st[T_GROUND] != 0.0;
@@ -712,7 +742,7 @@ static void ap_plant_step(const double *k, double *s, const double *q_d, double 
     ap_att(k, s, q, q_d, w, dt, sp);
     ap_rate(k, s, w, sp, dt, on_ground, a_t, a_e, a_d, u);
     double mixf[4] = {k[A_MIX_R], k[A_MIX_P], k[A_MIX_Y], k[A_CURVE_AP]};
-    plant_tail(k, s, t_st, mixf, thrust_norm, u, q, v, on_ground, ext_in, dt, a_m, tau_out);
+    plant_tail(k, s, t_st, mixf, thrust_norm, u, q, v, on_ground, ext_in, dt, a_m, tau_out, extra);
 }
 
 enum { FLAVOUR_PX4, FLAVOUR_AP };
@@ -745,7 +775,7 @@ static PyObject *own_plant(PyObject *args, int flavour) {
         double a_g = lowpass_alpha(k[P_GYRO_HZ], dt), a_d = lowpass_alpha(k[P_DGYRO_HZ], dt);
         for (Py_ssize_t step = 0; step < steps; step++)
             for (Py_ssize_t i = 0; i < n; i++)
-                px4_plant_step(k, x + SLEN * i, qd + 4 * i, th[i], ext + 3 * i, dt, a_g, a_d, a_m, tau + 3 * i);
+                px4_plant_step(k, x + SLEN * i, qd + 4 * i, th[i], ext + 3 * i, dt, a_g, a_d, a_m, tau + 3 * i, NULL);
     } else {
         double a_t[3], a_e[3], a_d[3];
         for (int i = 0; i < 3; i++) {
@@ -755,7 +785,7 @@ static PyObject *own_plant(PyObject *args, int flavour) {
         }
         for (Py_ssize_t step = 0; step < steps; step++)
             for (Py_ssize_t i = 0; i < n; i++)
-                ap_plant_step(k, x + ALEN * i, qd + 4 * i, th[i], ext + 3 * i, dt, a_t, a_e, a_d, a_m, tau + 3 * i);
+                ap_plant_step(k, x + ALEN * i, qd + 4 * i, th[i], ext + 3 * i, dt, a_t, a_e, a_d, a_m, tau + 3 * i, NULL);
     }
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&btau);
@@ -778,6 +808,65 @@ f_x:
     return NULL;
 }
 
+/* plant_step(flavour, x, q_d, thrust_norm, ext, consts, dt, on_ground, out): one physics step of
+ * one vehicle (row x) as sim.vehicle.SimVehicle steps its sim.plant.InnerLoopPlant; q_d None =
+ * motors off. Runs with the GIL held: one step is shorter than releasing and taking it back. */
+static PyObject *plant_step(PyObject *self, PyObject *args) {
+    PyObject *ox, *oq, *oe, *ok, *oout;
+    int flavour, on_ground;
+    double thrust_norm, dt;
+    if (!PyArg_ParseTuple(args, "iOOdOOdpO", &flavour, &ox, &oq, &thrust_norm, &oe, &ok, &dt, &on_ground, &oout))
+        return NULL;
+    if (flavour != FLAVOUR_PX4 && flavour != FLAVOUR_AP) return PyErr_Format(PyExc_ValueError, "unknown flavour %d", flavour);
+    if (!(dt > 0.0)) return PyErr_Format(PyExc_ValueError, "need dt > 0");
+    int px4 = flavour == FLAVOUR_PX4;
+    Py_ssize_t slen = px4 ? SLEN : ALEN, nk = px4 ? PCONSTS : ACONSTS, tail = px4 ? S_TAIL : R_TAIL;
+    int motors_on = oq != Py_None;
+    Py_buffer bx, bq, be, bk, bo;
+    if (get_buf(ox, &bx, slen, 1, "x") < 0) return NULL;
+    if (motors_on && get_buf(oq, &bq, 4, 0, "q_d") < 0) goto f_x;
+    if (get_buf(oe, &be, 3, 0, "ext") < 0) goto f_q;
+    if (get_buf(ok, &bk, nk, 0, "consts") < 0) goto f_e;
+    if (get_buf(oout, &bo, 7, 1, "out") < 0) goto f_k;
+    double *x = bx.buf, *out = bo.buf;
+    const double *ext = be.buf, *k = bk.buf;
+    double *t_st = x + tail;
+    t_st[T_GROUND] = on_ground ? 1.0 : 0.0;
+    double a_m = k[P_MOTOR_TAU] <= 0.0 ? 1.0 : 1.0 - exp(-dt / k[P_MOTOR_TAU]);
+    /* out: on_ground, touchdown, touchdown speed [m/s], thrust [N], torque [N m, FLU] (3) */
+    double *extra = out + 1, *tau = out + 4;
+    if (!motors_on) {
+        plant_off(k, x, t_st, on_ground, ext, dt, a_m, tau, extra);
+    } else if (px4) {
+        double a_g = lowpass_alpha(k[P_GYRO_HZ], dt), a_d = lowpass_alpha(k[P_DGYRO_HZ], dt);
+        px4_plant_step(k, x, bq.buf, thrust_norm, ext, dt, a_g, a_d, a_m, tau, extra);
+    } else {
+        double a_t[3], a_e[3], a_d[3];
+        for (int i = 0; i < 3; i++) {
+            a_t[i] = lowpass_alpha(k[A_FLTT0 + i], dt);
+            a_e[i] = lowpass_alpha(k[A_FLTE0 + i], dt);
+            a_d[i] = lowpass_alpha(k[A_FLTD0 + i], dt);
+        }
+        ap_plant_step(k, x, bq.buf, thrust_norm, ext, dt, a_t, a_e, a_d, a_m, tau, extra);
+    }
+    out[0] = t_st[T_GROUND];
+    PyBuffer_Release(&bo);
+    PyBuffer_Release(&bk);
+    PyBuffer_Release(&be);
+    if (motors_on) PyBuffer_Release(&bq);
+    PyBuffer_Release(&bx);
+    Py_RETURN_NONE;
+f_k:
+    PyBuffer_Release(&bk);
+f_e:
+    PyBuffer_Release(&be);
+f_q:
+    if (motors_on) PyBuffer_Release(&bq);
+f_x:
+    PyBuffer_Release(&bx);
+    return NULL;
+}
+
 static PyObject *px4_plant(PyObject *self, PyObject *args) { return own_plant(args, FLAVOUR_PX4); }
 
 static PyObject *ardupilot_plant(PyObject *self, PyObject *args) { return own_plant(args, FLAVOUR_AP); }
@@ -787,6 +876,8 @@ static PyMethodDef methods[] = {
     {"px4_plant", px4_plant, METH_VARARGS, "PX4's inner loop, mixer, motors, drag and RK4 for n vehicles over steps."},
     {"ardupilot_plant", ardupilot_plant, METH_VARARGS,
      "ArduCopter's inner loop, mixer, motors, drag and RK4 for n vehicles over steps."},
+    {"plant_step", plant_step, METH_VARARGS,
+     "One real-time physics step of one vehicle's own plant (see sim/plant.py CompiledPlant)."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -794,11 +885,16 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_inner_c", "Compiled
 
 PyMODINIT_FUNC PyInit__inner_c(void) {
     PyObject *mod = PyModule_Create(&module);
-    if (mod && (PyModule_AddIntConstant(mod, "API", 2) < 0 || PyModule_AddIntConstant(mod, "CONSTS", CONSTS) < 0 ||
+    if (mod && (PyModule_AddIntConstant(mod, "API", 3) < 0 || PyModule_AddIntConstant(mod, "CONSTS", CONSTS) < 0 ||
                 PyModule_AddIntConstant(mod, "PX4_CONSTS", PCONSTS) < 0 || PyModule_AddIntConstant(mod, "PX4_STATE", SLEN) < 0 ||
                 PyModule_AddIntConstant(mod, "PX4_GROUND", S_TAIL + T_GROUND) < 0 ||
                 PyModule_AddIntConstant(mod, "AP_CONSTS", ACONSTS) < 0 || PyModule_AddIntConstant(mod, "AP_STATE", ALEN) < 0 ||
-                PyModule_AddIntConstant(mod, "AP_GROUND", R_TAIL + T_GROUND) < 0)) {
+                PyModule_AddIntConstant(mod, "AP_GROUND", R_TAIL + T_GROUND) < 0 ||
+                PyModule_AddIntConstant(mod, "PX4_INT", S_INT) < 0 || PyModule_AddIntConstant(mod, "AP_INT", R_INT) < 0 ||
+                PyModule_AddIntConstant(mod, "PX4_MOTORS", S_TAIL + T_MOT) < 0 ||
+                PyModule_AddIntConstant(mod, "AP_MOTORS", R_TAIL + T_MOT) < 0 ||
+                PyModule_AddIntConstant(mod, "FLAVOUR_PX4", FLAVOUR_PX4) < 0 ||
+                PyModule_AddIntConstant(mod, "FLAVOUR_AP", FLAVOUR_AP) < 0)) {
         Py_DECREF(mod);
         return NULL;
     }

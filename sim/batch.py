@@ -24,7 +24,7 @@ try:  # the optional compiled inner step (setup.py); ScalarInnerLoop is the refe
     from sim import _inner_c
 except ImportError:  # pragma: no cover - depends on the install having had a C compiler
     _inner_c = None
-if _inner_c is not None and getattr(_inner_c, "API", None) != 2:  # pragma: no cover - stale build
+if _inner_c is not None and getattr(_inner_c, "API", None) != 3:  # pragma: no cover - stale build
     _inner_c = None
 #: whether :class:`CompiledInnerLoop` is available in this install
 COMPILED_INNER = _inner_c is not None
@@ -510,6 +510,33 @@ def _airframe_consts(af: Airframe, ground_z_m: float) -> list[float]:
     return [*out, float(ground_z_m)]
 
 
+def px4_consts(af: Airframe, inner, curve_fac: float, ground_z_m: float = 0.0) -> np.ndarray:
+    """The constants of sim/_inner_c.c's PX4 plant: the airframe, the gains of ``inner`` (a
+    :class:`sim.inner.px4.Px4InnerLoop`) and the autopilot's thrust-curve parameter ``curve_fac``."""
+    from sim.actuators import MIX_FACTORS
+    from sim.inner.px4 import _I_FACTOR_RATE_RAD_S
+
+    att, rate = inner.att, inner.rate
+    px4 = [att.yaw_w, *att.gain, *att.rate_max_rad_s, *rate.kp, *rate.ki, *rate.kd, *rate.kff]
+    px4 += [*rate.int_lim, rate.gyro_cutoff_hz, rate.dgyro_cutoff_hz, *MIX_FACTORS["px4"]]
+    px4 += [float(curve_fac), _I_FACTOR_RATE_RAD_S]
+    return np.array([*_airframe_consts(af, ground_z_m), *px4], dtype=float)
+
+
+def ardupilot_consts(af: Airframe, inner, curve_fac: float, ground_z_m: float = 0.0) -> np.ndarray:
+    """The constants of sim/_inner_c.c's ArduPilot plant: the airframe, the gains of ``inner`` (a
+    :class:`sim.inner.ardupilot.ArduPilotInnerLoop`) and the autopilot's thrust-curve parameter."""
+    from sim.actuators import MIX_FACTORS
+    from sim.inner import ardupilot as ap
+
+    att, rate = inner.att, inner.rate
+    k = [att.input_tc_s, 1.0 if att.ff_enabled else 0.0, *att.ang_p, *att.accel_max, *att.rate_max]
+    k += [ap._ACCEL_RP_MIN, ap._ACCEL_RP_MAX, ap._ACCEL_Y_MIN, ap._ACCEL_Y_MAX, ap._THRUST_ERROR_RAD]
+    k += [*rate.kp, *rate.ki, *rate.kd, *rate.kff, *rate.imax, *rate.fltt, *rate.flte, *rate.fltd]
+    k += [*MIX_FACTORS["ardupilot"], float(curve_fac)]
+    return np.array([*_airframe_consts(af, ground_z_m), *k], dtype=float)
+
+
 class CompiledPx4Plant(_CompiledOwnPlant):
     """PX4's own inner loop (:class:`sim.inner.px4.Px4InnerLoop`), the mixer, the lagging motors,
     rotor drag and the rigid body (:class:`sim.plant.InnerLoopPlant` as
@@ -522,17 +549,11 @@ class CompiledPx4Plant(_CompiledOwnPlant):
     """
 
     def __init__(self, af: Airframe, n: int, params=None, ground_z_m: float = 0.0):
-        from sim.actuators import MIX_FACTORS
-        from sim.inner.px4 import _I_FACTOR_RATE_RAD_S, Px4InnerLoop
+        from sim.inner.px4 import Px4InnerLoop
 
         if _inner_c is None:
             raise RuntimeError("the compiled inner step (sim/_inner_c.c) is not built in this install")
-        inner = Px4InnerLoop(params)
-        att, rate = inner.att, inner.rate
-        px4 = [att.yaw_w, *att.gain, *att.rate_max_rad_s, *rate.kp, *rate.ki, *rate.kd, *rate.kff]
-        px4 += [*rate.int_lim, rate.gyro_cutoff_hz, rate.dgyro_cutoff_hz, *MIX_FACTORS["px4"]]
-        px4 += [af.thrust_curve_fac, _I_FACTOR_RATE_RAD_S]
-        self.consts = np.array([*_airframe_consts(af, ground_z_m), *px4], dtype=float)
+        self.consts = px4_consts(af, Px4InnerLoop(params), af.thrust_curve_fac, ground_z_m)
         self._check(_inner_c.PX4_CONSTS, "PX4 plant")
         self.ground_column = _inner_c.PX4_GROUND
         self._step = _inner_c.px4_plant
@@ -553,18 +574,11 @@ class CompiledArduPilotPlant(_CompiledOwnPlant):
     """
 
     def __init__(self, af: Airframe, n: int, params=None, ground_z_m: float = 0.0):
-        from sim.actuators import MIX_FACTORS
-        from sim.inner import ardupilot as ap
+        from sim.inner.ardupilot import ArduPilotInnerLoop
 
         if _inner_c is None:
             raise RuntimeError("the compiled inner step (sim/_inner_c.c) is not built in this install")
-        inner = ap.ArduPilotInnerLoop(params)
-        att, rate = inner.att, inner.rate
-        k = [att.input_tc_s, 1.0 if att.ff_enabled else 0.0, *att.ang_p, *att.accel_max, *att.rate_max]
-        k += [ap._ACCEL_RP_MIN, ap._ACCEL_RP_MAX, ap._ACCEL_Y_MIN, ap._ACCEL_Y_MAX, ap._THRUST_ERROR_RAD]
-        k += [*rate.kp, *rate.ki, *rate.kd, *rate.kff, *rate.imax, *rate.fltt, *rate.flte, *rate.fltd]
-        k += [*MIX_FACTORS["ardupilot"], af.thrust_curve_fac]
-        self.consts = np.array([*_airframe_consts(af, ground_z_m), *k], dtype=float)
+        self.consts = ardupilot_consts(af, ArduPilotInnerLoop(params), af.thrust_curve_fac, ground_z_m)
         self._check(_inner_c.AP_CONSTS, "ArduPilot plant")
         self.ground_column = _inner_c.AP_GROUND
         self._step = _inner_c.ardupilot_plant

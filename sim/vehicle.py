@@ -20,7 +20,7 @@ from flightd.control.position import PositionController, PositionGains
 from flightd.geometry import quaternion as quat
 from sim.airframe import Airframe
 from sim.dynamics import RigidBodyState, StepInfo, step
-from sim.plant import InnerLoopPlant
+from sim.plant import COMPILED_PLANT, CompiledPlant, InnerLoopPlant
 
 #: vision older than this makes the position estimate invalid [s]
 VISION_TIMEOUT_S = 0.5
@@ -160,6 +160,11 @@ class SimVehicle:
     ``start_p_m`` (3,) ENU; ``yaw_enu_rad`` heading; ``roll_rad`` an initial roll (to start a
     vehicle tilted on the ground). The position controller (eq. 5, default gains) is available to
     the autopilot for its own position modes as :attr:`pos_ctrl`.
+
+    ``compiled``: step an own inner loop's plant with :class:`sim.plant.CompiledPlant` (True:
+    required; None, the default: where the extension is built) or with the reference
+    :class:`sim.plant.InnerLoopPlant` (False). The state arrays are then views into the
+    compiled plant's state.
     """
 
     def __init__(
@@ -172,6 +177,7 @@ class SimVehicle:
         attitude_gains: AttitudeGains | None = None,
         position_gains: PositionGains | None = None,
         inner_loop: str = "paper",
+        compiled: bool | None = None,
     ):
         self.af = airframe
         self.inner_loop = inner_loop
@@ -179,6 +185,13 @@ class SimVehicle:
         self.plant = None if inner_loop == "paper" else InnerLoopPlant(airframe, inner_loop)
         q0 = quat.multiply(quat.from_yaw(yaw_enu_rad), quat.from_axis_angle(np.array([1.0, 0, 0]), roll_rad))
         self.state = RigidBodyState(p_m=np.array(start_p_m, dtype=float), q=quat.normalize(q0))
+        #: the compiled step of :attr:`plant` (None: the reference steps it)
+        self.compiled_plant: CompiledPlant | None = None
+        if self.plant is not None and (compiled or (compiled is None and COMPILED_PLANT)):
+            cp = self.compiled_plant = CompiledPlant(self.plant)
+            x = cp.x
+            x[:13] = self.state.as_vector()
+            self.state = RigidBodyState(p_m=x[0:3], v_m_s=x[3:6], q=x[6:10], omega_rad_s=x[10:13])
         self.att_ctrl = AttitudeController(attitude_gains or AttitudeGains(), airframe.inertia_kg_m2)
         self.pos_ctrl = PositionController(
             position_gains or PositionGains(),
@@ -235,17 +248,30 @@ class SimVehicle:
     def _plant_step(self, dt_s: float, q_d, thrust_n: float) -> StepInfo:
         s = self.state
         f = self.ext_force_n
+        cp = self.compiled_plant
         if (
             q_d is None
             and self.on_ground
             and s.p_m[2] <= 0.0
-            and not self.plant.motors.spinning()
+            and not (cp.spinning() if cp is not None else self.plant.motors.spinning())
             and not (f[0] or f[1] or f[2])
             and not (s.v_m_s.any() or s.omega_rad_s.any())
         ):
             self.thrust_n = 0.0
             self.last_info = StepInfo(on_ground=True)
             return self.last_info
+        if cp is not None:
+            if type(f) is not np.ndarray or f.dtype != np.float64:
+                f = np.asarray(f, dtype=float)
+            on_g, touchdown, speed, thrust, tx, ty, tz = cp.step(
+                q_d, thrust_n / self.af.max_thrust_n, dt_s, f, self.on_ground
+            )
+            self.thrust_n = thrust
+            self.torque_nm = np.array((tx, ty, tz))
+            info = StepInfo(on_ground=on_g != 0.0, touchdown_speed_m_s=speed, touchdown=touchdown != 0.0)
+            self.on_ground = info.on_ground
+            self.last_info = info
+            return info
         ext = (0.0, 0.0, 0.0) if self.on_ground else (float(f[0]), float(f[1]), float(f[2]))
         info = self.plant.step(s, q_d, thrust_n / self.af.max_thrust_n, dt_s, ext, self.on_ground)
         self.thrust_n = self.plant.thrust_n
