@@ -140,16 +140,15 @@ def main(argv: list[str] | None = None) -> int:
         steps_per_wake=cfg.steps_per_wake,
         on_time=world.output_due,
     )
-    orig_step = world.step
+    world.loop_stats_fn = loop.stats
+    if live is not None:
+        orig_step = world.step
 
-    def step_with_stats():
-        orig_step()
-        if world.steps % 50 == 0:
-            world.loop_stats = loop.stats()
-        if live is not None:
+        def step_with_live():
+            orig_step()
             live.tick()
 
-    loop.step = step_with_stats
+        loop.step = step_with_live
     print(f"READY physics_hz={cfg.physics_hz:g} vehicles={len(world.vehicles)}", file=out, flush=True)
     try:
         world.anchor_wall_clock()

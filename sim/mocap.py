@@ -111,15 +111,19 @@ class MocapSystem:
             if self.frozen(body, t_s):
                 self.counters["frozen"] += 1
                 continue
-            faults = [(j, f) for j, f in enumerate(c.faults) if f.body is None or f.body == body]
+            faults = (
+                [(j, f) for j, f in enumerate(c.faults) if f.body is None or f.body == body]
+                if c.faults
+                else ()
+            )
             active = [(j, f) for j, f in faults if f.active(t_s)]
             for j, f in faults:
                 if not f.active(t_s) and f.kind in ("freeze", "freeze_stamp"):
                     self._fault_memory.pop((j, body), None)  # a later window takes a new pose
-            if any(f.kind == "loss" for _, f in active):
+            if active and any(f.kind == "loss" for _, f in active):
                 self.counters["fault_loss"] += 1
                 continue
-            if any(f.kind == "drop" and self._rng.random() < f.fraction for _, f in active):
+            if active and any(f.kind == "drop" and self._rng.random() < f.fraction for _, f in active):
                 self.counters["fault_drop"] += 1
                 continue
             if c.drop_fraction > 0 and self._rng.random() < c.drop_fraction:
@@ -138,11 +142,13 @@ class MocapSystem:
             if c.attitude_noise_std_rad > 0:
                 rv = self._rng.normal(0.0, c.attitude_noise_std_rad, 3)
                 q = quat.normalize(quat.multiply(q, quat.exp(0.5 * rv)))
-            w, x, y, z = (float(v) for v in q)
+            # plain floats: tolist() gives the same values as float() of each element, faster
+            w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else (float(v) for v in q)
             if w < 0.0:
                 w, x, y, z = -w, -x, -y, -z
-            px, py, pz = (float(v) for v in p)
-            if not all(math.isfinite(v) for v in (w, x, y, z, px, py, pz)):
+            px, py, pz = p.tolist() if isinstance(p, np.ndarray) else (float(v) for v in p)
+            fin = math.isfinite
+            if not (fin(w) and fin(x) and fin(y) and fin(z) and fin(px) and fin(py) and fin(pz)):
                 self.counters["errors"] += 1
                 continue
             for j, f in active:
@@ -163,9 +169,11 @@ class MocapSystem:
                 if f.kind == "freeze_stamp":
                     payload = self._fault_memory.setdefault((j, body), payload)
                     self.counters["fault_freeze_stamp"] += 1
-            delay_s = latency_s + sum(f.latency_s for _, f in active if f.kind == "latency")
-            if any(f.kind == "latency" for _, f in active):
-                self.counters["fault_latency"] += 1
+            delay_s = latency_s
+            if active:
+                delay_s = latency_s + sum(f.latency_s for _, f in active if f.kind == "latency")
+                if any(f.kind == "latency" for _, f in active):
+                    self.counters["fault_latency"] += 1
             if delay_s <= 0:
                 self._out(self.key(body), payload)
             else:

@@ -224,7 +224,7 @@ class SimVehicle:
             and self.on_ground
             and s.p_m[2] <= 0.0
             and not (f[0] or f[1] or f[2])
-            and not (s.v_m_s.any() or s.omega_rad_s.any())
+            and not (any(s.v_m_s.tolist()) or any(s.omega_rad_s.tolist()))
         ):
             # motors off, resting on the ground, nothing pushing: the state cannot change
             self.thrust_n = 0.0
@@ -253,9 +253,9 @@ class SimVehicle:
             q_d is None
             and self.on_ground
             and s.p_m[2] <= 0.0
-            and not (cp.spinning() if cp is not None else self.plant.motors.spinning())
             and not (f[0] or f[1] or f[2])
-            and not (s.v_m_s.any() or s.omega_rad_s.any())
+            and not (any(s.v_m_s.tolist()) or any(s.omega_rad_s.tolist()))
+            and not (cp.spinning() if cp is not None else self.plant.motors.spinning())
         ):
             self.thrust_n = 0.0
             self.last_info = StepInfo(on_ground=True)

@@ -30,6 +30,7 @@ import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,9 +43,10 @@ from sim.vehicle import BatchPhysics, BatchPlantPhysics, SimVehicle, _airframe_k
 
 log = logging.getLogger(__name__)
 
-#: vehicles with an own inner loop are batched from this many of one plant up: the vectorised
-#: plant has a fixed cost of a few hundred NumPy calls per step, which below it exceeds the
-#: scalar path's per-vehicle cost (timings: benchmarks/RESULTS.md)
+#: without the compiled plant (sim.plant.CompiledPlant), vehicles with an own inner loop are
+#: batched from this many of one plant up: the vectorised plant has a fixed cost of a few hundred
+#: NumPy calls per step, which below it exceeds the Python plant's per-vehicle cost (timings:
+#: benchmarks/RESULTS.md); with it, every vehicle steps its own compiled plant
 PLANT_BATCH_MIN = 8
 
 
@@ -96,10 +98,17 @@ def make_disturbances(raw: list):
 
 class World:
     """Everything simulated. ``network=False`` builds it without sockets or Zenoh (for tests of
-    the physics/autopilot and for benchmarks)."""
+    the physics/autopilot and for benchmarks). ``compiled_plant``: as
+    :class:`sim.vehicle.SimVehicle`'s ``compiled`` (None: the compiled plant where built)."""
 
     def __init__(
-        self, cfg: SimConfig, *, network: bool = True, epoch_s: float | None = None, batch: bool = True
+        self,
+        cfg: SimConfig,
+        *,
+        network: bool = True,
+        epoch_s: float | None = None,
+        batch: bool = True,
+        compiled_plant: bool | None = None,
     ):
         self.cfg = cfg
         self.dt_s = 1.0 / cfg.physics_hz
@@ -121,6 +130,7 @@ class World:
                 math.radians(vc.start_roll_deg),
                 vc.estimate,
                 inner_loop=vc.inner_loop,
+                compiled=compiled_plant,
             )
             wv = WorldVehicle(vc, v, None)  # type: ignore[arg-type]
             wv.autopilot = make_autopilot(
@@ -149,7 +159,11 @@ class World:
                 # numpy's per-call overhead makes small batches slower than the scalar path
                 if vs[0].plant is None and len(members) >= 2:
                     self.groups.append((members, BatchPhysics(vs)))
-                elif vs[0].plant is not None and len(members) >= PLANT_BATCH_MIN:
+                elif (
+                    vs[0].plant is not None
+                    and vs[0].compiled_plant is None
+                    and len(members) >= PLANT_BATCH_MIN
+                ):
                     self.groups.append((members, BatchPlantPhysics(vs)))
         grouped = {id(wv) for members, _ in self.groups for wv in members}
         self._singles = [wv for wv in self.vehicles if id(wv) not in grouped]
@@ -166,6 +180,9 @@ class World:
         self._status_next_s = 0.0
         self._print_next_s = cfg.status.print_period_s
         self.loop_stats: dict = {}
+        #: the real-time loop's counters (:meth:`sim.realtime.RealtimeLoop.stats`), read into
+        #: :attr:`loop_stats` when a status is made rather than at physics rate
+        self.loop_stats_fn: Callable[[], dict] | None = None
         self.print_fn = None
         self._lock = threading.Lock()
 
@@ -454,7 +471,12 @@ class World:
         self.counters["truth_rows"] += len(rows)
 
     # ----- status -----------------------------------------------------------------------
+    def _refresh_loop_stats(self) -> None:
+        if self.loop_stats_fn is not None:
+            self.loop_stats = self.loop_stats_fn()
+
     def status(self) -> dict:
+        self._refresh_loop_stats()
         out = {
             "t_s": round(self.t_s, 4),
             "steps": self.steps,
@@ -473,6 +495,7 @@ class World:
         return out
 
     def status_line(self) -> str:
+        self._refresh_loop_stats()
         parts = [f"STATUS t={self.t_s:.1f}s"]
         ls = self.loop_stats
         if ls:

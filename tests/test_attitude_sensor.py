@@ -33,3 +33,21 @@ def test_zero_noise_reports_the_truth_and_bad_settings_are_refused():
         AttitudeSensor(gyro_noise_rad_s=-1.0)
     with pytest.raises(ValueError, match="attitude_noise_rad"):
         AttitudeSensor(attitude_noise_rad=float("nan"))
+
+
+@pytest.mark.parametrize(
+    "noise", [(ATTITUDE_NOISE_RAD, GYRO_NOISE_RAD_S), (0.0, GYRO_NOISE_RAD_S), (0.3, 0.0)]
+)
+def test_float_sample_is_the_array_sample(noise):
+    # the telemetry's plain-float path draws the same numbers and computes the same values
+    att, gyro = noise
+    a = AttitudeSensor(seed=5, attitude_noise_rad=att, gyro_noise_rad_s=gyro)
+    b = AttitudeSensor(seed=5, attitude_noise_rad=att, gyro_noise_rad_s=gyro)
+    rng = np.random.default_rng(9)
+    for _ in range(3000):
+        q = quat.normalize(rng.normal(size=4))
+        w = rng.normal(size=3)
+        qa, wa = a.sample(q, w)
+        qb, wb = b.sample_floats(q, w)
+        assert np.abs(np.array(qb) - qa).max() <= 1e-15
+        assert np.abs(np.array(wb) - wa).max() <= 1e-15

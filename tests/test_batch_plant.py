@@ -18,7 +18,7 @@ from sim.batch_plant import sqrt_controller as batch_sqrt
 from sim.config import parse_config
 from sim.dynamics import RigidBodyState
 from sim.inner.ardupilot import sqrt_controller
-from sim.plant import InnerLoopPlant
+from sim.plant import COMPILED_PLANT, InnerLoopPlant
 from sim.vehicle import BatchPlantPhysics
 from sim.world import World
 
@@ -115,7 +115,7 @@ def test_batch_components_equal_scalar_on_random_inputs():
             assert r[i, k] == pytest.approx(sqrt_controller(e[i, k], p[i, k], a[i, k], DT), abs=1e-12)
 
 
-def _world(batch: bool, flavour: str) -> World:
+def _world(batch: bool, flavour: str, compiled_plant: bool | None = None) -> World:
     cfg = parse_config(
         {
             "vehicles": [{"flavour": flavour, "start_enu_m": [2.0 * i, 0.0, 0.0]} for i in range(4)],
@@ -124,7 +124,7 @@ def _world(batch: bool, flavour: str) -> World:
             "disturbances": [{"kind": "gust", "t_start_s": 2.0, "duration_s": 1.0, "force_n": [0.5, 0, 0]}],
         }
     )
-    w = World(cfg, network=False, batch=batch)
+    w = World(cfg, network=False, batch=batch, compiled_plant=compiled_plant)
     w.step()
     for wv in w.vehicles[:3]:
         if flavour == "ardupilot":
@@ -138,9 +138,11 @@ def _world(batch: bool, flavour: str) -> World:
 def test_world_batches_own_inner_loops_and_flies_as_the_scalar_path(flavour, monkeypatch):
     import sim.world
 
-    assert not _world(True, flavour).groups  # 4 vehicles: the scalar path is cheaper
+    assert not _world(True, flavour, False).groups  # 4 vehicles: the scalar path is cheaper
     monkeypatch.setattr(sim.world, "PLANT_BATCH_MIN", 4)
-    a, b = _world(True, flavour), _world(False, flavour)
+    # the vectorised plant batches the Python plants; a compiled plant steps each vehicle alone
+    a, b = _world(True, flavour, False), _world(False, flavour)
+    assert not _world(True, flavour).groups or not COMPILED_PLANT
     assert len(a.groups) == 1 and isinstance(a.groups[0][1], BatchPlantPhysics) and not a._singles
     assert not b.groups
     for i in range(2500):

@@ -84,7 +84,9 @@ def test_compiled_plant_matches_the_reference_step_for_step(inner_loop, airframe
     # a true hover thrust off the nominal and battery sag: the motor model's every term
     af = preset(airframe, thrust_scale=float(rng.uniform(0.85, 1.15)), thrust_sag_per_min=0.05)
     on_ground_start = seed == 0
-    p0 = [0.0, 0.0, 0.0] if on_ground_start else [*rng.uniform(-1, 1, 2).tolist(), float(rng.uniform(0.5, 3.0))]
+    p0 = [0.0, 0.0, 0.0]
+    if not on_ground_start:
+        p0 = [*rng.uniform(-1, 1, 2).tolist(), float(rng.uniform(0.5, 3.0))]
     ref, comp = _pair(
         af, inner_loop, p0, float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(-0.3, 0.3))
     )

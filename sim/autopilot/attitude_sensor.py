@@ -12,6 +12,8 @@ Reported only: the autopilot's own inner loop flies on the truth (its filters ar
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from flightd.geometry import quaternion as quat
@@ -53,3 +55,32 @@ class AttitudeSensor:
         if self.gyro_noise_rad_s > 0.0:
             w_out = omega_flu_rad_s + self._rng.normal(0.0, self.gyro_noise_rad_s, 3)
         return q_out, w_out
+
+    def sample_floats(
+        self, q: np.ndarray, omega_flu_rad_s: np.ndarray
+    ) -> tuple[tuple[float, float, float, float], tuple[float, float, float]]:
+        """:meth:`sample` as plain floats: the same random draws and the same arithmetic in the
+        same order (so the same values), without NumPy's per-call cost on 3- and 4-vectors."""
+        qw, qx, qy, qz = q.tolist()
+        q_out = (qw, qx, qy, qz)
+        if self.attitude_noise_rad > 0.0:
+            e0, e1, e2 = self._rng.normal(0.0, self.attitude_noise_rad, 3).tolist()
+            v0, v1, v2 = 0.5 * e0, 0.5 * e1, 0.5 * e2
+            # quat.exp
+            a = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            if a < 1e-12:
+                d = (1.0, v0, v1, v2)
+            else:
+                sa = math.sin(a) / a
+                d = (math.cos(a), v0 * sa, v1 * sa, v2 * sa)
+            m0, m1, m2, m3 = quat.multiply_wxyz(q_out, d)
+            # quat.normalize
+            n = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
+            if not math.isfinite(n) or n < 1e-12:
+                raise ValueError(f"cannot normalise quaternion {(m0, m1, m2, m3)!r}")
+            q_out = (m0 / n, m1 / n, m2 / n, m3 / n)
+        wx, wy, wz = omega_flu_rad_s.tolist()
+        if self.gyro_noise_rad_s > 0.0:
+            n0, n1, n2 = self._rng.normal(0.0, self.gyro_noise_rad_s, 3).tolist()
+            wx, wy, wz = wx + n0, wy + n1, wz + n2
+        return q_out, (wx, wy, wz)

@@ -605,11 +605,9 @@ class Autopilot:
         for every message that carries them."""
         if self._att_cache_t_s != self.t_s:
             self._att_cache_t_s = self.t_s
-            q, omega = self.attitude_sensor.sample(self.v.state.q, self.v.state.omega_rad_s)
-            self._att_cache = (
-                frames.attitude_enu_flu_to_ned_frd(q).tolist(),
-                frames.flu_to_frd(omega).tolist(),
-            )
+            # plain floats: the same values as the array conversions, without NumPy's per-call cost
+            q, (wx, wy, wz) = self.attitude_sensor.sample_floats(self.v.state.q, self.v.state.omega_rad_s)
+            self._att_cache = (list(frames.attitude_enu_flu_to_ned_frd_wxyz(q)), [wx, -wy, -wz])
         return self._att_cache
 
     def msg_attitude_quaternion(self):

@@ -20,6 +20,9 @@ AIRBORNE_AFTER_S = 0.05
 #: crash when the tilt exceeds this below NEAR_GROUND_M [deg]
 CRASH_TILT_DEG = 90.0
 NEAR_GROUND_M = 0.3
+#: body z's world-z component at CRASH_TILT_DEG, with a margin: a cheap test that leaves only
+#: attitudes near or past the limit to the exact one
+_CRASH_COS_MARGIN = math.cos(math.radians(CRASH_TILT_DEG)) + 1e-6
 #: a touchdown faster than this is a crash unless the autopilot says otherwise [m/s]
 DEFAULT_CRASH_SPEED_M_S = 3.0
 
@@ -28,9 +31,12 @@ def crash_reason(info: StepInfo, state: RigidBodyState, crash_speed_m_s: float) 
     """Why this step was a crash (a hard touchdown, or on its side near the ground), or None."""
     if info.touchdown and info.touchdown_speed_m_s > crash_speed_m_s:
         return f"touchdown at {info.touchdown_speed_m_s:.1f} m/s"
-    tilt_deg = math.degrees(tilt_rad(state.q))
-    if state.p_m[2] < NEAR_GROUND_M and tilt_deg > CRASH_TILT_DEG:
-        return f"tilt {tilt_deg:.0f} deg near ground"
+    if state.p_m[2] < NEAR_GROUND_M:
+        _w, x, y, _z = state.q.tolist()
+        if 1.0 - 2.0 * (x * x + y * y) < _CRASH_COS_MARGIN:
+            tilt_deg = math.degrees(tilt_rad(state.q))
+            if tilt_deg > CRASH_TILT_DEG:
+                return f"tilt {tilt_deg:.0f} deg near ground"
     return None
 
 

@@ -151,9 +151,9 @@ def extended_sys_state(landed_state: int):
 
 
 def local_position_ned(t_s: float, p_enu_m: np.ndarray, v_enu_m_s: np.ndarray):
-    p = frames.enu_to_ned(p_enu_m)
-    vel = frames.enu_to_ned(v_enu_m_s)
-    return mav.MAVLink_local_position_ned_message(time_boot_ms(t_s), *map(float, p), *map(float, vel))
+    p = frames.enu_to_ned_xyz(p_enu_m)
+    vel = frames.enu_to_ned_xyz(v_enu_m_s)
+    return mav.MAVLink_local_position_ned_message(time_boot_ms(t_s), *p, *vel)
 
 
 def attitude_quaternion(t_s: float, q_ned_frd: list[float], omega_frd_rad_s: list[float]):
@@ -182,8 +182,8 @@ def global_position_int(
     q_ned_frd: list[float],
 ):
     lat, lon, alt = lla(home_lla, p_enu_m)
-    vel = frames.enu_to_ned(v_enu_m_s)
-    _, _, yaw = quat.to_euler_zyx(np.asarray(q_ned_frd))
+    vel = frames.enu_to_ned_xyz(v_enu_m_s)
+    _, _, yaw = quat.to_euler_zyx(q_ned_frd)
     hdg = round(math.degrees(yaw) % 360.0 * 100.0) % 36000
     rel = round((p_enu_m[2] - home_enu_m[2]) * 1000.0)
     vcm = [int(max(-32767, min(32767, round(x * 100.0)))) for x in vel]
