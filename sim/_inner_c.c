@@ -1,6 +1,7 @@
 /*
- * Compiled 1 kHz inner step of the lockstep simulator (optional extension; sim/lockstep.py).
- * Runs in the caller's thread, with the GIL released while it computes.
+ * Compiled physics-rate inner step of the lockstep simulator (optional extension; sim/lockstep.py)
+ * and of the real-time simulator's vehicles (plant_step; sim/plant.py CompiledPlant). Runs in the
+ * caller's thread; the multi-step calls release the GIL while they compute.
  *
  * The same arithmetic as the scalar reference, in the same order: the paper's eq. 16 attitude
  * controller (flightd.control.attitude.AttitudeController.torque_floats, with the bounded function
@@ -29,8 +30,16 @@
  *   The same with ArduCopter's own inner loop (sim/inner/ardupilot.py) and ArduPilot's mixer
  *   factors. x: float64 (n, AP_STATE), the 13 rigid-body values then the R_* states below;
  *   consts (AP_CONSTS,) the A_* values below.
+ * plant_step(flavour, x, q_d, thrust_norm, ext, consts, dt, on_ground, out)
+ *   One step of one vehicle as sim.vehicle.SimVehicle steps its sim.plant.InnerLoopPlant:
+ *   flavour FLAVOUR_PX4 or FLAVOUR_AP; x float64 (PX4_STATE,) or (AP_STATE,), one row of the
+ *   layouts above, changed in place; q_d float64 (4,) or None (motors off: the inner loop stops,
+ *   the motors spin down); thrust_norm 0..1; ext float64 (3,) [N, ENU], not felt on_ground (the
+ *   contact after the previous step); consts as above; out float64 (7,) written: on_ground,
+ *   touchdown, touchdown speed [m/s], collective thrust [N], torque (3) [N m, FLU].
  * The module's API constant names these signatures; PX4_GROUND / AP_GROUND are the columns of x
- * that say "on the ground after the last step".
+ * that say "on the ground after the last step", PX4_INT / AP_INT the rate integrators',
+ * PX4_MOTORS / AP_MOTORS the motors' thrust fractions.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>

@@ -163,3 +163,32 @@ def test_compiled_plant_reports_a_hard_touchdown_as_the_reference(inner_loop):
             seen = (a.touchdown_speed_m_s, b.touchdown_speed_m_s)
     assert seen is not None and seen[0] > 7.0
     assert _close(seen[1], seen[0])
+
+
+def test_without_the_extension_the_world_steps_the_python_plant(monkeypatch):
+    # what an install without a C compiler does: every vehicle on the reference plant, and from
+    # PLANT_BATCH_MIN vehicles of one plant up the vectorised batch of it
+    import sim.vehicle
+    import sim.world
+    from sim.config import parse_config
+    from sim.world import World
+
+    monkeypatch.setattr(sim.vehicle, "COMPILED_PLANT", False)
+    n = sim.world.PLANT_BATCH_MIN
+    cfg = parse_config(
+        {
+            "vehicles": [{"start_enu_m": [2.0 * i, 0.0, 0.0]} for i in range(n)],
+            "vehicle_defaults": {"inner_loop": "px4", "airframe": {"preset": "default-1kg"}},
+            "zenoh": {"enabled": False},
+        }
+    )
+    w = World(cfg, network=False)
+    assert all(wv.vehicle.compiled_plant is None for wv in w.vehicles)
+    assert len(w.groups) == 1 and not w._singles
+    ap = w.vehicles[0].autopilot
+    assert ap.arm()[0]
+    assert ap.on_takeoff_command(math.nan)[1] is None
+    for _ in range(1500):
+        w.step()
+    assert w.vehicles[0].vehicle.state.p_m[2] > 0.5  # the batched Python plant flies it
+    assert w.vehicles[1].vehicle.state.p_m[2] == 0.0
