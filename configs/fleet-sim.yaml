@@ -25,6 +25,7 @@ control:                       # bounded translational control, eq. (5); conditi
   trigger: timer               # or mocap: ticks phase-locked to own mocap (mocap rate = k x rate_hz)
   # mocap_window_ms: 1.5       # trigger mocap: a sample up to this late is still the tick's own
   # mocap_hold_ms: 1.0         # trigger mocap: a tick fires no earlier than this past the expected arrival
+  # mocap_jitter_budget_ms: 0.3 # trigger mocap: the hold follows the arrivals, adding about this to the jitter (0: fixed hold)
   k_t: [1.0, 1.0, 1.0]
   k_a: [2.0, 2.0, 2.0]
   k_b: [1.0, 1.0, 1.0]
