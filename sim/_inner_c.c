@@ -754,6 +754,15 @@ static void ap_plant_step(const double *k, double *s, const double *q_d, double 
     plant_tail(k, s, t_st, mixf, thrust_norm, u, q, v, on_ground, ext_in, dt, a_m, tau_out, extra);
 }
 
+/* the ArduPilot rate loop's target, error and derivative filters' factors (per axis) at step dt */
+static void ap_filter_alphas(const double *k, double dt, double *a_t, double *a_e, double *a_d) {
+    for (int i = 0; i < 3; i++) {
+        a_t[i] = lowpass_alpha(k[A_FLTT0 + i], dt);
+        a_e[i] = lowpass_alpha(k[A_FLTE0 + i], dt);
+        a_d[i] = lowpass_alpha(k[A_FLTD0 + i], dt);
+    }
+}
+
 enum { FLAVOUR_PX4, FLAVOUR_AP };
 
 /* px4_plant / ardupilot_plant: parse, check, run the steps with the GIL released */
@@ -787,11 +796,7 @@ static PyObject *own_plant(PyObject *args, int flavour) {
                 px4_plant_step(k, x + SLEN * i, qd + 4 * i, th[i], ext + 3 * i, dt, a_g, a_d, a_m, tau + 3 * i, NULL);
     } else {
         double a_t[3], a_e[3], a_d[3];
-        for (int i = 0; i < 3; i++) {
-            a_t[i] = lowpass_alpha(k[A_FLTT0 + i], dt);
-            a_e[i] = lowpass_alpha(k[A_FLTE0 + i], dt);
-            a_d[i] = lowpass_alpha(k[A_FLTD0 + i], dt);
-        }
+        ap_filter_alphas(k, dt, a_t, a_e, a_d);
         for (Py_ssize_t step = 0; step < steps; step++)
             for (Py_ssize_t i = 0; i < n; i++)
                 ap_plant_step(k, x + ALEN * i, qd + 4 * i, th[i], ext + 3 * i, dt, a_t, a_e, a_d, a_m, tau + 3 * i, NULL);
@@ -851,11 +856,7 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
         px4_plant_step(k, x, bq.buf, thrust_norm, ext, dt, a_g, a_d, a_m, tau, extra);
     } else {
         double a_t[3], a_e[3], a_d[3];
-        for (int i = 0; i < 3; i++) {
-            a_t[i] = lowpass_alpha(k[A_FLTT0 + i], dt);
-            a_e[i] = lowpass_alpha(k[A_FLTE0 + i], dt);
-            a_d[i] = lowpass_alpha(k[A_FLTD0 + i], dt);
-        }
+        ap_filter_alphas(k, dt, a_t, a_e, a_d);
         ap_plant_step(k, x, bq.buf, thrust_norm, ext, dt, a_t, a_e, a_d, a_m, tau, extra);
     }
     out[0] = t_st[T_GROUND];
