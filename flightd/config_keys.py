@@ -572,7 +572,8 @@ KEYS: tuple[Key, ...] = (
         0.3,
         "ms",
         "trigger mocap: the period deviation the arrivals may add; above 0 the hold follows them, "
-        "set to the 99.5 % quantile of recent phase errors less this, never above mocap_hold_ms "
+        "set to the 99.5 % quantile of the last 1000 ticks' phase errors (a tick without its "
+        "sample counting at the window's close) less this, never above mocap_hold_ms "
         "(0: the fixed mocap_hold_ms). The default leaves most of a 1 ms jitter p99 to the "
         "wake-ups and the phase corrections, which add theirs at any hold",
         lo=0.0,
