@@ -360,9 +360,13 @@ class Loop:
             self.target.items.append((1000.0 + t, (0.0, 0.0, 0.0), Q1, t))
             if attitude is not None:
                 self.cl.link.telemetry.attitude = (attitude(t), t + delay_s)
-            recv = self.cl._poll_self_mocap()
-            self.cl._poll_target_mocap()
-            self.cl._judge_mocap(t + delay_s, recv)
+            self.poll_and_judge(t + delay_s)
+
+    def poll_and_judge(self, now_s):
+        """One tick's polls and mocap rules, each judging airborne and frozen for itself."""
+        recv = self.cl._poll_self_mocap()
+        self.cl._poll_target_mocap()
+        self.cl._judge_mocap(now_s, recv)
 
 
 def test_loop_frozen_is_not_judged_without_a_link_or_on_a_stale_in_air(tmp_path):
@@ -588,20 +592,13 @@ class _TickLoop(Loop):
     """The same, with the polls and the rules given the tick's once-per-tick judgements as
     ``ControlLoop._tick`` gives them."""
 
-    def run(self, t0, t1, pose=hover, offset=(0, 0, 0), delay_s=0.0, attitude=None):
+    def poll_and_judge(self, now_s):
         cl = self.cl
-        for n in range(round(t0 * RATE_HZ), round(t1 * RATE_HZ)):
-            t = n / RATE_HZ
-            p = tuple(a + b for a, b in zip(pose(t), offset, strict=True))
-            self.own.items.append((1000.0 + t, p, Q1, t + delay_s))
-            self.target.items.append((1000.0 + t, (0.0, 0.0, 0.0), Q1, t))
-            if attitude is not None:
-                cl.link.telemetry.attitude = (attitude(t), t + delay_s)
-            airborne = cl._airborne()
-            judge_frozen = cl._judge_frozen(airborne)
-            recv = cl._poll_self_mocap(judge_frozen)
-            cl._poll_target_mocap()
-            cl._judge_mocap(t + delay_s, recv, airborne, judge_frozen)
+        airborne = cl._airborne()
+        judge_frozen = cl._judge_frozen(airborne)
+        recv = cl._poll_self_mocap(judge_frozen)
+        cl._poll_target_mocap()
+        cl._judge_mocap(now_s, recv, airborne, judge_frozen)
 
 
 def _faults_and_recoveries(lp: Loop, tilted) -> list:
