@@ -105,6 +105,18 @@ def test_position_round_trips(v):
     np.testing.assert_array_equal(frames.frd_to_flu(frames.flu_to_frd(v)), v)
 
 
+@given(vec3)
+def test_the_plain_float_conversions_match_the_array_ones(v):
+    for plain, arr in (
+        (frames.enu_to_ned_xyz, frames.enu_to_ned),
+        (frames.flu_to_frd_xyz, frames.flu_to_frd),
+    ):
+        for arg in (v, tuple(v.tolist())):
+            got = plain(arg)
+            assert all(type(x) is float for x in got)
+            np.testing.assert_array_equal(got, arr(v))
+
+
 def test_position_hand_checked():
     np.testing.assert_array_equal(frames.enu_to_ned([1.0, 2.0, 3.0]), [2.0, 1.0, -3.0])
     np.testing.assert_array_equal(frames.flu_to_frd([1.0, 2.0, 3.0]), [1.0, -2.0, -3.0])

@@ -59,6 +59,12 @@ def flu_to_frd(v_flu) -> np.ndarray:
     return np.stack((v[..., 0], -v[..., 1], -v[..., 2]), axis=-1)
 
 
+def flu_to_frd_xyz(v_flu) -> tuple[float, float, float]:
+    """:func:`flu_to_frd` of one vector (array or 3-tuple) as plain floats."""
+    x, y, z = v_flu.tolist() if isinstance(v_flu, np.ndarray) else v_flu
+    return float(x), -float(y), -float(z)
+
+
 def frd_to_flu(v_frd) -> np.ndarray:
     """Body vector: FRD → FLU (the same flip)."""
     return flu_to_frd(v_frd)

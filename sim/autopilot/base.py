@@ -606,8 +606,11 @@ class Autopilot:
         if self._att_cache_t_s != self.t_s:
             self._att_cache_t_s = self.t_s
             # plain floats: the same values as the array conversions, without NumPy's per-call cost
-            q, (wx, wy, wz) = self.attitude_sensor.sample_floats(self.v.state.q, self.v.state.omega_rad_s)
-            self._att_cache = (list(frames.attitude_enu_flu_to_ned_frd_wxyz(q)), [wx, -wy, -wz])
+            q, omega = self.attitude_sensor.sample_floats(self.v.state.q, self.v.state.omega_rad_s)
+            self._att_cache = (
+                list(frames.attitude_enu_flu_to_ned_frd_wxyz(q)),
+                list(frames.flu_to_frd_xyz(omega)),
+            )
         return self._att_cache
 
     def msg_attitude_quaternion(self):
