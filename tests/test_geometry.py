@@ -86,10 +86,11 @@ def test_shortest_arc_antiparallel_is_half_turn():
 
 
 def test_normalize_rejects_garbage():
-    with pytest.raises(ValueError):
-        quat.normalize(np.zeros(4))
-    with pytest.raises(ValueError):
-        quat.normalize(np.array([np.nan, 0, 0, 1]))
+    for norm in (quat.normalize, quat.normalize_wxyz):
+        with pytest.raises(ValueError):
+            norm(np.zeros(4))
+        with pytest.raises(ValueError):
+            norm(np.array([np.nan, 0, 0, 1]))
     assert not quat.is_finite_unit([1, 0, 0])
     assert not quat.is_finite_unit([np.inf, 0, 0, 0])
     assert not quat.is_finite_unit([2, 0, 0, 0])
@@ -115,6 +116,20 @@ def test_the_plain_float_conversions_match_the_array_ones(v):
             got = plain(arg)
             assert all(type(x) is float for x in got)
             np.testing.assert_array_equal(got, arr(v))
+
+
+@given(vec3, st.tuples(finite, finite, finite, finite))
+def test_the_plain_float_exp_and_normalize_match_the_array_ones(v, q):
+    for arg in (v, tuple(v.tolist())):
+        assert quat.exp_wxyz(arg) == tuple(quat.exp(v).tolist())
+    assert quat.exp_wxyz((1e-13, 0.0, -1e-13)) == tuple(quat.exp(np.array([1e-13, 0.0, -1e-13])).tolist())
+    try:
+        want = tuple(quat.normalize(np.array(q)).tolist())
+    except ValueError:
+        with pytest.raises(ValueError):
+            quat.normalize_wxyz(q)
+    else:
+        assert quat.normalize_wxyz(q) == want
 
 
 def test_position_hand_checked():

@@ -52,6 +52,15 @@ def normalize(q: np.ndarray) -> np.ndarray:
     return np.asarray(q, dtype=float) / n
 
 
+def normalize_wxyz(q) -> tuple[float, float, float, float]:
+    """:func:`normalize` of one quaternion (array or 4-tuple) as plain floats, the same arithmetic."""
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(n) or n < _EPS:
+        raise ValueError(f"cannot normalise quaternion {(w, x, y, z)!r}")
+    return w / n, x / n, y / n, z / n
+
+
 def positive(q: np.ndarray) -> np.ndarray:
     """The same rotation with a non-negative scalar part (the short way round)."""
     return -q if q[0] < 0.0 else q
@@ -141,6 +150,16 @@ def exp(v: np.ndarray) -> np.ndarray:
         return np.array([1.0, v[0], v[1], v[2]])
     s = math.sin(a) / a
     return np.array([math.cos(a), v[0] * s, v[1] * s, v[2] * s])
+
+
+def exp_wxyz(v) -> tuple[float, float, float, float]:
+    """:func:`exp` of one 3-vector (array or 3-tuple) as plain floats, the same arithmetic."""
+    v0, v1, v2 = v.tolist() if isinstance(v, np.ndarray) else v
+    a = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if a < 1e-12:
+        return 1.0, v0, v1, v2
+    s = math.sin(a) / a
+    return math.cos(a), v0 * s, v1 * s, v2 * s
 
 
 def from_axis_angle(axis: np.ndarray, angle_rad: float) -> np.ndarray:

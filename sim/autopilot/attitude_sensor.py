@@ -12,8 +12,6 @@ Reported only: the autopilot's own inner loop flies on the truth (its filters ar
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from flightd.geometry import quaternion as quat
@@ -65,20 +63,8 @@ class AttitudeSensor:
         q_out = (qw, qx, qy, qz)
         if self.attitude_noise_rad > 0.0:
             e0, e1, e2 = self._rng.normal(0.0, self.attitude_noise_rad, 3).tolist()
-            v0, v1, v2 = 0.5 * e0, 0.5 * e1, 0.5 * e2
-            # quat.exp
-            a = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-            if a < 1e-12:
-                d = (1.0, v0, v1, v2)
-            else:
-                sa = math.sin(a) / a
-                d = (math.cos(a), v0 * sa, v1 * sa, v2 * sa)
-            m0, m1, m2, m3 = quat.multiply_wxyz(q_out, d)
-            # quat.normalize
-            n = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
-            if not math.isfinite(n) or n < 1e-12:
-                raise ValueError(f"cannot normalise quaternion {(m0, m1, m2, m3)!r}")
-            q_out = (m0 / n, m1 / n, m2 / n, m3 / n)
+            d = quat.exp_wxyz((0.5 * e0, 0.5 * e1, 0.5 * e2))
+            q_out = quat.normalize_wxyz(quat.multiply_wxyz(q_out, d))
         wx, wy, wz = omega_flu_rad_s.tolist()
         if self.gyro_noise_rad_s > 0.0:
             n0, n1, n2 = self._rng.normal(0.0, self.gyro_noise_rad_s, 3).tolist()
