@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from flightd.io.autopilot import AutopilotLink
+from flightd.io.autopilot import AutopilotLink, _DirectCalls, _WrapperCalls
 from sim.scenario.stack import Stack
 
 pytestmark = pytest.mark.fullstack
@@ -67,8 +67,10 @@ def test_state_is_known_at_once_after_discovery_and_armed_follows_the_heartbeat(
         asyncio.run(run())
 
 
-def test_setpoints_and_poses_arrive_with_their_values_through_the_direct_calls(tmp_path):
-    """The setpoint path's own calls into libmavsdk (``_DirectCalls``): every forwarded pose
+@pytest.mark.parametrize("kind", ["direct", "wrappers"])
+def test_setpoints_and_poses_arrive_with_their_values_through_the_direct_calls(tmp_path, kind):
+    """The setpoint path's own calls into libmavsdk (``_DirectCalls``; with ``wrappers`` the
+    fallback through MAVSDK's public wrappers, ``_WrapperCalls``): every forwarded pose
     reaches the simulated autopilot as a vision position it accepts, and an attitude setpoint
     arrives with its values: in offboard the vehicle leaves the ground on the thrust sent and
     tilts by the roll sent. After the offboard plugin is replaced (``release_offboard``) the
@@ -76,7 +78,7 @@ def test_setpoints_and_poses_arrive_with_their_values_through_the_direct_calls(t
     from flightd.geometry import quaternion as quat
 
     roll_deg, thrust = 12.0, 0.62
-    with Stack(str(tmp_path / "direct"), [{"flavour": "px4", "start_enu_m": [0.0, 0.0, 0.0]}]) as stack:
+    with Stack(str(tmp_path / kind), [{"flavour": "px4", "start_enu_m": [0.0, 0.0, 0.0]}]) as stack:
         stack.start(daemons=False)
         url = f"udpin://127.0.0.1:{stack.mav_ports[0]}"
         sysid = stack.sysids[0]
@@ -88,6 +90,9 @@ def test_setpoints_and_poses_arrive_with_their_values_through_the_direct_calls(t
             link = AutopilotLink(url, sysid, "px4")
             try:
                 assert await link.connect(timeout_s=30.0), "no autopilot found"
+                assert isinstance(link._calls, _DirectCalls)  # this MAVSDK is built as they expect
+                if kind == "wrappers":
+                    link._calls_kind, link._calls = _WrapperCalls, None
                 tel = link.telemetry
                 assert await _until(lambda: tel.heartbeat_s is not None, ANSWER_DEADLINE_S)
                 vision0 = sim()["counters"]["vision"]
@@ -125,6 +130,7 @@ def test_setpoints_and_poses_arrive_with_their_values_through_the_direct_calls(t
                     link.send_attitude(0.0, 0.0, 0.0, 0.5)
                     await asyncio.sleep(0.02)
                 assert await _until(lambda: sim()["counters"]["setpoints"] > before, ANSWER_DEADLINE_S)
+                assert type(link._calls) is {"direct": _DirectCalls, "wrappers": _WrapperCalls}[kind]
                 link.failsafe_sync("land")
             finally:
                 await link.close()

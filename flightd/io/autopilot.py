@@ -227,7 +227,10 @@ class AutopilotLink:
         self._pending_rates: dict[int, float | None] = {}
         self._closed = False
         #: the setpoint path's calls into libmavsdk, for the current offboard plugin
-        self._calls: _DirectCalls | None = None
+        self._calls: _DirectCalls | _WrapperCalls | None = None
+        #: how those calls are made: :class:`_DirectCalls`, or MAVSDK's public wrappers
+        #: (:class:`_WrapperCalls`) where this MAVSDK is not built as ``_DirectCalls`` expects
+        self._calls_kind: type = _DirectCalls
 
     # -- connection -----------------------------------------------------------------------------
 
@@ -266,6 +269,7 @@ class AutopilotLink:
         for msg_id in (MSG_ID_HEARTBEAT, MSG_ID_EXTENDED_SYS_STATE):
             self.request_message(msg_id)
         self.set_stream_rates(STREAM_RATES_HZ)
+        self._setpoint_calls()  # on the ground, before any setpoint: a MAVSDK that differs shows now
         return True
 
     def set_stream_rates(self, rates_hz: dict[int, float | None]) -> None:
@@ -430,7 +434,20 @@ class AutopilotLink:
         plugin = self._offboard._plugin
         calls = self._calls
         if calls is None or calls.offboard is not plugin:
-            calls = self._calls = _DirectCalls(plugin, self._mocap)
+            try:
+                calls = self._calls_kind(plugin, self._mocap)
+            except (AttributeError, ImportError, TypeError) as exc:
+                if self._calls_kind is _WrapperCalls:
+                    raise
+                log.warning(
+                    "MAVSDK's plugins are not built as the setpoint path's direct calls expect "
+                    "(%s: %s); setpoints and poses go through MAVSDK's own wrappers",
+                    type(exc).__name__,
+                    exc,
+                )
+                self._calls_kind = _WrapperCalls
+                calls = _WrapperCalls(plugin, self._mocap)
+            self._calls = calls
         return calls
 
     def forward_mocap(self, stamp_s: float, position_enu_m, q_enu_flu) -> None:
@@ -562,14 +579,58 @@ class AutopilotLink:
             self._mavsdk.destroy()
 
 
+class _WrapperCalls:
+    """The setpoint path's two calls through MAVSDK's public wrappers
+    (``Offboard.set_attitude``, ``Mocap.set_vision_position_estimate``): what
+    :class:`_DirectCalls` does, with a Python object and its C struct built per call. Used where
+    this MAVSDK is not built as :class:`_DirectCalls` expects. Same arguments, same errors."""
+
+    def __init__(self, offboard, mocap):
+        from mavsdk.plugins import mocap as mocap_mod
+        from mavsdk.plugins import offboard as offboard_mod
+
+        self.offboard = offboard
+        self.mocap = mocap
+        self._ob = offboard_mod
+        self._mc = mocap_mod
+
+    def set_attitude(self, roll_deg: float, pitch_deg: float, yaw_deg: float, thrust: float) -> None:
+        """``Offboard.set_attitude(Attitude(roll_deg, pitch_deg, yaw_deg, thrust))``."""
+        self.offboard.set_attitude(self._ob.Attitude(roll_deg, pitch_deg, yaw_deg, thrust))
+
+    def set_vision_position(
+        self,
+        time_usec: int,
+        x_m: float,
+        y_m: float,
+        z_m: float,
+        roll_rad: float,
+        pitch_rad: float,
+        yaw_rad: float,
+    ) -> None:
+        """``Mocap.set_vision_position_estimate`` of a NED position, FRD Euler angles and an
+        unknown covariance."""
+        mc = self._mc
+        self.mocap.set_vision_position_estimate(
+            mc.VisionPositionEstimate(
+                time_usec,
+                mc.PositionBody(x_m, y_m, z_m),
+                mc.AngleBody(roll_rad, pitch_rad, yaw_rad),
+                mc.Covariance([math.nan]),
+            )
+        )
+
+
 class _DirectCalls:
     """The setpoint path's two calls into libmavsdk, made as MAVSDK's own wrappers make them
     (``Offboard.set_attitude``, ``Mocap.set_vision_position_estimate``: the same C function,
     the same handle check, the same result check and error type), but through one C struct
     each, filled in place: the wrappers build a Python object and its C struct (and the
     covariance's array) on every call. The only code here that depends on how MAVSDK's
-    wrappers are built; ``tests/test_autopilot_link.py`` checks against the simulator that a
-    setpoint and a pose still arrive with their values.
+    wrappers are built: where a MAVSDK is built otherwise, making one raises (at discovery,
+    on the ground) and the link takes :class:`_WrapperCalls` instead, with a warning.
+    ``tests/test_autopilot_link.py`` checks against the simulator that a setpoint and a pose
+    arrive with their values through either.
 
     ``offboard``: the synchronous offboard plugin (``OffboardAsync._plugin``); ``mocap``: the
     mocap plugin (or None). Any thread; the setpoint path is one thread's (the control thread).
@@ -587,6 +648,9 @@ class _DirectCalls:
         self._mc = mocap_mod
         self._att = offboard_mod.AttitudeCStruct()
         self._set_att = offboard_mod._cmavsdk_lib.mavsdk_offboard_set_attitude
+        # bound here so that a MAVSDK built otherwise fails now, not at a setpoint
+        self._ob_handle = offboard._require_handle
+        self._mc_handle = None if mocap is None else mocap._require_handle
         self._att_ok = int(offboard_mod.OffboardResult.SUCCESS)
         vpe = mocap_mod.VisionPositionEstimateCStruct()
         # covariance unknown: one NaN, as MAVSDK documents it; the array lives as long as the struct
@@ -607,7 +671,7 @@ class _DirectCalls:
         c.pitch_deg = pitch_deg
         c.yaw_deg = yaw_deg
         c.thrust_value = thrust
-        code = self._set_att(self.offboard._require_handle(), c)
+        code = self._set_att(self._ob_handle(), c)
         if code != self._att_ok:
             ob = self._ob
             raise ob.OffboardError(
@@ -636,7 +700,7 @@ class _DirectCalls:
         ab.roll_rad = roll_rad
         ab.pitch_rad = pitch_rad
         ab.yaw_rad = yaw_rad
-        code = self._set_vpe(self.mocap._require_handle(), c)
+        code = self._set_vpe(self._mc_handle(), c)
         if code != self._vpe_ok:
             mc = self._mc
             est = mc.VisionPositionEstimate(
