@@ -39,6 +39,20 @@ def zenoh_endpoint(port: int) -> str:
     return f"tcp/{LOOPBACK}:{int(port)}"
 
 
+def named_zenoh_threads(deadline_s: float = 20.0) -> dict[int, str]:
+    """This process's ``{tid: name}`` once a Zenoh runtime thread is among them (a Rust thread
+    names itself when it first runs, so right after ``zenoh.open()`` on a loaded machine they may
+    still be unnamed), or as they are at the deadline."""
+    from flightd.io import rtsched
+
+    end = time.monotonic() + deadline_s
+    while True:
+        names = rtsched.thread_names()
+        if any(n.startswith(rtsched.ZENOH_THREAD_PREFIXES) for n in names.values()) or time.monotonic() > end:
+            return names
+        time.sleep(0.01)
+
+
 def zenoh_peer_config(listen_port: int | None, connect_ports: Iterable[int] = (), **extra_json5: str):
     """A peer-mode ``zenoh.Config`` for tests: multicast scouting off, loopback TCP only.
 

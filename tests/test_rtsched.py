@@ -92,19 +92,13 @@ def test_boost_zenoh_threads_of_a_real_session():
     port = free_tcp_port()
     got = _run_child(
         f"""
-import json, os, threading, time, zenoh
+import json, os, threading, zenoh
 from flightd.io import rtsched
-from tests.helpers import zenoh_peer_config
+from tests.helpers import named_zenoh_threads, zenoh_peer_config
 others = dict(rtsched.thread_names())  # before the session: none of Zenoh's
 session = zenoh.open(zenoh_peer_config({port}))
-# a Rust thread names itself once it runs: under load it may still be unnamed when open() returns
-deadline = time.monotonic() + 20.0
-while True:
-    names = rtsched.thread_names()
-    zenoh_names = sorted(n for n in names.values() if n.startswith(rtsched.ZENOH_THREAD_PREFIXES))
-    if zenoh_names or time.monotonic() > deadline:
-        break
-    time.sleep(0.01)
+names = named_zenoh_threads()
+zenoh_names = sorted(n for n in names.values() if n.startswith(rtsched.ZENOH_THREAD_PREFIXES))
 done = set()
 try:
     boosted = rtsched.boost_zenoh_threads(5, done)
@@ -354,13 +348,13 @@ def test_slice_process_covers_earlier_and_later_threads_and_zenohs():
         f"""
 import json, threading, zenoh
 from flightd.io import rtsched
-from tests.helpers import zenoh_peer_config
+from tests.helpers import named_zenoh_threads, zenoh_peer_config
 ev = threading.Event()
 early = threading.Thread(target=ev.wait); early.start()
 others = rtsched.slice_process(450)
 late = threading.Thread(target=ev.wait); late.start()
 session = zenoh.open(zenoh_peer_config({port}))
-names = rtsched.thread_names()
+names = named_zenoh_threads()
 out = {{
     "others": others,
     "slices": {{n: rtsched.slice_ns(t) for t, n in names.items()}},
