@@ -10,8 +10,10 @@ health, safety, step; no MAVSDK call) and its thread CPU time is recorded.
 
 Modes: ``warm`` (ticks back to back), ``touch`` (reads and writes ``--touch-mb`` MB between
 ticks, evicting the caches as the other threads and processes do), ``sleep`` (sleeps 10 ms
-between ticks, as the daemon does). ``--all`` runs every mode in child processes for
-``--rounds`` rounds and prints the median of the per-run medians::
+between ticks, as the daemon does), ``nap`` (sleeps 1 ms) and ``spin`` (busy-waits 10 ms on the
+clock, never sleeping). ``spin`` and ``nap`` against ``sleep`` tell how much of the cost after a
+sleep is the length of the idle gap itself, not the work between ticks. ``--all`` runs every
+mode in child processes for ``--rounds`` rounds and prints the median of the per-run medians::
 
     python benchmarks/bench_tick.py --all
     python benchmarks/bench_tick.py --ticks 3000 --mode warm --json
@@ -35,7 +37,7 @@ if str(REPO) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-MODES = ("warm", "touch", "sleep")
+MODES = ("warm", "touch", "sleep", "nap", "spin")
 
 
 class _Payload:
@@ -114,6 +116,12 @@ def run(mode: str, ticks: int, touch_mb: float) -> dict:
                 junk += 1.0
             elif mode == "sleep":
                 time.sleep(0.01)
+            elif mode == "nap":
+                time.sleep(0.001)
+            elif mode == "spin":
+                until = time.monotonic() + 0.01
+                while time.monotonic() < until:
+                    pass
             t = time.monotonic() - 0.002
             own_b, tgt_b, p_d, v_d = samples(t, rng)
             if i % 5 == 0:
@@ -155,7 +163,7 @@ def main(argv=None) -> int:
     runs: dict[str, list[dict]] = {}
     for _ in range(a.rounds):
         for mode in MODES:
-            ticks = min(a.ticks, 1000) if mode == "sleep" else a.ticks
+            ticks = min(a.ticks, 1000) if mode in ("sleep", "spin") else a.ticks
             cmd = [sys.executable, __file__, "--mode", mode, "--ticks", str(ticks), "--json"]
             cmd += ["--touch-mb", str(a.touch_mb)]
             out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
