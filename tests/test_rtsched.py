@@ -51,6 +51,100 @@ def test_set_fifo_on_a_thread_or_a_named_refusal():
     assert rtsched.fifo_priority() == 0
 
 
+@pytest.mark.parametrize(
+    ("rtprio", "cap", "says"),
+    [
+        (0, False, "needs CAP_SYS_NICE or LimitRTPRIO>=20 (RLIMIT_RTPRIO here: 0)"),
+        (19, False, "needs CAP_SYS_NICE or LimitRTPRIO>=20 (RLIMIT_RTPRIO here: 19)"),
+        (None, None, "needs CAP_SYS_NICE or LimitRTPRIO>=20 (RLIMIT_RTPRIO here: unknown)"),
+        (20, False, "RLIMIT_RTPRIO 20 would allow it, so a system-call filter"),
+        (0, True, "CAP_SYS_NICE would allow it, so a system-call filter"),
+        (None, True, "CAP_SYS_NICE would allow it"),
+    ],
+)
+def test_a_refusal_names_what_to_change(rtprio, cap, says):
+    text = rtsched.refusal_reason(20, rtprio, cap)
+    assert says in text
+    assert ("SystemCallFilter=" in text) == (cap is True or (rtprio or 0) >= 20)
+
+
+def test_own_permission_reads_this_process():
+    import resource
+
+    rtprio, cap = rtsched.own_permission()
+    assert rtprio == resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    with open("/proc/self/status") as f:
+        eff = next(int(ln.split()[1], 16) for ln in f if ln.startswith("CapEff:"))
+    assert cap == bool(eff & (1 << 23))
+
+
+def test_a_process_without_the_permission_is_told_what_it_needs():
+    """A real refusal: no capabilities and RLIMIT_RTPRIO 0 (lowered first, which any process may)."""
+    if os.geteuid() != 0:
+        pytest.skip("dropping to another user needs root")
+    got = _run_child(
+        """
+import json, os, resource
+from flightd.io import rtsched
+resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+os.setgroups([]); os.setgid(65534); os.setuid(65534)  # nobody, no capabilities left
+try:
+    rtsched.set_fifo(5)
+    print(json.dumps({"prio": rtsched.fifo_priority()}))
+except rtsched.RealtimeError as exc:
+    print(json.dumps({"refused": exc.reason}))
+"""
+    )
+    assert got.get("refused", "").startswith("SCHED_FIFO 5 refused (Operation not permitted): "), got
+    assert "needs CAP_SYS_NICE or LimitRTPRIO>=5 (RLIMIT_RTPRIO here: 0)" in got["refused"]
+
+
+#: a seccomp filter that makes sched_setscheduler fail with EPERM and allows every other call;
+#: installed by the child itself with prctl (no_new_privs first, so no privilege is needed)
+_SECCOMP_CHILD = """
+import ctypes, json, os
+from flightd.io import rtsched
+NR = {"x86_64": 144, "aarch64": 119}[os.uname().machine]  # sched_setscheduler
+class Insn(ctypes.Structure):
+    _fields_ = [
+        ("code", ctypes.c_ushort), ("jt", ctypes.c_ubyte), ("jf", ctypes.c_ubyte), ("k", ctypes.c_uint)
+    ]
+class Prog(ctypes.Structure):
+    _fields_ = [("len", ctypes.c_ushort), ("filter", ctypes.POINTER(Insn))]
+LD_W_ABS, JEQ_K, RET_K = 0x20, 0x15, 0x06
+prog = (Insn * 4)(
+    Insn(LD_W_ABS, 0, 0, 0),           # seccomp_data.nr
+    Insn(JEQ_K, 0, 1, NR),
+    Insn(RET_K, 0, 0, 0x00050000 | 1), # SECCOMP_RET_ERRNO | EPERM
+    Insn(RET_K, 0, 0, 0x7FFF0000),     # SECCOMP_RET_ALLOW
+)
+libc = ctypes.CDLL(None, use_errno=True)
+PR_SET_NO_NEW_PRIVS, PR_SET_SECCOMP, SECCOMP_MODE_FILTER = 38, 22, 2
+assert libc.prctl(PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) == 0, ctypes.get_errno()
+fprog = Prog(4, prog)
+assert libc.prctl(PR_SET_SECCOMP, SECCOMP_MODE_FILTER, ctypes.byref(fprog), 0, 0) == 0, ctypes.get_errno()
+rtprio, cap = rtsched.own_permission()
+try:
+    rtsched.set_fifo(5)
+    print(json.dumps({"prio": rtsched.fifo_priority(), "cap": cap, "rtprio": rtprio}))
+except rtsched.RealtimeError as exc:
+    print(json.dumps({"refused": exc.reason, "cap": cap, "rtprio": rtprio}))
+"""
+
+
+@pytest.mark.skipif(os.uname().machine not in ("x86_64", "aarch64"), reason="syscall number not listed here")
+def test_a_refusal_by_a_syscall_filter_says_so():
+    """A real kernel seccomp filter, as systemd's SystemCallFilter= installs one: the process
+    holds the permission, and the refusal names the filter, not the permission."""
+    if not _rt_allowed():
+        pytest.skip("SCHED_FIFO is refused here without a filter, so a filter cannot be told apart")
+    got = _run_child(_SECCOMP_CHILD)
+    assert "refused" in got, f"the filter did not refuse: {got}"
+    assert got["cap"] or got["rtprio"] >= 5
+    assert "would allow it, so a system-call filter" in got["refused"], got
+    assert "needs CAP_SYS_NICE" not in got["refused"]
+
+
 @pytest.mark.parametrize("prio", [0, 100, -3])
 def test_priority_out_of_range_is_refused(prio):
     with pytest.raises(ValueError, match=r"1\.\.99"):

@@ -11,7 +11,10 @@ its threads share the GIL, so one left at normal priority can stall a real-time 
 
 Setting SCHED_FIFO needs ``CAP_SYS_NICE`` or a ``RLIMIT_RTPRIO`` at least as high (systemd:
 ``LimitRTPRIO=``); ``LimitRTTIME=`` then bounds how long a real-time thread may run without
-blocking, so a runaway thread gets SIGXCPU instead of freezing the machine.
+blocking, so a runaway thread gets SIGXCPU instead of freezing the machine. A refusal names
+its likely cause (:func:`refusal_reason`): when the process holds neither, that; when it holds
+one, the kernel refused for another reason, a system-call filter (systemd's
+``SystemCallFilter=``, ``RestrictRealtime=yes``) or a cgroup with no real-time budget.
 
 At normal priority (SCHED_OTHER) Linux 6.12 and later let a thread ask for its own time slice
 (:func:`set_slice`: ``sched_setattr`` with ``sched_runtime`` = the slice in ns, which the kernel
@@ -86,11 +89,53 @@ def set_fifo(priority: int, tid: int = 0) -> None:
     try:
         os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(int(priority)))
     except PermissionError as exc:
+        rtprio, cap = own_permission()
         raise RealtimeError(
-            f"SCHED_FIFO {priority} refused ({exc.strerror}): needs CAP_SYS_NICE or LimitRTPRIO>={priority}"
+            f"SCHED_FIFO {priority} refused ({exc.strerror}): {refusal_reason(int(priority), rtprio, cap)}"
         ) from exc
     except OSError as exc:
         raise RealtimeError(f"SCHED_FIFO {priority} refused: {exc.strerror or exc}") from exc
+
+
+#: bit of CAP_SYS_NICE in /proc/<pid>/status's capability masks (linux/capability.h)
+CAP_SYS_NICE_BIT = 23
+
+
+def own_permission() -> tuple[int | None, bool | None]:
+    """``(RLIMIT_RTPRIO soft limit, CAP_SYS_NICE held)`` of this process, from
+    ``/proc/self/limits`` and ``/proc/self/status`` (plain file reads, so no system call that a
+    unit's filter might refuse); ``None`` for what cannot be read."""
+    rtprio: int | None = None
+    cap: bool | None = None
+    try:
+        with open("/proc/self/limits") as f:
+            for line in f:
+                if line.startswith("Max realtime priority"):
+                    rtprio = int(line.split()[3])
+    except (OSError, ValueError, IndexError):
+        rtprio = None
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("CapEff:"):
+                    cap = bool(int(line.split()[1], 16) >> CAP_SYS_NICE_BIT & 1)
+    except (OSError, ValueError, IndexError):
+        cap = None
+    return rtprio, cap
+
+
+def refusal_reason(priority: int, rtprio_limit: int | None, cap_sys_nice: bool | None) -> str:
+    """What to change when the kernel refused SCHED_FIFO ``priority`` with EPERM, given what the
+    process held (:func:`own_permission`; ``None``: unknown)."""
+    if cap_sys_nice or (rtprio_limit is not None and rtprio_limit >= priority):
+        held = "CAP_SYS_NICE" if cap_sys_nice else f"RLIMIT_RTPRIO {rtprio_limit}"
+        return (
+            f"{held} would allow it, so a system-call filter (systemd's SystemCallFilter= without "
+            "sched_setscheduler, or RestrictRealtime=yes) or a cgroup without a real-time budget "
+            "(cpu.rt_runtime_us 0) blocks it"
+        )
+    have = "unknown" if rtprio_limit is None else str(rtprio_limit)
+    return f"needs CAP_SYS_NICE or LimitRTPRIO>={priority} (RLIMIT_RTPRIO here: {have})"
 
 
 def fifo_process(priority: int) -> list[str]:
