@@ -8,7 +8,8 @@ a copy whose ExecStart binary does not exist is rejected, proving verify really 
 The syscall filter is expanded the way systemd reads it (groups from ``systemd-analyze
 syscall-filter``, lines in order) and checked against ``flightd.io.rtsched.SYSCALLS_USED``, which a
 test derives from rtsched's own calls. Where a systemd instance runs, the daemon is also started
-under the unit's sandbox with ``systemd-run`` and its control thread must reach SCHED_FIFO.
+under the unit's sandbox with ``systemd-run`` and its control thread must reach SCHED_FIFO; that
+test skips, saying so, when the manager could not give the daemon the unit's ``LimitRTPRIO=``.
 """
 
 from __future__ import annotations
@@ -324,6 +325,43 @@ def _no_system_manager() -> str | None:
     return None
 
 
+def _main_pid(unit: str, argv_marker: str, timeout_s: float = 30.0) -> int:
+    """The unit's main process once it runs our program (0 if it does not within the time):
+    the limits and the sandbox are set between systemd's fork and the exec, so a process whose
+    command line is not ours yet may still show the manager's own limits."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        out = subprocess.run(
+            ["systemctl", "show", "--property=MainPID", "--value", unit],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        ).stdout.strip()
+        pid = int(out) if out.isdigit() else 0
+        try:
+            ours = pid > 0 and argv_marker in Path(f"/proc/{pid}/cmdline").read_bytes().decode(
+                errors="replace"
+            )
+        except OSError:
+            ours = False
+        if ours:
+            return pid
+        if time.monotonic() > deadline:
+            return 0
+        time.sleep(0.05)
+
+
+def _rtprio_limit(pid: int) -> int | None:
+    """The soft RLIMIT_RTPRIO of ``pid`` from /proc (None when it cannot be read)."""
+    try:
+        for line in Path(f"/proc/{pid}/limits").read_text().splitlines():
+            if line.startswith("Max realtime priority"):
+                return int(line.split()[3])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 @pytest.mark.fullstack
 def test_daemon_started_under_the_units_sandbox_runs_at_sched_fifo(tmp_path):
     reason = _no_system_manager()
@@ -332,6 +370,7 @@ def test_daemon_started_under_the_units_sandbox_runs_at_sched_fifo(tmp_path):
     from sim.scenario.stack import Stack
 
     prio = 20
+    unit_rtprio = int(_settings()["LimitRTPRIO"][-1])
     unit = f"flightd-sandbox-test-{os.getpid()}"
     log = tmp_path / "daemon-under-systemd.log"
     with Stack(
@@ -339,6 +378,8 @@ def test_daemon_started_under_the_units_sandbox_runs_at_sched_fifo(tmp_path):
     ) as stack:
         stack.start(daemons=False)
         argv = ["systemd-run", f"--unit={unit}", "--quiet", "--collect", f"--setenv=PYTHONPATH={REPO}"]
+        # MAVSDK makes a temporary directory; the unit's PrivateTmp is not passed (see NOT_PASSED)
+        argv += [f"--setenv=TMPDIR={tmp_path}"]
         props = [*_service_properties(), "ProtectHome=read-only", f"ReadWritePaths={tmp_path}"]
         props += [f"WorkingDirectory={REPO}", f"StandardOutput=append:{log}", f"StandardError=append:{log}"]
         argv += [f"--property={p}" for p in props]
@@ -346,6 +387,16 @@ def test_daemon_started_under_the_units_sandbox_runs_at_sched_fifo(tmp_path):
         r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
         try:
+            pid = _main_pid(unit, "flightd.cli")
+            assert pid > 0, f"systemd reports no main process of flightd for {unit}"
+            limit = _rtprio_limit(pid)
+            if limit is not None and limit < unit_rtprio:
+                # A manager without CAP_SYS_RESOURCE (in a container) cannot raise the hard
+                # limit, and systemd then sets the closest value it can instead of failing.
+                pytest.skip(
+                    f"the service manager here gave the daemon RLIMIT_RTPRIO {limit}, not the unit's "
+                    f"LimitRTPRIO={unit_rtprio}: it cannot raise the hard limit"
+                )
             wanted = f"control thread SCHED_FIFO priority {prio}"
             deadline = time.monotonic() + 90.0
             text = ""
@@ -356,14 +407,6 @@ def test_daemon_started_under_the_units_sandbox_runs_at_sched_fifo(tmp_path):
                 time.sleep(0.1)
             assert wanted in text, f"no {wanted!r} in the daemon's log:\n{text[-3000:]}"
             assert "running at normal priority" not in text, text[-3000:]
-            pid = int(
-                subprocess.run(
-                    ["systemctl", "show", "--property=MainPID", "--value", unit],
-                    capture_output=True,
-                    text=True,
-                    timeout=30,
-                ).stdout.strip()
-            )
             tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
             prios = {
                 os.sched_getparam(t).sched_priority for t in tids if os.sched_getscheduler(t) == os.SCHED_FIFO
