@@ -31,10 +31,16 @@ daemon prints it at exit as one JSON log line, which this script parses.
     python benchmarks/bench_daemon.py [--vehicles 4] [--track-s 40] [--mocap-hz 120]
         [--trigger timer|mocap] [--window-ms 1.5] [--hold-ms 1.0] [--jitter-budget-ms B] [--rt-priority P]
         [--slice-us US] [--sim-rt-priority S] [--out DIR] [--py-spy DIR] [--py-spy-rate HZ]
-        [--perf DIR]
+        [--perf DIR] [--under-unit [--unit-property KEY=VALUE ...]]
 
 ``--rt-priority P`` runs each daemon at SCHED_FIFO (control.realtime_priority) and the
 simulator, which stands for a mocap system and autopilots on their own hardware, at P + 10.
+
+``--under-unit`` starts each daemon with ``systemd-run`` under the shipped unit's ``[Service]``
+settings (``tests.helpers.unit_service_properties``: its sandbox, system-call filter, limits and
+``Nice=``), as systemd starts it on a vehicle; it needs a running systemd and root.
+``--unit-property KEY=VALUE`` (repeatable) adds a setting after those, e.g. a stand-in where the
+manager cannot apply one of the unit's.
 
 Targets (issue #4): jitter p99 <= 2 ms at 100 Hz, latency p99 <= 5 ms, RSS <= 100 MB.
 """
@@ -120,6 +126,86 @@ def thread_table(before: dict, after: dict, elapsed_s: float, pid: int) -> dict[
     return dict(sorted(groups.items(), key=lambda kv: -kv[1]["cpu_pct"]))
 
 
+class UnitDaemon:
+    """One ``flightd run`` started by ``systemd-run`` under the unit's ``[Service]`` settings
+    (``--under-unit``): its main pid, its log and its exit, read from systemd."""
+
+    def __init__(self, unit: str, log_path: str, pid: int):
+        self.unit, self.log_path, self.pid = unit, log_path, pid
+        self.returncode: int | None = None
+
+    @classmethod
+    def start(cls, config: str, out_dir: str, sid: int, extra: list[str]) -> UnitDaemon:
+        from tests.helpers import unit_service_properties
+
+        unit = f"flightd-bench-{os.getpid()}-{sid}"
+        log_path = os.path.join(out_dir, f"daemon{sid}.log")
+        props = [*unit_service_properties(), "ProtectHome=read-only", f"ReadWritePaths={out_dir}"]
+        props += [f"WorkingDirectory={REPO}", f"StandardOutput=append:{log_path}"]
+        props += [f"StandardError=append:{log_path}", "RemainAfterExit=yes", *extra]
+        argv = ["systemd-run", f"--unit={unit}", "--quiet", "--collect"]
+        # the unit's Environment= (its config path, unbuffered output) and a writable TMPDIR for
+        # MAVSDK, since the unit's PrivateTmp is not passed
+        argv += [f"--setenv=PYTHONPATH={REPO}", "--setenv=PYTHONUNBUFFERED=1", f"--setenv=TMPDIR={out_dir}"]
+        argv += [f"--property={p}" for p in props]
+        argv += [sys.executable, "-m", "flightd.cli", "run", "--config", config]
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+        if r.returncode != 0:
+            raise SystemExit(f"--under-unit: systemd-run failed: {r.stderr.strip()}")
+        deadline = time.monotonic() + 30.0
+        while True:  # the main pid once it runs flightd (the sandbox is set up before the exec)
+            pid = int(cls._show(unit, "MainPID") or 0)
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    if pid and b"flightd.cli" in f.read():
+                        return cls(unit, log_path, pid)
+            except OSError:
+                pass
+            if time.monotonic() > deadline:
+                raise SystemExit(f"--under-unit: {unit} runs no flightd after 30 s")
+            time.sleep(0.05)
+
+    @staticmethod
+    def _show(unit: str, prop: str) -> str:
+        r = subprocess.run(
+            ["systemctl", "show", f"--property={prop}", "--value", unit],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        return r.stdout.strip()
+
+    def text(self) -> str:
+        try:
+            with open(self.log_path, encoding="utf-8", errors="replace") as f:
+                return f.read()
+        except OSError:
+            return ""
+
+    def stop(self, timeout_s: float) -> None:
+        """SIGTERM to the main process (the daemon lands and exits), its exit status read while
+        the unit remains (``RemainAfterExit=yes``), then ``systemctl stop``; once."""
+        if self.returncode is not None:
+            return
+        self.returncode = -1  # unless an exit is seen below
+        subprocess.run(
+            ["systemctl", "kill", "--kill-whom=main", "--signal=SIGTERM", self.unit],
+            capture_output=True,
+            timeout=30,
+        )
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if int(self._show(self.unit, "ExecMainExitTimestampMonotonic") or 0) > 0:
+                code, status = self._show(self.unit, "ExecMainCode"), self._show(self.unit, "ExecMainStatus")
+                if code == "1" and status.isdigit():  # CLD_EXITED: status is the exit code
+                    self.returncode = int(status)
+                elif status.isdigit():  # killed or dumped: status is the signal, as Popen says it
+                    self.returncode = -int(status)
+                break
+            time.sleep(0.2)
+        subprocess.run(["systemctl", "stop", self.unit], capture_output=True, timeout=timeout_s)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--vehicles", type=int, default=4)
@@ -158,7 +244,21 @@ def main(argv=None) -> int:
         metavar="DIR",
         help="sample the first daemon with Linux perf (no call graph) over the window: DIR/perf.data",
     )
+    ap.add_argument(
+        "--under-unit",
+        action="store_true",
+        help="start each daemon with systemd-run under the unit's [Service] settings (needs systemd, root)",
+    )
+    ap.add_argument(
+        "--unit-property",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="with --under-unit: one more systemd-run property, after the unit's (repeatable)",
+    )
     args = ap.parse_args(argv)
+    if args.unit_property and not args.under_unit:
+        ap.error("--unit-property needs --under-unit")
     n = args.vehicles
     sim_prio = args.sim_rt_priority
     if sim_prio is None:
@@ -185,11 +285,20 @@ def main(argv=None) -> int:
         },
     )
     results = {}
+    units: dict[int, UnitDaemon] = {}
     try:
-        stack.start()
+        if args.under_unit:
+            stack.start(daemons=False)
+            for i, sid in enumerate(stack.sysids):
+                units[sid] = UnitDaemon.start(stack.vehicle_yamls[i], out, sid, args.unit_property)
+        else:
+            stack.start()
         for sid in stack.sysids:
             stack.wait_mission(sid, "track", 180)
-        pids = {sid: d.popen.pid for sid, d in stack.daemons.items()}
+        if units:
+            pids = {sid: u.pid for sid, u in units.items()}
+        else:
+            pids = {sid: d.popen.pid for sid, d in stack.daemons.items()}
         spy = None
         if args.py_spy:
             spy = start_py_spy(args.py_spy, pids[stack.sysids[0]], args.track_s, args.py_spy_rate)
@@ -216,8 +325,12 @@ def main(argv=None) -> int:
             finish_perf(perf)
         sim_loop = (stack.sim_status() or {}).get("loop", {})
         for sid in stack.sysids:
-            stack.stop_daemon(sid, timeout_s=90)
-        for sid, d in stack.daemons.items():
+            if units:
+                units[sid].stop(timeout_s=90)
+            else:
+                stack.stop_daemon(sid, timeout_s=90)
+        for sid in stack.sysids:
+            d = units.get(sid) or stack.daemons[sid]
             m = re.findall(r"vehicle \d+ timing: (\{.*\})", d.text())
             timing = json.loads(m[-1].replace("NaN", "null")) if m else {}
             results[sid] = {
@@ -225,9 +338,11 @@ def main(argv=None) -> int:
                 "cpu_pct": round(cpu[sid], 1),
                 "cpu_threads": threads[sid],
                 **timing,
-                "exit": d.popen.returncode,
+                "exit": units[sid].returncode if units else d.popen.returncode,
             }
     finally:
+        for u in units.values():
+            u.stop(timeout_s=90)
         stack.close()
     summary = {
         "vehicles": n,
@@ -240,6 +355,7 @@ def main(argv=None) -> int:
         "jitter_budget_ms": args.jitter_budget_ms,
         "sim_loop": sim_loop,
         "trigger": args.trigger,
+        "under_unit": {"extra_properties": args.unit_property} if args.under_unit else None,
         "track_s": args.track_s,
         "cores": os.cpu_count(),
         "load_avg_start": [round(x, 2) for x in load0],

@@ -11,6 +11,7 @@ import inspect
 import socket
 import time
 from collections.abc import Awaitable, Callable, Iterable
+from pathlib import Path
 from typing import Any
 
 from sim import ports
@@ -180,3 +181,48 @@ def offline_control_loop(cfg, gate, stop_event, on_death, loop_cls=None):
         on_death=on_death,
     )
     return loop, own, target
+
+
+#: the shipped systemd unit (tests/test_systemd_unit.py, benchmarks/bench_daemon.py --under-unit)
+SYSTEMD_UNIT = Path(__file__).resolve().parent.parent / "systemd" / "flightd@.service"
+
+#: The unit's [Service] settings that :func:`unit_service_properties` leaves out, and why: a
+#: checkout's daemon runs with files in a test's or benchmark's directory instead of an
+#: installed one with /etc and /var/lib.
+UNIT_NOT_PASSED = {
+    # lifecycle: the caller starts and stops the unit itself, as a plain service
+    "Type": "lifecycle",
+    "NotifyAccess": "lifecycle",
+    "WatchdogSec": "lifecycle",
+    "ExecStart": "replaced by this interpreter and the caller's config",
+    "Environment": "replaced by the caller's config path",
+    "Restart": "lifecycle",
+    "RestartSec": "lifecycle",
+    "TimeoutStartSec": "lifecycle",
+    # identity and files of an installed vehicle
+    "DynamicUser": "the dynamic user cannot read the checkout",
+    "SupplementaryGroups": "with DynamicUser",
+    "ConfigurationDirectory": "the config is in the caller's directory",
+    "ConfigurationDirectoryMode": "with ConfigurationDirectory",
+    "StateDirectory": "with DynamicUser",
+    "LogsDirectory": "log.dir is in the caller's directory",
+    "RuntimeDirectory": "with DynamicUser",
+    "PrivateTmp": "a test's directory is under /tmp",
+    "ProtectHome": "passed as read-only: the interpreter may live under a home directory",
+}
+
+
+def unit_service_properties(unit: Path = SYSTEMD_UNIT) -> list[str]:
+    """The unit's ``[Service]`` lines (``Key=value``, in order) but those of
+    :data:`UNIT_NOT_PASSED`: what ``systemd-run --property=`` takes to run a checkout's daemon
+    under the unit's sandbox."""
+    props = []
+    section = None
+    for line in unit.read_text().splitlines():
+        line = line.strip()
+        if line.startswith("["):
+            section = line
+        elif section == "[Service]" and line and not line.startswith("#") and "=" in line:
+            if line.split("=", 1)[0] not in UNIT_NOT_PASSED:
+                props.append(line)
+    return props

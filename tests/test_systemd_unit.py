@@ -25,6 +25,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import unit_service_properties
+
 REPO = Path(__file__).resolve().parent.parent
 UNIT = REPO / "systemd" / "flightd@.service"
 RTSCHED = REPO / "flightd" / "io" / "rtsched.py"
@@ -273,44 +275,6 @@ def test_filter_expansion_sees_a_unit_that_refuses_a_call(call):
 
 # ---- the daemon under the unit's sandbox (needs a running systemd) ------------------------------
 
-#: [Service] settings not passed to systemd-run, and why: the test runs a checkout's daemon with
-#: files in its temporary directory instead of an installed one with /etc and /var/lib.
-NOT_PASSED = {
-    # lifecycle: the test starts and stops the unit itself, as a plain service
-    "Type": "lifecycle",
-    "NotifyAccess": "lifecycle",
-    "WatchdogSec": "lifecycle",
-    "ExecStart": "replaced by this interpreter and the test's config",
-    "Environment": "replaced by the test's config path",
-    "Restart": "lifecycle",
-    "RestartSec": "lifecycle",
-    "TimeoutStartSec": "lifecycle",
-    # identity and files of an installed vehicle
-    "DynamicUser": "the dynamic user cannot read the checkout",
-    "SupplementaryGroups": "with DynamicUser",
-    "ConfigurationDirectory": "the config is in the test's directory",
-    "ConfigurationDirectoryMode": "with ConfigurationDirectory",
-    "StateDirectory": "with DynamicUser",
-    "LogsDirectory": "log.dir is in the test's directory",
-    "RuntimeDirectory": "with DynamicUser",
-    "PrivateTmp": "the test's directory is under /tmp",
-    "ProtectHome": "passed as read-only: the interpreter may live under a home directory",
-}
-
-
-def _service_properties() -> list[str]:
-    props = []
-    section = None
-    for line in UNIT.read_text().splitlines():
-        line = line.strip()
-        if line.startswith("["):
-            section = line
-        elif section == "[Service]" and line and not line.startswith("#") and "=" in line:
-            key = line.split("=", 1)[0]
-            if key not in NOT_PASSED:
-                props.append(line)
-    return props
-
 
 def _no_system_manager() -> str | None:
     """Why the daemon cannot be run under systemd here (None: it can)."""
@@ -378,9 +342,9 @@ def test_daemon_started_under_the_units_sandbox_runs_at_sched_fifo(tmp_path):
     ) as stack:
         stack.start(daemons=False)
         argv = ["systemd-run", f"--unit={unit}", "--quiet", "--collect", f"--setenv=PYTHONPATH={REPO}"]
-        # MAVSDK makes a temporary directory; the unit's PrivateTmp is not passed (see NOT_PASSED)
+        # MAVSDK makes a temporary directory; the unit's PrivateTmp is not passed (see UNIT_NOT_PASSED)
         argv += [f"--setenv=TMPDIR={tmp_path}"]
-        props = [*_service_properties(), "ProtectHome=read-only", f"ReadWritePaths={tmp_path}"]
+        props = [*unit_service_properties(), "ProtectHome=read-only", f"ReadWritePaths={tmp_path}"]
         props += [f"WorkingDirectory={REPO}", f"StandardOutput=append:{log}", f"StandardError=append:{log}"]
         argv += [f"--property={p}" for p in props]
         argv += [sys.executable, "-m", "flightd.cli", "run", "--config", stack.vehicle_yamls[0]]
