@@ -136,7 +136,7 @@ class UnitDaemon:
 
     @classmethod
     def start(cls, config: str, out_dir: str, sid: int, extra: list[str]) -> UnitDaemon:
-        from tests.helpers import unit_service_properties
+        from tests.helpers import unit_main_pid, unit_service_properties
 
         unit = f"flightd-bench-{os.getpid()}-{sid}"
         log_path = os.path.join(out_dir, f"daemon{sid}.log")
@@ -144,26 +144,18 @@ class UnitDaemon:
         props += [f"WorkingDirectory={REPO}", f"StandardOutput=append:{log_path}"]
         props += [f"StandardError=append:{log_path}", "RemainAfterExit=yes", *extra]
         argv = ["systemd-run", f"--unit={unit}", "--quiet", "--collect"]
-        # the unit's Environment= (its config path, unbuffered output) and a writable TMPDIR for
-        # MAVSDK, since the unit's PrivateTmp is not passed
+        # the unit's Environment= for output (its config path is the argument below), the
+        # checkout on PYTHONPATH, and a writable TMPDIR for MAVSDK: the unit's PrivateTmp is not passed
         argv += [f"--setenv=PYTHONPATH={REPO}", "--setenv=PYTHONUNBUFFERED=1", f"--setenv=TMPDIR={out_dir}"]
         argv += [f"--property={p}" for p in props]
         argv += [sys.executable, "-m", "flightd.cli", "run", "--config", config]
         r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         if r.returncode != 0:
             raise SystemExit(f"--under-unit: systemd-run failed: {r.stderr.strip()}")
-        deadline = time.monotonic() + 30.0
-        while True:  # the main pid once it runs flightd (the sandbox is set up before the exec)
-            pid = int(cls._show(unit, "MainPID") or 0)
-            try:
-                with open(f"/proc/{pid}/cmdline", "rb") as f:
-                    if pid and b"flightd.cli" in f.read():
-                        return cls(unit, log_path, pid)
-            except OSError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit(f"--under-unit: {unit} runs no flightd after 30 s")
-            time.sleep(0.05)
+        pid = unit_main_pid(unit, "flightd.cli")  # once it runs flightd: the sandbox is set by then
+        if not pid:
+            raise SystemExit(f"--under-unit: {unit} runs no flightd after 30 s")
+        return cls(unit, log_path, pid)
 
     @staticmethod
     def _show(unit: str, prop: str) -> str:

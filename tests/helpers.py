@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import inspect
 import socket
+import subprocess
 import time
 from collections.abc import Awaitable, Callable, Iterable
 from pathlib import Path
@@ -226,3 +227,27 @@ def unit_service_properties(unit: Path = SYSTEMD_UNIT) -> list[str]:
             if line.split("=", 1)[0] not in UNIT_NOT_PASSED:
                 props.append(line)
     return props
+
+
+def unit_main_pid(unit: str, argv_marker: str, timeout_s: float = 30.0) -> int:
+    """The main process of systemd unit ``unit`` once its command line holds ``argv_marker`` (0
+    if not within ``timeout_s``): the limits and the sandbox are set between systemd's fork and
+    the exec, so a process that does not run our program yet may still show the manager's."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        out = subprocess.run(
+            ["systemctl", "show", "--property=MainPID", "--value", unit],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        ).stdout.strip()
+        pid = int(out) if out.isdigit() else 0
+        try:
+            ours = pid > 0 and argv_marker.encode() in Path(f"/proc/{pid}/cmdline").read_bytes()
+        except OSError:
+            ours = False
+        if ours:
+            return pid
+        if time.monotonic() > deadline:
+            return 0
+        time.sleep(0.05)

@@ -76,6 +76,8 @@ def test_own_permission_reads_this_process():
     with open("/proc/self/status") as f:
         eff = next(int(ln.split()[1], 16) for ln in f if ln.startswith("CapEff:"))
     assert cap == bool(eff & (1 << 23))
+    assert rtsched.own_permission(os.getpid()) == (rtprio, cap)  # the same process by its pid
+    assert rtsched.own_permission(2**22 + 12345) == (None, None)  # no such process: unknown
 
 
 def test_a_process_without_the_permission_is_told_what_it_needs():

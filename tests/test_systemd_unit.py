@@ -25,10 +25,10 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import unit_service_properties
+from tests.helpers import SYSTEMD_UNIT, unit_main_pid, unit_service_properties
 
 REPO = Path(__file__).resolve().parent.parent
-UNIT = REPO / "systemd" / "flightd@.service"
+UNIT = SYSTEMD_UNIT
 RTSCHED = REPO / "flightd" / "io" / "rtsched.py"
 ANALYZE = shutil.which("systemd-analyze")
 #: The unit must score at or below this exposure (0 = locked down, 10 = unprotected; <= 3.9 "OK").
@@ -289,43 +289,6 @@ def _no_system_manager() -> str | None:
     return None
 
 
-def _main_pid(unit: str, argv_marker: str, timeout_s: float = 30.0) -> int:
-    """The unit's main process once it runs our program (0 if it does not within the time):
-    the limits and the sandbox are set between systemd's fork and the exec, so a process whose
-    command line is not ours yet may still show the manager's own limits."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        out = subprocess.run(
-            ["systemctl", "show", "--property=MainPID", "--value", unit],
-            capture_output=True,
-            text=True,
-            timeout=30,
-        ).stdout.strip()
-        pid = int(out) if out.isdigit() else 0
-        try:
-            ours = pid > 0 and argv_marker in Path(f"/proc/{pid}/cmdline").read_bytes().decode(
-                errors="replace"
-            )
-        except OSError:
-            ours = False
-        if ours:
-            return pid
-        if time.monotonic() > deadline:
-            return 0
-        time.sleep(0.05)
-
-
-def _rtprio_limit(pid: int) -> int | None:
-    """The soft RLIMIT_RTPRIO of ``pid`` from /proc (None when it cannot be read)."""
-    try:
-        for line in Path(f"/proc/{pid}/limits").read_text().splitlines():
-            if line.startswith("Max realtime priority"):
-                return int(line.split()[3])
-    except (OSError, ValueError, IndexError):
-        return None
-    return None
-
-
 @pytest.mark.fullstack
 def test_daemon_started_under_the_units_sandbox_runs_at_sched_fifo(tmp_path):
     reason = _no_system_manager()
@@ -351,9 +314,11 @@ def test_daemon_started_under_the_units_sandbox_runs_at_sched_fifo(tmp_path):
         r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
         try:
-            pid = _main_pid(unit, "flightd.cli")
+            pid = unit_main_pid(unit, "flightd.cli")
             assert pid > 0, f"systemd reports no main process of flightd for {unit}"
-            limit = _rtprio_limit(pid)
+            from flightd.io import rtsched
+
+            limit = rtsched.own_permission(pid)[0]
             if limit is not None and limit < unit_rtprio:
                 # A manager without CAP_SYS_RESOURCE (in a container) cannot raise the hard
                 # limit, and systemd then sets the closest value it can instead of failing.

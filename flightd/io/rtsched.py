@@ -101,21 +101,21 @@ def set_fifo(priority: int, tid: int = 0) -> None:
 CAP_SYS_NICE_BIT = 23
 
 
-def own_permission() -> tuple[int | None, bool | None]:
-    """``(RLIMIT_RTPRIO soft limit, CAP_SYS_NICE held)`` of this process, from
-    ``/proc/self/limits`` and ``/proc/self/status`` (plain file reads, so no system call that a
-    unit's filter might refuse); ``None`` for what cannot be read."""
+def own_permission(pid: int | str = "self") -> tuple[int | None, bool | None]:
+    """``(RLIMIT_RTPRIO soft limit, CAP_SYS_NICE held)`` of process ``pid`` (default: this one),
+    from ``/proc/<pid>/limits`` and ``/proc/<pid>/status`` (plain file reads, so no system call
+    that a unit's filter might refuse); ``None`` for what cannot be read."""
     rtprio: int | None = None
     cap: bool | None = None
     try:
-        with open("/proc/self/limits") as f:
+        with open(f"/proc/{pid}/limits") as f:
             for line in f:
                 if line.startswith("Max realtime priority"):
                     rtprio = int(line.split()[3])
     except (OSError, ValueError, IndexError):
         rtprio = None
     try:
-        with open("/proc/self/status") as f:
+        with open(f"/proc/{pid}/status") as f:
             for line in f:
                 if line.startswith("CapEff:"):
                     cap = bool(int(line.split()[1], 16) >> CAP_SYS_NICE_BIT & 1)
