@@ -32,10 +32,24 @@ def test_unset_means_the_kernel_picks(monkeypatch):
     assert 0 < p <= 65535
 
 
+def _free_window(n: int) -> int:
+    """The first port of ``n`` consecutive TCP ports of this worker's own range (conftest; no
+    other worker uses it), searched from its top, that this process has not handed out yet and
+    that are free now: earlier tests of the same worker may hold, or have been handed, some."""
+    lo_w, hi_w = ports.port_range() or (20000, 32767)
+    for lo in range(hi_w - n + 1, lo_w - 1, -1):
+        window = range(lo, lo + n)
+        if all(
+            (socket.SOCK_STREAM, p) not in ports._handed and ports._bindable(socket.SOCK_STREAM, p)
+            for p in window
+        ):
+            return lo
+    pytest.fail(f"no {n} free TCP ports in a row in {lo_w}-{hi_w}")
+
+
 def test_ports_come_from_the_range_never_twice_then_run_out(monkeypatch):
-    # the last ports of this worker's own range (conftest), which no other worker uses
-    hi = (ports.port_range() or (0, 32767))[1]
-    lo = hi - 5
+    lo = _free_window(6)
+    hi = lo + 5
     monkeypatch.setenv(ports.ENV, f"{lo}-{hi}")
     # one port of the range held by someone else is skipped
     held = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
