@@ -64,7 +64,7 @@ sys.path.insert(0, REPO)
 from _host import rss_mb  # noqa: E402
 
 from flightd.config_keys import KEY_BY_PATH  # noqa: E402
-from sim.scenario.stack import Stack  # noqa: E402
+from sim.scenario.stack import Stack, log_text  # noqa: E402
 
 _JITTER_BUDGET_DEFAULT_MS = KEY_BY_PATH["control.mocap_jitter_budget_ms"].default
 
@@ -168,11 +168,7 @@ class UnitDaemon:
         return r.stdout.strip()
 
     def text(self) -> str:
-        try:
-            with open(self.log_path, encoding="utf-8", errors="replace") as f:
-                return f.read()
-        except OSError:
-            return ""
+        return log_text(self.log_path)
 
     def stop(self, timeout_s: float) -> None:
         """SIGTERM to the main process (the daemon lands and exits), its exit status read while

@@ -64,11 +64,16 @@ class Proc:
         return self.popen.poll() is None
 
     def text(self) -> str:
-        try:
-            with open(self.log_path, encoding="utf-8", errors="replace") as f:
-                return f.read()
-        except OSError:
-            return ""
+        return log_text(self.log_path)
+
+
+def log_text(path: str) -> str:
+    """A process's log file as written so far ("" while it cannot be read)."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            return f.read()
+    except OSError:
+        return ""
 
 
 #: prctl option: the signal a child gets when the thread that forked it exits
