@@ -154,6 +154,7 @@ class UnitDaemon:
             raise SystemExit(f"--under-unit: systemd-run failed: {r.stderr.strip()}")
         pid = unit_main_pid(unit, "flightd.cli")  # once it runs flightd: the sandbox is set by then
         if not pid:
+            subprocess.run(["systemctl", "stop", unit], capture_output=True, timeout=90)
             raise SystemExit(f"--under-unit: {unit} runs no flightd after 30 s")
         return cls(unit, log_path, pid)
 
