@@ -122,9 +122,13 @@ prog = (Insn * 4)(
 )
 libc = ctypes.CDLL(None, use_errno=True)
 PR_SET_NO_NEW_PRIVS, PR_SET_SECCOMP, SECCOMP_MODE_FILTER = 38, 22, 2
-assert libc.prctl(PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) == 0, ctypes.get_errno()
 fprog = Prog(4, prog)
-assert libc.prctl(PR_SET_SECCOMP, SECCOMP_MODE_FILTER, ctypes.byref(fprog), 0, 0) == 0, ctypes.get_errno()
+if (
+    libc.prctl(PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) != 0
+    or libc.prctl(PR_SET_SECCOMP, SECCOMP_MODE_FILTER, ctypes.byref(fprog), 0, 0) != 0
+):
+    print(json.dumps({"no_seccomp": os.strerror(ctypes.get_errno())}))
+    raise SystemExit(0)
 rtprio, cap = rtsched.own_permission()
 try:
     rtsched.set_fifo(5)
@@ -141,6 +145,8 @@ def test_a_refusal_by_a_syscall_filter_says_so():
     if not _rt_allowed():
         pytest.skip("SCHED_FIFO is refused here without a filter, so a filter cannot be told apart")
     got = _run_child(_SECCOMP_CHILD)
+    if "no_seccomp" in got:
+        pytest.skip(f"this kernel takes no seccomp filter from a process: {got['no_seccomp']}")
     assert "refused" in got, f"the filter did not refuse: {got}"
     assert got["cap"] or got["rtprio"] >= 5
     assert "would allow it, so a system-call filter" in got["refused"], got
