@@ -65,6 +65,7 @@ from _host import rss_mb  # noqa: E402
 
 from flightd.config_keys import KEY_BY_PATH  # noqa: E402
 from sim.scenario.stack import Stack, log_text  # noqa: E402
+from tests.helpers import unit_main_pid, unit_property, unit_service_properties  # noqa: E402
 
 _JITTER_BUDGET_DEFAULT_MS = KEY_BY_PATH["control.mocap_jitter_budget_ms"].default
 
@@ -136,8 +137,6 @@ class UnitDaemon:
 
     @classmethod
     def start(cls, config: str, out_dir: str, sid: int, extra: list[str]) -> UnitDaemon:
-        from tests.helpers import unit_main_pid, unit_service_properties
-
         unit = f"flightd-bench-{os.getpid()}-{sid}"
         log_path = os.path.join(out_dir, f"daemon{sid}.log")
         props = [*unit_service_properties(), "ProtectHome=read-only", f"ReadWritePaths={out_dir}"]
@@ -158,16 +157,6 @@ class UnitDaemon:
             raise SystemExit(f"--under-unit: {unit} runs no flightd after 30 s")
         return cls(unit, log_path, pid)
 
-    @staticmethod
-    def _show(unit: str, prop: str) -> str:
-        r = subprocess.run(
-            ["systemctl", "show", f"--property={prop}", "--value", unit],
-            capture_output=True,
-            text=True,
-            timeout=30,
-        )
-        return r.stdout.strip()
-
     def text(self) -> str:
         return log_text(self.log_path)
 
@@ -184,8 +173,9 @@ class UnitDaemon:
         )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if int(self._show(self.unit, "ExecMainExitTimestampMonotonic") or 0) > 0:
-                code, status = self._show(self.unit, "ExecMainCode"), self._show(self.unit, "ExecMainStatus")
+            if int(unit_property(self.unit, "ExecMainExitTimestampMonotonic") or 0) > 0:
+                code = unit_property(self.unit, "ExecMainCode")
+                status = unit_property(self.unit, "ExecMainStatus")
                 if code == "1" and status.isdigit():  # CLD_EXITED: status is the exit code
                     self.returncode = int(status)
                 elif status.isdigit():  # killed or dumped: status is the signal, as Popen says it

@@ -229,18 +229,20 @@ def unit_service_properties(unit: Path = SYSTEMD_UNIT) -> list[str]:
     return props
 
 
+def unit_property(unit: str, prop: str) -> str:
+    """``systemctl show --property=PROP --value UNIT``: one property of a systemd unit, as text."""
+    argv = ["systemctl", "show", f"--property={prop}", "--value", unit]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=30)
+    return r.stdout.strip()
+
+
 def unit_main_pid(unit: str, argv_marker: str, timeout_s: float = 30.0) -> int:
     """The main process of systemd unit ``unit`` once its command line holds ``argv_marker`` (0
     if not within ``timeout_s``): the limits and the sandbox are set between systemd's fork and
     the exec, so a process that does not run our program yet may still show the manager's."""
     deadline = time.monotonic() + timeout_s
     while True:
-        out = subprocess.run(
-            ["systemctl", "show", "--property=MainPID", "--value", unit],
-            capture_output=True,
-            text=True,
-            timeout=30,
-        ).stdout.strip()
+        out = unit_property(unit, "MainPID")
         pid = int(out) if out.isdigit() else 0
         try:
             ours = pid > 0 and argv_marker.encode() in Path(f"/proc/{pid}/cmdline").read_bytes()
