@@ -64,7 +64,7 @@ sys.path.insert(0, REPO)
 from _host import rss_mb  # noqa: E402
 
 from flightd.config_keys import KEY_BY_PATH  # noqa: E402
-from sim.scenario.stack import Stack, log_text  # noqa: E402
+from sim.scenario.stack import Stack, log_text, spawn_logged  # noqa: E402
 from tests.helpers import unit_main_pid, unit_property, unit_service_properties  # noqa: E402
 
 _JITTER_BUDGET_DEFAULT_MS = KEY_BY_PATH["control.mocap_jitter_budget_ms"].default
@@ -235,9 +235,19 @@ def main(argv=None) -> int:
         metavar="KEY=VALUE",
         help="with --under-unit: one more systemd-run property, after the unit's (repeatable)",
     )
+    ap.add_argument(
+        "--floor",
+        action="store_true",
+        help="run benchmarks/floor_daemon.py per vehicle instead of flightd run: the required "
+        "libraries at a tracking daemon's message rates, with no flightd work (the vehicles stay "
+        "on the ground; no timing figures)",
+    )
+    ap.add_argument("--floor-settle-s", type=float, default=5.0, help="with --floor: seconds after ready")
     args = ap.parse_args(argv)
     if args.unit_property and not args.under_unit:
         ap.error("--unit-property needs --under-unit")
+    if args.floor and (args.under_unit or args.py_spy or args.perf):
+        ap.error("--floor runs alone (no --under-unit, --py-spy or --perf)")
     n = args.vehicles
     sim_prio = args.sim_rt_priority
     if sim_prio is None:
@@ -270,10 +280,14 @@ def main(argv=None) -> int:
             stack.start(daemons=False)
             for i, sid in enumerate(stack.sysids):
                 units[sid] = UnitDaemon.start(stack.vehicle_yamls[i], out, sid, args.unit_property)
+        elif args.floor:
+            stack.start(daemons=False)
+            start_floors(stack, out, args.floor_settle_s)
         else:
             stack.start()
-        for sid in stack.sysids:
-            stack.wait_mission(sid, "track", 180)
+        if not args.floor:
+            for sid in stack.sysids:
+                stack.wait_mission(sid, "track", 180)
         if units:
             pids = {sid: u.pid for sid, u in units.items()}
         else:
@@ -335,6 +349,7 @@ def main(argv=None) -> int:
         "sim_loop": sim_loop,
         "trigger": args.trigger,
         "under_unit": {"extra_properties": args.unit_property} if args.under_unit else None,
+        "floor": args.floor,
         "track_s": args.track_s,
         "cores": os.cpu_count(),
         "load_avg_start": [round(x, 2) for x in load0],
@@ -375,6 +390,25 @@ def main(argv=None) -> int:
     with open(os.path.join(out, "bench.json"), "w") as f:
         json.dump(summary, f, indent=2)
     return 0
+
+
+def start_floors(stack: Stack, out_dir: str, settle_s: float, timeout_s: float = 90.0) -> None:
+    """``--floor``: one ``floor_daemon.py`` per vehicle, with the vehicle's file, in place of its
+    daemon (stopped and logged as the daemons are); returns ``settle_s`` after the last printed
+    ``floor ready`` (its stream-rate requests answered by then)."""
+    floor = os.path.join(REPO, "benchmarks", "floor_daemon.py")
+    for i, sid in enumerate(stack.sysids):
+        argv = [sys.executable, floor, stack.vehicle_yamls[i]]
+        stack.daemons[sid] = spawn_logged(f"floor{sid}", argv, out_dir)
+    deadline = time.monotonic() + timeout_s
+    for sid, proc in stack.daemons.items():
+        while "floor ready" not in proc.text():
+            if not proc.alive():
+                raise SystemExit(f"--floor: vehicle {sid}'s floor process exited: {proc.text()[-2000:]}")
+            if time.monotonic() > deadline:
+                raise SystemExit(f"--floor: vehicle {sid}'s floor process not ready in {timeout_s:g} s")
+            time.sleep(0.1)
+    time.sleep(settle_s)
 
 
 def print_thread_table(results: dict) -> None:
