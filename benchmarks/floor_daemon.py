@@ -34,6 +34,7 @@ import asyncio
 import json
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -166,20 +167,25 @@ async def run(cfg) -> int:
     print(f"floor ready: vehicle {cfg.vehicle_id}, state {len(payload)} bytes", file=sys.stderr, flush=True)
     period_s = 1.0 / STATE_HZ
     next_s = time.monotonic()
-    last_boost_s = -math.inf
+    last_look_s = -math.inf
+    tids: set[str] = set()
     while not stop_async.is_set():
         next_s += period_s
         await asyncio.sleep(max(0.0, next_s - time.monotonic()))
         peers.drain()
         pub.put(payload)
         now = time.monotonic()
-        if prio > 0 and now - last_boost_s >= 1.0:  # Zenoh starts threads lazily, as in the daemon
-            last_boost_s = now
-            try:
-                rtsched.boost_zenoh_threads(min(99, prio + 1), boosted)
-            except rtsched.RealtimeError as exc:
-                log.warning("Zenoh threads stay at normal priority: %s", exc)
-                prio = 0
+        # Zenoh starts threads lazily: as the daemon, look once a second, boost only new ones
+        if prio > 0 and now - last_look_s >= 1.0:
+            last_look_s = now
+            seen = set(os.listdir("/proc/self/task"))
+            if seen != tids:
+                tids = seen
+                try:
+                    rtsched.boost_zenoh_threads(min(99, prio + 1), boosted)
+                except rtsched.RealtimeError as exc:
+                    log.warning("Zenoh threads stay at normal priority: %s", exc)
+                    prio = 0
     stop.set()
     ctl.join(timeout=2.0)
     bus.close()
