@@ -1,8 +1,8 @@
 """Build hook for the optional compiled kernels; everything else is in pyproject.toml.
 
 ``optional=True``: where no C compiler is available the install still succeeds; the planner
-falls back to its pure-NumPy PSO kernel and the lockstep simulator to its Python inner step
-(same results, slower).
+falls back to its pure-NumPy PSO kernel, the control step to its pure Python law and the lockstep
+simulator to its Python inner step (same results, slower).
 """
 
 from setuptools import Extension, setup
@@ -15,6 +15,13 @@ setup(
             # -O3 vectorises the cost loops over the particles; -fno-math-errno lets sqrt stay an
             # instruction there (the same IEEE result; errno is never read)
             extra_compile_args=["-O3", "-fno-math-errno"],
+            optional=True,
+        ),
+        Extension(
+            "flightd.control._law_c",
+            sources=["flightd/control/_law_c.c"],
+            # the pure step's arithmetic to the bit: no contraction of a * b + c into one fma
+            extra_compile_args=["-O3", "-fno-math-errno", "-ffp-contract=off"],
             optional=True,
         ),
         Extension(

@@ -47,6 +47,7 @@ low would otherwise never lift off). Not in climb-rate mode: there the thrust fi
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,12 +61,27 @@ from flightd.control.position import (
     target_yaw_rad,
     thrust_norm,
 )
+from flightd.control.velocity import MAX_GAP_S as VELOCITY_MAX_GAP_S
+from flightd.control.velocity import MIN_AXIS_Z as VELOCITY_MIN_AXIS_Z
 from flightd.control.velocity import VelocityLagCompensator
 from flightd.geometry import frames
 from flightd.geometry import quaternion as quat
 from flightd.vehicle.safety import Geofence
 
 IDLE, TAKEOFF, TRACK, HOLD, LAND = "idle", "takeoff", "track", "hold", "land"
+
+try:  # the optional compiled law (setup.py); the Python step below is the reference
+    from flightd.control import _law_c
+except ImportError:  # pragma: no cover - depends on the install having had a C compiler
+    _law_c = None
+#: the interface and constant order this module hands the compiled law; another build is not used
+LAW_C_API = 1
+if _law_c is not None and getattr(_law_c, "API", None) != LAW_C_API:  # pragma: no cover - stale build
+    _law_c = None
+#: which implementations of the step this install has
+LAWS = ("c", "python") if _law_c is not None else ("python",)
+#: set to 1 to fly the pure Python step where the compiled one is built (comparisons, tests)
+PURE_LAW_ENV = "FLIGHTD_PURE_LAW"
 
 #: how far below the ground the landing reference goes, m (it must press the vehicle down)
 LAND_BELOW_GROUND_M = 0.3
@@ -124,7 +140,16 @@ def yaw_of(q) -> float:
 class ControlStep:
     """The per-tick control law of one vehicle (see module docstring)."""
 
-    def __init__(self, cfg: VehicleConfig):
+    def __new__(cls, cfg: VehicleConfig, law: str = "auto"):
+        if cls is ControlStep and _use_compiled(law):
+            cls = _CompiledControlStep
+        return super().__new__(cls)
+
+    def __init__(self, cfg: VehicleConfig, law: str = "auto"):
+        """``law``: ``"auto"`` (compiled where built and not ``FLIGHTD_PURE_LAW=1``), ``"c"``
+        (ValueError where not built) or ``"python"``."""
+        #: which implementation runs the step: "c" or "python"
+        self.law = "python"
         self.cfg = cfg
         self.ctrl = PositionController(
             cfg.control.gains,
@@ -137,7 +162,7 @@ class ControlStep:
         self.plan_timeout_s = 3.0 / cfg.planner.rate_hz + 0.1
         # The mocap velocity is low-passed (control.velocity_filter_tau_s); eq. 5 gets it without
         # the filter's lag, from the acceleration the measured attitude implies (control/velocity.py).
-        self.velocity_comp = VelocityLagCompensator(cfg.control.velocity_filter_tau_s, STANDARD_GRAVITY_M_S2)
+        self.velocity_comp = self._compensator(cfg.control.velocity_filter_tau_s)
         self.phase = IDLE
         self.phase_t0_s = 0.0
         self.anchor_m = np.zeros(3)  # takeoff/land/hold point
@@ -149,7 +174,7 @@ class ControlStep:
         #: the online hover-thrust estimate (None: the configured hover thrust is used)
         self.hover_estimator: HoverThrustEstimator | None = None
         if he.enabled and not self.climb_rate_mode:
-            self.hover_estimator = HoverThrustEstimator(
+            self.hover_estimator = self._estimator(
                 HoverThrustParams(
                     initial_norm=min(he.max_norm, max(he.min_norm, cfg.hover_thrust_norm)),
                     initial_std=he.initial_std_norm,
@@ -165,6 +190,12 @@ class ControlStep:
         self._est_vz_m_s = 0.0
         self._est_accel_m_s2 = 0.0  # low-passed vertical acceleration
         self._est_thrust_up = 0.0  # the thrust, through the same low-pass
+
+    def _compensator(self, tau_s: float) -> VelocityLagCompensator:
+        return VelocityLagCompensator(tau_s, STANDARD_GRAVITY_M_S2)
+
+    def _estimator(self, params: HoverThrustParams) -> HoverThrustEstimator:
+        return HoverThrustEstimator(params)
 
     @property
     def hover_thrust_norm(self) -> float:
@@ -353,3 +384,209 @@ class ControlStep:
         """The ramp has reached z_d and the vehicle is within the take-off tolerance of it."""
         z1 = self.cfg.formation.altitude_m
         return abs(float(p_m[2]) - z1) <= self.cfg.mission.takeoff_tolerance_m
+
+
+# -- the compiled law -------------------------------------------------------------------------
+
+_PHASE_CODES = {IDLE: 0, TAKEOFF: 1, TRACK: 2, HOLD: 3, LAND: 4}
+
+
+def _use_compiled(law: str) -> bool:
+    if law not in ("auto", "c", "python"):
+        raise ValueError(f"law must be 'auto', 'c' or 'python' (got {law!r})")
+    if law == "c" and _law_c is None:
+        raise ValueError("the compiled control law (flightd/control/_law_c.c) is not built in this install")
+    if law == "auto":
+        return _law_c is not None and os.environ.get(PURE_LAW_ENV, "") != "1"
+    return law == "c"
+
+
+def _law_field(name: str, doc: str = "") -> property:
+    """An attribute of the pure step's state kept in the compiled law's field ``name``."""
+    return property(
+        lambda self: getattr(self._law, name), lambda self, v: setattr(self._law, name, v), doc=doc
+    )
+
+
+def _law_optional(value: str, flag: str) -> property:
+    """A float-or-None attribute kept as a float and a has-value flag in the compiled law."""
+
+    def get(self):
+        law = self._law
+        return getattr(law, value) if getattr(law, flag) else None
+
+    def put(self, v) -> None:
+        law = self._law
+        if v is None:
+            setattr(law, flag, False)
+        else:
+            setattr(law, value, v)
+            setattr(law, flag, True)
+
+    return property(get, put)
+
+
+class _LawCompensator(VelocityLagCompensator):
+    """:class:`VelocityLagCompensator` whose state lives in the compiled law."""
+
+    def __init__(self, law, tau_s: float, gravity_m_s2: float):
+        self._law = law
+        super().__init__(tau_s, gravity_m_s2)
+
+    _t_s = _law_optional("comp_t", "comp_has_t")
+
+    @property
+    def _acc(self) -> tuple[float, float]:
+        return (self._law.acc_x, self._law.acc_y)
+
+    @_acc.setter
+    def _acc(self, v) -> None:
+        self._law.acc_x, self._law.acc_y = v
+
+
+class _LawHoverEstimator(HoverThrustEstimator):
+    """:class:`HoverThrustEstimator` whose state lives in the compiled law (its methods are
+    the reference's, on that state)."""
+
+    def __init__(self, law, params: HoverThrustParams):
+        self._law = law
+        super().__init__(params)
+
+    hover_thrust_norm = _law_field("h", "the estimate (normalised thrust)")
+    _var = _law_field("var")
+    _accel_var = _law_field("accel_var")
+    innovation_m_s2 = _law_field("innov")
+    test_ratio = _law_field("ratio")
+    accepted = _law_field("accepted")
+    rejected = _law_field("rejected")
+
+
+class _CompiledControlStep(ControlStep):
+    """:class:`ControlStep` with ``step`` in ``flightd/control/_law_c.c``: every state the tick
+    changes is a field of the compiled law, read and written here through properties, so the
+    reference step (the fallback for inputs the compiled tick does not take) and every reader
+    see the same state. ``anchor_m`` is an array built from the law when the law has moved it."""
+
+    def __init__(self, cfg: VehicleConfig, law: str = "auto"):
+        self._law = _law_c.Law()
+        super().__init__(cfg, law)
+        consts = self._law_constants()
+        if consts is None:  # pragma: no cover - a configuration the compiled tick cannot mirror
+            return
+        self._law.configure(Setpoint, consts, self._pure_step)
+        self.law = "c"
+        # the instance attribute wins over the method: the caller's call is the C call
+        self.step = self._law.tick
+
+    def _pure_step(self, *args, **kwargs) -> Setpoint:
+        return ControlStep.step(self, *args, **kwargs)
+
+    def _compensator(self, tau_s: float) -> VelocityLagCompensator:
+        return _LawCompensator(self._law, tau_s, STANDARD_GRAVITY_M_S2)
+
+    def _estimator(self, params: HoverThrustParams) -> HoverThrustEstimator:
+        return _LawHoverEstimator(self._law, params)
+
+    def _law_constants(self) -> list[float] | None:
+        """configure()'s constants in ``_law_c.c``'s order; None where the reference would
+        raise on a constant itself (a zero divisor, an overflowing square), which only it
+        then reproduces."""
+        c = self.cfg
+        ctrl = self.ctrl
+        g = ctrl.gains
+        ktka, ka, kb, kt = ctrl._gains_t
+        est = self.hover_estimator
+        try:
+            if est is None:
+                e = [0.0] * 9
+            else:
+                hp = est.params
+                e = [
+                    1.0,
+                    hp.min_norm,
+                    hp.max_norm,
+                    hp.process_noise_std_per_s**2,
+                    hp.gate_sigma**2,
+                    hp.accel_noise_tau_s,
+                    hp.min_thrust_up_norm,
+                    hp.gravity_m_s2,
+                    c.hover_thrust_estimator.liftoff_ramp_rate,
+                ]
+        except OverflowError:  # pragma: no cover - absurd estimator parameters
+            return None
+        climb_max = float(c.ardupilot.climb_rate_max_m_s)
+        if self.climb_rate_mode and climb_max == 0.0:  # pragma: no cover - refused by the config
+            return None
+        vc = self.velocity_comp
+        consts = [
+            *ktka,
+            *ka,
+            *kb,
+            *kt,
+            g.b_xy,
+            g.b_z,
+            g.a_xy,
+            g.a_z,
+            ctrl.mass_kg,
+            ctrl.gravity_m_s2,
+            *self.fence._lo,
+            *self.fence._hi,
+            vc.tau_s,
+            vc.g,
+            VELOCITY_MAX_GAP_S,
+            VELOCITY_MIN_AXIS_Z,
+            1.0 if self.climb_rate_mode else 0.0,
+            climb_max,
+            c.control.idle_thrust_norm,
+            c.hover_thrust_norm,
+            *e,
+            c.formation.altitude_m,
+            c.control.takeoff_rate_m_s,
+            c.control.landing_rate_m_s,
+            c.mission.ground_altitude_m,
+            self.plan_timeout_s,
+            1.0 / (2.0 * math.pi * ACCEL_FILTER_HZ),
+            MAX_ESTIMATOR_GAP_S,
+            LAND_BELOW_GROUND_M,
+        ]
+        if len(consts) != _law_c.N_CONSTANTS:  # pragma: no cover - source and build disagree
+            raise RuntimeError(f"compiled law wants {_law_c.N_CONSTANTS} constants, got {len(consts)}")
+        return [float(x) for x in consts]
+
+    @property
+    def phase(self) -> str:
+        return self._phase
+
+    @phase.setter
+    def phase(self, v: str) -> None:
+        self._phase = v
+        self._law.phase = _PHASE_CODES.get(v, -1)
+
+    @property
+    def anchor_m(self) -> np.ndarray:
+        law = self._law
+        if law.anchor_dirty:
+            self._anchor = np.array([law.ax, law.ay, law.az])
+            law.anchor_dirty = False
+        return self._anchor
+
+    @anchor_m.setter
+    def anchor_m(self, v) -> None:
+        law = self._law
+        self._anchor = v
+        law.anchor_dirty = False
+        ok = isinstance(v, np.ndarray) and v.dtype == np.float64 and v.shape == (3,)
+        if ok:
+            law.ax, law.ay, law.az = v.tolist()
+        law.anchor_ok = ok
+
+    phase_t0_s = _law_field("t0")
+    ground_z_m = _law_field("ground_z")
+    yaw_hold_rad = _law_field("yaw_hold")
+    touchdown = _law_field("touchdown")
+    _holding_in_track = _law_field("holding")
+    _last_thrust_norm = _law_field("last_thrust")
+    _est_t_s = _law_optional("est_t", "est_has_t")
+    _est_vz_m_s = _law_field("est_vz")
+    _est_accel_m_s2 = _law_field("est_accel")
+    _est_thrust_up = _law_field("est_thrust_up")
