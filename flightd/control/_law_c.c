@@ -8,7 +8,7 @@
  * eq. 5's bounded force with its overflow-safe path (control/position.py, control/bounded.py),
  * the attitude reference, the NED Euler angles (geometry/quaternion.py, geometry/frames.py), the
  * thrust map and the target yaw. Python's min(a, b) / max(a, b) keep their NaN behaviour
- * (py_min, py_max), math.hypot is CPython's correctly rounded algorithm (py_hypot), math.atan2
+ * (py_min, py_max), math.hypot is CPython's own algorithm, not the C library's (py_hypot), math.atan2
  * its special cases, math.degrees its constant.
  *
  * Law() holds the constants (configure) and every state the tick changes; ControlStep's compiled
