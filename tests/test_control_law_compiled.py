@@ -5,8 +5,9 @@ hover-thrust estimator on and off, the lag compensation on and off, fence clippi
 far and None, stale plans, tick gaps and time going backwards, huge and non-finite inputs, inputs
 the compiled tick hands to the pure one (lists, wrong lengths), and errors.
 
-Equal means exactly equal: the C code does the Python's operations in the Python's order (also
-math.hypot's algorithm, Python's min/max with NaN, math.atan2's special cases), so every float
+Equal means exactly equal: the C code does the Python's operations in the Python's order (it asks
+the interpreter's math.hypot for every norm, and keeps Python's min/max with NaN and math.atan2's
+special cases), so every float
 of every Setpoint and of the state is the same number (NaN where the Python gives NaN, the same
 sign of zero). Errors: the same type and message."""
 
@@ -471,20 +472,32 @@ def test_asking_for_the_compiled_law_where_it_is_not_built(tmp_path):
 
 
 @needs_compiled
-def test_the_compiled_hypot_is_pythons(tmp_path):
-    """math.hypot's own algorithm (CPython's), not the C library's, which differs in the last
-    bit now and then: the force's saturation and the target's bearing use it."""
-    from flightd.control import _law_c
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_norms_of_every_magnitude_give_the_pure_bits(tmp_path, name):
+    """The force's saturation and the target's bearing take norms with math.hypot, whose
+    algorithm is the interpreter's own (the C library's differs in the last bit now and then,
+    and CPython's changed between versions for subnormal inputs): position errors, velocities
+    and bearings of every magnitude, subnormal to overflowing, give both paths the same bits."""
+    cfg = _cfg(tmp_path, name)
+    c, py = ControlStep(cfg, law="c"), ControlStep(cfg, law="python")
+    assert c.law == "c" and py.law == "python"
+    rnd = random.Random(11)
 
-    rnd = random.Random(3)
-    for _ in range(200_000):
-        x = rnd.uniform(-3, 3) * 10.0 ** rnd.randint(-325, 308)
-        y = (
-            x * rnd.uniform(0.3, 3.0)
-            if rnd.random() < 0.5
-            else rnd.uniform(-3, 3) * 10.0 ** rnd.randint(-325, 308)
-        )
-        assert _same(_law_c.hypot(x, y), math.hypot(x, y)), (x, y)
-    for x in EXTREMES:
-        for y in EXTREMES:
-            assert _same(_law_c.hypot(x, y), math.hypot(x, y)), (x, y)
+    def wide() -> float:
+        return rnd.uniform(-3.0, 3.0) * 10.0 ** rnd.randint(-325, 308)
+
+    t = 0.0
+    for phase in (HOLD, TRACK):
+        for s in (c, py):
+            s.begin(phase, t, (0.0, 0.0, 1.0), 0.0, 0.0)
+        for _ in range(2000):
+            t += 0.01
+            x = wide()
+            p = (x, x * rnd.uniform(0.3, 3.0) if rnd.random() < 0.5 else wide(), 1.0)
+            v = (wide(), wide(), 0.0) if rnd.random() < 0.5 else (0.0, 0.0, 0.0)
+            target = (p[0] + wide(), p[1] + wide(), 0.0) if rnd.random() < 0.7 else None
+            plan = Plan(np.array([0.0, 0.0, 1.0]), np.array([wide(), wide(), 0.0]), 0.0, t)
+            args = (t, p, v, (1.0, 0.0, 0.0, 0.0), target, True, plan)
+            got, want = c.step(*args), py.step(*args)
+            assert _same(_setpoint_fields(got), _setpoint_fields(want)), (phase, args)
+            _assert_same_state(py, c, (phase, args))

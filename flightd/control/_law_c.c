@@ -8,7 +8,7 @@
  * eq. 5's bounded force with its overflow-safe path (control/position.py, control/bounded.py),
  * the attitude reference, the NED Euler angles (geometry/quaternion.py, geometry/frames.py), the
  * thrust map and the target yaw. Python's min(a, b) / max(a, b) keep their NaN behaviour
- * (py_min, py_max), math.hypot is CPython's own algorithm, not the C library's (py_hypot), math.atan2
+ * (py_min, py_max), math.hypot is the interpreter's own (py_hypot calls it), math.atan2 keeps
  * its special cases, math.degrees its constant.
  *
  * Law() holds the constants (configure) and every state the tick changes; ControlStep's compiled
@@ -85,63 +85,28 @@ static inline double py_atan2(double y, double x) {
 
 static const double RAD_TO_DEG = 180.0 / M_PI;
 
-/* an exact product hi + lo = x y, and an exact sum hi + lo = a + b for |a| >= |b| */
-static inline void two_prod(double x, double y, double *hi, double *lo) {
-    *hi = x * y;
-    *lo = fma(x, y, -*hi);
-}
-static inline void fast_two_sum(double a, double b, double *hi, double *lo) {
-    double s = a + b;
-    *lo = b - (s - a);
-    *hi = s;
-}
+/* math.hypot itself: CPython's algorithm is its own (not the C library's, which differs in the
+ * last bit now and then) and has changed between versions for subnormal inputs, so the tick asks
+ * the running interpreter instead of reimplementing it; a few calls per tick, the GIL held. Only
+ * where the call itself fails (no memory for two floats) the C library answers. */
+static PyObject *math_hypot;
 
-/* math.hypot(x, y) as CPython computes it: power-of-two scaling, exact squares, compensated sum,
- * one differential correction of the square root */
 static double py_hypot(double x, double y) {
-    double v[2] = {fabs(x), fabs(y)};
-    double mx = 0.0;
-    int nan_seen = 0;
-    for (int i = 0; i < 2; i++) {
-        nan_seen |= isnan(v[i]);
-        if (v[i] > mx) mx = v[i];
+    PyObject *args[2] = {PyFloat_FromDouble(x), PyFloat_FromDouble(y)};
+    double h = NAN;
+    PyObject *r = NULL;
+    if (args[0] && args[1]) r = PyObject_Vectorcall(math_hypot, args, 2, NULL);
+    Py_XDECREF(args[0]);
+    Py_XDECREF(args[1]);
+    if (r) {
+        h = PyFloat_AsDouble(r);
+        Py_DECREF(r);
     }
-    if (isinf(mx)) return mx;
-    if (nan_seen) return NAN;
-    if (mx == 0.0) return mx;
-    int e;
-    frexp(mx, &e);
-    if (e < -1023) {
-        /* subnormal: ldexp(1.0, -e) would overflow; CPython 3.11 divides by the largest
-         * magnitude instead and sums plain squares */
-        double cs = 1.0, fr = 0.0;
-        for (int i = 0; i < 2; i++) {
-            double t = v[i] / mx;
-            t = t * t;
-            double old = cs;
-            cs += t;
-            fr += (old - cs) + t;
-        }
-        return mx * sqrt(cs - 1.0 + fr);
+    if (!r || (h == -1.0 && PyErr_Occurred())) {
+        PyErr_Clear();
+        h = hypot(x, y);
     }
-    double scale = ldexp(1.0, -e), csum = 1.0, f1 = 0.0, f2 = 0.0, hi, lo, sh, sl;
-    for (int i = 0; i < 2; i++) {
-        double t = v[i] * scale;
-        two_prod(t, t, &hi, &lo);
-        fast_two_sum(csum, hi, &sh, &sl);
-        csum = sh;
-        f1 += lo;
-        f2 += sl;
-    }
-    double h = sqrt(csum - 1.0 + (f1 + f2));
-    two_prod(-h, h, &hi, &lo);
-    fast_two_sum(csum, hi, &sh, &sl);
-    csum = sh;
-    f1 += lo;
-    f2 += sl;
-    double r = csum - 1.0 + (f1 + f2);
-    h += r / (2.0 * h);
-    return h / scale;
+    return h;
 }
 
 /* -- the geometry (flightd.geometry.quaternion / frames) ------------------------------------- */
@@ -809,15 +774,7 @@ static PyTypeObject LawType = {
     .tp_methods = Law_methods,
 };
 
-/* math.hypot's algorithm, for the tests */
-static PyObject *hypot_(PyObject *self, PyObject *args) {
-    double x, y;
-    if (!PyArg_ParseTuple(args, "dd:hypot", &x, &y)) return NULL;
-    return PyFloat_FromDouble(py_hypot(x, y));
-}
-
 static PyMethodDef methods[] = {
-    {"hypot", hypot_, METH_VARARGS, "math.hypot(x, y) as this module computes it."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -846,6 +803,11 @@ PyMODINIT_FUNC PyInit__law_c(void) {
         intern(&s_stale_clipped, "plan stale: holding; reference clipped to geofence") < 0)
         return NULL;
     Q_NED_ENU[1] = Q_NED_ENU[2] = 1.0 / sqrt(2.0);
+    PyObject *math = PyImport_ImportModule("math");
+    if (!math) return NULL;
+    math_hypot = PyObject_GetAttrString(math, "hypot");
+    Py_DECREF(math);
+    if (!math_hypot) return NULL;
     if (PyType_Ready(&LawType) < 0) return NULL;
     PyObject *mod = PyModule_Create(&module);
     if (!mod) return NULL;
