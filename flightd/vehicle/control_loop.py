@@ -87,6 +87,7 @@ class ControlLoop:
         self.link = None
         #: the control law (its phase, anchor and touchdown are read by the supervisor)
         self.step = ControlStep(cfg)
+        log.info("vehicle %d: control law %s", self.vid, "compiled" if self.step.law == "c" else "Python")
         #: written by this loop only; read anywhere through ``snapshot`` (one sample per read)
         self.self_track = MocapTrack(cfg.control.velocity_filter_tau_s)
         self.target_track = MocapTrack(cfg.control.velocity_filter_tau_s)
