@@ -31,7 +31,7 @@ daemon prints it at exit as one JSON log line, which this script parses.
     python benchmarks/bench_daemon.py [--vehicles 4] [--track-s 40] [--mocap-hz 120]
         [--trigger timer|mocap] [--window-ms 1.5] [--hold-ms 1.0] [--jitter-budget-ms B] [--rt-priority P]
         [--slice-us US] [--sim-rt-priority S] [--out DIR] [--py-spy DIR] [--py-spy-rate HZ]
-        [--perf DIR] [--under-unit [--unit-property KEY=VALUE ...]]
+        [--perf DIR] [--under-unit [--unit-property KEY=VALUE ...]] [--floor]
 
 ``--rt-priority P`` runs each daemon at SCHED_FIFO (control.realtime_priority) and the
 simulator, which stands for a mocap system and autopilots on their own hardware, at P + 10.
@@ -41,6 +41,11 @@ settings (``tests.helpers.unit_service_properties``: its sandbox, system-call fi
 ``Nice=``), as systemd starts it on a vehicle; it needs a running systemd and root.
 ``--unit-property KEY=VALUE`` (repeatable) adds a setting after those, e.g. a stand-in where the
 manager cannot apply one of the unit's.
+
+``--floor`` starts ``benchmarks/floor_daemon.py`` in place of each daemon, with the same vehicle
+file: the daemon's Zenoh session, subscriptions, MAVSDK connection, priorities and message rates
+with no flightd work, so its CPU per thread is the floor under a daemon's
+(docs/performance.md); it reports its latency and no other timing figure.
 
 Targets (issue #4): jitter p99 <= 2 ms at 100 Hz, latency p99 <= 5 ms, RSS <= 100 MB.
 """
@@ -240,7 +245,7 @@ def main(argv=None) -> int:
         action="store_true",
         help="run benchmarks/floor_daemon.py per vehicle instead of flightd run: the required "
         "libraries at a tracking daemon's message rates, with no flightd work (the vehicles stay "
-        "on the ground; no timing figures)",
+        "on the ground; of the timing figures only its latency)",
     )
     ap.add_argument("--floor-settle-s", type=float, default=5.0, help="with --floor: seconds after ready")
     args = ap.parse_args(argv)
