@@ -332,6 +332,8 @@ class _Walk:
 @needs_compiled
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 @pytest.mark.parametrize("wild", [0.0, 0.03], ids=["flight", "wild"])
+# the wild walk hands the pure step NumPy scalars that overflow or meet NaN on purpose
+@pytest.mark.filterwarnings("ignore:.*encountered in scalar:RuntimeWarning")
 def test_compiled_law_equals_the_pure_one_over_random_ticks(tmp_path, monkeypatch, name, wild):
     cfg = _cfg(tmp_path, name)
     pair = _Pair(cfg, monkeypatch)
