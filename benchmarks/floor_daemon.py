@@ -34,7 +34,6 @@ import asyncio
 import json
 import logging
 import math
-import os
 import signal
 import sys
 import threading
@@ -52,7 +51,12 @@ from flightd.io import rtsched, wire  # noqa: E402
 from flightd.io.autopilot import AutopilotLink  # noqa: E402
 from flightd.io.bus import Bus, SampleQueue, zenoh_config  # noqa: E402
 from flightd.vehicle.control_loop import FORWARD_EARLY_S  # noqa: E402
-from flightd.vehicle.daemon import GIL_SWITCH_INTERVAL_S, PEER_LEASE_MS, base_priority  # noqa: E402
+from flightd.vehicle.daemon import (  # noqa: E402
+    GIL_SWITCH_INTERVAL_S,
+    PEER_LEASE_MS,
+    ThreadHousekeeping,
+    base_priority,
+)
 from flightd.vehicle.gate import raise_to_priority  # noqa: E402
 from flightd.vehicle.inputs import LatestSlot  # noqa: E402
 
@@ -93,7 +97,6 @@ def control_thread(
     ``latencies_s`` gets, per setpoint sent, the s from the own sample's arrival (stamped on
     Zenoh's thread) to MAVSDK's call returning: the daemon's latency, measured the same way."""
     raise_to_priority(cfg.control.realtime_priority, cfg.vehicle_id, "control")
-    rtsched.name_os_threads()
     forward_every_s = 1.0 / cfg.mocap_forward_rate_hz - FORWARD_EARLY_S if cfg.mocap_forward else math.inf
     last_forward_s = -math.inf
     last_s = time.monotonic()
@@ -167,25 +170,29 @@ async def run(cfg) -> int:
     print(f"floor ready: vehicle {cfg.vehicle_id}, state {len(payload)} bytes", file=sys.stderr, flush=True)
     period_s = 1.0 / STATE_HZ
     next_s = time.monotonic()
+
+    def boost() -> None:
+        nonlocal prio
+        if prio <= 0:
+            return
+        try:
+            rtsched.boost_zenoh_threads(min(99, prio + 1), boosted)
+        except rtsched.RealtimeError as exc:
+            log.warning("Zenoh threads stay at normal priority: %s", exc)
+            prio = 0
+
+    # the daemon's own once-a-second housekeeping: Zenoh's new threads boosted, threads named
+    housekeeping = ThreadHousekeeping(boost)
     last_look_s = -math.inf
-    tids: set[str] = set()
     while not stop_async.is_set():
         next_s += period_s
         await asyncio.sleep(max(0.0, next_s - time.monotonic()))
         peers.drain()
         pub.put(payload)
         now = time.monotonic()
-        # Zenoh starts threads lazily: as the daemon, look once a second, boost only new ones
-        if prio > 0 and now - last_look_s >= 1.0:
+        if now - last_look_s >= 1.0:
             last_look_s = now
-            seen = set(os.listdir("/proc/self/task"))
-            if seen != tids:
-                tids = seen
-                try:
-                    rtsched.boost_zenoh_threads(min(99, prio + 1), boosted)
-                except rtsched.RealtimeError as exc:
-                    log.warning("Zenoh threads stay at normal priority: %s", exc)
-                    prio = 0
+            housekeeping()
     stop.set()
     ctl.join(timeout=2.0)
     bus.close()

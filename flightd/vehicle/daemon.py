@@ -155,7 +155,7 @@ class Daemon:
             gate=self.gate,
             inputs=self.inputs,
             status=self._status,
-            every_second=(_ThreadHousekeeping(self.inputs.boost_zenoh_threads),),
+            every_second=(ThreadHousekeeping(self.inputs.boost_zenoh_threads),),
             on_publish=self._note_published,
             take_peer_states=self.take_peer_states,
         )
@@ -500,7 +500,7 @@ def _settle_garbage_collector() -> None:
     gc.set_threshold(GC_GEN0_THRESHOLD, gen1, gen2)
 
 
-class _ThreadHousekeeping:
+class ThreadHousekeeping:
     """The once-a-second thread housekeeping (state publisher's slot, event loop): Zenoh's
     threads raised above the control thread (``boost()``, :meth:`Inputs.boost_zenoh_threads`)
     and the kernel names of the daemon's Python threads (``flightd-control``, ...) so that
