@@ -774,12 +774,8 @@ static PyTypeObject LawType = {
     .tp_methods = Law_methods,
 };
 
-static PyMethodDef methods[] = {
-    {NULL, NULL, 0, NULL},
-};
-
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_law_c", "Compiled control law of flightd.", -1,
-                                    methods};
+                                    NULL};
 
 static int intern(PyObject **dst, const char *s) {
     *dst = PyUnicode_InternFromString(s);
