@@ -70,7 +70,7 @@ from _host import rss_mb  # noqa: E402
 
 from flightd.config_keys import KEY_BY_PATH  # noqa: E402
 from sim.scenario.stack import Stack, log_text, spawn_logged  # noqa: E402
-from tests.helpers import unit_main_pid, unit_property, unit_service_properties  # noqa: E402
+from tests.helpers import unit_main_pid, unit_property, unit_run_argv  # noqa: E402
 
 _JITTER_BUDGET_DEFAULT_MS = KEY_BY_PATH["control.mocap_jitter_budget_ms"].default
 
@@ -144,15 +144,8 @@ class UnitDaemon:
     def start(cls, config: str, out_dir: str, sid: int, extra: list[str]) -> UnitDaemon:
         unit = f"flightd-bench-{os.getpid()}-{sid}"
         log_path = os.path.join(out_dir, f"daemon{sid}.log")
-        props = [*unit_service_properties(), "ProtectHome=read-only", f"ReadWritePaths={out_dir}"]
-        props += [f"WorkingDirectory={REPO}", f"StandardOutput=append:{log_path}"]
-        props += [f"StandardError=append:{log_path}", "RemainAfterExit=yes", *extra]
-        argv = ["systemd-run", f"--unit={unit}", "--quiet", "--collect"]
-        # the unit's Environment= for output (its config path is the argument below), the
-        # checkout on PYTHONPATH, and a writable TMPDIR for MAVSDK: the unit's PrivateTmp is not passed
-        argv += [f"--setenv=PYTHONPATH={REPO}", "--setenv=PYTHONUNBUFFERED=1", f"--setenv=TMPDIR={out_dir}"]
-        argv += [f"--property={p}" for p in props]
-        argv += [sys.executable, "-m", "flightd.cli", "run", "--config", config]
+        # RemainAfterExit: the exit status stays readable until the unit is stopped (stop())
+        argv = unit_run_argv(unit, config, log_path, out_dir, ["RemainAfterExit=yes", *extra])
         r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         if r.returncode != 0:
             raise SystemExit(f"--under-unit: systemd-run failed: {r.stderr.strip()}")

@@ -10,6 +10,7 @@ import asyncio
 import inspect
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Awaitable, Callable, Iterable
 from pathlib import Path
@@ -227,6 +228,25 @@ def unit_service_properties(unit: Path = SYSTEMD_UNIT) -> list[str]:
             if line.split("=", 1)[0] not in UNIT_NOT_PASSED:
                 props.append(line)
     return props
+
+
+def unit_run_argv(
+    unit: str, config: str, log_path: str | Path, rw_dir: str | Path, extra: Iterable[str] = ()
+) -> list[str]:
+    """``systemd-run`` starting this checkout's ``flightd run --config CONFIG`` as transient unit
+    ``unit`` under the shipped unit's ``[Service]`` settings (:func:`unit_service_properties`),
+    its output appended to ``log_path``, ``rw_dir`` writable (the config's, the flight log's and
+    MAVSDK's temporary files: the unit's PrivateTmp is not passed), then ``extra`` properties."""
+    repo = SYSTEMD_UNIT.parent.parent
+    props = [*unit_service_properties(), "ProtectHome=read-only", f"ReadWritePaths={rw_dir}"]
+    props += [f"WorkingDirectory={repo}", f"StandardOutput=append:{log_path}"]
+    props += [f"StandardError=append:{log_path}", *extra]
+    argv = ["systemd-run", f"--unit={unit}", "--quiet", "--collect"]
+    # the unit's Environment= for output (its config path is the argument below), the checkout
+    # on PYTHONPATH, and a writable TMPDIR for MAVSDK
+    argv += [f"--setenv=PYTHONPATH={repo}", "--setenv=PYTHONUNBUFFERED=1", f"--setenv=TMPDIR={rw_dir}"]
+    argv += [f"--property={p}" for p in props]
+    return [*argv, sys.executable, "-m", "flightd.cli", "run", "--config", str(config)]
 
 
 def unit_property(unit: str, prop: str) -> str:

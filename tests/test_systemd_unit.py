@@ -19,13 +19,12 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from tests.helpers import SYSTEMD_UNIT, unit_main_pid, unit_service_properties
+from tests.helpers import SYSTEMD_UNIT, unit_main_pid, unit_run_argv
 
 REPO = Path(__file__).resolve().parent.parent
 UNIT = SYSTEMD_UNIT
@@ -304,13 +303,7 @@ def test_daemon_started_under_the_units_sandbox_runs_at_sched_fifo(tmp_path):
         str(tmp_path / "run"), [{"flavour": "px4"}], vehicle_cfg={"control": {"realtime_priority": prio}}
     ) as stack:
         stack.start(daemons=False)
-        argv = ["systemd-run", f"--unit={unit}", "--quiet", "--collect", f"--setenv=PYTHONPATH={REPO}"]
-        # MAVSDK makes a temporary directory; the unit's PrivateTmp is not passed (see UNIT_NOT_PASSED)
-        argv += [f"--setenv=TMPDIR={tmp_path}"]
-        props = [*unit_service_properties(), "ProtectHome=read-only", f"ReadWritePaths={tmp_path}"]
-        props += [f"WorkingDirectory={REPO}", f"StandardOutput=append:{log}", f"StandardError=append:{log}"]
-        argv += [f"--property={p}" for p in props]
-        argv += [sys.executable, "-m", "flightd.cli", "run", "--config", stack.vehicle_yamls[0]]
+        argv = unit_run_argv(unit, stack.vehicle_yamls[0], log, tmp_path)
         r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
         try:
