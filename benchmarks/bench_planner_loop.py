@@ -1,6 +1,7 @@
 """Benchmark: the planner thread's slot and the flight-log writer's batch, replayed in-process.
 
-Run: ``python benchmarks/bench_planner_loop.py [--seconds S] [--profile planner|peers|writer]``.
+Run: ``python benchmarks/bench_planner_loop.py [--seconds S] [--profile planner|peers|writer]
+[--writer-only] [--batch-period-s S]``.
 
 Three measurements, each over the daemon's own objects and payloads (vehicle 1 of 4 circling a
 static target with its three peers, the rates of ``configs/fleet-sim.yaml`` while tracking):
@@ -39,7 +40,8 @@ import threading
 import time
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, REPO)
+if not os.environ.get("PYTHONPATH"):  # else the build PYTHONPATH names (an A/B pair's "before")
+    sys.path.insert(0, REPO)
 
 import _host  # noqa: E402
 import numpy as np  # noqa: E402
@@ -411,7 +413,8 @@ class _Opcodes:
 def bytecodes(tmp: str, n: int) -> None:
     """Python bytecodes per peer state, per ``plan_once``, per planner slot and per flight-log
     record on the writer thread (the same on every run: a count, not a time)."""
-    writer = _Opcodes(under="_add")
+    # everything the writer thread runs for its batches (the records, the chunks, the syncs)
+    writer = _Opcodes(under="_write_until_stop")
     writer.watch_threads()  # the flight log's writer thread starts with the replay
     r = Replay(tmp)
     threading.settrace(None)
@@ -452,6 +455,10 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per measurement")
     ap.add_argument("--profile", choices=["planner", "peers", "writer"], help="cProfile one part instead")
     ap.add_argument("--bytecodes", action="store_true", help="count Python bytecodes per call instead")
+    ap.add_argument("--writer-only", action="store_true", help="time the flight-log writer only")
+    ap.add_argument(
+        "--batch-period-s", type=float, help="the flight log's batch period (default: the build's own)"
+    )
     args = ap.parse_args()
     print(_host.machine(f"numpy {np.__version__}"))
     tmp = tempfile.TemporaryDirectory(prefix="bench_planner_loop-")
@@ -459,22 +466,26 @@ def main() -> int:
         bytecodes(tmp.name, 100)
         return 0
     r = Replay(tmp.name)
+    if args.batch_period_s is not None:  # read by the writer at each wake-up
+        r.recorder._log.batch_period_s = min(args.batch_period_s, r.recorder._log.flush_period_s)
     n = int(args.seconds * PLANNER_HZ)
     bench_planner(r, 40, 0.0)  # warm up: the peers become active, the planner warm-starts
     if args.profile:
         prof = cProfile.Profile()
         if args.profile == "writer":
             fl = r.recorder._log
-            orig = fl._add  # the writer thread looks it up per record: profiled there
+            # the writer thread looks it up per batch (per record in older builds): profiled there
+            name = "_write_batch" if hasattr(fl, "_write_batch") else "_add"
+            orig = getattr(fl, name)
 
-            def profiled_add(item, _p=prof):
+            def profiled(arg, _p=prof):
                 _p.enable()
                 try:
-                    orig(item)
+                    return orig(arg)
                 finally:
                     _p.disable()
 
-            fl._add = profiled_add
+            setattr(fl, name, profiled)
             bench_writer(r, args.seconds, warm=True)
         else:
             (bench_planner if args.profile == "planner" else bench_peers)(r, n, 0.0, prof)
@@ -482,11 +493,14 @@ def main() -> int:
         return 0
     cold_s = 1.0 / PLANNER_HZ
     for name, fn in (("peer state in", bench_peers), ("planner slot", bench_planner)):
+        if args.writer_only:
+            break
         warm = fn(r, n, 0.0)
         cold = fn(r, max(20, n // 4), cold_s)
         print(f"{name:16s} warm {_med_us(warm)}   cold {_med_us(cold)}")
-    peer_s, plan_s = bench_isolated(r)
-    print(f"{'alone, warm':16s} peer state {peer_s * 1e6:.1f} µs, plan_once {plan_s * 1e6:.1f} µs")
+    if not args.writer_only:
+        peer_s, plan_s = bench_isolated(r)
+        print(f"{'alone, warm':16s} peer state {peer_s * 1e6:.1f} µs, plan_once {plan_s * 1e6:.1f} µs")
     w_cpu, w_rate = bench_writer(r, args.seconds / 2, warm=True)
     c_cpu, c_rate = bench_writer(r, args.seconds / 2, warm=False)
     print(

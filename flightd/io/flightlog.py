@@ -13,12 +13,19 @@ writer thread encodes those records); the file is created, written, flushed and 
 on the log's own writer thread (``flightlog:<file name>``), so no caller ever waits for a disk,
 and a full or failing disk means dropped records, counted (:meth:`FlightLog.counters`).
 
+File: a chunked, compressed MCAP file as :class:`mcap.writer.Writer` writes it, by the flight
+log's own writer (:class:`_McapFile`: the library's records for everything but the messages,
+which it packs itself, so that a record costs a few Python operations).
+
 Crash safety: the open MCAP chunk lives in memory until it is closed, and the index is written
-only by :meth:`FlightLog.close`. So the writer thread closes the chunk (``Writer.flush``) and
-fsyncs the file every ``flush_period_s`` (default 0.5 s) and whenever a chunk fills
-(``chunk_size`` bytes, default 64 KiB). A process killed with SIGKILL loses at most the last
-flush period; the cut file has no summary or footer, which the standard seeking reader needs,
-so read it with :func:`read_messages`, which scans records in order and stops cleanly at the cut.
+only by :meth:`FlightLog.close`. So the writer thread closes the chunk and fsyncs the file every
+``flush_period_s`` (default 0.5 s), and closes the chunk whenever it fills (``chunk_size``
+bytes, default 64 KiB). A record is durable only once the fsync after it has run: a process
+killed with SIGKILL loses at most the last flush period, whatever the batch period (records
+wait at most ``batch_period_s`` in the queue, then in the open chunk until the next fsync,
+which comes ``flush_period_s`` after the last one either way). The cut file has no summary or
+footer, which the standard seeking reader needs, so read it with :func:`read_messages`, which
+scans records in order and stops cleanly at the cut.
 
 Clock: ``t_ns`` is the MCAP log time in integer nanoseconds; flightd uses wall-clock
 ``time.time_ns()`` so that Foxglove / PlotJuggler show real dates. Message payloads are encoded
@@ -31,6 +38,7 @@ from __future__ import annotations
 
 import collections
 import io
+import itertools
 import json
 import logging
 import math
@@ -38,15 +46,29 @@ import os
 import struct
 import threading
 import time
+import zlib
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
-from mcap.data_stream import ReadDataStream
+from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Message
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
@@ -137,8 +159,11 @@ def schema_for(topic: str) -> tuple[str, bytes]:
 _STOP = object()
 
 #: s, the longest a record waits in the queue before the writer wakes for it: the writer takes
-#: what queued meanwhile in one wake-up instead of one wake-up per record
-BATCH_PERIOD_S = 0.05
+#: what queued meanwhile in one wake-up instead of one wake-up per record. Half the default
+#: flush period: records become durable only at the fsync, so a longer batch period loses no
+#: more in a crash, and each wake-up (a thread that slept runs its first work slowly) carries
+#: more records (benchmarks/RESULTS.md)
+BATCH_PERIOD_S = 0.25
 #: records that wake the writer at once, before the batch period is over
 BATCH_RECORDS = 256
 
@@ -190,6 +215,264 @@ def encode_json(msg: Mapping[str, Any]) -> bytes:
     except ValueError:  # a non-finite float somewhere
         text = _ENCODER.encode(_finite(msg))
     return text.encode("utf-8")
+
+
+#: a Message record's opcode, length, channel id, sequence, log time and publish time (MCAP spec)
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+#: a Message Index record's opcode, length, channel id and the byte length of its entries
+_MESSAGE_INDEX_HEAD = struct.Struct("<BQHI")
+
+
+def _compressor(compression: CompressionType) -> tuple[str, Callable[[bytes], bytes]]:
+    """The chunk compression's MCAP name and function, as :class:`mcap.writer.Writer` has them."""
+    if compression == CompressionType.ZSTD:
+        import zstandard
+
+        return "zstd", zstandard.compress
+    if compression == CompressionType.LZ4:
+        import lz4.frame
+
+        return "lz4", lz4.frame.compress
+    return "", bytes
+
+
+class _McapFile:
+    """The chunked MCAP file of one :class:`FlightLog`, used only on its writer thread.
+
+    The file :class:`mcap.writer.Writer` would write (header, schemas, channels, compressed chunks
+    each followed by its message indexes, then data end, the summary with schemas, channels,
+    statistics, chunk, attachment and metadata indexes and summary offsets, and the footer),
+    with the schemas and channels written at their registration, ahead of the chunks, rather
+    than inside the first chunk. The rare records are written with ``mcap.records``; a message
+    and a chunk's message indexes are packed here directly from their layout in the MCAP
+    specification, one ``struct`` call per message, so that a batch of records costs a few
+    Python operations per record instead of the library's per-field calls.
+    ``on_encode_error(topic, exc)``: told of a queued value that its encoder refused.
+    """
+
+    def __init__(
+        self,
+        f: BinaryIO,
+        chunk_size: int,
+        compression: CompressionType,
+        on_encode_error: Callable[[str, BaseException], None],
+    ):
+        self._f = f
+        self._pos = 0  # bytes written to f: records' offsets, without asking the file
+        self._chunk_size = int(chunk_size)
+        self._compression, self._compress = _compressor(compression)
+        self._on_encode_error = on_encode_error
+        self._schemas: list[Schema] = []
+        self._channel_records: list[Channel] = []
+        #: topic -> [channel id, next sequence, this chunk's (log time, offset) of its messages]
+        self._channels: dict[str, list] = {}
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._metadata_count = 0
+        self._message_count = 0
+        self._start_ns = 0
+        self._end_ns = 0
+        # the open chunk: its records (bytes), their length, its time range
+        self._parts: list[bytes] = []
+        self._size = 0
+        self._lo = 2**64
+        self._hi = -1
+
+    def _write(self, data: bytes) -> None:
+        self._f.write(data)
+        self._pos += len(data)
+
+    def _write_record(self, record: Any) -> int:
+        """Write one ``mcap.records`` record now; returns its offset."""
+        rb = RecordBuilder()
+        record.write(rb)
+        at = self._pos
+        self._write(rb.end())
+        return at
+
+    def start(self, profile: str, library: str) -> None:
+        self._write(MCAP_MAGIC)
+        self._write_record(Header(profile=profile, library=library))
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        rb = RecordBuilder()
+        Metadata(name=name, metadata=dict(data)).write(rb)
+        rec = rb.end()
+        self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(rec), name=name))
+        self._metadata_count += 1
+        self._write(rec)
+
+    def channel(self, topic: str) -> list:
+        """The channel entry of ``topic``; its schema and channel records are written at once."""
+        ch = self._channels.get(topic)
+        if ch is None:
+            name, data = schema_for(topic)
+            schema = Schema(id=len(self._schemas) + 1, data=data, encoding="jsonschema", name=name)
+            self._schemas.append(schema)
+            self._write_record(schema)
+            channel = Channel(
+                id=len(self._channel_records) + 1,
+                topic=topic,
+                message_encoding="json",
+                metadata={},
+                schema_id=schema.id,
+            )
+            self._channel_records.append(channel)
+            self._write_record(channel)
+            ch = self._channels[topic] = [channel.id, 0, []]
+        return ch
+
+    def write_batch(self, batch: list[Any]) -> tuple[int, bool]:
+        """Add the queued items of ``batch`` to the open chunk, in order: ``(topic, t_ns, data)``
+        from :meth:`FlightLog.log`, ``(topic, t_ns, encode, values)`` from
+        :meth:`FlightLog.log_values` (encoded and checked here), and the stop marker. A chunk
+        that passes ``chunk_size`` bytes is closed and written at once. Returns the messages
+        added and whether the stop marker was in the batch."""
+        channels = self._channels
+        parts = self._parts
+        append = parts.append
+        pack = _MESSAGE_HEAD.pack
+        limit = self._chunk_size
+        size, lo, hi = self._size, self._lo, self._hi
+        n = 0
+        stop = False
+        for item in batch:
+            if item is _STOP:
+                stop = True
+                continue  # anything behind the marker raced in before close(): keep it
+            if len(item) == 3:
+                topic, t_ns, data = item
+            else:  # queued by log_values: encoded here, checked as log() checks
+                topic, t_ns, encode, values = item
+                try:
+                    data = encode(values)
+                    if type(data) is not bytes:
+                        raise TypeError(f"the encoder of {topic} returned {type(data).__name__}, not bytes")
+                    t_ns = _checked_time(topic, t_ns)
+                except Exception as e:  # a caller's encoder must not take the writer down
+                    self._on_encode_error(topic, e)
+                    continue
+            ch = channels.get(topic)
+            if ch is None:
+                ch = self.channel(topic)
+            seq = ch[1]
+            ch[1] = seq + 1
+            ch[2].append((t_ns, size))
+            length = len(data)
+            append(pack(Opcode.MESSAGE, 22 + length, ch[0], seq, t_ns, t_ns))
+            append(data)
+            size += 31 + length
+            if t_ns < lo:
+                lo = t_ns
+            if t_ns > hi:
+                hi = t_ns
+            n += 1
+            if size > limit:
+                self._size, self._lo, self._hi = size, lo, hi
+                self.close_chunk()
+                size, lo, hi = 0, self._lo, self._hi
+        self._size, self._lo, self._hi = size, lo, hi
+        self._message_count += n
+        return n, stop
+
+    def close_chunk(self) -> None:
+        """Compress the open chunk and write it with its message indexes (nothing when empty)."""
+        if not self._parts:
+            return
+        data = b"".join(self._parts)
+        self._parts.clear()
+        lo, hi = self._lo, self._hi
+        if not self._chunk_indexes:
+            self._start_ns = lo
+        else:
+            self._start_ns = min(self._start_ns, lo)
+        self._end_ns = max(self._end_ns, hi)
+        compressed = self._compress(data)
+        chunk_at = self._write_record(
+            Chunk(
+                compression=self._compression,
+                data=compressed,
+                message_start_time=lo,
+                message_end_time=hi,
+                uncompressed_crc=zlib.crc32(data),
+                uncompressed_size=len(data),
+            )
+        )
+        index_at = self._pos
+        offsets: dict[int, int] = {}
+        records = []
+        at = index_at
+        for cid, _, entries in self._channels.values():
+            if not entries:
+                continue
+            flat = list(itertools.chain.from_iterable(entries))
+            entries.clear()
+            rec = _MESSAGE_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 8 * len(flat), cid, 8 * len(flat))
+            rec += struct.pack(f"<{len(flat)}Q", *flat)
+            offsets[cid] = at
+            at += len(rec)
+            records.append(rec)
+        self._write(b"".join(records))
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=lo,
+                message_end_time=hi,
+                chunk_start_offset=chunk_at,
+                chunk_length=index_at - chunk_at,
+                message_index_offsets=offsets,
+                message_index_length=at - index_at,
+                compression=self._compression,
+                compressed_size=len(compressed),
+                uncompressed_size=len(data),
+            )
+        )
+        self._size, self._lo, self._hi = 0, 2**64, -1
+
+    def finish(self) -> None:
+        """Close the open chunk and write the summary, the footer and the closing magic."""
+        self.close_chunk()
+        self._write_record(DataEnd(data_section_crc=0))
+        summary_at = self._pos
+        rb = RecordBuilder()
+        offsets = []
+        counts = {cid: seq for cid, seq, _ in self._channels.values() if seq}
+        stats = Statistics(
+            attachment_count=0,
+            channel_count=len(self._channel_records),
+            channel_message_counts=counts,
+            chunk_count=len(self._chunk_indexes),
+            message_count=self._message_count,
+            message_end_time=self._end_ns,
+            message_start_time=self._start_ns,
+            metadata_count=self._metadata_count,
+            schema_count=len(self._schemas),
+        )
+        groups = (
+            (Opcode.SCHEMA, self._schemas),
+            (Opcode.CHANNEL, self._channel_records),
+            (Opcode.STATISTICS, [stats]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.ATTACHMENT_INDEX, []),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        )
+        for opcode, records in groups:
+            start = rb.count
+            for rec in records:
+                rec.write(rb)
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode, group_start=summary_at + start, group_length=rb.count - start
+                )
+            )
+        offsets_at = summary_at + rb.count
+        for off in offsets:
+            off.write(rb)
+        summary = rb.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_at, offsets_at), crc)
+        self._write(summary)
+        self._write_record(Footer(summary_start=summary_at, summary_offset_start=offsets_at, summary_crc=crc))
+        self._write(MCAP_MAGIC)
 
 
 class FlightLog:
@@ -252,9 +535,7 @@ class FlightLog:
         self._metadata = dict(metadata or {})
         self._opener = opener or (lambda p: open(p, "xb"))  # never overwrite a flight
         self._file: BinaryIO | None = None
-        self._writer: Writer | None = None
-        self._channels: dict[str, int] = {}
-        self._seq: dict[str, int] = {}
+        self._mcap: _McapFile | None = None
         #: ``slot(t)`` → when to wake for a batch due at monotonic ``t`` (called on the writer
         #: thread; the daemon sets the control loop's quiet slot after a tick, so the batch holds
         #: the GIL while no mocap sample is due); None: at ``t``
@@ -355,45 +636,25 @@ class FlightLog:
 
     def _open(self) -> None:
         self._file = self._opener(self.path)
-        self._writer = Writer(self._file, chunk_size=self._chunk_size, compression=self._compression)
-        self._writer.start(profile="", library="flightd")
+        self._mcap = _McapFile(self._file, self._chunk_size, self._compression, self._encode_failed)
+        self._mcap.start(profile="", library="flightd")
         if self._metadata:
-            self._writer.add_metadata("flight", {str(k): str(v) for k, v in self._metadata.items()})
+            self._mcap.add_metadata("flight", {str(k): str(v) for k, v in self._metadata.items()})
         for topic in TOPICS:
-            self._channel(topic)
+            self._mcap.channel(topic)
         self._sync()
         self.flushes = 0  # the header's sync is not a periodic flush
 
-    def _channel(self, topic: str) -> int:
-        cid = self._channels.get(topic)
-        if cid is None:
-            name, data = schema_for(topic)
-            sid = self._writer.register_schema(name=name, encoding="jsonschema", data=data)
-            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-            self._channels[topic] = cid
-            self._seq[topic] = 0
-        return cid
-
-    def _add(self, item: tuple) -> None:
-        if len(item) == 3:
-            topic, t_ns, data = item
-        else:  # queued by log_values: encoded here, checked as log() checks
-            topic, t_ns, encode, values = item
-            try:
-                data = encode(values)
-                t_ns = _checked_time(topic, t_ns)
-            except Exception as e:  # a caller's encoder must not take the writer down
-                self._encode_failed(topic, e)
-                return
-        cid = self._channel(topic)
-        seq = self._seq[topic]
-        self._seq[topic] = seq + 1
-        self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
-        with self._lock:
-            self.written += 1
+    def _write_batch(self, batch: list[Any]) -> bool:
+        """Add ``batch`` to the open chunk and count it; True when it held the stop marker."""
+        n, stop = self._mcap.write_batch(batch)
+        if n:
+            with self._lock:
+                self.written += n
+        return stop
 
     def _sync(self) -> None:
-        self._writer.flush()  # closes the open chunk and writes it out
+        self._mcap.close_chunk()
         self._file.flush()
         os.fsync(self._file.fileno())
         self.flushes += 1
@@ -408,8 +669,8 @@ class FlightLog:
                     "dropped": str(self.dropped),
                     "encode_errors": str(self.encode_errors),
                 }
-            self._writer.add_metadata("flightlog", counters)
-            self._writer.finish()
+            self._mcap.add_metadata("flightlog", counters)
+            self._mcap.finish()
             self._file.flush()
             os.fsync(self._file.fileno())
         except BaseException as e:  # disk full, I/O error: keep the daemon flying, say why
@@ -448,24 +709,18 @@ class FlightLog:
                     pass
             self._wake.wait(max(0.0, due - now))
             self._wake.clear()
-            stop = False
-            for item in self._take_batch():
-                if item is _STOP:
-                    stop = True
-                    continue  # anything behind the marker raced in before close(): keep it
-                self._add(item)
+            batch = self._take_batch()
+            if batch:
                 dirty = True
-            if stop:
-                break
+                if self._write_batch(batch):
+                    break
             if time.monotonic() >= next_flush:
                 if dirty:
                     self._sync()
                     dirty = False
                 next_flush = time.monotonic() + self.flush_period_s
         # a record that raced close() in behind the marker (log() after close is refused)
-        for item in self._take_batch():
-            if item is not _STOP:
-                self._add(item)
+        self._write_batch(self._take_batch())
 
     def _drop_until_stop(self) -> None:
         """After a write error: take what is queued and count it as dropped, until :meth:`close`."""
