@@ -5,10 +5,14 @@ publish times and sequences, metadata, statistics), and its indexes and checksum
 from __future__ import annotations
 
 import io
+import json
+import math
 import struct
 import time
 import zlib
 
+import numpy as np
+import pytest
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -16,7 +20,15 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Chunk, Footer, Message, MessageIndex
 from mcap.writer import CompressionType, Writer
 
-from flightd.io.flightlog import TOPICS, FlightLog, encode_json, read_messages, schema_for
+from flightd.io.flightlog import (
+    TOPICS,
+    FlightLog,
+    _default,
+    _finite,
+    encode_json,
+    read_messages,
+    schema_for,
+)
 
 
 def _records(t0: int) -> list[tuple[str, int, dict]]:
@@ -178,3 +190,29 @@ def test_indexes_and_checksums_point_at_the_records(tmp_path):
     footer = Footer.read(ReadDataStream(io.BytesIO(body)))
     crc = zlib.crc32(data[footer.summary_start : footer_at + 9 + 16])
     assert crc == footer.summary_crc
+
+
+def test_encode_json_writes_what_the_json_encoder_writes():
+    """The encoder built once gives the bytes ``json`` gives with the flight log's arguments;
+    a record that contains itself is refused with ValueError, as are non-JSON values (TypeError)."""
+    reference = json.JSONEncoder(separators=(",", ":"), default=_default, allow_nan=False)
+    records = [
+        {"a": 1, "b": 2.5, "c": None, "d": True, "e": 'x\u00e9\n"', "f": [1, [2.0, {"g": ()}]]},
+        {"n": np.int64(7), "f": np.float32(0.1), "v": np.array([1.0, 2.0]), "s": frozenset({3})},
+        {"t": (1.0, 2.0, 3.0), "ids": [4, 5], "deep": {"x": {"y": {"z": 1e-300}}}},
+        {"nan": math.nan, "inf": [-math.inf, 1.0], "arr": np.array([math.nan, 1.0])},
+        {},
+    ]
+    for rec in records:
+        try:
+            want = reference.encode(rec).encode()
+        except ValueError:
+            want = reference.encode(_finite(rec)).encode()
+        assert encode_json(rec) == want
+    looped: dict = {"a": 1}
+    looped["self"] = looped
+    with pytest.raises(ValueError):
+        encode_json(looped)
+    with pytest.raises(TypeError):
+        encode_json({"x": object()})
+    assert encode_json({"still": "fine"}) == b'{"still":"fine"}'

@@ -195,6 +195,17 @@ def _finite(o: Any) -> Any:
 
 #: one encoder for every record (``json.dumps`` with arguments builds one per call)
 _ENCODER = json.JSONEncoder(separators=(",", ":"), default=_default, allow_nan=False)
+#: the C encoder that ``_ENCODER.encode`` builds on every call, built once with the same
+#: arguments (so the same bytes), but without the circular-reference check: that check keeps
+#: state in the encoder, which every thread shares, and a record that contains itself still
+#: fails (RecursionError, refused like a value that cannot be encoded)
+_C_ENCODE = (
+    None
+    if json.encoder.c_make_encoder is None
+    else json.encoder.c_make_encoder(
+        None, _default, json.encoder.encode_basestring_ascii, None, ":", ",", False, False, False
+    )
+)
 
 
 def _checked_time(topic: Any, t_ns: Any) -> int:
@@ -209,12 +220,22 @@ def _checked_time(topic: Any, t_ns: Any) -> int:
 
 
 def encode_json(msg: Mapping[str, Any]) -> bytes:
-    """Compact JSON bytes of ``msg``: numpy → lists/numbers, NaN/inf → null. Raises TypeError."""
+    """Compact JSON bytes of ``msg``: numpy → lists/numbers, NaN/inf → null. Raises TypeError
+    (a value JSON cannot hold) or ValueError (a record that contains itself). Any thread."""
+    enc = _C_ENCODE
+    if enc is None:
+        try:
+            text = _ENCODER.encode(msg)
+        except ValueError:  # a non-finite float somewhere
+            text = _ENCODER.encode(_finite(msg))
+        return text.encode("utf-8")
     try:
-        text = _ENCODER.encode(msg)
-    except ValueError:  # a non-finite float somewhere
-        text = _ENCODER.encode(_finite(msg))
-    return text.encode("utf-8")
+        try:
+            return "".join(enc(msg, 0)).encode("utf-8")
+        except ValueError:  # a non-finite float somewhere
+            return "".join(enc(_finite(msg), 0)).encode("utf-8")
+    except RecursionError as e:
+        raise ValueError(f"not JSON serialisable: {e}") from None
 
 
 #: a Message record's opcode, length, channel id, sequence, log time and publish time (MCAP spec)
