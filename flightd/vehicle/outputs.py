@@ -11,8 +11,11 @@ encodes and enqueues it, and only its own writer thread touches the file, so a f
 disk drops records, counted in the state's ``drops`` and the ``/timing`` record, and never
 stalls a caller); the control thread only appends each setpoint it sent, as it is, to the flight
 log's queue (:meth:`FlightRecorder.record_setpoint`), and the flight log's writer thread
-encodes it (:func:`encode_setpoint`), so neither the tick nor the event loop encodes them.
-Opening, rotating and closing run on the event loop.
+encodes it (:func:`encode_setpoint`), so neither the tick nor the event loop encodes them. The
+state publisher's records (``/state``, ``/timing``, ``/tf``, ``/reference``, ``/scene``) are
+built on the event loop and encoded in the writer's batches too
+(:meth:`FlightRecorder.log_record`, :func:`encode_frame_transform`,
+:func:`encode_pose_in_frame`). Opening, rotating and closing run on the event loop.
 """
 
 from __future__ import annotations
@@ -191,6 +194,66 @@ def encode_planner(values: tuple) -> bytes:
     return encode_json(planner_record(values))
 
 
+def _encode_json(rec) -> bytes:
+    """:func:`flightd.io.flightlog.encode_json` of ``rec`` (imported where first needed, on the
+    flight log's writer thread)."""
+    from flightd.io.flightlog import encode_json
+
+    return encode_json(rec)
+
+
+def _same(rec):
+    return rec
+
+
+_TF_JSON = (
+    '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":%s,"child_frame_id":%s,'
+    '"translation":{"x":%s,"y":%s,"z":%s},"rotation":{"x":%s,"y":%s,"z":%s,"w":%s}}'
+)
+_POSE_JSON = (
+    '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":%s,'
+    '"pose":{"position":{"x":%s,"y":%s,"z":%s},"orientation":{"x":%s,"y":%s,"z":%s,"w":%s}}}'
+)
+
+
+def _pose_floats(t_ns, frame_ids: tuple, position_m, q_wxyz) -> tuple | None:
+    """``(sec, nsec, *frame ids as JSON, *position, x, y, z, w as JSON)`` when every value is of
+    the usual plain kind (an int time >= 0, ``str`` frames, 3 + 4 finite floats), else None."""
+    if type(t_ns) is not int or t_ns < 0 or len(position_m) != 3 or len(q_wxyz) != 4:
+        return None
+    for f in frame_ids:
+        if type(f) is not str:
+            return None
+    floats = (*position_m, q_wxyz[1], q_wxyz[2], q_wxyz[3], q_wxyz[0])
+    if {*map(type, floats)} != _JUST_FLOAT or not math.isfinite(sum(floats)):
+        return None
+    return (*divmod(t_ns, 1_000_000_000), *map(_json_str, frame_ids), *map(_float_repr, floats))
+
+
+def encode_frame_transform(values: tuple) -> bytes:
+    """The JSON bytes of ``foxglove_schemas.frame_transform(*values)``, ``values = (t_ns, parent,
+    child, position_m, q_wxyz)``, byte for byte what :func:`flightd.io.flightlog.encode_json`
+    makes of it (the flight log's writer thread). Plain finite floats, an int time and ``str``
+    frames are formatted directly; anything else takes ``encode_json``'s own path."""
+    t_ns, parent, child, position_m, q_wxyz = values
+    parts = _pose_floats(t_ns, (parent, child), position_m, q_wxyz)
+    if parts is None:
+        return _encode_json(fx.frame_transform(*values))
+    return (_TF_JSON % parts).encode()
+
+
+def encode_pose_in_frame(values: tuple) -> bytes:
+    """The JSON bytes of ``foxglove_schemas.pose_in_frame(*values)``, ``values = (t_ns,
+    frame_id, position_m, q_wxyz)``, byte for byte what :func:`flightd.io.flightlog.encode_json`
+    makes of it (the flight log's writer thread), formatted directly as
+    :func:`encode_frame_transform` is."""
+    t_ns, frame_id, position_m, q_wxyz = values
+    parts = _pose_floats(t_ns, (frame_id,), position_m, q_wxyz)
+    if parts is None:
+        return _encode_json(fx.pose_in_frame(*values))
+    return (_POSE_JSON % parts).encode()
+
+
 def seen_scene(
     t_ns: int, target_m, target_lost: bool, peers: dict, active: dict, avoided: dict, lifetime_s: float
 ) -> dict:
@@ -289,17 +352,20 @@ class FlightRecorder:
         if n % every == 0:
             self.log(topic, rec)
 
-    def log_values(self, topic: str, encode: Callable[[tuple], bytes], values: tuple, record) -> None:
-        """One record on ``topic``, stamped now, that the flight log's writer thread encodes
-        (``encode(values)`` → JSON bytes, the bytes :func:`flightd.io.flightlog.encode_json`
-        makes of ``record(values)``, the record as a dict). ``values`` must not change after the
-        call (any thread)."""
+    def log_values(
+        self, topic: str, encode: Callable[[tuple], bytes], values: tuple, record, t_ns: int | None = None
+    ) -> None:
+        """One record on ``topic``, stamped ``t_ns`` (default: now), that the flight log's writer
+        thread encodes (``encode(values)`` → JSON bytes, the bytes
+        :func:`flightd.io.flightlog.encode_json` makes of ``record(values)``, the record as a
+        dict). ``values`` must not change after the call (any thread)."""
         fl = self._log
         if fl is None:
             if self._open_failed:
                 self._unavailable += 1
             return
-        t_ns = time.time_ns()
+        if t_ns is None:
+            t_ns = time.time_ns()
         if not hasattr(fl, "log_values"):  # a writer of another kind: encoded here
             self.log_at(topic, t_ns, record(values))
             return
@@ -308,6 +374,13 @@ class FlightRecorder:
         except Exception as exc:  # the flight log must never take the vehicle down
             self._log = None
             log.error("flight log disabled after an error: %s", exc)
+
+    def log_record(self, topic: str, rec: dict, t_ns: int | None = None) -> None:
+        """One record on ``topic``, stamped ``t_ns`` (default: now), that the flight log's writer
+        thread encodes (:func:`flightd.io.flightlog.encode_json`): for the event loop's records,
+        so that their encoding joins the writer's batch. ``rec`` must be built for this call
+        and not be changed after it, nor anything in it (any thread)."""
+        self.log_values(topic, _encode_json, rec, _same, t_ns)
 
     def record_setpoint(self, t_ns: int, sp, phase: str) -> None:
         """Record a sent setpoint (control thread): appended as it is to the flight log's queue,
@@ -396,6 +469,14 @@ class FlightRecorder:
             log.error("closing the flight log: %s", exc)
 
 
+def _frame_transform(values: tuple) -> dict:
+    return fx.frame_transform(*values)
+
+
+def _pose_in_frame(values: tuple) -> dict:
+    return fx.pose_in_frame(*values)
+
+
 _ZERO3 = (0.0, 0.0, 0.0)
 _Q_IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
@@ -481,6 +562,7 @@ class StatePublisher:
         self._scene_every = max(1, round(rate_hz / FOXGLOVE_SCENE_HZ))
         #: slots so far
         self._n = 0
+        self._frame = fx.vehicle_frame(self.vid)
 
     def add_job(self, job: Callable[[], bool]) -> None:
         """Run ``job()`` on the event loop in every publishing slot from the next one on, after
@@ -558,25 +640,20 @@ class StatePublisher:
             return  # no pose yet: the state's placeholder is not a pose
         t_ns = time.time_ns()
         rec = self.recorder
-        rec.log_at(
-            "/tf",
-            t_ns,
-            fx.frame_transform(t_ns, fx.WORLD_FRAME, fx.vehicle_frame(self.vid), msg.position_m, msg.q),
-        )
+        tf = (t_ns, fx.WORLD_FRAME, self._frame, msg.position_m, msg.q)
+        rec.log_values("/tf", encode_frame_transform, tf, _frame_transform, t_ns)
         if msg.reference_m is not None:
             yaw = 0.0 if msg.yaw_ref_rad is None else msg.yaw_ref_rad
-            rec.log_at(
-                "/reference", t_ns, fx.pose_in_frame(t_ns, fx.WORLD_FRAME, msg.reference_m, fx.yaw_quat(yaw))
-            )
+            ref = (t_ns, fx.WORLD_FRAME, msg.reference_m, fx.yaw_quat(yaw))
+            rec.log_values("/reference", encode_pose_in_frame, ref, _pose_in_frame, t_ns)
 
     def record_scene(self, now: float, lifetime_s: float) -> None:
         """``/scene``: the target and the peers as this vehicle sees them at monotonic ``now``."""
         t_ns = time.time_ns()
         snap = self._control.target_track.snapshot
         peers = self._inputs.peers
-        self.recorder.log_at(
+        self.recorder.log_record(
             "/scene",
-            t_ns,
             seen_scene(
                 t_ns,
                 None if snap is None else snap[0],
@@ -586,6 +663,7 @@ class StatePublisher:
                 peers.avoided(now),
                 lifetime_s,
             ),
+            t_ns,
         )
 
     def slot(self, publisher) -> None:
@@ -615,7 +693,9 @@ class StatePublisher:
             if n % STATE_RECORD_EVERY == 0:
                 self.record_state(msg, t0)
             if n % per_second == 0:
-                self.recorder.log("/timing", {**self._control.timing_summary(), **self.recorder.counters()})
+                self.recorder.log_record(
+                    "/timing", {**self._control.timing_summary(), **self.recorder.counters()}
+                )
             if self.recorder.writing:
                 if n % self._pose_every == 0:
                     self.record_pose(msg)
@@ -626,7 +706,7 @@ class StatePublisher:
 
     def record_state(self, msg: StateValues | wire.VehicleState, now: float) -> None:
         """The ``/state`` record of published state ``msg`` at monotonic ``now``."""
-        self.recorder.log(
+        self.recorder.log_record(
             "/state",
             {
                 "mission_state": msg.mission_state,
