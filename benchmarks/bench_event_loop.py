@@ -221,8 +221,10 @@ def jobs(d, runner, payloads):
         if hasattr(pub, "record_state"):
             pub.record_state(msg, time.monotonic())
 
+    log_dict = getattr(d.recorder, "log_record", d.recorder.log)  # as the build's slot logs it
+
     def timing_rec():
-        d.recorder.log("/timing", {**d.control_loop.timing_summary(), **d.recorder.counters()})
+        log_dict("/timing", {**d.control_loop.timing_summary(), **d.recorder.counters()})
 
     def pose():
         pub.record_pose(msg)

@@ -281,6 +281,14 @@ def _tf(t: float, p) -> dict:
     }
 
 
+try:  # the state publisher's direct pose encoders (an older build has none)
+    from flightd.vehicle.outputs import encode_frame_transform as _ENCODE_TF
+    from flightd.vehicle.outputs import encode_pose_in_frame as _ENCODE_REF
+except ImportError:
+    _ENCODE_TF = _ENCODE_REF = None
+_Q_REF = (0.9, 0.0, 0.0, 0.4358898943540674)  # [w, x, y, z] of the records above
+
+
 def _reference(t: float, p) -> dict:
     return {
         "timestamp": {"sec": int(t), "nsec": 5},
@@ -328,14 +336,24 @@ def writer_records(r: Replay, fl: flightlog.FlightLog, seconds: float, t0: float
             rec.log("/mocap/target", {"stamp_s": r.stamp0 + t, "position_m": [0.0001, -0.0002, 0.0003]})
         if k % 8 == 0:
             p, _ = _pose(1, t)
-            rec.log("/tf", _tf(t, p))
-            rec.log("/reference", _reference(t, p))
+            if _ENCODE_TF is None:  # an older build: the event loop encodes them
+                rec.log("/tf", _tf(t, p))
+                rec.log("/reference", _reference(t, p))
+            else:  # queued as values, encoded by the writer, as the state publisher does
+                tf = (t_ns, "world", "uav1", p, _Q_REF)
+                rec.log_values("/tf", _ENCODE_TF, tf, None, t_ns)
+                rec.log_values(
+                    "/reference", _ENCODE_REF, (t_ns, "world", (p[0], p[1], 1.5), _Q_REF), None, t_ns
+                )
+        # the publisher's dicts: encoded by the writer where the build has log_record; a copy of
+        # each, as the publisher builds a new one every time
+        log_dict = getattr(rec, "log_record", rec.log)
         if k % 20 == 0:
-            rec.log("/state", _STATE_RECORD)
+            log_dict("/state", dict(_STATE_RECORD))
         if k % 50 == 0:
-            rec.log("/scene", _SCENE_RECORD)
+            log_dict("/scene", dict(_SCENE_RECORD))
         if k % 100 == 0:
-            rec.log("/timing", _TIMING_RECORD)
+            log_dict("/timing", dict(_TIMING_RECORD))
 
 
 def _settle(fl: flightlog.FlightLog) -> None:

@@ -249,7 +249,8 @@ def _compressor(compression: CompressionType) -> tuple[str, Callable[[bytes], by
     if compression == CompressionType.ZSTD:
         import zstandard
 
-        return "zstd", zstandard.compress
+        # what zstandard.compress does, without a new compression context for every chunk
+        return "zstd", zstandard.ZstdCompressor(level=3).compress
     if compression == CompressionType.LZ4:
         import lz4.frame
 
