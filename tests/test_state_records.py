@@ -169,3 +169,32 @@ def test_a_writer_without_log_values_gets_the_dicts(tmp_path):
     tf = (42, "world", "uav1", (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0))
     rec.log_values("/tf", encode_frame_transform, tf, lambda v: fx.frame_transform(*v), 42)
     assert rec._log.records == [("/state", 42, {"a": 1}), ("/tf", 42, fx.frame_transform(*tf))]
+
+
+class _CountingWriter(_OldKindOfWriter):
+    """A writer of another kind that counts its drops only in ``counters()``."""
+
+    def counters(self):
+        return {"written": 0, "dropped": 4, "encode_errors": 0}
+
+
+def test_drops_agree_with_the_counters(tmp_path):
+    from flightd.io.flightlog import FlightLog
+    from tests.helpers import wait_until
+
+    cfg = offline_vehicle_config(tmp_path / "v.yaml", {"log": {"dir": str(tmp_path / "logs")}})
+
+    def full_disk(path):
+        return FlightLog(path, opener=lambda _p: open("/dev/full", "wb"), flush_period_s=0.05)
+
+    rec = FlightRecorder(cfg, factory=full_disk)
+    rec.open()
+    assert rec.drops() == {}
+    wait_until(lambda: rec._log.write_error is not None, 10.0, 0.01, "the writer sees the full disk")
+    for i in range(7):
+        rec.log_record("/state", {"i": i})
+    assert rec.drops() == {"flight_log": 7} == {"flight_log": rec.counters()["flight_log_dropped"]}
+    rec.close({})
+    other = FlightRecorder(cfg, factory=_CountingWriter)
+    other.open()
+    assert other.drops() == {"flight_log": 4} == {"flight_log": other.counters()["flight_log_dropped"]}

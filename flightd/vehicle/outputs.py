@@ -405,7 +405,7 @@ class FlightRecorder:
         thread): ``flight_log_written``, ``flight_log_dropped`` (a full or failing disk, a writer
         behind a slow disk, no file at all) and ``flight_log_encode_errors``."""
         written = dropped = encode = 0
-        for fl in list(self._files):
+        for fl in tuple(self._files):
             c = fl.counters() if hasattr(fl, "counters") else {}
             written += c.get("written", 0)
             dropped += c.get("dropped", 0)
@@ -417,8 +417,15 @@ class FlightRecorder:
         }
 
     def drops(self) -> dict[str, int]:
-        """For the state message's ``drops``: ``{"flight_log": n}`` once records were dropped."""
-        n = self.counters()["flight_log_dropped"]
+        """For the state message's ``drops``: ``{"flight_log": n}`` once records were dropped,
+        ``n`` being :meth:`counters`' ``flight_log_dropped`` (any thread; read at every published
+        state, so it reads each file's ``dropped`` count without building its counters)."""
+        n = self._unavailable
+        for fl in tuple(self._files):
+            d = getattr(fl, "dropped", None)
+            if type(d) is not int:
+                d = fl.counters().get("dropped", 0) if hasattr(fl, "counters") else 0
+            n += d
         return {"flight_log": n} if n else {}
 
     # -- files (event loop) -------------------------------------------------------------------
