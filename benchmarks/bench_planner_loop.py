@@ -1,6 +1,7 @@
 """Benchmark: the planner thread's slot and the flight-log writer's batch, replayed in-process.
 
-Run: ``python benchmarks/bench_planner_loop.py [--seconds S] [--profile planner|peers|writer]``.
+Run: ``python benchmarks/bench_planner_loop.py [--seconds S] [--profile planner|peers|writer]
+[--writer-only] [--batch-period-s S]``.
 
 Three measurements, each over the daemon's own objects and payloads (vehicle 1 of 4 circling a
 static target with its three peers, the rates of ``configs/fleet-sim.yaml`` while tracking):
@@ -39,7 +40,8 @@ import threading
 import time
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, REPO)
+if not os.environ.get("PYTHONPATH"):  # else the build PYTHONPATH names (an A/B pair's "before")
+    sys.path.insert(0, REPO)
 
 import _host  # noqa: E402
 import numpy as np  # noqa: E402
@@ -279,6 +281,14 @@ def _tf(t: float, p) -> dict:
     }
 
 
+try:  # the state publisher's direct pose encoders (an older build has none)
+    from flightd.vehicle.outputs import encode_frame_transform as _ENCODE_TF
+    from flightd.vehicle.outputs import encode_pose_in_frame as _ENCODE_REF
+except ImportError:
+    _ENCODE_TF = _ENCODE_REF = None
+_Q_REF = (0.9, 0.0, 0.0, 0.4358898943540674)  # [w, x, y, z] of the records above
+
+
 def _reference(t: float, p) -> dict:
     return {
         "timestamp": {"sec": int(t), "nsec": 5},
@@ -326,14 +336,24 @@ def writer_records(r: Replay, fl: flightlog.FlightLog, seconds: float, t0: float
             rec.log("/mocap/target", {"stamp_s": r.stamp0 + t, "position_m": [0.0001, -0.0002, 0.0003]})
         if k % 8 == 0:
             p, _ = _pose(1, t)
-            rec.log("/tf", _tf(t, p))
-            rec.log("/reference", _reference(t, p))
+            if _ENCODE_TF is None:  # an older build: the event loop encodes them
+                rec.log("/tf", _tf(t, p))
+                rec.log("/reference", _reference(t, p))
+            else:  # queued as values, encoded by the writer, as the state publisher does
+                tf = (t_ns, "world", "uav1", p, _Q_REF)
+                rec.log_values("/tf", _ENCODE_TF, tf, None, t_ns)
+                rec.log_values(
+                    "/reference", _ENCODE_REF, (t_ns, "world", (p[0], p[1], 1.5), _Q_REF), None, t_ns
+                )
+        # the publisher's dicts: encoded by the writer where the build has log_record; a copy of
+        # each, as the publisher builds a new one every time
+        log_dict = getattr(rec, "log_record", rec.log)
         if k % 20 == 0:
-            rec.log("/state", _STATE_RECORD)
+            log_dict("/state", dict(_STATE_RECORD))
         if k % 50 == 0:
-            rec.log("/scene", _SCENE_RECORD)
+            log_dict("/scene", dict(_SCENE_RECORD))
         if k % 100 == 0:
-            rec.log("/timing", _TIMING_RECORD)
+            log_dict("/timing", dict(_TIMING_RECORD))
 
 
 def _settle(fl: flightlog.FlightLog) -> None:
@@ -411,7 +431,8 @@ class _Opcodes:
 def bytecodes(tmp: str, n: int) -> None:
     """Python bytecodes per peer state, per ``plan_once``, per planner slot and per flight-log
     record on the writer thread (the same on every run: a count, not a time)."""
-    writer = _Opcodes(under="_add")
+    # everything the writer thread runs for its batches (the records, the chunks, the syncs)
+    writer = _Opcodes(under="_write_until_stop")
     writer.watch_threads()  # the flight log's writer thread starts with the replay
     r = Replay(tmp)
     threading.settrace(None)
@@ -452,6 +473,10 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per measurement")
     ap.add_argument("--profile", choices=["planner", "peers", "writer"], help="cProfile one part instead")
     ap.add_argument("--bytecodes", action="store_true", help="count Python bytecodes per call instead")
+    ap.add_argument("--writer-only", action="store_true", help="time the flight-log writer only")
+    ap.add_argument(
+        "--batch-period-s", type=float, help="the flight log's batch period (default: the build's own)"
+    )
     args = ap.parse_args()
     print(_host.machine(f"numpy {np.__version__}"))
     tmp = tempfile.TemporaryDirectory(prefix="bench_planner_loop-")
@@ -459,22 +484,26 @@ def main() -> int:
         bytecodes(tmp.name, 100)
         return 0
     r = Replay(tmp.name)
+    if args.batch_period_s is not None:  # read by the writer at each wake-up
+        r.recorder._log.batch_period_s = min(args.batch_period_s, r.recorder._log.flush_period_s)
     n = int(args.seconds * PLANNER_HZ)
     bench_planner(r, 40, 0.0)  # warm up: the peers become active, the planner warm-starts
     if args.profile:
         prof = cProfile.Profile()
         if args.profile == "writer":
             fl = r.recorder._log
-            orig = fl._add  # the writer thread looks it up per record: profiled there
+            # the writer thread looks it up per batch (per record in older builds): profiled there
+            name = "_write_batch" if hasattr(fl, "_write_batch") else "_add"
+            orig = getattr(fl, name)
 
-            def profiled_add(item, _p=prof):
+            def profiled(arg, _p=prof):
                 _p.enable()
                 try:
-                    orig(item)
+                    return orig(arg)
                 finally:
                     _p.disable()
 
-            fl._add = profiled_add
+            setattr(fl, name, profiled)
             bench_writer(r, args.seconds, warm=True)
         else:
             (bench_planner if args.profile == "planner" else bench_peers)(r, n, 0.0, prof)
@@ -482,11 +511,14 @@ def main() -> int:
         return 0
     cold_s = 1.0 / PLANNER_HZ
     for name, fn in (("peer state in", bench_peers), ("planner slot", bench_planner)):
+        if args.writer_only:
+            break
         warm = fn(r, n, 0.0)
         cold = fn(r, max(20, n // 4), cold_s)
         print(f"{name:16s} warm {_med_us(warm)}   cold {_med_us(cold)}")
-    peer_s, plan_s = bench_isolated(r)
-    print(f"{'alone, warm':16s} peer state {peer_s * 1e6:.1f} µs, plan_once {plan_s * 1e6:.1f} µs")
+    if not args.writer_only:
+        peer_s, plan_s = bench_isolated(r)
+        print(f"{'alone, warm':16s} peer state {peer_s * 1e6:.1f} µs, plan_once {plan_s * 1e6:.1f} µs")
     w_cpu, w_rate = bench_writer(r, args.seconds / 2, warm=True)
     c_cpu, c_rate = bench_writer(r, args.seconds / 2, warm=False)
     print(
