@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -866,10 +867,101 @@ def decode_state(payload: bytes | bytearray | memoryview) -> VehicleState:
     return VehicleState(**_state_values(payload))
 
 
+# The peer state as flightd's own encoder writes it (:func:`_usual_state_json`: every field,
+# in its order, no whitespace), matched by one regular expression on the payload's bytes. It
+# accepts a subset of what the full decoder accepts, so that a match needs no further check
+# but the quaternion's norm:
+# - ASCII only, so the payload is valid UTF-8;
+# - the keys are fixed and distinct, strings have no escapes, no quote and no control or
+#   non-ASCII character (names: at most MAX_NAME_CHARS), the drops' keys are checked for
+#   duplicates after the match;
+# - a float is a JSON number with a fraction or an exponent (so JSON makes it a float, with the
+#   value ``float()`` gives the same text), at most 20 integer digits and a positive exponent
+#   of at most two digits: always finite;
+# - integers are written in their ranges (ids 1..255, a slot 0..254, counters of at most 18
+#   digits), JSON's way (no leading zero).
+# Anything else (another key order, whitespace, an escape, an integer where a float goes, a
+# huge exponent) goes through the full decoder: the same result or its error.
+_RX_EXP = rb"[eE](?:-[0-9]+|\+?0*[0-9]{1,2})"
+_RX_FLOAT = rb"-?(?:0|[1-9][0-9]{0,19})(?:\.[0-9]+(?:" + _RX_EXP + rb")?|" + _RX_EXP + rb")"
+_RX_ID = rb"(?:25[0-5]|2[0-4][0-9]|1[0-9][0-9]|[1-9][0-9]?)"
+_RX_TEXT = rb'"[ !#-\[\]-~]*"'  # printable ASCII but the quote and the backslash
+_RX_NAME = rb'"[ !#-\[\]-~]{0,%d}"' % MAX_NAME_CHARS
+_RX_IDS = rb"\[(?:" + _RX_ID + rb"(?:," + _RX_ID + rb")*)?\]"
+_RX_COUNT = _RX_TEXT + rb":(?:0|[1-9][0-9]{0,17})"
+_RX_V = rb"(?:null|\[" + rb",".join([_RX_FLOAT] * 3) + rb"\])"
+_RX_BOOL = rb"(?:true|false)"
+
+
+def _cap(rx: bytes) -> bytes:
+    return b"(" + rx + b")"
+
+
+_PEER_STATE_RX = re.compile(
+    rb'\{"v":1,"vehicle_id":' + _cap(_RX_ID)
+    + rb',"stamp_s":' + _cap(_RX_FLOAT)
+    + rb',"mission_state":"(' + _RX_NAME[1:-1] + rb')"'
+    + rb',"position_m":\[' + rb",".join([_cap(_RX_FLOAT)] * 3) + rb"\]"
+    + rb',"velocity_m_s":\[' + rb",".join([_RX_FLOAT] * 3) + rb"\]"
+    + rb',"q":\[' + rb",".join([_cap(_RX_FLOAT)] * 4) + rb"\]"
+    + rb',"reference_m":' + _RX_V
+    + rb',"yaw_ref_rad":(?:null|' + _RX_FLOAT + rb")"
+    + rb',"flight_mode":' + _RX_NAME
+    + rb',"armed":' + _RX_BOOL
+    + rb',"in_air":' + _cap(_RX_BOOL)
+    + rb',"healthy":' + _cap(_RX_BOOL)
+    + rb',"last_error":' + _RX_TEXT
+    + rb',"drops":(\{(?:' + _RX_COUNT + rb"(?:," + _RX_COUNT + rb")*)?\})"
+    + rb',"formation_slot":(?:null|25[0-4]|2[0-4][0-9]|1[0-9][0-9]|[1-9]?[0-9])'
+    + rb',"target_lost":' + _RX_BOOL
+    + rb',"peers_active":' + _RX_IDS
+    + rb',"peers_avoided":' + _RX_IDS
+    + rb',"step_m":(?:null|\[' + _RX_FLOAT + rb"," + _RX_FLOAT + rb"\])\}"
+).fullmatch  # fmt: skip
+_QUOTED = re.compile(rb'"[^"]*"').findall
+
+
+def _own_layout_peer_state(payload: bytes | bytearray | memoryview) -> PeerStateFields | None:
+    """:func:`decode_peer_state`'s result for a payload in the layout of flightd's own encoder
+    (see :data:`_PEER_STATE_RX`), or None for any other payload (which may still be valid)."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        return None
+    m = _PEER_STATE_RX(payload)
+    if m is None:
+        return None
+    vid, stamp, mission, x, y, z, qw, qx, qy, qz, in_air, healthy, drops = m.groups()
+    if len(drops) > 2:  # any counters: their keys must not repeat
+        keys = _QUOTED(drops)
+        if len(set(keys)) != len(keys):
+            return None
+    q = [float(qw), float(qx), float(qy), float(qz)]
+    norm = _norm4(q)
+    if not abs(norm - 1.0) <= 1e-2:
+        return None
+    return PeerStateFields(
+        int(vid),
+        float(stamp),
+        mission.decode("ascii"),
+        [float(x), float(y), float(z)],
+        [q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm],
+        in_air == b"true",
+        healthy == b"true",
+    )
+
+
 def decode_peer_state(payload: bytes | bytearray | memoryview) -> PeerStateFields:
     """Check a :class:`VehicleState` payload exactly as :func:`decode_state` does (the same
     DecodeError for the same bad field) and return only what a receiving vehicle's peer table
-    takes (:class:`PeerStateFields`), without building the message's arrays."""
+    takes (:class:`PeerStateFields`), without building the message's arrays. A payload in the
+    layout flightd's own encoder writes is matched in one step; any other is fully decoded."""
+    fast = _own_layout_peer_state(payload)
+    if fast is not None:
+        return fast
+    return _decoded_peer_state(payload)
+
+
+def _decoded_peer_state(payload: bytes | bytearray | memoryview) -> PeerStateFields:
+    """:func:`decode_peer_state` through the full decoder, for any payload."""
     o = _load("VehicleState", payload, _STATE_FIELDS, _STATE_OPTIONAL)
     norm = _usual_state_norm(o)
     if norm is not None:
