@@ -25,6 +25,13 @@ setup(
             optional=True,
         ),
         Extension(
+            "flightd.io._peer_state_c",
+            sources=["flightd/io/_peer_state_c.c"],
+            # q's norm summed as wire._norm4 sums it: no contraction of a * b + c into one fma
+            extra_compile_args=["-O2", "-fno-math-errno", "-ffp-contract=off"],
+            optional=True,
+        ),
+        Extension(
             "sim._inner_c",
             sources=["sim/_inner_c.c"],
             extra_compile_args=["-O3", "-fno-math-errno"],

@@ -47,16 +47,35 @@ def _outcome(decode, payload):
     return ("ok", tuple(map(_exact, got)))
 
 
+#: the fast paths: the regular expression and, where it is built, the C matcher
+MATCHERS = [wire._regex_peer_state] + ([wire._c_peer_state] if wire._c_peer_state else [])
+
+
+def fast_path(payload):
+    """The fast path's result (None: the full decoder's turn); both matchers must agree."""
+    got = [m(payload) for m in MATCHERS]
+    exact = [None if g is None else tuple(map(_exact, g)) for g in got]
+    assert all(e == exact[0] for e in exact), (payload[:400], got)
+    return got[0]
+
+
 def check_same(payload) -> tuple:
-    """decode_peer_state and the full decoder agree on ``payload``; a fast-path result is one
-    the full decoder gives too. Returns the outcome."""
+    """decode_peer_state and the full decoder agree on ``payload``; a fast-path result (of
+    either matcher) is one the full decoder gives too. Returns the outcome."""
     full = _outcome(wire._decoded_peer_state, payload)
     got = _outcome(wire.decode_peer_state, payload)
     assert got == full, payload[:400]
-    fast = wire._own_layout_peer_state(payload)
+    fast = fast_path(payload)
     if fast is not None:
         assert full == ("ok", tuple(map(_exact, fast))), payload[:400]
     return full
+
+
+def test_the_compiled_matcher_is_built():
+    if wire._c_peer_state is None:
+        pytest.skip("flightd.io._peer_state_c is not built (no C compiler): the regular expression runs")
+    assert wire._own_layout_peer_state is wire._c_peer_state
+    assert wire._c_peer_state("not bytes") is None and wire._c_peer_state(None) is None
 
 
 def _usual(**kw) -> wire.VehicleState:
@@ -95,16 +114,17 @@ def test_own_encoder_payloads_take_the_fast_path():
         _usual(mission_state="x" * wire.MAX_NAME_CHARS, flight_mode=""),
     ):
         p = wire.encode_state(s)
-        fast = wire._own_layout_peer_state(p)
+        fast = fast_path(p)
         assert fast is not None, p
         assert check_same(p)[0] == "ok"
         assert tuple(map(_exact, fast)) == tuple(map(_exact, wire._decoded_peer_state(p)))
+        assert type(wire.decode_peer_state(p)) is wire.PeerStateFields
     # what the state publisher sends: the same bytes from plain values
     p = wire.encode_state_values(
         2, 1.5, "track", [1.0, 2.0, 1.5], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], None, None,
         "OFFBOARD", True, True, True, "", {}, 1, False, [3], [], None,
     )  # fmt: skip
-    assert wire._own_layout_peer_state(p) is not None
+    assert fast_path(p) is not None
 
 
 def test_fast_path_result_fields():
@@ -230,19 +250,33 @@ def test_edits_go_to_the_full_decoder(old, new, want):
     p = _sub(USUAL, old, new)
     assert check_same(p)[0] == want
     if want == "error":
-        assert wire._own_layout_peer_state(p) is None
+        assert fast_path(p) is None
 
 
 def test_key_order_and_oversize_go_to_the_full_decoder():
     o = json.loads(USUAL)
     moved = dict(reversed(list(o.items())))
     p = json.dumps(moved, separators=(",", ":")).encode()
-    assert wire._own_layout_peer_state(p) is None and check_same(p)[0] == "ok"
+    assert fast_path(p) is None and check_same(p)[0] == "ok"
     big = _sub(USUAL, b'"last_error":""', b'"last_error":"' + b"x" * wire.MAX_PAYLOAD_BYTES + b'"')
-    assert wire._own_layout_peer_state(big) is None and check_same(big)[0] == "error"
+    assert fast_path(big) is None and check_same(big)[0] == "error"
+    many = wire.encode_state(_usual(drops={f"k{i}": i for i in range(80)}))
+    # more counters than the C matcher compares: it leaves them to the full decoder
+    assert wire.decode_peer_state(many) == wire._decoded_peer_state(many) == wire._regex_peer_state(many)
+    if wire._c_peer_state is not None:
+        assert wire._c_peer_state(many) is None
+        few = wire.encode_state(_usual(drops={f"k{i}": i for i in range(64)}))
+        assert wire._c_peer_state(few) == wire._regex_peer_state(few) is not None
+    dup = _sub(
+        USUAL, b'"drops":{}', b'"drops":{' + b",".join(b'"k%d":1' % i for i in range(60)) + b',"k3":2}'
+    )
+    assert check_same(dup)[0] == "error"
     for kind in (bytearray, memoryview):
         assert check_same(kind(USUAL))[0] == "ok"
-        assert wire._own_layout_peer_state(kind(USUAL)) is not None
+        assert fast_path(kind(USUAL)) is not None
+    # a memoryview that ends inside a number: nothing is read beyond it
+    cut = USUAL.index(b"1.5") + 3
+    assert check_same(memoryview(USUAL)[:cut])[0] == "error"
 
 
 ascii_names = st.text(st.characters(min_codepoint=0x20, max_codepoint=0x7E), max_size=64)
@@ -330,7 +364,7 @@ def test_generated_states_decode_the_same(s):
         and all(map(_plain, (s.mission_state, s.flight_mode, s.last_error, *s.drops)))
         and all(v < 10**18 for v in s.drops.values())
     )
-    assert (wire._own_layout_peer_state(p) is not None) == usual, p
+    assert (fast_path(p) is not None) == usual, p
 
 
 #: pieces that move a payload across the fast path's boundary
@@ -375,5 +409,5 @@ def test_byte_mutations_decode_the_same():
     for _ in range(4000):
         p = mut.mutate()
         check_same(p)
-        fast += wire._own_layout_peer_state(p) is not None
+        fast += fast_path(p) is not None
     assert fast > 0  # some mutations stay in the layout (a digit for a digit)

@@ -921,9 +921,10 @@ _PEER_STATE_RX = re.compile(
 _QUOTED = re.compile(rb'"[^"]*"').findall
 
 
-def _own_layout_peer_state(payload: bytes | bytearray | memoryview) -> PeerStateFields | None:
-    """:func:`decode_peer_state`'s result for a payload in the layout of flightd's own encoder
-    (see :data:`_PEER_STATE_RX`), or None for any other payload (which may still be valid)."""
+def _regex_peer_state(payload: bytes | bytearray | memoryview) -> tuple | None:
+    """The values of :func:`decode_peer_state`'s result for a payload in the layout of
+    flightd's own encoder (see :data:`_PEER_STATE_RX`), or None for any other payload (which may
+    still be valid)."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         return None
     m = _PEER_STATE_RX(payload)
@@ -934,19 +935,35 @@ def _own_layout_peer_state(payload: bytes | bytearray | memoryview) -> PeerState
         keys = _QUOTED(drops)
         if len(set(keys)) != len(keys):
             return None
-    q = [float(qw), float(qx), float(qy), float(qz)]
-    norm = _norm4(q)
+    q0, q1, q2, q3 = float(qw), float(qx), float(qy), float(qz)
+    norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)  # as _norm4
     if not abs(norm - 1.0) <= 1e-2:
         return None
-    return PeerStateFields(
+    return (
         int(vid),
         float(stamp),
         mission.decode("ascii"),
         [float(x), float(y), float(z)],
-        [q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm],
+        [q0 / norm, q1 / norm, q2 / norm, q3 / norm],
         in_air == b"true",
         healthy == b"true",
     )
+
+
+try:  # the same in C (setup.py builds it where a compiler is available)
+    from flightd.io import _peer_state_c
+except ImportError:  # pragma: no cover - a build without the extension
+    _peer_state_c = None
+if _peer_state_c is not None and (_peer_state_c.MAX_PAYLOAD_BYTES, _peer_state_c.MAX_NAME_CHARS) == (
+    MAX_PAYLOAD_BYTES,
+    MAX_NAME_CHARS,
+):
+    _c_peer_state = _peer_state_c.match
+else:  # pragma: no cover
+    _c_peer_state = None
+#: the fast path :func:`decode_peer_state` takes: the compiled one where it is built
+_own_layout_peer_state = _c_peer_state or _regex_peer_state
+_new_tuple = tuple.__new__
 
 
 def decode_peer_state(payload: bytes | bytearray | memoryview) -> PeerStateFields:
@@ -956,7 +973,7 @@ def decode_peer_state(payload: bytes | bytearray | memoryview) -> PeerStateField
     layout flightd's own encoder writes is matched in one step; any other is fully decoded."""
     fast = _own_layout_peer_state(payload)
     if fast is not None:
-        return fast
+        return _new_tuple(PeerStateFields, fast)
     return _decoded_peer_state(payload)
 
 
