@@ -284,27 +284,30 @@ class PeerStateGate:
         recv_s: float,
     ) -> str:
         """``""`` for a plausible peer state, :data:`OWN_ECHO` for our own, else a reason code."""
-        why = self._judge(key_vehicle_id, state_vehicle_id, stamp_s, position_m, q, recv_s)
+        # One frame for the usual peer state (the rules in the order of the class docstring).
+        if state_vehicle_id != key_vehicle_id:
+            self.detail = (
+                f"state of vehicle {state_vehicle_id} published on the key of vehicle {key_vehicle_id}"
+            )
+            self.rejected[REJECT_ID_MISMATCH] += 1
+            return REJECT_ID_MISMATCH
+        if key_vehicle_id == self.own_vehicle_id:
+            if stamp_s in self._own_stamps:
+                self.detail = ""
+                self.rejected[OWN_ECHO] += 1
+                return OWN_ECHO
+            self.detail = (
+                f"a state of vehicle {key_vehicle_id} (ours) that we did not publish (stamp {stamp_s!r})"
+            )
+            self.rejected[REJECT_IMPOSTOR] += 1
+            return REJECT_IMPOSTOR
+        gate = self.gates.get(key_vehicle_id)
+        if gate is None:
+            gate = self.gates[key_vehicle_id] = PoseGate(**self._gate_kwargs)
+        why = gate.check(stamp_s, position_m, q, recv_s)
         if why:
+            self.detail = f"vehicle {key_vehicle_id}: {gate.detail}"
             self.rejected[why] += 1
         else:
             self.detail = ""
-        return why
-
-    def _judge(self, key_vid, state_vid, stamp_s, position_m, q, recv_s) -> str:
-        if state_vid != key_vid:
-            self.detail = f"state of vehicle {state_vid} published on the key of vehicle {key_vid}"
-            return REJECT_ID_MISMATCH
-        if key_vid == self.own_vehicle_id:
-            if stamp_s in self._own_stamps:
-                self.detail = ""
-                return OWN_ECHO
-            self.detail = f"a state of vehicle {key_vid} (ours) that we did not publish (stamp {stamp_s!r})"
-            return REJECT_IMPOSTOR
-        gate = self.gates.get(key_vid)
-        if gate is None:
-            gate = self.gates[key_vid] = PoseGate(**self._gate_kwargs)
-        why = gate.check(stamp_s, position_m, q, recv_s)
-        if why:
-            self.detail = f"vehicle {key_vid}: {gate.detail}"
         return why

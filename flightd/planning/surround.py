@@ -217,6 +217,18 @@ def _xy(value, what: str) -> complex:
     if type(value) is np.ndarray:
         # Python floats: indexing an array element by element costs more than converting it
         value = value.tolist() if value.ndim == 1 else value.reshape(-1).tolist()
+    if type(value) is tuple or type(value) is list:
+        # the usual input, three plain floats, in fewer steps: x - x is 0.0 exactly for a finite
+        # x and NaN for a NaN or an infinity, so the sum is 0.0 only when all three are finite
+        if len(value) == 3:
+            x, y, z = value
+            if (
+                type(x) is float
+                and type(y) is float
+                and type(z) is float
+                and (x - x) + (y - y) + (z - z) == 0.0
+            ):
+                return complex(x, y)
     try:
         n = len(value)
     except TypeError as exc:

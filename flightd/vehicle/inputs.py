@@ -253,11 +253,12 @@ class Inputs:
 
     def on_peer_state(self, key: str, payload: bytes, recv_s: float) -> None:
         """A state on a peer's key, or on our own (an impostor unless it is our own echo)."""
+        gate = self.peer_gate
         if key == self._own_state_key and payload in self._own_payloads:
             # Byte for byte a state we published, so its stamp is one of ours: the gate would
             # call it our echo. Said without decoding it.
-            self.peer_gate.rejected[pl.OWN_ECHO] += 1
-            self.peer_gate.detail = ""
+            gate.rejected[pl.OWN_ECHO] += 1
+            gate.detail = ""
             return
         try:
             vid = self._key_vids.get(key)
@@ -265,41 +266,45 @@ class Inputs:
                 vid = wire.vehicle_id_from_key(key)
                 if len(self._key_vids) < KEY_VIDS:
                     self._key_vids[key] = vid
-            st = wire.decode_peer_state(payload)
+            state_vid, stamp_s, mission_state, position_m, q, in_air, healthy = wire.decode_peer_state(
+                payload
+            )
         except Exception as exc:
             self.drops.count(key, str(exc), "decode")
             return
-        gate = self.peer_gate
-        why = gate.check(vid, st.vehicle_id, st.stamp_s, st.position_m, st.q, recv_s)
-        if not st.healthy and vid in gate.gates:
+        why = gate.check(vid, state_vid, stamp_s, position_m, q, recv_s)
+        if not healthy and vid in gate.gates:
             # An unhealthy peer's position is no measurement (before its first mocap it says the
             # origin): its motion is not judged, and its next healthy state starts a new track.
             gate.gates[vid].reset()
-        if why == pl.OWN_ECHO:
-            return
-        if why == pl.REJECT_JUMP and vid in gate.gates:
-            # A peer whose track jumped (its own mocap re-established) is lost to us meanwhile (its
-            # last position avoided); after peer_timeout_s its new track is taken: refusing a
-            # true peer for good would leave a stale obstacle where the vehicle no longer is.
-            since = self._peer_jump_since.setdefault(vid, recv_s)
-            if recv_s - since > self.cfg.safety.peer_timeout_s:
-                gate.gates[vid].reset()
-                self._peer_jump_since.pop(vid, None)
-                log.warning("vehicle %d: peer %d track re-taken after a jump: %s", self.vid, vid, gate.detail)
-        elif not why:
-            self._peer_jump_since.pop(vid, None)
         if why:
+            if why == pl.OWN_ECHO:
+                return
+            if why == pl.REJECT_JUMP and vid in gate.gates:
+                # A peer whose track jumped (its own mocap re-established) is lost to us meanwhile
+                # (its last position avoided); after peer_timeout_s its new track is taken:
+                # refusing a true peer for good would leave a stale obstacle where the vehicle
+                # no longer is.
+                since = self._peer_jump_since.setdefault(vid, recv_s)
+                if recv_s - since > self.cfg.safety.peer_timeout_s:
+                    gate.gates[vid].reset()
+                    self._peer_jump_since.pop(vid, None)
+                    log.warning(
+                        "vehicle %d: peer %d track re-taken after a jump: %s", self.vid, vid, gate.detail
+                    )
             self.drops.count(key, gate.detail, why)
             return
-        if self.peers.update_state(vid, st.position_m, st.in_air, st.mission_state, recv_s):
+        if self._peer_jump_since:
+            self._peer_jump_since.pop(vid, None)
+        if self.peers.update_state(vid, position_m, in_air, mission_state, recv_s):
             self._log_every(
                 "/peers",
                 3,
                 {
                     "vehicle_id": vid,
-                    "position_m": list(st.position_m),
-                    "in_air": st.in_air,
-                    "mission_state": st.mission_state,
+                    "position_m": list(position_m),
+                    "in_air": in_air,
+                    "mission_state": mission_state,
                 },
                 key=f"peer{vid}",
             )

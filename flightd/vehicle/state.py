@@ -217,29 +217,30 @@ class PeerTable:
     def _is_active(self, info: PeerInfo, now_s: float) -> bool:
         return info.alive is not False and self._state_fresh(info, now_s) and info.in_air
 
+    # refresh, active and avoided run for every planner step and state message: they spell out
+    # _state_fresh and _is_active in place (the same conditions) rather than call them per peer.
+
     def refresh(self, now_s: float) -> list[str]:
         """Apply the rules at ``now_s``; returns one event sentence per change (for the log)."""
         events = []
+        timeout_s = self.timeout_s
         for info in self.peers.values():
-            active = self._is_active(info, now_s)
-            if active:
+            received_s = info.state_received_s
+            fresh = received_s is not None and now_s - received_s <= timeout_s
+            if info.alive is not False and fresh and info.in_air:  # active
                 if info.lost_since_s is not None:
                     events.append(f"peer {info.vehicle_id} back in the formation")
                 info.lost_since_s = None
                 info.lost_reason = ""
                 continue
-            if info.lost_since_s is not None and self._state_fresh(info, now_s) and not info.in_air:
+            if info.lost_since_s is not None and fresh and not info.in_air:
                 events.append(f"peer {info.vehicle_id} seen on the ground: no longer avoided")
                 info.lost_since_s = None
                 info.lost_reason = ""
                 continue
-            if (
-                info.lost_since_s is None
-                and info.position_m is not None
-                and info.state_received_s is not None
-            ):
+            if info.lost_since_s is None and info.position_m is not None and received_s is not None:
                 # Only a peer we have seen flying can be "lost"; one on the ground is simply absent.
-                if info.in_air and (info.alive is False or not self._state_fresh(info, now_s)):
+                if info.in_air and (info.alive is False or not fresh):
                     info.lost_since_s = now_s
                     info.lost_reason = "liveliness gone" if info.alive is False else "state stale"
                     events.append(
@@ -250,7 +251,15 @@ class PeerTable:
 
     def active(self, now_s: float) -> dict[int, np.ndarray]:
         """Peers for the planner: id → last position (3,) ENU."""
-        return {v: i.position_m for v, i in self.peers.items() if self._is_active(i, now_s)}
+        timeout_s = self.timeout_s
+        return {
+            v: i.position_m
+            for v, i in self.peers.items()
+            if i.alive is not False
+            and i.state_received_s is not None
+            and now_s - i.state_received_s <= timeout_s
+            and i.in_air
+        }
 
     def avoided(self, now_s: float) -> dict[int, np.ndarray]:
         """Lost peers whose last known position is still an obstacle: id → position (3,) ENU."""
@@ -258,7 +267,8 @@ class PeerTable:
         for v, i in self.peers.items():
             if i.lost_since_s is None or i.position_m is None:
                 continue
-            seen_on_ground = self._state_fresh(i, now_s) and not i.in_air
+            received_s = i.state_received_s
+            seen_on_ground = received_s is not None and now_s - received_s <= self.timeout_s and not i.in_air
             if seen_on_ground or now_s - i.lost_since_s > self.forget_s:
                 continue
             out[v] = i.position_m
