@@ -176,7 +176,22 @@ def check_pose(payload: bytes) -> str:
     return ""
 
 
+def _peer_state_outcome(decode, payload: bytes) -> tuple:
+    try:
+        v = decode(payload)
+    except DecodeError as e:
+        return ("error", str(e))
+    return (
+        "ok",
+        repr([x.hex() if type(x) is float else [y.hex() for y in x] if type(x) is list else x for x in v]),
+    )
+
+
 def check_state(payload: bytes) -> str:
+    # the peer state's own-layout fast path decides as the full decoder does (same bits or error)
+    assert _peer_state_outcome(wire.decode_peer_state, payload) == _peer_state_outcome(
+        wire._decoded_peer_state, payload
+    ), f"decode_peer_state differs from the full decoder: {payload[:200]!r}"
     try:
         got = wire.decode_state(payload)
     except DecodeError as e:

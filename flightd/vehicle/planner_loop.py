@@ -148,9 +148,8 @@ class PlannerLoop:
         # The tracks' plain-float tuples go to the planner as they are: it takes any sequence
         # of floats (an array only costs a conversion there and back).
         tgt_p, tgt_v = tgt_snap[0], tgt_snap[2]
-        active = self._peers.active(now)
+        active = self._peers.active(now)  # a dict of our own, which the planner only reads
         avoided = self._peers.avoided(now)
-        peers_xyz = {v: p for v, p in active.items()}
         obstacles = [p[:2] for p in avoided.values()]
         own = own_snap[0]
         own_from = "measured"
@@ -171,7 +170,7 @@ class PlannerLoop:
         t0 = time.perf_counter()
         own_v = own_snap[2] if self._leash else None
         kw = {"own_v_m_s": own_v} if own_v is not None else {}
-        out = self._planner.plan(own, tgt_p, peers_xyz, obstacles_xy=obstacles, target_v_m_s=tgt_v, **kw)
+        out = self._planner.plan(own, tgt_p, active, obstacles_xy=obstacles, target_v_m_s=tgt_v, **kw)
         dt = time.perf_counter() - t0
         p_d = np.asarray(out.p_d_m, dtype=float)
         v_d = np.asarray(out.v_d_m_s, dtype=float)
