@@ -1,8 +1,9 @@
 """Build hook for the optional compiled kernels; everything else is in pyproject.toml.
 
 ``optional=True``: where no C compiler is available the install still succeeds; the planner
-falls back to its pure-NumPy PSO kernel, the control step to its pure Python law and the lockstep
-simulator to its Python inner step (same results, slower).
+falls back to its pure-NumPy PSO kernel, the control step to its pure Python law, the control
+tick's mocap polls to their pure Python and the lockstep simulator to its Python inner step (same
+results, slower).
 """
 
 from setuptools import Extension, setup
@@ -21,6 +22,13 @@ setup(
             "flightd.control._law_c",
             sources=["flightd/control/_law_c.c"],
             # the pure step's arithmetic to the bit: no contraction of a * b + c into one fma
+            extra_compile_args=["-O3", "-fno-math-errno", "-ffp-contract=off"],
+            optional=True,
+        ),
+        Extension(
+            "flightd.io._mocap_c",
+            sources=["flightd/io/_mocap_c.c"],
+            # the pure poll's arithmetic to the bit, as for the law
             extra_compile_args=["-O3", "-fno-math-errno", "-ffp-contract=off"],
             optional=True,
         ),

@@ -18,10 +18,13 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
 
+from flightd.io import cdr
+from flightd.vehicle import state as _state
 from flightd.vehicle.control_step import ControlStep, Plan, Setpoint, yaw_of
 from flightd.vehicle.gate import Gate
 from flightd.vehicle.inputs import DropCounter, MocapInput
@@ -30,6 +33,28 @@ from flightd.vehicle.safety import evaluate
 from flightd.vehicle.schedule import MocapLockedSchedule
 from flightd.vehicle.state import MocapTrack
 from flightd.vehicle.timing import Timing, loop_summary
+
+try:  # the optional compiled mocap poll (setup.py builds it where a C compiler is available)
+    from flightd.io import _mocap_c
+except ImportError:  # pragma: no cover - depends on the build
+    _mocap_c = None
+
+MOCAP_C_API = 1
+if _mocap_c is not None and getattr(_mocap_c, "API", None) != MOCAP_C_API:  # pragma: no cover - stale build
+    _mocap_c = None
+if _mocap_c is not None:
+    _mocap_c.configure(
+        cdr.QUAT_NORM_TOL,
+        cdr.MAX_FRAME_ID_BYTES,
+        _state.MAX_GAP_S,
+        _state.MAX_SPEED_M_S,
+        _state.MAX_STAMP_LEAD_S,
+    )
+
+#: the mocap polls this install has: ``"c"`` (flightd/io/_mocap_c.c) where built, ``"python"``
+MOCAP_POLLS = ("c", "python") if _mocap_c is not None else ("python",)
+#: ``FLIGHTD_PURE_MOCAP=1`` makes ``mocap="auto"`` use the pure Python polls
+PURE_MOCAP_ENV = "FLIGHTD_PURE_MOCAP"
 
 log = logging.getLogger("flightd.daemon")
 
@@ -53,7 +78,8 @@ class ControlLoop:
     ``stop_event``: the daemon stops; ``notifier``: systemd's (or None); ``on_death(why)``: the
     loop died of an exception (called on this thread); ``report(text)``: a mocap fault or
     warning for the state's ``last_error``, the log and the flight log (called on this thread,
-    once per change).
+    once per change). ``mocap``: the mocap polls, ``"auto"`` (compiled where built and not
+    ``FLIGHTD_PURE_MOCAP=1``), ``"c"`` or ``"python"``; both give the same results.
     """
 
     def __init__(
@@ -70,6 +96,7 @@ class ControlLoop:
         notifier=None,
         on_death: Callable[[str], None],
         report: Callable[[str], None] | None = None,
+        mocap: str = "auto",
     ):
         self.cfg = cfg
         self.vid = cfg.vehicle_id
@@ -88,6 +115,15 @@ class ControlLoop:
         #: the control law (its phase, anchor and touchdown are read by the supervisor)
         self.step = ControlStep(cfg)
         log.info("vehicle %d: control law %s", self.vid, "compiled" if self.step.law == "c" else "Python")
+        #: ``"c"`` or ``"python"``: the mocap polls this loop uses
+        self.mocap_poll = "c" if _use_compiled_mocap(mocap) else "python"
+        poll = _mocap_c.poll if self.mocap_poll == "c" else None
+        # an input without a slot (a test's stand-in that gives decoded samples) takes the pure path
+        self._own_box = getattr(getattr(own_mocap, "slot", None), "box", None)
+        self._target_box = getattr(getattr(target_mocap, "slot", None), "box", None)
+        self._poll_own_c = poll if self._own_box is not None else None
+        self._poll_target_c = poll if self._target_box is not None else None
+        log.info("vehicle %d: mocap polls %s", self.vid, "compiled" if poll else "Python")
         #: written by this loop only; read anywhere through ``snapshot`` (one sample per read)
         self.self_track = MocapTrack(cfg.control.velocity_filter_tau_s)
         self.target_track = MocapTrack(cfg.control.velocity_filter_tau_s)
@@ -302,7 +338,21 @@ class ControlLoop:
         ``judge_frozen``: this tick's :meth:`_judge_frozen`, when the caller has it already."""
         self._tick_arrival_s = None
         self._own_code = ""
-        got = self._own.take()
+        poll = self._poll_own_c
+        if poll is not None:
+            # the usual sample in one call; any other comes back for the pure path below
+            if judge_frozen is None:
+                judge_frozen = self._judge_frozen()
+            r = poll(self._own_box, self.own_health, self.self_track, judge_frozen)
+            if r is None:
+                return None
+            if r.__class__ is float:
+                self._tick_arrival_s = r
+                self.timing.mocap_offsets_s.append(r - self.self_track.stamp_s)
+                return r
+            got = self._own.decode(r)
+        else:
+            got = self._own.take()
         if got is None:
             return None
         stamp_s, p, q, recv_s = got
@@ -324,7 +374,23 @@ class ControlLoop:
         return recv_s
 
     def _poll_target_mocap(self) -> None:
-        got = self._target.take()
+        poll = self._poll_target_c
+        if poll is not None:
+            r = poll(self._target_box, self.target_health, self.target_track, False)
+            if r is None:
+                return
+            if r.__class__ is float:
+                tr = self.target_track
+                n = self._target_records
+                self._target_records = n + 1
+                if n % TARGET_RECORD_EVERY == 0:
+                    self._recorder.log(
+                        "/mocap/target", {"stamp_s": tr.stamp_s, "position_m": list(tr.snapshot[0])}
+                    )
+                return
+            got = self._target.decode(r)
+        else:
+            got = self._target.take()
         if got is None:
             return
         stamp_s, p, q, recv_s = got
@@ -556,3 +622,13 @@ class ControlLoop:
         self.last_setpoint = sp
         # Encoded on the flight log's writer thread (outputs.FlightRecorder.record_setpoint).
         self._recorder.record_setpoint(time.time_ns(), sp, self.step.phase)
+
+
+def _use_compiled_mocap(mocap: str) -> bool:
+    if mocap not in ("auto", "c", "python"):
+        raise ValueError(f"mocap must be 'auto', 'c' or 'python', got {mocap!r}")
+    if mocap == "c" and _mocap_c is None:
+        raise ValueError("the compiled mocap poll (flightd/io/_mocap_c.c) is not built in this install")
+    if mocap == "auto":
+        return _mocap_c is not None and os.environ.get(PURE_MOCAP_ENV, "") != "1"
+    return mocap == "c"

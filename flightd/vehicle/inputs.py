@@ -128,6 +128,11 @@ class LatestSlot:
                 return
             w.release()
 
+    @property
+    def box(self) -> deque:
+        """The one-element deque of :meth:`take` (the compiled mocap poll pops it itself)."""
+        return self._box
+
     def take(self) -> tuple[object, float] | None:
         """``(sample, arrival_s)`` of the newest sample not yet taken, or None (one thread)."""
         try:
@@ -175,6 +180,11 @@ class MocapInput:
         item = self.slot.take()
         if item is None:
             return None
+        return self.decode(item)
+
+    def decode(self, item: tuple[object, float]) -> tuple[float, tuple, tuple, float] | None:
+        """:meth:`take` of an ``item`` already taken from the slot (``(sample, arrival_s)``, e.g.
+        one the compiled poll handed back): the decoded pose, or None (counted)."""
         sample, recv_s = item
         try:
             stamp_s, _, p, q = decode_pose_values(sample.payload.to_bytes())
