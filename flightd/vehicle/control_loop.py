@@ -169,6 +169,8 @@ class ControlLoop:
         self._pending_accept = ""
         self._accept_request = False
         self._reported: dict[str, str] = {}
+        #: nothing of ``_reported`` is in force (every topic is clear)
+        self._quiet = True
         self._target_records = 0
 
     # -- interface (any thread) -------------------------------------------------------------
@@ -417,8 +419,13 @@ class ControlLoop:
         if old == text or (text.startswith("warning: ") and old.startswith("warning: ")):
             return
         self._reported[topic] = text
+        self._quiet = not any(self._reported.values())
         if text:
             self._report(text)
+
+    #: :meth:`_judge_mocap` takes its shortcut for the usual tick (tests hold it equal to the
+    #: whole rules by turning it off)
+    _judge_shortcut = True
 
     def _judge_mocap(
         self, now: float, recv: float | None, airborne: bool | None = None, judge_frozen: bool | None = None
@@ -426,9 +433,30 @@ class ControlLoop:
         """The mocap fault rules of one tick (docs/mocap-faults.md): trip the failsafe while
         commanding, else keep the pre-flight fault and report. ``airborne``, ``judge_frozen``:
         this tick's :meth:`_airborne` and :meth:`_judge_frozen`, when the caller has them."""
-        gate = self._gate
-        saf = self.cfg.safety
         h = self.own_health
+        th = self.target_health
+        saf = self.cfg.safety
+        crosschecked = False
+        if (
+            self._judge_shortcut
+            and self._quiet
+            and not self._accept_request
+            and not self._pending_accept
+            and self._own_code != REJECT_FROZEN
+            and not h.break_detail
+            and not th.break_detail
+        ):
+            # The usual tick: nothing reported, nothing broken, on time. The rules below would
+            # only clear what is clear already; the cross-check is the one that does work.
+            late_s, warn_s = h.latency.extra_s, saf.mocap_latency_warn_s
+            if late_s < warn_s and late_s < saf.mocap_latency_max_s and th.latency.extra_s < warn_s:
+                self._update_crosscheck(now, recv)
+                if not self._crosscheck_fault:
+                    self.mocap_accept_needed = False
+                    self.mocap_fault = ""
+                    return
+                crosschecked = True
+        gate = self._gate
         if airborne is None:
             airborne = self._airborne()
         faults: list[str] = []
@@ -495,17 +523,8 @@ class ControlLoop:
             self._say("own_latency", "")
             self._report(f"mocap of self on time again (late by {late_s:.3f} s)")
         # mocap against the autopilot's own measurements
-        own = self.self_track.snapshot
-        link = self.link
-        if own is None or not self.self_track.fresh(now, saf.mocap_timeout_s):
-            self._crosscheck_fault = ""
-            self.crosscheck.reset()
-        elif recv is not None and link is not None:
-            tel = link.telemetry
-            att, vel = tel.attitude, tel.velocity
-            q_ap = att[0] if att is not None and now - att[1] <= TELEMETRY_MAX_AGE_S else None
-            v_ap = vel[0] if vel is not None and now - vel[1] <= TELEMETRY_MAX_AGE_S else None
-            self._crosscheck_fault = self.crosscheck.update(now, own[1], own[2], q_ap, v_ap)
+        if not crosschecked:
+            self._update_crosscheck(now, recv)
         if self._crosscheck_fault:
             text = f"mocap of self: {self._crosscheck_fault}"
             if gate.commanding:
@@ -519,7 +538,6 @@ class ControlLoop:
         else:
             self._say("own_crosscheck", "")
         # the target: refused while broken (the target counts as lost: hold), re-taken when stable
-        th = self.target_health
         if th.broken:
             text = (
                 f"mocap of target refused ({th.break_detail}): holding until a new track is "
@@ -544,6 +562,20 @@ class ControlLoop:
             faults.append(self._pending_accept)
         self.mocap_accept_needed = bool(self._pending_accept)
         self.mocap_fault = "; ".join(faults)
+
+    def _update_crosscheck(self, now: float, recv: float | None) -> None:
+        """This tick's cross-check of the own track against the autopilot's telemetry."""
+        own = self.self_track.snapshot
+        link = self.link
+        if own is None or not self.self_track.fresh(now, self.cfg.safety.mocap_timeout_s):
+            self._crosscheck_fault = ""
+            self.crosscheck.reset()
+        elif recv is not None and link is not None:
+            tel = link.telemetry
+            att, vel = tel.attitude, tel.velocity
+            q_ap = att[0] if att is not None and now - att[1] <= TELEMETRY_MAX_AGE_S else None
+            v_ap = vel[0] if vel is not None and now - vel[1] <= TELEMETRY_MAX_AGE_S else None
+            self._crosscheck_fault = self.crosscheck.update(now, own[1], own[2], q_ap, v_ap)
 
     def _tick(self, now: float) -> None:
         """One control tick: new mocap in, the setpoint out, then (when due) the pose forwarded
