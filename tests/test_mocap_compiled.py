@@ -447,3 +447,17 @@ def test_mocap_choice(cfgs, monkeypatch):
     assert make_loop(cfgs["default"], "auto", commanding=False).mocap_poll == "c"
     with pytest.raises(ValueError, match="mocap must be"):
         make_loop(cfgs["default"], "fast", commanding=False)
+
+
+def test_compiled_tilt_equals_the_pure_one():
+    """The cross-check's tilt in C against mocap_health.tilt_between_deg, bit for bit."""
+    from flightd.io import _mocap_c
+    from flightd.vehicle.mocap_health import tilt_between_deg
+
+    rng = random.Random(11)
+    for _ in range(20000):
+        a = unit_q(rng, rng.choice([1e-9, 1e-4, 0.05, 0.5, 3.0]))
+        b = rng.choice([a, tuple(-x for x in a), unit_q(rng, rng.choice([1e-9, 0.05, 0.5, 3.0]))])
+        c, p = _mocap_c.tilt_deg(a, b), tilt_between_deg(a, b)
+        assert struct.pack("<d", c) == struct.pack("<d", p), (a, b, c, p)
+    assert _mocap_c.tilt_deg((1.0, 0.0, 0.0), a) is None  # not a quaternion: the pure code's to judge

@@ -18,6 +18,11 @@
  * the pure path on it (its error messages, sentences and counters are the pure code's by
  * construction).
  *
+ * crosscheck(check, now_s, q_mocap, v_mocap, q_autopilot, v_autopilot) is CrossCheck.update's
+ * usual tick (mocap and the autopilot agree, or telemetry is missing): it returns "" and leaves
+ * the state the pure update leaves; for anything else it returns None before any change and the
+ * caller runs the pure update. math.dist is the interpreter's own (called, not copied).
+ *
  * configure(quat_norm_tol, max_frame_id_bytes, track_max_gap_s, track_max_speed_m_s,
  * track_max_stamp_lead_s) takes the Python modules' constants once. The module's API constant
  * (1) names this interface.
@@ -560,6 +565,89 @@ done:
     return result;
 }
 
+/* ---- the cross-check's usual tick ---------------------------------------------------------- */
+
+static PyObject *s_tilt_deg, *s_velocity_m_s, *s_since_s_cc, *math_dist;
+
+/* quaternion.body_z_wxyz of a 4-tuple of floats: 0, or -1 for anything else */
+static int body_z(PyObject *q, double out[3]) {
+    double v[4];
+    if (ftuple(q, 4, v)) return -1;
+    double w = v[0], x = v[1], y = v[2], z = v[3];
+    out[0] = 2.0 * (x * z + w * y);
+    out[1] = 2.0 * (y * z - w * x);
+    out[2] = 1.0 - 2.0 * (x * x + y * y);
+    return 0;
+}
+
+/* mocap_health.tilt_between_deg: 0 and the angle, -1 for inputs it does not take as they are */
+static int tilt_between(PyObject *qa, PyObject *qb, double *deg) {
+    double a[3], b[3];
+    if (body_z(qa, a) || body_z(qb, b)) return -1;
+    double cx = a[1] * b[2] - a[2] * b[1], cy = a[2] * b[0] - a[0] * b[2], cz = a[0] * b[1] - a[1] * b[0];
+    double yy = sqrt(cx * cx + cy * cy + cz * cz), xx = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    if (!isfinite(yy) || !isfinite(xx)) return -1; /* math.atan2's special cases: the pure code */
+    double r;
+    if (yy == 0.0) /* math.atan2's own branch for a zero y */
+        r = copysign(1.0, xx) == 1.0 ? copysign(0.0, yy) : copysign(Py_MATH_PI, yy);
+    else
+        r = atan2(yy, xx);
+    *deg = r * (180.0 / Py_MATH_PI); /* math.degrees */
+    return 0;
+}
+
+static PyObject *tilt_deg(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    double d;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "tilt_deg(q_a, q_b)");
+        return NULL;
+    }
+    if (tilt_between(args[0], args[1], &d)) Py_RETURN_NONE;
+    return PyFloat_FromDouble(d);
+}
+
+/* CrossCheck.update when mocap and the autopilot agree (or telemetry is missing): "" and the
+ * state the pure code leaves; None for anything else, before any change (the pure code runs). */
+static PyObject *crosscheck(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "crosscheck(check, now_s, q_mocap, v_mocap, q_autopilot, v_autopilot)");
+        return NULL;
+    }
+    PyObject *cc = args[0], *q_m = args[2], *v_m = args[3], *q_ap = args[4], *v_ap = args[5];
+    PyObject *d = idict(cc);
+    if (d == NULL) Py_RETURN_NONE;
+    double lim_tilt, lim_v;
+    if (dnum(d, s_tilt_deg, &lim_tilt) || dnum(d, s_velocity_m_s, &lim_v) || dget(d, s_since_s_cc) == NULL ||
+        dget(d, s_detail) == NULL)
+        goto decline;
+    if (q_ap != Py_None) {
+        double tilt;
+        if (tilt_between(q_m, q_ap, &tilt) || !(tilt <= lim_tilt)) goto decline;
+    }
+    if (v_ap != Py_None) {
+        if (!PyTuple_CheckExact(v_m) || !PyTuple_CheckExact(v_ap)) goto decline;
+        PyObject *pair[2] = {v_m, v_ap};
+        PyObject *dv = PyObject_Vectorcall(math_dist, pair, 2, NULL);
+        if (dv == NULL) {
+            PyErr_Clear();
+            goto decline;
+        }
+        int ok = PyFloat_CheckExact(dv) && PyFloat_AS_DOUBLE(dv) <= lim_v;
+        Py_DECREF(dv);
+        if (!ok) goto decline;
+    }
+    if (PyDict_SetItem(d, s_since_s_cc, Py_None) || PyDict_SetItem(d, s_detail, empty_str)) {
+        Py_DECREF(d);
+        return NULL;
+    }
+    Py_DECREF(d);
+    Py_INCREF(empty_str);
+    return empty_str;
+decline:
+    Py_DECREF(d);
+    Py_RETURN_NONE;
+}
+
 static PyObject *configure(PyObject *self, PyObject *args) {
     double tol, gap, speed, lead;
     long fid;
@@ -577,6 +665,11 @@ static PyMethodDef methods[] = {
     {"poll", (PyCFunction)(void (*)(void))poll, METH_FASTCALL,
      "poll(box, monitor, track, airborne): None (no sample), the arrival time (the usual sample, "
      "taken), or the (sample, arrival_s) item for the pure path."},
+    {"crosscheck", (PyCFunction)(void (*)(void))crosscheck, METH_FASTCALL,
+     "crosscheck(check, now_s, q_mocap, v_mocap, q_autopilot, v_autopilot): CrossCheck.update's "
+     "\"\" when the two agree, else None (the pure update to run)."},
+    {"tilt_deg", (PyCFunction)(void (*)(void))tilt_deg, METH_FASTCALL,
+     "tilt_deg(q_a, q_b): tilt_between_deg of two 4-tuples of floats (None for other inputs)."},
     {"configure", configure, METH_VARARGS,
      "configure(quat_norm_tol, max_frame_id_bytes, track_max_gap_s, track_max_speed_m_s, "
      "track_max_stamp_lead_s)"},
@@ -633,6 +726,14 @@ PyMODINIT_FUNC PyInit__mocap_c(void) {
     INTERN(s_last_reject, "last_reject");
     INTERN(s_have_v, "_have_velocity");
     INTERN(s_older, "_older");
+    INTERN(s_tilt_deg, "tilt_deg");
+    INTERN(s_velocity_m_s, "velocity_m_s");
+    INTERN(s_since_s_cc, "_since_s");
+    PyObject *math = PyImport_ImportModule("math");
+    if (math == NULL) return NULL;
+    math_dist = PyObject_GetAttrString(math, "dist");
+    Py_DECREF(math);
+    if (math_dist == NULL) return NULL;
     if ((empty_str = PyUnicode_FromString("")) == NULL || (zero_float = PyFloat_FromDouble(0.0)) == NULL ||
         (zero_int = PyLong_FromLong(0)) == NULL)
         return NULL;

@@ -123,6 +123,7 @@ class ControlLoop:
         self._target_box = getattr(getattr(target_mocap, "slot", None), "box", None)
         self._poll_own_c = poll if self._own_box is not None else None
         self._poll_target_c = poll if self._target_box is not None else None
+        self._crosscheck_c = _mocap_c.crosscheck if poll is not None else None
         log.info("vehicle %d: mocap polls %s", self.vid, "compiled" if poll else "Python")
         #: written by this loop only; read anywhere through ``snapshot`` (one sample per read)
         self.self_track = MocapTrack(cfg.control.velocity_filter_tau_s)
@@ -575,7 +576,11 @@ class ControlLoop:
             att, vel = tel.attitude, tel.velocity
             q_ap = att[0] if att is not None and now - att[1] <= TELEMETRY_MAX_AGE_S else None
             v_ap = vel[0] if vel is not None and now - vel[1] <= TELEMETRY_MAX_AGE_S else None
-            self._crosscheck_fault = self.crosscheck.update(now, own[1], own[2], q_ap, v_ap)
+            check = self._crosscheck_c
+            fault = None if check is None else check(self.crosscheck, now, own[1], own[2], q_ap, v_ap)
+            if fault is None:  # the pure update: no compiled one, or not the usual tick
+                fault = self.crosscheck.update(now, own[1], own[2], q_ap, v_ap)
+            self._crosscheck_fault = fault
 
     def _tick(self, now: float) -> None:
         """One control tick: new mocap in, the setpoint out, then (when due) the pose forwarded
