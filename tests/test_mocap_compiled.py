@@ -206,7 +206,12 @@ def payload(stamp_s, p, q_wxyz, *, big_endian=False, frame_id="world"):
 
 def malformed(rng, good: bytes):
     """A hostile payload of some kind (bytes, or another object the slot may hold)."""
-    kind = rng.randrange(14)
+    kind = rng.randrange(16)
+    if kind >= 14:  # a few bytes changed anywhere: may still decode, to another pose or frame_id
+        b = bytearray(good)
+        for _ in range(rng.randrange(1, 4)):
+            b[rng.randrange(len(b))] = rng.randrange(256)
+        return _Sample(bytes(b))
     if kind == 0:
         return _Sample(good[: rng.randrange(len(good))])  # truncated
     if kind == 1:
