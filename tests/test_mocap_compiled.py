@@ -21,6 +21,8 @@ import threading
 import zlib
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from flightd.io.cdr import encode_raw
 from flightd.vehicle import control_loop as cl_mod
@@ -121,7 +123,19 @@ def make_loop(cfg, mocap, *, commanding, shortcut=True):
     )
     if commanding:
         gate.start()
-    drops = DropCounter(1)
+
+    class Drops(DropCounter):
+        """Keeps every drop's sentence too."""
+
+        def __init__(self):
+            super().__init__(1)
+            self.said = []
+
+        def count(self, source, why, reason=""):
+            self.said.append((source, why, reason))
+            super().count(source, why, reason)
+
+    drops = Drops()
     own = MocapInput(cfg.mocap_self_key, drops)
     target = MocapInput(cfg.mocap_target_key, drops, intervals=False)
     reports = []
@@ -154,6 +168,7 @@ def state(loop):
             vars(loop.self_track),
             vars(loop.target_track),
             loop._drops.snapshot(),
+            loop._drops.said,
             loop.timing.mocap_offsets_s.values().tobytes(),
             loop._tick_arrival_s,
             loop._own_code,
@@ -466,3 +481,35 @@ def test_compiled_tilt_equals_the_pure_one():
         c, p = _mocap_c.tilt_deg(a, b), tilt_between_deg(a, b)
         assert struct.pack("<d", c) == struct.pack("<d", p), (a, b, c, p)
     assert _mocap_c.tilt_deg((1.0, 0.0, 0.0), a) is None  # not a quaternion: the pure code's to judge
+
+
+_GOOD = payload(1000.25, (1.0, 2.0, 1.5), (1.0, 0.0, 0.0, 0.0))
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    data=st.one_of(
+        st.binary(max_size=200),
+        st.builds(
+            lambda at, new: _GOOD[:at] + new + _GOOD[at + len(new) :],
+            st.integers(0, len(_GOOD)),
+            st.binary(min_size=1, max_size=12),
+        ),
+        st.builds(lambda n: _GOOD[:n], st.integers(0, len(_GOOD))),
+        st.builds(lambda tail: _GOOD + tail, st.binary(max_size=16)),
+    ),
+    first=st.booleans(),
+)
+def test_any_payload_gives_what_the_pure_poll_gives(cfgs, data, first):
+    """Arbitrary bytes, and a good payload cut, extended or overwritten: the same drop reason and
+    sentence, the same state (after a good sample first, or as the first of the stream)."""
+    loops = [make_loop(cfgs["default"], m, commanding=False) for m in ("c", "python")]
+    out = []
+    for lp in loops:
+        if first:
+            lp._own.slot.box.append((_Sample(payload(1000.24, (1.0, 2.0, 1.5), (1.0, 0.0, 0.0, 0.0))), 5.0))
+            lp._poll_self_mocap(False)
+        lp._own.slot.box.append((_Sample(data), 5.01))
+        out.append(lp._poll_self_mocap(False))
+    assert out[0] == out[1]
+    assert state(loops[0]) == state(loops[1])
