@@ -119,14 +119,9 @@ static int decode(const unsigned char *b, Py_ssize_t n, double *stamp, double p[
 
 /* the instance dict of obj (new reference), NULL (no error set) where it has none */
 static PyObject *idict(PyObject *obj) {
-    PyObject **dp = _PyObject_GetDictPtr(obj);
-    if (dp == NULL || *dp == NULL) {
-        PyObject *d = PyObject_GenericGetDict(obj, NULL);
-        if (d == NULL) PyErr_Clear();
-        return d;
-    }
-    Py_INCREF(*dp);
-    return *dp;
+    PyObject *d = PyObject_GenericGetDict(obj, NULL);
+    if (d == NULL) PyErr_Clear();
+    return d;
 }
 
 /* d[key] (borrowed), NULL (no error set) where it is missing */
@@ -466,8 +461,8 @@ static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_
     if (v_t == NULL) return -1;
     PyObject *snap = PyTuple_Pack(3, p_t, q_t, v_t);
     Py_DECREF(v_t);
-    if (PyDict_SetItem(s->td, s_last_reject, empty_str) || PyDict_SetItem(s->td, s_older, zero_int) ||
-        PyDict_SetItem(s->td, s_have_v, pl->have_v ? Py_True : Py_False) || dset_new(s->td, s_snapshot, snap) ||
+    if (dset_new(s->td, s_snapshot, snap) || PyDict_SetItem(s->td, s_last_reject, empty_str) ||
+        PyDict_SetItem(s->td, s_older, zero_int) || PyDict_SetItem(s->td, s_have_v, pl->have_v ? Py_True : Py_False) ||
         PyDict_SetItem(s->td, s_stamp_s, stamp_o) || PyDict_SetItem(s->td, s_received_s, recv_o) ||
         dincr(s->td, s_samples))
         return -1;
