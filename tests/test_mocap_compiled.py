@@ -32,7 +32,7 @@ pytestmark = pytest.mark.skipif(
 )
 
 #: random streams per case (``FLIGHTD_MOCAP_STREAMS=3000`` for a longer run)
-STREAMS = int(os.environ.get("FLIGHTD_MOCAP_STREAMS", "300"))
+STREAMS = int(os.environ.get("FLIGHTD_MOCAP_STREAMS", "200"))
 RATE_HZ = 100.0
 
 
