@@ -8,8 +8,8 @@
  * pure code would take, does what the pure code does, operation for operation, so both give the
  * same bits: cdr.decode_pose_values, PoseGate.check (plausibility.py), BodyMonitor.admit with
  * its LatencyMonitor and FrozenDetector (mocap_health.py) and MocapTrack.update (state.py). It
- * keeps no state of its own: it reads and writes the attributes of those Python objects (their
- * instance dicts), so the pure code and this one run on one state. Then it returns the arrival
+ * keeps no state of its own: it reads and writes the attributes of those Python objects, so the
+ * pure code and this one run on one state. Then it returns the arrival
  * time (the same float object).
  *
  * Any other sample (a payload that does not decode, any refusal of the gate, of the frozen rule
@@ -117,21 +117,29 @@ static int decode(const unsigned char *b, Py_ssize_t n, double *stamp, double p[
 
 /* ---- the Python objects' state ------------------------------------------------------------ */
 
-/* the instance dict of obj (new reference), NULL (no error set) where it has none */
+/* The objects' attributes are read and written through the ordinary attribute calls, never
+ * their __dict__: asking for the dict would turn an instance's inline attribute values into a
+ * dict, which makes every later attribute access of the Python code slower. */
+
+/* obj itself (a new reference): what the helpers below read and write */
 static PyObject *idict(PyObject *obj) {
-    PyObject *d = PyObject_GenericGetDict(obj, NULL);
-    if (d == NULL) PyErr_Clear();
-    return d;
+    Py_INCREF(obj);
+    return obj;
 }
 
-/* d[key] (borrowed), NULL (no error set) where it is missing */
-static PyObject *dget(PyObject *d, PyObject *key) {
-    PyObject *v = PyDict_GetItemWithError(d, key);
-    if (v == NULL) PyErr_Clear();
+/* obj.name, NULL (no error set) where it is missing. Borrowed: the object holds the value
+ * (every attribute read here is a plain instance attribute), valid until it is replaced. */
+static PyObject *dget(PyObject *obj, PyObject *name) {
+    PyObject *v = PyObject_GetAttr(obj, name);
+    if (v == NULL) {
+        PyErr_Clear();
+        return NULL;
+    }
+    Py_DECREF(v);
     return v;
 }
 
-/* d[key] as a double when it is a float (or an int the pure code compares exactly), else -1 */
+/* obj.name as a double when it is a float (or an int the pure code compares exactly), else -1 */
 static int dnum(PyObject *d, PyObject *key, double *out) {
     PyObject *v = dget(d, key);
     if (v == NULL) return -1;
@@ -160,7 +168,7 @@ static int ftuple(PyObject *t, Py_ssize_t n, double *out) {
     return 0;
 }
 
-/* d[key] += 1 for an int counter */
+/* obj.name += 1 for an int counter */
 static int dincr(PyObject *d, PyObject *key) {
     PyObject *v = dget(d, key);
     if (v == NULL || !PyLong_CheckExact(v)) {
@@ -172,14 +180,14 @@ static int dincr(PyObject *d, PyObject *key) {
     PyObject *w = PyNumber_Add(v, one);
     Py_DECREF(one);
     if (w == NULL) return -1;
-    int rc = PyDict_SetItem(d, key, w);
+    int rc = PyObject_SetAttr(d, key, w);
     Py_DECREF(w);
     return rc;
 }
 
 static int dset_new(PyObject *d, PyObject *key, PyObject *v) { /* steals v */
     if (v == NULL) return -1;
-    int rc = PyDict_SetItem(d, key, v);
+    int rc = PyObject_SetAttr(d, key, v);
     Py_DECREF(v);
     return rc;
 }
@@ -187,7 +195,7 @@ static int dset_new(PyObject *d, PyObject *key, PyObject *v) { /* steals v */
 /* ---- poll ----------------------------------------------------------------------------------- */
 
 typedef struct {
-    PyObject *gd, *md, *ld, *fd, *td; /* instance dicts of gate, monitor, latency, frozen, track */
+    PyObject *gd, *md, *ld, *fd, *td; /* gate, monitor, latency, frozen, track */
 } Dicts;
 
 static void dicts_clear(Dicts *s) {
@@ -379,8 +387,8 @@ static int call_void(PyObject *r) {
 static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_o, PyObject *p_t, PyObject *q_t,
                   Plan *pl) {
     /* PoseGate._judge's acceptance and check's detail */
-    if (PyDict_SetItem(s->gd, s_jumped, Py_False) || PyDict_SetItem(s->gd, s_last, sample) ||
-        PyDict_SetItem(s->gd, s_last_recv, recv_o))
+    if (PyObject_SetAttr(s->gd, s_jumped, Py_False) || PyObject_SetAttr(s->gd, s_last, sample) ||
+        PyObject_SetAttr(s->gd, s_last_recv, recv_o))
         return -1;
     PyObject *window = dget(s->gd, s_window), *seen = dget(s->gd, s_seen);
     if (pl->seen_full) {
@@ -391,11 +399,11 @@ static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_
         if (rc < 0) return -1;
     }
     if (call_void(call1(window, s_append, sample)) || PySet_Add(seen, sample) || dincr(s->gd, s_accepted) ||
-        PyDict_SetItem(s->gd, s_detail, empty_str))
+        PyObject_SetAttr(s->gd, s_detail, empty_str))
         return -1;
     /* BodyMonitor.admit */
-    if (PyDict_SetItem(s->md, s_break_detail, empty_str) || PyDict_SetItem(s->md, s_cand, Py_None) ||
-        PyDict_SetItem(s->md, s_detail, empty_str))
+    if (PyObject_SetAttr(s->md, s_break_detail, empty_str) || PyObject_SetAttr(s->md, s_cand, Py_None) ||
+        PyObject_SetAttr(s->md, s_detail, empty_str))
         return -1;
     /* LatencyMonitor.update */
     double off = pl->recv - pl->stamp, base_at = 0.0, drift = 0.0, window_s = 0.0, base;
@@ -421,7 +429,7 @@ static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_
             goto fail_off;
         }
     }
-    if (PyDict_SetItem(s->ld, s_base_at, recv_o)) goto fail_off;
+    if (PyObject_SetAttr(s->ld, s_base_at, recv_o)) goto fail_off;
     for (;;) {
         Py_ssize_t n = PyObject_Length(r);
         if (n < 0) goto fail_off;
@@ -451,8 +459,8 @@ static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_
             if (dset_new(s->md, s_frozen_for_s, PyFloat_FromDouble(pl->frozen_for_s))) return -1;
         } else {
             double pose[7] = {pl->p[0], pl->p[1], pl->p[2], pl->q[0], pl->q[1], pl->q[2], pl->q[3]};
-            if (dset_new(s->fd, s_pose, floats(pose, 7)) || PyDict_SetItem(s->fd, s_since, recv_o) ||
-                PyDict_SetItem(s->md, s_frozen_for_s, zero_float))
+            if (dset_new(s->fd, s_pose, floats(pose, 7)) || PyObject_SetAttr(s->fd, s_since, recv_o) ||
+                PyObject_SetAttr(s->md, s_frozen_for_s, zero_float))
                 return -1;
         }
     }
@@ -461,9 +469,9 @@ static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_
     if (v_t == NULL) return -1;
     PyObject *snap = PyTuple_Pack(3, p_t, q_t, v_t);
     Py_DECREF(v_t);
-    if (dset_new(s->td, s_snapshot, snap) || PyDict_SetItem(s->td, s_last_reject, empty_str) ||
-        PyDict_SetItem(s->td, s_older, zero_int) || PyDict_SetItem(s->td, s_have_v, pl->have_v ? Py_True : Py_False) ||
-        PyDict_SetItem(s->td, s_stamp_s, stamp_o) || PyDict_SetItem(s->td, s_received_s, recv_o) ||
+    if (dset_new(s->td, s_snapshot, snap) || PyObject_SetAttr(s->td, s_last_reject, empty_str) ||
+        PyObject_SetAttr(s->td, s_older, zero_int) || PyObject_SetAttr(s->td, s_have_v, pl->have_v ? Py_True : Py_False) ||
+        PyObject_SetAttr(s->td, s_stamp_s, stamp_o) || PyObject_SetAttr(s->td, s_received_s, recv_o) ||
         dincr(s->td, s_samples))
         return -1;
     return 0;
@@ -631,7 +639,7 @@ static PyObject *crosscheck(PyObject *self, PyObject *const *args, Py_ssize_t na
         Py_DECREF(dv);
         if (!ok) goto decline;
     }
-    if (PyDict_SetItem(d, s_since_s_cc, Py_None) || PyDict_SetItem(d, s_detail, empty_str)) {
+    if (PyObject_SetAttr(d, s_since_s_cc, Py_None) || PyObject_SetAttr(d, s_detail, empty_str)) {
         Py_DECREF(d);
         return NULL;
     }
