@@ -12,6 +12,10 @@ and, while the gate is open, computes one attitude + thrust setpoint and sends i
 gate (:class:`~flightd.vehicle.gate.Gate`, the synchronous MAVSDK call). Then, when due, it
 forwards the own pose to the autopilot. It beats the loop watchdog, sends systemd's
 WATCHDOG=1 and keeps the :class:`~flightd.vehicle.timing.Timing` record.
+
+A body's usual mocap sample is taken by one call into ``flightd/io/_mocap_c.c`` where that is
+built (``FLIGHTD_PURE_MOCAP=1``: the Python); every other sample takes the Python path on the
+same objects (docs/daemon.md, "Two implementations of the mocap polls").
 """
 
 from __future__ import annotations

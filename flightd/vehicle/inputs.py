@@ -2,7 +2,8 @@
 
 Threads: :meth:`LatestSlot.on_sample` runs on Zenoh's receiving thread (own and target mocap
 go straight from there to the control thread, no hop through the event loop);
-:meth:`LatestSlot.wait_arrival` and :meth:`MocapInput.take` run on the control thread; the
+:meth:`LatestSlot.wait_arrival` and :meth:`MocapInput.take` (or the compiled poll, which pops
+:attr:`LatestSlot.box` itself) run on the control thread; the
 :class:`Inputs` handlers (``on_peer_state``, ``on_peer_alive``, ``on_command``,
 ``on_debug``) run on the event loop: the Bus delivers commands and liveliness there, and peer
 states wait in a queue that each reader of the peer table drains first
