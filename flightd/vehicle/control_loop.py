@@ -12,16 +12,23 @@ and, while the gate is open, computes one attitude + thrust setpoint and sends i
 gate (:class:`~flightd.vehicle.gate.Gate`, the synchronous MAVSDK call). Then, when due, it
 forwards the own pose to the autopilot. It beats the loop watchdog, sends systemd's
 WATCHDOG=1 and keeps the :class:`~flightd.vehicle.timing.Timing` record.
+
+A body's usual mocap sample is taken by one call into ``flightd/io/_mocap_c.c`` where that is
+built (``FLIGHTD_PURE_MOCAP=1``: the Python); every other sample takes the Python path on the
+same objects (docs/daemon.md, "Two implementations of the mocap polls").
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
 
+from flightd.io import cdr
+from flightd.vehicle import state as _state
 from flightd.vehicle.control_step import ControlStep, Plan, Setpoint, yaw_of
 from flightd.vehicle.gate import Gate
 from flightd.vehicle.inputs import DropCounter, MocapInput
@@ -30,6 +37,28 @@ from flightd.vehicle.safety import evaluate
 from flightd.vehicle.schedule import MocapLockedSchedule
 from flightd.vehicle.state import MocapTrack
 from flightd.vehicle.timing import Timing, loop_summary
+
+try:  # the optional compiled mocap poll (setup.py builds it where a C compiler is available)
+    from flightd.io import _mocap_c
+except ImportError:  # pragma: no cover - depends on the build
+    _mocap_c = None
+
+MOCAP_C_API = 1
+if _mocap_c is not None and getattr(_mocap_c, "API", None) != MOCAP_C_API:  # pragma: no cover - stale build
+    _mocap_c = None
+if _mocap_c is not None:
+    _mocap_c.configure(
+        cdr.QUAT_NORM_TOL,
+        cdr.MAX_FRAME_ID_BYTES,
+        _state.MAX_GAP_S,
+        _state.MAX_SPEED_M_S,
+        _state.MAX_STAMP_LEAD_S,
+    )
+
+#: the mocap polls this install has: ``"c"`` (flightd/io/_mocap_c.c) where built, ``"python"``
+MOCAP_POLLS = ("c", "python") if _mocap_c is not None else ("python",)
+#: ``FLIGHTD_PURE_MOCAP=1`` makes ``mocap="auto"`` use the pure Python polls
+PURE_MOCAP_ENV = "FLIGHTD_PURE_MOCAP"
 
 log = logging.getLogger("flightd.daemon")
 
@@ -53,7 +82,8 @@ class ControlLoop:
     ``stop_event``: the daemon stops; ``notifier``: systemd's (or None); ``on_death(why)``: the
     loop died of an exception (called on this thread); ``report(text)``: a mocap fault or
     warning for the state's ``last_error``, the log and the flight log (called on this thread,
-    once per change).
+    once per change). ``mocap``: the mocap polls, ``"auto"`` (compiled where built and not
+    ``FLIGHTD_PURE_MOCAP=1``), ``"c"`` or ``"python"``; both give the same results.
     """
 
     def __init__(
@@ -70,6 +100,7 @@ class ControlLoop:
         notifier=None,
         on_death: Callable[[str], None],
         report: Callable[[str], None] | None = None,
+        mocap: str = "auto",
     ):
         self.cfg = cfg
         self.vid = cfg.vehicle_id
@@ -88,6 +119,16 @@ class ControlLoop:
         #: the control law (its phase, anchor and touchdown are read by the supervisor)
         self.step = ControlStep(cfg)
         log.info("vehicle %d: control law %s", self.vid, "compiled" if self.step.law == "c" else "Python")
+        #: ``"c"`` or ``"python"``: the mocap polls this loop uses
+        self.mocap_poll = "c" if _use_compiled_mocap(mocap) else "python"
+        poll = _mocap_c.poll if self.mocap_poll == "c" else None
+        # an input without a slot (a test's stand-in that gives decoded samples) takes the pure path
+        self._own_box = getattr(getattr(own_mocap, "slot", None), "box", None)
+        self._target_box = getattr(getattr(target_mocap, "slot", None), "box", None)
+        self._poll_own_c = poll if self._own_box is not None else None
+        self._poll_target_c = poll if self._target_box is not None else None
+        self._crosscheck_c = _mocap_c.crosscheck if poll is not None else None
+        log.info("vehicle %d: mocap polls %s", self.vid, "compiled" if poll else "Python")
         #: written by this loop only; read anywhere through ``snapshot`` (one sample per read)
         self.self_track = MocapTrack(cfg.control.velocity_filter_tau_s)
         self.target_track = MocapTrack(cfg.control.velocity_filter_tau_s)
@@ -133,6 +174,8 @@ class ControlLoop:
         self._pending_accept = ""
         self._accept_request = False
         self._reported: dict[str, str] = {}
+        #: nothing of ``_reported`` is in force (every topic is clear)
+        self._quiet = True
         self._target_records = 0
 
     # -- interface (any thread) -------------------------------------------------------------
@@ -302,7 +345,21 @@ class ControlLoop:
         ``judge_frozen``: this tick's :meth:`_judge_frozen`, when the caller has it already."""
         self._tick_arrival_s = None
         self._own_code = ""
-        got = self._own.take()
+        poll = self._poll_own_c
+        if poll is not None:
+            # the usual sample in one call; any other comes back for the pure path below
+            if judge_frozen is None:
+                judge_frozen = self._judge_frozen()
+            r = poll(self._own_box, self.own_health, self.self_track, judge_frozen)
+            if r is None:
+                return None
+            if r.__class__ is float:
+                self._tick_arrival_s = r
+                self.timing.mocap_offsets_s.append(r - self.self_track.stamp_s)
+                return r
+            got = self._own.decode(r)
+        else:
+            got = self._own.take()
         if got is None:
             return None
         stamp_s, p, q, recv_s = got
@@ -324,7 +381,23 @@ class ControlLoop:
         return recv_s
 
     def _poll_target_mocap(self) -> None:
-        got = self._target.take()
+        poll = self._poll_target_c
+        if poll is not None:
+            r = poll(self._target_box, self.target_health, self.target_track, False)
+            if r is None:
+                return
+            if r.__class__ is float:
+                tr = self.target_track
+                n = self._target_records
+                self._target_records = n + 1
+                if n % TARGET_RECORD_EVERY == 0:
+                    self._recorder.log(
+                        "/mocap/target", {"stamp_s": tr.stamp_s, "position_m": list(tr.snapshot[0])}
+                    )
+                return
+            got = self._target.decode(r)
+        else:
+            got = self._target.take()
         if got is None:
             return
         stamp_s, p, q, recv_s = got
@@ -351,8 +424,13 @@ class ControlLoop:
         if old == text or (text.startswith("warning: ") and old.startswith("warning: ")):
             return
         self._reported[topic] = text
+        self._quiet = not any(self._reported.values())
         if text:
             self._report(text)
+
+    #: :meth:`_judge_mocap` takes its shortcut for the usual tick (tests hold it equal to the
+    #: whole rules by turning it off)
+    _judge_shortcut = True
 
     def _judge_mocap(
         self, now: float, recv: float | None, airborne: bool | None = None, judge_frozen: bool | None = None
@@ -360,9 +438,30 @@ class ControlLoop:
         """The mocap fault rules of one tick (docs/mocap-faults.md): trip the failsafe while
         commanding, else keep the pre-flight fault and report. ``airborne``, ``judge_frozen``:
         this tick's :meth:`_airborne` and :meth:`_judge_frozen`, when the caller has them."""
-        gate = self._gate
-        saf = self.cfg.safety
         h = self.own_health
+        th = self.target_health
+        saf = self.cfg.safety
+        crosschecked = False
+        if (
+            self._judge_shortcut
+            and self._quiet
+            and not self._accept_request
+            and not self._pending_accept
+            and self._own_code != REJECT_FROZEN
+            and not h.break_detail
+            and not th.break_detail
+        ):
+            # The usual tick: nothing reported, nothing broken, on time. The rules below would
+            # only clear what is clear already; the cross-check is the one that does work.
+            late_s, warn_s = h.latency.extra_s, saf.mocap_latency_warn_s
+            if late_s < warn_s and late_s < saf.mocap_latency_max_s and th.latency.extra_s < warn_s:
+                self._update_crosscheck(now, recv)
+                if not self._crosscheck_fault:
+                    self.mocap_accept_needed = False
+                    self.mocap_fault = ""
+                    return
+                crosschecked = True
+        gate = self._gate
         if airborne is None:
             airborne = self._airborne()
         faults: list[str] = []
@@ -429,17 +528,8 @@ class ControlLoop:
             self._say("own_latency", "")
             self._report(f"mocap of self on time again (late by {late_s:.3f} s)")
         # mocap against the autopilot's own measurements
-        own = self.self_track.snapshot
-        link = self.link
-        if own is None or not self.self_track.fresh(now, saf.mocap_timeout_s):
-            self._crosscheck_fault = ""
-            self.crosscheck.reset()
-        elif recv is not None and link is not None:
-            tel = link.telemetry
-            att, vel = tel.attitude, tel.velocity
-            q_ap = att[0] if att is not None and now - att[1] <= TELEMETRY_MAX_AGE_S else None
-            v_ap = vel[0] if vel is not None and now - vel[1] <= TELEMETRY_MAX_AGE_S else None
-            self._crosscheck_fault = self.crosscheck.update(now, own[1], own[2], q_ap, v_ap)
+        if not crosschecked:
+            self._update_crosscheck(now, recv)
         if self._crosscheck_fault:
             text = f"mocap of self: {self._crosscheck_fault}"
             if gate.commanding:
@@ -453,7 +543,6 @@ class ControlLoop:
         else:
             self._say("own_crosscheck", "")
         # the target: refused while broken (the target counts as lost: hold), re-taken when stable
-        th = self.target_health
         if th.broken:
             text = (
                 f"mocap of target refused ({th.break_detail}): holding until a new track is "
@@ -478,6 +567,24 @@ class ControlLoop:
             faults.append(self._pending_accept)
         self.mocap_accept_needed = bool(self._pending_accept)
         self.mocap_fault = "; ".join(faults)
+
+    def _update_crosscheck(self, now: float, recv: float | None) -> None:
+        """This tick's cross-check of the own track against the autopilot's telemetry."""
+        own = self.self_track.snapshot
+        link = self.link
+        if own is None or not self.self_track.fresh(now, self.cfg.safety.mocap_timeout_s):
+            self._crosscheck_fault = ""
+            self.crosscheck.reset()
+        elif recv is not None and link is not None:
+            tel = link.telemetry
+            att, vel = tel.attitude, tel.velocity
+            q_ap = att[0] if att is not None and now - att[1] <= TELEMETRY_MAX_AGE_S else None
+            v_ap = vel[0] if vel is not None and now - vel[1] <= TELEMETRY_MAX_AGE_S else None
+            check = self._crosscheck_c
+            fault = None if check is None else check(self.crosscheck, now, own[1], own[2], q_ap, v_ap)
+            if fault is None:  # the pure update: no compiled one, or not the usual tick
+                fault = self.crosscheck.update(now, own[1], own[2], q_ap, v_ap)
+            self._crosscheck_fault = fault
 
     def _tick(self, now: float) -> None:
         """One control tick: new mocap in, the setpoint out, then (when due) the pose forwarded
@@ -556,3 +663,13 @@ class ControlLoop:
         self.last_setpoint = sp
         # Encoded on the flight log's writer thread (outputs.FlightRecorder.record_setpoint).
         self._recorder.record_setpoint(time.time_ns(), sp, self.step.phase)
+
+
+def _use_compiled_mocap(mocap: str) -> bool:
+    if mocap not in ("auto", "c", "python"):
+        raise ValueError(f"mocap must be 'auto', 'c' or 'python', got {mocap!r}")
+    if mocap == "c" and _mocap_c is None:
+        raise ValueError("the compiled mocap poll (flightd/io/_mocap_c.c) is not built in this install")
+    if mocap == "auto":
+        return _mocap_c is not None and os.environ.get(PURE_MOCAP_ENV, "") != "1"
+    return mocap == "c"

@@ -2,7 +2,8 @@
 
 Threads: :meth:`LatestSlot.on_sample` runs on Zenoh's receiving thread (own and target mocap
 go straight from there to the control thread, no hop through the event loop);
-:meth:`LatestSlot.wait_arrival` and :meth:`MocapInput.take` run on the control thread; the
+:meth:`LatestSlot.wait_arrival` and :meth:`MocapInput.take` (or the compiled poll, which pops
+:attr:`LatestSlot.box` itself) run on the control thread; the
 :class:`Inputs` handlers (``on_peer_state``, ``on_peer_alive``, ``on_command``,
 ``on_debug``) run on the event loop: the Bus delivers commands and liveliness there, and peer
 states wait in a queue that each reader of the peer table drains first
@@ -128,6 +129,11 @@ class LatestSlot:
                 return
             w.release()
 
+    @property
+    def box(self) -> deque:
+        """The one-element deque of :meth:`take` (the compiled mocap poll pops it itself)."""
+        return self._box
+
     def take(self) -> tuple[object, float] | None:
         """``(sample, arrival_s)`` of the newest sample not yet taken, or None (one thread)."""
         try:
@@ -175,6 +181,11 @@ class MocapInput:
         item = self.slot.take()
         if item is None:
             return None
+        return self.decode(item)
+
+    def decode(self, item: tuple[object, float]) -> tuple[float, tuple, tuple, float] | None:
+        """:meth:`take` of an ``item`` already taken from the slot (``(sample, arrival_s)``, e.g.
+        one the compiled poll handed back): the decoded pose, or None (counted)."""
         sample, recv_s = item
         try:
             stamp_s, _, p, q = decode_pose_values(sample.payload.to_bytes())
