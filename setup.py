@@ -2,8 +2,8 @@
 
 ``optional=True``: where no C compiler is available the install still succeeds; the planner
 falls back to its pure-NumPy PSO kernel, the control step to its pure Python law, the control
-tick's mocap polls to their pure Python and the lockstep simulator to its Python inner step (same
-results, slower).
+tick's mocap polls to their pure Python, the peer states' decoder to its regular expression and
+the lockstep simulator to its Python inner step (same results, slower).
 """
 
 from setuptools import Extension, setup
