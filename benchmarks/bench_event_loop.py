@@ -49,8 +49,9 @@ def _evict() -> None:
     _EVICT.__iadd__(1.0)
 
 
-def build(tmp: str):
-    """A tracking daemon's parts, offline: returns ``(daemon, runner, peer_payloads)``."""
+def build(tmp: str, peer_states: int = 20000):
+    """A tracking daemon's parts, offline: returns ``(daemon, runner, peer_payloads)``
+    (``peer_states``: how many encoded peer states the run may take)."""
     import yaml
 
     from flightd.config import load_vehicle_config
@@ -105,7 +106,7 @@ def build(tmp: str):
     tel.landed_state = "IN_AIR"
     d.mission.state = ms.TRACK
     peers = list(cfg.peers)
-    payloads = _PeerStream(peers)
+    payloads = _PeerStream(peers, peer_states)
     from flightd.io.bus import SampleQueue
 
     d.inputs.peer_queue = SampleQueue(d.inputs.on_peer_state)
@@ -115,7 +116,9 @@ def build(tmp: str):
 
 
 class _PeerStream:
-    """Encoded peer states, each peer's stamps increasing: the next three on every call."""
+    """Encoded peer states, each peer's stamps increasing: the next three on every call. It
+    never wraps round (a state older than the last one taken is refused by the peer gate, and
+    the benchmark would then time the refusal): ``n`` states must cover every call."""
 
     def __init__(self, peers: list[int], n: int = 20000):
         from flightd.io import wire
@@ -153,7 +156,9 @@ class _PeerStream:
 
     def next(self):
         k = self._k
-        self._k = (k + self._n) % len(self._items)
+        if k + self._n > len(self._items):
+            raise RuntimeError(f"the {len(self._items)} peer states made for this run are used up")
+        self._k = k + self._n
         return self._items[k : k + self._n]
 
 
@@ -269,8 +274,12 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="runs of every job; the lowest figures count")
     ap.add_argument("--profile", action="store_true", help="cProfile 1000 whole slots, top 30 by tottime")
     a = ap.parse_args()
+    whole_reps = max(20, a.reps // 25)
+    feeds = a.rounds * (a.reps + a.reps // 4 + 25 * (whole_reps + whole_reps // 4))
+    if a.profile:
+        feeds += 40 * 25
     with tempfile.TemporaryDirectory() as tmp:
-        d, runner, payloads = build(tmp)
+        d, runner, payloads = build(tmp, 3 * feeds)
         js = jobs(d, runner, payloads)
         pub = d.publisher
         pub.add_job(lambda: (runner.step(time.monotonic()), True)[1])
@@ -290,7 +299,7 @@ def main() -> None:
         for _ in range(a.rounds):  # the lowest of each figure: the machine's other jobs only add
             for name, fn in js.items():
                 whole = name.startswith("slot")
-                reps = max(20, a.reps // 25) if whole else a.reps
+                reps = whole_reps if whole else a.reps
                 warm = _time(fn, reps, False, fresh)
                 cold = _time(fn, reps // 4, True, fresh)
                 div = 25 if whole else 1
@@ -302,6 +311,9 @@ def main() -> None:
                 old = res.setdefault(name, got)
                 for k, v in got.items():
                     old[k] = min(old[k], v)
+        # every peer state fed must have been taken as a peer's: a refused one times the refusal
+        drops = d.inputs.drops.snapshot()
+        res["peer states refused"] = {k: v for k, v in drops.items() if k.endswith("/state")}
         print(json.dumps(res, indent=1))
         if a.profile and slot is not None:
             pr = cProfile.Profile()
