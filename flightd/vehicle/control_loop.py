@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
 
+from flightd.compiled import use_compiled
 from flightd.io import cdr
 from flightd.vehicle import state as _state
 from flightd.vehicle.control_step import ControlStep, Plan, Setpoint, yaw_of
@@ -666,10 +666,10 @@ class ControlLoop:
 
 
 def _use_compiled_mocap(mocap: str) -> bool:
-    if mocap not in ("auto", "c", "python"):
-        raise ValueError(f"mocap must be 'auto', 'c' or 'python', got {mocap!r}")
-    if mocap == "c" and _mocap_c is None:
-        raise ValueError("the compiled mocap poll (flightd/io/_mocap_c.c) is not built in this install")
-    if mocap == "auto":
-        return _mocap_c is not None and os.environ.get(PURE_MOCAP_ENV, "") != "1"
-    return mocap == "c"
+    return use_compiled(
+        mocap,
+        _mocap_c is not None,
+        name="mocap",
+        what="mocap poll (flightd/io/_mocap_c.c)",
+        pure_env=PURE_MOCAP_ENV,
+    )

@@ -47,11 +47,11 @@ low would otherwise never lift off). Not in climb-rate mode: there the thrust fi
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
 
+from flightd.compiled import use_compiled
 from flightd.config import VehicleConfig
 from flightd.control.hover_thrust import HoverThrustEstimator, HoverThrustParams
 from flightd.control.position import (
@@ -392,13 +392,13 @@ _PHASE_CODES = {IDLE: 0, TAKEOFF: 1, TRACK: 2, HOLD: 3, LAND: 4}
 
 
 def _use_compiled(law: str) -> bool:
-    if law not in ("auto", "c", "python"):
-        raise ValueError(f"law must be 'auto', 'c' or 'python' (got {law!r})")
-    if law == "c" and _law_c is None:
-        raise ValueError("the compiled control law (flightd/control/_law_c.c) is not built in this install")
-    if law == "auto":
-        return _law_c is not None and os.environ.get(PURE_LAW_ENV, "") != "1"
-    return law == "c"
+    return use_compiled(
+        law,
+        _law_c is not None,
+        name="law",
+        what="control law (flightd/control/_law_c.c)",
+        pure_env=PURE_LAW_ENV,
+    )
 
 
 def _law_field(name: str, doc: str = "") -> property:

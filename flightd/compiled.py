@@ -1,0 +1,20 @@
+"""The choice between an optional compiled extension and its pure Python reference. Runs where
+the object that uses one is built (any thread); no I/O but reading the environment."""
+
+from __future__ import annotations
+
+import os
+
+
+def use_compiled(choice: str, built: bool, *, name: str, what: str, pure_env: str) -> bool:
+    """Whether to run the compiled form: ``choice`` ``"auto"`` (the compiled one where it is
+    ``built``, unless the environment variable ``pure_env`` is ``"1"``), ``"c"`` (the compiled
+    one; ValueError where it is not built) or ``"python"``. ``name``: the argument's name and
+    ``what``: the extension, both for the errors."""
+    if choice not in ("auto", "c", "python"):
+        raise ValueError(f"{name} must be 'auto', 'c' or 'python' (got {choice!r})")
+    if choice == "c" and not built:
+        raise ValueError(f"the compiled {what} is not built in this install")
+    if choice == "auto":
+        return built and os.environ.get(pure_env, "") != "1"
+    return choice == "c"
