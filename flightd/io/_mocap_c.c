@@ -121,15 +121,9 @@ static int decode(const unsigned char *b, Py_ssize_t n, double *stamp, double p[
  * their __dict__: asking for the dict would turn an instance's inline attribute values into a
  * dict, which makes every later attribute access of the Python code slower. */
 
-/* obj itself (a new reference): what the helpers below read and write */
-static PyObject *idict(PyObject *obj) {
-    Py_INCREF(obj);
-    return obj;
-}
-
 /* obj.name, NULL (no error set) where it is missing. Borrowed: the object holds the value
  * (every attribute read here is a plain instance attribute), valid until it is replaced. */
-static PyObject *dget(PyObject *obj, PyObject *name) {
+static PyObject *attr(PyObject *obj, PyObject *name) {
     PyObject *v = PyObject_GetAttr(obj, name);
     if (v == NULL) {
         PyErr_Clear();
@@ -140,8 +134,8 @@ static PyObject *dget(PyObject *obj, PyObject *name) {
 }
 
 /* obj.name as a double when it is a float (or an int the pure code compares exactly), else -1 */
-static int dnum(PyObject *d, PyObject *key, double *out) {
-    PyObject *v = dget(d, key);
+static int attr_num(PyObject *d, PyObject *key, double *out) {
+    PyObject *v = attr(d, key);
     if (v == NULL) return -1;
     if (PyFloat_CheckExact(v)) {
         *out = PyFloat_AS_DOUBLE(v);
@@ -169,8 +163,8 @@ static int ftuple(PyObject *t, Py_ssize_t n, double *out) {
 }
 
 /* obj.name += 1 for an int counter */
-static int dincr(PyObject *d, PyObject *key) {
-    PyObject *v = dget(d, key);
+static int attr_incr(PyObject *d, PyObject *key) {
+    PyObject *v = attr(d, key);
     if (v == NULL || !PyLong_CheckExact(v)) {
         PyErr_SetString(PyExc_TypeError, "_mocap_c: a counter is not an int");
         return -1;
@@ -185,7 +179,7 @@ static int dincr(PyObject *d, PyObject *key) {
     return rc;
 }
 
-static int dset_new(PyObject *d, PyObject *key, PyObject *v) { /* steals v */
+static int attr_set(PyObject *d, PyObject *key, PyObject *v) { /* steals v */
     if (v == NULL) return -1;
     int rc = PyObject_SetAttr(d, key, v);
     Py_DECREF(v);
@@ -194,16 +188,17 @@ static int dset_new(PyObject *d, PyObject *key, PyObject *v) { /* steals v */
 
 /* ---- poll ----------------------------------------------------------------------------------- */
 
+/* the objects of one body that the poll reads and writes (new references) */
 typedef struct {
-    PyObject *gd, *md, *ld, *fd, *td; /* gate, monitor, latency, frozen, track */
-} Dicts;
+    PyObject *gate, *monitor, *latency, *frozen, *track;
+} Parts;
 
-static void dicts_clear(Dicts *s) {
-    Py_XDECREF(s->gd);
-    Py_XDECREF(s->md);
-    Py_XDECREF(s->ld);
-    Py_XDECREF(s->fd);
-    Py_XDECREF(s->td);
+static void parts_clear(Parts *s) {
+    Py_XDECREF(s->gate);
+    Py_XDECREF(s->monitor);
+    Py_XDECREF(s->latency);
+    Py_XDECREF(s->frozen);
+    Py_XDECREF(s->track);
 }
 
 /* 1: the pure code takes this sample (and the plan to commit is filled in), 0: it does not (or
@@ -218,22 +213,22 @@ typedef struct {
     int seen_full; /* the replay window is full: its oldest sample leaves */
 } Plan;
 
-static int judge(Dicts *s, PyObject *sample, Plan *pl, int airborne) {
+static int judge(Parts *s, PyObject *sample, Plan *pl, int airborne) {
     double x = pl->p[0], y = pl->p[1], z = pl->p[2];
     double qw = pl->q[0], qx = pl->q[1], qy = pl->q[2], qz = pl->q[3];
     double stamp = pl->stamp, recv = pl->recv;
     /* PoseGate._judge */
     double max_speed, noise, lead_max, bridge, qtol, lo[3], hi[3], last_recv;
-    if (dnum(s->gd, s_max_speed, &max_speed) || dnum(s->gd, s_noise, &noise) || dnum(s->gd, s_lead, &lead_max) ||
-        dnum(s->gd, s_bridge, &bridge) || dnum(s->gd, s_qtol, &qtol) || dnum(s->gd, s_last_recv, &last_recv))
+    if (attr_num(s->gate, s_max_speed, &max_speed) || attr_num(s->gate, s_noise, &noise) || attr_num(s->gate, s_lead, &lead_max) ||
+        attr_num(s->gate, s_bridge, &bridge) || attr_num(s->gate, s_qtol, &qtol) || attr_num(s->gate, s_last_recv, &last_recv))
         return 0;
-    if (ftuple(dget(s->gd, s_arena_min), 3, lo) || ftuple(dget(s->gd, s_arena_max), 3, hi)) return 0;
+    if (ftuple(attr(s->gate, s_arena_min), 3, lo) || ftuple(attr(s->gate, s_arena_max), 3, hi)) return 0;
     if (!isfinite(recv)) return 0; /* stamp, position and q are finite by the decode */
     double norm = sqrt(qw * qw + qx * qx + qy * qy + qz * qz);
     if (fabs(norm - 1.0) > qtol) return 0;
     if (!(lo[0] <= x && x <= hi[0] && lo[1] <= y && y <= hi[1] && lo[2] <= z && z <= hi[2])) return 0;
-    PyObject *last = dget(s->gd, s_last), *jumped = dget(s->gd, s_jumped);
-    PyObject *window = dget(s->gd, s_window), *seen = dget(s->gd, s_seen);
+    PyObject *last = attr(s->gate, s_last), *jumped = attr(s->gate, s_jumped);
+    PyObject *window = attr(s->gate, s_window), *seen = attr(s->gate, s_seen);
     if (last == NULL || jumped == NULL || (jumped != Py_True && jumped != Py_False) || window == NULL ||
         seen == NULL || !PySet_CheckExact(seen))
         return 0;
@@ -265,21 +260,21 @@ static int judge(Dicts *s, PyObject *sample, Plan *pl, int airborne) {
     pl->seen_full = maxlen != Py_None && PyLong_Check(maxlen) && PyLong_AsSsize_t(maxlen) == wlen;
     Py_DECREF(maxlen);
     if (PyErr_Occurred()) return -1;
-    if (dget(s->gd, s_accepted) == NULL || !PyLong_CheckExact(dget(s->gd, s_accepted))) return 0;
+    if (attr(s->gate, s_accepted) == NULL || !PyLong_CheckExact(attr(s->gate, s_accepted))) return 0;
     /* LatencyMonitor.update's state (it never refuses) */
     double window_s, drift, base_at;
-    PyObject *base = dget(s->ld, s_base), *recent = dget(s->ld, s_recent);
-    if (dnum(s->ld, s_window_s, &window_s) || dnum(s->ld, s_drift, &drift) || dnum(s->ld, s_base_at, &base_at) ||
+    PyObject *base = attr(s->latency, s_base), *recent = attr(s->latency, s_recent);
+    if (attr_num(s->latency, s_window_s, &window_s) || attr_num(s->latency, s_drift, &drift) || attr_num(s->latency, s_base_at, &base_at) ||
         base == NULL || (base != Py_None && !PyFloat_CheckExact(base)) || recent == NULL)
         return 0;
     /* BodyMonitor.admit's frozen rule */
-    PyObject *frozen_s = dget(s->md, s_frozen_s);
+    PyObject *frozen_s = attr(s->monitor, s_frozen_s);
     if (frozen_s == NULL) return 0;
     pl->judge_frozen = frozen_s != Py_None;
     if (pl->judge_frozen) {
         double limit, since, pv[7];
-        if (dnum(s->md, s_frozen_s, &limit) || dnum(s->fd, s_since, &since)) return 0;
-        PyObject *pose = dget(s->fd, s_pose);
+        if (attr_num(s->monitor, s_frozen_s, &limit) || attr_num(s->frozen, s_since, &since)) return 0;
+        PyObject *pose = attr(s->frozen, s_pose);
         if (pose == NULL) return 0;
         pl->pose_same = 0;
         if (pose != Py_None) {
@@ -292,11 +287,11 @@ static int judge(Dicts *s, PyObject *sample, Plan *pl, int airborne) {
     }
     /* MocapTrack.update */
     double tau;
-    if (dnum(s->td, s_tau, &tau)) return 0;
-    PyObject *snap = dget(s->td, s_snapshot), *st = dget(s->td, s_stamp_s), *rc = dget(s->td, s_received_s);
-    PyObject *hv = dget(s->td, s_have_v), *older = dget(s->td, s_older);
+    if (attr_num(s->track, s_tau, &tau)) return 0;
+    PyObject *snap = attr(s->track, s_snapshot), *st = attr(s->track, s_stamp_s), *rc = attr(s->track, s_received_s);
+    PyObject *hv = attr(s->track, s_have_v), *older = attr(s->track, s_older);
     if (snap == NULL || st == NULL || rc == NULL || hv == NULL || (hv != Py_True && hv != Py_False) ||
-        older == NULL || dget(s->td, s_samples) == NULL || !PyLong_CheckExact(dget(s->td, s_samples)))
+        older == NULL || attr(s->track, s_samples) == NULL || !PyLong_CheckExact(attr(s->track, s_samples)))
         return 0;
     if ((st != Py_None && !PyFloat_CheckExact(st)) || (rc != Py_None && !PyFloat_CheckExact(rc))) return 0;
     if (st != Py_None && rc == Py_None) return 0; /* not a state the pure code leaves */
@@ -384,13 +379,13 @@ static int call_void(PyObject *r) {
 }
 
 /* Everything the pure code changes for a sample it takes, in its order. */
-static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_o, PyObject *p_t, PyObject *q_t,
+static int commit(Parts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_o, PyObject *p_t, PyObject *q_t,
                   Plan *pl) {
     /* PoseGate._judge's acceptance and check's detail */
-    if (PyObject_SetAttr(s->gd, s_jumped, Py_False) || PyObject_SetAttr(s->gd, s_last, sample) ||
-        PyObject_SetAttr(s->gd, s_last_recv, recv_o))
+    if (PyObject_SetAttr(s->gate, s_jumped, Py_False) || PyObject_SetAttr(s->gate, s_last, sample) ||
+        PyObject_SetAttr(s->gate, s_last_recv, recv_o))
         return -1;
-    PyObject *window = dget(s->gd, s_window), *seen = dget(s->gd, s_seen);
+    PyObject *window = attr(s->gate, s_window), *seen = attr(s->gate, s_seen);
     if (pl->seen_full) {
         PyObject *old = PySequence_GetItem(window, 0);
         if (old == NULL) return -1;
@@ -398,17 +393,17 @@ static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_
         Py_DECREF(old);
         if (rc < 0) return -1;
     }
-    if (call_void(call1(window, s_append, sample)) || PySet_Add(seen, sample) || dincr(s->gd, s_accepted) ||
-        PyObject_SetAttr(s->gd, s_detail, empty_str))
+    if (call_void(call1(window, s_append, sample)) || PySet_Add(seen, sample) || attr_incr(s->gate, s_accepted) ||
+        PyObject_SetAttr(s->gate, s_detail, empty_str))
         return -1;
     /* BodyMonitor.admit */
-    if (PyObject_SetAttr(s->md, s_break_detail, empty_str) || PyObject_SetAttr(s->md, s_cand, Py_None) ||
-        PyObject_SetAttr(s->md, s_detail, empty_str))
+    if (PyObject_SetAttr(s->monitor, s_break_detail, empty_str) || PyObject_SetAttr(s->monitor, s_cand, Py_None) ||
+        PyObject_SetAttr(s->monitor, s_detail, empty_str))
         return -1;
     /* LatencyMonitor.update */
     double off = pl->recv - pl->stamp, base_at = 0.0, drift = 0.0, window_s = 0.0, base;
-    PyObject *base_o = dget(s->ld, s_base), *r = dget(s->ld, s_recent);
-    if (dnum(s->ld, s_base_at, &base_at) || dnum(s->ld, s_drift, &drift) || dnum(s->ld, s_window_s, &window_s)) {
+    PyObject *base_o = attr(s->latency, s_base), *r = attr(s->latency, s_recent);
+    if (attr_num(s->latency, s_base_at, &base_at) || attr_num(s->latency, s_drift, &drift) || attr_num(s->latency, s_window_s, &window_s)) {
         PyErr_SetString(PyExc_TypeError, "_mocap_c: the latency monitor changed during the poll");
         return -1;
     }
@@ -417,19 +412,19 @@ static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_
     if (base_o == Py_None) {
         base = off;
         Py_INCREF(off_o);
-        if (dset_new(s->ld, s_base, off_o)) goto fail_off;
+        if (attr_set(s->latency, s_base, off_o)) goto fail_off;
     } else {
         double d = pl->recv - base_at;
         double a = PyFloat_AS_DOUBLE(base_o) + drift * (d > 0.0 ? d : 0.0);
         base = off < a ? off : a;
         if (off < a) {
             Py_INCREF(off_o);
-            if (dset_new(s->ld, s_base, off_o)) goto fail_off;
-        } else if (dset_new(s->ld, s_base, PyFloat_FromDouble(a))) {
+            if (attr_set(s->latency, s_base, off_o)) goto fail_off;
+        } else if (attr_set(s->latency, s_base, PyFloat_FromDouble(a))) {
             goto fail_off;
         }
     }
-    if (PyObject_SetAttr(s->ld, s_base_at, recv_o)) goto fail_off;
+    if (PyObject_SetAttr(s->latency, s_base_at, recv_o)) goto fail_off;
     for (;;) {
         Py_ssize_t n = PyObject_Length(r);
         if (n < 0) goto fail_off;
@@ -452,15 +447,15 @@ static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_
         if (call_void(call0(r, s_popleft))) return -1;
     }
     double extra = head_off - base;
-    if (dset_new(s->ld, s_extra, PyFloat_FromDouble(extra > 0.0 ? extra : 0.0))) return -1;
+    if (attr_set(s->latency, s_extra, PyFloat_FromDouble(extra > 0.0 ? extra : 0.0))) return -1;
     /* FrozenDetector.update */
     if (pl->judge_frozen) {
         if (pl->pose_same) {
-            if (dset_new(s->md, s_frozen_for_s, PyFloat_FromDouble(pl->frozen_for_s))) return -1;
+            if (attr_set(s->monitor, s_frozen_for_s, PyFloat_FromDouble(pl->frozen_for_s))) return -1;
         } else {
             double pose[7] = {pl->p[0], pl->p[1], pl->p[2], pl->q[0], pl->q[1], pl->q[2], pl->q[3]};
-            if (dset_new(s->fd, s_pose, floats(pose, 7)) || PyObject_SetAttr(s->fd, s_since, recv_o) ||
-                PyObject_SetAttr(s->md, s_frozen_for_s, zero_float))
+            if (attr_set(s->frozen, s_pose, floats(pose, 7)) || PyObject_SetAttr(s->frozen, s_since, recv_o) ||
+                PyObject_SetAttr(s->monitor, s_frozen_for_s, zero_float))
                 return -1;
         }
     }
@@ -469,10 +464,10 @@ static int commit(Dicts *s, PyObject *sample, PyObject *stamp_o, PyObject *recv_
     if (v_t == NULL) return -1;
     PyObject *snap = PyTuple_Pack(3, p_t, q_t, v_t);
     Py_DECREF(v_t);
-    if (dset_new(s->td, s_snapshot, snap) || PyObject_SetAttr(s->td, s_last_reject, empty_str) ||
-        PyObject_SetAttr(s->td, s_older, zero_int) || PyObject_SetAttr(s->td, s_have_v, pl->have_v ? Py_True : Py_False) ||
-        PyObject_SetAttr(s->td, s_stamp_s, stamp_o) || PyObject_SetAttr(s->td, s_received_s, recv_o) ||
-        dincr(s->td, s_samples))
+    if (attr_set(s->track, s_snapshot, snap) || PyObject_SetAttr(s->track, s_last_reject, empty_str) ||
+        PyObject_SetAttr(s->track, s_older, zero_int) || PyObject_SetAttr(s->track, s_have_v, pl->have_v ? Py_True : Py_False) ||
+        PyObject_SetAttr(s->track, s_stamp_s, stamp_o) || PyObject_SetAttr(s->track, s_received_s, recv_o) ||
+        attr_incr(s->track, s_samples))
         return -1;
     return 0;
 fail_off:
@@ -520,16 +515,14 @@ static PyObject *poll(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
                  0;
     Py_DECREF(data);
     if (!ok) return item;
-    Dicts s = {NULL, NULL, NULL, NULL, NULL};
+    Parts s = {NULL, NULL, NULL, NULL, NULL};
     PyObject *gate = NULL, *lat = NULL, *frz = NULL, *sample = NULL, *stamp_o = NULL, *p_t = NULL, *q_t = NULL;
     PyObject *result = NULL;
-    s.md = idict(monitor);
-    s.td = idict(track);
-    if (s.md == NULL || s.td == NULL) goto decline;
-    gate = dget(s.md, s_gate), lat = dget(s.md, s_latency), frz = dget(s.md, s_frozen);
+    s.monitor = Py_NewRef(monitor);
+    s.track = Py_NewRef(track);
+    gate = attr(monitor, s_gate), lat = attr(monitor, s_latency), frz = attr(monitor, s_frozen);
     if (gate == NULL || lat == NULL || frz == NULL) goto decline;
-    s.gd = idict(gate), s.ld = idict(lat), s.fd = idict(frz);
-    if (s.gd == NULL || s.ld == NULL || s.fd == NULL) goto decline;
+    s.gate = Py_NewRef(gate), s.latency = Py_NewRef(lat), s.frozen = Py_NewRef(frz);
     /* the sample as the gate keeps it: (stamp, x, y, z, qw, qx, qy, qz) */
     stamp_o = PyFloat_FromDouble(pl.stamp);
     p_t = floats(pl.p, 3);
@@ -564,7 +557,7 @@ done:
     Py_XDECREF(stamp_o);
     Py_XDECREF(p_t);
     Py_XDECREF(q_t);
-    dicts_clear(&s);
+    parts_clear(&s);
     return result;
 }
 
@@ -616,12 +609,11 @@ static PyObject *crosscheck(PyObject *self, PyObject *const *args, Py_ssize_t na
         PyErr_SetString(PyExc_TypeError, "crosscheck(check, now_s, q_mocap, v_mocap, q_autopilot, v_autopilot)");
         return NULL;
     }
-    PyObject *cc = args[0], *q_m = args[2], *v_m = args[3], *q_ap = args[4], *v_ap = args[5];
-    PyObject *d = idict(cc);
-    if (d == NULL) Py_RETURN_NONE;
+    /* the caller holds every argument for the call */
+    PyObject *d = args[0], *q_m = args[2], *v_m = args[3], *q_ap = args[4], *v_ap = args[5];
     double lim_tilt, lim_v;
-    if (dnum(d, s_tilt_deg, &lim_tilt) || dnum(d, s_velocity_m_s, &lim_v) || dget(d, s_since_s_cc) == NULL ||
-        dget(d, s_detail) == NULL)
+    if (attr_num(d, s_tilt_deg, &lim_tilt) || attr_num(d, s_velocity_m_s, &lim_v) || attr(d, s_since_s_cc) == NULL ||
+        attr(d, s_detail) == NULL)
         goto decline;
     if (q_ap != Py_None) {
         double tilt;
@@ -639,15 +631,9 @@ static PyObject *crosscheck(PyObject *self, PyObject *const *args, Py_ssize_t na
         Py_DECREF(dv);
         if (!ok) goto decline;
     }
-    if (PyObject_SetAttr(d, s_since_s_cc, Py_None) || PyObject_SetAttr(d, s_detail, empty_str)) {
-        Py_DECREF(d);
-        return NULL;
-    }
-    Py_DECREF(d);
-    Py_INCREF(empty_str);
-    return empty_str;
+    if (PyObject_SetAttr(d, s_since_s_cc, Py_None) || PyObject_SetAttr(d, s_detail, empty_str)) return NULL;
+    return Py_NewRef(empty_str);
 decline:
-    Py_DECREF(d);
     Py_RETURN_NONE;
 }
 
