@@ -314,14 +314,29 @@ class _Truth:
         with self.lock:
             self.samples.setdefault(body, []).append((pose.stamp_s, np.array(pose.position_m)))
 
-    def at(self, body: str, stamp_s: float) -> tuple[float, np.ndarray]:
-        """(|stamp difference| s, position) of the sample nearest ``stamp_s``."""
+    def last_s(self, body: str) -> float:
+        """Stamp s of the newest sample of ``body``; -inf before the first."""
+        with self.lock:
+            rows = self.samples.get(body)
+            return rows[-1][0] if rows else float("-inf")
+
+    def around(self, body: str, stamp_s: float) -> tuple[float, np.ndarray]:
+        """(gap s, position) of the truth at ``stamp_s``: the samples either side of it,
+        interpolated linearly. ``gap`` is the time between those two samples, so a sample the
+        subscriber missed shows as a wider gap, not as a pose error; inf where ``stamp_s`` is not
+        between two samples."""
         with self.lock:
             rows = list(self.samples.get(body, ()))
         stamps = [r[0] for r in rows]
         k = bisect.bisect_left(stamps, stamp_s)
-        best = min((r for r in rows[max(0, k - 1) : k + 1]), key=lambda r: abs(r[0] - stamp_s))
-        return abs(best[0] - stamp_s), best[1]
+        for j in (k - 1, k):  # a live frame of a mocap frame's instant has its stamp
+            if 0 <= j < len(rows) and abs(stamps[j] - stamp_s) < 1e-4:
+                return 0.0, rows[j][1]
+        if k == 0 or k == len(rows):
+            return float("inf"), np.full(3, np.nan)
+        (t0, p0), (t1, p1) = rows[k - 1], rows[k]
+        a = (stamp_s - t0) / (t1 - t0)
+        return t1 - t0, p0 + a * (p1 - p0)
 
 
 async def _takeoff(port: int) -> object:
@@ -409,6 +424,13 @@ def test_decoded_poses_match_truth_while_a_vehicle_takes_off(sim):
     with Bus.open(zenoh_peer_config(free_tcp_port(), [sim.zenoh_port])) as bus:
         sub = bus.session.declare_subscriber("mocap/*/pose", truth.on_sample)
         asyncio.run(run(bus))
+        # the truth of the last live frame's instant may still be on its way: wait for a sample
+        # past it, so each live stamp has truth on both sides
+        last_s = max(rows[-1][0] for rows in tfs.values())
+        deadline = time.monotonic() + 5.0
+        while not all(truth.last_s(b) > last_s for b in ("uav1", "uav2")):
+            assert time.monotonic() < deadline, "the truth stream stopped before the live view's last frame"
+            time.sleep(0.01)
         sub.undeclare()
 
     # every decoded vehicle position is the simulator's truth at that instant, also in the climb
@@ -417,8 +439,11 @@ def test_decoded_poses_match_truth_while_a_vehicle_takes_off(sim):
         assert len(rows) > 20, body
         worst = 0.0
         for t_s, p in rows:
-            dt_s, q = truth.at(body, t_s)
-            assert dt_s < 0.006, f"{body}: no truth sample within 6 ms of {t_s}"
+            # mocap is 100 Hz: two samples 10 ms apart bracket each live stamp. A sample this
+            # subscriber lost on a loaded machine (Zenoh may drop a sample under congestion) widens the
+            # bracket; up to 3 lost in a row keeps the interpolation far inside the bound.
+            gap_s, q = truth.around(body, t_s)
+            assert gap_s <= 0.041, f"{body}: no truth samples around {t_s} (gap {gap_s * 1e3:.1f} ms)"
             worst = max(worst, float(np.linalg.norm(np.array(p) - q)))
         assert worst < 0.05, f"{body}: live pose differs from truth by {worst:.3f} m"
         if body == "uav2":
