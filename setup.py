@@ -14,8 +14,9 @@ setup(
             "flightd.planning._pso_c",
             sources=["flightd/planning/_pso_c.c"],
             # -O3 vectorises the cost loops over the particles; -fno-math-errno lets sqrt stay an
-            # instruction there (the same IEEE result; errno is never read)
-            extra_compile_args=["-O3", "-fno-math-errno"],
+            # instruction there (the same IEEE result; errno is never read); the Python reference's
+            # arithmetic to the bit: no contraction of a * b + c into one fma
+            extra_compile_args=["-O3", "-fno-math-errno", "-ffp-contract=off"],
             optional=True,
         ),
         Extension(

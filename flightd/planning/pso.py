@@ -34,11 +34,15 @@ of reading a drawn array, and both kernels see the same numbers.
 Even so each iteration is a dozen NumPy calls whose fixed overhead dominates (timings:
 benchmarks/RESULTS.md), so an optional C kernel (``_pso_c.c``, built by setup.py when a
 compiler is present) runs the same loops on the same stream; both kernels consume the RNG
-identically and agree to rounding. ``SwarmSolver(kernel="numpy")`` forces the reference.
+identically and agree to rounding. :func:`minimize_reference` is the C kernel's loop in plain
+Python, operation for operation (``math.sqrt`` of the same sums, the same order): the C agrees
+with it bit for bit. ``SwarmSolver(kernel="numpy")`` forces the NumPy kernel,
+``kernel="python"`` the plain-Python reference (slow: for tests).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,12 +56,12 @@ try:  # the optional compiled kernel (setup.py); the NumPy kernel below is the r
 except ImportError:  # pragma: no cover - depends on the install having had a C compiler
     _pso_c = None
 #: the kernel signature and random stream this module calls; a build of another source is not used
-C_API = 2
+C_API = 3
 if _pso_c is not None and getattr(_pso_c, "API", None) != C_API:  # pragma: no cover - stale build
     _pso_c = None
 
 #: which kernels this install has
-KERNELS = ("c", "numpy") if _pso_c is not None else ("numpy",)
+KERNELS = ("c", "numpy", "python") if _pso_c is not None else ("numpy", "python")
 
 _GAMMA = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -149,9 +153,118 @@ class DistanceCost:
         res = np.abs(dist[:mb] - self.d_m.reshape((-1,) + (1,) * h.ndim))
         return np.tensordot(self.wb, res, axes=(0, 0)) + np.tensordot(self.wa, dist, axes=(0, 0)) + self.const
 
+    def value_at(self, h: complex) -> float:
+        """Λ at one displacement ``h`` (complex, metres) as plain floats: the rows in order, each
+        distance ``abs(centre - h)`` (what ``_pso_c.plan_step`` computes, to the bit)."""
+        mb = self.d_m.size
+        d, wb = self.d_m.tolist(), self.wb.tolist()
+        f = 0.0
+        for k, (c, a) in enumerate(zip(self.centres.tolist(), self.wa.tolist(), strict=True)):
+            dist = abs(c - h)
+            if k < mb:
+                f = (f + a * dist) + wb[k] * abs(dist - d[k])
+            else:
+                f += a * dist
+        return f + self.const
+
     def __call__(self, h_xy) -> np.ndarray:
         """Λ for particles ``h_xy`` of shape (P, 2) [m]; shape (P,). (The signature pyswarms expects.)"""
         return self.values(np.asarray(h_xy, dtype=float))
+
+
+_M64 = (1 << 64) - 1
+
+
+def _word(key: int, i: int) -> int:
+    """splitmix64 of word ``i`` of the stream of ``key`` (see :func:`stream`), Python integers."""
+    z = (key + (i + 1) * 0x9E3779B97F4A7C15) & _M64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return z ^ (z >> 31)
+
+
+def _cost_all(px, py, cen, d, wb, wa, mb):
+    """Costs (without the constant) of particles (px[i], py[i]): rows outer, in order, as the C."""
+    f = [0.0] * len(px)
+    sqrt = math.sqrt
+    for k, (cx, cy) in enumerate(cen):
+        a = wa[k]
+        if k < mb:
+            b, dk = wb[k], d[k]
+            for i, (x, y) in enumerate(zip(px, py, strict=True)):
+                dx, dy = cx - x, cy - y
+                dist = sqrt(dx * dx + dy * dy)
+                f[i] = (f[i] + a * dist) + b * abs(dist - dk)
+        else:
+            for i, (x, y) in enumerate(zip(px, py, strict=True)):
+                dx, dy = cx - x, cy - y
+                f[i] += a * sqrt(dx * dx + dy * dy)
+    return f
+
+
+def _clamp(v: float, lo: float, hi: float) -> float:
+    return lo if v < lo else (hi if v > hi else v)
+
+
+def minimize_reference(
+    cost: DistanceCost, key: int, seeds, h: float, settings: SwarmSettings, out=None
+) -> tuple[complex, float]:
+    """The C kernel (``_pso_c.minimize``) in plain Python: the same loops, the same operations in
+    the same order, so the same floats to the bit. Returns ``(h*, Λ(h*) without the constant)``.
+    ``out``: an optional list that receives the final 7p floats of the C's ``out`` buffer
+    (x_a, y_a, x_b, y_b, pbest x, pbest y, pbest costs)."""
+    p, it = settings.particles, settings.iterations
+    w, c1, c2 = settings.inertia, settings.cognitive, settings.social
+    cen = [(z.real, z.imag) for z in cost.centres.tolist()]
+    d, wb, wa, mb = cost.d_m.tolist(), cost.wb.tolist(), cost.wa.tolist(), cost.d_m.size
+    two32 = 2.0**-32
+    w2, wx = it * p, 2 * it * p
+    wv = wx + p
+    ax, ay, bx, by = [0.0] * p, [0.0] * p, [0.0] * p, [0.0] * p
+    for i in range(p):
+        zx, zv = _word(key, wx + i), _word(key, wv + i)
+        ax[i] = (zx >> 32) * two32 * (2.0 * h) - h
+        ay[i] = (zx & 0xFFFFFFFF) * two32 * (2.0 * h) - h
+        bx[i] = ((zv >> 32) * two32 - 0.5) * -h + ax[i]
+        by[i] = ((zv & 0xFFFFFFFF) * two32 - 0.5) * -h + ay[i]
+    for i, z in enumerate(list(seeds)[:p]):
+        z = complex(z)
+        ax[i] = bx[i] = _clamp(z.real, -h, h)
+        ay[i] = by[i] = _clamp(z.imag, -h, h)
+    pbc = _cost_all(ax, ay, cen, d, wb, wa, mb)
+    px, py = list(ax), list(ay)
+    gi = 0
+    for i in range(p):
+        if pbc[i] < pbc[gi]:
+            gi = i
+    gcost, gx, gy = pbc[gi], px[gi], py[gi]
+    for k in range(it):
+        odd = k & 1
+        nx, ny = (ax, ay) if odd else (bx, by)
+        newx, newy = [0.0] * p, [0.0] * p
+        for i in range(p):
+            z1, z2 = _word(key, k * p + i), _word(key, w2 + k * p + i)
+            k2x, k2y = (z1 >> 32) * two32 * c1, (z1 & 0xFFFFFFFF) * two32 * c1
+            k3x, k3y = (z2 >> 32) * two32 * c2, (z2 & 0xFFFFFFFF) * two32 * c2
+            phx, phy = (1.0 + w) - (k2x + k3x), (1.0 + w) - (k2y + k3y)
+            kax, kbx = (-w, phx) if odd else (phx, -w)
+            kay, kby = (-w, phy) if odd else (phy, -w)
+            vx = (kax * ax[i] + k2x * px[i]) + (kbx * bx[i] + k3x * gx)
+            vy = (kay * ay[i] + k2y * py[i]) + (kby * by[i] + k3y * gy)
+            newx[i], newy[i] = _clamp(vx, -h, h), _clamp(vy, -h, h)
+        nx[:], ny[:] = newx, newy
+        f = _cost_all(nx, ny, cen, d, wb, wa, mb)
+        bi = -1
+        for i in range(p):
+            if f[i] < pbc[i]:
+                pbc[i], px[i], py[i] = f[i], nx[i], ny[i]
+            if bi < 0 or pbc[i] < pbc[bi]:
+                bi = i
+        if pbc[bi] < gcost:
+            gcost, gx, gy = pbc[bi], px[bi], py[bi]
+    if out is not None:
+        out[:] = ax + ay + bx + by + px + py + pbc
+    return complex(gx, gy), gcost
 
 
 @dataclass(frozen=True)
@@ -193,12 +306,15 @@ class SwarmSolver:
 
     def __init__(self, settings: SwarmSettings, rng: np.random.Generator, kernel: str = "auto"):
         s = settings
-        if kernel not in ("auto", "c", "numpy"):
-            raise ValueError(f"kernel must be auto, c or numpy (got {kernel!r})")
+        if kernel not in ("auto", "c", "numpy", "python"):
+            raise ValueError(f"kernel must be auto, c, numpy or python (got {kernel!r})")
         if kernel == "c" and _pso_c is None:
             raise ValueError("the compiled PSO kernel is not built in this install (kernel='c')")
-        #: "c" or "numpy": the same algorithm and RNG use; C avoids NumPy's per-call overhead
-        self.kernel = "c" if kernel in ("auto", "c") and _pso_c is not None else "numpy"
+        #: "c", "numpy" or "python": the same algorithm and RNG use; C avoids NumPy's per-call
+        #: overhead, "python" is the C's plain-Python reference
+        if kernel == "auto":
+            kernel = "c" if _pso_c is not None else "numpy"
+        self.kernel = kernel
         if s.particles < 2 or s.iterations < 1:
             raise ValueError(
                 f"swarm needs >= 2 particles and >= 1 iteration (got {s.particles}, {s.iterations})"
@@ -268,6 +384,9 @@ class SwarmSolver:
                 s.cognitive,
                 s.social,
             )
+            return h, best + cost.const
+        if self.kernel == "python":
+            h, best = minimize_reference(cost, int(key), seeds, h_max_m, s)
             return h, best + cost.const
         b = self._buffers(cost)
         m = cost.rows

@@ -32,8 +32,14 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 from numpy.typing import ArrayLike
 
+from flightd.compiled import use_compiled
 from flightd.control.position import target_yaw_rad
-from flightd.planning.pso import KERNELS, DistanceCost, SwarmSettings, SwarmSolver
+from flightd.planning.pso import KERNELS, DistanceCost, SwarmSettings, SwarmSolver, _pso_c
+
+#: ``FLIGHTD_PURE_PLANNER=1`` makes ``step="auto"`` run the Python step around the PSO kernel
+PURE_PLANNER_ENV = "FLIGHTD_PURE_PLANNER"
+#: parameters beyond this magnitude run the Python step (the compiled one bounds its arithmetic)
+_C_PARAM_BOUND = 1e6
 
 
 @dataclass(frozen=True)
@@ -258,9 +264,16 @@ def _many_xy(values) -> list[complex] | None:
 
 
 class SurroundPlanner:
-    """Eqs. 21–25 for vehicle ``vehicle_id``. Keeps a warm start and a seeded RNG between calls."""
+    """Eqs. 21–25 for vehicle ``vehicle_id``. Keeps a warm start and a seeded RNG between calls.
 
-    def __init__(self, params: PlannerParams, vehicle_id: int):
+    ``step``: ``"auto"`` (the compiled step, ``_pso_c.plan_step``, where it is built, the PSO
+    kernel is the compiled one and ``FLIGHTD_PURE_PLANNER`` is not ``"1"``), ``"c"`` (ValueError
+    where it cannot run) or ``"python"``. Both give the same results to the bit; the compiled
+    one hands any input it does not take (another type, a non-finite or huge value) to the
+    Python before it changes anything.
+    """
+
+    def __init__(self, params: PlannerParams, vehicle_id: int, step: str = "auto"):
         bad = planner_param_violations(params)
         if bad:
             raise ValueError("planner parameters: " + "; ".join(bad))
@@ -275,12 +288,63 @@ class SurroundPlanner:
         self._h_max = params.h_max_m
         self._hinge0 = collision_hinge_m(params)
         self._reach0 = self._hinge0 + math.sqrt(2.0) * self._h_max + 1e-9
+        floats = (
+            params.target_distance_m,
+            params.safety_distance_m,
+            params.gamma,
+            params.rho,
+            params.tie_break,
+            params.period_s,
+            self._h_max,
+            params.omega_step_m,
+            params.collision_weight,
+            params.spacing_weight,
+            params.reference_leash_m,
+            params.slot_gain,
+            params.collision_lookahead_s,
+            params.radial_trim_gain,
+            self._hinge0,
+            self._reach0,
+            params.altitude_m,
+            params.inertia,
+            params.cognitive,
+            params.social,
+        )
+        floats = tuple(float(x) for x in floats)
+        runnable = (
+            _pso_c is not None
+            and params.pso_kernel in ("auto", "c")
+            and all(abs(x) <= _C_PARAM_BOUND for x in floats)
+        )
+        if step == "c" and _pso_c is not None and not runnable:
+            raise ValueError(
+                "the compiled planner step needs the compiled PSO kernel and parameters below 1e6"
+            )
+        #: which implementation runs the step around the PSO kernel: "c" or "python"
+        compiled = use_compiled(
+            step, _pso_c is not None, name="step", what="planner step", pure_env=PURE_PLANNER_ENV
+        )
+        self.step = "c" if compiled and runnable else "python"
+        self._c_params = (
+            _pso_c.params(
+                floats,
+                self.vehicle_id,
+                params.particles,
+                params.iterations,
+                params.target_feedforward,
+                params.spacing_mode == "chord",
+                params.speed_bound == "disc",
+            )
+            if self.step == "c"
+            else None
+        )
         self.reset()
 
     def reset(self) -> None:
         """Forget the warm start, the reference and the last yaw; restart the RNG from the seed."""
         self._rng = np.random.default_rng([self.params.seed, self.vehicle_id])
         self._solver = SwarmSolver(self._settings, self._rng, kernel=self.params.pso_kernel)
+        self._raw = self._rng.bit_generator.random_raw  # the compiled step draws its key itself
         self._last_h: complex | None = None
         self._ref: complex | None = None
         self._last_yaw = 0.0
@@ -310,7 +374,7 @@ class SurroundPlanner:
         pi = _xy(own_p_m, "own position")
         pb = pi if base_p_m is None else _xy(base_p_m, "base position")
         pt, peer_xy, obs, own_v, ff = self._inputs(target_p_m, peers, obstacles_xy, target_v_m_s, own_v_m_s)
-        return self._cost(pi, pb, pt, peer_xy, obs, own_v, ff)
+        return self._cost(pi, pb, pt, peer_xy, obs, own_v, ff, self._radial_trim)
 
     def _inputs(self, target_p_m, peers, obstacles_xy, target_v_m_s, own_v_m_s):
         """Validated inputs other than the own position: target, peers, obstacles, own velocity
@@ -349,8 +413,10 @@ class SurroundPlanner:
         obs: list[complex],
         own_v: complex | None,
         ff: complex,
+        trim: float,
     ) -> tuple[DistanceCost, dict]:
-        """:meth:`build_cost` on validated inputs (complex ENU xy, see :meth:`_inputs`)."""
+        """:meth:`build_cost` on validated inputs (complex ENU xy, see :meth:`_inputs`) and the
+        radial trim ``trim`` [m]."""
         prm = self.params
         n = 1 + len(peer_xy)
         r = prm.target_distance_m
@@ -374,7 +440,7 @@ class SurroundPlanner:
 
         rel_b = pb - pt
         d_b = abs(rel_b)
-        r_ref = r - self._radial_trim  # radius of the reference circle (see plan())
+        r_ref = r - trim  # radius of the reference circle (see plan())
         two_pi = 2.0 * math.pi
         slot_err = 0.0
         gap_prev = gap_next = 0.0
@@ -502,6 +568,30 @@ class SurroundPlanner:
         }
         return cost, info
 
+    def _begin(self, own_p_m, target_p_m, peers, obstacles_xy, target_v_m_s, own_v_m_s):
+        """The step's part before the PSO, changing nothing: ``(trim, cost, info)``, the radial
+        trim of this step, the cost rows and :meth:`build_cost`'s dict (what ``_pso_c.plan_step``
+        computes with ``rows_only``). Validates every input (ValueError naming the bad one)."""
+        prm = self.params
+        own = _xy(own_p_m, "own position")
+        tgt, peer_xy, obs, own_v, ff = self._inputs(target_p_m, peers, obstacles_xy, target_v_m_s, own_v_m_s)
+        trim = self._radial_trim
+        if prm.reference_leash_m > 0 and prm.radial_trim_gain > 0:
+            # Integral trim of the reference radius on the measured distance error near the
+            # circle: eq. 5 lags a circular reference outwards (no acceleration feed-forward;
+            # docs/planner.md#radial-trim), the trim moves the reference in by as much.
+            e = abs(own - tgt) - prm.target_distance_m
+            if abs(e) < 0.2:
+                trim = min(0.2, max(-0.2, trim + prm.radial_trim_gain * e))
+        base = own
+        if prm.reference_leash_m > 0 and self._ref is not None:
+            # plan from the last reference (a trajectory), kept on a leash to the vehicle
+            d = self._ref - own
+            dist = abs(d)
+            base = self._ref if dist <= prm.reference_leash_m else own + d * (prm.reference_leash_m / dist)
+        cost, info = self._cost(own, base, tgt, peer_xy, obs, own_v, ff, trim)
+        return trim, cost, info
+
     def plan(
         self,
         own_p_m: ArrayLike,
@@ -518,25 +608,32 @@ class SurroundPlanner:
 
         Raises ValueError on any non-finite or malformed input (nothing is planned then).
         """
+        if self._c_params is not None:
+            r = _pso_c.plan_step(
+                self._c_params,
+                own_p_m,
+                target_p_m,
+                peers,
+                obstacles_xy,
+                target_v_m_s,
+                own_v_m_s,
+                self._last_h,
+                self._ref,
+                self._last_yaw,
+                self._radial_trim,
+                self._raw,
+                False,
+            )
+            if r is not None:
+                h, value, pd, yaw, trim, out, omega_i, slot_angle, n, ring, spacing = r
+                self._radial_trim, self._last_h, self._ref, self._last_yaw = trim, h, pd, yaw
+                out = np.array(out)
+                return PlanOutput(
+                    out[0:3], out[3:6], yaw, omega_i, value, slot_angle, out[6:8], out[8:10], n, ring, spacing
+                )
         prm = self.params
-        own = _xy(own_p_m, "own position")
-        # every input is validated before any state changes: a rejected call leaves no trace
-        tgt, peer_xy, obs, own_v, ff = self._inputs(target_p_m, peers, obstacles_xy, target_v_m_s, own_v_m_s)
-        if prm.reference_leash_m > 0 and prm.radial_trim_gain > 0:
-            # Integral trim of the reference radius on the measured distance error near the
-            # circle: eq. 5 lags a circular reference outwards (no acceleration feed-forward;
-            # docs/planner.md#radial-trim), the trim moves the reference in by as much.
-            e = abs(own - tgt) - prm.target_distance_m
-            if abs(e) < 0.2:
-                trim = self._radial_trim + prm.radial_trim_gain * e
-                self._radial_trim = min(0.2, max(-0.2, trim))
-        base = own
-        if prm.reference_leash_m > 0 and self._ref is not None:
-            # plan from the last reference (a trajectory), kept on a leash to the vehicle
-            d = self._ref - own
-            dist = abs(d)
-            base = self._ref if dist <= prm.reference_leash_m else own + d * (prm.reference_leash_m / dist)
-        cost, info = self._cost(own, base, tgt, peer_xy, obs, own_v, ff)
+        trim, cost, info = self._begin(own_p_m, target_p_m, peers, obstacles_xy, target_v_m_s, own_v_m_s)
+        self._radial_trim = trim
         eta, ff = info["eta"], info["ff"]
         seeds = [eta + ff, 0j]
         if self._last_h is not None:
@@ -545,7 +642,7 @@ class SurroundPlanner:
         h, value = self._solver.minimize(cost, h_max, seeds)
         if prm.speed_bound == "disc" and abs(h) > h_max:
             h *= h_max / abs(h)
-            value = float(cost.values(np.array([h]))[0])
+            value = cost.value_at(h)
         self._last_h = h
         pd = info["base"] + h
         self._ref = pd
