@@ -145,7 +145,13 @@ _COORD = st.one_of(_FINITE, _FINITE, _FINITE, _FINITE, _FINITE, _FINITE, _ODD)
 def _position(draw, three=None, coord=_COORD):
     n = draw(st.sampled_from([2, 3])) if three is None else (3 if three else 2)
     xs = [draw(coord) for _ in range(n)]
-    return tuple(xs) if draw(st.booleans()) else list(xs)
+    kind = draw(st.integers(0, 29))
+    if kind == 0:
+        return np.array(xs)  # as the peer table holds them
+    if kind == 1:
+        # strided or (1, n): the Python takes them, the C hands them over
+        return np.repeat(xs, 2)[::2] if draw(st.booleans()) else np.array([xs])
+    return tuple(xs) if kind < 20 else list(xs)
 
 
 @st.composite
@@ -198,10 +204,13 @@ def _planner(prm, vid, state, step):
     return p
 
 
-def _huge(inputs) -> bool:
-    """Whether any input number is beyond what the C takes (it then hands over to the Python)."""
+def _not_taken(inputs) -> bool:
+    """Whether an input is of a form the C does not take (it then hands over to the Python): a
+    number beyond 1e100, an array that is not one-dimensional and contiguous."""
 
     def walk(v):
+        if isinstance(v, np.ndarray):
+            return v.ndim != 1 or not v.flags.c_contiguous or walk(v.tolist())
         if isinstance(v, dict):
             return any(walk(x) for x in v.values())
         if isinstance(v, (list, tuple)):
@@ -231,8 +240,8 @@ def test_cost_rows_match_the_python_bit_for_bit(sc):
         assert got is None  # the C hands a refused step to the Python
         return
     if got is None:
-        # handed over although the Python plans: only for numbers the C does not take
-        assert _huge(inputs)
+        # handed over although the Python plans: only for inputs the C does not take
+        assert _not_taken(inputs)
         return
     centres, d, wb, wa, const, ing, trim_c = got
     assert bits(centres) == bits(cost.centres.tolist())
@@ -249,8 +258,13 @@ def test_inputs_the_c_does_not_take_go_to_the_python():
     p = SurroundPlanner(PlannerParams(), 1)
     ok = ((1.5, 0.0, 1.5), (0.0, 0.0, 0.0), {2: (-1.5, 0.0, 1.5)}, (), None, None)
     assert _rows_c(p, ok) is not None
+    assert _rows_c(p, (np.array(ok[0]), np.array(ok[1]), {2: np.array(ok[2][2])}, *ok[3:])) is not None
     odd = [
-        (np.array([1.5, 0.0, 1.5]), *ok[1:]),  # an array
+        (np.array([1.5, 0.0, 1.5], dtype=np.float32), *ok[1:]),  # an array of float32
+        (np.array([[1.5, 0.0, 1.5]]), *ok[1:]),  # an array of shape (1, 3)
+        (np.array([1.5, 0.0, 1.5, 2.0, 0.0, 1.5])[::2], *ok[1:]),  # a strided array
+        (np.array([1.5, 0.0, 1.5]).astype(">f8"), *ok[1:]),  # big-endian
+        (memoryview(b"123456789012345678901234"), *ok[1:]),  # bytes
         ((1.5, 0, 1.5), *ok[1:]),  # an int component
         ((1.5, 0.0, math.nan), *ok[1:]),  # a non-finite z
         ((1.5, 0.0, 1.5, 0.0), *ok[1:]),  # four components
@@ -326,7 +340,8 @@ def test_refused_and_handed_over_steps_leave_both_alike():
     seq = [
         ((1.5, 0.0, 1.5), (0.0, 0.0, 0.0), peers),
         ((1.5, math.nan, 1.5), (0.0, 0.0, 0.0), peers),  # refused: nothing changes
-        (np.array([1.5, 0.01, 1.5]), (0.0, 0.0, 0.0), peers),  # an array: the Python plans
+        (np.array([1.5, 0.01, 1.5], dtype=np.float32), (0.0, 0.0, 0.0), peers),  # the Python plans
+        (np.array([1.5, 0.01, 1.5]), (0.0, 0.0, 0.0), peers),  # an array: the C plans
         ((1.5, 0.02, 1.5), (0.0, 0.0, 0.0), {**peers, 1: (0.0, 0.0)}),  # own id: refused
         ((1.5, 0.02, 1.5), (0.0, 0.0, 0.0), {2: (1.5, 0.02, 1.5)}),  # coincident peer
         ((1.5, 0.02, 1.5), (1.5, 0.02, 0.0), {}),  # alone, on the target

@@ -342,9 +342,29 @@ static inline int py_exp(double x, double *out) {
 /* inputs beyond this magnitude go to the Python (no sum or product of them can overflow) */
 #define BIG 1e100
 
-/* a position: tuple or list of 2 or 3 finite Python floats (|x|, |y| <= BIG); 0: not handled */
+/* a position: a one-dimensional contiguous float64 buffer (a NumPy array) of 2 or 3 values */
+static int read_xy_buffer(PyObject *o, cx *z) {
+    Py_buffer b;
+    if (PyObject_GetBuffer(o, &b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    int ok = b.ndim == 1 && b.itemsize == 8 && b.format && strcmp(b.format, "d") == 0 &&
+             (b.shape[0] == 2 || b.shape[0] == 3);
+    if (ok) {
+        const double *v = b.buf;
+        ok = fabs(v[0]) <= BIG && fabs(v[1]) <= BIG && (b.shape[0] == 2 || isfinite(v[2]));
+        z->re = v[0];
+        z->im = v[1];
+    }
+    PyBuffer_Release(&b);
+    return ok;
+}
+
+/* a position: tuple or list of 2 or 3 finite Python floats (|x|, |y| <= BIG), or a float64
+ * array of as many; 0: not handled */
 static int read_xy(PyObject *o, cx *z) {
-    if (!PyTuple_CheckExact(o) && !PyList_CheckExact(o)) return 0;
+    if (!PyTuple_CheckExact(o) && !PyList_CheckExact(o)) return PyObject_CheckBuffer(o) && read_xy_buffer(o, z);
     Py_ssize_t n = PySequence_Fast_GET_SIZE(o);
     if (n != 2 && n != 3) return 0;
     PyObject **it = PySequence_Fast_ITEMS(o);
