@@ -2,7 +2,8 @@
 
 Run: ``python benchmarks/bench_planner.py [--reps N]``. Prints the machine, then medians of
 - the PSO kernel alone (flightd.planning.pso.SwarmSolver.minimize) on one step's cost,
-- a whole SurroundPlanner.plan() call (validation + cost construction + PSO),
+- a whole SurroundPlanner.plan() call (validation + cost construction + PSO): the compiled step
+  (one ``_pso_c.plan_step`` call) and the Python step around the compiled kernel,
 - a plain vectorised numpy PSO (allocating, per-iteration random draws) on the same cost,
 - pyswarms.single.GlobalBestPSO on the same cost, particle count and iteration budget,
 interleaved in one run so that machine load hits all of them alike.
@@ -82,6 +83,8 @@ def main() -> int:
     solver = SwarmSolver(settings, np.random.default_rng(0))
     solver_np = SwarmSolver(settings, np.random.default_rng(0), kernel="numpy")
     planner_np = SurroundPlanner(dataclasses.replace(prm, pso_kernel="numpy"), 1)
+    # the Python step around the compiled kernel (the reference of the compiled step)
+    planner_py = SurroundPlanner(prm, 1, step="python") if hasattr(planner, "step") else None
     seeds = [info["eta"]]
     rng_plain = np.random.default_rng(1)
     bounds = (np.array([-h_max, -h_max]), np.array([h_max, h_max]))
@@ -93,8 +96,15 @@ def main() -> int:
 
     cases = {
         f"kernel ({solver.kernel}, SwarmSolver.minimize)": lambda: solver.minimize(cost, h_max, seeds),
-        f"whole step ({solver.kernel}, SurroundPlanner.plan)": lambda: planner.plan(own, tgt, peers),
+        f"whole step ({getattr(planner, 'step', solver.kernel)}, SurroundPlanner.plan)": lambda: planner.plan(
+            own, tgt, peers
+        ),
         "kernel (numpy, SwarmSolver.minimize)": lambda: solver_np.minimize(cost, h_max, seeds),
+        **(
+            {f"whole step (Python step, {solver.kernel} kernel)": lambda: planner_py.plan(own, tgt, peers)}
+            if planner_py is not None
+            else {}
+        ),
         "whole step (numpy, SurroundPlanner.plan)": lambda: planner_np.plan(own, tgt, peers),
         "plain vectorised numpy PSO": lambda: plain_numpy_pso(cost, h_max, settings, rng_plain),
         f"pyswarms {pyswarms.__version__} GlobalBestPSO": run_pyswarms,

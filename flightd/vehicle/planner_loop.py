@@ -40,7 +40,10 @@ def make_planner(cfg):
         from flightd.planning.surround import SurroundPlanner
 
         params = make_planner_params(cfg)
-        return SurroundPlanner(params, cfg.vehicle_id), hasattr(params, "reference_leash_m")
+        planner = SurroundPlanner(params, cfg.vehicle_id)
+        step = "compiled" if getattr(planner, "step", "python") == "c" else "Python"
+        log.info("vehicle %d: planner step %s", cfg.vehicle_id, step)
+        return planner, hasattr(params, "reference_leash_m")
     except Exception as exc:
         log.error("planner unavailable (%s): the vehicle can take off, hold and land but not track", exc)
         return None, False
