@@ -216,6 +216,8 @@ class PlanOutput:
     n_vehicles: int = 1  # formation size used (1 + live peers)
     ring_neighbours: tuple[int, ...] = ()  # ids of the previous and next vehicle in angular order
     spacing_m: float = 0.0  # desired ring-neighbour distance 2 d_iT sin(π/n) (0 when alone)
+    #: the arrays' ten values as Python floats: p_d_m (3), v_d_m_s (3), h_m (2), eta_m (2)
+    floats: list[float] | None = None
 
 
 def _xy(value, what: str) -> complex:
@@ -627,9 +629,9 @@ class SurroundPlanner:
             if r is not None:
                 h, value, pd, yaw, trim, out, omega_i, slot_angle, n, ring, spacing = r
                 self._radial_trim, self._last_h, self._ref, self._last_yaw = trim, h, pd, yaw
-                out = np.array(out)
+                a = np.array(out)
                 return PlanOutput(
-                    out[0:3], out[3:6], yaw, omega_i, value, slot_angle, out[6:8], out[8:10], n, ring, spacing
+                    a[0:3], a[3:6], yaw, omega_i, value, slot_angle, a[6:8], a[8:10], n, ring, spacing, out
                 )
         prm = self.params
         trim, cost, info = self._begin(own_p_m, target_p_m, peers, obstacles_xy, target_v_m_s, own_v_m_s)
@@ -649,21 +651,19 @@ class SurroundPlanner:
         yaw = target_yaw_rad((pd.real, pd.imag), (info["target"].real, info["target"].imag), self._last_yaw)
         self._last_yaw = yaw
         period = prm.period_s
-        # one array, four disjoint views (one NumPy conversion instead of four)
-        out = np.array(
-            [
-                pd.real,
-                pd.imag,
-                prm.altitude_m,
-                h.real / period,
-                h.imag / period,
-                0.0,
-                h.real,
-                h.imag,
-                eta.real,
-                eta.imag,
-            ]
-        )
+        floats = [
+            pd.real,
+            pd.imag,
+            float(prm.altitude_m),
+            h.real / period,
+            h.imag / period,
+            0.0,
+            h.real,
+            h.imag,
+            eta.real,
+            eta.imag,
+        ]
+        out = np.array(floats)  # one array, four disjoint views (one NumPy conversion instead of four)
         return PlanOutput(
             p_d_m=out[0:3],
             v_d_m_s=out[3:6],
@@ -676,4 +676,5 @@ class SurroundPlanner:
             n_vehicles=int(info["n"]),
             ring_neighbours=tuple(info["ring"]),
             spacing_m=float(info["spacing_m"]),
+            floats=floats,
         )

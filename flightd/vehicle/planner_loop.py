@@ -177,10 +177,16 @@ class PlannerLoop:
         dt = time.perf_counter() - t0
         p_d = np.asarray(out.p_d_m, dtype=float)
         v_d = np.asarray(out.v_d_m_s, dtype=float)
-        step = np.array(out.h_m, dtype=float).reshape(2)  # own copy: out's arrays share a buffer
         yaw = float(out.yaw_rad)
-        p_d_l, v_d_l, step_l = p_d.tolist(), v_d.tolist(), step.tolist()
-        values = p_d_l + v_d_l + step_l
+        floats = getattr(out, "floats", None)  # SurroundPlanner's: the arrays' values as floats
+        if floats is not None:
+            values = floats[0:8]
+            p_d_l, v_d_l = values[0:3], values[3:6]
+            step = np.array(values[6:8])  # own copy: out's arrays share a buffer
+        else:
+            step = np.array(out.h_m, dtype=float).reshape(2)
+            p_d_l, v_d_l, step_l = p_d.tolist(), v_d.tolist(), step.tolist()
+            values = p_d_l + v_d_l + step_l
         values.append(yaw)
         if not all_finite(values):
             self._error("planner produced a non-finite reference: ignored")
