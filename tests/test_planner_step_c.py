@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import random
 import struct
 
@@ -31,6 +32,8 @@ from flightd.planning.pso import DistanceCost, SwarmSettings, minimize_reference
 from flightd.planning.surround import PlannerParams, SurroundPlanner
 
 _pso_c = pso._pso_c
+#: generated cases per property (``FLIGHTD_PLANNER_EXAMPLES=5000`` for a longer run)
+EXAMPLES = int(os.environ.get("FLIGHTD_PLANNER_EXAMPLES", "400"))
 pytestmark = pytest.mark.skipif(_pso_c is None, reason="the compiled planner step (_pso_c.c) is not built")
 
 
@@ -226,7 +229,7 @@ def _rows_c(p: SurroundPlanner, inputs):
     )
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(_scenario())
 def test_cost_rows_match_the_python_bit_for_bit(sc):
     prm, vid, inputs, state = sc
@@ -303,7 +306,7 @@ def _step_both(a: SurroundPlanner, b: SurroundPlanner, inputs):
     return oa
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=max(1, EXAMPLES * 3 // 8), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(_scenario(), st.integers(2, 6), st.randoms(use_true_random=False))
 def test_steps_match_the_python_bit_for_bit(sc, steps, rnd):
     prm, vid, inputs, _ = sc
