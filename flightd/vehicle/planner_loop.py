@@ -40,7 +40,10 @@ def make_planner(cfg):
         from flightd.planning.surround import SurroundPlanner
 
         params = make_planner_params(cfg)
-        return SurroundPlanner(params, cfg.vehicle_id), hasattr(params, "reference_leash_m")
+        planner = SurroundPlanner(params, cfg.vehicle_id)
+        step = "compiled" if getattr(planner, "step", "python") == "c" else "Python"
+        log.info("vehicle %d: planner step %s", cfg.vehicle_id, step)
+        return planner, hasattr(params, "reference_leash_m")
     except Exception as exc:
         log.error("planner unavailable (%s): the vehicle can take off, hold and land but not track", exc)
         return None, False
@@ -174,10 +177,16 @@ class PlannerLoop:
         dt = time.perf_counter() - t0
         p_d = np.asarray(out.p_d_m, dtype=float)
         v_d = np.asarray(out.v_d_m_s, dtype=float)
-        step = np.array(out.h_m, dtype=float).reshape(2)  # own copy: out's arrays share a buffer
         yaw = float(out.yaw_rad)
-        p_d_l, v_d_l, step_l = p_d.tolist(), v_d.tolist(), step.tolist()
-        values = p_d_l + v_d_l + step_l
+        floats = getattr(out, "floats", None)  # SurroundPlanner's: the arrays' values as floats
+        if floats is not None:
+            values = floats[0:8]
+            p_d_l, v_d_l = values[0:3], values[3:6]
+            step = np.array(values[6:8])  # own copy: out's arrays share a buffer
+        else:
+            step = np.array(out.h_m, dtype=float).reshape(2)
+            p_d_l, v_d_l, step_l = p_d.tolist(), v_d.tolist(), step.tolist()
+            values = p_d_l + v_d_l + step_l
         values.append(yaw)
         if not all_finite(values):
             self._error("planner produced a non-finite reference: ignored")
