@@ -2,8 +2,9 @@
 
 ``optional=True``: where no C compiler is available the install still succeeds; the planner
 falls back to its pure-NumPy PSO kernel, the control step to its pure Python law, the control
-tick's mocap polls to their pure Python, the peer states' decoder to its regular expression and
-the lockstep simulator to its Python inner step (same results, slower).
+tick's mocap polls to their pure Python, the peer states' decoder to its regular expression, the
+flight log's message packing to its Python and the lockstep simulator to its Python inner step
+(same results, slower).
 """
 
 from setuptools import Extension, setup
@@ -37,6 +38,13 @@ setup(
             sources=["flightd/io/_mocap_c.c"],
             # the pure poll's arithmetic to the bit, as for the law
             extra_compile_args=["-O3", "-fno-math-errno", "-ffp-contract=off"],
+            optional=True,
+        ),
+        Extension(
+            "flightd.io._flightlog_c",
+            sources=["flightd/io/_flightlog_c.c"],
+            # no arithmetic: floats are formatted by the interpreter's own repr
+            extra_compile_args=["-O2"],
             optional=True,
         ),
         Extension(

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import collections
 import io
-import itertools
 import json
 import logging
 import math
@@ -72,9 +71,26 @@ from mcap.records import (
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from flightd.compiled import use_compiled
 from flightd.io import foxglove_schemas
 
+try:  # the optional compiled message packing (setup.py); the Python below is its reference
+    from flightd.io import _flightlog_c
+except ImportError:  # not built: the Python packs
+    _flightlog_c = None
+if _flightlog_c is not None and getattr(_flightlog_c, "API", None) != 1:
+    _flightlog_c = None
+
 log = logging.getLogger(__name__)
+
+#: Python encoder → its compiled twin in ``flightd.io._flightlog_c``, for the records the
+#: compiled packing encodes itself (the extension's own dict, filled by the encoders' module,
+#: :mod:`flightd.vehicle.outputs`); empty where the extension is not built
+COMPILED_ENCODERS: dict[Callable[[Any], bytes], Callable[[Any], bytes | None]] = (
+    {} if _flightlog_c is None else _flightlog_c.ENCODERS
+)
+#: the compiled message packing is built in this install
+COMPILED_PACK = _flightlog_c is not None
 
 _NUM = {"type": "number"}
 _VEC3 = {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}
@@ -270,6 +286,7 @@ class _McapFile:
     specification, one ``struct`` call per message, so that a batch of records costs a few
     Python operations per record instead of the library's per-field calls.
     ``on_encode_error(topic, exc)``: told of a queued value that its encoder refused.
+    ``compiled``: pack runs of usual messages with ``_flightlog_c.pack`` (it must be built).
     """
 
     def __init__(
@@ -278,15 +295,18 @@ class _McapFile:
         chunk_size: int,
         compression: CompressionType,
         on_encode_error: Callable[[str, BaseException], None],
+        compiled: bool = False,
     ):
         self._f = f
+        self._c_pack = _flightlog_c.pack if compiled else None
         self._pos = 0  # bytes written to f: records' offsets, without asking the file
         self._chunk_size = int(chunk_size)
         self._compression, self._compress = _compressor(compression)
         self._on_encode_error = on_encode_error
         self._schemas: list[Schema] = []
         self._channel_records: list[Channel] = []
-        #: topic -> [channel id, next sequence, this chunk's (log time, offset) of its messages]
+        #: topic -> [channel id, next sequence, this chunk's log time, offset, log time, offset, …
+        #: of its messages (flat)]
         self._channels: dict[str, list] = {}
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
@@ -349,16 +369,35 @@ class _McapFile:
         from :meth:`FlightLog.log`, ``(topic, t_ns, encode, values)`` from
         :meth:`FlightLog.log_values` (encoded and checked here), and the stop marker. A chunk
         that passes ``chunk_size`` bytes is closed and written at once. Returns the messages
-        added and whether the stop marker was in the batch."""
+        added and whether the stop marker was in the batch.
+
+        With the compiled packing, runs of usual items go through one C call
+        (``_flightlog_c.pack``, on these same objects); each item it leaves takes the Python
+        below, which is the reference."""
         channels = self._channels
         parts = self._parts
         append = parts.append
         pack = _MESSAGE_HEAD.pack
         limit = self._chunk_size
+        c_pack = self._c_pack
+        encoders = COMPILED_ENCODERS
         size, lo, hi = self._size, self._lo, self._hi
         n = 0
         stop = False
-        for item in batch:
+        i, end = 0, len(batch)
+        while i < end:
+            if c_pack is not None:
+                i, size, lo, hi, k = c_pack(batch, i, channels, parts, size, lo, hi, limit, encoders)
+                n += k
+                if size > limit:
+                    self._size, self._lo, self._hi = size, lo, hi
+                    self.close_chunk()
+                    size, lo, hi = 0, self._lo, self._hi
+                    continue
+                if i == end:
+                    break
+            item = batch[i]
+            i += 1
             if item is _STOP:
                 stop = True
                 continue  # anything behind the marker raced in before close(): keep it
@@ -379,7 +418,9 @@ class _McapFile:
                 ch = self.channel(topic)
             seq = ch[1]
             ch[1] = seq + 1
-            ch[2].append((t_ns, size))
+            entries = ch[2]
+            entries.append(t_ns)
+            entries.append(size)
             length = len(data)
             append(pack(Opcode.MESSAGE, 22 + length, ch[0], seq, t_ns, t_ns))
             append(data)
@@ -427,10 +468,10 @@ class _McapFile:
         for cid, _, entries in self._channels.values():
             if not entries:
                 continue
-            flat = list(itertools.chain.from_iterable(entries))
+            k = len(entries)
+            rec = _MESSAGE_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 8 * k, cid, 8 * k)
+            rec += struct.pack(f"<{k}Q", *entries)
             entries.clear()
-            rec = _MESSAGE_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 8 * len(flat), cid, 8 * len(flat))
-            rec += struct.pack(f"<{len(flat)}Q", *flat)
             offsets[cid] = at
             at += len(rec)
             records.append(rec)
@@ -497,6 +538,18 @@ class _McapFile:
         self._write(MCAP_MAGIC)
 
 
+#: set to "1": the flight logs pack their messages in Python even where the compiled packing is built
+PURE_ENV = "FLIGHTD_PURE_FLIGHTLOG"
+_said: set[str] = set()
+
+
+def _say_packing(packing: str) -> None:
+    """Log once per process who packs the flight logs' messages (any thread)."""
+    if packing not in _said:
+        _said.add(packing)
+        log.info("flight log: messages packed by %s", "the compiled packing" if packing == "c" else "Python")
+
+
 class FlightLog:
     """Non-blocking MCAP flight log.
 
@@ -514,7 +567,8 @@ class FlightLog:
     After a write error the file ends at its last whole record (:func:`read_messages` reads it)
     and every record from then on is dropped and counted; the writer does not retry. ``opener``:
     how the file is opened (default: exclusive create, binary); tests use it for a file whose
-    writes block.
+    writes block. ``compiled``: ``"auto"`` (the compiled message packing where it is built,
+    unless ``FLIGHTD_PURE_FLIGHTLOG=1``), ``"c"`` or ``"python"``; the file's bytes are the same.
     """
 
     def __init__(
@@ -528,7 +582,17 @@ class FlightLog:
         compression: CompressionType = CompressionType.ZSTD,
         metadata: Mapping[str, str] | None = None,
         opener: Callable[[Path], BinaryIO] | None = None,
+        compiled: str = "auto",
     ):
+        #: "c" or "python": who packs the messages (the same bytes either way)
+        self.packing = (
+            "c"
+            if use_compiled(
+                compiled, COMPILED_PACK, name="compiled", what="flight log packing", pure_env=PURE_ENV
+            )
+            else "python"
+        )
+        _say_packing(self.packing)
         self.path = Path(path)
         self.flush_period_s = float(flush_period_s)
         self.batch_period_s = min(float(batch_period_s), self.flush_period_s)
@@ -658,7 +722,9 @@ class FlightLog:
 
     def _open(self) -> None:
         self._file = self._opener(self.path)
-        self._mcap = _McapFile(self._file, self._chunk_size, self._compression, self._encode_failed)
+        self._mcap = _McapFile(
+            self._file, self._chunk_size, self._compression, self._encode_failed, self.packing == "c"
+        )
         self._mcap.start(profile="", library="flightd")
         if self._metadata:
             self._mcap.add_metadata("flight", {str(k): str(v) for k, v in self._metadata.items()})

@@ -36,6 +36,11 @@ from flightd.io import wire
 from flightd.vehicle import mission as ms
 from flightd.vehicle.state import formation_slot
 
+try:  # the compiled twins of the record encoders below (flightd.io._flightlog_c; optional)
+    from flightd.io import _flightlog_c
+except ImportError:
+    _flightlog_c = None
+
 log = logging.getLogger("flightd.daemon")
 
 #: one ``/state`` record per this many published states
@@ -101,6 +106,7 @@ def encode_setpoint(values: tuple) -> bytes:
     note = sp.note
     if (
         len(floats) == 16
+        and len(sp.reference_m) == len(sp.velocity_ref_m_s) == len(sp.force_n) == 3
         and {*map(type, floats)} == _JUST_FLOAT
         and math.isfinite(sum(floats))
         and type(phase) is str
@@ -252,6 +258,19 @@ def encode_pose_in_frame(values: tuple) -> bytes:
     if parts is None:
         return _encode_json(fx.pose_in_frame(*values))
     return (_POSE_JSON % parts).encode()
+
+
+if _flightlog_c is not None and getattr(_flightlog_c, "API", None) == 1:
+    # the flight log's compiled packing encodes these records itself (the same bytes; what it
+    # leaves, these functions encode)
+    _flightlog_c.ENCODERS.update(
+        {
+            encode_setpoint: _flightlog_c.encode_setpoint,
+            encode_planner: _flightlog_c.encode_planner,
+            encode_frame_transform: _flightlog_c.encode_frame_transform,
+            encode_pose_in_frame: _flightlog_c.encode_pose_in_frame,
+        }
+    )
 
 
 def seen_scene(
