@@ -260,13 +260,20 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_INDEX_HEAD = struct.Struct("<BQHI")
 
 
+#: the chunks' zstd level: 1, not the library's 3; on a tracking daemon's records it took 2 µs
+#: less writer CPU per record (about a ninth of the writer) for files 0.9 % larger
+#: (benchmarks/RESULTS.md); the same frames, read by every zstd decoder
+ZSTD_LEVEL = 1
+
+
 def _compressor(compression: CompressionType) -> tuple[str, Callable[[bytes], bytes]]:
-    """The chunk compression's MCAP name and function, as :class:`mcap.writer.Writer` has them."""
+    """The chunk compression's MCAP name and function, as :class:`mcap.writer.Writer` has them
+    (zstd at :data:`ZSTD_LEVEL`)."""
     if compression == CompressionType.ZSTD:
         import zstandard
 
         # what zstandard.compress does, without a new compression context for every chunk
-        return "zstd", zstandard.ZstdCompressor(level=3).compress
+        return "zstd", zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress
     if compression == CompressionType.LZ4:
         import lz4.frame
 
