@@ -187,9 +187,9 @@ static int plain_ll(PyObject *o, long long *out) {
 
 /* an exact int in [0, 2**64) */
 static int plain_u64(PyObject *o, unsigned long long *out) {
-    if (!PyLong_CheckExact(o) || _PyLong_Sign(o) < 0)
+    if (!PyLong_CheckExact(o))
         return 0;
-    unsigned long long v = PyLong_AsUnsignedLongLong(o);
+    unsigned long long v = PyLong_AsUnsignedLongLong(o); /* OverflowError when negative */
     if (v == (unsigned long long)-1 && PyErr_Occurred()) {
         PyErr_Clear();
         return 0;
@@ -437,6 +437,62 @@ static void put_head(char *p, Py_ssize_t data_len, unsigned cid, uint32_t seq, u
     st_u64(p + 23, t);
 }
 
+/* one (topic, t_ns, data) or (topic, t_ns, encode, values) item, its channel entry `ch`
+ * checked: 1 appended to `parts` and `ch` advanced, 0 left to Python (nothing changed), -1 error */
+static int pack_one(Buf *b, PyObject *item, PyObject *ch, PyObject *parts, PyObject *encoders, uint64_t t,
+                    long long *size) {
+    long long cid, seq;
+    if (!plain_ll(PyList_GET_ITEM(ch, 0), &cid) || !plain_ll(PyList_GET_ITEM(ch, 1), &seq) || cid < 0 ||
+        cid > 0xffff || seq < 0 || seq > 0xffffffffLL)
+        return 0;
+    PyObject *msg;
+    if (PyTuple_GET_SIZE(item) == 3) {
+        PyObject *data = PyTuple_GET_ITEM(item, 2);
+        if (!PyBytes_CheckExact(data))
+            return 0;
+        Py_ssize_t n = PyBytes_GET_SIZE(data);
+        msg = PyBytes_FromStringAndSize(NULL, HEAD + n);
+        if (msg == NULL)
+            return -1;
+        memcpy(PyBytes_AS_STRING(msg) + HEAD, PyBytes_AS_STRING(data), n);
+    } else {
+        PyObject *fn = PyDict_GetItemWithError(encoders, PyTuple_GET_ITEM(item, 2));
+        if (fn == NULL && PyErr_Occurred()) { /* an unhashable encoder: the pure code's */
+            if (!PyErr_ExceptionMatches(PyExc_TypeError))
+                return -1;
+            PyErr_Clear();
+            return 0;
+        }
+        Encoder enc = encoder_of(fn);
+        if (enc == NULL)
+            return 0;
+        b->n = HEAD;
+        int r = enc(b, PyTuple_GET_ITEM(item, 3));
+        if (r <= 0)
+            return r;
+        msg = PyBytes_FromStringAndSize(b->p, b->n);
+        if (msg == NULL)
+            return -1;
+    }
+    Py_ssize_t data_len = PyBytes_GET_SIZE(msg) - HEAD;
+    put_head(PyBytes_AS_STRING(msg), data_len, (unsigned)cid, (uint32_t)seq, t);
+    PyObject *next = PyLong_FromLongLong(seq + 1), *off = PyLong_FromLongLong(*size);
+    int r = -1;
+    if (next != NULL && off != NULL && PyList_Append(parts, msg) == 0) {
+        PyObject *entries = PyList_GET_ITEM(ch, 2);
+        if (PyList_Append(entries, PyTuple_GET_ITEM(item, 1)) == 0 && PyList_Append(entries, off) == 0) {
+            PyList_SetItem(ch, 1, next); /* steals next */
+            next = NULL;
+            *size += HEAD + data_len;
+            r = 1;
+        }
+    }
+    Py_XDECREF(next);
+    Py_XDECREF(off);
+    Py_DECREF(msg);
+    return r;
+}
+
 static PyObject *py_pack(PyObject *m, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 9) {
         PyErr_SetString(PyExc_TypeError, "pack takes 9 arguments");
@@ -465,7 +521,7 @@ static PyObject *py_pack(PyObject *m, PyObject *const *args, Py_ssize_t nargs) {
     Buf b;
     buf_init(&b);
     for (; i < PyList_GET_SIZE(batch); i++) {
-        PyObject *item = PyList_GET_ITEM(batch, i);
+        PyObject *item = PyList_GET_ITEM(batch, i); /* the tuple holds what the encoders read */
         if (!PyTuple_CheckExact(item))
             break;
         Py_ssize_t len = PyTuple_GET_SIZE(item);
@@ -483,60 +539,16 @@ static PyObject *py_pack(PyObject *m, PyObject *const *args, Py_ssize_t nargs) {
         }
         if (!PyList_CheckExact(ch) || PyList_GET_SIZE(ch) != 3 || !PyList_CheckExact(PyList_GET_ITEM(ch, 2)))
             break;
-        long long cid, seq;
-        if (!plain_ll(PyList_GET_ITEM(ch, 0), &cid) || !plain_ll(PyList_GET_ITEM(ch, 1), &seq) || cid < 0 ||
-            cid > 0xffff || seq < 0 || seq > 0xffffffffLL)
+        /* the entry stays ours while an encoder reads attributes (Python code, in principle) */
+        Py_INCREF(item);
+        Py_INCREF(ch);
+        int taken = pack_one(&b, item, ch, parts, encoders, t, &size);
+        Py_DECREF(ch);
+        Py_DECREF(item);
+        if (taken < 0)
+            goto error;
+        if (!taken)
             break;
-        PyObject *msg;
-        if (len == 3) {
-            PyObject *data = PyTuple_GET_ITEM(item, 2);
-            if (!PyBytes_CheckExact(data))
-                break;
-            Py_ssize_t n = PyBytes_GET_SIZE(data);
-            msg = PyBytes_FromStringAndSize(NULL, HEAD + n);
-            if (msg == NULL)
-                goto error;
-            memcpy(PyBytes_AS_STRING(msg) + HEAD, PyBytes_AS_STRING(data), n);
-        } else {
-            PyObject *fn = PyDict_GetItemWithError(encoders, PyTuple_GET_ITEM(item, 2));
-            if (fn == NULL && PyErr_Occurred()) { /* an unhashable encoder: the pure code's */
-                if (!PyErr_ExceptionMatches(PyExc_TypeError))
-                    goto error;
-                PyErr_Clear();
-                break;
-            }
-            Encoder enc = encoder_of(fn);
-            if (enc == NULL)
-                break;
-            b.n = HEAD;
-            int r = enc(&b, PyTuple_GET_ITEM(item, 3));
-            if (r < 0)
-                goto error;
-            if (r == 0)
-                break;
-            msg = PyBytes_FromStringAndSize(b.p, b.n);
-            if (msg == NULL)
-                goto error;
-        }
-        Py_ssize_t data_len = PyBytes_GET_SIZE(msg) - HEAD;
-        put_head(PyBytes_AS_STRING(msg), data_len, (unsigned)cid, (uint32_t)seq, t);
-        PyObject *entries = PyList_GET_ITEM(ch, 2);
-        PyObject *next = PyLong_FromLongLong(seq + 1), *off = PyLong_FromLongLong(size);
-        if (next == NULL || off == NULL || PyList_Append(parts, msg) < 0) {
-            Py_XDECREF(next);
-            Py_XDECREF(off);
-            Py_DECREF(msg);
-            goto error;
-        }
-        Py_DECREF(msg);
-        if (PyList_Append(entries, t_o) < 0 || PyList_Append(entries, off) < 0) {
-            Py_DECREF(next);
-            Py_DECREF(off);
-            goto error;
-        }
-        Py_DECREF(off);
-        PyList_SetItem(ch, 1, next); /* steals next */
-        size += HEAD + data_len;
         if (t < lo)
             lo = t;
         if (t > hi)
