@@ -201,10 +201,17 @@ def test_a_zenoh_sample_kept_past_its_callback_decodes_on_the_taker(zenoh_buses)
         got = inp.take()
         if got is not None:
             seen.append(got)
-        return bool(seen) and seen[-1][0] == 21.0
+        if seen and seen[-1][0] == 21.0:
+            return True
+        # the publisher drops under congestion (as the daemon's do): on a loaded machine the
+        # last numbered sample may be lost, so it is sent again until one is taken
+        pub.put(pose_bytes(21.0, 19.0))
+        return False
 
     # warm-up samples may still come in after the numbered ones were sent: take until the last
-    wait_until(last_taken, 10.0, message="the last numbered sample")
-    for stamp_s, p, q, _ in seen:
+    wait_until(last_taken, 30.0, message="the last numbered sample")
+    rest = inp.take()  # at most a repeat of the last one, sent before it was taken
+    assert rest is None or rest[0] == 21.0
+    for stamp_s, p, q, _ in [*seen, *([rest] if rest else [])]:
         assert p == (stamp_s - 2.0 if stamp_s >= 2.0 else 0.0, 0.0, 1.0) and q == (1.0, 0.0, 0.0, 0.0)
-    assert inp.take() is None and not inp._drops.snapshot()
+    assert not inp._drops.snapshot()
