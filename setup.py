@@ -2,8 +2,9 @@
 
 ``optional=True``: where no C compiler is available the install still succeeds; the planner
 falls back to its pure-NumPy PSO kernel, the control step to its pure Python law, the control
-tick's mocap polls to their pure Python, the peer states' decoder to its regular expression and
-the lockstep simulator to its Python inner step (same results, slower).
+tick's mocap polls to their pure Python, the gate's setpoint check to its pure Python, the peer
+states' decoder to its regular expression and the lockstep simulator to its Python inner step
+(same results, slower).
 """
 
 from setuptools import Extension, setup
@@ -37,6 +38,13 @@ setup(
             sources=["flightd/io/_mocap_c.c"],
             # the pure poll's arithmetic to the bit, as for the law
             extra_compile_args=["-O3", "-fno-math-errno", "-ffp-contract=off"],
+            optional=True,
+        ),
+        Extension(
+            "flightd.vehicle._step_c",
+            sources=["flightd/vehicle/_step_c.c"],
+            # the pure tilt's arithmetic to the bit, as for the law
+            extra_compile_args=["-O2", "-fno-math-errno", "-ffp-contract=off"],
             optional=True,
         ),
         Extension(

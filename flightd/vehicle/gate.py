@@ -11,6 +11,10 @@ The one rule: stopping commanding is always done by clearing :attr:`Gate.command
 :attr:`Gate.send_lock` first, and every setpoint is sent under the same lock after checking it
 (:func:`~flightd.vehicle.safety.setpoint_problem`, then the flag). So once a failsafe or a pilot
 takeover has cleared the gate, no setpoint of ours leaves again.
+
+The check of the usual setpoint is one call into ``flightd/vehicle/_step_c.c`` where that is
+built (``FLIGHTD_PURE_CHECK=1``: the Python): it answers only "fine"; anything else it leaves to
+:func:`~flightd.vehicle.safety.setpoint_problem`, which gives the verdict and its reason.
 """
 
 from __future__ import annotations
@@ -21,8 +25,22 @@ import threading
 import time
 from collections.abc import Callable
 
+from flightd.compiled import use_compiled
 from flightd.io import rtsched
 from flightd.vehicle.safety import LoopWatchdog, setpoint_problem
+
+try:  # the optional compiled setpoint check (setup.py); safety.setpoint_problem is the reference
+    from flightd.vehicle import _step_c
+except ImportError:  # pragma: no cover - depends on the build
+    _step_c = None
+#: the interface this module uses of the compiled check; another build is not used
+STEP_C_API = 1
+if _step_c is not None and getattr(_step_c, "API", None) != STEP_C_API:  # pragma: no cover - stale build
+    _step_c = None
+#: the setpoint checks this install has: ``"c"`` (flightd/vehicle/_step_c.c) where built, ``"python"``
+CHECKS = ("c", "python") if _step_c is not None else ("python",)
+#: ``FLIGHTD_PURE_CHECK=1`` makes ``check="auto"`` use the pure Python check
+PURE_CHECK_ENV = "FLIGHTD_PURE_CHECK"
 
 log = logging.getLogger("flightd.daemon")
 
@@ -73,7 +91,9 @@ class Gate:
     reconnects); ``link_up``: set once the autopilot is connected; ``stop_event``: the daemon
     stops; ``on_trip(reason)``: called once per failsafe on the tripping thread, after the gate
     is shut (the daemon reports it and moves the mission to failsafe on the event loop);
-    ``log_event(record)``: an ``/events`` flight-log record.
+    ``log_event(record)``: an ``/events`` flight-log record. ``check``: the setpoint check,
+    ``"auto"`` (compiled where built and not ``FLIGHTD_PURE_CHECK=1``), ``"c"`` or ``"python"``;
+    both let the same setpoints through and refuse the others with the same reason.
     """
 
     def __init__(
@@ -85,6 +105,7 @@ class Gate:
         stop_event: threading.Event,
         on_trip: Callable[[str], None],
         log_event: Callable[[dict], None],
+        check: str = "auto",
     ):
         self.vid = cfg.vehicle_id
         self.link = link
@@ -108,6 +129,10 @@ class Gate:
         #: set when the safety thread must look now (a failsafe queued, the gate opened, a stop)
         self._attention = threading.Event()
         self.failsafe_reason = ""
+        #: ``"c"`` or ``"python"``: the setpoint check this gate uses
+        self.check = "c" if _use_compiled_check(check) else "python"
+        self._setpoint_ok = _step_c.setpoint_ok if self.check == "c" else None
+        log.info("vehicle %d: setpoint check %s", self.vid, "compiled" if self._setpoint_ok else "Python")
 
     # -- state (reads are lock-free: one bool each) ---------------------------------------------
 
@@ -189,10 +214,12 @@ class Gate:
     def send(self, sp) -> bool:
         """Send one :class:`~flightd.vehicle.control_step.Setpoint` if it is sane and the gate
         is open; an insane one trips the failsafe. Returns whether it left."""
-        bad = setpoint_problem(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm, self._max_tilt_deg)
-        if bad:
-            self.trip(f"refused to send setpoint: {bad}")
-            return False
+        ok = self._setpoint_ok
+        if ok is None or not ok(sp, self._max_tilt_deg):  # the compiled check says only "fine"
+            bad = setpoint_problem(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm, self._max_tilt_deg)
+            if bad:
+                self.trip(f"refused to send setpoint: {bad}")
+                return False
         link = self.link
         with self.send_lock:
             if not self._commanding:
@@ -250,3 +277,13 @@ class Gate:
                         "latency_s": dt,
                     }
                 )
+
+
+def _use_compiled_check(check: str) -> bool:
+    return use_compiled(
+        check,
+        _step_c is not None,
+        name="check",
+        what="setpoint check (flightd/vehicle/_step_c.c)",
+        pure_env=PURE_CHECK_ENV,
+    )
