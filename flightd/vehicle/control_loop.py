@@ -622,47 +622,65 @@ class ControlLoop:
 
     def _setpoint(self, now: float, recv: float | None) -> None:
         """Compute and send this tick's setpoint (``recv``: arrival of a new own sample, or None)."""
-        c = self.cfg
         tr = self.self_track
         own = tr.snapshot  # (position, q, velocity) as float tuples: no arrays in the tick
         req = self._phase_request
+        step = self.step
         if req is not None and own is not None:
             self._phase_request = None
             phase, ground_z = req
-            self.step.begin(phase, now, own[0], yaw_of(own[1]), ground_z)
+            step.begin(phase, now, own[0], yaw_of(own[1]), ground_z)
         gate = self._gate
         if not gate.commanding:
             return
         if own is None:
             gate.trip("no mocap of self while commanding")
             return
-        tgt = self.target_track.snapshot
-        verdict = evaluate(
-            self_age_s=tr.age_s(now),
-            target_age_s=self.target_track.age_s(now),
-            position_m=own[0],
-            mocap_timeout_s=c.safety.mocap_timeout_s,
-            target_timeout_s=c.safety.target_timeout_s,
-            fence=self.step.fence,
-        )
-        if verdict.failsafe:
-            gate.trip(verdict.failsafe)
-            return
-        self.target_lost = verdict.target_lost
-        sp = self.step.step(
-            now, own[0], own[2], own[1], None if tgt is None else tgt[0], not verdict.target_lost, self._plan
-        )
+        target = self.target_track
+        tgt = target.snapshot
+        p = own[0]
+        # safety.evaluate's verdict, without its object or its call where nothing is wrong (own
+        # mocap fresh, inside the geofence); anything else is the reference's to judge
+        saf = self.cfg.safety
+        (x0, y0, z0), (x1, y1, z1) = step.fence._lo, step.fence._hi
+        x, y, z = p
+        rs = tr.received_s
+        if (
+            rs is not None
+            and now - rs <= saf.mocap_timeout_s
+            and x0 <= x <= x1
+            and y0 <= y <= y1
+            and z0 <= z <= z1
+        ):
+            rs = target.received_s
+            lost = rs is None or not now - rs <= saf.target_timeout_s
+        else:
+            verdict = evaluate(
+                self_age_s=tr.age_s(now),
+                target_age_s=target.age_s(now),
+                position_m=p,
+                mocap_timeout_s=saf.mocap_timeout_s,
+                target_timeout_s=saf.target_timeout_s,
+                fence=step.fence,
+            )
+            if verdict.failsafe:
+                gate.trip(verdict.failsafe)
+                return
+            lost = verdict.target_lost
+        self.target_lost = lost
+        sp = step.step(now, p, own[2], own[1], None if tgt is None else tgt[0], not lost, self._plan)
         if not gate.send(sp):
             return
         t_sent = time.monotonic()
         timing = self.timing
         if recv is not None:
             timing.latencies_s.append(t_sent - recv)
-        if tr.received_s is not None:  # arrival of the newest own sample the setpoint used
-            timing.data_age_s.append(t_sent - tr.received_s)
+        rs = tr.received_s
+        if rs is not None:  # arrival of the newest own sample the setpoint used
+            timing.data_age_s.append(t_sent - rs)
         self.last_setpoint = sp
         # Encoded on the flight log's writer thread (outputs.FlightRecorder.record_setpoint).
-        self._recorder.record_setpoint(time.time_ns(), sp, self.step.phase)
+        self._recorder.record_setpoint(time.time_ns(), sp, step.phase)
 
 
 def _use_compiled_mocap(mocap: str) -> bool:
