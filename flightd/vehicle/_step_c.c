@@ -14,11 +14,18 @@
  * math.degrees by their constants, quaternion.from_euler_zyx_wxyz, quaternion.body_z_wxyz,
  * math.atan2 of finite values, math.sqrt), so the comparison with the bound sees the same bits.
  * tilt_deg(roll, pitch, yaw) gives it for the tests (floats only).
+ *
+ * Ring(n): flightd.vehicle.timing.PyRing's store, the last n floats appended (n >= 1) in a
+ * buffer of its own: append(v) from one thread, count and n read-only, the buffer exported
+ * read-only (format "d", n items) for timing.CRing.values to read without converting a Python
+ * float. append takes a float or an int as the pure ring's NumPy array does (float(v));
+ * anything else it hands to the subclass's _other(v), which stores it the pure way first.
  * The module's API constant (1) names this interface.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <structmember.h>
 
 /* CPython's mathmodule.c constants of math.radians / math.degrees */
 static const double DEG_TO_RAD = 3.14159265358979323846 / 180.0;
@@ -86,6 +93,118 @@ static PyObject *py_tilt_deg(PyObject *mod, PyObject *args) {
     return PyFloat_FromDouble(tilt_deg(r, p, y));
 }
 
+/* -- Ring ------------------------------------------------------------------------------------- */
+
+typedef struct {
+    PyObject_HEAD
+    double *buf;
+    Py_ssize_t n;
+    long long count;
+} Ring;
+
+static PyObject *Ring_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
+    Py_ssize_t n;
+    if (kw && PyDict_GET_SIZE(kw)) {
+        PyErr_SetString(PyExc_TypeError, "Ring(n) takes no keywords");
+        return NULL;
+    }
+    if (!PyArg_ParseTuple(args, "n:Ring", &n)) return NULL;
+    if (n < 1 || n > PY_SSIZE_T_MAX / (Py_ssize_t)sizeof(double)) {
+        PyErr_SetString(PyExc_ValueError, "Ring(n): n >= 1");
+        return NULL;
+    }
+    Ring *r = (Ring *)type->tp_alloc(type, 0);
+    if (!r) return NULL;
+    r->buf = PyMem_Calloc((size_t)n, sizeof(double));
+    if (!r->buf) {
+        Py_DECREF(r);
+        return PyErr_NoMemory();
+    }
+    r->n = n;
+    return (PyObject *)r;
+}
+
+static int Ring_init(PyObject *self, PyObject *args, PyObject *kw) {
+    (void)self, (void)args, (void)kw;
+    return 0; /* everything is done in tp_new; a subclass's __init__ may take the same n */
+}
+
+static void Ring_dealloc(Ring *r) {
+    PyMem_Free(r->buf);
+    Py_TYPE(r)->tp_free((PyObject *)r);
+}
+
+static PyObject *s_other;
+
+static PyObject *Ring_append(Ring *r, PyObject *v) {
+    double x;
+    if (PyFloat_CheckExact(v)) {
+        x = PyFloat_AS_DOUBLE(v);
+    } else if (PyLong_CheckExact(v) || PyBool_Check(v)) {
+        x = PyLong_AsDouble(v); /* float(v), as the array's item assignment converts it */
+        if (x == -1.0 && PyErr_Occurred()) return NULL;
+    } else {
+        /* anything else the way the pure ring's array takes it: the subclass's _other(v) */
+        PyObject *f = PyObject_CallMethodOneArg((PyObject *)r, s_other, v);
+        if (!f) return NULL;
+        if (!PyFloat_CheckExact(f)) {
+            Py_DECREF(f);
+            PyErr_SetString(PyExc_TypeError, "Ring._other must return a float");
+            return NULL;
+        }
+        x = PyFloat_AS_DOUBLE(f);
+        Py_DECREF(f);
+    }
+    r->buf[r->count % r->n] = x;
+    r->count++;
+    Py_RETURN_NONE;
+}
+
+static Py_ssize_t Ring_len(Ring *r) { return r->count < r->n ? (Py_ssize_t)r->count : r->n; }
+
+static int Ring_getbuffer(Ring *r, Py_buffer *view, int flags) {
+    if (flags & PyBUF_WRITABLE) {
+        PyErr_SetString(PyExc_BufferError, "Ring: read-only buffer");
+        return -1;
+    }
+    if (PyBuffer_FillInfo(view, (PyObject *)r, r->buf, r->n * (Py_ssize_t)sizeof(double), 1, flags) < 0) return -1;
+    if (flags & PyBUF_FORMAT) view->format = "d";
+    if (flags & PyBUF_ND) {
+        view->ndim = 1;
+        view->shape = &r->n;
+        view->itemsize = sizeof(double);
+    }
+    return 0;
+}
+
+static PyBufferProcs Ring_as_buffer = {(getbufferproc)Ring_getbuffer, NULL};
+static PySequenceMethods Ring_as_sequence = {.sq_length = (lenfunc)Ring_len};
+
+static PyMemberDef Ring_members[] = {
+    {"count", T_LONGLONG, offsetof(Ring, count), READONLY, "floats appended so far"},
+    {"n", T_PYSSIZET, offsetof(Ring, n), READONLY, "floats kept"},
+    {NULL, 0, 0, 0, NULL},
+};
+
+static PyMethodDef Ring_methods[] = {
+    {"append", (PyCFunction)Ring_append, METH_O, "append(v): keep float(v), the oldest out once full"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject RingType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "flightd.vehicle._step_c.Ring",
+    .tp_basicsize = sizeof(Ring),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE,
+    .tp_doc = "Ring(n): the last n floats appended (see the module docstring).",
+    .tp_new = Ring_new,
+    .tp_init = Ring_init,
+    .tp_dealloc = (destructor)Ring_dealloc,
+    .tp_as_buffer = &Ring_as_buffer,
+    .tp_as_sequence = &Ring_as_sequence,
+    .tp_members = Ring_members,
+    .tp_methods = Ring_methods,
+};
+
 static PyMethodDef methods[] = {
     {"setpoint_ok", (PyCFunction)(void (*)(void))setpoint_ok, METH_FASTCALL,
      "setpoint_ok(sp, max_tilt_deg) -> True only where safety.setpoint_problem gives ''."},
@@ -101,11 +220,14 @@ PyMODINIT_FUNC PyInit__step_c(void) {
     s_pitch = PyUnicode_InternFromString("pitch_deg");
     s_yaw = PyUnicode_InternFromString("yaw_deg");
     s_thrust = PyUnicode_InternFromString("thrust_norm");
-    if (!s_roll || !s_pitch || !s_yaw || !s_thrust) return NULL;
+    s_other = PyUnicode_InternFromString("_other");
+    if (!s_roll || !s_pitch || !s_yaw || !s_thrust || !s_other) return NULL;
+    if (PyType_Ready(&RingType) < 0) return NULL;
     PyObject *mod = PyModule_Create(&module);
     if (!mod) return NULL;
-    /* gate.py uses only a build of its own API (a stale build of an older source is skipped) */
-    if (PyModule_AddIntConstant(mod, "API", 1) < 0) {
+    Py_INCREF(&RingType);
+    /* gate.py and timing.py use only a build of their API (a stale build of an older source is skipped) */
+    if (PyModule_AddObject(mod, "Ring", (PyObject *)&RingType) < 0 || PyModule_AddIntConstant(mod, "API", 1) < 0) {
         Py_DECREF(mod);
         return NULL;
     }

@@ -29,6 +29,7 @@ from collections.abc import Callable
 from flightd.compiled import use_compiled
 from flightd.io import cdr
 from flightd.vehicle import state as _state
+from flightd.vehicle import timing as _timing
 from flightd.vehicle.control_step import ControlStep, Plan, Setpoint, yaw_of
 from flightd.vehicle.gate import Gate
 from flightd.vehicle.inputs import DropCounter, MocapInput
@@ -133,6 +134,7 @@ class ControlLoop:
         self.self_track = MocapTrack(cfg.control.velocity_filter_tau_s)
         self.target_track = MocapTrack(cfg.control.velocity_filter_tau_s)
         self.timing = Timing()
+        log.info("vehicle %d: timing rings %s", self.vid, "compiled" if _timing.RING == "c" else "Python")
         #: the phase-locked tick schedule (``control.trigger: mocap``), once the loop runs
         self.schedule: MocapLockedSchedule | None = None
         #: the last setpoint sent, and whether the last commanding tick found the target stale

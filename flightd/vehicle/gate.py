@@ -13,7 +13,7 @@ The one rule: stopping commanding is always done by clearing :attr:`Gate.command
 takeover has cleared the gate, no setpoint of ours leaves again.
 
 The check of the usual setpoint is one call into ``flightd/vehicle/_step_c.c`` where that is
-built (``FLIGHTD_PURE_CHECK=1``: the Python): it answers only "fine"; anything else it leaves to
+built (``FLIGHTD_PURE_STEP=1``: the Python): it answers only "fine"; anything else it leaves to
 :func:`~flightd.vehicle.safety.setpoint_problem`, which gives the verdict and its reason.
 """
 
@@ -39,8 +39,9 @@ if _step_c is not None and getattr(_step_c, "API", None) != STEP_C_API:  # pragm
     _step_c = None
 #: the setpoint checks this install has: ``"c"`` (flightd/vehicle/_step_c.c) where built, ``"python"``
 CHECKS = ("c", "python") if _step_c is not None else ("python",)
-#: ``FLIGHTD_PURE_CHECK=1`` makes ``check="auto"`` use the pure Python check
-PURE_CHECK_ENV = "FLIGHTD_PURE_CHECK"
+#: ``FLIGHTD_PURE_STEP=1`` makes ``check="auto"`` use the pure Python check (and
+#: :mod:`flightd.vehicle.timing` its pure ring)
+PURE_STEP_ENV = "FLIGHTD_PURE_STEP"
 
 log = logging.getLogger("flightd.daemon")
 
@@ -92,7 +93,7 @@ class Gate:
     stops; ``on_trip(reason)``: called once per failsafe on the tripping thread, after the gate
     is shut (the daemon reports it and moves the mission to failsafe on the event loop);
     ``log_event(record)``: an ``/events`` flight-log record. ``check``: the setpoint check,
-    ``"auto"`` (compiled where built and not ``FLIGHTD_PURE_CHECK=1``), ``"c"`` or ``"python"``;
+    ``"auto"`` (compiled where built and not ``FLIGHTD_PURE_STEP=1``), ``"c"`` or ``"python"``;
     both let the same setpoints through and refuse the others with the same reason.
     """
 
@@ -285,5 +286,5 @@ def _use_compiled_check(check: str) -> bool:
         _step_c is not None,
         name="check",
         what="setpoint check (flightd/vehicle/_step_c.c)",
-        pure_env=PURE_CHECK_ENV,
+        pure_env=PURE_STEP_ENV,
     )

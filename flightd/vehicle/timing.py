@@ -1,10 +1,14 @@
 """Control-loop timing records and their summary.
 
-Threads: the control thread appends to a :class:`Timing` (one deque append per record); the
+Threads: the control thread appends to a :class:`Timing` (one ring append per record); the
 event loop reads it through :func:`loop_summary` (the state publisher's ``/timing`` record and
 the exit log line). Pure bookkeeping, no I/O. The samples are kept in :class:`Ring` arrays
 and summarised with partial sorts (:func:`percentiles`), so the once-a-second summary does
 not convert every sample kept.
+
+:class:`Ring` stores in ``flightd/vehicle/_step_c.c`` where that is built (an append is one C
+call), else it is :class:`PyRing`, the reference; ``FLIGHTD_PURE_STEP=1`` makes it the
+reference (:data:`RING`).
 """
 
 from __future__ import annotations
@@ -12,6 +16,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from flightd.compiled import use_compiled
+
+try:  # the optional compiled ring store (setup.py); PyRing is the reference
+    from flightd.vehicle import _step_c
+except ImportError:  # pragma: no cover - depends on the build
+    _step_c = None
+#: the interface this module uses of the compiled store; another build is not used
+STEP_C_API = 1
+if _step_c is not None and getattr(_step_c, "API", None) != STEP_C_API:  # pragma: no cover - stale build
+    _step_c = None
+#: ``FLIGHTD_PURE_STEP=1``: the pure Python ring (and setpoint check, flightd.vehicle.gate)
+PURE_STEP_ENV = "FLIGHTD_PURE_STEP"
 
 #: own-mocap arrival offsets kept for the delay spread (samples): 10 s at 100 Hz, short enough
 #: that a drift between the mocap clock and ours moves it by little
@@ -36,12 +53,14 @@ def percentiles(vals, qs: tuple[float, ...]) -> list[float]:
     return out
 
 
-class Ring:
+class PyRing:
     """The last ``n`` floats appended, in a preallocated array: :meth:`append` from one thread
     (the control thread, Zenoh's), :meth:`values` from any. The reader gets an array without
     converting thousands of Python floats, which a deque would cost it on every summary."""
 
     def __init__(self, n: int):
+        if int(n) < 1:
+            raise ValueError("Ring(n): n >= 1")
         self._a = np.zeros(int(n), dtype=float)
         self._n = int(n)
         self._count = 0
@@ -63,9 +82,43 @@ class Ring:
         return np.concatenate((self._a[i:], self._a[:i]))
 
 
+if _step_c is not None:
+
+    class CRing(_step_c.Ring):
+        """:class:`PyRing` with its store and :meth:`append` in C (``_step_c.Ring``)."""
+
+        def _other(self, v) -> float:
+            # what append does not take itself (None, a string, a NumPy scalar): as PyRing's
+            # array takes it, with the same errors, before the ring changes
+            s = np.zeros(1)
+            s[0] = v
+            return float(s[0])
+
+        def values(self) -> np.ndarray:
+            """A copy of what is kept (oldest first once the ring has wrapped)."""
+            count, n = self.count, self.n
+            a = np.frombuffer(self, dtype=float)
+            if count <= n:
+                return a[:count].copy()
+            i = count % n
+            return np.concatenate((a[i:], a[:i]))
+
+else:  # pragma: no cover - depends on the build
+    CRing = None
+
+#: ``"c"`` or ``"python"``: the ring store this process uses (chosen at import)
+RING = (
+    "c"
+    if use_compiled("auto", CRing is not None, name="ring", what="ring", pure_env=PURE_STEP_ENV)
+    else "python"
+)
+#: the ring of :class:`Timing` and the mocap slot's intervals
+Ring = CRing if RING == "c" else PyRing
+
+
 def _values(samples) -> np.ndarray:
     """An array of ``samples``: a :class:`Ring`, or any sequence of floats (a deque)."""
-    if isinstance(samples, Ring):
+    if isinstance(samples, (PyRing, Ring)):
         return samples.values()
     return np.array(tuple(samples), dtype=float)
 
