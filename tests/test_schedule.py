@@ -287,7 +287,7 @@ def fly_recording_holds(sched, arrivals, ticks):
 
 def in_window_quantile(sched, q=0.995):
     """The quantile of the in-window errors the schedule judges, the way it judges them."""
-    errs = np.array(sched._adapt_errors)
+    errs = sched._adapt_errors.values()
     k = max(1, int(np.ceil((1 - q) * errs.size)))
     return np.sort(errs)[-k]
 

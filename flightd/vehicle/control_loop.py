@@ -273,11 +273,10 @@ class ControlLoop:
             self.schedule = sched
         while not self._stop_event.is_set():
             if sched is not None:
-                open_s, close_s = sched.window()
-                earliest_s = sched.earliest_s()
+                open_s, close_s, earliest_s, sleep_first = sched.next_tick()
                 # One wake-up for the usual case, whichever it is (see sleep_first); a sample
                 # in before the hold never fires the tick early.
-                if sched.sleep_first:
+                if sleep_first:
                     now = time.monotonic()
                     if now < earliest_s:
                         time.sleep(earliest_s - now)

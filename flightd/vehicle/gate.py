@@ -204,12 +204,16 @@ class Gate:
         budget after the previous one, while commanding, trips the failsafe itself: the safety
         thread may have been starved with the control thread (a higher-priority process on
         their CPU) and woken only after it, so neither may take the late tick for health."""
-        last_s = self.watchdog.last_beat_s
-        self.watchdog.beat(now_s)
+        wd = self.watchdog
+        last_s = wd.last_beat_s
+        wd.last_beat_s = now_s  # LoopWatchdog.beat, written out (once per tick)
         if last_s is None:
             self._attention.set()  # the first beat: the safety thread has a deadline from now on
-        if last_s is not None and self._commanding and now_s - last_s > self._budget_s:
-            gap = now_s - last_s
+            return
+        gap = now_s - last_s
+        if gap > wd.max_gap_s:
+            wd.max_gap_s = gap
+        if self._commanding and gap > self._budget_s:
             self.trip(f"control loop stalled: no tick for {gap:.3f} s (budget {self._budget_s:g} s)")
 
     def send(self, sp) -> bool:

@@ -54,11 +54,13 @@ the configured one, as for late samples, instead of leaving the misses a longer 
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections import deque
 
+import numpy as np
+
 from flightd.timing import mocap_window_violations
+from flightd.vehicle.timing import Ring
 
 #: bound on one phase correction (s) unless given, and never more than the window
 DEFAULT_MAX_CORRECTION_S = 0.00025
@@ -135,9 +137,8 @@ class MocapLockedSchedule:
         self.hold_slew_s = float(hold_slew_s)
         #: where the adaptive hold is heading (s); the configured hold while it is off
         self.hold_target_s = float(hold_s)
-        self._adapt_errors: deque[float] | None = (
-            deque(maxlen=ADAPT_HISTORY) if self.jitter_budget_s > 0 else None
-        )
+        #: the last ADAPT_HISTORY phase errors, in a ring its quantile reads without converting
+        self._adapt_errors: Ring | None = Ring(ADAPT_HISTORY) if self.jitter_budget_s > 0 else None
         self._adapt_countdown = ADAPT_EVERY
         self.gain = float(gain)
         self.max_correction_s = float(max_correction_s)
@@ -168,6 +169,16 @@ class MocapLockedSchedule:
         if self.due_s is None:
             raise RuntimeError("window() before start()")
         return self.due_s - self.window_s, self.due_s + self.window_s
+
+    def next_tick(self) -> tuple[float, float, float, bool]:
+        """``(*window(), earliest_s(), sleep_first)`` of the next tick in one call (the control
+        loop's form)."""
+        due = self.due_s
+        if due is None:
+            raise RuntimeError("next_tick() before start()")
+        w = self.window_s
+        h = self._before_hold
+        return due - w, due + w, due + self.hold_s, not h or 2 * self._before_hold_n >= len(h)
 
     def earliest_s(self) -> float:
         """The earliest time the next tick fires: ``hold_s`` after the expected arrival.
@@ -214,25 +225,6 @@ class MocapLockedSchedule:
         """True when the hold follows the arrivals (``jitter_budget_s > 0``)."""
         return self._adapt_errors is not None
 
-    def _adapt_hold(self, err_s: float) -> None:
-        """Take one tick's phase error (s; ``window_s`` for a tick without a sample in its
-        window) and move the hold one step."""
-        errs = self._adapt_errors
-        errs.append(err_s)
-        self._adapt_countdown -= 1
-        if self._adapt_countdown <= 0:
-            self._adapt_countdown = ADAPT_EVERY
-            n = len(errs)
-            if n >= ADAPT_MIN:
-                # the k-th largest of n is the (1 - k/n) quantile: a partial selection, no sort
-                k = max(1, math.ceil((1.0 - ADAPT_QUANTILE) * n))
-                q = heapq.nlargest(k, errs)[-1]
-                self.hold_target_s = max(-self.window_s, min(self.hold_max_s, q - self.jitter_budget_s))
-        d = self.hold_target_s - self.hold_s
-        if d:
-            slew = self.hold_slew_s
-            self.hold_s += slew if d > slew else -slew if d < -slew else d
-
     def phase_error_s(self, arrival_s: float) -> float:
         """Arrival minus the expected arrival, wrapped into [-period/2, period/2)."""
         p = self.period_s
@@ -245,41 +237,71 @@ class MocapLockedSchedule:
         new sample). A sample from outside the window still pulls the phase (that is how the
         schedule locks on at start) when its phase holds steady, by at most ``max_correction_s``.
         """
-        if self.due_s is None:
+        # Once per tick on the control thread: the attributes are read once and the phase
+        # error is written out here (phase_error_s is the same arithmetic).
+        due = self.due_s
+        if due is None:
             raise RuntimeError("after_tick() before start()")
+        p = self.period_s
+        w = self.window_s
         correction = 0.0
         in_window = False
         err = None
         if arrival_s is not None and math.isfinite(arrival_s):
-            in_window = abs(arrival_s - self.due_s) <= self.window_s
-            err = self.phase_error_s(arrival_s)
+            in_window = abs(arrival_s - due) <= w
+            err = (arrival_s - due + 0.5 * p) % p - 0.5 * p
             self.errors_s.append(err)
             # Outside the window, follow only a phase that holds still from tick to tick (a
             # stream at this rate, not yet in phase). A stream at an unrelated rate slides by a
             # fixed step per tick, and the newest sample always lies before the tick: following
             # it would bias the loop's rate.
-            prev, self._last_error_s = self._last_error_s, err
-            steady = prev is not None and abs(err - prev) <= 0.5 * self.window_s
-            if in_window or steady:
-                correction = max(-self.max_correction_s, min(self.max_correction_s, self.gain * err))
+            prev = self._last_error_s
+            self._last_error_s = err
+            if in_window or (prev is not None and abs(err - prev) <= 0.5 * w):
+                m = self.max_correction_s
+                correction = max(-m, min(m, self.gain * err))
         else:
             self._last_error_s = None
         if in_window:
             self.hits += 1
-            h, before = self._before_hold, arrival_s < self.due_s + self.hold_s
-            if len(h) == h.maxlen:
+            h, before = self._before_hold, arrival_s < due + self.hold_s
+            if len(h) == _LOCK_HISTORY:
                 self._before_hold_n -= h[0]
             h.append(before)
             self._before_hold_n += before
         else:
             self.misses += 1
         self._history.append(in_window)
-        if self._adapt_errors is not None:
-            self._adapt_hold(err if in_window else self.window_s)
-        self.due_s += self.period_s + correction
+        errs = self._adapt_errors
+        if errs is not None:
+            # the adaptive hold: this tick's phase error in (the close for a tick without a
+            # sample in its window), then one step of the hold towards its target
+            errs.append(err if in_window else w)
+            self._adapt_countdown -= 1
+            if self._adapt_countdown <= 0:
+                self._adapt_countdown = ADAPT_EVERY
+                n = len(errs)
+                if n >= ADAPT_MIN:
+                    # the k-th largest of n is the (1 - k/n) quantile
+                    k = max(1, math.ceil((1.0 - ADAPT_QUANTILE) * n))
+                    q = _kth_largest(errs.values(), k)
+                    self.hold_target_s = max(-w, min(self.hold_max_s, q - self.jitter_budget_s))
+            d = self.hold_target_s - self.hold_s
+            if d:
+                slew = self.hold_slew_s
+                self.hold_s += slew if d > slew else -slew if d < -slew else d
+        due += p + correction
+        self.due_s = due
         # Stalled past whole periods: skip them, keeping the phase, instead of ticking in a burst.
-        late = t_tick_s - (self.due_s + self.window_s)
+        late = t_tick_s - (due + w)
         if late > 0:
-            n = math.ceil(late / self.period_s)
-            self.due_s += n * self.period_s
+            n = math.ceil(late / p)
+            self.due_s = due + n * p
             self.skipped_periods += n
+
+
+def _kth_largest(vals: np.ndarray, k: int) -> float:
+    """The ``k``-th largest of ``vals`` (1 <= k <= vals.size, no NaN): a partial selection
+    (the value ``heapq.nlargest(k, vals)[-1]`` gives, without a Python loop over the values)."""
+    i = vals.size - k
+    return float(np.partition(vals, i)[i])
