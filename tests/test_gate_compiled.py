@@ -203,6 +203,7 @@ def test_a_fine_setpoint_is_not_sent_through_a_shut_gate_nor_a_failing_link(cfg)
 
 def test_the_choice_of_check(cfg, monkeypatch):
     link = _Link()
+    monkeypatch.delenv(gate_mod.PURE_STEP_ENV, raising=False)
     assert _gate(cfg, "auto", link)[0].check == "c"
     monkeypatch.setenv(gate_mod.PURE_STEP_ENV, "1")
     assert _gate(cfg, "auto", link)[0].check == "python"
