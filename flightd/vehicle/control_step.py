@@ -92,7 +92,7 @@ ACCEL_FILTER_HZ = 5.0
 MAX_ESTIMATOR_GAP_S = 0.2
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Setpoint:
     """What goes to the autopilot plus what it was computed from (for the state and the log).
 
@@ -101,7 +101,8 @@ class Setpoint:
     3-tuples (no arrays: one is made every tick); ``yaw_ref_rad``: ENU yaw.
     ``hover_thrust_norm``: the hover thrust the thrust was mapped with (configured or
     estimated, 0..1); ``hover_test_ratio``: the estimator's last innovation test ratio (> 1:
-    rejected; 0 with the estimator off).
+    rejected; 0 with the estimator off). Slots, not a ``__dict__``: one is made every tick
+    (by the compiled law too, which fills the slots as ``__init__`` would).
     """
 
     roll_deg: float
