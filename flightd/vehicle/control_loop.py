@@ -31,7 +31,7 @@ from flightd.io import cdr
 from flightd.vehicle import state as _state
 from flightd.vehicle import timing as _timing
 from flightd.vehicle.control_step import ControlStep, Plan, Setpoint, yaw_of
-from flightd.vehicle.gate import Gate, _step_c
+from flightd.vehicle.gate import Gate
 from flightd.vehicle.inputs import DropCounter, MocapInput
 from flightd.vehicle.mocap_health import REJECT_FROZEN, BodyMonitor, CrossCheck
 from flightd.vehicle.safety import evaluate
@@ -135,10 +135,6 @@ class ControlLoop:
         self.target_track = MocapTrack(cfg.control.velocity_filter_tau_s)
         self.timing = Timing()
         log.info("vehicle %d: timing rings %s", self.vid, "compiled" if _timing.RING == "c" else "Python")
-        # the usual setpoint in one compiled call: with the gate's compiled check (the same
-        # switch, FLIGHTD_PURE_STEP) and a gate of this class (the call does what Gate.send does)
-        self._fly_c = _step_c.fly if gate.check == "c" and type(gate) is Gate else None
-        log.info("vehicle %d: setpoint path %s", self.vid, "compiled" if self._fly_c else "Python")
         #: the phase-locked tick schedule (``control.trigger: mocap``), once the loop runs
         self.schedule: MocapLockedSchedule | None = None
         #: the last setpoint sent, and whether the last commanding tick found the target stale
@@ -626,15 +622,7 @@ class ControlLoop:
                     self._drops.count("mocap_forward", str(exc))
 
     def _setpoint(self, now: float, recv: float | None) -> None:
-        """Compute and send this tick's setpoint (``recv``: arrival of a new own sample, or None).
-
-        The usual tick is one call into ``flightd/vehicle/_step_c.c`` where that is built
-        (``fly``: this method's steps on the same objects, the law and the gate's lock and
-        MAVSDK call included); it leaves every other tick, before changing anything, to the
-        Python below, which is the reference."""
-        fly = self._fly_c
-        if fly is not None and fly(self, now, recv):
-            return
+        """Compute and send this tick's setpoint (``recv``: arrival of a new own sample, or None)."""
         tr = self.self_track
         own = tr.snapshot  # (position, q, velocity) as float tuples: no arrays in the tick
         req = self._phase_request

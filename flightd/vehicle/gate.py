@@ -232,15 +232,11 @@ class Gate:
             try:
                 link.send_attitude(sp.roll_deg, sp.pitch_deg, sp.yaw_deg, sp.thrust_norm)
             except Exception as exc:
-                self._send_failed(link, exc)
+                link.setpoint_errors += 1
+                if link.setpoint_errors <= 3:
+                    log.warning("setpoint not sent: %s", exc)
                 return False
         return True
-
-    def _send_failed(self, link, exc: Exception) -> None:
-        """MAVSDK refused one setpoint (``send_lock`` held): counted, the first three logged."""
-        link.setpoint_errors += 1
-        if link.setpoint_errors <= 3:
-            log.warning("setpoint not sent: %s", exc)
 
     # -- safety thread ----------------------------------------------------------------------
 
