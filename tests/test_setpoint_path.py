@@ -68,7 +68,10 @@ def _ages(timeout_s: float):
 
 
 def _positions(lo, hi):
-    out = [(0.0, 0.0, 1.0), (math.nan, 0.0, 1.0), (0.0, 0.0, math.inf)]
+    import numpy as np
+
+    # floats, non-finite, an array, integers: all the reference's to judge but the float tuples
+    out = [(0.0, 0.0, 1.0), (math.nan, 0.0, 1.0), (0.0, 0.0, math.inf), np.array([0.0, 0.0, 1.0]), (0, 0, 1)]
     for i in range(3):
         for edge, step in ((lo[i], -1.0), (hi[i], 1.0)):
             for x in (edge, math.nextafter(edge, step * math.inf)):
