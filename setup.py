@@ -1,10 +1,11 @@
 """Build hook for the optional compiled kernels; everything else is in pyproject.toml.
 
 ``optional=True``: where no C compiler is available the install still succeeds; the planner
-falls back to its pure-NumPy PSO kernel, the control step to its pure Python law, the control
-tick's mocap polls to their pure Python, the peer states' decoder to its regular expression, the
-flight log's message packing to its Python and the lockstep simulator to its Python inner step
-(same results, slower).
+falls back to its pure-NumPy PSO kernel and its Python step, the control step to its pure Python
+law, the control tick's mocap polls to their pure Python, the gate's setpoint check and the timing
+rings to their pure Python, the peer states' decoder to its regular expression, the flight log's
+message packing to its Python and the lockstep simulator to its Python inner step (same results,
+slower).
 """
 
 from setuptools import Extension, setup
@@ -46,6 +47,13 @@ setup(
             sources=["flightd/io/_flightlog_c.c"],
             # no arithmetic: floats are formatted by the interpreter's own repr
             extra_compile_args=["-O2"],
+            optional=True,
+        ),
+        Extension(
+            "flightd.vehicle._step_c",
+            sources=["flightd/vehicle/_step_c.c"],
+            # the pure tilt's arithmetic to the bit, as for the law
+            extra_compile_args=["-O2", "-fno-math-errno", "-ffp-contract=off"],
             optional=True,
         ),
         Extension(

@@ -29,6 +29,7 @@ from collections.abc import Callable
 from flightd.compiled import use_compiled
 from flightd.io import cdr
 from flightd.vehicle import state as _state
+from flightd.vehicle import timing as _timing
 from flightd.vehicle.control_step import ControlStep, Plan, Setpoint, yaw_of
 from flightd.vehicle.gate import Gate
 from flightd.vehicle.inputs import DropCounter, MocapInput
@@ -133,6 +134,7 @@ class ControlLoop:
         self.self_track = MocapTrack(cfg.control.velocity_filter_tau_s)
         self.target_track = MocapTrack(cfg.control.velocity_filter_tau_s)
         self.timing = Timing()
+        log.info("vehicle %d: timing rings %s", self.vid, "compiled" if _timing.RING == "c" else "Python")
         #: the phase-locked tick schedule (``control.trigger: mocap``), once the loop runs
         self.schedule: MocapLockedSchedule | None = None
         #: the last setpoint sent, and whether the last commanding tick found the target stale
@@ -271,11 +273,10 @@ class ControlLoop:
             self.schedule = sched
         while not self._stop_event.is_set():
             if sched is not None:
-                open_s, close_s = sched.window()
-                earliest_s = sched.earliest_s()
+                open_s, close_s, earliest_s, sleep_first = sched.next_tick()
                 # One wake-up for the usual case, whichever it is (see sleep_first); a sample
                 # in before the hold never fires the tick early.
-                if sched.sleep_first:
+                if sleep_first:
                     now = time.monotonic()
                     if now < earliest_s:
                         time.sleep(earliest_s - now)
@@ -622,47 +623,62 @@ class ControlLoop:
 
     def _setpoint(self, now: float, recv: float | None) -> None:
         """Compute and send this tick's setpoint (``recv``: arrival of a new own sample, or None)."""
-        c = self.cfg
         tr = self.self_track
         own = tr.snapshot  # (position, q, velocity) as float tuples: no arrays in the tick
         req = self._phase_request
+        step = self.step
         if req is not None and own is not None:
             self._phase_request = None
             phase, ground_z = req
-            self.step.begin(phase, now, own[0], yaw_of(own[1]), ground_z)
+            step.begin(phase, now, own[0], yaw_of(own[1]), ground_z)
         gate = self._gate
         if not gate.commanding:
             return
         if own is None:
             gate.trip("no mocap of self while commanding")
             return
-        tgt = self.target_track.snapshot
-        verdict = evaluate(
-            self_age_s=tr.age_s(now),
-            target_age_s=self.target_track.age_s(now),
-            position_m=own[0],
-            mocap_timeout_s=c.safety.mocap_timeout_s,
-            target_timeout_s=c.safety.target_timeout_s,
-            fence=self.step.fence,
-        )
-        if verdict.failsafe:
-            gate.trip(verdict.failsafe)
-            return
-        self.target_lost = verdict.target_lost
-        sp = self.step.step(
-            now, own[0], own[2], own[1], None if tgt is None else tgt[0], not verdict.target_lost, self._plan
-        )
+        target = self.target_track
+        tgt = target.snapshot
+        p = own[0]
+        # safety.evaluate's verdict, without its object or its call where nothing is wrong (own
+        # mocap fresh, inside the geofence); anything else is the reference's to judge
+        saf = self.cfg.safety
+        rs = tr.received_s
+        usual = rs is not None and now - rs <= saf.mocap_timeout_s and p.__class__ is tuple and len(p) == 3
+        if usual:
+            (x0, y0, z0), (x1, y1, z1) = step.fence._lo, step.fence._hi
+            x, y, z = p
+            usual = x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1
+        if usual:
+            rs = target.received_s
+            lost = rs is None or not now - rs <= saf.target_timeout_s
+        else:
+            verdict = evaluate(
+                self_age_s=tr.age_s(now),
+                target_age_s=target.age_s(now),
+                position_m=p,
+                mocap_timeout_s=saf.mocap_timeout_s,
+                target_timeout_s=saf.target_timeout_s,
+                fence=step.fence,
+            )
+            if verdict.failsafe:
+                gate.trip(verdict.failsafe)
+                return
+            lost = verdict.target_lost
+        self.target_lost = lost
+        sp = step.step(now, p, own[2], own[1], None if tgt is None else tgt[0], not lost, self._plan)
         if not gate.send(sp):
             return
         t_sent = time.monotonic()
         timing = self.timing
         if recv is not None:
             timing.latencies_s.append(t_sent - recv)
-        if tr.received_s is not None:  # arrival of the newest own sample the setpoint used
-            timing.data_age_s.append(t_sent - tr.received_s)
+        rs = tr.received_s
+        if rs is not None:  # arrival of the newest own sample the setpoint used
+            timing.data_age_s.append(t_sent - rs)
         self.last_setpoint = sp
         # Encoded on the flight log's writer thread (outputs.FlightRecorder.record_setpoint).
-        self._recorder.record_setpoint(time.time_ns(), sp, self.step.phase)
+        self._recorder.record_setpoint(time.time_ns(), sp, step.phase)
 
 
 def _use_compiled_mocap(mocap: str) -> bool:
