@@ -2,8 +2,9 @@
 
 ``optional=True``: where no C compiler is available the install still succeeds; the planner
 falls back to its pure-NumPy PSO kernel, the control step to its pure Python law, the control
-tick's mocap polls to their pure Python, the peer states' decoder to its regular expression and
-the lockstep simulator to its Python inner step (same results, slower).
+tick's mocap polls to their pure Python, the peer states' decoder to its regular expression, the
+state encoder to its Python and the lockstep simulator to its Python inner step (same results,
+slower).
 """
 
 from setuptools import Extension, setup
@@ -29,6 +30,13 @@ setup(
             "flightd.io._peer_state_c",
             sources=["flightd/io/_peer_state_c.c"],
             # q's norm summed as wire._norm4 sums it: no contraction of a * b + c into one fma
+            extra_compile_args=["-O2", "-fno-math-errno", "-ffp-contract=off"],
+            optional=True,
+        ),
+        Extension(
+            "flightd.io._state_c",
+            sources=["flightd/io/_state_c.c"],
+            # the overflow checks' sums as Python adds them: no reassociation
             extra_compile_args=["-O2", "-fno-math-errno", "-ffp-contract=off"],
             optional=True,
         ),

@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from flightd.compiled import use_compiled
 from flightd.errors import DecodeError
 
 SCHEMA_VERSION = 1
@@ -303,14 +304,48 @@ def encode_state_values(
     quaternion components, sorted peer ids) is formatted at once, byte for byte what the JSON
     encoder writes (a float as its ``repr``, a text escaped but not made ASCII); anything else
     is built into a :class:`VehicleState` (which checks the shapes) and goes through the encoder,
-    with the same errors as :func:`encode_state`."""
+    with the same errors as :func:`encode_state`. Where the compiled encoder is built
+    (:data:`STATE_ENCODER`), the usual state is written by it, byte for byte the same; what it
+    does not take falls back to the Python (:func:`encode_state_values_py`)."""
     values = (  # VehicleState's field order
         vehicle_id, stamp_s, mission_state, position_m, velocity_m_s, q, reference_m, yaw_ref_rad,
         flight_mode, armed, in_air, healthy, last_error, drops, formation_slot, target_lost,
         peers_active, peers_avoided, step_m,
     )  # fmt: skip
+    if _c_encode_state is not None:
+        out = _c_encode_state(*values)  # the usual state's bytes, or None: the Python below
+        if out is not None:
+            return out
+    return encode_state_values_py(*values)
+
+
+def encode_state_values_py(*values: Any) -> bytes:
+    """:func:`encode_state_values` of VehicleState's values in field order, in pure Python (the
+    reference the compiled encoder is held to)."""
     fast = _usual_state_json(*values)
     return _checked_size(fast) if fast is not None else _encode_state_message(VehicleState(*values))
+
+
+try:  # the usual state's bytes in C (setup.py builds it where a compiler is available)
+    from flightd.io import _state_c
+except ImportError:  # pragma: no cover - a build without the extension
+    _state_c = None
+#: set to 1 to encode the state in pure Python where the compiled encoder is built
+PURE_STATE_ENV = "FLIGHTD_PURE_STATE"
+#: the state encoder in use, ``"c"`` or ``"python"`` (chosen at import; the daemon logs it)
+STATE_ENCODER = (
+    "c"
+    if use_compiled(
+        "auto",
+        _state_c is not None
+        and (_state_c.SCHEMA_VERSION, _state_c.MAX_PAYLOAD_BYTES) == (SCHEMA_VERSION, MAX_PAYLOAD_BYTES),
+        name="state encoder",
+        what="state encoder (flightd/io/_state_c.c)",
+        pure_env=PURE_STATE_ENV,
+    )
+    else "python"
+)
+_c_encode_state = _state_c.encode if STATE_ENCODER == "c" else None
 
 
 def _checked_size(text: str) -> bytes:

@@ -570,6 +570,9 @@ class StatePublisher:
         #: slots so far
         self._n = 0
         self._frame = fx.vehicle_frame(self.vid)
+        log.info(
+            "vehicle %d: state encoder %s", self.vid, "compiled" if wire.STATE_ENCODER == "c" else "Python"
+        )
 
     def add_job(self, job: Callable[[], bool]) -> None:
         """Run ``job()`` on the event loop in every publishing slot from the next one on, after
