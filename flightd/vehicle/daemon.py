@@ -539,14 +539,17 @@ class _SupervisorPort:
 
     def telemetry(self) -> mx.Telemetry:
         tel = self.d.link.telemetry
-        return mx.Telemetry(
-            armed=tel.armed,
-            in_air=tel.in_air,
-            armable=tel.armable,
-            offboard_mode=tel.offboard(self.d.cfg.autopilot),
-            flight_mode=tel.flight_mode,
-            heartbeat_s=tel.heartbeat_s,
-            link_s=tel.link_s,
+        return sv.sampled(  # mx.Telemetry(**...) without a setattr call per field
+            mx.Telemetry,
+            {
+                "armed": tel.armed,
+                "in_air": tel.in_air,
+                "armable": tel.armable,
+                "offboard_mode": tel.offboard(self.d.cfg.autopilot),
+                "flight_mode": tel.flight_mode,
+                "heartbeat_s": tel.heartbeat_s,
+                "link_s": tel.link_s,
+            },
         )
 
     def track_ages_s(self, now_s: float) -> tuple[float, float]:

@@ -251,6 +251,32 @@ class Inputs:
     results: tuple[Result, ...] = ()
 
 
+#: a frozen dataclass -> its field names, for :func:`sampled`
+_FIELD_NAMES: dict[type, frozenset[str]] = {}
+_object_new = object.__new__
+
+
+def sampled(cls: type, values: dict):
+    """``cls(**values)`` for a frozen dataclass (:class:`Inputs`, the executor's telemetry)
+    where ``values`` names every field, as a per-step sample does: the same object (equal, the
+    same hash and repr, frozen; given in the fields' order, even the same ``vars()``), made
+    without the dataclass's ``object.__setattr__`` call per field (27 for :class:`Inputs`). A missing or unknown field is a TypeError (where
+    ``cls(**values)`` would take a default for a missing one, a sample must give them all); a
+    class with ``__post_init__`` or ``__slots__`` is refused (its objects are not only their
+    fields' dict)."""
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        params = getattr(cls, "__dataclass_params__", None)
+        if params is None or not params.frozen or hasattr(cls, "__post_init__") or hasattr(cls, "__slots__"):
+            raise TypeError(f"{cls.__name__}: not a plain frozen dataclass")
+        names = _FIELD_NAMES[cls] = frozenset(f.name for f in fields(cls))
+    if values.keys() != names:
+        raise TypeError(f"{cls.__name__} sampled with fields {sorted(values)}, not exactly {sorted(names)}")
+    obj = _object_new(cls)
+    obj.__dict__.update(values)
+    return obj
+
+
 @dataclass(frozen=True)
 class Pending:
     """An async action sent and not answered yet."""
