@@ -56,6 +56,22 @@ class PlainPeerTable(PeerTable):
     def active(self, now_s):
         return {v: i.position_m for v, i in self.peers.items() if self._is_active(i, now_s)}
 
+    def update_state(self, vehicle_id, position_m, in_air, mission_state, now_s):
+        info = self.peers.get(int(vehicle_id))
+        if info is None:
+            return False
+        p = np.array(position_m, dtype=float)  # our own copy
+        if p.shape != (3,):
+            return False
+        x, y, z = p.tolist()
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return False
+        info.position_m = p
+        info.in_air = bool(in_air)
+        info.mission_state = mission_state
+        info.state_received_s = now_s
+        return True
+
     def avoided(self, now_s):
         out = {}
         for v, i in self.peers.items():
@@ -138,6 +154,40 @@ def _views(t: PeerTable, now_s: float) -> tuple:
     )
 
 
+def _odd_position(rng, p):
+    """``p`` as another kind of position: a tuple, an array, ints, NumPy or subclassed floats, a
+    wrong length, nested, a text, or an overflowing value."""
+
+    class F(float):
+        pass
+
+    return rng.choice(
+        (
+            tuple(p),
+            np.array(p),
+            np.array(p, dtype=np.float32),
+            [np.float64(x) for x in p],
+            [F(x) for x in p],
+            [int(x) if math.isfinite(x) else 0 for x in p],
+            [True, 0.0, 1.0],
+            p[:2],
+            [*p, 0.0],
+            [p],
+            "abc",
+            ["1.0", "2.0", "3.0"],
+            [1e308, 1e308, 1e308],
+            None,
+        )
+    )
+
+
+def _outcome(fn, args):
+    try:
+        return ("ok", fn(*args))
+    except Exception as exc:
+        return ("error", type(exc).__name__, str(exc))
+
+
 @pytest.mark.parametrize("seed", range(30))
 def test_peer_table_rules_as_before(seed):
     rng = random.Random(seed)
@@ -152,8 +202,12 @@ def test_peer_table_rules_as_before(seed):
             p = [rng.uniform(-3, 3), rng.uniform(-3, 3), rng.choice((0.0, 1.5))]
             if rng.random() < 0.05:
                 p[rng.randrange(3)] = rng.choice((math.nan, math.inf))
+            if rng.random() < 0.2:  # every other kind of position: the plain form's answer too
+                p = _odd_position(rng, p)
+            if rng.random() < 0.05:
+                vid = rng.choice((True, float(vid), np.int64(vid)))
             args = (vid, p, rng.random() < 0.8, rng.choice(("track", "landed")), now)
-            assert fast.update_state(*args) == plain.update_state(*args)
+            assert _outcome(fast.update_state, args) == _outcome(plain.update_state, args)
         elif op < 0.6:
             alive = rng.random() < 0.6
             assert fast.set_alive(vid, alive, now) == plain.set_alive(vid, alive, now)

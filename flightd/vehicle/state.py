@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import isfinite
 
 import numpy as np
 
@@ -188,14 +189,32 @@ class PeerTable:
         self, vehicle_id: int, position_m, in_air: bool, mission_state: str, now_s: float
     ) -> bool:
         """A decoded VehicleState from a peer. Returns False for an id that is not our peer."""
-        info = self.peers.get(int(vehicle_id))
+        info = self.peers.get(vehicle_id if type(vehicle_id) is int else int(vehicle_id))
         if info is None:
             return False
+        if type(position_m) is list and len(position_m) == 3:  # the peer decoder's three floats
+            x, y, z = position_m
+            if type(x) is not float or type(y) is not float or type(z) is not float:
+                return self._update_any(info, position_m, in_air, mission_state, now_s)
+            if not (isfinite(x) and isfinite(y) and isfinite(z)):
+                return False
+            p = np.array(position_m)  # our own copy, float64 as below
+        else:
+            return self._update_any(info, position_m, in_air, mission_state, now_s)
+        info.position_m = p
+        info.in_air = bool(in_air)
+        info.mission_state = mission_state
+        info.state_received_s = now_s
+        return True
+
+    @staticmethod
+    def _update_any(info: PeerInfo, position_m, in_air: bool, mission_state: str, now_s: float) -> bool:
+        """:meth:`update_state` of a position of any kind (a sequence or an array)."""
         p = np.array(position_m, dtype=float)  # our own copy
         if p.shape != (3,):
             return False
         x, y, z = p.tolist()
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        if not (isfinite(x) and isfinite(y) and isfinite(z)):
             return False
         info.position_m = p
         info.in_air = bool(in_air)
