@@ -7,6 +7,7 @@ The port stands in for the daemon's side of :class:`flightd.vehicle.mission_exec
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 
 import pytest
@@ -317,5 +318,75 @@ def test_a_step_that_raises_in_the_slot_ends_run_with_it_and_a_cancel_drops_the_
         n = len(port.calls)
         pub._run_jobs()
         assert pub._jobs == [] and len(port.calls) == n
+
+    asyncio.run(go())
+
+
+class _CountingPublisher:
+    """A state publisher whose slots only record when they ran (the real ``run`` drives them)."""
+
+    def __new__(cls, quiet=None, rate_hz: float = 100.0):
+        from types import SimpleNamespace
+
+        from flightd.vehicle.outputs import StatePublisher
+
+        class P(StatePublisher):
+            def slot(self, publisher):
+                self.slots.append(time.monotonic())  # a slot logs its errors: never raises
+
+        cfg = SimpleNamespace(vehicle_id=1, state_publish_rate_hz=rate_hz)
+        pub = P(cfg, None, control=SimpleNamespace(quiet_slot_s=quiet), gate=None, inputs=None, status=None)
+        pub.slots = []
+        return pub
+
+
+def test_publisher_runs_one_slot_per_period_until_the_stop():
+    """run(): the first slot at once, then one per period at the instant ``quiet_slot_s`` names,
+    the stop seen at the next slot, and no slot after it."""
+
+    async def go():
+        stop = threading.Event()
+        pub = _CountingPublisher(quiet=lambda t: t + 0.002)
+        t0 = time.monotonic()
+        task = asyncio.create_task(pub.run(None, stop))
+        await asyncio.sleep(0)
+        assert len(pub.slots) == 1 and pub.slots[0] - t0 < 0.05  # at once
+        deadline = time.monotonic() + 5.0
+        while len(pub.slots) < 10 and time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
+        stop.set()
+        await asyncio.wait_for(task, 1.0)
+        gaps = [b - a for a, b in zip(pub.slots, pub.slots[1:], strict=False)]
+        assert len(pub.slots) >= 10 and min(gaps) >= 0.012 - 1e-3, gaps  # 10 ms + 2 ms quiet
+        n = len(pub.slots)
+        await asyncio.sleep(0.05)
+        assert len(pub.slots) == n
+
+    asyncio.run(go())
+
+
+def test_publisher_run_cancelled_or_failing_leaves_no_slot_behind():
+    async def go():
+        stop = threading.Event()
+        pub = _CountingPublisher()
+        task = asyncio.create_task(pub.run(None, stop))
+        deadline = time.monotonic() + 5.0
+        while len(pub.slots) < 3 and time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        assert task.cancelled()
+        n = len(pub.slots)
+        await asyncio.sleep(0.05)
+        assert len(pub.slots) == n  # the next slot was cancelled with it
+
+        def broken(t):
+            raise RuntimeError("no tick instant")
+
+        pub = _CountingPublisher(quiet=broken)
+        task = asyncio.create_task(pub.run(None, threading.Event()))
+        with pytest.raises(RuntimeError, match="no tick instant"):
+            await asyncio.wait_for(task, 1.0)
+        assert len(pub.slots) == 1
 
     asyncio.run(go())

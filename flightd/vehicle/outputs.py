@@ -618,6 +618,11 @@ class StatePublisher:
         else:
             p, q, v = snap
         mission_state = status.mission_state
+        active_ids = tuple(sorted(active))
+        drops = self._inputs.drops.snapshot()  # a copy: {**it, **log_drops} in one dict
+        log_drops = self.recorder.drops()
+        if log_drops:
+            drops.update(log_drops)
         return StateValues(
             self.vid,
             time.time(),
@@ -632,10 +637,10 @@ class StatePublisher:
             bool(tel.in_air),
             bool(healthy),
             status.last_error,
-            {**self._inputs.drops.snapshot(), **self.recorder.drops()},
-            formation_slot(self.vid, active) if mission_state in ms.FLYING else None,
+            drops,
+            formation_slot(self.vid, active_ids) if mission_state in ms.FLYING else None,
             bool(self._control.target_lost),
-            tuple(sorted(active)),
+            active_ids,
             tuple(sorted(peers.avoided(now))),
             step,
         )
@@ -735,12 +740,40 @@ class StatePublisher:
 
     async def run(self, publisher, stop_event) -> None:
         """Publish until ``stop_event`` (a :class:`threading.Event`) is set: one :meth:`slot` per
-        period, just after a control tick. ``publisher``: a Zenoh publisher on the state key."""
+        period, just after a control tick. ``publisher``: a Zenoh publisher on the state key.
+
+        Each slot is a timer callback of the loop (``loop.call_at`` at the next slot's instant)
+        rather than a coroutine that awaits ``asyncio.sleep``: a sleep costs the loop two turns
+        per wake-up (the timer resolves a future, whose callback wakes the task on the next
+        turn) and a future, a timer and a task step each time; the callback is one timer and one
+        turn. What a slot raises outside its own guard ends this coroutine with that exception,
+        as it did when the slots ran in it; cancelling it cancels the next slot."""
+        loop = asyncio.get_running_loop()
+        done = loop.create_future()
         period = self.period_s
         quiet = getattr(self._control, "quiet_slot_s", None)
-        while not stop_event.is_set():
-            t0 = time.monotonic()
-            self.slot(publisher)
-            # just after a control tick (see ControlLoop.quiet_slot_s), not at a random phase
-            wake_s = t0 + period if quiet is None else quiet(t0 + period)
-            await asyncio.sleep(max(0.0, wake_s - time.monotonic()))
+        clock = time.monotonic  # the loop's own clock (loop.time()) on every platform we run on
+        handle = None
+
+        def turn() -> None:
+            nonlocal handle
+            if done.done():
+                return
+            try:
+                if stop_event.is_set():
+                    done.set_result(None)
+                    return
+                t0 = clock()
+                self.slot(publisher)
+                # just after a control tick (see ControlLoop.quiet_slot_s), not at a random phase
+                wake_s = t0 + period if quiet is None else quiet(t0 + period)
+                handle = loop.call_at(max(wake_s, clock()), turn)
+            except Exception as exc:  # the caller of run() gets it
+                done.set_exception(exc)
+
+        try:
+            turn()
+            await done
+        finally:
+            if handle is not None:
+                handle.cancel()
