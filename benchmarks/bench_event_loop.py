@@ -15,13 +15,18 @@ and then each job of the state publisher's slot is timed as the daemon calls it:
 - ``slot``: the whole slot, the publisher's own loop body (``StatePublisher.slot``), amortised
   over 25 slots (one second).
 
+- ``loop``: with ``--loop-s S``, the publisher's own ``run()`` on a real asyncio loop at its
+  rate for S seconds (the inputs refreshed and three peer states queued before every slot):
+  the main thread's CPU per slot, the loop's own turn and the idle gap's cold caches included,
+  which is what the daemon's event loop pays per wake-up.
+
 "warm": the job in a tight loop; "cold": the job once after touching a few MB of memory, which
 evicts the caches as the daemon's 40 ms of other work does. Figures: µs of CPU per call,
 median and p90 over ``--reps`` calls, the lowest of ``--rounds`` rounds. With ``PYTHONPATH`` set
 the build found there is measured (an older build lacks the whole slot: its jobs only).
 Results: benchmarks/RESULTS.md.
 
-    python benchmarks/bench_event_loop.py [--reps 2000] [--profile]
+    python benchmarks/bench_event_loop.py [--reps 2000] [--profile] [--loop-s 8]
 """
 
 from __future__ import annotations
@@ -268,16 +273,61 @@ def _time(fn, reps: int, cold: bool, fresh) -> list[float]:
     return out
 
 
+def loop_run(d, runner, payloads, seconds: float) -> dict[str, float]:
+    """The publisher's ``run()`` on a fresh asyncio loop for ``seconds`` after a second's warm-up:
+    µs of main-thread CPU per slot (the inputs' refresh and the peer states' queueing included:
+    the bench's own, the same for every build) and the slots counted."""
+    import asyncio
+    import threading
+
+    pub = d.publisher
+    fresh = _Fresh(d)
+    slot = pub.slot
+    count = [0]
+
+    def fed_slot(publisher) -> None:
+        count[0] += 1
+        fresh()
+        _feed(d, payloads)
+        slot(publisher)
+
+    pub.slot = fed_slot  # run() calls self.slot: this build's loop, fed as the daemon's is
+    stop = threading.Event()
+
+    async def go():
+        task = asyncio.create_task(pub.run(_NullPublisher(), stop))
+        await asyncio.sleep(1.0)
+        c0, n0 = time.thread_time(), count[0]
+        await asyncio.sleep(seconds)
+        c1, n1 = time.thread_time(), count[0]
+        stop.set()
+        await task
+        return (c1 - c0) / max(1, n1 - n0) * 1e6, n1 - n0
+
+    try:
+        us, n = asyncio.run(go())
+    finally:
+        pub.slot = slot
+    return {"cpu_us_per_slot": round(us, 1), "slots": n}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=2000)
     ap.add_argument("--rounds", type=int, default=3, help="runs of every job; the lowest figures count")
     ap.add_argument("--profile", action="store_true", help="cProfile 1000 whole slots, top 30 by tottime")
+    ap.add_argument(
+        "--loop-s",
+        type=float,
+        default=0.0,
+        help="also run the publisher's run() on a loop, s",
+    )
     a = ap.parse_args()
     whole_reps = max(20, a.reps // 25)
     feeds = a.rounds * (a.reps + a.reps // 4 + 25 * (whole_reps + whole_reps // 4))
     if a.profile:
         feeds += 40 * 25
+    feeds += int((a.loop_s + 2.0) * 30)
     with tempfile.TemporaryDirectory() as tmp:
         d, runner, payloads = build(tmp, 3 * feeds)
         js = jobs(d, runner, payloads)
@@ -311,6 +361,8 @@ def main() -> None:
                 old = res.setdefault(name, got)
                 for k, v in got.items():
                     old[k] = min(old[k], v)
+        if a.loop_s > 0:
+            res["loop (run() at its rate, per slot)"] = loop_run(d, runner, payloads, a.loop_s)
         # every peer state fed must have been taken as a peer's: a refused one times the refusal
         drops = d.inputs.drops.snapshot()
         res["peer states refused"] = {k: v for k, v in drops.items() if k.endswith("/state")}
