@@ -260,10 +260,10 @@ def sampled(cls: type, values: dict):
     """``cls(**values)`` for a frozen dataclass (:class:`Inputs`, the executor's telemetry)
     where ``values`` names every field, as a per-step sample does: the same object (equal, the
     same hash and repr, frozen; given in the fields' order, even the same ``vars()``), made
-    without the dataclass's ``object.__setattr__`` call per field (27 for :class:`Inputs`). A missing or unknown field is a TypeError (where
-    ``cls(**values)`` would take a default for a missing one, a sample must give them all); a
-    class with ``__post_init__`` or ``__slots__`` is refused (its objects are not only their
-    fields' dict)."""
+    without the dataclass's ``object.__setattr__`` call per field (27 for :class:`Inputs`). A
+    missing or unknown field is a TypeError (where ``cls(**values)`` would take a default for a
+    missing one, a sample must give them all); a class with ``__post_init__`` or ``__slots__``
+    is refused (its objects are not only their fields' dict)."""
     names = _FIELD_NAMES.get(cls)
     if names is None:
         params = getattr(cls, "__dataclass_params__", None)
