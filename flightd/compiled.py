@@ -3,7 +3,20 @@ the object that uses one is built (any thread); no I/O but reading the environme
 
 from __future__ import annotations
 
+import importlib
 import os
+from types import ModuleType
+
+
+def optional_extension(module: str, api: int) -> ModuleType | None:
+    """The compiled extension ``module`` (a dotted name) where it is built and says it has
+    interface ``api`` (its ``API`` attribute), else None: not built (no C compiler at install)
+    or built from another source (a stale build), and the caller's Python form runs."""
+    try:
+        ext = importlib.import_module(module)
+    except ImportError:
+        return None
+    return ext if getattr(ext, "API", None) == api else None
 
 
 def use_compiled(choice: str, built: bool, *, name: str, what: str, pure_env: str) -> bool:

@@ -47,18 +47,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flightd.compiled import optional_extension
 from flightd.numeric import ufunc_clip
 
 _clip = ufunc_clip()
 
-try:  # the optional compiled kernel (setup.py); the NumPy kernel below is the reference
-    from flightd.planning import _pso_c
-except ImportError:  # pragma: no cover - depends on the install having had a C compiler
-    _pso_c = None
 #: the kernel signature and random stream this module calls; a build of another source is not used
 C_API = 3
-if _pso_c is not None and getattr(_pso_c, "API", None) != C_API:  # pragma: no cover - stale build
-    _pso_c = None
+# the optional compiled kernel (setup.py); the NumPy kernel below is the reference
+_pso_c = optional_extension("flightd.planning._pso_c", C_API)
 
 #: which kernels this install has
 KERNELS = ("c", "numpy", "python") if _pso_c is not None else ("numpy", "python")

@@ -26,7 +26,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from flightd.compiled import use_compiled
+from flightd.compiled import optional_extension, use_compiled
 from flightd.io import cdr
 from flightd.vehicle import state as _state
 from flightd.vehicle import timing as _timing
@@ -39,14 +39,9 @@ from flightd.vehicle.schedule import MocapLockedSchedule
 from flightd.vehicle.state import MocapTrack
 from flightd.vehicle.timing import Timing, loop_summary
 
-try:  # the optional compiled mocap poll (setup.py builds it where a C compiler is available)
-    from flightd.io import _mocap_c
-except ImportError:  # pragma: no cover - depends on the build
-    _mocap_c = None
-
 MOCAP_C_API = 1
-if _mocap_c is not None and getattr(_mocap_c, "API", None) != MOCAP_C_API:  # pragma: no cover - stale build
-    _mocap_c = None
+# the optional compiled mocap poll (setup.py builds it where a C compiler is available)
+_mocap_c = optional_extension("flightd.io._mocap_c", MOCAP_C_API)
 if _mocap_c is not None:
     _mocap_c.configure(
         cdr.QUAT_NORM_TOL,

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightd.compiled import use_compiled
+from flightd.compiled import optional_extension, use_compiled
 from flightd.config import VehicleConfig
 from flightd.control.hover_thrust import HoverThrustEstimator, HoverThrustParams
 from flightd.control.position import (
@@ -70,14 +70,10 @@ from flightd.vehicle.safety import Geofence
 
 IDLE, TAKEOFF, TRACK, HOLD, LAND = "idle", "takeoff", "track", "hold", "land"
 
-try:  # the optional compiled law (setup.py); the Python step below is the reference
-    from flightd.control import _law_c
-except ImportError:  # pragma: no cover - depends on the install having had a C compiler
-    _law_c = None
 #: the interface and constant order this module hands the compiled law; another build is not used
 LAW_C_API = 1
-if _law_c is not None and getattr(_law_c, "API", None) != LAW_C_API:  # pragma: no cover - stale build
-    _law_c = None
+# the optional compiled law (setup.py); the Python step below is the reference
+_law_c = optional_extension("flightd.control._law_c", LAW_C_API)
 #: which implementations of the step this install has
 LAWS = ("c", "python") if _law_c is not None else ("python",)
 #: set to 1 to fly the pure Python step where the compiled one is built (comparisons, tests)

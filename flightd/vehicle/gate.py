@@ -25,18 +25,14 @@ import threading
 import time
 from collections.abc import Callable
 
-from flightd.compiled import use_compiled
+from flightd.compiled import optional_extension, use_compiled
 from flightd.io import rtsched
 from flightd.vehicle.safety import LoopWatchdog, setpoint_problem
 
-try:  # the optional compiled setpoint check (setup.py); safety.setpoint_problem is the reference
-    from flightd.vehicle import _step_c
-except ImportError:  # pragma: no cover - depends on the build
-    _step_c = None
 #: the interface this module uses of the compiled check; another build is not used
 STEP_C_API = 1
-if _step_c is not None and getattr(_step_c, "API", None) != STEP_C_API:  # pragma: no cover - stale build
-    _step_c = None
+# the optional compiled setpoint check (setup.py); safety.setpoint_problem is the reference
+_step_c = optional_extension("flightd.vehicle._step_c", STEP_C_API)
 #: the setpoint checks this install has: ``"c"`` (flightd/vehicle/_step_c.c) where built, ``"python"``
 CHECKS = ("c", "python") if _step_c is not None else ("python",)
 #: ``FLIGHTD_PURE_STEP=1`` makes ``check="auto"`` use the pure Python check (and

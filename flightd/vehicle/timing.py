@@ -17,16 +17,12 @@ import math
 
 import numpy as np
 
-from flightd.compiled import use_compiled
+from flightd.compiled import optional_extension, use_compiled
 
-try:  # the optional compiled ring store (setup.py); PyRing is the reference
-    from flightd.vehicle import _step_c
-except ImportError:  # pragma: no cover - depends on the build
-    _step_c = None
 #: the interface this module uses of the compiled store; another build is not used
 STEP_C_API = 1
-if _step_c is not None and getattr(_step_c, "API", None) != STEP_C_API:  # pragma: no cover - stale build
-    _step_c = None
+# the optional compiled ring store (setup.py); PyRing is the reference
+_step_c = optional_extension("flightd.vehicle._step_c", STEP_C_API)
 #: ``FLIGHTD_PURE_STEP=1``: the pure Python ring (and setpoint check, flightd.vehicle.gate)
 PURE_STEP_ENV = "FLIGHTD_PURE_STEP"
 
