@@ -93,7 +93,8 @@ def test_pub_sub_delivers_to_the_loop_thread(zenoh_buses):
         assert all(k == "t/x" for k, _, _, _ in got)
         assert all(tid == loop_thread for *_, tid in got)
         now = time.monotonic()
-        assert all(t0 <= t <= now for _, _, t, _ in got)  # receive stamps are monotonic-clock
+        # receive stamps are monotonic-clock; a warm-up straggler was received before t0
+        assert all(t0 <= t <= now for _, p, t, _ in got if p.isdigit())
         assert sub.received >= 50
 
     asyncio.run(main())
