@@ -169,6 +169,20 @@ class PeerInfo:
     lost_reason: str = ""
 
 
+def _finite_position(position_m) -> np.ndarray | None:
+    """Our own float64 (3,) copy of a peer's position, or None unless it is three finite
+    numbers. The peer decoder's list of three floats is taken without NumPy's shape checks."""
+    if type(position_m) is list and len(position_m) == 3:
+        x, y, z = position_m
+        if type(x) is float and type(y) is float and type(z) is float:
+            return np.array(position_m) if isfinite(x) and isfinite(y) and isfinite(z) else None
+    p = np.array(position_m, dtype=float)
+    if p.shape != (3,):
+        return None
+    x, y, z = p.tolist()
+    return p if isfinite(x) and isfinite(y) and isfinite(z) else None
+
+
 class PeerTable:
     """The peers of the fleet and the lost-peer rules.
 
@@ -192,29 +206,8 @@ class PeerTable:
         info = self.peers.get(vehicle_id if type(vehicle_id) is int else int(vehicle_id))
         if info is None:
             return False
-        if type(position_m) is list and len(position_m) == 3:  # the peer decoder's three floats
-            x, y, z = position_m
-            if type(x) is not float or type(y) is not float or type(z) is not float:
-                return self._update_any(info, position_m, in_air, mission_state, now_s)
-            if not (isfinite(x) and isfinite(y) and isfinite(z)):
-                return False
-            p = np.array(position_m)  # our own copy, float64 as below
-        else:
-            return self._update_any(info, position_m, in_air, mission_state, now_s)
-        info.position_m = p
-        info.in_air = bool(in_air)
-        info.mission_state = mission_state
-        info.state_received_s = now_s
-        return True
-
-    @staticmethod
-    def _update_any(info: PeerInfo, position_m, in_air: bool, mission_state: str, now_s: float) -> bool:
-        """:meth:`update_state` of a position of any kind (a sequence or an array)."""
-        p = np.array(position_m, dtype=float)  # our own copy
-        if p.shape != (3,):
-            return False
-        x, y, z = p.tolist()
-        if not (isfinite(x) and isfinite(y) and isfinite(z)):
+        p = _finite_position(position_m)
+        if p is None:
             return False
         info.position_m = p
         info.in_air = bool(in_air)
