@@ -411,3 +411,14 @@ def test_choice(tmp_path, monkeypatch):
         FlightLog(tmp_path / "e.mcap", compiled="fast")
     a, b = list(read_messages(tmp_path / "a.mcap")), list(read_messages(tmp_path / "b.mcap"))
     assert a == b and len(a) == 2
+
+
+def test_the_encoders_module_loads_the_packing_of_the_flight_logs_interface():
+    from flightd.io import flightlog
+    from flightd.vehicle import outputs
+
+    assert (outputs._flightlog_c is None) == (flightlog._flightlog_c is None)
+    if flightlog._flightlog_c is not None:
+        assert outputs._flightlog_c is flightlog._flightlog_c
+        assert flightlog._flightlog_c.API == flightlog.FLIGHTLOG_C_API
+        assert outputs.encode_setpoint in flightlog.COMPILED_ENCODERS

@@ -71,15 +71,13 @@ from mcap.records import (
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from flightd.compiled import use_compiled
+from flightd.compiled import optional_extension, use_compiled
 from flightd.io import foxglove_schemas
 
-try:  # the optional compiled message packing (setup.py); the Python below is its reference
-    from flightd.io import _flightlog_c
-except ImportError:  # not built: the Python packs
-    _flightlog_c = None
-if _flightlog_c is not None and getattr(_flightlog_c, "API", None) != 1:
-    _flightlog_c = None
+#: the interface of the compiled message packing this module and flightd.vehicle.outputs use
+FLIGHTLOG_C_API = 1
+# the optional compiled message packing (setup.py); the Python below is its reference
+_flightlog_c = optional_extension("flightd.io._flightlog_c", FLIGHTLOG_C_API)
 
 log = logging.getLogger(__name__)
 

@@ -31,15 +31,15 @@ from typing import NamedTuple
 
 import numpy as np
 
+from flightd.compiled import optional_extension
 from flightd.io import foxglove_schemas as fx
 from flightd.io import wire
 from flightd.vehicle import mission as ms
 from flightd.vehicle.state import formation_slot
 
-try:  # the compiled twins of the record encoders below (flightd.io._flightlog_c; optional)
-    from flightd.io import _flightlog_c
-except ImportError:
-    _flightlog_c = None
+# the compiled twins of the record encoders below (optional; the interface
+# flightd.io.flightlog.FLIGHTLOG_C_API names, not imported here: the flight log loads late)
+_flightlog_c = optional_extension("flightd.io._flightlog_c", 1)
 
 log = logging.getLogger("flightd.daemon")
 
@@ -260,7 +260,7 @@ def encode_pose_in_frame(values: tuple) -> bytes:
     return (_POSE_JSON % parts).encode()
 
 
-if _flightlog_c is not None and getattr(_flightlog_c, "API", None) == 1:
+if _flightlog_c is not None:
     # the flight log's compiled packing encodes these records itself (the same bytes; what it
     # leaves, these functions encode)
     _flightlog_c.ENCODERS.update(
