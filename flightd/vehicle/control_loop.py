@@ -639,11 +639,13 @@ class ControlLoop:
         # mocap fresh, inside the geofence); anything else is the reference's to judge
         saf = self.cfg.safety
         rs = tr.received_s
-        usual = rs is not None and now - rs <= saf.mocap_timeout_s and p.__class__ is tuple and len(p) == 3
-        if usual:
-            (x0, y0, z0), (x1, y1, z1) = step.fence._lo, step.fence._hi
-            x, y, z = p
-            usual = x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1
+        usual = (
+            rs is not None
+            and now - rs <= saf.mocap_timeout_s
+            and p.__class__ is tuple
+            and len(p) == 3
+            and step.fence.contains(p)
+        )
         if usual:
             rs = target.received_s
             lost = rs is None or not now - rs <= saf.target_timeout_s
