@@ -46,6 +46,43 @@ def test_the_requested_rates_keep_the_link_alive_and_the_cross_check_fed():
     assert interval_us(None) == -1 and interval_us(20.0) == 50_000
 
 
+class _AnsweredAtOnce(AutopilotLink):
+    """A link whose every interval request is answered before ``_send_interval`` returns, on
+    the caller's thread: the earliest an answer can come on MAVSDK's thread, while
+    ``set_stream_rates`` may still be sending the rest. ``mav_result`` is the answer."""
+
+    def __init__(self, mav_result: int):
+        super().__init__("udpin://127.0.0.1:14540", 1)
+        self.mav_result = mav_result
+        self.sent: list[int] = []
+
+    def _send_interval(self, msg_id, hz):
+        self.sent.append(msg_id)
+        ack = SimpleNamespace(fields_json=f'{{"result": {self.mav_result}}}')
+        self._on_interval_ack(SimpleNamespace(name="SUCCESS"), ack, (msg_id, hz))
+
+
+@pytest.mark.parametrize("mav_result", [0, 2], ids=["accepted", "refused"])
+def test_a_stream_waiting_for_its_replacement_is_asked_once_however_soon_the_answer(mav_result):
+    """Pure: the Euler ATTITUDE is asked off only from the answer accepting its replacement,
+    once, and never where that was refused, even when the answer comes before the other
+    streams are sent."""
+    link = _AnsweredAtOnce(mav_result)
+    link.set_stream_rates(STREAM_RATES_HZ)
+    dependent = ap.MSG_ID_ATTITUDE
+    others = [m for m in STREAM_RATES_HZ if m != dependent]
+    assert sorted(m for m in link.sent if m != dependent) == sorted(others), link.sent
+    if mav_result == 0:
+        assert link.sent.count(dependent) == 1, link.sent
+        assert link.sent.index(dependent) > link.sent.index(ap.MSG_ID_ATTITUDE_QUATERNION)
+        assert all(r == "accepted" for r in link.stream_results.values()), link.stream_results
+    else:
+        assert dependent not in link.sent, link.sent
+        assert link.stream_results[dependent].startswith("not asked: stream 31"), link.stream_results
+    assert set(link.stream_results) == set(STREAM_RATES_HZ)
+    assert not link._pending_rates
+
+
 def test_the_plain_float_callbacks_convert_as_the_frames_module_does():
     """Pure: the attitude and velocity callbacks (MAVSDK's fields in, NED/FRD) store what
     :mod:`flightd.geometry.frames` gives, and drop a non-finite sample."""

@@ -278,10 +278,13 @@ class AutopilotLink:
         (the autopilot then keeps streaming at its own rate; nothing else depends on it). A
         stream of :data:`STREAM_REPLACED_BY` is asked for only once its replacement is accepted
         (from the answer's callback); if that is refused, it is kept, with a warning too."""
+        # Which streams go now is settled before the first is sent: an answer arrives on
+        # MAVSDK's thread and takes its dependents out of the pending set, possibly while this
+        # loop still runs, and a dependent must then not be sent here as well.
+        now = [(m, hz) for m, hz in rates_hz.items() if STREAM_REPLACED_BY.get(m) not in rates_hz]
         self._pending_rates = {m: hz for m, hz in rates_hz.items() if STREAM_REPLACED_BY.get(m) in rates_hz}
-        for msg_id, hz in rates_hz.items():
-            if msg_id not in self._pending_rates:
-                self._send_interval(msg_id, hz)
+        for msg_id, hz in now:
+            self._send_interval(msg_id, hz)
 
     def _send_interval(self, msg_id: int, hz: float | None) -> None:
         cmd = self._command_long(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), float(interval_us(hz)))
