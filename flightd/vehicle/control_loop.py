@@ -24,6 +24,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
 from flightd.compiled import optional_extension, use_compiled
@@ -136,7 +137,10 @@ class ControlLoop:
         self.last_setpoint: Setpoint | None = None
         self.target_lost = False
         self._plan: Plan | None = None
-        self._phase_request: tuple | None = None
+        #: ``(phase, ground_z_m)`` asked by :meth:`set_phase` (event loop), taken by a tick: a
+        #: one-element deque, so that taking it is one atomic pop (a read and a clear would drop
+        #: a request made between them)
+        self._phase_request: deque[tuple] = deque(maxlen=1)
         self._stall_request_s = 0.0
         self._last_forward_s = -math.inf
         self._tick_arrival_s: float | None = None
@@ -179,7 +183,7 @@ class ControlLoop:
 
     def set_phase(self, phase: str, ground_z_m: float | None = None) -> None:
         """Enter ``phase`` at the next tick (from the state that tick sees)."""
-        self._phase_request = (phase, ground_z_m)
+        self._phase_request.append((phase, ground_z_m))
 
     def set_plan(self, plan: Plan) -> None:
         """The planner's newest reference."""
@@ -620,10 +624,11 @@ class ControlLoop:
         """Compute and send this tick's setpoint (``recv``: arrival of a new own sample, or None)."""
         tr = self.self_track
         own = tr.snapshot  # (position, q, velocity) as float tuples: no arrays in the tick
-        req = self._phase_request
+        req = None
+        if own is not None and self._phase_request:
+            req = self._phase_request.pop()  # only this thread takes: never empty here
         step = self.step
-        if req is not None and own is not None:
-            self._phase_request = None
+        if req is not None:
             phase, ground_z = req
             step.begin(phase, now, own[0], yaw_of(own[1]), ground_z)
         gate = self._gate

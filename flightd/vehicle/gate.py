@@ -177,10 +177,12 @@ class Gate:
         with self.send_lock:
             if self._tripped:
                 return
+            # The reason before the flag: the supervisor reads ``tripped`` and then the reason,
+            # lock-free, and must not find a tripped gate with an earlier trip's reason.
+            self.failsafe_reason = reason
             self._tripped = True
             self._commanding = False
         action = action or self._failsafe_action
-        self.failsafe_reason = reason
         log.error("vehicle %d FAILSAFE (%s): %s", self.vid, action, reason)
         self.failsafe_queue.put((reason, action, time.monotonic()))
         self._attention.set()

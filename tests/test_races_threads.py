@@ -1,0 +1,98 @@
+"""Races between the daemon's threads, each driven at its exact point from the test (no
+sleeps): the other thread's side runs from a hook at the instant the race needs.
+
+- :meth:`Gate.trip` (the control or safety thread) against the supervisor reading the
+  failsafe's reason (event loop, ``_SupervisorPort.failsafe_reason``).
+- :meth:`ControlLoop.set_phase` (event loop) against the control thread taking the request.
+"""
+
+from __future__ import annotations
+
+import threading
+
+from flightd.vehicle import control_step as cs
+from flightd.vehicle.control_loop import ControlLoop
+from flightd.vehicle.gate import Gate
+from tests.helpers import offline_control_loop, offline_vehicle_config
+
+
+def _cfg(tmp_path):
+    return offline_vehicle_config(tmp_path / "v.yaml", {"log": {"flight_log": False}})
+
+
+def _gate(cfg) -> Gate:
+    return Gate(
+        cfg,
+        link=None,
+        link_up=threading.Event(),
+        stop_event=threading.Event(),
+        on_trip=lambda r: None,
+        log_event=lambda r: None,
+    )
+
+
+class _LockThatLooks:
+    """``Gate.send_lock`` that runs ``look()`` each time it is let go: what another thread
+    sees the instant the lock is free."""
+
+    def __init__(self, look):
+        self._lock = threading.Lock()
+        self._look = look
+
+    def __enter__(self):
+        return self._lock.__enter__()
+
+    def __exit__(self, *exc):
+        self._lock.__exit__(*exc)
+        self._look()
+
+
+def test_a_tripped_gate_is_never_seen_with_another_trips_reason(tmp_path):
+    """Whoever sees the gate tripped finds that trip's reason: the supervisor reads
+    ``tripped`` then ``failsafe_reason`` lock-free (daemon._SupervisorPort.failsafe_reason),
+    and a second failsafe after a rearm must not be reported with the first one's reason."""
+    gate = _gate(_cfg(tmp_path))
+    gate.trip("first")
+    gate.rearm()
+    seen: list[str] = []
+
+    def look():
+        if gate.tripped:  # as _SupervisorPort.failsafe_reason reads it
+            seen.append(gate.failsafe_reason or "failsafe")
+
+    gate.send_lock = _LockThatLooks(look)
+    gate.trip("second")
+    assert seen and set(seen) == {"second"}, seen
+
+
+class _PhaseLoop(ControlLoop):
+    """A control loop whose ``step`` attribute, read by ``_setpoint`` while it takes a phase
+    request, runs ``on_step_read`` once: the event loop's ``set_phase`` at that instant."""
+
+    on_step_read = None
+
+    @property
+    def step(self):
+        hook, self.on_step_read = self.on_step_read, None
+        if hook is not None:
+            hook()
+        return self._step_obj
+
+    @step.setter
+    def step(self, value):
+        self._step_obj = value
+
+
+def test_a_phase_asked_while_the_control_thread_takes_the_last_is_not_lost(tmp_path):
+    """The supervisor's ``set_phase`` (event loop) landing while the control thread takes the
+    previous request: the newer phase is begun at the next tick, not dropped."""
+    cfg = _cfg(tmp_path)
+    stop = threading.Event()
+    cl, _own, _target = offline_control_loop(cfg, _gate(cfg), stop, on_death=lambda w: None, loop_cls=_PhaseLoop)
+    cl.self_track.update(1.0, (0.0, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0), 1.0)
+    cl.set_phase(cs.TAKEOFF)
+    cl.on_step_read = lambda: cl.set_phase(cs.LAND, 0.0)
+    cl._setpoint(1.0, None)
+    assert cl.step.phase == cs.TAKEOFF
+    cl._setpoint(1.01, None)
+    assert cl.step.phase == cs.LAND
