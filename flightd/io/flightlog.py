@@ -608,6 +608,8 @@ class FlightLog:
         #: set to wake the writer before its batch period ends (many records, close)
         self._wake = threading.Event()
         self._lock = threading.Lock()
+        #: held by whoever appends to the queue (records, the stop marker): see _enqueue
+        self._enqueue_lock = threading.Lock()
         #: records not written, in total and per topic (``dropped_queue_full`` + ``dropped_write_error``)
         self.dropped = 0
         self.dropped_by_topic: dict[str, int] = {}
@@ -667,11 +669,18 @@ class FlightLog:
     def _enqueue(self, topic: str, item: tuple) -> bool:
         """Append ``item`` to the writer's queue unless it is full (then counted); any thread."""
         q = self._queue
-        n = len(q)
+        # The look at _closed and the append under the lock close() takes to set _closed and
+        # append the stop marker: a record let in while close() ran on another thread would
+        # land behind the writer's last batch, accepted and never written nor counted.
+        with self._enqueue_lock:
+            if self._closed:
+                return False
+            n = len(q)
+            if n < self._queue_size:
+                q.append(item)
         if n >= self._queue_size:
             self._count_drop(topic, full=True)
             return False
-        q.append(item)  # deque.append is atomic: no lock, and no wake-up of the writer
         if n + 1 >= self._wake_at:
             self._wake.set()
         return True
@@ -700,9 +709,10 @@ class FlightLog:
         Waits at most ``timeout_s`` for the writer (a blocked disk: the file then has no index)."""
         if self._closed:
             return
-        self._closed = True
         deadline = time.monotonic() + timeout_s
-        self._queue.append(_STOP)  # the marker goes in even when the queue is full
+        with self._enqueue_lock:  # no record after the marker (see _enqueue)
+            self._closed = True
+            self._queue.append(_STOP)  # the marker goes in even when the queue is full
         self._wake.set()
         self._thread.join(max(0.0, deadline - time.monotonic()))
         if self._thread.is_alive():
