@@ -45,3 +45,54 @@ def test_a_record_accepted_while_the_log_closes_is_written(tmp_path, how):
     # accepted: in the file; refused: not there (a closed log refuses without counting a drop)
     assert ok == (len(late) == 1), (ok, records)
     assert fl.counters()["written"] == len(records), (fl.counters(), records)
+
+
+class _RotatedMidCall(FlightLog):
+    """A recorder's file whose next record, once ``armed``, first has the recorder rotate
+    (the event loop's :meth:`FlightRecorder.rotate`) and this file closed (its executor's
+    close): the instant after a caller on another thread took this file as the current one."""
+
+    armed = False
+
+    def _rotate_first(self):
+        cls = type(self)
+        if cls.armed:
+            cls.armed = False
+            cls.recorder.rotate()
+            self.close()  # what rotate left to the executor, done before the caller goes on
+
+    def log(self, *args):
+        self._rotate_first()
+        return super().log(*args)
+
+    def log_values(self, *args):
+        self._rotate_first()
+        return super().log_values(*args)
+
+
+@pytest.mark.parametrize("how", ["log", "log_record"])
+def test_a_record_made_while_the_recorder_rotates_lands_in_the_new_file(tmp_path, how):
+    """A record of the control or planner thread offered to the file a rotation just replaced
+    goes to the new file, as the setpoints do (FlightRecorder.record_setpoint), not nowhere."""
+    import asyncio
+
+    from flightd.vehicle.outputs import FlightRecorder
+    from tests.helpers import offline_vehicle_config
+
+    cfg = offline_vehicle_config(tmp_path / "v.yaml", {"log": {"dir": str(tmp_path / "logs")}})
+    rec = FlightRecorder(cfg, factory=_RotatedMidCall)
+    _RotatedMidCall.recorder = rec
+
+    async def main():
+        rec.open()
+        first = rec._log
+        _RotatedMidCall.armed = True
+        getattr(rec, how)("/events", {"event": "late"})
+        assert rec._log is not first and first._closed
+        rec.close({"ticks": 0})
+
+    asyncio.run(main())
+    paths = sorted((tmp_path / "logs").glob("*.mcap"))
+    assert len(paths) == 2
+    late = [p.name for p in paths for _, _, r in read_messages(p) if r.get("event") == "late"]
+    assert len(late) == 1, late

@@ -357,7 +357,12 @@ class FlightRecorder:
                 self._unavailable += 1
         else:
             try:
-                fl.log(topic, t_ns, rec)
+                if fl.log(topic, t_ns, rec) is False:
+                    # refused: by a file that rotate() (event loop) replaced and closed since this
+                    # thread took it, the record goes to the new one, as record_setpoint does
+                    cur = self._log
+                    if cur is not None and cur is not fl:
+                        cur.log(topic, t_ns, rec)
             except Exception as exc:  # the flight log must never take the vehicle down
                 self._log = None
                 log.error("flight log disabled after an error: %s", exc)
@@ -389,7 +394,10 @@ class FlightRecorder:
             self.log_at(topic, t_ns, record(values))
             return
         try:
-            fl.log_values(topic, t_ns, encode, values)
+            if not fl.log_values(topic, t_ns, encode, values):
+                cur = self._log
+                if cur is not None and cur is not fl:  # rotated meanwhile: see log_at
+                    cur.log_values(topic, t_ns, encode, values)
         except Exception as exc:  # the flight log must never take the vehicle down
             self._log = None
             log.error("flight log disabled after an error: %s", exc)
