@@ -226,6 +226,8 @@ class AutopilotLink:
         #: streams whose request waits for the answer about their replacement
         self._pending_rates: dict[int, float | None] = {}
         self._closed = False
+        #: held while an answer sends a held-back stream, and by close() setting ``_closed``
+        self._answer_lock = threading.RLock()
         #: the setpoint path's calls into libmavsdk, for the current offboard plugin
         self._calls: _DirectCalls | _WrapperCalls | None = None
         #: how those calls are made: :class:`_DirectCalls`, or MAVSDK's public wrappers
@@ -318,7 +320,14 @@ class AutopilotLink:
             except KeyError:  # answered on another thread meanwhile
                 continue
             if self.stream_results.get(msg_id) == "accepted":
-                self._send_interval(m, m_hz)
+                # An answer runs on MAVSDK's thread, close() on the event loop: the look at
+                # _closed and the send under the lock close() takes to set it, so no send starts
+                # on a plugin that close() destroys (reentrant: a send that fails answers here).
+                with self._answer_lock:
+                    if self._closed:
+                        self.stream_results[m] = "not asked: the link was closed"
+                        continue
+                    self._send_interval(m, m_hz)
             else:
                 why = f"not asked: stream {msg_id}, which replaces it, was not accepted"
                 self._stream_refused(m, m_hz, why)
@@ -577,7 +586,8 @@ class AutopilotLink:
     async def close(self) -> None:
         if self._closed:
             return
-        self._closed = True
+        with self._answer_lock:  # no answer's send after this (see _answer_dependents)
+            self._closed = True
         if self._mavsdk is not None:
             self._mavsdk.destroy()
 
