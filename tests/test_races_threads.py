@@ -13,6 +13,7 @@ import threading
 from flightd.vehicle import control_step as cs
 from flightd.vehicle.control_loop import ControlLoop
 from flightd.vehicle.gate import Gate
+from flightd.vehicle.state import PeerInfo, PeerTable
 from tests.helpers import offline_control_loop, offline_vehicle_config
 
 
@@ -88,7 +89,9 @@ def test_a_phase_asked_while_the_control_thread_takes_the_last_is_not_lost(tmp_p
     previous request: the newer phase is begun at the next tick, not dropped."""
     cfg = _cfg(tmp_path)
     stop = threading.Event()
-    cl, _own, _target = offline_control_loop(cfg, _gate(cfg), stop, on_death=lambda w: None, loop_cls=_PhaseLoop)
+    cl, _own, _target = offline_control_loop(
+        cfg, _gate(cfg), stop, on_death=lambda w: None, loop_cls=_PhaseLoop
+    )
     cl.self_track.update(1.0, (0.0, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0), 1.0)
     cl.set_phase(cs.TAKEOFF)
     cl.on_step_read = lambda: cl.set_phase(cs.LAND, 0.0)
@@ -96,3 +99,39 @@ def test_a_phase_asked_while_the_control_thread_takes_the_last_is_not_lost(tmp_p
     assert cl.step.phase == cs.TAKEOFF
     cl._setpoint(1.01, None)
     assert cl.step.phase == cs.LAND
+
+
+class _PeerInfoRacing(PeerInfo):
+    """A peer whose ``lost_since_s``, once ``on_read`` is set, runs it right after the first
+    read: the planner's thread applying the lost-peer rules (``PeerTable.refresh``, under the
+    peer lock) just after an event-loop reader (the state publisher, the supervisor's
+    ``peer_lost``, which read the table without that lock) looked at it."""
+
+    on_read = None
+
+    @property
+    def lost_since_s(self):
+        value = self.__dict__.get("_lost_since_s")
+        hook, self.on_read = self.on_read, None
+        if hook is not None:
+            hook()
+        return value
+
+    @lost_since_s.setter
+    def lost_since_s(self, value):
+        self.__dict__["_lost_since_s"] = value
+
+
+def test_a_peer_back_in_the_formation_while_avoided_is_read_is_no_error():
+    """``PeerTable.avoided`` on the event loop while the planner's thread finds the lost peer
+    back (its ``lost_since_s`` cleared): either answer is right, an exception is not."""
+    table = PeerTable([2], timeout_s=0.5, forget_s=10.0)
+    info = table.peers[2] = _PeerInfoRacing(2)
+    table.update_state(2, [1.0, 2.0, 3.0], True, "track", 0.0)
+    table.refresh(1.0)  # stale: lost, avoided
+    assert info.lost_since_s == 1.0 and 2 in table.avoided(1.0)
+    table.update_state(2, [1.0, 2.0, 3.0], True, "track", 1.1)  # fresh again, flying
+    info.on_read = lambda: table.refresh(1.2)  # back in the formation, on the planner's thread
+    avoided = table.avoided(1.2)
+    assert info.lost_since_s is None
+    assert set(avoided) <= {2}

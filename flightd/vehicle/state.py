@@ -277,11 +277,14 @@ class PeerTable:
         """Lost peers whose last known position is still an obstacle: id → position (3,) ENU."""
         out = {}
         for v, i in self.peers.items():
-            if i.lost_since_s is None or i.position_m is None:
+            # read once: the event loop reads this without the peer lock while the planner's
+            # thread may clear it (PeerTable.refresh), which a second read would find None
+            lost_since_s = i.lost_since_s
+            if lost_since_s is None or i.position_m is None:
                 continue
             received_s = i.state_received_s
             seen_on_ground = received_s is not None and now_s - received_s <= self.timeout_s and not i.in_air
-            if seen_on_ground or now_s - i.lost_since_s > self.forget_s:
+            if seen_on_ground or now_s - lost_since_s > self.forget_s:
                 continue
             out[v] = i.position_m
         return out
