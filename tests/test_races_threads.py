@@ -8,10 +8,12 @@ sleeps): the other thread's side runs from a hook at the instant the race needs.
 
 from __future__ import annotations
 
+import asyncio
 import threading
 
 from flightd.vehicle import control_step as cs
 from flightd.vehicle.control_loop import ControlLoop
+from flightd.vehicle.daemon import Daemon
 from flightd.vehicle.gate import Gate
 from flightd.vehicle.state import PeerInfo, PeerTable
 from tests.helpers import offline_control_loop, offline_vehicle_config
@@ -135,3 +137,32 @@ def test_a_peer_back_in_the_formation_while_avoided_is_read_is_no_error():
     avoided = table.avoided(1.2)
     assert info.lost_since_s is None
     assert set(avoided) <= {2}
+
+
+class _DiesWhileStopping(Daemon):
+    """A daemon whose ``control_died``, once ``on_read`` is set, runs it right after the first
+    read: the control thread dying just after the event loop looked at the flag."""
+
+    on_read = None
+
+    @property
+    def control_died(self):
+        value = self.__dict__.get("_control_died", False)
+        hook, self.on_read = self.on_read, None
+        if hook is not None:
+            hook()
+        return value
+
+    @control_died.setter
+    def control_died(self, value):
+        self.__dict__["_control_died"] = value
+
+
+def test_a_control_thread_dying_as_the_daemon_stops_still_exits_1(tmp_path):
+    """The control thread dies (its ``_on_control_death``) just as the event loop, woken by a
+    stop, decides the exit status: the daemon must exit 1, not 0."""
+    d = _DiesWhileStopping(_cfg(tmp_path))
+    d.stop_event.set()
+    d.on_read = lambda: d._on_control_death("control thread died: RuntimeError: x")
+    asyncio.run(d._wait_stop())
+    assert d.control_died and d.exit_code == 1, d.exit_code

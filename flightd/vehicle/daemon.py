@@ -487,6 +487,10 @@ class Daemon:
         # the second signal: leave now, whatever the state (a dead control thread stays an error)
         if not self.control_died:
             self.exit_code = 0
+            # looked again after the write: the control thread may have died (and set 1) since
+            # the first look, on its own thread, and its 1 must not be overwritten by this 0
+            if self.control_died:
+                self.exit_code = 1
 
 
 def _settle_garbage_collector() -> None:
