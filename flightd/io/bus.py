@@ -235,6 +235,8 @@ class SampleQueue:
         self._on_sample = on_sample
         self._items: collections.deque[tuple[str, bytes, float]] = collections.deque(maxlen=maxlen)
         self._maxlen = maxlen
+        #: held by the Zenoh threads while they count and append (see _on_zenoh)
+        self._lock = threading.Lock()
         self.received = 0
         self.overwritten = 0
 
@@ -247,10 +249,14 @@ class SampleQueue:
             item = (str(sample.key_expr), sample.payload.to_bytes(), t)
         except Exception:  # a sample without a readable payload: nothing to hand over
             return
-        self.received += 1
-        if len(self._items) == self._maxlen:
-            self.overwritten += 1
-        self._items.append(item)  # atomic: no lock between Zenoh's thread and the reader
+        # Several subscriptions share a queue and Zenoh runs their callbacks on its receiving
+        # threads (one per link), so two can count at once: the counts under a lock, else one
+        # thread's += overwrites the other's. The reader needs none (append/popleft are atomic).
+        with self._lock:
+            self.received += 1
+            if len(self._items) == self._maxlen:
+                self.overwritten += 1
+            self._items.append(item)
 
     # --- the reader's thread ---
     def drain(self) -> int:
