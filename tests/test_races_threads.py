@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import asyncio
 import threading
+from types import SimpleNamespace
 
 from flightd.vehicle import control_step as cs
 from flightd.vehicle.control_loop import ControlLoop
-from flightd.vehicle.daemon import Daemon
+from flightd.vehicle.daemon import Daemon, _SupervisorPort
 from flightd.vehicle.gate import Gate
 from flightd.vehicle.state import PeerInfo, PeerTable
 from tests.helpers import offline_control_loop, offline_vehicle_config
@@ -166,3 +167,35 @@ def test_a_control_thread_dying_as_the_daemon_stops_still_exits_1(tmp_path):
     d.on_read = lambda: d._on_control_death("control thread died: RuntimeError: x")
     asyncio.run(d._wait_stop())
     assert d.control_died and d.exit_code == 1, d.exit_code
+
+
+def test_the_supervisor_reads_the_mocap_fault_and_its_accept_flag_of_one_tick(tmp_path):
+    """The supervisor (event loop) reads what the control thread says of its own mocap as
+    ``(fault, accept_needed)``: after every write of either, that pair must be one the
+    control thread means (accept needed exactly when the fault asks for a start), never the
+    fault of one tick with the flag of another (which could pass the pre-flight check with
+    a re-established track not accepted, or refuse the start that accepts it)."""
+    from tests.test_mocap_health import Loop
+
+    seen: list[tuple[str, bool]] = []
+    names = {"mocap_fault", "mocap_accept_needed", "mocap_verdict"}
+
+    class _Watched(ControlLoop):
+        def __setattr__(self, name, value):
+            super().__setattr__(name, value)
+            if name in names and "_reported" in self.__dict__:  # after __init__
+                seen.append(port.mocap_fault())
+
+    lp = Loop(tmp_path, in_air=False, commanding=False)
+    lp.cl.__class__ = _Watched
+    port = _SupervisorPort(SimpleNamespace(control_loop=lp.cl))
+    lp.run(0.0, 1.0)
+    lp.run(1.0, 2.0, offset=(2.0, 0, 0))  # jumped
+    lp.run(2.0, 3.5, offset=(2.0, 0, 0))  # re-established: start may accept it
+    assert lp.cl.mocap_accept_needed
+    lp.cl.accept_own_mocap()
+    lp.run(3.5, 3.6, offset=(2.0, 0, 0))
+    assert lp.cl.mocap_fault == "" and not lp.cl.mocap_accept_needed
+    assert any(a for _, a in seen) and any("jumped" in f for f, _ in seen)
+    torn = [(f, a) for f, a in seen if a != ("send start to accept it" in f)]
+    assert not torn, torn

@@ -70,6 +70,10 @@ TELEMETRY_MAX_AGE_S = 0.5
 QUIET_MARGIN_S = 0.0015
 
 
+#: :attr:`ControlLoop.mocap_verdict` with nothing wrong
+_MOCAP_CLEAR = ("", False)
+
+
 class ControlLoop:
     """The control thread of one vehicle (see module docstring).
 
@@ -166,10 +170,10 @@ class ControlLoop:
             reset_stable_s=saf.mocap_reset_stable_s,
         )
         self.crosscheck = CrossCheck(saf.crosscheck_tilt_deg, saf.crosscheck_velocity_m_s, saf.crosscheck_s)
-        #: what fails the pre-flight check about own mocap ("" when nothing); read by the supervisor
-        self.mocap_fault = ""
-        #: ``mocap_fault`` includes a re-established track that a ``start`` may accept
-        self.mocap_accept_needed = False
+        #: ``(mocap_fault, mocap_accept_needed)`` in one value, written in one assignment: the
+        #: supervisor reads the two on the event loop, and two writes let it see one tick's fault
+        #: with another's flag
+        self.mocap_verdict: tuple[str, bool] = _MOCAP_CLEAR
         self._own_code = ""
         self._crosscheck_fault = ""
         self._pending_accept = ""
@@ -180,6 +184,16 @@ class ControlLoop:
         self._target_records = 0
 
     # -- interface (any thread) -------------------------------------------------------------
+
+    @property
+    def mocap_fault(self) -> str:
+        """What fails the pre-flight check about own mocap ("" when nothing)."""
+        return self.mocap_verdict[0]
+
+    @property
+    def mocap_accept_needed(self) -> bool:
+        """``mocap_fault`` includes a re-established track that a ``start`` may accept."""
+        return self.mocap_verdict[1]
 
     def set_phase(self, phase: str, ground_z_m: float | None = None) -> None:
         """Enter ``phase`` at the next tick (from the state that tick sees)."""
@@ -457,8 +471,7 @@ class ControlLoop:
             if late_s < warn_s and late_s < saf.mocap_latency_max_s and th.latency.extra_s < warn_s:
                 self._update_crosscheck(now, recv)
                 if not self._crosscheck_fault:
-                    self.mocap_accept_needed = False
-                    self.mocap_fault = ""
+                    self.mocap_verdict = _MOCAP_CLEAR
                     return
                 crosschecked = True
         gate = self._gate
@@ -565,8 +578,7 @@ class ControlLoop:
             self._say("target_latency", "")
         if self._pending_accept:
             faults.append(self._pending_accept)
-        self.mocap_accept_needed = bool(self._pending_accept)
-        self.mocap_fault = "; ".join(faults)
+        self.mocap_verdict = ("; ".join(faults), bool(self._pending_accept))
 
     def _update_crosscheck(self, now: float, recv: float | None) -> None:
         """This tick's cross-check of the own track against the autopilot's telemetry."""

@@ -598,8 +598,7 @@ class _SupervisorPort:
         return self.d._commands.popleft() if self.d._commands else None
 
     def mocap_fault(self) -> tuple[str, bool]:
-        cl = self.d.control_loop
-        return cl.mocap_fault, cl.mocap_accept_needed
+        return self.d.control_loop.mocap_verdict  # one read: the two of one tick
 
     # -- the commanding gate and the control thread
     def start_commanding(self) -> None:
