@@ -24,6 +24,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
 from flightd.compiled import optional_extension, use_compiled
@@ -67,6 +68,10 @@ TARGET_RECORD_EVERY = 4
 TELEMETRY_MAX_AGE_S = 0.5
 #: s past a tick's earliest firing where the event loop's periodic work goes (see quiet_slot_s)
 QUIET_MARGIN_S = 0.0015
+
+
+#: :attr:`ControlLoop.mocap_verdict` with nothing wrong
+_MOCAP_CLEAR = ("", False)
 
 
 class ControlLoop:
@@ -136,7 +141,10 @@ class ControlLoop:
         self.last_setpoint: Setpoint | None = None
         self.target_lost = False
         self._plan: Plan | None = None
-        self._phase_request: tuple | None = None
+        #: ``(phase, ground_z_m)`` asked by :meth:`set_phase` (event loop), taken by a tick: a
+        #: one-element deque, so that taking it is one atomic pop (a read and a clear would drop
+        #: a request made between them)
+        self._phase_request: deque[tuple] = deque(maxlen=1)
         self._stall_request_s = 0.0
         self._last_forward_s = -math.inf
         self._tick_arrival_s: float | None = None
@@ -162,10 +170,10 @@ class ControlLoop:
             reset_stable_s=saf.mocap_reset_stable_s,
         )
         self.crosscheck = CrossCheck(saf.crosscheck_tilt_deg, saf.crosscheck_velocity_m_s, saf.crosscheck_s)
-        #: what fails the pre-flight check about own mocap ("" when nothing); read by the supervisor
-        self.mocap_fault = ""
-        #: ``mocap_fault`` includes a re-established track that a ``start`` may accept
-        self.mocap_accept_needed = False
+        #: ``(mocap_fault, mocap_accept_needed)`` in one value, written in one assignment: the
+        #: supervisor reads the two on the event loop, and two writes let it see one tick's fault
+        #: with another's flag
+        self.mocap_verdict: tuple[str, bool] = _MOCAP_CLEAR
         self._own_code = ""
         self._crosscheck_fault = ""
         self._pending_accept = ""
@@ -177,9 +185,19 @@ class ControlLoop:
 
     # -- interface (any thread) -------------------------------------------------------------
 
+    @property
+    def mocap_fault(self) -> str:
+        """What fails the pre-flight check about own mocap ("" when nothing)."""
+        return self.mocap_verdict[0]
+
+    @property
+    def mocap_accept_needed(self) -> bool:
+        """``mocap_fault`` includes a re-established track that a ``start`` may accept."""
+        return self.mocap_verdict[1]
+
     def set_phase(self, phase: str, ground_z_m: float | None = None) -> None:
         """Enter ``phase`` at the next tick (from the state that tick sees)."""
-        self._phase_request = (phase, ground_z_m)
+        self._phase_request.append((phase, ground_z_m))
 
     def set_plan(self, plan: Plan) -> None:
         """The planner's newest reference."""
@@ -453,8 +471,7 @@ class ControlLoop:
             if late_s < warn_s and late_s < saf.mocap_latency_max_s and th.latency.extra_s < warn_s:
                 self._update_crosscheck(now, recv)
                 if not self._crosscheck_fault:
-                    self.mocap_accept_needed = False
-                    self.mocap_fault = ""
+                    self.mocap_verdict = _MOCAP_CLEAR
                     return
                 crosschecked = True
         gate = self._gate
@@ -561,8 +578,7 @@ class ControlLoop:
             self._say("target_latency", "")
         if self._pending_accept:
             faults.append(self._pending_accept)
-        self.mocap_accept_needed = bool(self._pending_accept)
-        self.mocap_fault = "; ".join(faults)
+        self.mocap_verdict = ("; ".join(faults), bool(self._pending_accept))
 
     def _update_crosscheck(self, now: float, recv: float | None) -> None:
         """This tick's cross-check of the own track against the autopilot's telemetry."""
@@ -620,10 +636,11 @@ class ControlLoop:
         """Compute and send this tick's setpoint (``recv``: arrival of a new own sample, or None)."""
         tr = self.self_track
         own = tr.snapshot  # (position, q, velocity) as float tuples: no arrays in the tick
-        req = self._phase_request
+        req = None
+        if own is not None and self._phase_request:
+            req = self._phase_request.pop()  # only this thread takes: never empty here
         step = self.step
-        if req is not None and own is not None:
-            self._phase_request = None
+        if req is not None:
             phase, ground_z = req
             step.begin(phase, now, own[0], yaw_of(own[1]), ground_z)
         gate = self._gate
