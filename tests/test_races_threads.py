@@ -104,6 +104,24 @@ def test_a_phase_asked_while_the_control_thread_takes_the_last_is_not_lost(tmp_p
     assert cl.step.phase == cs.LAND
 
 
+def _read_then_run_hook(name: str, default):
+    """A property for attribute ``name`` that, once the instance's ``on_read`` is set, runs that
+    hook (once) right after reading the value: another thread acting just after a reader looked."""
+    key = "_" + name
+
+    def get(self):
+        value = self.__dict__.get(key, default)
+        hook, self.on_read = self.on_read, None
+        if hook is not None:
+            hook()
+        return value
+
+    def put(self, value):
+        self.__dict__[key] = value
+
+    return property(get, put)
+
+
 class _PeerInfoRacing(PeerInfo):
     """A peer whose ``lost_since_s``, once ``on_read`` is set, runs it right after the first
     read: the planner's thread applying the lost-peer rules (``PeerTable.refresh``, under the
@@ -111,18 +129,7 @@ class _PeerInfoRacing(PeerInfo):
     ``peer_lost``, which read the table without that lock) looked at it."""
 
     on_read = None
-
-    @property
-    def lost_since_s(self):
-        value = self.__dict__.get("_lost_since_s")
-        hook, self.on_read = self.on_read, None
-        if hook is not None:
-            hook()
-        return value
-
-    @lost_since_s.setter
-    def lost_since_s(self, value):
-        self.__dict__["_lost_since_s"] = value
+    lost_since_s = _read_then_run_hook("lost_since_s", None)
 
 
 def test_a_peer_back_in_the_formation_while_avoided_is_read_is_no_error():
@@ -145,18 +152,7 @@ class _DiesWhileStopping(Daemon):
     read: the control thread dying just after the event loop looked at the flag."""
 
     on_read = None
-
-    @property
-    def control_died(self):
-        value = self.__dict__.get("_control_died", False)
-        hook, self.on_read = self.on_read, None
-        if hook is not None:
-            hook()
-        return value
-
-    @control_died.setter
-    def control_died(self, value):
-        self.__dict__["_control_died"] = value
+    control_died = _read_then_run_hook("control_died", False)
 
 
 def test_a_control_thread_dying_as_the_daemon_stops_still_exits_1(tmp_path):
