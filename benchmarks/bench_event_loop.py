@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import dataclasses
 import json
 import os
 import pstats
@@ -60,6 +61,7 @@ def build(tmp: str, peer_states: int = 20000):
     import yaml
 
     from flightd.config import load_vehicle_config
+    from flightd.io.autopilot import Heartbeat
     from flightd.vehicle import control_step as cs
     from flightd.vehicle import mission as ms
     from flightd.vehicle import mission_exec as mx
@@ -104,10 +106,9 @@ def build(tmp: str, peer_states: int = 20000):
     d.gate.start()
     d.link_up.set()
     tel = d.link.telemetry
-    tel.armed = tel.in_air = tel.armable = True
-    tel.custom_mode = 6 << 16
-    tel.flight_mode = "OFFBOARD"
-    tel.heartbeat_s = tel.link_s = tel.in_air_s = now
+    tel.in_air = tel.armable = True
+    tel.heartbeat = Heartbeat(True, 6 << 16, "OFFBOARD", now, now)
+    tel.link_s = tel.in_air_s = now
     tel.landed_state = "IN_AIR"
     d.mission.state = ms.TRACK
     peers = list(cfg.peers)
@@ -190,7 +191,8 @@ class _Fresh:
         cl.self_track.update(t, (x, 0.2, 1.5), (0.99, 0.01, 0.02, 0.1), t)
         cl.target_track.update(t, (1.0 + x, 2.0, 0.0), (1.0, 0.0, 0.0, 0.0), t)
         tel = self.d.link.telemetry
-        tel.heartbeat_s = tel.link_s = tel.in_air_s = t
+        tel.heartbeat = dataclasses.replace(tel.heartbeat, received_s=t)
+        tel.link_s = tel.in_air_s = t
 
 
 def jobs(d, runner, payloads):

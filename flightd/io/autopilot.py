@@ -17,7 +17,8 @@ callbacks on MAVSDK's threads and is kept as latest values only (no queues: a sl
 never read stale data).
 The flight mode and the armed flag are taken from the autopilot's HEARTBEAT (``custom_mode``,
 ``base_mode``) so that PX4 and ArduPilot (whose GUIDED_NOGPS MAVSDK does not name) are handled
-the same way, and so that both change together with ``heartbeat_s``.
+the same way, and so that both change together with ``heartbeat_s``: the three are one
+:class:`Heartbeat`, replaced at once, which a reader takes in one read.
 
 At discovery the daemon asks for the HEARTBEAT and EXTENDED_SYS_STATE at once
 (MAV_CMD_REQUEST_MESSAGE) instead of waiting for their next periodic send: MAVSDK finds the
@@ -145,18 +146,31 @@ def is_offboard_mode(autopilot: str, custom_mode: int, guided_mode: str = "guide
     return ((custom_mode >> 16) & 0xFF) == PX4_MAIN_OFFBOARD
 
 
+@dataclass(frozen=True)
+class Heartbeat:
+    """What one HEARTBEAT said, with its monotonic receive time ``received_s`` and the time the
+    mode last changed (``mode_changed_s``, None: never seen changing)."""
+
+    armed: bool
+    custom_mode: int
+    flight_mode: str
+    received_s: float
+    mode_changed_s: float | None
+
+
 @dataclass
 class Telemetry:
-    """Latest autopilot telemetry. ``*_s`` are monotonic receive times (None = never)."""
+    """Latest autopilot telemetry. ``*_s`` are monotonic receive times (None = never).
 
-    armed: bool = False
+    The heartbeat's values are one :class:`Heartbeat`, replaced in one assignment on MAVSDK's
+    thread: a reader on another thread that needs several of them together (armed and the mode
+    of the same heartbeat) reads :attr:`heartbeat` once; the properties below each read it
+    once on their own."""
+
+    heartbeat: Heartbeat | None = None
     in_air: bool = False
     landed_state: str = "UNKNOWN"
     armable: bool = False
-    custom_mode: int | None = None
-    flight_mode: str = ""
-    heartbeat_s: float | None = None
-    mode_changed_s: float | None = None
     #: ``(q [w, x, y, z] FLU→ENU, monotonic receive s)``: the autopilot's own attitude (IMU), or None
     attitude: tuple[tuple[float, float, float, float], float] | None = None
     #: ``(velocity (3,) ENU m/s, monotonic receive s)``: the autopilot's velocity estimate, or None
@@ -186,8 +200,34 @@ class Telemetry:
             return False
         return self.link_back_s is None or self.in_air_s >= self.link_back_s
 
+    @property
+    def armed(self) -> bool:
+        hb = self.heartbeat
+        return hb is not None and hb.armed
+
+    @property
+    def custom_mode(self) -> int | None:
+        hb = self.heartbeat
+        return None if hb is None else hb.custom_mode
+
+    @property
+    def flight_mode(self) -> str:
+        hb = self.heartbeat
+        return "" if hb is None else hb.flight_mode
+
+    @property
+    def heartbeat_s(self) -> float | None:
+        hb = self.heartbeat
+        return None if hb is None else hb.received_s
+
+    @property
+    def mode_changed_s(self) -> float | None:
+        hb = self.heartbeat
+        return None if hb is None else hb.mode_changed_s
+
     def offboard(self, autopilot: str) -> bool:
-        return self.custom_mode is not None and is_offboard_mode(autopilot, self.custom_mode)
+        hb = self.heartbeat
+        return hb is not None and is_offboard_mode(autopilot, hb.custom_mode)
 
 
 class AutopilotError(RuntimeError):
@@ -413,12 +453,16 @@ class AutopilotLink:
         except (ValueError, KeyError, TypeError):
             return
         tel = self.telemetry
-        tel.armed = bool(base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
-        if mode != tel.custom_mode:
-            tel.mode_changed_s = time.monotonic()
-        tel.custom_mode = mode
-        tel.flight_mode = mode_name(self.autopilot, mode)
-        tel.heartbeat_s = now = time.monotonic()
+        now = time.monotonic()
+        prev = tel.heartbeat
+        if prev is None or mode != prev.custom_mode:
+            changed_s = now
+        else:
+            changed_s = prev.mode_changed_s
+        armed = bool(base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        # one assignment: the supervisor (event loop) must never see this heartbeat's armed
+        # flag with the previous one's mode
+        tel.heartbeat = Heartbeat(armed, mode, mode_name(self.autopilot, mode), now, changed_s)
         tel.seen(now)
 
     # -- setpoint path (synchronous, no executor) ------------------------------------------------

@@ -37,7 +37,7 @@ from collections.abc import Callable
 
 from flightd.config import VehicleConfig
 from flightd.io import rtsched, wire
-from flightd.io.autopilot import AutopilotLink
+from flightd.io.autopilot import AutopilotLink, is_offboard_mode
 from flightd.vehicle import control_step as cs
 from flightd.vehicle import mission as ms
 from flightd.vehicle import mission_exec as mx
@@ -543,15 +543,16 @@ class _SupervisorPort:
 
     def telemetry(self) -> mx.Telemetry:
         tel = self.d.link.telemetry
+        hb = tel.heartbeat  # one read: armed, the mode and their time from the same heartbeat
         return sv.sampled(  # mx.Telemetry(**...) without a setattr call per field
             mx.Telemetry,
             {
-                "armed": tel.armed,
+                "armed": hb is not None and hb.armed,
                 "in_air": tel.in_air,
                 "armable": tel.armable,
-                "offboard_mode": tel.offboard(self.d.cfg.autopilot),
-                "flight_mode": tel.flight_mode,
-                "heartbeat_s": tel.heartbeat_s,
+                "offboard_mode": hb is not None and is_offboard_mode(self.d.cfg.autopilot, hb.custom_mode),
+                "flight_mode": "" if hb is None else hb.flight_mode,
+                "heartbeat_s": None if hb is None else hb.received_s,
                 "link_s": tel.link_s,
             },
         )

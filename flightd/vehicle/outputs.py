@@ -627,6 +627,7 @@ class StatePublisher:
         snap = tr.snapshot
         status = self._status()
         tel = status.telemetry
+        hb = tel.heartbeat  # one read: the mode and the armed flag of the same heartbeat
         sp = self._control.last_setpoint if self._gate.commanding else None
         # One read of the plan: h* and its time stamp come from the same plan.
         plan = self._control.plan
@@ -659,8 +660,8 @@ class StatePublisher:
             q,
             None if sp is None else sp.reference_m,
             None if sp is None else sp.yaw_ref_rad,
-            tel.flight_mode,
-            bool(tel.armed),
+            "" if hb is None else hb.flight_mode,
+            hb is not None and hb.armed,
             bool(tel.in_air),
             bool(healthy),
             status.last_error,
