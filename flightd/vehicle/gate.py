@@ -25,19 +25,18 @@ import threading
 import time
 from collections.abc import Callable
 
-from flightd.compiled import optional_extension, use_compiled
+from flightd.compiled import use_compiled
 from flightd.io import rtsched
 from flightd.vehicle.safety import LoopWatchdog, setpoint_problem
 
-#: the interface this module uses of the compiled check; another build is not used
-STEP_C_API = 1
-# the optional compiled setpoint check (setup.py); safety.setpoint_problem is the reference
-_step_c = optional_extension("flightd.vehicle._step_c", STEP_C_API)
+# The compiled setpoint check lives in the extension that also holds the timing rings, loaded
+# (and its interface checked) once, by flightd.vehicle.timing; FLIGHTD_PURE_STEP=1 makes
+# check="auto" use the pure Python check as it makes the rings pure.
+from flightd.vehicle.timing import PURE_STEP_ENV
+from flightd.vehicle.timing import STEP_C as _step_c
+
 #: the setpoint checks this install has: ``"c"`` (flightd/vehicle/_step_c.c) where built, ``"python"``
 CHECKS = ("c", "python") if _step_c is not None else ("python",)
-#: ``FLIGHTD_PURE_STEP=1`` makes ``check="auto"`` use the pure Python check (and
-#: :mod:`flightd.vehicle.timing` its pure ring)
-PURE_STEP_ENV = "FLIGHTD_PURE_STEP"
 
 log = logging.getLogger("flightd.daemon")
 

@@ -19,10 +19,12 @@ import numpy as np
 
 from flightd.compiled import optional_extension, use_compiled
 
-#: the interface this module uses of the compiled store; another build is not used
+#: the interface of ``flightd/vehicle/_step_c.c`` that this module and
+#: :mod:`flightd.vehicle.gate` use; another build is not used
 STEP_C_API = 1
-# the optional compiled ring store (setup.py); PyRing is the reference
-_step_c = optional_extension("flightd.vehicle._step_c", STEP_C_API)
+#: the optional compiled extension (setup.py): this module's ring store and the gate's setpoint
+#: check; None where it is not built (PyRing and ``safety.setpoint_problem`` are the references)
+STEP_C = optional_extension("flightd.vehicle._step_c", STEP_C_API)
 #: ``FLIGHTD_PURE_STEP=1``: the pure Python ring (and setpoint check, flightd.vehicle.gate)
 PURE_STEP_ENV = "FLIGHTD_PURE_STEP"
 
@@ -78,9 +80,9 @@ class PyRing:
         return np.concatenate((self._a[i:], self._a[:i]))
 
 
-if _step_c is not None:
+if STEP_C is not None:
 
-    class CRing(_step_c.Ring):
+    class CRing(STEP_C.Ring):
         """:class:`PyRing` with its store and :meth:`append` in C (``_step_c.Ring``)."""
 
         def _other(self, v) -> float:
