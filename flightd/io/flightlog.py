@@ -405,7 +405,7 @@ class _McapFile:
             i += 1
             if item is _STOP:
                 stop = True
-                continue  # anything behind the marker raced in before close(): keep it
+                continue  # the last item: close() queues it under the lock that stops records
             if len(item) == 3:
                 topic, t_ns, data = item
             else:  # queued by log_values: encoded here, checked as log() checks
@@ -822,8 +822,6 @@ class FlightLog:
                     self._sync()
                     dirty = False
                 next_flush = time.monotonic() + self.flush_period_s
-        # a record that raced close() in behind the marker (log() after close is refused)
-        self._write_batch(self._take_batch())
 
     def _drop_until_stop(self) -> None:
         """After a write error: take what is queued and count it as dropped, until :meth:`close`."""
