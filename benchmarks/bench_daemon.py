@@ -63,6 +63,8 @@ import subprocess
 import sys
 import time
 
+import yaml
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
@@ -240,6 +242,12 @@ def main(argv=None) -> int:
         "libraries at a tracking daemon's message rates, with no flightd work (the vehicles stay "
         "on the ground; of the timing figures only its latency)",
     )
+    ap.add_argument(
+        "--zenoh-router",
+        action="store_true",
+        help="the simulator's Zenoh session in router mode and each daemon a client of it (one link "
+        "per daemon) instead of the peer mesh",
+    )
     ap.add_argument("--floor-settle-s", type=float, default=5.0, help="with --floor: seconds after ready")
     args = ap.parse_args(argv)
     if args.unit_property and not args.under_unit:
@@ -271,6 +279,8 @@ def main(argv=None) -> int:
             },
         },
     )
+    if args.zenoh_router:
+        use_zenoh_router(stack)
     results = {}
     units: dict[int, UnitDaemon] = {}
     try:
@@ -388,6 +398,22 @@ def main(argv=None) -> int:
     with open(os.path.join(out, "bench.json"), "w") as f:
         json.dump(summary, f, indent=2)
     return 0
+
+
+def use_zenoh_router(stack: Stack) -> None:
+    """``--zenoh-router``: rewrite the run's files so that the simulator's session routes and each
+    daemon is a client with the simulator's endpoint as its only link."""
+    with open(stack.sim_yaml) as f:
+        sim = yaml.safe_load(f)
+    sim["zenoh"]["mode"] = "router"
+    with open(stack.sim_yaml, "w") as f:
+        yaml.safe_dump(sim, f, sort_keys=False)
+    for path in stack.vehicle_yamls:
+        with open(path) as f:
+            v = yaml.safe_load(f)
+        v["zenoh"].update(mode="client", listen=[], connect=list(sim["zenoh"]["listen"]))
+        with open(path, "w") as f:
+            yaml.safe_dump(v, f, sort_keys=False)
 
 
 def start_floors(stack: Stack, out_dir: str, settle_s: float, timeout_s: float = 90.0) -> None:
