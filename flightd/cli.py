@@ -16,6 +16,9 @@
   loaded only when ``flightd sim`` runs; without the ``[sim]`` extra it prints what to install.
 
 Exit status: 0 success, 1 runtime failure (e.g. nobody received a command), 2 invalid input.
+
+Runs on the main thread: parsing, then the command (``run`` hands the thread to
+:func:`flightd.vehicle.daemon.run_daemon`, and it becomes the daemon's event loop).
 """
 
 from __future__ import annotations

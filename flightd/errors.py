@@ -1,4 +1,7 @@
-"""Typed errors. Each carries a human-readable reason naming what is wrong."""
+"""Typed errors. Each carries a human-readable reason naming what is wrong.
+
+Raised and caught on any thread; the classes hold no shared state.
+"""
 
 from __future__ import annotations
 

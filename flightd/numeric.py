@@ -1,4 +1,7 @@
-"""Numeric helpers shared by the pure core, the daemon and the simulator's batched loops. No I/O."""
+"""Numeric helpers shared by the pure core, the daemon and the simulator's batched loops. No I/O.
+
+Pure functions: they run on whichever thread calls them.
+"""
 
 from __future__ import annotations
 

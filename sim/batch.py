@@ -4,6 +4,8 @@
 these classes compute the same thing for n vehicles at once (tests check agreement to 1e-9) so
 that the lockstep simulator does not call per-vehicle Python functions a thousand times a
 second. State rows are ``[p_m (3), v_m_s (3), q (4), omega_rad_s (3)]`` (ENU, FLU→ENU, FLU).
+Pure, on the caller's thread: the lockstep simulators', or the simulator's loop thread for a
+batched fleet.
 
 Speed trick of :class:`BatchDynamics`: every derivative of eq. (1) is a quadratic form in the
 extended vector ``z = [v, q, Ω, √(T/m) q, 1, c, τ/J]`` (c = constant acceleration: thrust-axis

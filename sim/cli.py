@@ -6,6 +6,9 @@ bound and Zenoh is open (a parent process waits for it), then a ``STATUS ...`` l
 prints every problem (file: key: reason) to stderr and exits 2; a port or Zenoh endpoint that
 cannot be opened exits 3. With ``--live`` (:mod:`sim.live`) it also serves the Foxglove live view
 and prints ``live view: ws://HOST:PORT`` before ``READY``.
+
+Threads: the main thread opens the world and then runs its real-time loop (:mod:`sim.realtime`)
+until stopped; Zenoh's and the live view's threads only hand work to that loop.
 """
 
 from __future__ import annotations

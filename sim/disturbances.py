@@ -1,4 +1,5 @@
-"""Disturbances for the simulators: pushes (paper 6.3, "pushed by hand") and gusts. Pure.
+"""Disturbances for the simulators: pushes (paper 6.3, "pushed by hand") and gusts. Pure, on the
+simulator's loop thread (or the lockstep simulator's).
 
 A :class:`Push` acts once, at ``t_s``, on one vehicle: a displacement (the vehicle is moved by
 ``displacement_m``, ENU metres, velocity kept) and/or an impulse (its velocity changes by

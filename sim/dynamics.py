@@ -1,7 +1,8 @@
 """Quadrotor rigid-body dynamics, eq. (1), integrated with fixed-step RK4.
 
 ``p' = v``, ``v' = q ⊗ (F_th/m) ⊗ q* + g``, ``q' = ½ q ⊗ Ω``, ``Ω' = J⁻¹(τ − Ω × JΩ)``.
-World ENU (z up), body FLU; thrust along +z body. Pure numpy, no I/O.
+World ENU (z up), body FLU; thrust along +z body. Pure numpy, no I/O, on the caller's thread (the
+simulator's loop thread, the lockstep simulators').
 """
 
 from __future__ import annotations

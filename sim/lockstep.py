@@ -1,4 +1,5 @@
-"""Lockstep closed-loop simulation of n vehicles surrounding a ground target. No I/O, no clock.
+"""Lockstep closed-loop simulation of n vehicles surrounding a ground target. No I/O, no clock;
+it runs wholly on the caller's thread.
 
 Per vehicle, at the rates of the real system: the surround planner (eqs. 21-25, 20 Hz by
 default, from ``PlannerParams.period_s``), the bounded position controller (eq. 5, 100 Hz) with

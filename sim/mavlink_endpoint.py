@@ -6,12 +6,14 @@ that sends to the local port (a second pymavlink program, a ground station) is a
 destinations while it keeps talking, so it gets telemetry, ACKs and can command the vehicle
 too (e.g. a pilot takeover with DO_SET_MODE).
 
-Every datagram is parsed with a parser of its own per sender address, with pymavlink's robust
-parsing: garbage, bad CRCs, truncated frames and unknown message ids are counted and dropped,
-never raised. Nothing here blocks: :meth:`poll` drains what is queued in the socket, bounded in
-datagrams and bytes per call (a flood waits in the kernel's buffer, which drops the excess,
-instead of stalling the physics loop). A datagram longer than :data:`MAX_DATAGRAM_BYTES` is not
-parsed at all: MAVLink frames are at most 280 bytes and senders put one, or a few, in a datagram.
+Used only by the simulator's loop thread (:meth:`sim.world.World.poll_io` between ticks, the
+telemetry it sends). Every datagram is parsed with a parser of its own per sender address, with
+pymavlink's robust parsing: garbage, bad CRCs, truncated frames and unknown message ids are
+counted and dropped, never raised. Nothing here blocks: :meth:`poll` drains what is queued in
+the socket, bounded in datagrams and bytes per call (a flood waits in the kernel's buffer, which
+drops the excess, instead of stalling the physics loop). A datagram longer than
+:data:`MAX_DATAGRAM_BYTES` is not parsed at all: MAVLink frames are at most 280 bytes and
+senders put one, or a few, in a datagram.
 
 Counters (``counters``, published in the simulator's status under ``link``): ``bad_frames`` is
 the total of the rejected frames and datagrams, split by reason into ``bad_crc``,

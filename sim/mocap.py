@@ -16,7 +16,8 @@ while active: a frozen pose (fresh stamps, or the whole sample repeated), a jump
 spike of ``offset_m``, extra latency, random frame loss, or total loss. Each is counted in
 ``counters`` under ``fault_<kind>``.
 
-No Zenoh here: the world passes a ``publish(key, payload)`` callable.
+No Zenoh here: the world passes a ``publish(key, payload)`` callable. Runs on the simulator's
+loop thread (:meth:`MocapSystem.tick` from the world's step).
 """
 
 from __future__ import annotations

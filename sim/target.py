@@ -1,4 +1,5 @@
-"""Ground targets for the simulators: pure and deterministic in time.
+"""Ground targets for the simulators: pure and deterministic in time, safe on any thread (the
+simulator's loop thread asks them).
 
 Every target has ``pose_at(t_s) -> (p_m (3,), v_m_s (3,), yaw_rad)``: ENU position [m] (z is the
 ground height of the target, 0 by default), ENU velocity [m/s] and heading (ENU yaw, rad, from

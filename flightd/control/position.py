@@ -1,6 +1,8 @@
 """Bounded translational control (eq. 5) and the attitude reference it implies (eqs. 13–15).
 
-Pure math, no I/O. World frame ENU, z up; gravity ``[0, 0, -g]``.
+Pure math, no I/O, on the caller's thread: the daemon's control thread once per tick (through
+:mod:`flightd.vehicle.control_step`), the simulator's loop thread for its paper inner loop. World
+frame ENU, z up; gravity ``[0, 0, -g]``.
 """
 
 from __future__ import annotations

@@ -1,5 +1,7 @@
 """Lag compensation of a low-passed velocity estimate with the acceleration the attitude implies.
 
+Pure math; run by the daemon's control thread once per tick (:mod:`flightd.vehicle.control_step`).
+
 The daemon's velocity of self is a first-order low-pass (time constant τ) of mocap finite
 differences (:class:`flightd.vehicle.state.MocapTrack`). For a first-order low-pass the exact
 identity ``v = LP_τ(v) + τ LP_τ(v')`` holds, so the lag ``v - LP_τ(v)`` is ``τ`` times the

@@ -3,7 +3,8 @@
 Inside flightd and the simulator everything is **ENU** (world: x east, y north, z up) and
 **FLU** (body: x forward, y left, z up). PX4 and ArduPilot speak **NED** (x north, y east,
 z down) and **FRD** (x forward, y right, z down). Convert only at the MAVLink boundary, with
-these functions, and nowhere else.
+these functions, and nowhere else. Pure functions, on the caller's thread (the daemon's
+control thread and MAVSDK's callback threads, the simulator's loop thread).
 
 Both changes of frame are half turns, so each conversion is its own inverse:
 

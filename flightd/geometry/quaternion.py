@@ -5,10 +5,11 @@ A quaternion ``q`` describes the rotation of a body frame B relative to a world 
 Inside flightd, W is ENU and B is FLU; :mod:`flightd.geometry.frames` converts to the
 autopilot's NED/FRD at the MAVLink boundary.
 
-All functions take and return ``numpy.ndarray`` of float64: quaternions shape (4,),
-vectors shape (3,). They are pure and allocation-light. The ``*_wxyz`` forms take arrays or
-tuples and return plain float tuples: the control tick uses them because, woken from a sleep
-with cold caches, every NumPy call costs it several microseconds (the array forms wrap them).
+All functions take and return ``numpy.ndarray`` of float64: quaternions shape (4,), vectors
+shape (3,). They are pure and allocation-light, and run on the caller's thread. The ``*_wxyz``
+forms take arrays or tuples and return plain float tuples: the control tick uses them because,
+woken from a sleep with cold caches, every NumPy call costs it several microseconds (the array
+forms wrap them).
 """
 
 from __future__ import annotations

@@ -1,5 +1,8 @@
 """ROS 2 ``geometry_msgs/msg/PoseStamped`` in CDR (XCDR1), as a mocap driver bridged to Zenoh sends it.
 
+Pure encode/decode on the caller's thread: the daemon's control thread decodes its own and the
+target's samples, the simulator's loop thread encodes them.
+
 This is the payload that ``zenoh-bridge-ros2dds`` and ``rmw_zenoh`` put on the wire for a ROS 2
 topic: a 4-byte encapsulation header followed by the plain-CDR body. Byte layout of the body, with
 offsets counted from the first byte *after* the encapsulation header (CDR aligns each primitive to

@@ -1,5 +1,9 @@
 """flightd's own messages on Zenoh: compact UTF-8 JSON with a schema version ``"v": 1``.
 
+Pure encode/decode on the caller's thread: in the daemon the event loop (the state it publishes,
+the commands) and, for the peers' states, whichever of the event loop and the planner's thread
+applies the queued states (under the daemon's peer lock).
+
 Two messages:
 
 - :class:`VehicleState`, published by each daemon (>= 20 Hz) on ``flightd/<vehicle_id>/state``.

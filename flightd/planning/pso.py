@@ -1,5 +1,7 @@
 """Particle swarm optimisation of a 2-D displacement under a sum of distance-residual terms.
 
+Pure, no I/O; runs on the caller's thread (the daemon's planner thread).
+
 The surround planner's cost (eq. 21 with the additions documented in docs/planner.md) is, for a
 horizontal displacement ``h`` (complex number ``h = h_east + 1j h_north``, metres)::
 

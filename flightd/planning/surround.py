@@ -1,5 +1,8 @@
 """Distributed PSO surround planner (paper eqs. 21–25, errata as in docs/paper.md).
 
+Pure, no I/O: the daemon's planner thread (:mod:`flightd.vehicle.planner_loop`) calls it once
+per planning period; the lockstep simulator on its own thread.
+
 Each vehicle runs one :class:`SurroundPlanner` and plans alone from the same information every
 vehicle has (its own position, the live peers' positions, the target). Per planning step it
 minimises, over a horizontal displacement ``h`` in the box ``|h_east|, |h_north| <= v_max T``::

@@ -1,8 +1,9 @@
 """The mission state machine: named states, allowed transitions, one log line per transition.
 
-Pure bookkeeping (no I/O besides ``logging``); the supervisor (:mod:`flightd.vehicle.supervisor`,
-its table in ``docs/mission-states.md``) decides *when* to move, this module decides *whether* a
-move is legal and records it. States, in flight order::
+Pure bookkeeping (no I/O besides ``logging``), on the event loop with the supervisor; the
+supervisor (:mod:`flightd.vehicle.supervisor`, its table in ``docs/mission-states.md``) decides
+*when* to move, this module decides *whether* a move is legal and records it. States, in flight
+order::
 
     connect -> wait_mocap -> forward_mocap -> preflight -> ready
       -> arm -> warmup -> offboard -> takeoff -> track <-> hold -> land -> disarm -> landed -> preflight

@@ -1,5 +1,9 @@
 """Safety rules of the daemon, pure (no I/O, no clocks of their own: times are passed in).
 
+Threads: :func:`evaluate` and :func:`setpoint_problem` run on the control thread, the
+:class:`LoopWatchdog` is beaten by it and read by the safety thread (:mod:`flightd.vehicle.gate`),
+the :class:`Geofence` is immutable and shared.
+
 - :class:`Geofence`: a box in ENU; references are clipped into it, the vehicle outside it is a
   failsafe.
 - :class:`LoopWatchdog`: the control loop's heartbeat; a gap beyond the budget is a stall.

@@ -1,7 +1,10 @@
 """Fused state the daemon flies on: mocap tracks (self, target) and the peer table. Pure, no I/O.
 
 Times are the daemon's monotonic clock in seconds (``time.monotonic()``), passed in by the
-caller so that every rule here is testable without sleeping. Positions ENU metres.
+caller so that every rule here is testable without sleeping. Positions ENU metres. Threads: the
+mocap tracks belong to the control thread; the peer table is changed under the daemon's peer
+lock (by the event loop or the planner's thread) and read by the event loop without it, each
+field once per reading (:meth:`PeerTable.avoided`).
 
 Velocity of a mocap body is a first-order low-pass over finite differences of the positions,
 with the differences taken over the *publisher's* stamps (the mocap clock, which does not jitter

@@ -1,7 +1,8 @@
 """Mission metrics from ground truth: settling, formation accuracy, separation, heading, circling.
 
-Pure numpy, no I/O. Input is a :class:`Trajectories` (every body sampled on one time grid, ENU);
-:func:`compute_metrics` returns the dict written to ``metrics.json``.
+Pure numpy, no I/O, on the caller's thread (``flightd sim``'s main thread after the run). Input
+is a :class:`Trajectories` (every body sampled on one time grid, ENU); :func:`compute_metrics`
+returns the dict written to ``metrics.json``.
 
 Definitions (all horizontal, as the planner works in the plane, except separation):
 

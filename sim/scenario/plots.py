@@ -1,8 +1,9 @@
 """PNG figures like the paper's: top view (Fig. 5/9/12), x(t) and y(t) with the planner reference
 (Fig. 6/8/10), distances to the target and between vehicles (Fig. 13).
 
-Matplotlib with the Agg backend (no display). Inputs are :class:`~sim.scenario.metrics.Trajectories`
-plus optional planner references ``{vehicle_id: (t_s (K,), p_ref_m (K, 3))}``.
+Matplotlib with the Agg backend (no display), on ``flightd sim``'s main thread after the run.
+Inputs are :class:`~sim.scenario.metrics.Trajectories` plus optional planner references
+``{vehicle_id: (t_s (K,), p_ref_m (K, 3))}``.
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@ MAVLink over UDP. Takes off, surrounds, lands, stops every process, then writes 
 figures into the run folder. With ``--live`` the simulator also serves the mission to the Foxglove
 app as it flies (:mod:`sim.live`, drawn with the fleet's own formation radius and safety
 distance). Exit status: 0 passed, 1 not passed (or the mission failed to run), 2 bad scenario
-file.
+file. Runs on the main thread (the children are started from it, see :func:`sim.scenario.stack.spawn_logged`);
+one more thread copies the simulator's output into its log.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Scenario files for ``flightd sim``: what to fly, and the thresholds a run must meet.
+"""Scenario files for ``flightd sim``: what to fly, and the thresholds a run must meet. Parsed on
+the main thread before anything starts.
 
 A scenario is one YAML document::
 
