@@ -22,6 +22,7 @@ import yaml
 from flightd.errors import ConfigError
 from sim.airframe import PRESETS, Airframe
 from sim.autopilot.params import params_for
+from sim.autopilot.telemetry import STREAM_IDS
 from sim.plant import INNER_LOOPS
 
 #: MAVLink messages the vehicle streams, with default rates [Hz] (PX4-like onboard link).
@@ -34,6 +35,40 @@ DEFAULT_TELEMETRY_HZ: dict[str, float] = {
     "ATTITUDE": 50.0,
     "GLOBAL_POSITION_INT": 10.0,
     "HOME_POSITION": 0.2,
+}
+
+#: PX4's onboard stream set (``mavlink start -m onboard``, ``configure_streams_to_default`` in
+#: mavlink_main.cpp): the messages a multicopter with no camera, rangefinder, flow sensor or RC
+#: publishes, at their rates [Hz]. PX4's TIMESYNC and PING, which MAVSDK answers, are left out.
+PX4_ONBOARD_TELEMETRY_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "ATTITUDE": 100.0,
+    "ATTITUDE_QUATERNION": 50.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "HIGHRES_IMU": 50.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "ODOMETRY": 30.0,
+    "ALTITUDE": 10.0,
+    "ATTITUDE_TARGET": 10.0,
+    "POSITION_TARGET_LOCAL_NED": 10.0,
+    "SERVO_OUTPUT_RAW": 10.0,
+    "VFR_HUD": 10.0,
+    "WIND_COV": 10.0,
+    "SYS_STATUS": 5.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "ESTIMATOR_STATUS": 1.0,
+    "SYSTEM_TIME": 1.0,
+    "UTM_GLOBAL_POSITION": 1.0,
+    "BATTERY_STATUS": 0.5,
+    "HOME_POSITION": 0.5,
+}
+
+#: ``telemetry_preset``: a vehicle's boot stream rates before its ``telemetry_hz`` entries (a
+#: stream a preset does not name is off until a client asks for it). "default": the eight
+#: streams the daemon's tests have always used; "px4-onboard": PX4's whole onboard set.
+TELEMETRY_PRESETS: dict[str, dict[str, float]] = {
+    "default": DEFAULT_TELEMETRY_HZ,
+    "px4-onboard": PX4_ONBOARD_TELEMETRY_HZ,
 }
 
 FLAVOURS = ("px4", "ardupilot")
@@ -62,6 +97,8 @@ class VehicleConfig:
     inner_loop: str = "px4"
     airframe: Airframe = PRESETS["paper"]
     params: dict[str, float] = field(default_factory=dict)
+    #: the boot rates' preset (:data:`TELEMETRY_PRESETS`), before ``telemetry_hz``
+    telemetry_preset: str = "default"
     telemetry_hz: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_TELEMETRY_HZ))
 
     @property
@@ -360,6 +397,7 @@ _VEHICLE_KEYS = {
     "airframe",
     "params",
     "telemetry_hz",
+    "telemetry_preset",
     "inner_loop",
 }
 _AIRFRAME_KEYS = {
@@ -376,7 +414,7 @@ _AIRFRAME_KEYS = {
 }
 
 
-_DEFAULT_KEYS = {"inner_loop", "airframe", "estimate"}
+_DEFAULT_KEYS = {"inner_loop", "airframe", "estimate", "telemetry_preset"}
 
 
 def _with_defaults(d: dict, defaults: dict) -> dict:
@@ -479,11 +517,18 @@ def _vehicle(c: _Checker, raw: Any, i: int, defaults: dict | None = None) -> Veh
         except ValueError as e:
             c.bad(f"{p}.params.{name}", str(e))
 
-    traw = c.mapping(d.get("telemetry_hz"), f"{p}.telemetry_hz", set(DEFAULT_TELEMETRY_HZ))
+    preset = d.get("telemetry_preset", "default")
+    if preset not in TELEMETRY_PRESETS:
+        c.bad(f"{p}.telemetry_preset", f"must be one of {', '.join(TELEMETRY_PRESETS)}, got {preset!r}")
+        preset = "default"
+    v.telemetry_preset = preset
+    base_hz = TELEMETRY_PRESETS[preset]
+    v.telemetry_hz = dict(base_hz)
+    traw = c.mapping(d.get("telemetry_hz"), f"{p}.telemetry_hz", set(STREAM_IDS))
     for name in traw:
-        if name in DEFAULT_TELEMETRY_HZ:
+        if name in STREAM_IDS:
             v.telemetry_hz[name] = c.number(
-                traw, name, f"{p}.telemetry_hz.{name}", DEFAULT_TELEMETRY_HZ[name], 0.0, 500.0
+                traw, name, f"{p}.telemetry_hz.{name}", base_hz.get(name, 0.0), 0.0, 500.0
             )
     return v
 
@@ -497,6 +542,12 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
     if il not in (*INNER_LOOPS, "own"):
         c.bad("vehicle_defaults.inner_loop", f"must be one of {', '.join((*INNER_LOOPS, 'own'))}, got {il!r}")
         defaults = {k: v for k, v in defaults.items() if k != "inner_loop"}
+    tp = defaults.get("telemetry_preset", "default")
+    if tp not in TELEMETRY_PRESETS:
+        c.bad(
+            "vehicle_defaults.telemetry_preset", f"must be one of {', '.join(TELEMETRY_PRESETS)}, got {tp!r}"
+        )
+        defaults = {k: v for k, v in defaults.items() if k != "telemetry_preset"}
     vraw = top.get("vehicles")
     vehicles: list[VehicleConfig] = []
     if vraw is None:

@@ -24,6 +24,7 @@ Frames: the vehicle lives in ENU/FLU; every MAVLink field is NED/FRD and goes th
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import ClassVar
@@ -33,6 +34,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from flightd.control.attitude import limit_yaw_error
 from flightd.geometry import frames
+from flightd.geometry import quaternion as quat
 from sim.autopilot import commands, telemetry
 from sim.autopilot.arming import FORCE_MAGIC, auto_disarm_reason, prearm_failure
 from sim.autopilot.attitude_sensor import AttitudeSensor
@@ -208,6 +210,8 @@ class Autopilot:
         #: command id -> count of commands answered UNSUPPORTED (what clients ask for that we lack)
         self.unsupported_commands: dict[int, int] = {}
         self.telemetry = telemetry.TelemetrySchedule(telemetry_hz)
+        #: the command flown during the last physics step (:meth:`control`)
+        self.last_command: Command = IDLE
 
     # ----- flavour hooks ----------------------------------------------------------------
     def _init_params(self, vehicle: SimVehicle) -> None:
@@ -507,7 +511,12 @@ class Autopilot:
 
     # ----- per tick -----------------------------------------------------------------------
     def control(self, t_s: float, dt_s: float) -> Command:
-        """What the inner loop flies during the next physics step (ENU/FLU q_d, thrust [N])."""
+        """What the inner loop flies during the next physics step (ENU/FLU q_d, thrust [N]),
+        kept as :attr:`last_command` (what ATTITUDE_TARGET reports)."""
+        cmd = self.last_command = self._control(t_s, dt_s)
+        return cmd
+
+    def _control(self, t_s: float, dt_s: float) -> Command:
         self.t_s = t_s
         self.v.estimator.update(t_s, self.v.state)
         if not self.armed or self.crashed:
@@ -630,6 +639,106 @@ class Autopilot:
 
     def msg_home_position(self):
         return telemetry.home_position(self.t_s, self.home_lla, self.home_enu_m)
+
+    # the rest of PX4's onboard set (off unless configured or asked for)
+
+    def _alt_amsl_m(self, p_enu_m) -> float:
+        return self.home_lla[2] + float(p_enu_m[2])
+
+    def msg_highres_imu(self):
+        s = self.v.state
+        af = self.v.af
+        if self.v.on_ground:
+            # resting on the ground: the support cancels gravity, the accelerometer reads +g up
+            f = quat.rotate_inverse(s.q, np.array((0.0, 0.0, af.gravity_m_s2)))
+        else:
+            ext = self.v.ext_force_n
+            f = quat.rotate_inverse(s.q, np.asarray(ext, dtype=float)) / af.mass_kg
+            f[2] += self.v.thrust_n / af.mass_kg
+        omega_frd = self._attitude_ned()[1]
+        return telemetry.highres_imu(self.t_s, f, omega_frd, s.q, self._alt_amsl_m(s.p_m))
+
+    def msg_odometry(self):
+        est = self.v.estimator
+        if not est.valid:
+            return None
+        q_ned, omega_frd = self._attitude_ned()
+        return telemetry.odometry(self.t_s, est.p_m, est.v_m_s, self.v.state.q, q_ned, omega_frd)
+
+    def msg_altitude(self):
+        est = self.v.estimator
+        p = est.p_m if est.valid else self.v.state.p_m
+        return telemetry.altitude(self.t_s, self.home_lla, self.home_enu_m, p)
+
+    def msg_attitude_target(self):
+        q_d, thrust_n = self.last_command
+        q_ned = self._attitude_ned()[0]
+        if q_d is not None:
+            q_ned = list(frames.attitude_enu_flu_to_ned_frd_wxyz(q_d))
+        sp = self.sp
+        rates = [0.0, 0.0, 0.0]
+        if self.sp_kind == "attitude" and sp is not None and sp.omega_flu_rad_s is not None:
+            rates = list(frames.flu_to_frd_xyz(sp.omega_flu_rad_s))
+        return telemetry.attitude_target(self.t_s, q_ned, rates, thrust_n / self.v.af.max_thrust_n)
+
+    def msg_position_target_local_ned(self):
+        """Sent while a position target exists: an offboard position setpoint, or the hold
+        point of an armed position mode; not otherwise (PX4 publishes none then)."""
+        sp = self.pos_sp
+        if self.spec.kind == "offboard" and self.sp_kind == "position" and sp is not None:
+            yaw = self._hold_yaw_rad if sp.yaw_enu_rad is None else sp.yaw_enu_rad
+            return telemetry.position_target_local_ned(self.t_s, sp.p_d_m, sp.v_d_m_s, yaw)
+        if self.armed and self.spec.kind == "position":
+            return telemetry.position_target_local_ned(self.t_s, self._hold_p_m, None, self._hold_yaw_rad)
+        return None
+
+    def motor_outputs(self) -> tuple[float, float, float, float] | None:
+        """The four motor commands 0..1 (quad-X, PX4's order) from the thrust and torque flown
+        during the last step; None while disarmed."""
+        if not self.armed:
+            return None
+        af = self.v.af
+        t = self.v.torque_nm
+        tmax = af.max_torque_nm
+        tau_frd = frames.flu_to_frd_xyz((t[0] / tmax[0], t[1] / tmax[1], t[2] / tmax[2]))
+        return telemetry.motor_commands(self.v.thrust_n / af.max_thrust_n, tau_frd)
+
+    def msg_servo_output_raw(self):
+        return telemetry.servo_output_raw(self.t_s, self.motor_outputs())
+
+    def msg_vfr_hud(self):
+        est = self.v.estimator
+        s = self.v.state
+        p, v = (est.p_m, est.v_m_s) if est.valid else (s.p_m, s.v_m_s)
+        yaw_ned = quat.to_euler_zyx(self._attitude_ned()[0])[2]
+        throttle = self.v.thrust_n / self.v.af.max_thrust_n if self.armed else 0.0
+        return telemetry.vfr_hud(p, v, yaw_ned, throttle, self._alt_amsl_m(p))
+
+    def msg_wind_cov(self):
+        return telemetry.wind_cov(self.t_s, self._alt_amsl_m(self.v.state.p_m))
+
+    def msg_estimator_status(self):
+        return telemetry.estimator_status(self.t_s, position_ok=self.position_ok())
+
+    def msg_system_time(self):
+        return telemetry.system_time(self.t_s, time.time())
+
+    def msg_utm_global_position(self):
+        est = self.v.estimator
+        if not est.valid:
+            return None
+        return telemetry.utm_global_position(
+            time.time(),
+            self.sysid,
+            self.home_lla,
+            self.home_enu_m,
+            est.p_m,
+            est.v_m_s,
+            airborne=not self.landed,
+        )
+
+    def msg_battery_status(self):
+        return telemetry.battery_status()
 
     def send_home_position(self) -> None:
         self.send(self.msg_home_position())
