@@ -5,8 +5,11 @@ nobody on the link reads (MAV_CMD_SET_MESSAGE_INTERVAL). A second MAVLink client
 the simulated autopilot's local port) reads the intervals back with MAV_CMD_GET_MESSAGE_INTERVAL
 and watches the streams themselves. An autopilot that denies every interval request (the
 simulator's ``refuse.intervals``) keeps its own rates: the link connects and keeps its telemetry,
-with a warning per refused stream (the Euler ATTITUDE is not even asked off while its replacement
-is refused), and a daemon on it flies a take-off, tracking and landing.
+with a warning per refused rate the daemon needs and one info line listing the streams it asked
+off (the Euler ATTITUDE is not even asked off while its replacement is refused), and a daemon on
+it flies a take-off, tracking and landing. With the simulator's ``px4-onboard`` preset (PX4's
+whole onboard set) the link turns off every stream it does not read, and the simulator then
+sends only the ones it asked for.
 """
 
 from __future__ import annotations
@@ -24,8 +27,9 @@ from pymavlink.dialects.v20 import common as mav
 
 from flightd.geometry import frames
 from flightd.io import autopilot as ap
-from flightd.io.autopilot import STREAM_RATES_HZ, AutopilotLink, interval_us
-from sim.config import DEFAULT_TELEMETRY_HZ
+from flightd.io.autopilot import STREAM_RATES_HZ, STREAMS_UNREAD, AutopilotLink, interval_us
+from sim.autopilot.telemetry import STREAM_IDS
+from sim.config import PX4_ONBOARD_TELEMETRY_HZ, TELEMETRY_PRESETS
 from sim.scenario.stack import Stack
 from tests.helpers import async_wait_until
 
@@ -33,6 +37,12 @@ from tests.helpers import async_wait_until
 ANSWER_DEADLINE_S = 10.0
 #: s over which the second client counts the streams
 WATCH_S = 2.0
+#: streams the daemon leaves at the autopilot's rates (MAVSDK relies on both)
+UNTOUCHED = {"HEARTBEAT", "HOME_POSITION"}
+#: the streams the daemon reads, by name
+READ = {mav.mavlink_map[m].msgname for m, hz in STREAM_RATES_HZ.items() if hz is not None}
+#: what an interval refusal is logged as: a warning per rate, one info line for the off requests
+SUMMARY = "autopilot streams not read here left at the autopilot's own rates"
 
 
 def test_the_requested_rates_keep_the_link_alive_and_the_cross_check_fed():
@@ -46,20 +56,68 @@ def test_the_requested_rates_keep_the_link_alive_and_the_cross_check_fed():
     assert interval_us(None) == -1 and interval_us(20.0) == 50_000
 
 
+def test_every_stream_of_px4s_onboard_set_is_read_turned_off_or_left_to_mavsdk():
+    """Pure: each message of PX4's onboard set is one the daemon reads (asked at a rate), one it
+    turns off, or the HEARTBEAT / HOME_POSITION MAVSDK needs, and the ids are MAVLink's."""
+    unread = set(STREAMS_UNREAD.values())
+    assert not unread & READ and not unread & UNTOUCHED
+    assert set(PX4_ONBOARD_TELEMETRY_HZ) == unread | READ | UNTOUCHED
+    for msg_id, name in STREAMS_UNREAD.items():
+        assert mav.mavlink_map[msg_id].msgname == name and STREAM_RATES_HZ[msg_id] is None
+    for name in READ | UNTOUCHED:
+        assert mav.mavlink_map[STREAM_IDS[name]].msgname == name
+
+
 class _AnsweredAtOnce(AutopilotLink):
     """A link whose every interval request is answered before ``_send_interval`` returns, on
     the caller's thread: the earliest an answer can come on MAVSDK's thread, while
-    ``set_stream_rates`` may still be sending the rest. ``mav_result`` is the answer."""
+    ``set_stream_rates`` may still be sending the rest. ``mav_result`` is the answer
+    (``off_result`` the answer to an off request, if given)."""
 
-    def __init__(self, mav_result: int):
+    def __init__(self, mav_result: int, off_result: int | None = None):
         super().__init__("udpin://127.0.0.1:14540", 1)
         self.mav_result = mav_result
+        self.off_result = mav_result if off_result is None else off_result
         self.sent: list[int] = []
 
     def _send_interval(self, msg_id, hz):
         self.sent.append(msg_id)
-        ack = SimpleNamespace(fields_json=f'{{"result": {self.mav_result}}}')
+        result = self.mav_result if hz is not None else self.off_result
+        ack = SimpleNamespace(fields_json=f'{{"result": {result}}}')
         self._on_interval_ack(SimpleNamespace(name="SUCCESS"), ack, (msg_id, hz))
+
+
+@pytest.mark.parametrize(
+    ("rate_result", "off_result"),
+    [(0, 0), (0, 3), (2, 2), (4, 0)],
+    ids=["all-accepted", "offs-unsupported", "all-denied", "rates-failed"],
+)
+def test_a_refused_rate_is_a_warning_and_the_refused_offs_one_info_line(rate_result, off_result, caplog):
+    """Pure: each refused rate the daemon needs is a warning; the off requests an autopilot
+    refuses (one that does not know a message answers UNSUPPORTED) are one info line listing
+    them, logged once all have their answer; nothing is logged when everything is accepted."""
+    caplog.set_level(logging.INFO, logger="flightd.autopilot")
+    link = _AnsweredAtOnce(rate_result, off_result)
+    link.set_stream_rates(STREAM_RATES_HZ)
+    assert set(link.stream_results) == set(STREAM_RATES_HZ)
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    infos = [
+        r.getMessage() for r in caplog.records if r.levelno == logging.INFO and SUMMARY in r.getMessage()
+    ]
+    n_rates = sum(hz is not None for hz in STREAM_RATES_HZ.values())
+    assert len(warnings) == (0 if rate_result == 0 else n_rates), warnings
+    assert all("own rate" in w and " Hz: refused" in w for w in warnings), warnings
+    if rate_result == 0 and off_result == 0:
+        assert not infos, infos
+        return
+    assert len(infos) == 1, infos
+    # the Euler ATTITUDE is listed too: refused, or not asked while its replacement was refused
+    left = dict(STREAMS_UNREAD) if off_result != 0 else {ap.MSG_ID_ATTITUDE: "ATTITUDE"}
+    assert f"({len(left)} of {len(STREAMS_UNREAD)} asked off)" in infos[0], infos[0]
+    for msg_id, name in STREAMS_UNREAD.items():
+        assert (f"{msg_id} {name}: " in infos[0]) == (msg_id in left), infos[0]
+    if rate_result != 0:
+        assert "30 ATTITUDE: not asked: stream 31" in infos[0], infos[0]
 
 
 @pytest.mark.parametrize("mav_result", [0, 2], ids=["accepted", "refused"])
@@ -157,11 +215,21 @@ def _refuse_intervals(stack: Stack, sysid: int) -> None:
     )
 
 
+def _expected_default_us(preset: str, name: str) -> int:
+    """MESSAGE_INTERVAL of a stream the autopilot kept at its boot rate (-1: off)."""
+    hz = TELEMETRY_PRESETS[preset].get(name, 0.0)
+    return round(1e6 / hz) if hz > 0 else -1
+
+
 @pytest.mark.fullstack
-@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+@pytest.mark.parametrize(
+    ("flavour", "preset"),
+    [("px4", "default"), ("px4", "px4-onboard"), ("ardupilot", "default")],
+    ids=["px4", "px4-onboard", "ardupilot"],
+)
 @pytest.mark.parametrize("refusing", [False, True], ids=["honoured", "refused"])
-def test_link_sets_the_stream_intervals_it_asks_for(tmp_path, flavour, refusing, caplog):
-    veh = {"flavour": flavour, "start_enu_m": [1.0, 0.0, 0.0]}
+def test_link_sets_the_stream_intervals_it_asks_for(tmp_path, flavour, preset, refusing, caplog):
+    veh = {"flavour": flavour, "start_enu_m": [1.0, 0.0, 0.0], "telemetry_preset": preset}
     with Stack(str(tmp_path / "streams"), [veh]) as stack:
         stack.start(daemons=False)
         sysid = stack.sysids[0]
@@ -169,12 +237,13 @@ def test_link_sets_the_stream_intervals_it_asks_for(tmp_path, flavour, refusing,
             _refuse_intervals(stack, sysid)
         url = f"udpin://127.0.0.1:{stack.mav_ports[0]}"
         client = Client(stack.mav_local[0], sysid)
-        caplog.set_level(logging.WARNING, logger="flightd.autopilot")
+        caplog.set_level(logging.INFO, logger="flightd.autopilot")
 
         async def run():
             link = AutopilotLink(url, sysid, flavour)
             try:
                 assert await link.connect(timeout_s=20.0), "no autopilot found"
+                # every request in flight at once (MAVSDK queues them) gets its answer
                 await async_wait_until(
                     lambda: len(link.stream_results) == len(STREAM_RATES_HZ),
                     ANSWER_DEADLINE_S,
@@ -227,8 +296,8 @@ def test_link_sets_the_stream_intervals_it_asks_for(tmp_path, flavour, refusing,
                         assert results[msg_id].startswith("not asked: stream 31"), results
                     else:
                         assert results[msg_id] == "refused (MAV_RESULT 2)", results
-                    default_hz = DEFAULT_TELEMETRY_HZ[name]
-                    assert got == round(1e6 / default_hz), f"{name}: {got} us, the autopilot's own rate kept"
+                    want = _expected_default_us(preset, name)
+                    assert got == want, f"{name}: {got} us, the autopilot's own rate ({want}) kept"
                 else:
                     assert results[msg_id] == "accepted", results
                     assert got == interval_us(hz), f"{name}: {got} us, asked for {interval_us(hz)}"
@@ -237,24 +306,84 @@ def test_link_sets_the_stream_intervals_it_asks_for(tmp_path, flavour, refusing,
                     else:
                         # well within the requested rate (loopback, nothing lost)
                         assert 0.5 * hz * WATCH_S <= counts.get(name, 0) <= 1.5 * hz * WATCH_S + 1, counts
+            streamed = {n for n in counts if n in STREAM_IDS}
+            if not refusing:
+                # the simulator sends only what the daemon asked for, and what it leaves alone
+                assert streamed <= READ | UNTOUCHED, counts
             warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
             refused = [w for w in warnings if "autopilot stream" in w]
+            summaries = [r.getMessage() for r in caplog.records if SUMMARY in r.getMessage()]
             if refusing:
-                assert len(refused) == len(STREAM_RATES_HZ), warnings
-                assert all("own rate" in w for w in refused), refused
-                n_denied = sum("refused (MAV_RESULT 2)" in w for w in refused)
-                assert n_denied == len(STREAM_RATES_HZ) - len(ap.STREAM_REPLACED_BY), refused
+                n_rates = sum(hz is not None for hz in STREAM_RATES_HZ.values())
+                assert len(refused) == n_rates, warnings
+                assert all("own rate" in w and "refused (MAV_RESULT 2)" in w for w in refused), refused
+                # the off requests: one info line, the Euler attitude listed as not asked
+                assert len(summaries) == 1, summaries
+                assert f"({len(STREAMS_UNREAD)} of {len(STREAMS_UNREAD)} asked off)" in summaries[0], (
+                    summaries
+                )
+                assert "30 ATTITUDE: not asked: stream 31" in summaries[0], summaries
                 # the Euler attitude stays while its replacement is refused
                 assert counts.get("ATTITUDE", 0) > 0, counts
+                if preset == "px4-onboard":
+                    # PX4's whole set still comes (the position target only exists when flying)
+                    want = {n for n, hz in PX4_ONBOARD_TELEMETRY_HZ.items() if hz >= 1.0}
+                    assert want - {"POSITION_TARGET_LOCAL_NED"} <= streamed, counts
             else:
                 assert not refused, refused
+                assert not summaries, summaries
+        finally:
+            client.close()
+
+
+@pytest.mark.fullstack
+def test_many_interval_requests_in_flight_at_once_are_all_answered(tmp_path):
+    """MAVSDK's command queue: every stream of the simulator's px4-onboard set asked for at once
+    at 5 Hz (nineteen SET_MESSAGE_INTERVAL in flight, sent without waiting), each answered
+    and applied."""
+    veh = {"flavour": "px4", "start_enu_m": [1.0, 0.0, 0.0], "telemetry_preset": "px4-onboard"}
+    rates = {STREAM_IDS[n]: 5.0 for n in PX4_ONBOARD_TELEMETRY_HZ if n != "HEARTBEAT"}
+    with Stack(str(tmp_path / "many"), [veh]) as stack:
+        stack.start(daemons=False)
+        sysid = stack.sysids[0]
+        client = Client(stack.mav_local[0], sysid)
+
+        async def run():
+            link = AutopilotLink(f"udpin://127.0.0.1:{stack.mav_ports[0]}", sysid, "px4")
+            try:
+                assert await link.connect(timeout_s=20.0), "no autopilot found"
+                await async_wait_until(
+                    lambda: len(link.stream_results) == len(STREAM_RATES_HZ),
+                    ANSWER_DEADLINE_S,
+                    0.02,
+                    "the discovery's requests answered",
+                )
+                link.stream_results.clear()
+                link.set_stream_rates(rates)
+                await async_wait_until(
+                    lambda: len(link.stream_results) == len(rates),
+                    ANSWER_DEADLINE_S,
+                    0.02,
+                    "an answer to every one of the requests in flight",
+                )
+                return dict(link.stream_results)
+            finally:
+                await link.close()
+
+        try:
+            results = asyncio.run(run())
+            assert results == {m: "accepted" for m in rates}, results
+            for msg_id in rates:
+                assert client.interval_us(msg_id) == 200_000, mav.mavlink_map[msg_id].msgname
         finally:
             client.close()
 
 
 @pytest.mark.fullstack
 def test_a_daemon_on_an_autopilot_that_refuses_the_rates_flies_and_warns(tmp_path):
-    veh = {"flavour": "px4", "start_enu_m": [1.5, 0.0, 0.0]}
+    """PX4's whole onboard set, every interval request denied: the daemon flies, warns once per
+    rate it needs and lists the streams it asked off in one info line."""
+    veh = {"flavour": "px4", "start_enu_m": [1.5, 0.0, 0.0], "telemetry_preset": "px4-onboard"}
     vc = {"formation": {"altitude_m": 1.5}, "mission": {"autostart": False}}
     with Stack(str(tmp_path / "refusing"), [veh], vehicle_cfg=vc) as stack:
         stack.start(daemons=False)
@@ -267,8 +396,15 @@ def test_a_daemon_on_an_autopilot_that_refuses_the_rates_flies_and_warns(tmp_pat
         stack.command("land", sysid)
         stack.wait_mission(sysid, ("landed", "preflight", "ready"), 60)
         log_text = stack.daemons[sysid].text()
-        refused = [ln for ln in log_text.splitlines() if "autopilot stream" in ln and "MAV_RESULT 2" in ln]
-        asked = len(STREAM_RATES_HZ) - len(ap.STREAM_REPLACED_BY)  # the rest wait for a refused one
-        assert len(refused) >= asked, log_text[-3000:]
-        assert "not asked: stream 31" in log_text, log_text[-3000:]
+        lines = log_text.splitlines()
+        refused = [
+            ln for ln in lines if "WARNING" in ln and "autopilot stream" in ln and "MAV_RESULT 2" in ln
+        ]
+        n_rates = sum(hz is not None for hz in STREAM_RATES_HZ.values())
+        assert len(refused) == n_rates, log_text[-3000:]
+        summaries = [ln for ln in lines if SUMMARY in ln]
+        assert len(summaries) == 1 and "INFO" in summaries[0], log_text[-3000:]
+        assert "30 ATTITUDE: not asked: stream 31" in summaries[0], summaries
+        # the rates and the offs sent (the Euler attitude waits for its refused replacement)
+        asked = len(STREAM_RATES_HZ) - len(ap.STREAM_REPLACED_BY)
         assert stack.sim_vehicle(sysid)["counters"]["commands_denied"] >= asked

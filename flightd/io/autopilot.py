@@ -27,11 +27,12 @@ a second later. An autopilot that does not answer the request costs nothing but 
 
 Also at discovery the daemon sets the intervals of the streams it reads to the rates it needs
 (:data:`STREAM_RATES_HZ`, MAV_CMD_SET_MESSAGE_INTERVAL) and turns off on this link the streams
-nobody here reads: every message received costs libmavsdk's threads a parse and a hand-over,
-and each telemetry callback takes the GIL. The commands go out without waiting for their
-acknowledgements (those arrive on MAVSDK's threads); a refusal or no answer is logged as a
-warning and changes nothing else: the autopilot keeps its own rates, which the daemon copes
-with as before (docs/platform.md#stream-rates).
+of PX4's onboard set nobody here reads (:data:`STREAMS_UNREAD`): every message received costs
+libmavsdk's threads a parse and a hand-over, and each telemetry callback takes the GIL. The
+commands go out without waiting for their acknowledgements (those arrive on MAVSDK's threads)
+and change nothing else when refused or not answered: the autopilot keeps its own rates, which
+the daemon copes with as before. A refused rate the daemon needs is a warning; the refused off
+requests are one info line (docs/platform.md#stream-rates).
 
 Frames: everything given to this module is ENU/FLU (see :mod:`flightd.geometry.frames`); the
 conversion to NED/FRD happens here, with that module.
@@ -73,21 +74,41 @@ MAV_CMD_DO_SET_MODE = 176
 #: HEARTBEAT base_mode bit: motors armed
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 
+#: the streams of PX4's onboard set (``mavlink start -m onboard``) that nothing here reads:
+#: flightd's :class:`Telemetry` subscribes to none of them and MAVSDK derives nothing the daemon
+#: uses from them (MAVSDK's attitude comes from ATTITUDE_QUATERNION, its velocity from
+#: GLOBAL_POSITION_INT, its health from SYS_STATUS; the daemon's position is the mocap's).
+#: Turned off at discovery (docs/platform.md#stream-rates). Message id -> name.
+STREAMS_UNREAD: dict[int, str] = {
+    MSG_ID_ATTITUDE: "ATTITUDE",
+    MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
+    2: "SYSTEM_TIME",
+    36: "SERVO_OUTPUT_RAW",
+    74: "VFR_HUD",
+    83: "ATTITUDE_TARGET",
+    85: "POSITION_TARGET_LOCAL_NED",
+    105: "HIGHRES_IMU",
+    141: "ALTITUDE",
+    147: "BATTERY_STATUS",
+    230: "ESTIMATOR_STATUS",
+    231: "WIND_COV",
+    331: "ODOMETRY",
+    340: "UTM_GLOBAL_POSITION",
+}
+
 #: Hz per MAVLink message id, asked for on this link at discovery; None turns the stream off.
 #: The attitude feeds the mocap cross-check (its tilt) and is the link's liveness: its period
 #: stays a small fraction of LINK_TIMEOUT_S, and its age a small part of the tilt the cross-check
 #: tolerates (docs/platform.md#stream-rates). GLOBAL_POSITION_INT is where MAVSDK takes
 #: ``velocity_ned`` from (the cross-check's velocity); SYS_STATUS carries the pre-arm health,
-#: EXTENDED_SYS_STATE in air and the landed state. The daemon's position is the mocap's and MAVSDK
-#: derives nothing it uses from the Euler ATTITUDE, so those two are turned off. The HEARTBEAT
-#: and HOME_POSITION keep the autopilot's rates (MAVSDK relies on both).
+#: EXTENDED_SYS_STATE in air and the landed state. Every stream of :data:`STREAMS_UNREAD` is
+#: turned off. The HEARTBEAT and HOME_POSITION keep the autopilot's rates (MAVSDK relies on both).
 STREAM_RATES_HZ: dict[int, float | None] = {
     MSG_ID_ATTITUDE_QUATERNION: 20.0,
     MSG_ID_GLOBAL_POSITION_INT: 10.0,
     MSG_ID_SYS_STATUS: 2.0,
     MSG_ID_EXTENDED_SYS_STATE: 2.0,
-    MSG_ID_ATTITUDE: None,
-    MSG_ID_LOCAL_POSITION_NED: None,
+    **{msg_id: None for msg_id in STREAMS_UNREAD},
 }
 
 
@@ -265,6 +286,10 @@ class AutopilotLink:
         self.stream_results: dict[int, str] = {}
         #: streams whose request waits for the answer about their replacement
         self._pending_rates: dict[int, float | None] = {}
+        #: the off requests of the last :meth:`set_stream_rates` whose outcome is reported in one
+        #: info line once all are known (None: reported, or nothing asked off)
+        self._off_asked: frozenset[int] | None = None
+        self._summary_lock = threading.Lock()
         self._closed = False
         #: held while an answer sends a held-back stream, and by close() setting ``_closed``
         self._answer_lock = threading.RLock()
@@ -316,15 +341,22 @@ class AutopilotLink:
 
     def set_stream_rates(self, rates_hz: dict[int, float | None]) -> None:
         """MAV_CMD_SET_MESSAGE_INTERVAL for each ``msg_id: Hz`` (None: off), not waiting: each
-        answer lands in :attr:`stream_results`, and a refusal or no answer is logged as a warning
-        (the autopilot then keeps streaming at its own rate; nothing else depends on it). A
-        stream of :data:`STREAM_REPLACED_BY` is asked for only once its replacement is accepted
-        (from the answer's callback); if that is refused, it is kept, with a warning too."""
+        answer lands in :attr:`stream_results`. A refused or unanswered *rate* is logged as a
+        warning (the autopilot then keeps streaming at its own rate; nothing else depends on
+        it); the *off* requests that were refused (an autopilot that does not know a message
+        answers UNSUPPORTED) or not answered are listed together in one info line once every
+        one of them has its outcome. A stream of :data:`STREAM_REPLACED_BY` is asked for only
+        once its replacement is accepted (from the answer's callback); if that is refused, it
+        is kept and listed with its reason."""
         # Which streams go now is settled before the first is sent: an answer arrives on
         # MAVSDK's thread and takes its dependents out of the pending set, possibly while this
         # loop still runs, and a dependent must then not be sent here as well.
         now = [(m, hz) for m, hz in rates_hz.items() if STREAM_REPLACED_BY.get(m) not in rates_hz]
         self._pending_rates = {m: hz for m, hz in rates_hz.items() if STREAM_REPLACED_BY.get(m) in rates_hz}
+        off = frozenset(m for m, hz in rates_hz.items() if hz is None)
+        for m in off:
+            self.stream_results.pop(m, None)
+        self._off_asked = off or None
         for msg_id, hz in now:
             self._send_interval(msg_id, hz)
 
@@ -348,7 +380,7 @@ class AutopilotLink:
             if mav_result != MAV_RESULT_ACCEPTED:
                 self._stream_refused(msg_id, hz, f"refused (MAV_RESULT {mav_result})")
             else:
-                self.stream_results[msg_id] = "accepted"
+                self._stream_answered(msg_id, hz, "accepted")
         self._answer_dependents(msg_id)
 
     def _answer_dependents(self, msg_id: int) -> None:
@@ -365,7 +397,7 @@ class AutopilotLink:
                 # on a plugin that close() destroys (reentrant: a send that fails answers here).
                 with self._answer_lock:
                     if self._closed:
-                        self.stream_results[m] = "not asked: the link was closed"
+                        self._stream_answered(m, m_hz, "not asked: the link was closed")
                         continue
                     self._send_interval(m, m_hz)
             else:
@@ -373,9 +405,33 @@ class AutopilotLink:
                 self._stream_refused(m, m_hz, why)
 
     def _stream_refused(self, msg_id: int, hz: float | None, why: str) -> None:
-        self.stream_results[msg_id] = why
-        want = "off" if hz is None else f"{hz:g} Hz"
-        log.warning("autopilot stream %d at %s: %s; it keeps the autopilot's own rate", msg_id, want, why)
+        if hz is not None:
+            log.warning(
+                "autopilot stream %d at %g Hz: %s; it keeps the autopilot's own rate", msg_id, hz, why
+            )
+        self._stream_answered(msg_id, hz, why)
+
+    def _stream_answered(self, msg_id: int, hz: float | None, result: str) -> None:
+        """Records ``result`` for ``msg_id`` (any thread); once every off request has one, the
+        refused ones are logged in one info line (a stream the daemon does not read, left on,
+        costs CPU only)."""
+        self.stream_results[msg_id] = result
+        if hz is not None:
+            return
+        with self._summary_lock:
+            asked = self._off_asked
+            if asked is None or any(m not in self.stream_results for m in asked):
+                return
+            self._off_asked = None
+        left = {m: self.stream_results[m] for m in sorted(asked) if self.stream_results[m] != "accepted"}
+        if left:
+            listed = ", ".join(f"{m} {STREAMS_UNREAD.get(m, '?')}: {why}" for m, why in left.items())
+            log.info(
+                "autopilot streams not read here left at the autopilot's own rates (%d of %d asked off): %s",
+                len(left),
+                len(asked),
+                listed,
+            )
 
     def request_message(self, msg_id: int) -> None:
         """MAV_CMD_REQUEST_MESSAGE for ``msg_id``, not waiting for the acknowledgement (the
