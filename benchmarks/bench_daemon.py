@@ -32,6 +32,12 @@ daemon prints it at exit as one JSON log line, which this script parses.
         [--trigger timer|mocap] [--window-ms 1.5] [--hold-ms 1.0] [--jitter-budget-ms B] [--rt-priority P]
         [--slice-us US] [--sim-rt-priority S] [--out DIR] [--py-spy DIR] [--py-spy-rate HZ]
         [--perf DIR] [--under-unit [--unit-property KEY=VALUE ...]] [--floor]
+        [--sim-telemetry default|px4-onboard]
+
+``--sim-telemetry px4-onboard`` gives the simulated vehicles PX4's whole onboard stream set
+(what a real PX4 sends a companion computer on its onboard link; docs/simulator.md), so the
+daemons' libmavsdk threads parse what they would on a real vehicle until the daemon's interval
+requests turn off what it does not read.
 
 ``--rt-priority P`` runs each daemon at SCHED_FIFO (control.realtime_priority) and the
 simulator, which stands for a mocap system and autopilots on their own hardware, at P + 10.
@@ -249,6 +255,13 @@ def main(argv=None) -> int:
         "per daemon) instead of the peer mesh",
     )
     ap.add_argument("--floor-settle-s", type=float, default=5.0, help="with --floor: seconds after ready")
+    ap.add_argument(
+        "--sim-telemetry",
+        choices=("default", "px4-onboard"),
+        default="default",
+        help="the simulated vehicles' telemetry_preset (px4-onboard: PX4's onboard stream set, "
+        "what a real PX4 sends a companion computer; docs/simulator.md)",
+    )
     args = ap.parse_args(argv)
     if args.unit_property and not args.under_unit:
         ap.error("--unit-property needs --under-unit")
@@ -264,7 +277,7 @@ def main(argv=None) -> int:
     out = os.path.join(args.out, time.strftime("%Y%m%dT%H%M%S", time.gmtime()))
     stack = Stack(
         out,
-        [{"flavour": "px4", "start_enu_m": p} for p in starts],
+        [{"flavour": "px4", "start_enu_m": p, "telemetry_preset": args.sim_telemetry} for p in starts],
         sim_cfg={"mocap": {"rate_hz": args.mocap_hz}, "realtime_priority": sim_prio},
         vehicle_cfg={
             "mission": {"autostart": True},
@@ -358,6 +371,7 @@ def main(argv=None) -> int:
         "trigger": args.trigger,
         "under_unit": {"extra_properties": args.unit_property} if args.under_unit else None,
         "floor": args.floor,
+        "sim_telemetry": args.sim_telemetry,
         "track_s": args.track_s,
         "cores": os.cpu_count(),
         "load_avg_start": [round(x, 2) for x in load0],

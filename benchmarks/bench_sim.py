@@ -8,6 +8,8 @@ the telemetry on the ports MAVSDK would listen on, then measures the simulator p
 time (user + system, from /proc) over ``--duration-s`` of wall time. It also reads the loop's
 own counters (skipped ticks, worst lag) from the STOPPED line. One extra run measures a single
 idle (disarmed, on the ground) vehicle. Prints a table and the machine; ``--json`` writes them.
+``--telemetry-preset px4-onboard`` gives every vehicle PX4's whole onboard stream set
+(docs/simulator.md) instead of the default telemetry.
 """
 
 from __future__ import annotations
@@ -104,7 +106,9 @@ class Drain(threading.Thread):
             s.close()
 
 
-def run_one(n: int, duration_s: float, fly: bool, workdir: Path, inner_loop: str = "paper") -> dict:
+def run_one(
+    n: int, duration_s: float, fly: bool, workdir: Path, inner_loop: str = "paper", preset: str = "default"
+) -> dict:
     udp = _free_ports(socket.SOCK_DGRAM, 2 * n)
     remote, local = udp[:n], udp[n:]
     plant = {} if inner_loop == "paper" else {"inner_loop": "px4", "airframe": {"preset": "default-1kg"}}
@@ -114,6 +118,7 @@ def run_one(n: int, duration_s: float, fly: bool, workdir: Path, inner_loop: str
                 "start_enu_m": [3.0 * i, 0.0, 0.0],
                 "mavlink_port": remote[i],
                 "mavlink_local_port": local[i],
+                "telemetry_preset": preset,
                 **plant,
             }
             for i in range(n)
@@ -161,6 +166,7 @@ def run_one(n: int, duration_s: float, fly: bool, workdir: Path, inner_loop: str
     return {
         "vehicles": n,
         "state": "hover (HOLD)" if fly else "idle",
+        "telemetry_preset": preset,
         "cpu_core_fraction": (c1 - c0) / (w1 - w0),
         "telemetry_msgs_per_s": (m1 - m0) / (w1 - w0),
         "skipped_steps": stats.get("skipped_steps"),
@@ -183,13 +189,20 @@ def main() -> int:
         default="paper",
         help="px4: PX4's own inner loop, 1 kg preset",
     )
+    ap.add_argument(
+        "--telemetry-preset",
+        choices=("default", "px4-onboard"),
+        default="default",
+        help="the vehicles' telemetry_preset (px4-onboard: PX4's onboard stream set)",
+    )
     args = ap.parse_args()
     info = machine()
     results = []
     with tempfile.TemporaryDirectory() as d:
-        results.append(run_one(1, args.duration_s, False, Path(d), args.inner_loop))
+        tp = args.telemetry_preset
+        results.append(run_one(1, args.duration_s, False, Path(d), args.inner_loop, tp))
         for n in [int(x) for x in args.counts.split(",")]:
-            results.append(run_one(n, args.duration_s, True, Path(d), args.inner_loop))
+            results.append(run_one(n, args.duration_s, True, Path(d), args.inner_loop, tp))
     info["load_avg_after"] = os.getloadavg()
     print(
         f"machine: nproc={info['nproc']} cpu={info['cpu']!r} python={info['python']} "
