@@ -221,6 +221,24 @@ def _expected_default_us(preset: str, name: str) -> int:
     return round(1e6 / hz) if hz > 0 else -1
 
 
+async def _connected_with_every_answer(url: str, sysid: int, flavour: str) -> AutopilotLink:
+    """A link connected to the autopilot, once every interval request of its discovery has its
+    answer (all in flight at once: MAVSDK queues them); closed again if that fails."""
+    link = AutopilotLink(url, sysid, flavour)
+    try:
+        assert await link.connect(timeout_s=20.0), "no autopilot found"
+        await async_wait_until(
+            lambda: len(link.stream_results) == len(STREAM_RATES_HZ),
+            ANSWER_DEADLINE_S,
+            0.02,
+            "an answer to every interval request of the discovery",
+        )
+    except BaseException:
+        await link.close()
+        raise
+    return link
+
+
 @pytest.mark.fullstack
 @pytest.mark.parametrize(
     ("flavour", "preset"),
@@ -240,16 +258,8 @@ def test_link_sets_the_stream_intervals_it_asks_for(tmp_path, flavour, preset, r
         caplog.set_level(logging.INFO, logger="flightd.autopilot")
 
         async def run():
-            link = AutopilotLink(url, sysid, flavour)
+            link = await _connected_with_every_answer(url, sysid, flavour)
             try:
-                assert await link.connect(timeout_s=20.0), "no autopilot found"
-                # every request in flight at once (MAVSDK queues them) gets its answer
-                await async_wait_until(
-                    lambda: len(link.stream_results) == len(STREAM_RATES_HZ),
-                    ANSWER_DEADLINE_S,
-                    0.02,
-                    "an answer to every interval request",
-                )
                 tel = link.telemetry
                 # the telemetry the daemon reads keeps coming, and the link stays alive
                 t0 = time.monotonic()
@@ -349,15 +359,8 @@ def test_many_interval_requests_in_flight_at_once_are_all_answered(tmp_path):
         client = Client(stack.mav_local[0], sysid)
 
         async def run():
-            link = AutopilotLink(f"udpin://127.0.0.1:{stack.mav_ports[0]}", sysid, "px4")
+            link = await _connected_with_every_answer(f"udpin://127.0.0.1:{stack.mav_ports[0]}", sysid, "px4")
             try:
-                assert await link.connect(timeout_s=20.0), "no autopilot found"
-                await async_wait_until(
-                    lambda: len(link.stream_results) == len(STREAM_RATES_HZ),
-                    ANSWER_DEADLINE_S,
-                    0.02,
-                    "the discovery's requests answered",
-                )
                 link.stream_results.clear()
                 link.set_stream_rates(rates)
                 await async_wait_until(
