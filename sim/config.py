@@ -517,10 +517,7 @@ def _vehicle(c: _Checker, raw: Any, i: int, defaults: dict | None = None) -> Veh
         except ValueError as e:
             c.bad(f"{p}.params.{name}", str(e))
 
-    preset = d.get("telemetry_preset", "default")
-    if preset not in TELEMETRY_PRESETS:
-        c.bad(f"{p}.telemetry_preset", f"must be one of {', '.join(TELEMETRY_PRESETS)}, got {preset!r}")
-        preset = "default"
+    preset = c.choice(d, "telemetry_preset", f"{p}.telemetry_preset", "default", tuple(TELEMETRY_PRESETS))
     v.telemetry_preset = preset
     base_hz = TELEMETRY_PRESETS[preset]
     v.telemetry_hz = dict(base_hz)
@@ -543,7 +540,7 @@ def parse_config(raw: Any, source: str = "<config>") -> SimConfig:
         c.bad("vehicle_defaults.inner_loop", f"must be one of {', '.join((*INNER_LOOPS, 'own'))}, got {il!r}")
         defaults = {k: v for k, v in defaults.items() if k != "inner_loop"}
     tp = defaults.get("telemetry_preset", "default")
-    if tp not in TELEMETRY_PRESETS:
+    if tp not in tuple(TELEMETRY_PRESETS):  # a tuple: an unhashable value (a list) is an error, not a crash
         c.bad(
             "vehicle_defaults.telemetry_preset", f"must be one of {', '.join(TELEMETRY_PRESETS)}, got {tp!r}"
         )

@@ -149,6 +149,16 @@ def test_the_preset_sets_the_boot_rates_and_telemetry_hz_overrides_single_ones()
         ({"vehicles": [{"telemetry_preset": "px4"}]}, "vehicles[0].telemetry_preset", "'px4'"),
         ({"vehicles": [{"telemetry_preset": 3}]}, "vehicles[0].telemetry_preset", "px4-onboard"),
         (
+            {"vehicles": [{"telemetry_preset": ["px4-onboard"]}]},
+            "vehicles[0].telemetry_preset",
+            "['px4-onboard']",
+        ),
+        (
+            {"vehicle_defaults": {"telemetry_preset": {"a": 1}}},
+            "vehicle_defaults.telemetry_preset",
+            "{'a': 1}",
+        ),
+        (
             {"vehicle_defaults": {"telemetry_preset": "onboard"}},
             "vehicle_defaults.telemetry_preset",
             "'onboard'",
