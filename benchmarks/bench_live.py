@@ -35,7 +35,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_sim import Drain, _free_port, cpu_s, machine
+from bench_sim import Drain, _free_ports, cpu_s, machine
 from pymavlink.dialects.v20 import common as mav
 
 from flightd.io import wire
@@ -122,9 +122,9 @@ def run_one(
     feed_states: bool = True,
     spy_out: str | None = None,
 ) -> dict:
-    remote = [_free_port(socket.SOCK_DGRAM) for _ in range(n)]
-    local = [_free_port(socket.SOCK_DGRAM) for _ in range(n)]
-    zport, lport = _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_STREAM)
+    udp = _free_ports(socket.SOCK_DGRAM, 2 * n)
+    remote, local = udp[:n], udp[n:]
+    zport, lport = _free_ports(socket.SOCK_STREAM, 2)
     cfg = {
         "vehicles": [
             {"start_enu_m": [3.0 * i, 0.0, 0.0], "mavlink_port": remote[i], "mavlink_local_port": local[i]}

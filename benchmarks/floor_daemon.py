@@ -47,6 +47,7 @@ if str(REPO) not in sys.path:
 import numpy as np  # noqa: E402
 
 from flightd.config import load_vehicle_config  # noqa: E402
+from flightd.errors import ConfigError  # noqa: E402
 from flightd.io import rtsched, wire  # noqa: E402
 from flightd.io.autopilot import AutopilotLink  # noqa: E402
 from flightd.io.bus import Bus, SampleQueue, zenoh_config  # noqa: E402
@@ -213,7 +214,11 @@ def main(argv=None) -> int:
         print("usage: floor_daemon.py VEHICLE.yaml", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    cfg = load_vehicle_config(args[0])
+    try:
+        cfg = load_vehicle_config(args[0])
+    except ConfigError as exc:  # the same listing as flightd run's, not a traceback
+        print(f"floor_daemon.py: invalid configuration:\n{exc}", file=sys.stderr)
+        return 2
     prio = cfg.control.realtime_priority
     if prio > 0:
         try:
