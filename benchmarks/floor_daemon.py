@@ -210,6 +210,9 @@ async def run(cfg) -> int:
 
 def main(argv=None) -> int:
     args = sys.argv[1:] if argv is None else argv
+    if args in (["-h"], ["--help"]):
+        print("usage: floor_daemon.py VEHICLE.yaml  (started by bench_daemon.py --floor)")
+        return 0
     if len(args) != 1:
         print("usage: floor_daemon.py VEHICLE.yaml", file=sys.stderr)
         return 2
