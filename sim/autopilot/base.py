@@ -642,9 +642,6 @@ class Autopilot:
 
     # the rest of PX4's onboard set (off unless configured or asked for)
 
-    def _alt_amsl_m(self, p_enu_m) -> float:
-        return self.home_lla[2] + float(p_enu_m[2])
-
     def msg_highres_imu(self):
         s = self.v.state
         af = self.v.af
@@ -656,7 +653,7 @@ class Autopilot:
             f = quat.rotate_inverse(s.q, np.asarray(ext, dtype=float)) / af.mass_kg
             f[2] += self.v.thrust_n / af.mass_kg
         omega_frd = self._attitude_ned()[1]
-        return telemetry.highres_imu(self.t_s, f, omega_frd, s.q, self._alt_amsl_m(s.p_m))
+        return telemetry.highres_imu(self.t_s, f, omega_frd, s.q, telemetry.alt_amsl_m(self.home_lla, s.p_m))
 
     def msg_odometry(self):
         est = self.v.estimator
@@ -712,10 +709,10 @@ class Autopilot:
         p, v = (est.p_m, est.v_m_s) if est.valid else (s.p_m, s.v_m_s)
         yaw_ned = quat.to_euler_zyx(self._attitude_ned()[0])[2]
         throttle = self.v.thrust_n / self.v.af.max_thrust_n if self.armed else 0.0
-        return telemetry.vfr_hud(p, v, yaw_ned, throttle, self._alt_amsl_m(p))
+        return telemetry.vfr_hud(p, v, yaw_ned, throttle, telemetry.alt_amsl_m(self.home_lla, p))
 
     def msg_wind_cov(self):
-        return telemetry.wind_cov(self.t_s, self._alt_amsl_m(self.v.state.p_m))
+        return telemetry.wind_cov(self.t_s, telemetry.alt_amsl_m(self.home_lla, self.v.state.p_m))
 
     def msg_estimator_status(self):
         return telemetry.estimator_status(self.t_s, position_ok=self.position_ok())

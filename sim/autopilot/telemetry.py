@@ -135,6 +135,25 @@ def time_boot_ms(t_s: float) -> int:
     return int(t_s * 1000.0) & 0xFFFFFFFF
 
 
+#: what SYS_STATUS and BATTERY_STATUS report: 4 cells of 4.05 V (16.2 V), current unknown
+BATTERY_CELLS_MV = (4050, 4050, 4050, 4050)
+
+
+def _cm_s(x: float) -> int:
+    """A speed [m/s] as MAVLink's int16 cm/s, clamped."""
+    return int(max(-32767, min(32767, round(x * 100.0))))
+
+
+def alt_amsl_m(home_lla: tuple[float, float, float], p_enu_m) -> float:
+    """Altitude above mean sea level [m] of an ENU point, the origin at ``home_lla``'s altitude."""
+    return home_lla[2] + float(p_enu_m[2])
+
+
+def _rel_alt_mm(p_enu_m, home_enu_m) -> int:
+    """Height above home [mm]."""
+    return round((float(p_enu_m[2]) - float(home_enu_m[2])) * 1000.0)
+
+
 def heartbeat(mav_autopilot: int, custom_mode: int, *, armed: bool, crashed: bool):
     base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     if armed:
@@ -161,7 +180,9 @@ def sys_status(*, vision: bool, position_ok: bool, prearm_ok: bool, crashed: boo
         health |= mav.MAV_SYS_STATUS_PREARM_CHECK
     if crashed:
         health &= ~mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    return mav.MAVLink_sys_status_message(present, enabled, health, 150, 16200, -1, 100, 0, 0, 0, 0, 0, 0)
+    return mav.MAVLink_sys_status_message(
+        present, enabled, health, 150, sum(BATTERY_CELLS_MV), -1, 100, 0, 0, 0, 0, 0, 0
+    )
 
 
 def extended_sys_state(landed_state: int):
@@ -185,10 +206,10 @@ def attitude(t_s: float, q_ned_frd: list[float], omega_frd_rad_s: list[float]):
 
 def lla(home_lla: tuple[float, float, float], p_enu_m: np.ndarray) -> tuple[int, int, int]:
     """(lat, lon [1e-7 deg], alt AMSL [mm]) of an ENU point, the origin at ``home_lla`` (deg, deg, m)."""
-    lat0, lon0, alt0 = home_lla
+    lat0, lon0 = home_lla[0], home_lla[1]
     lat = lat0 + math.degrees(p_enu_m[1] / EARTH_RADIUS_M)
     lon = lon0 + math.degrees(p_enu_m[0] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
-    return round(lat * 1e7), round(lon * 1e7), round((alt0 + p_enu_m[2]) * 1000.0)
+    return round(lat * 1e7), round(lon * 1e7), round(alt_amsl_m(home_lla, p_enu_m) * 1000.0)
 
 
 def global_position_int(
@@ -203,9 +224,10 @@ def global_position_int(
     vel = frames.enu_to_ned_xyz(v_enu_m_s)
     _, _, yaw = quat.to_euler_zyx(q_ned_frd)
     hdg = round(math.degrees(yaw) % 360.0 * 100.0) % 36000
-    rel = round((p_enu_m[2] - home_enu_m[2]) * 1000.0)
-    vcm = [int(max(-32767, min(32767, round(x * 100.0)))) for x in vel]
-    return mav.MAVLink_global_position_int_message(time_boot_ms(t_s), lat, lon, alt, rel, *vcm, hdg)
+    vcm = [_cm_s(x) for x in vel]
+    return mav.MAVLink_global_position_int_message(
+        time_boot_ms(t_s), lat, lon, alt, _rel_alt_mm(p_enu_m, home_enu_m), *vcm, hdg
+    )
 
 
 def home_position(t_s: float, home_lla: tuple[float, float, float], home_enu_m: np.ndarray):
@@ -220,8 +242,6 @@ def home_position(t_s: float, home_lla: tuple[float, float, float], home_enu_m: 
 
 #: Earth's magnetic field at the default home (Zurich) [gauss, ENU]: 0.21 north, 0.43 down
 MAG_ENU_GAUSS = (0.0, 0.21, -0.43)
-#: what BATTERY_STATUS and SYS_STATUS report: 4 cells of 4.05 V (16.2 V), current unknown
-BATTERY_CELLS_MV = (4050, 4050, 4050, 4050)
 UINT16_MAX = 0xFFFF
 INT16_MAX = 0x7FFF
 #: HIGHRES_IMU.fields_updated: accel, gyro, mag, abs/diff pressure, pressure alt, temperature
@@ -253,10 +273,6 @@ _UTM_FLAGS = (
 def pressure_hpa(alt_amsl_m: float) -> float:
     """ISA static pressure [hPa] at ``alt_amsl_m`` [m] (troposphere)."""
     return 1013.25 * (1.0 - 2.25577e-5 * alt_amsl_m) ** 5.25588
-
-
-def _cm_s(x: float) -> int:
-    return int(max(-32767, min(32767, round(x * 100.0))))
 
 
 def highres_imu(t_s: float, f_flu_m_s2, omega_frd_rad_s, q_enu_flu: np.ndarray, alt_amsl_m: float):
@@ -311,7 +327,7 @@ def odometry(
 def altitude(t_s: float, home_lla: tuple[float, float, float], home_enu_m: np.ndarray, p_enu_m: np.ndarray):
     """ALTITUDE [m]: AMSL (also the monotonic one), above the local origin, above home; no
     terrain or rangefinder (NaN)."""
-    amsl = home_lla[2] + float(p_enu_m[2])
+    amsl = alt_amsl_m(home_lla, p_enu_m)
     z = float(p_enu_m[2])
     return mav.MAVLink_altitude_message(
         int(t_s * 1e6), amsl, amsl, z, z - float(home_enu_m[2]), math.nan, math.nan
@@ -414,7 +430,7 @@ def utm_global_position(
     """UTM_GLOBAL_POSITION: position [1e-7 deg, mm AMSL, mm above home] and velocity [cm/s,
     NED]; the next waypoint is where it is; 5 cm / 10 cm/s accuracies; 1 s to the next update."""
     lat, lon, alt = lla(home_lla, p_enu_m)
-    rel = round((float(p_enu_m[2]) - float(home_enu_m[2])) * 1000.0)
+    rel = _rel_alt_mm(p_enu_m, home_enu_m)
     vel = [_cm_s(x) for x in frames.enu_to_ned_xyz(v_enu_m_s)]
     uas_id = [sysid & 0xFF] + [0] * 17
     state = mav.UTM_FLIGHT_STATE_AIRBORNE if airborne else mav.UTM_FLIGHT_STATE_GROUND
